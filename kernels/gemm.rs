@@ -1,0 +1,637 @@
+//! GEMM with fused epilogues: `y = epilogue(x W^T + b)`.
+//!
+//! Shapes: x `[M, K]` f32 (rows through a [`RowMap`]), W `[N, K]` stored f32,
+//! f16 or bf16 (PyTorch `[out, in]`), b `[N]`, y `[M, N]` f32 (rows through a
+//! [`RowMap`]). Accumulation is f32.
+//!
+//! Epilogue, in order: optional bias, optional activation (GELU-tanh or SiLU),
+//! then one of: store, residual add `y += v`, or gated residual
+//! `y += g * v` with `g[m, n] = gw[n] + gt[slot[m], n]` (a block's modulation
+//! gate row plus the token's time-embedding row; `gw` may be absent).
+//!
+//! Tiling: see `shaders/gemm.wgsl`. [`Strategy`] picks a [`TileConfig`]
+//! explicitly or by the per-adapter table in [`auto_tile`]. Weights larger than
+//! the adapter's `max_storage_buffer_binding_size` are split along N into
+//! several dispatches, each binding its own range of W.
+
+use crate::error::{Error, Result};
+use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey};
+use crate::shaders;
+use crate::tensor::{Dtype, Tensor};
+use crate::tolerance::Tolerance;
+
+/// Tolerance of GEMM against [`gemm_cpu`]: f32 accumulation over K terms in a
+/// different order than the f64 reference gives errors ~ sqrt(K) * eps * |x||w|;
+/// for K <= 16k and unit-scale data 2e-4 relative / 2e-4 absolute is ample
+/// while still catching any indexing error (which is O(1)).
+pub const TOLERANCE: Tolerance = Tolerance::new(2e-4, 2e-4);
+
+/// How physical rows of a matrix buffer map from logical rows `r`:
+/// `phys(r) = first + (r / group) * group_stride + r % group`, element
+/// `(r, c)` at `phys(r) * ld + c`. This lets a GEMM read or write a subset of
+/// rows of a larger stream buffer (e.g. the 16 chunk tokens inside each
+/// sample's 21 action tokens) without copies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RowMap {
+    pub ld: usize,
+    pub group: usize,
+    pub group_stride: usize,
+    pub first: usize,
+}
+
+impl RowMap {
+    /// Consecutive rows of length `ld`.
+    pub fn dense(ld: usize) -> Self {
+        RowMap {
+            ld,
+            group: u32::MAX as usize,
+            group_stride: 0,
+            first: 0,
+        }
+    }
+
+    /// Rows `first .. first + group` of every block of `group_stride` rows.
+    pub fn grouped(ld: usize, group: usize, group_stride: usize, first: usize) -> Self {
+        RowMap {
+            ld,
+            group,
+            group_stride,
+            first,
+        }
+    }
+
+    pub fn phys(&self, r: usize) -> usize {
+        self.first + (r / self.group) * self.group_stride + r % self.group
+    }
+
+    /// Elements a buffer must hold for `m` logical rows of `cols` columns.
+    pub fn extent(&self, m: usize, cols: usize) -> usize {
+        if m == 0 {
+            return 0;
+        }
+        self.phys(m - 1) * self.ld + cols
+    }
+}
+
+/// Activation applied after the bias.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Activation {
+    None,
+    Gelu,
+    Silu,
+}
+
+/// How the result is written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Output {
+    Store,
+    /// `y += v`
+    Residual,
+    /// `y += g * v` with the gate described by the [`Gate`] argument.
+    Gated,
+}
+
+/// A register/workgroup tile configuration.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TileConfig {
+    /// Rows and columns of the register tile of one thread.
+    pub tm: u32,
+    pub tn: u32,
+    /// Threads along M and N.
+    pub wg_m: u32,
+    pub wg_n: u32,
+    /// K-step staged in workgroup memory (multiple of 8).
+    pub bk: u32,
+}
+
+impl TileConfig {
+    pub fn bm(&self) -> u32 {
+        self.tm * self.wg_m
+    }
+    pub fn bn(&self) -> u32 {
+        self.tn * self.wg_n
+    }
+}
+
+/// The named tile configurations; every one is tested explicitly.
+pub const TILES: &[(&str, TileConfig)] = &[
+    // Square-ish tiles for M >= 64: 64x64 per workgroup, 4x4 per thread.
+    ("t64x64", TileConfig { tm: 4, tn: 4, wg_m: 16, wg_n: 16, bk: 16 }),
+    // Wide, short tiles for the skinny action GEMMs (M ~ 21 per sample): a
+    // 16-row tile wastes at most 11 rows of 32 instead of 43 of 64.
+    ("t16x128", TileConfig { tm: 2, tn: 8, wg_m: 8, wg_n: 16, bk: 16 }),
+    // Small tiles with little shared memory for tiny problems.
+    ("t32x32", TileConfig { tm: 2, tn: 2, wg_m: 16, wg_n: 16, bk: 16 }),
+];
+
+/// Look up a named tile configuration.
+pub fn tile(name: &str) -> Result<TileConfig> {
+    TILES
+        .iter()
+        .find(|(n, _)| *n == name)
+        .map(|(_, t)| *t)
+        .ok_or_else(|| {
+            let names: Vec<_> = TILES.iter().map(|(n, _)| *n).collect();
+            Error::arg("gemm", "tile", format!("unknown tile {name:?}; known: {names:?}"))
+        })
+}
+
+/// Workgroup size of the subgroup kernel (`shaders/gemm_subgroup.wgsl`);
+/// each workgroup covers 8 rows and `2 * SUBGROUP_WG` columns.
+pub const SUBGROUP_WG: u32 = 64;
+
+/// How the launcher chooses a kernel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Strategy {
+    /// The per-adapter choice of [`auto_strategy`].
+    Auto,
+    /// `gemm.wgsl` with this tile, vec4 loads when the shape allows.
+    Tile(TileConfig),
+    /// `gemm.wgsl` with this tile and scalar loads (the any-K fallback path,
+    /// tested on its own).
+    TileScalar(TileConfig),
+    /// `gemm_subgroup.wgsl`: register broadcasts instead of workgroup memory.
+    /// Needs subgroups of at least 8 lanes and K % 8 == 0.
+    Subgroup,
+}
+
+/// True when the subgroup kernel can run on this adapter at all.
+pub fn subgroup_available(gpu: &dyn Gpu) -> bool {
+    gpu.features().contains(wgpu::Features::SUBGROUP) && gpu.adapter_info().subgroup_min_size >= 8
+}
+
+/// The per-adapter choice. Software adapters (device type CPU, e.g. llvmpipe)
+/// run a workgroup per core with SIMD across invocations, where every load is
+/// a gather: there the subgroup-broadcast kernel is 4-8x faster than any
+/// shared-memory tile. GPUs get shared-memory tiles sized to the shape, the
+/// short wide tile for skinny M (the 21-token action GEMMs).
+pub fn auto_strategy(gpu: &dyn Gpu, m: usize, n: usize, k: usize) -> Strategy {
+    let cpu = gpu.adapter_info().device_type == wgpu::DeviceType::Cpu;
+    if cpu && k % 8 == 0 && subgroup_available(gpu) {
+        return Strategy::Subgroup;
+    }
+    let skinny = m <= 48;
+    Strategy::Tile(match skinny {
+        true if n >= 128 => TILES[1].1,
+        true => TILES[2].1,
+        false if n < 256 || m < 128 => TILES[2].1,
+        false => TILES[0].1,
+    })
+}
+
+/// The gate of [`Output::Gated`]: `g[m, n] = weight[weight_offset + n] +
+/// table[table_offset + slots[m] * table_ld + n]`.
+#[derive(Debug, Clone, Copy)]
+pub struct Gate<'a> {
+    pub weight: Option<(&'a Tensor, usize)>,
+    pub table: &'a Tensor,
+    pub table_offset: usize,
+    pub table_ld: usize,
+    pub slots: &'a Tensor,
+}
+
+/// Everything a GEMM launch needs.
+#[derive(Debug, Clone, Copy)]
+pub struct GemmArgs<'a> {
+    pub label: &'a str,
+    pub x: &'a Tensor,
+    pub x_rows: RowMap,
+    pub w: &'a Tensor,
+    pub bias: Option<&'a Tensor>,
+    pub y: &'a Tensor,
+    pub y_rows: RowMap,
+    /// Logical rows.
+    pub m: usize,
+    pub act: Activation,
+    pub out: Output,
+    pub gate: Option<Gate<'a>>,
+    pub strategy: Strategy,
+    /// Cap on the bytes of W one dispatch binds (defaults to the adapter's
+    /// `max_storage_buffer_binding_size`); lowered by tests to force splits.
+    pub max_w_binding: Option<u64>,
+}
+
+impl<'a> GemmArgs<'a> {
+    /// Dense `y = x W^T` with defaults for everything else.
+    pub fn new(label: &'a str, x: &'a Tensor, w: &'a Tensor, y: &'a Tensor, m: usize) -> Self {
+        let (n, k) = (w.dim_from_end(1), w.dim_from_end(0));
+        GemmArgs {
+            label,
+            x,
+            x_rows: RowMap::dense(k),
+            w,
+            bias: None,
+            y,
+            y_rows: RowMap::dense(n),
+            m,
+            act: Activation::None,
+            out: Output::Store,
+            gate: None,
+            strategy: Strategy::Auto,
+            max_w_binding: None,
+        }
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    n_base: u32,
+    x_off: u32,
+    x_ld: u32,
+    x_grp: u32,
+    x_gstride: u32,
+    y_off: u32,
+    y_ld: u32,
+    y_grp: u32,
+    y_gstride: u32,
+    w_off: u32,
+    b_off: u32,
+    gw_off: u32,
+    gt_off: u32,
+    gt_ld: u32,
+    slot_off: u32,
+    _pad: [u32; 2],
+}
+
+fn u32_of(kernel: &str, argument: &str, v: usize) -> Result<u32> {
+    u32::try_from(v).map_err(|_| Error::Limit {
+        kernel: kernel.into(),
+        argument: argument.into(),
+        limit: "u32 index range",
+        value: v as u64,
+        max: u32::MAX as u64,
+    })
+}
+
+fn check_tile(gpu: &dyn Gpu, kname: &str, tile: TileConfig) -> Result<()> {
+    if tile.bk % 8 != 0 || tile.tm > 8 || tile.tn > 8 || tile.tm == 0 || tile.tn == 0 {
+        return Err(Error::arg(
+            kname,
+            "strategy",
+            format!("unsupported tile {tile:?} (bk % 8 == 0, 1 <= tm, tn <= 8)"),
+        ));
+    }
+    let limits = gpu.limits();
+    let threads = tile.wg_m * tile.wg_n;
+    if threads > limits.max_compute_invocations_per_workgroup {
+        return Err(Error::Limit {
+            kernel: kname.into(),
+            argument: "strategy".into(),
+            limit: "max_compute_invocations_per_workgroup",
+            value: threads as u64,
+            max: limits.max_compute_invocations_per_workgroup as u64,
+        });
+    }
+    let shared = 4 * tile.bk * (tile.bm() + tile.bn());
+    if shared > limits.max_compute_workgroup_storage_size {
+        return Err(Error::Limit {
+            kernel: kname.into(),
+            argument: "strategy".into(),
+            limit: "max_compute_workgroup_storage_size",
+            value: shared as u64,
+            max: limits.max_compute_workgroup_storage_size as u64,
+        });
+    }
+    Ok(())
+}
+
+/// Validate arguments and build the dispatches of one GEMM.
+pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
+    let kname = format!("gemm `{}`", a.label);
+    let k_ = kname.as_str();
+    if a.w.shape.len() != 2 {
+        return Err(Error::shape(k_, "w", "[N, K]", &a.w.shape));
+    }
+    let (n, k) = (a.w.shape[0], a.w.shape[1]);
+    if n == 0 || k == 0 {
+        return Err(Error::shape(k_, "w", "[N, K] with N, K > 0", &a.w.shape));
+    }
+    a.w.expect_dtype(k_, "w", &[Dtype::F32, Dtype::F16, Dtype::BF16])?;
+    a.x.expect_dtype(k_, "x", &[Dtype::F32])?;
+    a.y.expect_dtype(k_, "y", &[Dtype::F32])?;
+    if a.x_rows.ld < k {
+        return Err(Error::arg(k_, "x_rows.ld", format!("row stride {} < K = {k}", a.x_rows.ld)));
+    }
+    if a.y_rows.ld < n {
+        return Err(Error::arg(k_, "y_rows.ld", format!("row stride {} < N = {n}", a.y_rows.ld)));
+    }
+    for (name, map) in [("x_rows", a.x_rows), ("y_rows", a.y_rows)] {
+        if map.group == 0 {
+            return Err(Error::arg(k_, name, "group must be > 0"));
+        }
+    }
+    a.x.expect_len(k_, "x", a.x_rows.extent(a.m, k))?;
+    a.y.expect_len(k_, "y", a.y_rows.extent(a.m, n))?;
+    if let Some(b) = a.bias {
+        b.expect_dtype(k_, "bias", &[Dtype::F32, Dtype::F16, Dtype::BF16])?;
+        if b.numel() != n {
+            return Err(Error::shape(k_, "bias", format!("[{n}]"), &b.shape));
+        }
+    }
+    let gate = match (a.out, a.gate) {
+        (Output::Gated, Some(g)) => Some(g),
+        (Output::Gated, None) => return Err(Error::arg(k_, "gate", "Output::Gated needs a gate")),
+        (_, Some(_)) => return Err(Error::arg(k_, "gate", "a gate is only read with Output::Gated")),
+        _ => None,
+    };
+    if let Some(g) = gate {
+        g.table.expect_dtype(k_, "gate.table", &[Dtype::F32])?;
+        g.slots.expect_dtype(k_, "gate.slots", &[Dtype::U32])?;
+        g.slots.expect_len(k_, "gate.slots", a.m)?;
+        if g.table_ld < n {
+            return Err(Error::arg(k_, "gate.table_ld", format!("{} < N = {n}", g.table_ld)));
+        }
+        if let Some((gw, off)) = g.weight {
+            gw.expect_dtype(k_, "gate.weight", &[Dtype::F32, Dtype::F16, Dtype::BF16])?;
+            gw.expect_len(k_, "gate.weight", off + n)?;
+        }
+    }
+    if a.m == 0 {
+        return Ok(Vec::new());
+    }
+
+    let strategy = match a.strategy {
+        Strategy::Auto => auto_strategy(gpu, a.m, n, k),
+        s => s,
+    };
+    if let Strategy::Tile(tile) | Strategy::TileScalar(tile) = strategy {
+        check_tile(gpu, &kname, tile)?;
+    }
+    if strategy == Strategy::Subgroup {
+        if !subgroup_available(gpu) {
+            return Err(Error::MissingFeature {
+                kernel: kname.clone(),
+                feature: "subgroups (at least 8 lanes)",
+                adapter: gpu.adapter_info().name.clone(),
+            });
+        }
+        if k % 8 != 0 {
+            return Err(Error::arg(k_, "strategy", format!("the subgroup kernel needs K % 8 == 0, K = {k}")));
+        }
+    }
+    let limits = gpu.limits();
+
+    let esize = a.w.dtype.size();
+    let wcode = a.w.dtype.shader_code().unwrap_or(0);
+    let vec_unit = if a.w.dtype == Dtype::F32 { 4 } else { 8 };
+
+    // Split W along N so that each dispatch's binding fits the adapter.
+    let align = limits.min_storage_buffer_offset_alignment as u64;
+    let cap = a
+        .max_w_binding
+        .unwrap_or(limits.max_storage_buffer_binding_size as u64)
+        .min(limits.max_storage_buffer_binding_size as u64);
+    let row_bytes = (k * esize) as u64;
+    let rows_per_chunk = (cap.saturating_sub(align + 4) / row_bytes) as usize;
+    if rows_per_chunk == 0 {
+        return Err(Error::Limit {
+            kernel: kname.clone(),
+            argument: "w".into(),
+            limit: "max_storage_buffer_binding_size",
+            value: row_bytes,
+            max: cap,
+        });
+    }
+
+    let xb = bind_storage(gpu, k_, "x", a.x)?;
+    let yb = bind_storage(gpu, k_, "y", a.y)?;
+    let dummy = gpu.dummy();
+    let bb = a.bias.map(|b| bind_storage(gpu, k_, "bias", b)).transpose()?;
+    let gwb = gate
+        .and_then(|g| g.weight)
+        .map(|(t, _)| bind_storage(gpu, k_, "gate.weight", t))
+        .transpose()?;
+    let gtb = gate.map(|g| bind_storage(gpu, k_, "gate.table", g.table)).transpose()?;
+    let slb = gate.map(|g| bind_storage(gpu, k_, "gate.slots", g.slots)).transpose()?;
+
+    let mut epi = 0u32;
+    if a.bias.is_some() {
+        epi |= 1;
+    }
+    match a.act {
+        Activation::None => {}
+        Activation::Gelu => epi |= 2,
+        Activation::Silu => epi |= 4,
+    }
+    match a.out {
+        Output::Store => {}
+        Output::Gated => epi |= 8,
+        Output::Residual => epi |= 16,
+    }
+    if gwb.is_some() {
+        epi |= 32;
+    }
+
+    let mut out = Vec::new();
+    let mut n0 = 0usize;
+    while n0 < n {
+        let nc = rows_per_chunk.min(n - n0);
+        let (wchunk, lead) = a.w.rows_view(n0, nc, k)?;
+        let wb = bind_storage(gpu, k_, "w", &wchunk)?;
+        let w_off = wb.elem_offset + lead as u32;
+        let vec_ok = k % vec_unit == 0
+            && a.x_rows.ld % 4 == 0
+            && (xb.elem_offset as usize + a.x_rows.first * a.x_rows.ld) % 4 == 0
+            && w_off as usize % vec_unit == 0;
+        if strategy == Strategy::Subgroup && !vec_ok {
+            return Err(Error::arg(k_, "strategy", "the subgroup kernel needs 4-aligned x rows and 8-aligned W rows"));
+        }
+        let params = Params {
+            m: u32_of(k_, "m", a.m)?,
+            n: u32_of(k_, "n", nc)?,
+            k: u32_of(k_, "k", k)?,
+            n_base: u32_of(k_, "n", n0)?,
+            x_off: u32_of(k_, "x", xb.elem_offset as usize + a.x_rows.first * a.x_rows.ld)?,
+            x_ld: u32_of(k_, "x_rows.ld", a.x_rows.ld)?,
+            x_grp: u32_of(k_, "x_rows.group", a.x_rows.group.min(u32::MAX as usize))?,
+            x_gstride: u32_of(k_, "x_rows.group_stride", a.x_rows.group_stride)?,
+            y_off: u32_of(k_, "y", yb.elem_offset as usize + a.y_rows.first * a.y_rows.ld)?,
+            y_ld: u32_of(k_, "y_rows.ld", a.y_rows.ld)?,
+            y_grp: u32_of(k_, "y_rows.group", a.y_rows.group.min(u32::MAX as usize))?,
+            y_gstride: u32_of(k_, "y_rows.group_stride", a.y_rows.group_stride)?,
+            w_off,
+            b_off: bb.as_ref().map_or(0, |b| b.elem_offset),
+            gw_off: match (gate.and_then(|g| g.weight), &gwb) {
+                (Some((_, off)), Some(b)) => u32_of(k_, "gate.weight", b.elem_offset as usize + off)?,
+                _ => 0,
+            },
+            gt_off: match (gate, &gtb) {
+                (Some(g), Some(b)) => u32_of(k_, "gate.table", b.elem_offset as usize + g.table_offset)?,
+                _ => 0,
+            },
+            gt_ld: gate.map_or(0, |g| g.table_ld as u32),
+            slot_off: slb.as_ref().map_or(0, |b| b.elem_offset),
+            _pad: [0; 2],
+        };
+        let b_dt = a.bias.and_then(|b| b.dtype.shader_code()).unwrap_or(0);
+        let gw_dt = gate
+            .and_then(|g| g.weight)
+            .and_then(|(t, _)| t.dtype.shader_code())
+            .unwrap_or(0);
+        let (key, groups) = match strategy {
+            Strategy::Tile(t) | Strategy::TileScalar(t) => {
+                let use_vec = matches!(strategy, Strategy::Tile(_)) && vec_ok;
+                let key = PipelineKey::new(&shaders::GEMM, "gemm")
+                    .with("TM", t.tm)
+                    .with("TN", t.tn)
+                    .with("WG_M", t.wg_m)
+                    .with("WG_N", t.wg_n)
+                    .with("BK", t.bk)
+                    .with("VEC", if use_vec { 1.0 } else { 0.0 });
+                (key, [(nc as u32).div_ceil(t.bn()), (a.m as u32).div_ceil(t.bm()), 1])
+            }
+            _ => {
+                let key = PipelineKey::new(&shaders::GEMM_SUBGROUP, "gemm_subgroup").with("WG", SUBGROUP_WG);
+                (key, [(nc as u32).div_ceil(2 * SUBGROUP_WG), (a.m as u32).div_ceil(8), 1])
+            }
+        };
+        let key = key
+            .with("W_DT", wcode)
+            .with("B_DT", b_dt)
+            .with("GW_DT", gw_dt)
+            .with("EPI", epi);
+        let label = if n0 == 0 && nc == n {
+            format!("gemm:{}", a.label)
+        } else {
+            format!("gemm:{}[{}..{}]", a.label, n0, n0 + nc)
+        };
+        let ub = gpu::uniform(gpu, &label, &params);
+        let dummy_res = || dummy.as_entire_binding();
+        let mut bindings = vec![
+            (1, xb.resource()),
+            (2, wb.resource()),
+            (3, bb.as_ref().map_or_else(dummy_res, |b| b.resource())),
+            (4, yb.resource()),
+            (5, gwb.as_ref().map_or_else(dummy_res, |b| b.resource())),
+            (6, gtb.as_ref().map_or_else(dummy_res, |b| b.resource())),
+            (7, slb.as_ref().map_or_else(dummy_res, |b| b.resource())),
+        ];
+        if strategy != Strategy::Subgroup {
+            bindings.push((8, xb.resource()));
+            bindings.push((9, wb.resource()));
+        }
+        out.push(gpu::build(
+            gpu,
+            Launch {
+                label,
+                family: Family::Gemm,
+                key,
+                workgroups: groups,
+                flops: 2 * (a.m * nc * k) as u64,
+                weight_bytes: (nc * k * esize) as u64,
+                params: Some(ub),
+                bindings,
+            },
+        )?);
+        n0 += nc;
+    }
+    Ok(out)
+}
+
+/// Plain CPU reference on the same physical buffers: `w` is dequantized
+/// `[N, K]`, accumulation in f64. `gate_w` and `gate_table` are indexed exactly
+/// like the shader's gate.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_cpu(
+    x: &[f32],
+    x_rows: RowMap,
+    w: &[f32],
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    y_rows: RowMap,
+    m: usize,
+    n: usize,
+    k: usize,
+    act: Activation,
+    out: Output,
+    gate: Option<GateCpu<'_>>,
+) {
+    for r in 0..m {
+        let xr = &x[x_rows.phys(r) * x_rows.ld..][..k];
+        let yo = y_rows.phys(r) * y_rows.ld;
+        for c in 0..n {
+            let wr = &w[c * k..][..k];
+            let mut acc = 0.0f64;
+            for i in 0..k {
+                acc += xr[i] as f64 * wr[i] as f64;
+            }
+            let mut v = acc as f32;
+            if let Some(b) = bias {
+                v += b[c];
+            }
+            v = match act {
+                Activation::None => v,
+                Activation::Gelu => gelu_cpu(v),
+                Activation::Silu => silu_cpu(v),
+            };
+            y[yo + c] = match out {
+                Output::Store => v,
+                Output::Residual => y[yo + c] + v,
+                Output::Gated => {
+                    let g = gate.expect("gemm_cpu: Output::Gated needs a gate");
+                    let mut gv = g.table[g.table_offset + g.slots[r] as usize * g.table_ld + c];
+                    if let Some((gw, off)) = g.weight {
+                        gv += gw[off + c];
+                    }
+                    y[yo + c] + gv * v
+                }
+            };
+        }
+    }
+}
+
+/// CPU form of [`Gate`].
+#[derive(Debug, Clone, Copy)]
+pub struct GateCpu<'a> {
+    pub weight: Option<(&'a [f32], usize)>,
+    pub table: &'a [f32],
+    pub table_offset: usize,
+    pub table_ld: usize,
+    pub slots: &'a [u32],
+}
+
+/// GELU, tanh approximation (f64 inside).
+pub fn gelu_cpu(v: f32) -> f32 {
+    let x = v as f64;
+    let c = (2.0 / std::f64::consts::PI).sqrt();
+    (0.5 * x * (1.0 + (c * (x + 0.044715 * x * x * x)).tanh())) as f32
+}
+
+/// SiLU `x / (1 + e^-x)`.
+pub fn silu_cpu(v: f32) -> f32 {
+    let x = v as f64;
+    (x / (1.0 + (-x).exp())) as f32
+}
+
+impl Tensor {
+    /// Rows `r0 .. r0 + rows` of a row-major `[_, cols]` tensor of any dtype,
+    /// as a view starting at the enclosing 4-byte word plus the number of
+    /// leading elements to skip (non-zero only for half dtypes with an odd
+    /// start element).
+    pub fn rows_view(&self, r0: usize, rows: usize, cols: usize) -> Result<(Tensor, usize)> {
+        let start = r0 * cols;
+        if start + rows * cols > self.numel() {
+            return Err(Error::arg(
+                "rows_view",
+                &*self.name,
+                format!("rows {}..{} beyond {:?}", r0, r0 + rows, self.shape),
+            ));
+        }
+        let esize = self.dtype.size();
+        let byte = start * esize;
+        let aligned = byte / 4 * 4;
+        let lead = (byte - aligned) / esize;
+        let view = Tensor {
+            buffer: self.buffer.clone(),
+            offset: self.offset + aligned as u64,
+            shape: vec![lead + rows * cols],
+            dtype: self.dtype,
+            name: self.name.clone(),
+        };
+        Ok((view, lead))
+    }
+}

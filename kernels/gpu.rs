@@ -1,0 +1,285 @@
+//! What a kernel launcher needs from the GPU context, and what it returns.
+//!
+//! Launchers validate their arguments, fetch a pipeline from the context's
+//! cache, create the bind group once and return [`Dispatch`]es. Recording a
+//! dispatch into a compute pass is then just "set pipeline, set bind group,
+//! dispatch", so the graph executor can build every bind group at plan time
+//! and replay them for every call.
+
+use std::sync::Arc;
+
+use wgpu::util::DeviceExt;
+
+use crate::error::{Error, GpuErrorKind, Result};
+use crate::shaders::Shader;
+use crate::tensor::Tensor;
+
+/// A compute pipeline identity: shader, entry point and override values.
+#[derive(Clone, Debug)]
+pub struct PipelineKey {
+    pub shader: &'static Shader,
+    pub entry: &'static str,
+    pub constants: Vec<(&'static str, f64)>,
+}
+
+impl PipelineKey {
+    pub fn new(shader: &'static Shader, entry: &'static str) -> Self {
+        PipelineKey {
+            shader,
+            entry,
+            constants: Vec::new(),
+        }
+    }
+
+    pub fn with(mut self, name: &'static str, value: impl Into<f64>) -> Self {
+        self.constants.push((name, value.into()));
+        self
+    }
+
+    /// A string that identifies the pipeline: `shader:entry{A=1,B=2}`.
+    pub fn cache_key(&self) -> String {
+        let mut s = format!("{}:{}", self.shader.name, self.entry);
+        s.push('{');
+        for (i, (k, v)) in self.constants.iter().enumerate() {
+            if i > 0 {
+                s.push(',');
+            }
+            s.push_str(&format!("{k}={v}"));
+        }
+        s.push('}');
+        s
+    }
+}
+
+/// The context a launcher runs against (implemented by `ewam::Context`).
+pub trait Gpu {
+    fn device(&self) -> &wgpu::Device;
+    fn queue(&self) -> &wgpu::Queue;
+    fn limits(&self) -> &wgpu::Limits;
+    fn features(&self) -> wgpu::Features;
+    fn adapter_info(&self) -> &wgpu::AdapterInfo;
+    /// A compiled pipeline from the cache (compiled on first use).
+    fn pipeline(&self, key: &PipelineKey) -> Result<Arc<wgpu::ComputePipeline>>;
+    /// A small buffer bound to bindings a kernel variant does not read.
+    fn dummy(&self) -> &wgpu::Buffer;
+}
+
+/// Run `f` with validation, out-of-memory and internal error scopes pushed and
+/// turn the first captured error into an [`Error::Gpu`] naming `context`.
+pub fn scoped<T>(device: &wgpu::Device, context: &str, f: impl FnOnce() -> T) -> Result<T> {
+    let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+    let internal = device.push_error_scope(wgpu::ErrorFilter::Internal);
+    let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
+    let out = f();
+    // Scopes pop innermost first.
+    let errs = [
+        pollster::block_on(validation.pop()),
+        pollster::block_on(internal.pop()),
+        pollster::block_on(oom.pop()),
+    ];
+    match errs.into_iter().flatten().next() {
+        Some(e) => Err(gpu_error(context, e)),
+        None => Ok(out),
+    }
+}
+
+/// Convert a wgpu error into an engine error.
+pub fn gpu_error(context: &str, e: wgpu::Error) -> Error {
+    let (kind, message) = match &e {
+        wgpu::Error::OutOfMemory { .. } => (GpuErrorKind::OutOfMemory, e.to_string()),
+        wgpu::Error::Validation { description, .. } => (GpuErrorKind::Validation, description.clone()),
+        wgpu::Error::Internal { description, .. } => (GpuErrorKind::Internal, description.clone()),
+    };
+    Error::Gpu {
+        context: context.to_string(),
+        kind,
+        message,
+    }
+}
+
+/// Kernel families, for per-family timing and counts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Family {
+    Gemm,
+    Attention,
+    NormRope,
+    Flow,
+    Other,
+}
+
+impl Family {
+    pub const ALL: [Family; 5] = [
+        Family::Gemm,
+        Family::Attention,
+        Family::NormRope,
+        Family::Flow,
+        Family::Other,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Family::Gemm => "gemm",
+            Family::Attention => "attention",
+            Family::NormRope => "norms/rope",
+            Family::Flow => "flow step",
+            Family::Other => "other",
+        }
+    }
+}
+
+/// One recorded kernel launch with its resources bound.
+#[derive(Debug)]
+pub struct Dispatch {
+    pub label: String,
+    pub family: Family,
+    pub pipeline: Arc<wgpu::ComputePipeline>,
+    pub bind_group: wgpu::BindGroup,
+    pub workgroups: [u32; 3],
+    /// Floating-point operations this launch executes (a multiply-add is 2).
+    pub flops: u64,
+    /// Bytes of weights this launch reads (activations are not counted).
+    pub weight_bytes: u64,
+    /// Uniform buffer of the launch's parameters, rewritten per call when the
+    /// parameters depend on the call (see [`Dispatch::rewrite_params`]).
+    pub params: Option<wgpu::Buffer>,
+}
+
+impl Dispatch {
+    pub fn record(&self, pass: &mut wgpu::ComputePass<'_>) {
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, &self.bind_group, &[]);
+        pass.dispatch_workgroups(self.workgroups[0], self.workgroups[1], self.workgroups[2]);
+    }
+
+    /// Overwrite the launch's parameter block (same size as at creation).
+    pub fn rewrite_params<T: bytemuck::Pod>(&self, queue: &wgpu::Queue, params: &T) {
+        if let Some(buf) = &self.params {
+            queue.write_buffer(buf, 0, bytemuck::bytes_of(params));
+        }
+    }
+}
+
+/// A buffer range to bind plus the element offset of the tensor inside it.
+pub struct Bound {
+    pub buffer: Arc<wgpu::Buffer>,
+    pub offset: u64,
+    pub size: u64,
+    /// Offset of the tensor's element 0 from the start of the binding, in
+    /// elements of the tensor's dtype.
+    pub elem_offset: u32,
+}
+
+impl Bound {
+    pub fn resource(&self) -> wgpu::BindingResource<'_> {
+        wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+            buffer: &self.buffer,
+            offset: self.offset,
+            size: wgpu::BufferSize::new(self.size),
+        })
+    }
+}
+
+/// Bind a storage tensor: the binding starts at the tensor's offset rounded
+/// down to the adapter's alignment; the remainder is passed to the shader as
+/// an element offset. Fails with the adapter limit named if the range is
+/// larger than `max_storage_buffer_binding_size`.
+pub fn bind_storage(gpu: &dyn Gpu, kernel: &str, argument: &str, t: &Tensor) -> Result<Bound> {
+    let limits = gpu.limits();
+    let align = limits.min_storage_buffer_offset_alignment as u64;
+    let start = t.offset / align * align;
+    let end = t.offset + t.byte_size().max(4);
+    let size = (end - start).div_ceil(4) * 4;
+    let max = limits.max_storage_buffer_binding_size as u64;
+    if size > max {
+        return Err(Error::Limit {
+            kernel: kernel.into(),
+            argument: argument.into(),
+            limit: "max_storage_buffer_binding_size",
+            value: size,
+            max,
+        });
+    }
+    let elem_bytes = t.dtype.size() as u64;
+    Ok(Bound {
+        buffer: t.buffer.clone(),
+        offset: start,
+        size: size.min(t.buffer.size() - start),
+        elem_offset: u32::try_from((t.offset - start) / elem_bytes).map_err(|_| {
+            Error::Internal(format!("{kernel}: element offset of {argument} overflows u32"))
+        })?,
+    })
+}
+
+/// A uniform buffer holding `params`.
+pub fn uniform<T: bytemuck::Pod>(gpu: &dyn Gpu, label: &str, params: &T) -> wgpu::Buffer {
+    gpu.device().create_buffer_init(&wgpu::util::BufferInitDescriptor {
+        label: Some(label),
+        contents: bytemuck::bytes_of(params),
+        usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+    })
+}
+
+/// Check a workgroup count against the adapter limit.
+pub fn check_groups(gpu: &dyn Gpu, kernel: &str, argument: &str, groups: [u32; 3]) -> Result<()> {
+    let max = gpu.limits().max_compute_workgroups_per_dimension;
+    for g in groups {
+        if g > max {
+            return Err(Error::Limit {
+                kernel: kernel.into(),
+                argument: argument.into(),
+                limit: "max_compute_workgroups_per_dimension",
+                value: g as u64,
+                max: max as u64,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Everything a [`Dispatch`] needs besides its bindings.
+pub struct Launch<'a> {
+    pub label: String,
+    pub family: Family,
+    pub key: PipelineKey,
+    pub workgroups: [u32; 3],
+    pub flops: u64,
+    pub weight_bytes: u64,
+    pub params: Option<wgpu::Buffer>,
+    /// `(binding index, resource)` pairs.
+    pub bindings: Vec<(u32, wgpu::BindingResource<'a>)>,
+}
+
+/// Build a dispatch: fetch the pipeline, create the bind group under error
+/// scopes, check workgroup limits.
+pub fn build(gpu: &dyn Gpu, launch: Launch<'_>) -> Result<Dispatch> {
+    check_groups(gpu, &launch.label, "workgroups", launch.workgroups)?;
+    let pipeline = gpu.pipeline(&launch.key)?;
+    let mut entries: Vec<wgpu::BindGroupEntry> = Vec::new();
+    if let Some(p) = &launch.params {
+        entries.push(wgpu::BindGroupEntry {
+            binding: 0,
+            resource: p.as_entire_binding(),
+        });
+    }
+    for (binding, resource) in launch.bindings {
+        entries.push(wgpu::BindGroupEntry { binding, resource });
+    }
+    let device = gpu.device();
+    let bind_group = scoped(device, &format!("bind group of {}", launch.label), || {
+        device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(&launch.label),
+            layout: &pipeline.get_bind_group_layout(0),
+            entries: &entries,
+        })
+    })?;
+    Ok(Dispatch {
+        label: launch.label,
+        family: launch.family,
+        pipeline,
+        bind_group,
+        workgroups: launch.workgroups,
+        flops: launch.flops,
+        weight_bytes: launch.weight_bytes,
+        params: launch.params,
+    })
+}

@@ -1,0 +1,19 @@
+//! ewam-kernels: the WGSL kernel library of ewam-wgpu.
+//!
+//! One module per kernel family. Each holds the parameter block, the GPU
+//! launcher (`*_gpu`, returning [`gpu::Dispatch`]es with their bind groups
+//! built), a plain CPU reference (`*_cpu`) and the tolerance the equivalence
+//! tests hold it to. The engine's GPU context implements [`gpu::Gpu`].
+
+pub mod error;
+pub mod gemm;
+pub mod gpu;
+pub mod rng;
+pub mod shaders;
+pub mod tensor;
+pub mod tolerance;
+
+pub use error::{Error, GpuErrorKind, Result};
+pub use gpu::{Dispatch, Family, Gpu, PipelineKey};
+pub use tensor::{Dtype, Tensor};
+pub use tolerance::{Report, Tolerance};

@@ -1,0 +1,355 @@
+//! The GPU context: adapter selection, device, pipeline cache, error capture.
+//!
+//! Adapter choice, in order: `--adapter NAME` (case-insensitive substring of
+//! the adapter name), then `WGPU_ADAPTER_NAME`, then the best device type
+//! present (discrete > integrated > virtual > other > CPU). `WGPU_BACKEND`
+//! restricts the backends (default: Vulkan, Metal, DX12) and
+//! `WGPU_POWER_PREF=low` prefers integrated over discrete GPUs. A software
+//! adapter (device type CPU, e.g. llvmpipe) is used when no GPU exists, and the
+//! engine says so once on stderr.
+//!
+//! The device is opened with every optional feature the kernels can use that
+//! the adapter has (shader-f16, subgroups, timestamp queries) and with limits
+//! raised to the adapter's. Every wgpu call that can fail runs under error
+//! scopes and returns [`Error::Gpu`]; errors that escape a scope (e.g. in a
+//! submit from another thread) are collected by the uncaptured-error hook and
+//! reported by [`Context::check`].
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+
+use ewam_kernels::gpu::{scoped, Dispatch, Gpu, PipelineKey};
+use ewam_kernels::shaders::Shader;
+use ewam_kernels::{Error, GpuErrorKind, Result};
+
+/// Features the kernels use when the adapter offers them.
+pub const OPTIONAL_FEATURES: wgpu::Features = wgpu::Features::SHADER_F16
+    .union(wgpu::Features::SUBGROUP)
+    .union(wgpu::Features::TIMESTAMP_QUERY)
+    .union(wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS)
+    .union(wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES);
+
+/// How to pick an adapter.
+#[derive(Debug, Clone, Default)]
+pub struct AdapterChoice {
+    /// Case-insensitive substring of the adapter name.
+    pub name: Option<String>,
+}
+
+static SOFTWARE_NOTICE: AtomicBool = AtomicBool::new(false);
+
+/// A device, its queue and the engine's caches.
+pub struct Context {
+    adapter: wgpu::Adapter,
+    info: wgpu::AdapterInfo,
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    limits: wgpu::Limits,
+    features: wgpu::Features,
+    modules: Mutex<HashMap<&'static str, Arc<wgpu::ShaderModule>>>,
+    pipelines: Mutex<HashMap<String, Arc<wgpu::ComputePipeline>>>,
+    uncaptured: Arc<Mutex<Vec<String>>>,
+    dummy: wgpu::Buffer,
+}
+
+impl std::fmt::Debug for Context {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Context").field("adapter", &self.info.name).finish()
+    }
+}
+
+fn type_rank(t: wgpu::DeviceType, low_power: bool) -> u32 {
+    match (t, low_power) {
+        (wgpu::DeviceType::DiscreteGpu, false) | (wgpu::DeviceType::IntegratedGpu, true) => 0,
+        (wgpu::DeviceType::IntegratedGpu, false) | (wgpu::DeviceType::DiscreteGpu, true) => 1,
+        (wgpu::DeviceType::VirtualGpu, _) => 2,
+        (wgpu::DeviceType::Other, _) => 3,
+        (wgpu::DeviceType::Cpu, _) => 4,
+    }
+}
+
+/// The instance the engine uses: backends from `WGPU_BACKEND`, else primary.
+pub fn instance() -> wgpu::Instance {
+    quiet_wsi();
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+    desc.backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::PRIMARY);
+    desc.flags = wgpu::InstanceFlags::from_build_config().with_env();
+    wgpu::Instance::new(desc)
+}
+
+/// Runtime checks naga adds to the shaders.
+fn shader_checks() -> wgpu::ShaderRuntimeChecks {
+    let mut c = wgpu::ShaderRuntimeChecks::checked();
+    match std::env::var("EWAM_CHECKS").as_deref() {
+        Ok("nobounds") => c.bounds_checks = false,
+        Ok("noloop") => c.force_loop_bounding = false,
+        Ok("none") => c = wgpu::ShaderRuntimeChecks::unchecked(),
+        _ => {}
+    }
+    c
+}
+
+/// Mesa's window-system code prints "XDG_RUNTIME_DIR is invalid" on every
+/// instance when the variable is unset (headless machines, CI). The engine
+/// never presents, so point it at the temp dir once, before any driver loads.
+fn quiet_wsi() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        if cfg!(target_os = "linux") && std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+            std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir());
+        }
+    });
+}
+
+/// All adapters the instance sees, in the engine's preference order.
+pub fn adapters() -> Vec<wgpu::Adapter> {
+    let inst = instance();
+    let mut list = pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()));
+    let low_power = matches!(wgpu::PowerPreference::from_env(), Some(wgpu::PowerPreference::LowPower));
+    list.sort_by_key(|a| type_rank(a.get_info().device_type, low_power));
+    list
+}
+
+impl Context {
+    /// Open the default adapter (see the module docs for the order).
+    pub fn new() -> Result<Context> {
+        Context::with_choice(&AdapterChoice::default())
+    }
+
+    pub fn with_choice(choice: &AdapterChoice) -> Result<Context> {
+        let list = adapters();
+        if list.is_empty() {
+            return Err(Error::NoAdapter {
+                reason: "no Vulkan, Metal or DX12 adapter found (on Linux without a GPU install \
+                         mesa-vulkan-drivers for the llvmpipe software adapter)"
+                    .into(),
+            });
+        }
+        let wanted = choice
+            .name
+            .clone()
+            .or_else(|| std::env::var("WGPU_ADAPTER_NAME").ok().filter(|s| !s.is_empty()));
+        let adapter = match wanted {
+            Some(w) => {
+                let lw = w.to_lowercase();
+                let names: Vec<String> = list.iter().map(|a| a.get_info().name).collect();
+                match list.into_iter().find(|a| a.get_info().name.to_lowercase().contains(&lw)) {
+                    Some(a) => a,
+                    None => {
+                        return Err(Error::AdapterNotFound {
+                            wanted: w,
+                            available: names.join(", "),
+                        })
+                    }
+                }
+            }
+            None => list.into_iter().next().expect("non-empty adapter list"),
+        };
+        Context::from_adapter(adapter)
+    }
+
+    /// Open a device on this adapter with the optional features it has and
+    /// its full limits.
+    pub fn from_adapter(adapter: wgpu::Adapter) -> Result<Context> {
+        let info = adapter.get_info();
+        let features = adapter.features() & OPTIONAL_FEATURES;
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("ewam"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| Error::Device {
+            adapter: info.name.clone(),
+            message: e.to_string(),
+        })?;
+        let uncaptured = Arc::new(Mutex::new(Vec::new()));
+        let sink = uncaptured.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            if let Ok(mut v) = sink.lock() {
+                v.push(e.to_string());
+            }
+        }));
+        if info.device_type == wgpu::DeviceType::Cpu && !SOFTWARE_NOTICE.swap(true, Ordering::Relaxed) {
+            eprintln!(
+                "ewam: no GPU adapter found; using the software adapter {} ({}), which runs kernels on the CPU",
+                info.name,
+                info.backend.to_str()
+            );
+        }
+        let dummy = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("dummy"),
+            size: 256,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::UNIFORM,
+            mapped_at_creation: false,
+        });
+        Ok(Context {
+            adapter,
+            info,
+            device,
+            queue,
+            limits,
+            features,
+            modules: Mutex::new(HashMap::new()),
+            pipelines: Mutex::new(HashMap::new()),
+            uncaptured,
+            dummy,
+        })
+    }
+
+    pub fn adapter(&self) -> &wgpu::Adapter {
+        &self.adapter
+    }
+
+    /// True on a software adapter (device type CPU).
+    pub fn is_software(&self) -> bool {
+        self.info.device_type == wgpu::DeviceType::Cpu
+    }
+
+    /// A one-line description: `name (backend, device type)`.
+    pub fn describe(&self) -> String {
+        format!(
+            "{} ({}, {:?})",
+            self.info.name,
+            self.info.backend.to_str(),
+            self.info.device_type
+        )
+    }
+
+    /// Fail with any error that escaped the error scopes since the last check.
+    pub fn check(&self) -> Result<()> {
+        let mut v = self.uncaptured.lock().map_err(|_| Error::Internal("error sink poisoned".into()))?;
+        if v.is_empty() {
+            return Ok(());
+        }
+        let msg = v.join("; ");
+        v.clear();
+        Err(Error::Gpu {
+            context: "uncaptured".into(),
+            kind: GpuErrorKind::Validation,
+            message: msg,
+        })
+    }
+
+    fn module(&self, shader: &'static Shader) -> Result<Arc<wgpu::ShaderModule>> {
+        let mut cache = self.modules.lock().map_err(|_| Error::Internal("module cache poisoned".into()))?;
+        if let Some(m) = cache.get(shader.name) {
+            return Ok(m.clone());
+        }
+        let checks = shader_checks();
+        let m = scoped(&self.device, &format!("shader {}.wgsl", shader.name), || {
+            let desc = wgpu::ShaderModuleDescriptor {
+                label: Some(shader.name),
+                source: wgpu::ShaderSource::Wgsl(shader.source.into()),
+            };
+            // SAFETY: see `shader_checks`.
+            unsafe { self.device.create_shader_module_trusted(desc, checks) }
+        })?;
+        let m = Arc::new(m);
+        cache.insert(shader.name, m.clone());
+        Ok(m)
+    }
+
+    /// Number of distinct pipelines compiled so far.
+    pub fn pipeline_count(&self) -> usize {
+        self.pipelines.lock().map(|p| p.len()).unwrap_or(0)
+    }
+
+    /// Record `dispatches` into one compute pass, submit and wait.
+    pub fn run(&self, label: &str, dispatches: &[Dispatch]) -> Result<()> {
+        let mut enc = self.encoder(label);
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(label),
+                timestamp_writes: None,
+            });
+            for d in dispatches {
+                d.record(&mut pass);
+            }
+        }
+        self.submit_wait(label, enc)
+    }
+
+    pub fn encoder(&self, label: &str) -> wgpu::CommandEncoder {
+        self.device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) })
+    }
+
+    /// Finish, submit and block until the GPU is done, with errors captured.
+    pub fn submit_wait(&self, label: &str, enc: wgpu::CommandEncoder) -> Result<()> {
+        let idx = scoped(&self.device, label, || self.queue.submit(Some(enc.finish())))?;
+        self.wait(label, Some(idx))
+    }
+
+    /// Block until submission `idx` (or all work) completes.
+    pub fn wait(&self, label: &str, idx: Option<wgpu::SubmissionIndex>) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::Wait {
+                submission_index: idx,
+                timeout: None,
+            })
+            .map_err(|e| Error::Gpu {
+                context: label.into(),
+                kind: GpuErrorKind::Internal,
+                message: e.to_string(),
+            })?;
+        self.check()
+    }
+}
+
+impl Gpu for Context {
+    fn device(&self) -> &wgpu::Device {
+        &self.device
+    }
+    fn queue(&self) -> &wgpu::Queue {
+        &self.queue
+    }
+    fn limits(&self) -> &wgpu::Limits {
+        &self.limits
+    }
+    fn features(&self) -> wgpu::Features {
+        self.features
+    }
+    fn adapter_info(&self) -> &wgpu::AdapterInfo {
+        &self.info
+    }
+    fn dummy(&self) -> &wgpu::Buffer {
+        &self.dummy
+    }
+
+    fn pipeline(&self, key: &PipelineKey) -> Result<Arc<wgpu::ComputePipeline>> {
+        let ck = key.cache_key();
+        if let Some(p) = self
+            .pipelines
+            .lock()
+            .map_err(|_| Error::Internal("pipeline cache poisoned".into()))?
+            .get(&ck)
+        {
+            return Ok(p.clone());
+        }
+        let module = self.module(key.shader)?;
+        let p = scoped(&self.device, &format!("pipeline {ck}"), || {
+            self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(&ck),
+                layout: None,
+                module: &module,
+                entry_point: Some(key.entry),
+                compilation_options: wgpu::PipelineCompilationOptions {
+                    constants: &key.constants,
+                    zero_initialize_workgroup_memory: false,
+                },
+                cache: None,
+            })
+        })?;
+        let p = Arc::new(p);
+        self.pipelines
+            .lock()
+            .map_err(|_| Error::Internal("pipeline cache poisoned".into()))?
+            .insert(ck, p.clone());
+        Ok(p)
+    }
+}

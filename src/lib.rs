@@ -1,0 +1,16 @@
+//! ewam-wgpu: a portable wgpu inference engine for EWAM-style world-action
+//! robot policies.
+//!
+//! Layers, bottom up (see `docs/ARCHITECTURE.md`):
+//! - [`ewam_kernels`]: WGSL kernels with launchers, CPU references, tolerances;
+//! - [`context`]: adapter, device, pipeline cache, error capture;
+//! - [`tensor`]: GPU tensors, upload/download, buffer pool;
+//! - [`cli`]: the `ewam` command line.
+
+pub mod cli;
+pub mod context;
+pub mod tensor;
+
+pub use context::Context;
+pub use ewam_kernels as kernels;
+pub use ewam_kernels::{Error, Result};

@@ -1,0 +1,245 @@
+// Segmented, block-skipping flash attention with per-source telemetry.
+//
+// One workgroup computes one (query tile, head): up to BQ query rows against
+// the key tiles listed for that query tile, with an online softmax (f32
+// running max and sum, f32 accumulation) and never materialising scores
+// beyond one BQ x BK tile. The host builds the lists (kernels/attention.rs):
+// a key tile appears in a query tile's list only if the visibility table lets
+// that query segment see that key segment, so hidden (query tile, key tile)
+// pairs are never loaded.
+//
+// Buffers ("slots") 0..4 hold Q/K/V rows of the streams (fresh fused qkv
+// buffers, per-layer caches, injected K/V); every tile names its slot and
+// element bases. Row j, head h of a tile lives at base + j * ld + h * D.
+//
+// Telemetry (TELEMETRY): for query tiles with a telemetry index, the softmax
+// mass of each row on each key source (0 vl_text, 1 vl_image, 2 condition,
+// 3 future, 4 action) is tracked alongside the output - rescaled by the same
+// exp(m_old - m_new) as the accumulator - then summed over the tile's rows
+// and written per (tile, head).
+//
+// Interventions: query tiles flagged as action queries skip key tiles whose
+// source bit is set in p.hide_mask, and read key tiles of source
+// p.inject_source from slot 4 (injected K/V) instead.
+
+override D: u32 = 64u;          // head_dim, multiple of 8, <= 128
+override KV_F16: bool = false;  // K/V slots stored as packed f16
+override TELEMETRY: bool = false;
+
+const BQ: u32 = 16u;
+const BK: u32 = 16u;
+const WG: u32 = 64u;            // 4 threads per query row
+const QT: u32 = 10u;            // u32 fields per query tile
+const KT: u32 = 8u;             // u32 fields per key tile
+const NONE: u32 = 0xffffffffu;
+const NEG: f32 = -1.0e30;
+
+struct Params {
+    heads: u32,
+    n_qtiles: u32,
+    scale: f32,
+    hide_mask: u32,
+    inject_source: u32,      // NONE when no injection
+    inject_base: u32,        // element base of the injected K/V in slot 4
+    inject_step_stride: u32, // elements between steps of the injected K/V
+    inject_ld: u32,          // elements per injected row (K then V: 2 * heads * D)
+    tel_base: u32,
+    tel_step_stride: u32,
+    slot_off0: u32,
+    slot_off1: u32,
+    slot_off2: u32,
+    slot_off3: u32,
+    slot_off4: u32,
+    o_off: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> s0: array<vec4<u32>>;
+@group(0) @binding(2) var<storage, read> s1: array<vec4<u32>>;
+@group(0) @binding(3) var<storage, read> s2: array<vec4<u32>>;
+@group(0) @binding(4) var<storage, read> s3: array<vec4<u32>>;
+@group(0) @binding(5) var<storage, read> s4: array<vec4<u32>>;
+@group(0) @binding(6) var<storage, read_write> o: array<f32>;
+@group(0) @binding(7) var<storage, read> qtiles: array<u32>;
+@group(0) @binding(8) var<storage, read> ktiles: array<u32>;
+@group(0) @binding(9) var<storage, read_write> tel: array<f32>;
+@group(0) @binding(10) var<storage, read> step: array<u32>;
+
+var<workgroup> qs: array<vec4<f32>, BQ * D / 4u>;
+var<workgroup> ks: array<vec4<f32>, BK * D / 4u>;
+var<workgroup> vs: array<vec4<f32>, BK * D / 4u>;
+var<workgroup> ps: array<f32, BQ * BK>;
+var<workgroup> red: array<f32, BQ * 5u>;
+
+fn slot_off(slot: u32) -> u32 {
+    switch slot {
+        case 0u: { return p.slot_off0; }
+        case 1u: { return p.slot_off1; }
+        case 2u: { return p.slot_off2; }
+        case 3u: { return p.slot_off3; }
+        default: { return p.slot_off4; }
+    }
+}
+
+fn raw(slot: u32, i: u32) -> vec4<u32> {
+    switch slot {
+        case 0u: { return s0[i]; }
+        case 1u: { return s1[i]; }
+        case 2u: { return s2[i]; }
+        case 3u: { return s3[i]; }
+        default: { return s4[i]; }
+    }
+}
+
+// Elements e .. e+3 of a slot (e a multiple of 4), as f32.
+fn load4(slot: u32, e: u32, f16: bool) -> vec4<f32> {
+    let ea = e + slot_off(slot);
+    if (!f16) {
+        return bitcast<vec4<f32>>(raw(slot, ea / 4u));
+    }
+    let w = raw(slot, ea / 8u);
+    if ((ea & 4u) == 0u) {
+        return vec4(unpack2x16float(w.x), unpack2x16float(w.y));
+    }
+    return vec4(unpack2x16float(w.z), unpack2x16float(w.w));
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn attention(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid: vec3<u32>) {
+    let qt = wid.x;
+    let h = wid.y;
+    if (qt >= p.n_qtiles) { return; }
+    let qb = qt * QT;
+    let q_slot = qtiles[qb];
+    let q_base = qtiles[qb + 1u];
+    let q_ld = qtiles[qb + 2u];
+    let nq = qtiles[qb + 3u];
+    let o_base = qtiles[qb + 4u];
+    let o_ld = qtiles[qb + 5u];
+    let kv_begin = qtiles[qb + 6u];
+    let kv_end = qtiles[qb + 7u];
+    let tel_index = qtiles[qb + 8u];
+    let is_action = (qtiles[qb + 9u] & 1u) != 0u;
+    if (nq == 0u) { return; }
+
+    let d4 = D / 4u;
+    let r = t / 4u;   // query row of this thread
+    let qd = t % 4u;  // quarter of the head dims / key columns this thread owns
+
+    // Stage the (pre-scaled) query tile; rows past nq are zero.
+    for (var i = t; i < BQ * d4; i += WG) {
+        let row = i / d4;
+        var v = vec4<f32>(0.0);
+        if (row < nq) {
+            v = load4(q_slot, q_base + row * q_ld + h * D + (i % d4) * 4u, false) * p.scale;
+        }
+        qs[i] = v;
+    }
+
+    var m = NEG;     // running max of row r (replicated in its 4 threads)
+    var l = 0.0;     // running sum
+    var acc: array<vec4<f32>, 8>;  // dims qd*D/4 .. +D/4 of row r
+    for (var i = 0u; i < 8u; i++) { acc[i] = vec4<f32>(0.0); }
+    var src: array<f32, 5>;
+    for (var s = 0u; s < 5u; s++) { src[s] = 0.0; }
+
+    for (var e = kv_begin; e < kv_end; e++) {
+        let kb = e * KT;
+        var k_slot = ktiles[kb];
+        var k_base = ktiles[kb + 1u];
+        var v_base = ktiles[kb + 2u];
+        var k_ld = ktiles[kb + 3u];
+        let nk = ktiles[kb + 4u];
+        let source = ktiles[kb + 5u];
+        let inj_row = ktiles[kb + 6u];
+        // Uniform across the workgroup: the same decision in every thread.
+        if (is_action && source < 5u && ((p.hide_mask >> source) & 1u) != 0u) { continue; }
+        var f16 = KV_F16;
+        if (is_action && source == p.inject_source) {
+            k_slot = 4u;
+            k_ld = p.inject_ld;
+            k_base = p.inject_base + step[0] * p.inject_step_stride + inj_row * k_ld;
+            v_base = k_base + p.heads * D;
+            f16 = false;
+        }
+        workgroupBarrier();
+        for (var i = t; i < BK * d4; i += WG) {
+            let row = i / d4;
+            let c = (i % d4) * 4u;
+            var kv = vec4<f32>(0.0);
+            var vv = vec4<f32>(0.0);
+            if (row < nk) {
+                kv = load4(k_slot, k_base + row * k_ld + h * D + c, f16);
+                vv = load4(k_slot, v_base + row * k_ld + h * D + c, f16);
+            }
+            ks[i] = kv;
+            vs[i] = vv;
+        }
+        workgroupBarrier();
+
+        // Scores of row r against keys qd, qd + 4, qd + 8, qd + 12.
+        for (var j = 0u; j < BK / 4u; j++) {
+            let c = qd + 4u * j;
+            var sdot = 0.0;
+            for (var i = 0u; i < d4; i++) {
+                sdot += dot(qs[r * d4 + i], ks[c * d4 + i]);
+            }
+            ps[r * BK + c] = select(NEG, sdot, c < nk);
+        }
+        workgroupBarrier();
+
+        // Every thread of row r reads the row and updates identical stats.
+        var mt = NEG;
+        for (var c = 0u; c < BK; c++) { mt = max(mt, ps[r * BK + c]); }
+        let m_new = max(m, mt);
+        let alpha = exp(m - m_new);
+        var pr: array<f32, BK>;
+        var psum = 0.0;
+        for (var c = 0u; c < BK; c++) {
+            let pc = select(0.0, exp(ps[r * BK + c] - m_new), c < nk);
+            pr[c] = pc;
+            psum += pc;
+        }
+        l = l * alpha + psum;
+        m = m_new;
+        if (TELEMETRY) {
+            for (var s = 0u; s < 5u; s++) { src[s] *= alpha; }
+            if (source < 5u) { src[source] += psum; }
+        }
+        for (var i = 0u; i < d4 / 4u; i++) {
+            let dv = qd * (d4 / 4u) + i;
+            var a = acc[i] * alpha;
+            for (var c = 0u; c < BK; c++) {
+                a += pr[c] * vs[c * d4 + dv];
+            }
+            acc[i] = a;
+        }
+    }
+
+    let inv = select(0.0, 1.0 / l, l > 0.0);
+    if (r < nq) {
+        for (var i = 0u; i < d4 / 4u; i++) {
+            let d = (qd * (d4 / 4u) + i) * 4u;
+            let ob = p.o_off + o_base + r * o_ld + h * D + d;
+            let v = acc[i] * inv;
+            o[ob] = v.x;
+            o[ob + 1u] = v.y;
+            o[ob + 2u] = v.z;
+            o[ob + 3u] = v.w;
+        }
+    }
+
+    if (TELEMETRY && tel_index != NONE) {
+        if (qd == 0u) {
+            for (var s = 0u; s < 5u; s++) {
+                red[r * 5u + s] = select(0.0, src[s] * inv, r < nq);
+            }
+        }
+        workgroupBarrier();
+        if (t < 5u) {
+            var total = 0.0;
+            for (var row = 0u; row < BQ; row++) { total += red[row * 5u + t]; }
+            tel[p.tel_base + step[0] * p.tel_step_stride + (tel_index * p.heads + h) * 5u + t] = total;
+        }
+    }
+}

@@ -1,0 +1,608 @@
+//! The fused masked attention kernel against `attention_cpu`: random segment
+//! sizes (empty VL, single-token segments, lengths off tile multiples),
+//! batches of 1, 2 and 5 with different VL lengths, both condition modes,
+//! every intervention source, injection, telemetry, f16 K/V storage, and a
+//! proof that hidden tiles are never read (NaN in every hidden key row).
+
+mod common;
+
+use ewam::kernels::attention::*;
+use ewam::kernels::rng::SplitMix64;
+use ewam::kernels::{Dtype, Error, Tensor};
+use ewam::tensor::quantize;
+use ewam::Context;
+
+/// Sizes of one random scenario.
+#[derive(Debug, Clone)]
+struct Sizes {
+    batch: usize,
+    heads: usize,
+    head_dim: usize,
+    cond: usize,
+    future: usize,
+    action: usize,
+    vl_max: usize,
+    vl: Vec<usize>,
+}
+
+/// Host copies of the slots plus the stream layout.
+struct Scenario {
+    s: Sizes,
+    slots: Vec<Vec<f32>>,
+    streams: Vec<Stream>,
+    out_len: usize,
+}
+
+const VIDEO: usize = 0;
+const ACTION: usize = 1;
+const COND_CACHE: usize = 2;
+const VL: usize = 3;
+const INJECT: usize = 4;
+
+impl Scenario {
+    /// Slot 0: video q/k/v `[B, cond + future, 3 HD]`; slot 1: action q/k/v;
+    /// slot 2: a condition K/V cache `[B, cond, 2 HD]` (used when
+    /// `cond_cached`); slot 3: VL q/k/v `[B, vl_max, 3 HD]`; slot 4: injected
+    /// K/V mirroring the video rows, `[steps = 2, B * (cond + future), 2 HD]`.
+    /// Outputs share one buffer.
+    fn new(rng: &mut SplitMix64, s: Sizes, cond_cached: bool) -> Scenario {
+        let hd = s.heads * s.head_dim;
+        let b = s.batch;
+        let vrows = s.cond + s.future;
+        let slots = vec![
+            common::rand(rng, b * vrows * 3 * hd),
+            common::rand(rng, b * s.action * 3 * hd),
+            common::rand(rng, b * s.cond * 2 * hd),
+            common::rand(rng, b * s.vl_max * 3 * hd),
+            common::rand(rng, 2 * b * vrows * 2 * hd),
+        ];
+        let mask: Vec<Vec<bool>> = (0..b)
+            .map(|_| {
+                // Text prefix, an image block, a text suffix (like Qwen3-VL).
+                let a = rng.below(s.vl_max + 1);
+                let c = a + rng.below(s.vl_max + 1 - a);
+                (0..s.vl_max).map(|i| i >= a && i < c).collect()
+            })
+            .collect();
+        let out_rows = b * (vrows + s.action + s.vl_max);
+        let stream = |name: &str,
+                      slot: usize,
+                      row0: usize,
+                      sample_rows: usize,
+                      rows: Vec<usize>,
+                      src,
+                      o_row0| Stream {
+            name: name.into(),
+            slot,
+            q_base: row0 * 3 * hd,
+            k_base: row0 * 3 * hd + hd,
+            v_base: row0 * 3 * hd + 2 * hd,
+            ld: 3 * hd,
+            sample_rows,
+            rows,
+            width: hd,
+            source: Some(src),
+            image_mask: None,
+            o_base: o_row0 * hd,
+            o_ld: hd,
+            inject_row0: 0,
+        };
+        let mut cond = stream(
+            "condition",
+            VIDEO,
+            0,
+            vrows,
+            vec![s.cond; b],
+            Source::Condition,
+            0,
+        );
+        if cond_cached {
+            // Keys from the cache; queries (if any) still from slot 0.
+            cond.slot = COND_CACHE;
+            cond.k_base = 0;
+            cond.v_base = hd;
+            cond.ld = 2 * hd;
+            cond.sample_rows = s.cond;
+        }
+        let mut future = stream(
+            "future",
+            VIDEO,
+            s.cond,
+            vrows,
+            vec![s.future; b],
+            Source::Future,
+            s.cond,
+        );
+        future.o_base = s.cond * hd;
+        let action = stream(
+            "action",
+            ACTION,
+            0,
+            s.action,
+            vec![s.action; b],
+            Source::Action,
+            b * vrows,
+        );
+        let mut vl = stream(
+            "vl",
+            VL,
+            0,
+            s.vl_max,
+            s.vl.clone(),
+            Source::VlText,
+            b * (vrows + s.action),
+        );
+        vl.image_mask = Some(mask);
+        Scenario {
+            s,
+            slots,
+            streams: vec![cond, future, action, vl],
+            out_len: out_rows * hd,
+        }
+    }
+
+    fn inject(&self) -> Inject {
+        Inject {
+            source: Source::Future,
+            base: 0,
+            step_stride: self.s.batch
+                * (self.s.cond + self.s.future)
+                * 2
+                * self.s.heads
+                * self.s.head_dim,
+            ld: 2 * self.s.heads * self.s.head_dim,
+        }
+    }
+}
+
+/// Run one attention call on the GPU and the CPU and compare outputs and
+/// telemetry; returns the GPU telemetry per segment.
+#[allow(clippy::too_many_arguments)]
+fn run_case(
+    ctx: &Context,
+    sc: &Scenario,
+    segs: &[QuerySeg],
+    hide_mask: u32,
+    inject: Option<Inject>,
+    step: usize,
+    gpu_slots: &[Vec<f32>],
+    label: &str,
+) -> Vec<[f64; 5]> {
+    let (heads, d) = (sc.s.heads, sc.s.head_dim);
+    let hd = heads * d;
+    let slot_len: [usize; 5] = std::array::from_fn(|i| sc.slots[i].len());
+    let tl = TileList::build(segs, hd, &slot_len).unwrap_or_else(|e| panic!("{label}: {e}"));
+    let tensors: Vec<Tensor> = gpu_slots
+        .iter()
+        .enumerate()
+        .map(|(i, v)| ctx.upload_f32(&format!("slot{i}"), &[v.len()], v).unwrap())
+        .collect();
+    let sentinel = vec![-7.0f32; sc.out_len];
+    let out = ctx.upload_f32("out", &[sc.out_len], &sentinel).unwrap();
+    let qt = ctx
+        .upload_u32("qtiles", &[tl.qtiles.len().max(1)], &pad(&tl.qtiles))
+        .unwrap();
+    let kt = ctx
+        .upload_u32("ktiles", &[tl.ktiles.len().max(1)], &pad(&tl.ktiles))
+        .unwrap();
+    let tel_len = tl.tel_len(heads).max(1);
+    let tel = ctx.zeros("tel", &[2 * tel_len], Dtype::F32).unwrap();
+    let stepb = ctx.upload_u32("step", &[1], &[step as u32]).unwrap();
+    let args = AttentionArgs {
+        label,
+        heads,
+        head_dim: d,
+        slots: std::array::from_fn(|i| Some(&tensors[i])),
+        out: &out,
+        qtiles: &qt,
+        ktiles: &kt,
+        n_qtiles: tl.n_qtiles,
+        telemetry: Some(TelemetryOut {
+            buffer: &tel,
+            base: 0,
+            step_stride: tel_len,
+        }),
+        step: Some(&stepb),
+        hide_mask,
+        inject,
+        kv_f16: false,
+    };
+    let dispatch = attention_gpu(ctx, &args).unwrap_or_else(|e| panic!("{label}: {e}"));
+    ctx.run(label, &[dispatch]).unwrap();
+    let got = ctx.download(&out).unwrap();
+    let tel_all = ctx.download(&tel).unwrap();
+    let tel_got = tl.reduce_telemetry(&tel_all[step * tel_len..], heads);
+
+    let mut want = sentinel.clone();
+    let host: [&[f32]; 5] = std::array::from_fn(|i| &sc.slots[i][..]);
+    let tel_want = attention_cpu(host, segs, heads, d, hide_mask, inject, step, &mut want);
+    let r = TOLERANCE.compare(&got, &want);
+    assert!(r.ok, "{label} {:?}: {r}", sc.s);
+    for (i, (g, w)) in tel_got.iter().zip(&tel_want).enumerate() {
+        for s in 0..5 {
+            let denom = (segs[i].rows * heads).max(1) as f64;
+            assert!(
+                (g[s] - w[s]).abs() / denom < 1e-5,
+                "{label}: telemetry of {} source {s}: gpu {} cpu {}",
+                segs[i].name,
+                g[s],
+                w[s]
+            );
+        }
+    }
+    tel_got
+}
+
+fn pad(v: &[u32]) -> Vec<u32> {
+    if v.is_empty() {
+        vec![0]
+    } else {
+        v.to_vec()
+    }
+}
+
+fn random_sizes(rng: &mut SplitMix64, batch: usize, head_dim: usize) -> Sizes {
+    let vl_max = 1 + rng.below(40);
+    // Sample 0 gets an empty VL segment in odd batches, sample 1 a single token.
+    let vl = (0..batch)
+        .map(|b| match b {
+            0 if batch % 2 == 1 => 0,
+            1 => 1,
+            _ => 1 + rng.below(vl_max),
+        })
+        .collect();
+    Sizes {
+        batch,
+        heads: 1 + rng.below(3),
+        head_dim,
+        cond: 1 + rng.below(20),
+        future: 1 + rng.below(40),
+        action: [1, 15, 17, 21][rng.below(4)],
+        vl_max,
+        vl,
+    }
+}
+
+#[test]
+fn per_step_rows_match_reference_across_batches_modes_and_dims() {
+    let Some(ctx) = common::ctx() else { return };
+    let mut rng = SplitMix64::new(11);
+    for (i, (batch, d)) in [(1, 32), (2, 64), (5, 32), (2, 128), (1, 64)]
+        .into_iter()
+        .enumerate()
+    {
+        let s = random_sizes(&mut rng, batch, d);
+        for full in [false, true] {
+            for cached in [false, true] {
+                let sc = Scenario::new(&mut rng, s.clone(), cached);
+                let vis = Visibility::spec(full);
+                let segs =
+                    joint_segments(&sc.streams, &["future", "action"], &vis, batch, true).unwrap();
+                let tel = run_case(
+                    ctx,
+                    &sc,
+                    &segs,
+                    0,
+                    None,
+                    0,
+                    &sc.slots,
+                    &format!("case {i} per-step"),
+                );
+                // Action allocation sums to 1 per sample once normalised.
+                for (seg, t) in segs.iter().zip(&tel) {
+                    if seg.telemetry {
+                        let total: f64 = t.iter().sum::<f64>() / (seg.rows * s.heads) as f64;
+                        assert!(
+                            (total - 1.0).abs() < 1e-5,
+                            "{}: allocation sums to {total}",
+                            seg.name
+                        );
+                    }
+                }
+                // The once-per-call rows: VL over VL, condition over condition
+                // (isolated) or condition + future (full).
+                let segs =
+                    joint_segments(&sc.streams, &["vl", "condition"], &vis, batch, false).unwrap();
+                run_case(
+                    ctx,
+                    &sc,
+                    &segs,
+                    0,
+                    None,
+                    0,
+                    &sc.slots,
+                    &format!("case {i} once-per-call"),
+                );
+            }
+        }
+        eprintln!("sizes {s:?}: per-step and once-per-call rows match in both modes");
+    }
+}
+
+#[test]
+fn every_intervention_source_and_injection() {
+    let Some(ctx) = common::ctx() else { return };
+    let mut rng = SplitMix64::new(21);
+    let s = random_sizes(&mut rng, 2, 64);
+    let sc = Scenario::new(&mut rng, s.clone(), true);
+    let segs = joint_segments(
+        &sc.streams,
+        &["future", "action"],
+        &Visibility::spec(false),
+        2,
+        true,
+    )
+    .unwrap();
+    for src in Source::ALL {
+        let tel = run_case(
+            ctx,
+            &sc,
+            &segs,
+            src.bit(),
+            None,
+            0,
+            &sc.slots,
+            &format!("hide {}", src.name()),
+        );
+        for (seg, t) in segs.iter().zip(&tel) {
+            if seg.telemetry {
+                assert_eq!(
+                    t[src as usize],
+                    0.0,
+                    "hidden source {} has mass",
+                    src.name()
+                );
+            }
+        }
+    }
+    // Hide everything but action: all mass on action.
+    let all_but_action = Source::ALL
+        .iter()
+        .filter(|s| **s != Source::Action)
+        .fold(0, |m, s| m | s.bit());
+    let tel = run_case(
+        ctx,
+        &sc,
+        &segs,
+        all_but_action,
+        None,
+        0,
+        &sc.slots,
+        "only action",
+    );
+    for (seg, t) in segs.iter().zip(&tel) {
+        if seg.telemetry {
+            let a = t[Source::Action as usize] / (seg.rows * s.heads) as f64;
+            assert!((a - 1.0).abs() < 1e-6, "allocation on action {a}");
+        }
+    }
+    // Injected future K/V at step 1: injected rows mirror the live video rows,
+    // so the future stream's row 0 is row `cond` of each sample.
+    let mut streams = sc.streams.clone();
+    streams[1].inject_row0 = s.cond;
+    let segs = joint_segments(
+        &streams,
+        &["future", "action"],
+        &Visibility::spec(false),
+        2,
+        true,
+    )
+    .unwrap();
+    run_case(
+        ctx,
+        &sc,
+        &segs,
+        0,
+        Some(sc.inject()),
+        1,
+        &sc.slots,
+        "inject future",
+    );
+}
+
+/// Every key row a query must not see is NaN on the GPU; outputs stay
+/// finite and equal the reference computed from the clean data. Covers VL
+/// padding, future keys for isolated condition queries, and hidden sources.
+#[test]
+fn hidden_tiles_are_never_read() {
+    let Some(ctx) = common::ctx() else { return };
+    let mut rng = SplitMix64::new(31);
+    let s = Sizes {
+        batch: 2,
+        heads: 2,
+        head_dim: 32,
+        cond: 19,
+        future: 33,
+        action: 21,
+        vl_max: 37,
+        vl: vec![5, 36],
+    };
+    let sc = Scenario::new(&mut rng, s.clone(), false);
+    let hd = s.heads * s.head_dim;
+    let vrows = s.cond + s.future;
+    let mut poisoned = sc.slots.clone();
+    // VL padding rows: never keys.
+    for b in 0..s.batch {
+        for r in s.vl[b]..s.vl_max {
+            let row = (b * s.vl_max + r) * 3 * hd;
+            poisoned[VL][row + hd..row + 3 * hd].fill(f32::NAN);
+        }
+    }
+    let segs = joint_segments(
+        &sc.streams,
+        &["future", "action"],
+        &Visibility::spec(false),
+        2,
+        true,
+    )
+    .unwrap();
+    run_case(ctx, &sc, &segs, 0, None, 0, &poisoned, "NaN VL padding");
+
+    // Isolated condition queries never read future keys.
+    let mut p2 = poisoned.clone();
+    for b in 0..s.batch {
+        for r in s.cond..vrows {
+            let row = (b * vrows + r) * 3 * hd;
+            p2[VIDEO][row + hd..row + 3 * hd].fill(f32::NAN);
+        }
+    }
+    let segs = joint_segments(
+        &sc.streams,
+        &["condition"],
+        &Visibility::spec(false),
+        2,
+        false,
+    )
+    .unwrap();
+    run_case(
+        ctx,
+        &sc,
+        &segs,
+        0,
+        None,
+        0,
+        &p2,
+        "NaN future for isolated condition",
+    );
+
+    // Action queries with VL hidden: the whole VL slot may be NaN.
+    let mut p3 = sc.slots.clone();
+    p3[VL].fill(f32::NAN);
+    let segs = joint_segments(&sc.streams, &["action"], &Visibility::spec(false), 2, true).unwrap();
+    let vl_bits = Source::VlText.bit() | Source::VlImage.bit();
+    run_case(
+        ctx,
+        &sc,
+        &segs,
+        vl_bits,
+        None,
+        0,
+        &p3,
+        "NaN VL hidden from action",
+    );
+}
+
+#[test]
+fn f16_kv_storage() {
+    let Some(ctx) = common::ctx() else { return };
+    let mut rng = SplitMix64::new(41);
+    let (heads, d) = (3, 64);
+    let hd = heads * d;
+    for (nq, nk) in [(1, 1), (15, 17), (40, 70)] {
+        // Slot 0: f32 queries; slot 1: f16 K/V `[nk, 2 HD]`.
+        let q = common::rand(&mut rng, nq * hd);
+        let kv = quantize(&common::rand(&mut rng, nk * 2 * hd), Dtype::F16);
+        let seg = QuerySeg {
+            name: "q".into(),
+            slot: 0,
+            q_base: 0,
+            q_ld: hd,
+            rows: nq,
+            width: hd,
+            o_base: 0,
+            o_ld: hd,
+            keys: vec![KeySeg {
+                name: "kv".into(),
+                slot: 1,
+                k_base: 0,
+                v_base: hd,
+                ld: 2 * hd,
+                rows: nk,
+                width: hd,
+                source: Some(Source::Future),
+                inject_row0: 0,
+            }],
+            telemetry: false,
+            action: false,
+        };
+        let tl = TileList::build(
+            std::slice::from_ref(&seg),
+            hd,
+            &[q.len(), kv.len(), 0, 0, 0],
+        )
+        .unwrap();
+        let qt = ctx.upload_f32("q", &[q.len()], &q).unwrap();
+        let kvt = ctx.upload("kv", &[kv.len()], Dtype::F16, &kv).unwrap();
+        let out = ctx.zeros("out", &[nq * hd], Dtype::F32).unwrap();
+        let qtl = ctx
+            .upload_u32("qt", &[tl.qtiles.len()], &tl.qtiles)
+            .unwrap();
+        let ktl = ctx
+            .upload_u32("kt", &[tl.ktiles.len()], &tl.ktiles)
+            .unwrap();
+        let args = AttentionArgs {
+            label: "f16",
+            heads,
+            head_dim: d,
+            slots: [Some(&qt), Some(&kvt), None, None, None],
+            out: &out,
+            qtiles: &qtl,
+            ktiles: &ktl,
+            n_qtiles: tl.n_qtiles,
+            telemetry: None,
+            step: None,
+            hide_mask: 0,
+            inject: None,
+            kv_f16: true,
+        };
+        ctx.run("f16", &[attention_gpu(ctx, &args).unwrap()])
+            .unwrap();
+        let got = ctx.download(&out).unwrap();
+        let mut want = vec![0.0; nq * hd];
+        attention_cpu(
+            [&q, &kv, &[], &[], &[]],
+            &[seg],
+            heads,
+            d,
+            0,
+            None,
+            0,
+            &mut want,
+        );
+        let r = TOLERANCE.compare(&got, &want);
+        assert!(r.ok, "f16 K/V nq={nq} nk={nk}: {r}");
+    }
+}
+
+fn err_text<T: std::fmt::Debug>(r: Result<T, Error>) -> String {
+    r.expect_err("expected an error").to_string()
+}
+
+#[test]
+fn bad_segments_are_named() {
+    let mut rng = SplitMix64::new(51);
+    let s = random_sizes(&mut rng, 2, 32);
+    let sc = Scenario::new(&mut rng, s.clone(), false);
+    let hd = s.heads * s.head_dim;
+    let slot_len: [usize; 5] = std::array::from_fn(|i| sc.slots[i].len());
+    // Mismatched width (head count or dim) of one segment.
+    let mut streams = sc.streams.clone();
+    streams[2].width = hd + 32;
+    let segs = joint_segments(&streams, &["action"], &Visibility::spec(false), 2, true).unwrap();
+    let e = err_text(TileList::build(&segs, hd, &slot_len));
+    assert!(e.contains("`action[0]`") && e.contains("width"), "{e}");
+    // A VL length longer than its buffer.
+    let mut streams = sc.streams.clone();
+    streams[3].rows[1] = s.vl_max + 1;
+    let e = err_text(joint_segments(
+        &streams,
+        &["action"],
+        &Visibility::spec(false),
+        2,
+        true,
+    ));
+    assert!(
+        e.contains("`vl`") && e.contains("longer than its buffer"),
+        "{e}"
+    );
+    // A visibility table naming an unknown segment.
+    let vis = Visibility::spec(false).with("action", &["future", "audio"]);
+    let e = err_text(joint_segments(&sc.streams, &["action"], &vis, 2, true));
+    assert!(e.contains("unknown segment `audio`"), "{e}");
+    // A segment that runs past its slot.
+    let mut streams = sc.streams.clone();
+    streams[0].k_base += sc.slots[0].len();
+    let segs = joint_segments(&streams, &["future"], &Visibility::spec(false), 2, false).unwrap();
+    let e = err_text(TileList::build(&segs, hd, &slot_len));
+    assert!(e.contains("condition") && e.contains("slot 0 holds"), "{e}");
+}

@@ -6,6 +6,7 @@
 //! tests hold it to. The engine's GPU context implements [`gpu::Gpu`].
 
 pub mod attention;
+pub mod attention_naive;
 pub mod error;
 pub mod gemm;
 pub mod gpu;

@@ -177,29 +177,39 @@ fn attention(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid
         }
         workgroupBarrier();
 
-        // Scores of row r against keys qd, qd + 4, qd + 8, qd + 12.
-        for (var j = 0u; j < BK / 4u; j++) {
+        // Scores of row r against keys qd, qd + 4, qd + 8, qd + 12: one
+        // query load feeds four dot products.
+        var s4 = vec4<f32>(0.0);
+        for (var i = 0u; i < d4; i++) {
+            let q4 = qs[r * d4 + i];
+            s4 += vec4(
+                dot(q4, ks[qd * d4 + i]),
+                dot(q4, ks[(qd + 4u) * d4 + i]),
+                dot(q4, ks[(qd + 8u) * d4 + i]),
+                dot(q4, ks[(qd + 12u) * d4 + i]),
+            );
+        }
+        for (var j = 0u; j < 4u; j++) {
             let c = qd + 4u * j;
-            var sdot = 0.0;
-            for (var i = 0u; i < d4; i++) {
-                sdot += dot(qs[r * d4 + i], ks[c * d4 + i]);
-            }
-            ps[r * BK + c] = select(NEG, sdot, c < nk);
+            ps[r * BK + c] = select(NEG, s4[j], c < nk);
         }
         workgroupBarrier();
 
         // Every thread of row r reads the row and updates identical stats.
         var mt = NEG;
         for (var c = 0u; c < BK; c++) { mt = max(mt, ps[r * BK + c]); }
+        // (BK = 16 is spelled out below.)
         let m_new = max(m, mt);
         let alpha = exp(m - m_new);
-        var pr: array<f32, BK>;
-        var psum = 0.0;
-        for (var c = 0u; c < BK; c++) {
-            let pc = select(0.0, exp(ps[r * BK + c] - m_new), c < nk);
-            pr[c] = pc;
-            psum += pc;
-        }
+        // Probabilities of the 16 keys as four vec4 (constant indices keep
+        // them in registers).
+        let rb = r * BK;
+        let kvalid = vec4<u32>(0u, 1u, 2u, 3u);
+        let pa = select(vec4(0.0), exp(vec4(ps[rb], ps[rb + 1u], ps[rb + 2u], ps[rb + 3u]) - m_new), kvalid < vec4(nk));
+        let pb = select(vec4(0.0), exp(vec4(ps[rb + 4u], ps[rb + 5u], ps[rb + 6u], ps[rb + 7u]) - m_new), kvalid + 4u < vec4(nk));
+        let pc = select(vec4(0.0), exp(vec4(ps[rb + 8u], ps[rb + 9u], ps[rb + 10u], ps[rb + 11u]) - m_new), kvalid + 8u < vec4(nk));
+        let pd = select(vec4(0.0), exp(vec4(ps[rb + 12u], ps[rb + 13u], ps[rb + 14u], ps[rb + 15u]) - m_new), kvalid + 12u < vec4(nk));
+        let psum = dot(pa + pb + pc + pd, vec4(1.0));
         l = l * alpha + psum;
         m = m_new;
         if (TELEMETRY) {
@@ -208,11 +218,11 @@ fn attention(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid
         }
         for (var i = 0u; i < d4 / 4u; i++) {
             let dv = qd * (d4 / 4u) + i;
-            var a = acc[i] * alpha;
-            for (var c = 0u; c < BK; c++) {
-                a += pr[c] * vs[c * d4 + dv];
-            }
-            acc[i] = a;
+            acc[i] = acc[i] * alpha
+                + pa.x * vs[dv] + pa.y * vs[d4 + dv] + pa.z * vs[2u * d4 + dv] + pa.w * vs[3u * d4 + dv]
+                + pb.x * vs[4u * d4 + dv] + pb.y * vs[5u * d4 + dv] + pb.z * vs[6u * d4 + dv] + pb.w * vs[7u * d4 + dv]
+                + pc.x * vs[8u * d4 + dv] + pc.y * vs[9u * d4 + dv] + pc.z * vs[10u * d4 + dv] + pc.w * vs[11u * d4 + dv]
+                + pd.x * vs[12u * d4 + dv] + pd.y * vs[13u * d4 + dv] + pd.z * vs[14u * d4 + dv] + pd.w * vs[15u * d4 + dv];
         }
     }
 

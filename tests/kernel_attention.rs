@@ -606,3 +606,58 @@ fn bad_segments_are_named() {
     let e = err_text(TileList::build(&segs, hd, &slot_len));
     assert!(e.contains("condition") && e.contains("slot 0 holds"), "{e}");
 }
+
+/// The naive materialised path (the benchmark's baseline) computes the same
+/// attention as the reference.
+#[test]
+fn naive_path_matches_reference() {
+    use ewam::kernels::attention_naive::*;
+    let Some(ctx) = common::ctx() else { return };
+    let mut rng = SplitMix64::new(61);
+    let s = random_sizes(&mut rng, 2, 32);
+    let sc = Scenario::new(&mut rng, s.clone(), true);
+    let hd = s.heads * s.head_dim;
+    let segs = joint_segments(
+        &sc.streams,
+        &["future", "action"],
+        &Visibility::spec(false),
+        2,
+        false,
+    )
+    .unwrap();
+    let host: [&[f32]; 5] = std::array::from_fn(|i| &sc.slots[i][..]);
+    let d = dense_from_segments(host, &segs, hd);
+    let qt = ctx.upload_f32("q", &[d.q.len()], &d.q).unwrap();
+    let kvt = ctx.upload_f32("kv", &[d.kv.len()], &d.kv).unwrap();
+    let mt = ctx.upload_u32("mask", &[d.mask.len()], &d.mask).unwrap();
+    let st = ctx
+        .zeros("scores", &[s.heads * d.nq * d.nk], Dtype::F32)
+        .unwrap();
+    let ot = ctx.zeros("out", &[d.nq * hd], Dtype::F32).unwrap();
+    let args = NaiveArgs {
+        q: &qt,
+        q_ld: hd,
+        kv: &kvt,
+        k_ld: hd,
+        v_off: d.nk * hd,
+        mask: &mt,
+        scores: &st,
+        out: &ot,
+        nq: d.nq,
+        nk: d.nk,
+        heads: s.heads,
+        head_dim: s.head_dim,
+    };
+    ctx.run("naive", &attention_naive_gpu(ctx, &args).unwrap())
+        .unwrap();
+    let got = ctx.download(&ot).unwrap();
+    let mut want_seg = vec![0.0; sc.out_len];
+    attention_cpu(host, &segs, s.heads, s.head_dim, 0, None, 0, &mut want_seg);
+    let want: Vec<f32> = d
+        .o_rows
+        .iter()
+        .flat_map(|&o| want_seg[o..o + hd].to_vec())
+        .collect();
+    let r = TOLERANCE.compare(&got, &want);
+    assert!(r.ok, "naive path: {r}");
+}

@@ -10,6 +10,7 @@ pub mod attention_naive;
 pub mod error;
 pub mod gemm;
 pub mod gpu;
+pub mod reduce;
 pub mod rng;
 pub mod shaders;
 pub mod tensor;

@@ -24,7 +24,8 @@ shader!(GEMM, "gemm");
 shader!(GEMM_SUBGROUP, "gemm_subgroup");
 shader!(ATTENTION, "attention");
 shader!(ATTENTION_NAIVE, "attention_naive");
+shader!(REDUCE, "reduce");
 
 /// Every shader the engine compiles; the validation test checks this list
 /// against the files on disk.
-pub static ALL: &[&Shader] = &[&GEMM, &GEMM_SUBGROUP, &ATTENTION, &ATTENTION_NAIVE];
+pub static ALL: &[&Shader] = &[&GEMM, &GEMM_SUBGROUP, &ATTENTION, &ATTENTION_NAIVE, &REDUCE];

@@ -9,6 +9,7 @@
 
 pub mod cli;
 pub mod context;
+pub mod graph;
 pub mod tensor;
 
 pub use context::Context;

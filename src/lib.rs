@@ -5,10 +5,13 @@
 //! - [`ewam_kernels`]: WGSL kernels with launchers, CPU references, tolerances;
 //! - [`context`]: adapter, device, pipeline cache, error capture;
 //! - [`tensor`]: GPU tensors, upload/download, buffer pool;
+//! - [`model`]: configuration, tensor schema, weights files;
 //! - [`cli`]: the `ewam` command line.
 
 pub mod cli;
 pub mod context;
+pub mod model;
+pub mod stfile;
 pub mod tensor;
 
 pub use context::Context;

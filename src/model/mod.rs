@@ -1,0 +1,16 @@
+//! The model's host side: configuration, the tensor schema, weights files.
+//!
+//! - [`config`]: SPEC section 2, parsed from the `ewam.config` metadata, presets;
+//! - [`schema`]: every tensor (name, shape) a config implies (SPEC section 5);
+//! - [`weights`]: the streaming reader, the host weights of the CPU reference
+//!   and the random-weights writer.
+
+pub mod config;
+pub mod schema;
+pub mod weights;
+
+pub use config::{
+    ActionConfig, ActionRope, ConditionAttention, Config, VideoConfig, VlConfig, VlRope,
+};
+pub use schema::{schema, Init, TensorSpec};
+pub use weights::{init_weights, TensorInfo, WeightFile, Weights};

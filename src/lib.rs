@@ -6,10 +6,15 @@
 //! - [`context`]: adapter, device, pipeline cache, error capture;
 //! - [`tensor`]: GPU tensors, upload/download, buffer pool;
 //! - [`model`]: configuration, tensor schema, weights files;
+//! - [`io`]: inputs and outputs files; [`flow`]: schedule and RTC;
+//! - [`call`]: call options and outputs;
 //! - [`cli`]: the `ewam` command line.
 
+pub mod call;
 pub mod cli;
 pub mod context;
+pub mod flow;
+pub mod io;
 pub mod model;
 pub mod stfile;
 pub mod tensor;

@@ -1,0 +1,759 @@
+//! Inputs and outputs of a policy call as safetensors files (SPEC section 6).
+//!
+//! Inputs, batch B (`N` VL tokens per sample, padded; `Lt` text rows):
+//!
+//! ```text
+//! vl.hidden          [B, source_layers, N, vl.dim]  f32  required
+//! vl.lengths         [B]                            i32  optional: all N valid; each in 1..=N
+//! vl.image_mask      [B, N]                         u8   optional: all text; values 0/1
+//! video.cond_latent  [B, C, cond_frames, H, W]      f32  required
+//! action.state       [B, state_dim]                 f32  optional: zeros
+//! video.noise        [B, C, future_frames, H, W]    f32  optional: seeded
+//! action.noise       [B, chunk, action_dim]         f32  optional: seeded
+//! text.context       [B, Lt, text_dim]              f32  required iff video.cross_attn
+//! rtc.prefix         [B, chunk, action_dim]         f32  optional, with rtc.delay
+//! rtc.delay          [B]                            i32  each in 0..=chunk
+//! ```
+//!
+//! Every f32 array must be finite; errors name the array. Unknown arrays are
+//! rejected. Seeded noise: one continuous `SplitMix64(seed)` normal stream,
+//! all of `video.noise` in C order (sample by sample), then all of
+//! `action.noise`; an array given in the file replaces its part of the stream
+//! (the other part keeps its position).
+//!
+//! Outputs: `action [B, chunk, action_dim]`, `video.future_latent
+//! [B, C, future_frames, H, W]`, `phase [B]`, and when asked
+//! `attention.allocation [B, steps, layers, 5]`, all f32.
+//!
+//! All writers are atomic (temporary file + rename).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use ewam_kernels::rng::SplitMix64;
+
+use crate::call::Outputs;
+use crate::model::Config;
+use crate::stfile::{self, Blob};
+use crate::{Error, Result};
+
+/// The values of one array of an inputs/outputs file.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ArrayData {
+    F32(Vec<f32>),
+    I32(Vec<i32>),
+    U8(Vec<u8>),
+}
+
+impl ArrayData {
+    pub fn dtype(&self) -> &'static str {
+        match self {
+            ArrayData::F32(_) => "F32",
+            ArrayData::I32(_) => "I32",
+            ArrayData::U8(_) => "U8",
+        }
+    }
+    pub fn len(&self) -> usize {
+        match self {
+            ArrayData::F32(v) => v.len(),
+            ArrayData::I32(v) => v.len(),
+            ArrayData::U8(v) => v.len(),
+        }
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    fn to_bytes(&self) -> Vec<u8> {
+        match self {
+            ArrayData::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            ArrayData::I32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            ArrayData::U8(v) => v.clone(),
+        }
+    }
+}
+
+/// One named array: shape and values (C order).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Array {
+    pub shape: Vec<usize>,
+    pub data: ArrayData,
+}
+
+impl Array {
+    pub fn f32(shape: &[usize], v: Vec<f32>) -> Array {
+        Array {
+            shape: shape.to_vec(),
+            data: ArrayData::F32(v),
+        }
+    }
+    pub fn i32(shape: &[usize], v: Vec<i32>) -> Array {
+        Array {
+            shape: shape.to_vec(),
+            data: ArrayData::I32(v),
+        }
+    }
+    pub fn u8(shape: &[usize], v: Vec<u8>) -> Array {
+        Array {
+            shape: shape.to_vec(),
+            data: ArrayData::U8(v),
+        }
+    }
+    /// The f32 values, if this is an f32 array.
+    pub fn as_f32(&self) -> Option<&[f32]> {
+        match &self.data {
+            ArrayData::F32(v) => Some(v),
+            _ => None,
+        }
+    }
+}
+
+/// Arrays by name.
+pub type Arrays = BTreeMap<String, Array>;
+
+/// Read every array of a safetensors file (F32, I32 or U8 only).
+pub fn read_arrays(path: &Path) -> Result<Arrays> {
+    let (mut file, header) = stfile::read_header(path)?;
+    let mut out = Arrays::new();
+    for e in header.entries.values() {
+        let bytes = stfile::read_entry(&mut file, path, e)?;
+        let data = match e.dtype.as_str() {
+            "F32" => ArrayData::F32(
+                bytes
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
+            ),
+            "I32" => ArrayData::I32(
+                bytes
+                    .chunks_exact(4)
+                    .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
+            ),
+            "U8" => ArrayData::U8(bytes),
+            other => {
+                return Err(Error::Tensor {
+                    file: path.display().to_string(),
+                    name: e.name.clone(),
+                    message: format!("dtype {other}; input/output arrays are F32, I32 or U8"),
+                })
+            }
+        };
+        out.insert(
+            e.name.clone(),
+            Array {
+                shape: e.shape.clone(),
+                data,
+            },
+        );
+    }
+    Ok(out)
+}
+
+/// Write arrays atomically (in name order).
+pub fn write_arrays(
+    path: &Path,
+    arrays: &Arrays,
+    metadata: &BTreeMap<String, String>,
+) -> Result<()> {
+    for (name, a) in arrays {
+        let n: usize = a.shape.iter().product();
+        if n != a.data.len() {
+            return Err(Error::Internal(format!(
+                "array `{name}`: {} values for shape {:?}",
+                a.data.len(),
+                a.shape
+            )));
+        }
+    }
+    let blobs: Vec<Blob> = arrays
+        .iter()
+        .map(|(name, a)| Blob {
+            name,
+            dtype: a.data.dtype(),
+            shape: a.shape.clone(),
+            bytes: a.data.to_bytes(),
+        })
+        .collect();
+    stfile::write_blobs(path, metadata, &blobs)
+}
+
+/// RTC inputs of a batch.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RtcInputs {
+    /// `[B, chunk, action_dim]`: the previous chunk's actions, aligned to this chunk.
+    pub prefix: Vec<f32>,
+    /// `[B]`: delay d, in `0..=chunk`.
+    pub delay: Vec<usize>,
+}
+
+/// The resolved inputs of one call (every optional array filled in).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Inputs {
+    pub batch: usize,
+    /// N: VL tokens per sample (padded length).
+    pub vl_tokens: usize,
+    /// `[B, source_layers, N, vl.dim]`
+    pub vl_hidden: Vec<f32>,
+    /// `[B]`, each in `1..=N`.
+    pub vl_lengths: Vec<usize>,
+    /// `[B, N]`, 1 = image token.
+    pub vl_image_mask: Vec<u8>,
+    /// `[B, C, cond_frames, H, W]`
+    pub cond_latent: Vec<f32>,
+    /// `[B, state_dim]`
+    pub state: Vec<f32>,
+    /// `[B, C, future_frames, H, W]`
+    pub video_noise: Vec<f32>,
+    /// `[B, chunk, action_dim]`
+    pub action_noise: Vec<f32>,
+    /// Lt: text-context rows (0 without cross-attention).
+    pub text_len: usize,
+    /// `[B, Lt, text_dim]` (empty without cross-attention).
+    pub text_context: Vec<f32>,
+    pub rtc: Option<RtcInputs>,
+}
+
+/// The names of every input array.
+pub const INPUT_NAMES: &[&str] = &[
+    "vl.hidden",
+    "vl.lengths",
+    "vl.image_mask",
+    "video.cond_latent",
+    "action.state",
+    "video.noise",
+    "action.noise",
+    "text.context",
+    "rtc.prefix",
+    "rtc.delay",
+];
+
+/// Seeded noise for a batch: `(video.noise [B, C, F, H, W], action.noise
+/// [B, chunk, action_dim])` from one continuous normal stream (decision 17).
+pub fn seeded_noise(cfg: &Config, batch: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
+    let mut rng = SplitMix64::new(seed);
+    let video = rng.normals(batch * cfg.future_latent_len());
+    let action = rng.normals(batch * cfg.chunk_len());
+    (video, action)
+}
+
+struct Checker<'a> {
+    file: &'a str,
+}
+
+impl Checker<'_> {
+    fn err(&self, name: &str, message: impl Into<String>) -> Error {
+        Error::Tensor {
+            file: self.file.into(),
+            name: name.into(),
+            message: message.into(),
+        }
+    }
+
+    fn shape(&self, name: &str, a: &Array, want: &[usize], meaning: &str) -> Result<()> {
+        if a.shape != want {
+            return Err(self.err(
+                name,
+                format!("shape {:?}, expected {want:?} ({meaning})", a.shape),
+            ));
+        }
+        Ok(())
+    }
+
+    fn f32<'b>(
+        &self,
+        name: &str,
+        a: &'b Array,
+        want: &[usize],
+        meaning: &str,
+    ) -> Result<&'b [f32]> {
+        let ArrayData::F32(v) = &a.data else {
+            return Err(self.err(name, format!("dtype {}, expected F32", a.data.dtype())));
+        };
+        self.shape(name, a, want, meaning)?;
+        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            return Err(self.err(
+                name,
+                format!("holds a non-finite value ({}) at flat index {i}", v[i]),
+            ));
+        }
+        Ok(v)
+    }
+
+    fn i32<'b>(
+        &self,
+        name: &str,
+        a: &'b Array,
+        want: &[usize],
+        meaning: &str,
+    ) -> Result<&'b [i32]> {
+        let ArrayData::I32(v) = &a.data else {
+            return Err(self.err(name, format!("dtype {}, expected I32", a.data.dtype())));
+        };
+        self.shape(name, a, want, meaning)?;
+        Ok(v)
+    }
+
+    fn u8<'b>(&self, name: &str, a: &'b Array, want: &[usize], meaning: &str) -> Result<&'b [u8]> {
+        let ArrayData::U8(v) = &a.data else {
+            return Err(self.err(name, format!("dtype {}, expected U8", a.data.dtype())));
+        };
+        self.shape(name, a, want, meaning)?;
+        Ok(v)
+    }
+}
+
+impl Inputs {
+    /// Read and resolve an inputs file for model `cfg` (noise from `seed`
+    /// where the file has none).
+    pub fn read(path: &Path, cfg: &Config, seed: u64) -> Result<Inputs> {
+        let arrays = read_arrays(path)?;
+        Self::from_arrays(cfg, &arrays, seed, &path.display().to_string())
+    }
+
+    /// Check and resolve named arrays (`file` names their origin in errors).
+    pub fn from_arrays(cfg: &Config, arrays: &Arrays, seed: u64, file: &str) -> Result<Inputs> {
+        let ck = Checker { file };
+        for name in arrays.keys() {
+            if !INPUT_NAMES.contains(&name.as_str()) {
+                return Err(ck.err(
+                    name,
+                    format!("not an input array; expected {}", INPUT_NAMES.join(", ")),
+                ));
+            }
+        }
+        let v = &cfg.video;
+        let a = &cfg.action;
+        let get = |name: &str| arrays.get(name);
+        let required =
+            |name: &str| get(name).ok_or_else(|| ck.err(name, "missing (a required input)"));
+
+        // vl.hidden fixes B and N.
+        let hidden = required("vl.hidden")?;
+        if hidden.shape.len() != 4 || hidden.shape[0] == 0 || hidden.shape[2] == 0 {
+            return Err(ck.err(
+                "vl.hidden",
+                format!(
+                    "shape {:?}, expected [B >= 1, source_layers = {}, N >= 1, vl.dim = {}]",
+                    hidden.shape, cfg.vl.source_layers, cfg.vl.dim
+                ),
+            ));
+        }
+        let b = hidden.shape[0];
+        let n = hidden.shape[2];
+        let vl_hidden = ck
+            .f32(
+                "vl.hidden",
+                hidden,
+                &[b, cfg.vl.source_layers, n, cfg.vl.dim],
+                "B, source_layers, N, vl.dim",
+            )?
+            .to_vec();
+
+        let vl_lengths = match get("vl.lengths") {
+            None => vec![n; b],
+            Some(arr) => {
+                let l = ck.i32("vl.lengths", arr, &[b], "B")?;
+                if let Some((i, &x)) = l.iter().enumerate().find(|(_, &x)| x < 1 || x as usize > n)
+                {
+                    return Err(ck.err(
+                        "vl.lengths",
+                        format!("sample {i} has length {x}, outside 1..={n} (N, the VL tokens of vl.hidden)"),
+                    ));
+                }
+                l.iter().map(|&x| x as usize).collect()
+            }
+        };
+        let vl_image_mask = match get("vl.image_mask") {
+            None => vec![0; b * n],
+            Some(arr) => {
+                let m = ck.u8("vl.image_mask", arr, &[b, n], "B, N")?;
+                if let Some(i) = m.iter().position(|&x| x > 1) {
+                    return Err(ck.err(
+                        "vl.image_mask",
+                        format!(
+                            "value {} at flat index {i}; the mask holds 0 (text) or 1 (image)",
+                            m[i]
+                        ),
+                    ));
+                }
+                m.to_vec()
+            }
+        };
+
+        let (c, h, w) = (v.latent_channels, v.latent_height, v.latent_width);
+        let cond_latent = ck
+            .f32(
+                "video.cond_latent",
+                required("video.cond_latent")?,
+                &[b, c, v.cond_frames, h, w],
+                "B, C, cond_frames, H, W",
+            )?
+            .to_vec();
+        let state = match get("action.state") {
+            None => vec![0.0; b * a.state_dim],
+            Some(arr) => ck
+                .f32("action.state", arr, &[b, a.state_dim], "B, state_dim")?
+                .to_vec(),
+        };
+
+        let given_video = match get("video.noise") {
+            None => None,
+            Some(arr) => Some(
+                ck.f32(
+                    "video.noise",
+                    arr,
+                    &[b, c, v.future_frames, h, w],
+                    "B, C, future_frames, H, W",
+                )?
+                .to_vec(),
+            ),
+        };
+        let given_action = match get("action.noise") {
+            None => None,
+            Some(arr) => Some(
+                ck.f32(
+                    "action.noise",
+                    arr,
+                    &[b, a.chunk, a.action_dim],
+                    "B, chunk, action_dim",
+                )?
+                .to_vec(),
+            ),
+        };
+        let (video_noise, action_noise) = match (given_video, given_action) {
+            (Some(vn), Some(an)) => (vn, an),
+            (gv, ga) => {
+                let (sv, sa) = seeded_noise(cfg, b, seed);
+                (gv.unwrap_or(sv), ga.unwrap_or(sa))
+            }
+        };
+
+        let (text_len, text_context) = match (v.cross_attn, get("text.context")) {
+            (false, None) => (0, Vec::new()),
+            (false, Some(_)) => {
+                return Err(ck.err(
+                    "text.context",
+                    "given, but the model has no cross-attention (video.cross_attn = false)",
+                ))
+            }
+            (true, None) => {
+                return Err(ck.err(
+                    "text.context",
+                    "missing (required: the model has video.cross_attn = true)",
+                ))
+            }
+            (true, Some(arr)) => {
+                if arr.shape.len() != 3 || arr.shape[1] == 0 {
+                    return Err(ck.err(
+                        "text.context",
+                        format!(
+                            "shape {:?}, expected [B = {b}, Lt >= 1, text_dim = {}]",
+                            arr.shape, v.text_dim
+                        ),
+                    ));
+                }
+                let lt = arr.shape[1];
+                let t = ck.f32("text.context", arr, &[b, lt, v.text_dim], "B, Lt, text_dim")?;
+                (lt, t.to_vec())
+            }
+        };
+
+        let rtc = match (get("rtc.prefix"), get("rtc.delay")) {
+            (None, None) => None,
+            (Some(_), None) => return Err(ck.err("rtc.delay", "missing (rtc.prefix is given)")),
+            (None, Some(_)) => return Err(ck.err("rtc.prefix", "missing (rtc.delay is given)")),
+            (Some(p), Some(d)) => {
+                let prefix = ck
+                    .f32(
+                        "rtc.prefix",
+                        p,
+                        &[b, a.chunk, a.action_dim],
+                        "B, chunk, action_dim",
+                    )?
+                    .to_vec();
+                let d = ck.i32("rtc.delay", d, &[b], "B")?;
+                if let Some((i, &x)) = d
+                    .iter()
+                    .enumerate()
+                    .find(|(_, &x)| x < 0 || x as usize > a.chunk)
+                {
+                    return Err(ck.err(
+                        "rtc.delay",
+                        format!(
+                            "sample {i} has delay {x}, outside 0..={} (action.chunk)",
+                            a.chunk
+                        ),
+                    ));
+                }
+                Some(RtcInputs {
+                    prefix,
+                    delay: d.iter().map(|&x| x as usize).collect(),
+                })
+            }
+        };
+
+        Ok(Inputs {
+            batch: b,
+            vl_tokens: n,
+            vl_hidden,
+            vl_lengths,
+            vl_image_mask,
+            cond_latent,
+            state,
+            video_noise,
+            action_noise,
+            text_len,
+            text_context,
+            rtc,
+        })
+    }
+
+    /// Every array, as an inputs file holds them (all optional ones explicit).
+    pub fn to_arrays(&self, cfg: &Config) -> Arrays {
+        let (b, n) = (self.batch, self.vl_tokens);
+        let v = &cfg.video;
+        let a = &cfg.action;
+        let (c, h, w) = (v.latent_channels, v.latent_height, v.latent_width);
+        let mut out = Arrays::new();
+        let mut put = |name: &str, arr: Array| {
+            out.insert(name.to_string(), arr);
+        };
+        put(
+            "vl.hidden",
+            Array::f32(
+                &[b, cfg.vl.source_layers, n, cfg.vl.dim],
+                self.vl_hidden.clone(),
+            ),
+        );
+        put(
+            "vl.lengths",
+            Array::i32(&[b], self.vl_lengths.iter().map(|&x| x as i32).collect()),
+        );
+        put(
+            "vl.image_mask",
+            Array::u8(&[b, n], self.vl_image_mask.clone()),
+        );
+        put(
+            "video.cond_latent",
+            Array::f32(&[b, c, v.cond_frames, h, w], self.cond_latent.clone()),
+        );
+        put(
+            "action.state",
+            Array::f32(&[b, a.state_dim], self.state.clone()),
+        );
+        put(
+            "video.noise",
+            Array::f32(&[b, c, v.future_frames, h, w], self.video_noise.clone()),
+        );
+        put(
+            "action.noise",
+            Array::f32(&[b, a.chunk, a.action_dim], self.action_noise.clone()),
+        );
+        if v.cross_attn {
+            put(
+                "text.context",
+                Array::f32(&[b, self.text_len, v.text_dim], self.text_context.clone()),
+            );
+        }
+        if let Some(r) = &self.rtc {
+            put(
+                "rtc.prefix",
+                Array::f32(&[b, a.chunk, a.action_dim], r.prefix.clone()),
+            );
+            put(
+                "rtc.delay",
+                Array::i32(&[b], r.delay.iter().map(|&x| x as i32).collect()),
+            );
+        }
+        out
+    }
+
+    /// Write as an inputs file (atomically).
+    pub fn write(&self, path: &Path, cfg: &Config) -> Result<()> {
+        write_arrays(path, &self.to_arrays(cfg), &BTreeMap::new())
+    }
+
+    /// A synthetic observation (tests, demos, benchmarks): `batch` samples
+    /// with `vl_tokens` padded VL tokens, of which sample i has
+    /// `vl_tokens - (i % 3)` valid (at least 1), the first half image tokens;
+    /// hidden states, latents, state and text are seeded normals; noise from
+    /// `seed` as [`seeded_noise`].
+    pub fn synthetic(cfg: &Config, batch: usize, vl_tokens: usize, seed: u64) -> Inputs {
+        let (video_noise, action_noise) = seeded_noise(cfg, batch, seed);
+        let mut rng = SplitMix64::new(seed ^ 0x5EED_0B5E_57A7_1011);
+        let n = vl_tokens.max(1);
+        let vl_lengths: Vec<usize> = (0..batch).map(|i| n.saturating_sub(i % 3).max(1)).collect();
+        let mut vl_image_mask = vec![0u8; batch * n];
+        for (s, &len) in vl_lengths.iter().enumerate() {
+            for t in 0..len / 2 {
+                vl_image_mask[s * n + t] = 1;
+            }
+        }
+        let text_len = if cfg.video.cross_attn { 5 } else { 0 };
+        Inputs {
+            batch,
+            vl_tokens: n,
+            vl_hidden: rng.normals(batch * cfg.vl.source_layers * n * cfg.vl.dim),
+            vl_lengths,
+            vl_image_mask,
+            cond_latent: rng.normals(batch * cfg.cond_latent_len()),
+            state: rng.normals(batch * cfg.action.state_dim),
+            video_noise,
+            action_noise,
+            text_len,
+            text_context: rng.normals(batch * text_len * cfg.video.text_dim),
+            rtc: None,
+        }
+    }
+
+    /// Check that the arrays have the lengths model `cfg` implies (inputs
+    /// resolved for one model and run on another are an error).
+    pub fn check(&self, cfg: &Config) -> Result<()> {
+        let (b, n) = (self.batch, self.vl_tokens);
+        let mut want = vec![
+            (
+                "vl.hidden",
+                self.vl_hidden.len(),
+                b * cfg.vl.source_layers * n * cfg.vl.dim,
+            ),
+            ("vl.lengths", self.vl_lengths.len(), b),
+            ("vl.image_mask", self.vl_image_mask.len(), b * n),
+            (
+                "video.cond_latent",
+                self.cond_latent.len(),
+                b * cfg.cond_latent_len(),
+            ),
+            ("action.state", self.state.len(), b * cfg.action.state_dim),
+            (
+                "video.noise",
+                self.video_noise.len(),
+                b * cfg.future_latent_len(),
+            ),
+            ("action.noise", self.action_noise.len(), b * cfg.chunk_len()),
+            (
+                "text.context",
+                self.text_context.len(),
+                b * self.text_len * cfg.video.text_dim,
+            ),
+        ];
+        if let Some(r) = &self.rtc {
+            want.push(("rtc.prefix", r.prefix.len(), b * cfg.chunk_len()));
+            want.push(("rtc.delay", r.delay.len(), b));
+        }
+        let bad = |name: &str, m: String| Error::Tensor {
+            file: "inputs".into(),
+            name: name.into(),
+            message: m,
+        };
+        for (name, got, expected) in want {
+            if got != expected {
+                return Err(bad(
+                    name,
+                    format!("{got} values, but this model needs {expected} for a batch of {b}"),
+                ));
+            }
+        }
+        if cfg.video.cross_attn && self.text_len == 0 {
+            return Err(bad(
+                "text.context",
+                "missing (the model has cross-attention)".into(),
+            ));
+        }
+        if b == 0 || n == 0 {
+            return Err(bad("vl.hidden", "empty batch or no VL tokens".into()));
+        }
+        if let Some(i) = self.vl_lengths.iter().position(|&l| l == 0 || l > n) {
+            return Err(bad("vl.lengths", format!("sample {i} outside 1..={n}")));
+        }
+        if let Some(r) = &self.rtc {
+            if let Some(i) = r.delay.iter().position(|&d| d > cfg.action.chunk) {
+                return Err(bad(
+                    "rtc.delay",
+                    format!("sample {i} outside 0..={}", cfg.action.chunk),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    // ---- per-sample views ----
+
+    /// `[source_layers, N, vl.dim]` of sample `b`.
+    pub fn vl_hidden_of(&self, cfg: &Config, b: usize) -> &[f32] {
+        let n = cfg.vl.source_layers * self.vl_tokens * cfg.vl.dim;
+        &self.vl_hidden[b * n..(b + 1) * n]
+    }
+    /// `[N]` of sample `b`.
+    pub fn image_mask_of(&self, b: usize) -> &[u8] {
+        &self.vl_image_mask[b * self.vl_tokens..(b + 1) * self.vl_tokens]
+    }
+    /// `[C, cond_frames, H, W]` of sample `b`.
+    pub fn cond_latent_of(&self, cfg: &Config, b: usize) -> &[f32] {
+        let n = cfg.cond_latent_len();
+        &self.cond_latent[b * n..(b + 1) * n]
+    }
+    /// `[state_dim]` of sample `b`.
+    pub fn state_of(&self, cfg: &Config, b: usize) -> &[f32] {
+        let n = cfg.action.state_dim;
+        &self.state[b * n..(b + 1) * n]
+    }
+    /// `[C, future_frames, H, W]` of sample `b`.
+    pub fn video_noise_of(&self, cfg: &Config, b: usize) -> &[f32] {
+        let n = cfg.future_latent_len();
+        &self.video_noise[b * n..(b + 1) * n]
+    }
+    /// `[chunk, action_dim]` of sample `b`.
+    pub fn action_noise_of(&self, cfg: &Config, b: usize) -> &[f32] {
+        let n = cfg.chunk_len();
+        &self.action_noise[b * n..(b + 1) * n]
+    }
+    /// `[Lt, text_dim]` of sample `b`.
+    pub fn text_context_of(&self, cfg: &Config, b: usize) -> &[f32] {
+        let n = self.text_len * cfg.video.text_dim;
+        &self.text_context[b * n..(b + 1) * n]
+    }
+}
+
+impl Outputs {
+    /// The output arrays (SPEC section 6).
+    pub fn to_arrays(&self, cfg: &Config) -> Arrays {
+        let b = self.batch;
+        let v = &cfg.video;
+        let mut out = Arrays::new();
+        out.insert(
+            "action".into(),
+            Array::f32(
+                &[b, cfg.action.chunk, cfg.action.action_dim],
+                self.action.clone(),
+            ),
+        );
+        out.insert(
+            "video.future_latent".into(),
+            Array::f32(
+                &[
+                    b,
+                    v.latent_channels,
+                    v.future_frames,
+                    v.latent_height,
+                    v.latent_width,
+                ],
+                self.future_latent.clone(),
+            ),
+        );
+        out.insert("phase".into(), Array::f32(&[b], self.phase.clone()));
+        if let Some(alloc) = &self.allocation {
+            out.insert(
+                "attention.allocation".into(),
+                Array::f32(&[b, self.steps, cfg.layers, 5], alloc.clone()),
+            );
+        }
+        out
+    }
+
+    /// Write the outputs file atomically (metadata `steps`).
+    pub fn write(&self, path: &Path, cfg: &Config) -> Result<()> {
+        let mut meta = BTreeMap::new();
+        meta.insert("steps".to_string(), self.steps.to_string());
+        write_arrays(path, &self.to_arrays(cfg), &meta)
+    }
+}

@@ -7,7 +7,7 @@
 //! - [`tensor`]: GPU tensors, upload/download, buffer pool;
 //! - [`model`]: configuration, tensor schema, weights files;
 //! - [`io`]: inputs and outputs files; [`flow`]: schedule and RTC;
-//! - [`call`]: call options and outputs;
+//! - [`call`]: call options and outputs; [`reference`]: the CPU reference model;
 //! - [`cli`]: the `ewam` command line.
 
 pub mod call;
@@ -16,6 +16,7 @@ pub mod context;
 pub mod flow;
 pub mod io;
 pub mod model;
+pub mod reference;
 pub mod stfile;
 pub mod tensor;
 

@@ -251,3 +251,53 @@ fn random_small_weights_stay_order_one() {
         );
     }
 }
+
+/// Guards the shape bookkeeping of config corners no fixture covers:
+/// temporal patches, no registers, no phase head, no action rope, VL rope,
+/// full mode with cross-attention. (Cross-checked once against
+/// tools/ewam_ref.py for the temporal-patch case; see docs/DECISIONS.md.)
+#[test]
+fn config_corners_run() {
+    use ewam::model::{ActionRope, ConditionAttention, VlRope};
+    let mut variants = Vec::new();
+    let mut c = Config::tiny();
+    c.video.patch = [2, 2, 2];
+    c.video.cond_frames = 2;
+    c.video.future_frames = 4;
+    c.video.condition_attention = ConditionAttention::Full;
+    c.video.cross_attn = true;
+    c.action.registers = 0;
+    c.action.phase_head_dim = 0;
+    c.action.rope = ActionRope::None;
+    variants.push(c);
+    let mut c = Config::tiny();
+    c.vl.rope = VlRope::OneD;
+    c.heads = 4;
+    c.head_dim = 6;
+    variants.push(c);
+    for cfg in variants {
+        cfg.validate().unwrap();
+        let w = Weights::random(&cfg, 9, Dtype::F32).unwrap();
+        let inputs = Inputs::synthetic(&cfg, 2, 5, 4);
+        let opts = CallOptions {
+            steps: 2,
+            telemetry: true,
+            ..Default::default()
+        };
+        let out = policy_call(&w, &inputs, &opts).unwrap();
+        assert_eq!(out.action.len(), 2 * cfg.chunk_len());
+        assert_eq!(out.future_latent.len(), 2 * cfg.future_latent_len());
+        assert!(out
+            .action
+            .iter()
+            .chain(&out.future_latent)
+            .all(|x| x.is_finite()));
+        if cfg.action.phase_head_dim == 0 {
+            assert_eq!(out.phase, vec![0.0, 0.0]);
+        }
+        let alloc = out.allocation.unwrap();
+        for r in alloc.chunks_exact(5) {
+            assert!((r.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        }
+    }
+}

@@ -5,11 +5,21 @@
 //! - [`ewam_kernels`]: WGSL kernels with launchers, CPU references, tolerances;
 //! - [`context`]: adapter, device, pipeline cache, error capture;
 //! - [`tensor`]: GPU tensors, upload/download, buffer pool;
+//! - [`model`]: configuration, tensor schema, weights files;
+//! - [`io`]: inputs and outputs files; [`flow`]: schedule and RTC;
+//! - [`call`]: call options and outputs; [`reference`]: the CPU reference model;
+//! - [`graph`]: the GPU graph executor (plans, buffers by liveness, recording);
 //! - [`cli`]: the `ewam` command line.
 
+pub mod call;
 pub mod cli;
 pub mod context;
+pub mod flow;
 pub mod graph;
+pub mod io;
+pub mod model;
+pub mod reference;
+pub mod stfile;
 pub mod tensor;
 
 pub use context::Context;

@@ -75,6 +75,11 @@ impl Source {
     pub fn bit(self) -> u32 {
         1 << self as u32
     }
+
+    /// Position in telemetry order.
+    pub fn index(self) -> usize {
+        self as usize
+    }
 }
 
 /// Rows of one stream of one sample, as keys.

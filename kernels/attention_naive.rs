@@ -96,7 +96,7 @@ pub fn attention_naive_gpu(gpu: &dyn Gpu, a: &NaiveArgs<'_>) -> Result<Vec<Dispa
     ];
     let mut out = Vec::new();
     for (entry, groups, flops) in passes {
-        let bindings = vec![
+        let bindings = [
             (1, bind_storage(gpu, k, "q", a.q)?),
             (2, bind_storage(gpu, k, "kv", a.kv)?),
             (3, bind_storage(gpu, k, "mask", a.mask)?),

@@ -15,55 +15,22 @@ use crate::flow::Rtc;
 use crate::model::Config;
 use crate::{Error, Result};
 
-/// A key source as seen by action queries.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Source {
-    VlText = 0,
-    VlImage = 1,
-    Condition = 2,
-    Future = 3,
-    Action = 4,
-}
+pub use ewam_kernels::attention::Source;
 
-impl Source {
-    /// Telemetry order.
-    pub const ALL: [Source; 5] = [
-        Source::VlText,
-        Source::VlImage,
-        Source::Condition,
-        Source::Future,
-        Source::Action,
-    ];
-
-    pub fn index(self) -> usize {
-        self as usize
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Source::VlText => "vl_text",
-            Source::VlImage => "vl_image",
-            Source::Condition => "condition",
-            Source::Future => "future",
-            Source::Action => "action",
-        }
-    }
-
-    /// Parse a source group name as used by `--intervene`: `vl_text`,
-    /// `vl_image`, `vl` (both), `condition`, `future`, `video`
-    /// (condition + future), `action`.
-    pub fn parse_group(s: &str) -> Option<&'static [Source]> {
-        Some(match s {
-            "vl_text" => &[Source::VlText],
-            "vl_image" => &[Source::VlImage],
-            "vl" => &[Source::VlText, Source::VlImage],
-            "condition" => &[Source::Condition],
-            "future" => &[Source::Future],
-            "video" => &[Source::Condition, Source::Future],
-            "action" => &[Source::Action],
-            _ => return None,
-        })
-    }
+/// Parse a source group name as used by `--intervene`: `vl_text`,
+/// `vl_image`, `vl` (both), `condition`, `future`, `video`
+/// (condition + future), `action`.
+pub fn parse_source_group(s: &str) -> Option<&'static [Source]> {
+    Some(match s {
+        "vl_text" => &[Source::VlText],
+        "vl_image" => &[Source::VlImage],
+        "vl" => &[Source::VlText, Source::VlImage],
+        "condition" => &[Source::Condition],
+        "future" => &[Source::Future],
+        "video" => &[Source::Condition, Source::Future],
+        "action" => &[Source::Action],
+        _ => return None,
+    })
 }
 
 /// Hide `sources` (indexed by [`Source::index`]) from action queries in
@@ -85,7 +52,7 @@ impl Intervention {
             .ok_or_else(|| bad("expected SOURCE@FIRST-LAST, e.g. future@10-19".into()))?;
         let mut sources = [false; 5];
         for n in names.split(',') {
-            let group = Source::parse_group(n.trim()).ok_or_else(|| {
+            let group = parse_source_group(n.trim()).ok_or_else(|| {
                 bad(format!(
                     "unknown source `{n}`; expected vl, vl_text, vl_image, condition, future, video or action"
                 ))

@@ -216,15 +216,13 @@ impl Context {
             let _ = tx.send(r);
         });
         self.wait("map staging", None)?;
-        let mapped = rx
-            .recv()
+        rx.recv()
             .map_err(|_| Error::Internal("map callback dropped".into()))?
             .map_err(|e| Error::Gpu {
                 context: format!("map `{}`", t.name),
                 kind: GpuErrorKind::Internal,
                 message: e.to_string(),
             })?;
-        let _ = mapped;
         let data = staging
             .get_mapped_range(..)
             .map_err(|e| Error::Gpu {

@@ -37,7 +37,6 @@ const VIDEO: usize = 0;
 const ACTION: usize = 1;
 const COND_CACHE: usize = 2;
 const VL: usize = 3;
-const INJECT: usize = 4;
 
 impl Scenario {
     /// Slot 0: video q/k/v `[B, cond + future, 3 HD]`; slot 1: action q/k/v;

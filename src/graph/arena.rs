@@ -44,7 +44,14 @@ impl ArenaBuilder {
     }
 
     /// Declare a temporary live from op `first` to op `last` inclusive.
-    pub fn declare(&mut self, name: &str, shape: &[usize], dtype: Dtype, first: usize, last: usize) -> Temp {
+    pub fn declare(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        dtype: Dtype,
+        first: usize,
+        last: usize,
+    ) -> Temp {
         let n: usize = shape.iter().product();
         self.items.push(Item {
             name: name.into(),
@@ -60,7 +67,12 @@ impl ArenaBuilder {
     /// Byte offsets of every item, and the total size.
     fn place(&self) -> (Vec<u64>, u64) {
         let mut order: Vec<usize> = (0..self.items.len()).collect();
-        order.sort_by(|&a, &b| self.items[b].bytes.cmp(&self.items[a].bytes).then(a.cmp(&b)));
+        order.sort_by(|&a, &b| {
+            self.items[b]
+                .bytes
+                .cmp(&self.items[a].bytes)
+                .then(a.cmp(&b))
+        });
         let mut offsets = vec![0u64; self.items.len()];
         let mut placed: Vec<usize> = Vec::new();
         let mut total = 0u64;
@@ -92,7 +104,10 @@ impl ArenaBuilder {
 
     /// Bytes the temporaries would need without sharing.
     pub fn unshared_bytes(&self) -> u64 {
-        self.items.iter().map(|i| i.bytes.div_ceil(ALIGN) * ALIGN).sum()
+        self.items
+            .iter()
+            .map(|i| i.bytes.div_ceil(ALIGN) * ALIGN)
+            .sum()
     }
 
     /// Allocate the arena buffer and its views.
@@ -171,10 +186,17 @@ mod tests {
                 let live = lives[i].0 <= lives[j].1 && lives[j].0 <= lives[i].1;
                 let ri = (off[i], off[i] + 4 * sizes[i] as u64);
                 let rj = (off[j], off[j] + 4 * sizes[j] as u64);
-                assert!(!(live && overlap(ri, rj)), "t{i} and t{j} overlap while both live");
+                assert!(
+                    !(live && overlap(ri, rj)),
+                    "t{i} and t{j} overlap while both live"
+                );
             }
             assert_eq!(off[i] % ALIGN, 0);
         }
-        assert!(total < b.unshared_bytes(), "no reuse: {total} >= {}", b.unshared_bytes());
+        assert!(
+            total < b.unshared_bytes(),
+            "no reuse: {total} >= {}",
+            b.unshared_bytes()
+        );
     }
 }

@@ -383,8 +383,8 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
     let align = limits.min_storage_buffer_offset_alignment as u64;
     let cap = a
         .max_w_binding
-        .unwrap_or(limits.max_storage_buffer_binding_size as u64)
-        .min(limits.max_storage_buffer_binding_size as u64);
+        .unwrap_or(limits.max_storage_buffer_binding_size)
+        .min(limits.max_storage_buffer_binding_size);
     let row_bytes = (k * esize) as u64;
     let rows_per_chunk = (cap.saturating_sub(align + 4) / row_bytes) as usize;
     if rows_per_chunk == 0 {

@@ -189,7 +189,7 @@ pub fn bind_storage(gpu: &dyn Gpu, kernel: &str, argument: &str, t: &Tensor) -> 
     let start = t.offset / align * align;
     let end = t.offset + t.byte_size().max(4);
     let size = (end - start).div_ceil(4) * 4;
-    let max = limits.max_storage_buffer_binding_size as u64;
+    let max = limits.max_storage_buffer_binding_size;
     if size > max {
         return Err(Error::Limit {
             kernel: kernel.into(),

@@ -187,7 +187,7 @@ impl Context {
             let _ = tx.send(r);
         });
         self.wait("map staging", None)?;
-        let mapped = rx
+        rx
             .recv()
             .map_err(|_| Error::Internal("map callback dropped".into()))?
             .map_err(|e| Error::Gpu {
@@ -195,7 +195,6 @@ impl Context {
                 kind: GpuErrorKind::Internal,
                 message: e.to_string(),
             })?;
-        let _ = mapped;
         let data = staging
             .get_mapped_range(..)
             .map_err(|e| Error::Gpu {

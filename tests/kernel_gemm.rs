@@ -227,9 +227,9 @@ fn gemm_splits_weights_over_the_binding_limit() {
     // The real thing: a 14336 x 3072 f32 matrix is 176 MiB, over llvmpipe's
     // 128 MiB max_storage_buffer_binding_size.
     let (n, k) = (14336, 3072);
-    let limit = ctx.limits().max_storage_buffer_binding_size as u64;
+    let limit = ctx.limits().max_storage_buffer_binding_size;
     let r = check(ctx, 77, Case::plain(3, n, k, Dtype::F32), Strategy::Auto, None);
-    eprintln!("{n}x{k} f32 ({} MiB, binding limit {} MiB): {r}", n * k * 4 >> 20, limit >> 20);
+    eprintln!("{n}x{k} f32 ({} MiB, binding limit {} MiB): {r}", (n * k * 4) >> 20, limit >> 20);
 }
 
 fn expect_err(r: Result<Vec<ewam::kernels::Dispatch>, Error>, needle: &[&str]) {

@@ -51,7 +51,9 @@ pub enum Error {
     },
 
     /// A size that exceeds an adapter limit.
-    #[error("{kernel}: argument `{argument}` needs {value}, over the adapter limit {limit} = {max}")]
+    #[error(
+        "{kernel}: argument `{argument}` needs {value}, over the adapter limit {limit} = {max}"
+    )]
     Limit {
         kernel: String,
         argument: String,
@@ -125,7 +127,11 @@ pub enum Error {
 
 impl Error {
     /// Shorthand for [`Error::Argument`].
-    pub fn arg(context: impl Into<String>, argument: impl Into<String>, message: impl Into<String>) -> Self {
+    pub fn arg(
+        context: impl Into<String>,
+        argument: impl Into<String>,
+        message: impl Into<String>,
+    ) -> Self {
         Error::Argument {
             context: context.into(),
             argument: argument.into(),

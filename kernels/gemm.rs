@@ -116,12 +116,39 @@ impl TileConfig {
 /// The named tile configurations; every one is tested explicitly.
 pub const TILES: &[(&str, TileConfig)] = &[
     // Square-ish tiles for M >= 64: 64x64 per workgroup, 4x4 per thread.
-    ("t64x64", TileConfig { tm: 4, tn: 4, wg_m: 16, wg_n: 16, bk: 16 }),
+    (
+        "t64x64",
+        TileConfig {
+            tm: 4,
+            tn: 4,
+            wg_m: 16,
+            wg_n: 16,
+            bk: 16,
+        },
+    ),
     // Wide, short tiles for the skinny action GEMMs (M ~ 21 per sample): a
     // 16-row tile wastes at most 11 rows of 32 instead of 43 of 64.
-    ("t16x128", TileConfig { tm: 2, tn: 8, wg_m: 8, wg_n: 16, bk: 16 }),
+    (
+        "t16x128",
+        TileConfig {
+            tm: 2,
+            tn: 8,
+            wg_m: 8,
+            wg_n: 16,
+            bk: 16,
+        },
+    ),
     // Small tiles with little shared memory for tiny problems.
-    ("t32x32", TileConfig { tm: 2, tn: 2, wg_m: 16, wg_n: 16, bk: 16 }),
+    (
+        "t32x32",
+        TileConfig {
+            tm: 2,
+            tn: 2,
+            wg_m: 16,
+            wg_n: 16,
+            bk: 16,
+        },
+    ),
 ];
 
 /// Look up a named tile configuration.
@@ -132,7 +159,11 @@ pub fn tile(name: &str) -> Result<TileConfig> {
         .map(|(_, t)| *t)
         .ok_or_else(|| {
             let names: Vec<_> = TILES.iter().map(|(n, _)| *n).collect();
-            Error::arg("gemm", "tile", format!("unknown tile {name:?}; known: {names:?}"))
+            Error::arg(
+                "gemm",
+                "tile",
+                format!("unknown tile {name:?}; known: {names:?}"),
+            )
         })
 }
 
@@ -314,10 +345,18 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
     a.x.expect_dtype(k_, "x", &[Dtype::F32])?;
     a.y.expect_dtype(k_, "y", &[Dtype::F32])?;
     if a.x_rows.ld < k {
-        return Err(Error::arg(k_, "x_rows.ld", format!("row stride {} < K = {k}", a.x_rows.ld)));
+        return Err(Error::arg(
+            k_,
+            "x_rows.ld",
+            format!("row stride {} < K = {k}", a.x_rows.ld),
+        ));
     }
     if a.y_rows.ld < n {
-        return Err(Error::arg(k_, "y_rows.ld", format!("row stride {} < N = {n}", a.y_rows.ld)));
+        return Err(Error::arg(
+            k_,
+            "y_rows.ld",
+            format!("row stride {} < N = {n}", a.y_rows.ld),
+        ));
     }
     for (name, map) in [("x_rows", a.x_rows), ("y_rows", a.y_rows)] {
         if map.group == 0 {
@@ -335,7 +374,13 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
     let gate = match (a.out, a.gate) {
         (Output::Gated, Some(g)) => Some(g),
         (Output::Gated, None) => return Err(Error::arg(k_, "gate", "Output::Gated needs a gate")),
-        (_, Some(_)) => return Err(Error::arg(k_, "gate", "a gate is only read with Output::Gated")),
+        (_, Some(_)) => {
+            return Err(Error::arg(
+                k_,
+                "gate",
+                "a gate is only read with Output::Gated",
+            ))
+        }
         _ => None,
     };
     if let Some(g) = gate {
@@ -343,7 +388,11 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
         g.slots.expect_dtype(k_, "gate.slots", &[Dtype::U32])?;
         g.slots.expect_len(k_, "gate.slots", a.m)?;
         if g.table_ld < n {
-            return Err(Error::arg(k_, "gate.table_ld", format!("{} < N = {n}", g.table_ld)));
+            return Err(Error::arg(
+                k_,
+                "gate.table_ld",
+                format!("{} < N = {n}", g.table_ld),
+            ));
         }
         if let Some((gw, off)) = g.weight {
             gw.expect_dtype(k_, "gate.weight", &[Dtype::F32, Dtype::F16, Dtype::BF16])?;
@@ -370,7 +419,11 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
             });
         }
         if k % 8 != 0 {
-            return Err(Error::arg(k_, "strategy", format!("the subgroup kernel needs K % 8 == 0, K = {k}")));
+            return Err(Error::arg(
+                k_,
+                "strategy",
+                format!("the subgroup kernel needs K % 8 == 0, K = {k}"),
+            ));
         }
     }
     let limits = gpu.limits();
@@ -400,13 +453,20 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
     let xb = bind_storage(gpu, k_, "x", a.x)?;
     let yb = bind_storage(gpu, k_, "y", a.y)?;
     let dummy = gpu.dummy();
-    let bb = a.bias.map(|b| bind_storage(gpu, k_, "bias", b)).transpose()?;
+    let bb = a
+        .bias
+        .map(|b| bind_storage(gpu, k_, "bias", b))
+        .transpose()?;
     let gwb = gate
         .and_then(|g| g.weight)
         .map(|(t, _)| bind_storage(gpu, k_, "gate.weight", t))
         .transpose()?;
-    let gtb = gate.map(|g| bind_storage(gpu, k_, "gate.table", g.table)).transpose()?;
-    let slb = gate.map(|g| bind_storage(gpu, k_, "gate.slots", g.slots)).transpose()?;
+    let gtb = gate
+        .map(|g| bind_storage(gpu, k_, "gate.table", g.table))
+        .transpose()?;
+    let slb = gate
+        .map(|g| bind_storage(gpu, k_, "gate.slots", g.slots))
+        .transpose()?;
 
     let mut epi = 0u32;
     if a.bias.is_some() {
@@ -438,29 +498,45 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
             && (xb.elem_offset as usize + a.x_rows.first * a.x_rows.ld) % 4 == 0
             && w_off as usize % vec_unit == 0;
         if strategy == Strategy::Subgroup && !vec_ok {
-            return Err(Error::arg(k_, "strategy", "the subgroup kernel needs 4-aligned x rows and 8-aligned W rows"));
+            return Err(Error::arg(
+                k_,
+                "strategy",
+                "the subgroup kernel needs 4-aligned x rows and 8-aligned W rows",
+            ));
         }
         let params = Params {
             m: u32_of(k_, "m", a.m)?,
             n: u32_of(k_, "n", nc)?,
             k: u32_of(k_, "k", k)?,
             n_base: u32_of(k_, "n", n0)?,
-            x_off: u32_of(k_, "x", xb.elem_offset as usize + a.x_rows.first * a.x_rows.ld)?,
+            x_off: u32_of(
+                k_,
+                "x",
+                xb.elem_offset as usize + a.x_rows.first * a.x_rows.ld,
+            )?,
             x_ld: u32_of(k_, "x_rows.ld", a.x_rows.ld)?,
             x_grp: u32_of(k_, "x_rows.group", a.x_rows.group.min(u32::MAX as usize))?,
             x_gstride: u32_of(k_, "x_rows.group_stride", a.x_rows.group_stride)?,
-            y_off: u32_of(k_, "y", yb.elem_offset as usize + a.y_rows.first * a.y_rows.ld)?,
+            y_off: u32_of(
+                k_,
+                "y",
+                yb.elem_offset as usize + a.y_rows.first * a.y_rows.ld,
+            )?,
             y_ld: u32_of(k_, "y_rows.ld", a.y_rows.ld)?,
             y_grp: u32_of(k_, "y_rows.group", a.y_rows.group.min(u32::MAX as usize))?,
             y_gstride: u32_of(k_, "y_rows.group_stride", a.y_rows.group_stride)?,
             w_off,
             b_off: bb.as_ref().map_or(0, |b| b.elem_offset),
             gw_off: match (gate.and_then(|g| g.weight), &gwb) {
-                (Some((_, off)), Some(b)) => u32_of(k_, "gate.weight", b.elem_offset as usize + off)?,
+                (Some((_, off)), Some(b)) => {
+                    u32_of(k_, "gate.weight", b.elem_offset as usize + off)?
+                }
                 _ => 0,
             },
             gt_off: match (gate, &gtb) {
-                (Some(g), Some(b)) => u32_of(k_, "gate.table", b.elem_offset as usize + g.table_offset)?,
+                (Some(g), Some(b)) => {
+                    u32_of(k_, "gate.table", b.elem_offset as usize + g.table_offset)?
+                }
                 _ => 0,
             },
             gt_ld: gate.map_or(0, |g| g.table_ld as u32),
@@ -482,11 +558,26 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
                     .with("WG_N", t.wg_n)
                     .with("BK", t.bk)
                     .with("VEC", if use_vec { 1.0 } else { 0.0 });
-                (key, [(nc as u32).div_ceil(t.bn()), (a.m as u32).div_ceil(t.bm()), 1])
+                (
+                    key,
+                    [
+                        (nc as u32).div_ceil(t.bn()),
+                        (a.m as u32).div_ceil(t.bm()),
+                        1,
+                    ],
+                )
             }
             _ => {
-                let key = PipelineKey::new(&shaders::GEMM_SUBGROUP, "gemm_subgroup").with("WG", SUBGROUP_WG);
-                (key, [(nc as u32).div_ceil(2 * SUBGROUP_WG), (a.m as u32).div_ceil(8), 1])
+                let key = PipelineKey::new(&shaders::GEMM_SUBGROUP, "gemm_subgroup")
+                    .with("WG", SUBGROUP_WG);
+                (
+                    key,
+                    [
+                        (nc as u32).div_ceil(2 * SUBGROUP_WG),
+                        (a.m as u32).div_ceil(8),
+                        1,
+                    ],
+                )
             }
         };
         let key = key

@@ -87,7 +87,9 @@ pub fn scoped<T>(device: &wgpu::Device, context: &str, f: impl FnOnce() -> T) ->
 pub fn gpu_error(context: &str, e: wgpu::Error) -> Error {
     let (kind, message) = match &e {
         wgpu::Error::OutOfMemory { .. } => (GpuErrorKind::OutOfMemory, e.to_string()),
-        wgpu::Error::Validation { description, .. } => (GpuErrorKind::Validation, description.clone()),
+        wgpu::Error::Validation { description, .. } => {
+            (GpuErrorKind::Validation, description.clone())
+        }
         wgpu::Error::Internal { description, .. } => (GpuErrorKind::Internal, description.clone()),
     };
     Error::Gpu {
@@ -205,18 +207,21 @@ pub fn bind_storage(gpu: &dyn Gpu, kernel: &str, argument: &str, t: &Tensor) -> 
         offset: start,
         size: size.min(t.buffer.size() - start),
         elem_offset: u32::try_from((t.offset - start) / elem_bytes).map_err(|_| {
-            Error::Internal(format!("{kernel}: element offset of {argument} overflows u32"))
+            Error::Internal(format!(
+                "{kernel}: element offset of {argument} overflows u32"
+            ))
         })?,
     })
 }
 
 /// A uniform buffer holding `params`.
 pub fn uniform<T: bytemuck::Pod>(gpu: &dyn Gpu, label: &str, params: &T) -> wgpu::Buffer {
-    gpu.device().create_buffer_init(&wgpu::util::BufferInitDescriptor {
-        label: Some(label),
-        contents: bytemuck::bytes_of(params),
-        usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-    })
+    gpu.device()
+        .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some(label),
+            contents: bytemuck::bytes_of(params),
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+        })
 }
 
 /// Check a workgroup count against the adapter limit.

@@ -122,14 +122,22 @@ impl Tensor {
             return Err(Error::arg(
                 "slice",
                 &*self.name,
-                format!("range {}..{} beyond {} elements", start, start + len, self.numel()),
+                format!(
+                    "range {}..{} beyond {} elements",
+                    start,
+                    start + len,
+                    self.numel()
+                ),
             ));
         }
         if (start * self.dtype.size()) % 4 != 0 {
             return Err(Error::arg(
                 "slice",
                 &*self.name,
-                format!("start element {start} is not word aligned for {}", self.dtype),
+                format!(
+                    "start element {start} is not word aligned for {}",
+                    self.dtype
+                ),
             ));
         }
         Ok(Tensor {
@@ -149,7 +157,11 @@ impl Tensor {
         Err(Error::Dtype {
             kernel: kernel.into(),
             argument: argument.into(),
-            expected: allowed.iter().map(|d| d.name()).collect::<Vec<_>>().join(" or "),
+            expected: allowed
+                .iter()
+                .map(|d| d.name())
+                .collect::<Vec<_>>()
+                .join(" or "),
             actual: self.dtype.name().into(),
         })
     }
@@ -159,6 +171,11 @@ impl Tensor {
         if self.numel() >= n {
             return Ok(());
         }
-        Err(Error::shape(kernel, argument, format!("at least {n} elements"), &self.shape))
+        Err(Error::shape(
+            kernel,
+            argument,
+            format!("at least {n} elements"),
+            &self.shape,
+        ))
     }
 }

@@ -52,7 +52,11 @@ impl Tolerance {
             want: f32::NAN,
             rel_l2: 0.0,
             len: want.len(),
-            failures: if got.len() == want.len() { 0 } else { want.len().max(got.len()) },
+            failures: if got.len() == want.len() {
+                0
+            } else {
+                want.len().max(got.len())
+            },
         };
         let mut worst_score = -1.0f64;
         let (mut num, mut den) = (0.0f64, 0.0f64);
@@ -87,7 +91,11 @@ impl Tolerance {
                 den += (y as f64).powi(2);
             }
         }
-        r.rel_l2 = if den > 0.0 { (num / den).sqrt() } else { num.sqrt() };
+        r.rel_l2 = if den > 0.0 {
+            (num / den).sqrt()
+        } else {
+            num.sqrt()
+        };
         r
     }
 }

@@ -55,7 +55,9 @@ pub struct Context {
 
 impl std::fmt::Debug for Context {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Context").field("adapter", &self.info.name).finish()
+        f.debug_struct("Context")
+            .field("adapter", &self.info.name)
+            .finish()
     }
 }
 
@@ -106,7 +108,10 @@ fn quiet_wsi() {
 pub fn adapters() -> Vec<wgpu::Adapter> {
     let inst = instance();
     let mut list = pollster::block_on(inst.enumerate_adapters(wgpu::Backends::all()));
-    let low_power = matches!(wgpu::PowerPreference::from_env(), Some(wgpu::PowerPreference::LowPower));
+    let low_power = matches!(
+        wgpu::PowerPreference::from_env(),
+        Some(wgpu::PowerPreference::LowPower)
+    );
     list.sort_by_key(|a| type_rank(a.get_info().device_type, low_power));
     list
 }
@@ -126,15 +131,19 @@ impl Context {
                     .into(),
             });
         }
-        let wanted = choice
-            .name
-            .clone()
-            .or_else(|| std::env::var("WGPU_ADAPTER_NAME").ok().filter(|s| !s.is_empty()));
+        let wanted = choice.name.clone().or_else(|| {
+            std::env::var("WGPU_ADAPTER_NAME")
+                .ok()
+                .filter(|s| !s.is_empty())
+        });
         let adapter = match wanted {
             Some(w) => {
                 let lw = w.to_lowercase();
                 let names: Vec<String> = list.iter().map(|a| a.get_info().name).collect();
-                match list.into_iter().find(|a| a.get_info().name.to_lowercase().contains(&lw)) {
+                match list
+                    .into_iter()
+                    .find(|a| a.get_info().name.to_lowercase().contains(&lw))
+                {
                     Some(a) => a,
                     None => {
                         return Err(Error::AdapterNotFound {
@@ -174,7 +183,9 @@ impl Context {
                 v.push(e.to_string());
             }
         }));
-        if info.device_type == wgpu::DeviceType::Cpu && !SOFTWARE_NOTICE.swap(true, Ordering::Relaxed) {
+        if info.device_type == wgpu::DeviceType::Cpu
+            && !SOFTWARE_NOTICE.swap(true, Ordering::Relaxed)
+        {
             eprintln!(
                 "ewam: no GPU adapter found; using the software adapter {} ({}), which runs kernels on the CPU",
                 info.name,
@@ -222,7 +233,10 @@ impl Context {
 
     /// Fail with any error that escaped the error scopes since the last check.
     pub fn check(&self) -> Result<()> {
-        let mut v = self.uncaptured.lock().map_err(|_| Error::Internal("error sink poisoned".into()))?;
+        let mut v = self
+            .uncaptured
+            .lock()
+            .map_err(|_| Error::Internal("error sink poisoned".into()))?;
         if v.is_empty() {
             return Ok(());
         }
@@ -236,19 +250,26 @@ impl Context {
     }
 
     fn module(&self, shader: &'static Shader) -> Result<Arc<wgpu::ShaderModule>> {
-        let mut cache = self.modules.lock().map_err(|_| Error::Internal("module cache poisoned".into()))?;
+        let mut cache = self
+            .modules
+            .lock()
+            .map_err(|_| Error::Internal("module cache poisoned".into()))?;
         if let Some(m) = cache.get(shader.name) {
             return Ok(m.clone());
         }
         let checks = shader_checks();
-        let m = scoped(&self.device, &format!("shader {}.wgsl", shader.name), || {
-            let desc = wgpu::ShaderModuleDescriptor {
-                label: Some(shader.name),
-                source: wgpu::ShaderSource::Wgsl(shader.source.into()),
-            };
-            // SAFETY: see `shader_checks`.
-            unsafe { self.device.create_shader_module_trusted(desc, checks) }
-        })?;
+        let m = scoped(
+            &self.device,
+            &format!("shader {}.wgsl", shader.name),
+            || {
+                let desc = wgpu::ShaderModuleDescriptor {
+                    label: Some(shader.name),
+                    source: wgpu::ShaderSource::Wgsl(shader.source.into()),
+                };
+                // SAFETY: see `shader_checks`.
+                unsafe { self.device.create_shader_module_trusted(desc, checks) }
+            },
+        )?;
         let m = Arc::new(m);
         cache.insert(shader.name, m.clone());
         Ok(m)
@@ -281,7 +302,9 @@ impl Context {
 
     /// Finish, submit and block until the GPU is done, with errors captured.
     pub fn submit_wait(&self, label: &str, enc: wgpu::CommandEncoder) -> Result<()> {
-        let idx = scoped(&self.device, label, || self.queue.submit(Some(enc.finish())))?;
+        let idx = scoped(&self.device, label, || {
+            self.queue.submit(Some(enc.finish()))
+        })?;
         self.wait(label, Some(idx))
     }
 
@@ -333,17 +356,18 @@ impl Gpu for Context {
         }
         let module = self.module(key.shader)?;
         let p = scoped(&self.device, &format!("pipeline {ck}"), || {
-            self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(&ck),
-                layout: None,
-                module: &module,
-                entry_point: Some(key.entry),
-                compilation_options: wgpu::PipelineCompilationOptions {
-                    constants: &key.constants,
-                    zero_initialize_workgroup_memory: false,
-                },
-                cache: None,
-            })
+            self.device
+                .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(&ck),
+                    layout: None,
+                    module: &module,
+                    entry_point: Some(key.entry),
+                    compilation_options: wgpu::PipelineCompilationOptions {
+                        constants: &key.constants,
+                        zero_initialize_workgroup_memory: false,
+                    },
+                    cache: None,
+                })
         })?;
         let p = Arc::new(p);
         self.pipelines

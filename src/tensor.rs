@@ -33,7 +33,10 @@ pub fn encode(values: &[f32], dtype: Dtype) -> Vec<u8> {
             .iter()
             .flat_map(|&v| bf16::from_f32(v).to_bits().to_le_bytes())
             .collect(),
-        Dtype::U32 => values.iter().flat_map(|&v| (v as u32).to_le_bytes()).collect(),
+        Dtype::U32 => values
+            .iter()
+            .flat_map(|&v| (v as u32).to_le_bytes())
+            .collect(),
     };
     out.resize(out.len().div_ceil(4) * 4, 0);
     out
@@ -113,7 +116,13 @@ impl Context {
     }
 
     /// Upload raw storage bytes (already in `dtype`'s encoding).
-    pub fn upload_bytes(&self, name: &str, shape: &[usize], dtype: Dtype, bytes: &[u8]) -> Result<Tensor> {
+    pub fn upload_bytes(
+        &self,
+        name: &str,
+        shape: &[usize],
+        dtype: Dtype,
+        bytes: &[u8],
+    ) -> Result<Tensor> {
         let n: usize = shape.iter().product();
         if bytes.len() < n * dtype.size() {
             return Err(Error::Tensor {
@@ -133,7 +142,11 @@ impl Context {
         let device = ewam_kernels::Gpu::device(self);
         let size = t.byte_size() as usize;
         if bytes.len() > size + 3 {
-            return Err(Error::arg("write", &*t.name, format!("{} bytes into {size}", bytes.len())));
+            return Err(Error::arg(
+                "write",
+                &*t.name,
+                format!("{} bytes into {size}", bytes.len()),
+            ));
         }
         scoped(device, &format!("write tensor `{}`", t.name), || {
             if bytes.len() % 4 == 0 {
@@ -147,10 +160,21 @@ impl Context {
     }
 
     /// Upload f32 values, stored as `dtype`.
-    pub fn upload(&self, name: &str, shape: &[usize], dtype: Dtype, values: &[f32]) -> Result<Tensor> {
+    pub fn upload(
+        &self,
+        name: &str,
+        shape: &[usize],
+        dtype: Dtype,
+        values: &[f32],
+    ) -> Result<Tensor> {
         let n: usize = shape.iter().product();
         if values.len() != n {
-            return Err(Error::shape("upload", name, format!("{} values", values.len()), shape));
+            return Err(Error::shape(
+                "upload",
+                name,
+                format!("{} values", values.len()),
+                shape,
+            ));
         }
         self.upload_bytes(name, shape, dtype, &encode(values, dtype))
     }
@@ -162,7 +186,12 @@ impl Context {
     pub fn upload_u32(&self, name: &str, shape: &[usize], values: &[u32]) -> Result<Tensor> {
         let n: usize = shape.iter().product();
         if values.len() != n {
-            return Err(Error::shape("upload", name, format!("{} values", values.len()), shape));
+            return Err(Error::shape(
+                "upload",
+                name,
+                format!("{} values", values.len()),
+                shape,
+            ));
         }
         self.upload_bytes(name, shape, Dtype::U32, bytemuck::cast_slice(values))
     }
@@ -187,8 +216,7 @@ impl Context {
             let _ = tx.send(r);
         });
         self.wait("map staging", None)?;
-        rx
-            .recv()
+        rx.recv()
             .map_err(|_| Error::Internal("map callback dropped".into()))?
             .map_err(|e| Error::Gpu {
                 context: format!("map `{}`", t.name),
@@ -251,7 +279,10 @@ impl BufferPool {
             Some(b) => b,
             None => {
                 let b = Arc::new(ctx.create_buffer(name, class)?);
-                *self.allocated.lock().map_err(|_| Error::Internal("pool poisoned".into()))? += class;
+                *self
+                    .allocated
+                    .lock()
+                    .map_err(|_| Error::Internal("pool poisoned".into()))? += class;
                 b
             }
         };

@@ -46,8 +46,14 @@ fn strategies(ctx: &Context) -> Vec<(String, Strategy)> {
         .iter()
         .map(|(n, t)| (format!("tile {n}"), Strategy::Tile(*t)))
         .collect();
-    v.push(("tile t64x64 scalar".into(), Strategy::TileScalar(TILES[0].1)));
-    v.push(("tile t16x128 scalar".into(), Strategy::TileScalar(TILES[1].1)));
+    v.push((
+        "tile t64x64 scalar".into(),
+        Strategy::TileScalar(TILES[0].1),
+    ));
+    v.push((
+        "tile t16x128 scalar".into(),
+        Strategy::TileScalar(TILES[1].1),
+    ));
     if subgroup_available(ctx) {
         v.push(("subgroup".into(), Strategy::Subgroup));
     } else {
@@ -59,13 +65,22 @@ fn strategies(ctx: &Context) -> Vec<(String, Strategy)> {
 
 /// Run one case with one strategy (and optionally a forced W split) and
 /// compare against the CPU reference; returns the report line.
-fn check(ctx: &Context, seed: u64, c: Case, strategy: Strategy, max_w_binding: Option<u64>) -> String {
+fn check(
+    ctx: &Context,
+    seed: u64,
+    c: Case,
+    strategy: Strategy,
+    max_w_binding: Option<u64>,
+) -> String {
     let mut rng = SplitMix64::new(seed);
     let (m, n, k) = (c.m, c.n, c.k);
     // Row maps: x rows 2..2+5 of every 8-row block (ld = k + 4), y rows 1..1+5 of
     // every 7-row block (ld = n + 3).
     let (xmap, ymap) = if c.grouped {
-        (RowMap::grouped(k + 4, 5, 8, 2), RowMap::grouped(n + 3, 5, 7, 1))
+        (
+            RowMap::grouped(k + 4, 5, 8, 2),
+            RowMap::grouped(n + 3, 5, 7, 1),
+        )
     } else {
         (RowMap::dense(k), RowMap::dense(n))
     };
@@ -84,7 +99,13 @@ fn check(ctx: &Context, seed: u64, c: Case, strategy: Strategy, max_w_binding: O
     let bt = ctx.upload("b", &[n], c.dt, &b).unwrap();
     let yt = ctx.upload_f32("y", &[y0.len()], &y0).unwrap();
     let tt = ctx.upload_f32("table", &[table.len()], &table).unwrap();
-    let st = ctx.upload_u32("slots", &[m.max(1)], &if m == 0 { vec![0] } else { slots.clone() }).unwrap();
+    let st = ctx
+        .upload_u32(
+            "slots",
+            &[m.max(1)],
+            &if m == 0 { vec![0] } else { slots.clone() },
+        )
+        .unwrap();
     let gwt = ctx.upload("gw", &[gw.len()], c.dt, &gw).unwrap();
 
     let gated = c.out == Output::Gated;
@@ -135,8 +156,14 @@ fn check(ctx: &Context, seed: u64, c: Case, strategy: Strategy, max_w_binding: O
         gate_cpu,
     );
     let r = TOLERANCE.compare(&got, &want);
-    assert!(r.ok, "gemm {c:?} with {strategy:?} (split {max_w_binding:?}): {r}");
-    format!("m={m} n={n} k={k} {}: worst abs {:.2e} at {}", c.dt, r.worst_abs, r.worst_index)
+    assert!(
+        r.ok,
+        "gemm {c:?} with {strategy:?} (split {max_w_binding:?}): {r}"
+    );
+    format!(
+        "m={m} n={n} k={k} {}: worst abs {:.2e} at {}",
+        c.dt, r.worst_abs, r.worst_index
+    )
 }
 
 /// Shapes around each strategy's tile edges: 1, tile - 1, tile + 1 and a large
@@ -193,7 +220,11 @@ fn gemm_epilogues_and_row_maps() {
         for (i, &(bias, act, out, gate_weight)) in epilogues.iter().enumerate() {
             for grouped in [false, true] {
                 let dt = [Dtype::F32, Dtype::BF16, Dtype::F16][(i + grouped as usize) % 3];
-                let k = if matches!(s, Strategy::TileScalar(_)) { 13 } else { 24 };
+                let k = if matches!(s, Strategy::TileScalar(_)) {
+                    13
+                } else {
+                    24
+                };
                 let c = Case {
                     m: 21,
                     n: 70,
@@ -218,18 +249,41 @@ fn gemm_splits_weights_over_the_binding_limit() {
     let Some(ctx) = common::ctx() else { return };
     // Forced small cap: several chunks, including odd K in half precision so a
     // chunk starts mid-word.
-    for (i, (dt, k)) in [(Dtype::F32, 24), (Dtype::BF16, 13), (Dtype::F16, 16)].into_iter().enumerate() {
+    for (i, (dt, k)) in [(Dtype::F32, 24), (Dtype::BF16, 13), (Dtype::F16, 16)]
+        .into_iter()
+        .enumerate()
+    {
         let cap = 4096u64;
-        for s in [Strategy::Tile(TILES[0].1), Strategy::TileScalar(TILES[1].1), Strategy::Auto] {
-            check(ctx, 900 + i as u64, Case::plain(19, 300, k, dt), s, Some(cap));
+        for s in [
+            Strategy::Tile(TILES[0].1),
+            Strategy::TileScalar(TILES[1].1),
+            Strategy::Auto,
+        ] {
+            check(
+                ctx,
+                900 + i as u64,
+                Case::plain(19, 300, k, dt),
+                s,
+                Some(cap),
+            );
         }
     }
     // The real thing: a 14336 x 3072 f32 matrix is 176 MiB, over llvmpipe's
     // 128 MiB max_storage_buffer_binding_size.
     let (n, k) = (14336, 3072);
     let limit = ctx.limits().max_storage_buffer_binding_size;
-    let r = check(ctx, 77, Case::plain(3, n, k, Dtype::F32), Strategy::Auto, None);
-    eprintln!("{n}x{k} f32 ({} MiB, binding limit {} MiB): {r}", (n * k * 4) >> 20, limit >> 20);
+    let r = check(
+        ctx,
+        77,
+        Case::plain(3, n, k, Dtype::F32),
+        Strategy::Auto,
+        None,
+    );
+    eprintln!(
+        "{n}x{k} f32 ({} MiB, binding limit {} MiB): {r}",
+        (n * k * 4) >> 20,
+        limit >> 20
+    );
 }
 
 fn expect_err(r: Result<Vec<ewam::kernels::Dispatch>, Error>, needle: &[&str]) {
@@ -256,9 +310,18 @@ fn gemm_rejects_bad_arguments_by_name() {
     let small_y = ctx.zeros("small_y", &[3, 6], Dtype::F32).unwrap();
     let bad_b = ctx.zeros("b", &[5], Dtype::F32).unwrap();
 
-    expect_err(gemm_gpu(ctx, &GemmArgs::new("shape", &x, &w3, &y, 4)), &["gemm `shape`", "`w`", "[N, K]"]);
-    expect_err(gemm_gpu(ctx, &GemmArgs::new("dtype", &xh, &w, &y, 4)), &["`x`", "f16", "expected f32"]);
-    expect_err(gemm_gpu(ctx, &GemmArgs::new("short", &x, &w, &small_y, 4)), &["`y`", "at least 24"]);
+    expect_err(
+        gemm_gpu(ctx, &GemmArgs::new("shape", &x, &w3, &y, 4)),
+        &["gemm `shape`", "`w`", "[N, K]"],
+    );
+    expect_err(
+        gemm_gpu(ctx, &GemmArgs::new("dtype", &xh, &w, &y, 4)),
+        &["`x`", "f16", "expected f32"],
+    );
+    expect_err(
+        gemm_gpu(ctx, &GemmArgs::new("short", &x, &w, &small_y, 4)),
+        &["`y`", "at least 24"],
+    );
     let mut a = GemmArgs::new("bias", &x, &w, &y, 4);
     a.bias = Some(&bad_b);
     expect_err(gemm_gpu(ctx, &a), &["`bias`", "[6]"]);
@@ -266,8 +329,17 @@ fn gemm_rejects_bad_arguments_by_name() {
     a.out = Output::Gated;
     expect_err(gemm_gpu(ctx, &a), &["`gate`"]);
     let mut a = GemmArgs::new("tile", &x, &w, &y, 4);
-    a.strategy = Strategy::Tile(TileConfig { tm: 4, tn: 4, wg_m: 64, wg_n: 64, bk: 16 });
-    expect_err(gemm_gpu(ctx, &a), &["max_compute_invocations_per_workgroup"]);
+    a.strategy = Strategy::Tile(TileConfig {
+        tm: 4,
+        tn: 4,
+        wg_m: 64,
+        wg_n: 64,
+        bk: 16,
+    });
+    expect_err(
+        gemm_gpu(ctx, &a),
+        &["max_compute_invocations_per_workgroup"],
+    );
     let k7: Tensor = ctx.zeros("w7", &[6, 7], Dtype::F32).unwrap();
     let x7 = ctx.zeros("x7", &[4, 7], Dtype::F32).unwrap();
     let mut a = GemmArgs::new("sg", &x7, &k7, &y, 4);

@@ -18,7 +18,10 @@ pub fn ctx() -> Option<&'static Context> {
     match r {
         Ok(c) => Some(c),
         Err(e) => {
-            if std::env::var("CI").map(|v| v == "true" || v == "1").unwrap_or(false) {
+            if std::env::var("CI")
+                .map(|v| v == "true" || v == "1")
+                .unwrap_or(false)
+            {
                 panic!("CI=true but no GPU adapter could be created: {e}");
             }
             eprintln!("skipping GPU test: {e}");

@@ -71,6 +71,55 @@ impl RowMap {
         }
         self.phys(m - 1) * self.ld + cols
     }
+
+    /// Check that `t` can hold `m` logical rows of `cols` columns through
+    /// this map: `group > 0`, `ld >= cols` and enough elements. Errors name
+    /// the kernel and `argument` (the map's field is `{argument}_rows`).
+    pub fn check(
+        &self,
+        kernel: &str,
+        argument: &str,
+        t: &Tensor,
+        m: usize,
+        cols: usize,
+    ) -> Result<()> {
+        if self.group == 0 {
+            return Err(Error::arg(
+                kernel,
+                format!("{argument}_rows.group"),
+                "group must be > 0",
+            ));
+        }
+        if self.ld < cols {
+            return Err(Error::arg(
+                kernel,
+                format!("{argument}_rows.ld"),
+                format!("row stride {} < row width {cols}", self.ld),
+            ));
+        }
+        t.expect_len(kernel, argument, self.extent(m, cols))
+    }
+
+    /// The four shader words of the map for a tensor whose element 0 sits
+    /// at `elem_offset` in its binding: `[offset of row 0, ld, group,
+    /// group_stride]`, the layout every row-mapped shader uses.
+    pub fn words(&self, kernel: &str, argument: &str, elem_offset: u32) -> Result<[u32; 4]> {
+        let off = elem_offset as usize + self.first * self.ld;
+        Ok([
+            u32_of(kernel, argument, off)?,
+            u32_of(kernel, &format!("{argument}_rows.ld"), self.ld)?,
+            u32_of(
+                kernel,
+                &format!("{argument}_rows.group"),
+                self.group.min(u32::MAX as usize),
+            )?,
+            u32_of(
+                kernel,
+                &format!("{argument}_rows.group_stride"),
+                self.group_stride,
+            )?,
+        ])
+    }
 }
 
 /// Activation applied after the bias.
@@ -288,7 +337,8 @@ struct Params {
     _pad: [u32; 2],
 }
 
-fn u32_of(kernel: &str, argument: &str, v: usize) -> Result<u32> {
+/// `v` as a u32 shader index, or an error naming the kernel and argument.
+pub(crate) fn u32_of(kernel: &str, argument: &str, v: usize) -> Result<u32> {
     u32::try_from(v).map_err(|_| Error::Limit {
         kernel: kernel.into(),
         argument: argument.into(),

@@ -288,3 +288,100 @@ pub fn build(gpu: &dyn Gpu, launch: Launch<'_>) -> Result<Dispatch> {
         params: launch.params,
     })
 }
+
+/// The workgroup grid for `groups` workgroups laid out linearly: `[groups,
+/// 1, 1]` when that fits the adapter's per-dimension limit, else rows of the
+/// maximum width. Shaders recover the linear index as
+/// `wid.x + wid.y * num_workgroups.x` and skip indices past the end.
+pub fn grid(gpu: &dyn Gpu, kernel: &str, argument: &str, groups: usize) -> Result<[u32; 3]> {
+    let max = gpu.limits().max_compute_workgroups_per_dimension.max(1) as usize;
+    let (x, y) = if groups <= max {
+        (groups, 1)
+    } else {
+        (max, groups.div_ceil(max))
+    };
+    if y > max {
+        return Err(Error::Limit {
+            kernel: kernel.into(),
+            argument: argument.into(),
+            limit: "max_compute_workgroups_per_dimension (squared)",
+            value: groups as u64,
+            max: (max * max) as u64,
+        });
+    }
+    Ok([x as u32, y as u32, 1])
+}
+
+/// wgpu treats one buffer bound both read-only and read-write in a dispatch
+/// as a usage conflict (a validation error at submit). Launchers call this
+/// with the tensors they write and the ones they only read, so the mistake is
+/// an error naming both arguments instead.
+pub fn check_no_alias(
+    kernel: &str,
+    written: &[(&str, &Tensor)],
+    read: &[(&str, &Tensor)],
+) -> Result<()> {
+    for (wn, w) in written {
+        for (rn, r) in read {
+            if Arc::ptr_eq(&w.buffer, &r.buffer) {
+                return Err(Error::arg(
+                    kernel,
+                    *rn,
+                    format!(
+                        "`{rn}` ({}) shares a buffer with the output `{wn}` ({}); this kernel \
+                         cannot read and write one buffer through different bindings",
+                        r.name, w.name
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Bind several f32/u32 tensors of one buffer as a single storage range
+/// covering them all, for kernels that read inputs through their output
+/// binding when the two share a buffer. Returns the binding and each tensor's
+/// element offset inside it.
+pub fn bind_union(
+    gpu: &dyn Gpu,
+    kernel: &str,
+    argument: &str,
+    ts: &[&Tensor],
+) -> Result<(Bound, Vec<u32>)> {
+    let first = ts
+        .first()
+        .ok_or_else(|| Error::Internal(format!("{kernel}: bind_union of nothing")))?;
+    for t in ts {
+        if !Arc::ptr_eq(&t.buffer, &first.buffer) || t.dtype.size() != 4 {
+            return Err(Error::Internal(format!(
+                "{kernel}: bind_union of unrelated tensors"
+            )));
+        }
+    }
+    let start = ts.iter().map(|t| t.offset).min().unwrap_or(0);
+    let end = ts
+        .iter()
+        .map(|t| t.offset + t.byte_size())
+        .max()
+        .unwrap_or(start);
+    let span = Tensor {
+        buffer: first.buffer.clone(),
+        offset: start,
+        shape: vec![((end - start) / 4) as usize],
+        dtype: first.dtype,
+        name: first.name.clone(),
+    };
+    let b = bind_storage(gpu, kernel, argument, &span)?;
+    let offs = ts
+        .iter()
+        .map(|t| {
+            u32::try_from((t.offset - b.offset) / 4).map_err(|_| {
+                Error::Internal(format!(
+                    "{kernel}: element offset of {argument} overflows u32"
+                ))
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok((b, offs))
+}

@@ -8,6 +8,7 @@
 pub mod error;
 pub mod gemm;
 pub mod gpu;
+pub mod norm;
 pub mod rng;
 pub mod shaders;
 pub mod tensor;

@@ -30,6 +30,31 @@ pub const OPTIONAL_FEATURES: wgpu::Features = wgpu::Features::SHADER_F16
     .union(wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS)
     .union(wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES);
 
+/// The naga validation capabilities of a device opened with `features`
+/// (pass [`OPTIONAL_FEATURES`] for everything the engine may request), so
+/// the shader test validates exactly what a device would accept.
+///
+/// `SHADER_F16 -> SHADER_FLOAT16`, `SUBGROUP -> SUBGROUP`,
+/// `SUBGROUP_BARRIER -> SUBGROUP_BARRIER` (not requested today: no shader uses
+/// subgroup barriers). `SHADER_FLOAT16_IN_FLOAT32` is always on: the kernels
+/// decode f16 weights with `unpack2x16float`, which is core WebGPU; naga gates
+/// it behind this capability and wgpu grants it on every adapter with
+/// `DownlevelFlags::SHADER_F16_IN_F32`.
+pub fn naga_capabilities(features: wgpu::Features) -> wgpu::naga::valid::Capabilities {
+    use wgpu::naga::valid::Capabilities as Caps;
+    let mut caps = Caps::SHADER_FLOAT16_IN_FLOAT32;
+    caps.set(
+        Caps::SHADER_FLOAT16,
+        features.contains(wgpu::Features::SHADER_F16),
+    );
+    caps.set(Caps::SUBGROUP, features.contains(wgpu::Features::SUBGROUP));
+    caps.set(
+        Caps::SUBGROUP_BARRIER,
+        features.contains(wgpu::Features::SUBGROUP_BARRIER),
+    );
+    caps
+}
+
 /// How to pick an adapter.
 #[derive(Debug, Clone, Default)]
 pub struct AdapterChoice {

@@ -10,6 +10,7 @@ pub mod gemm;
 pub mod gpu;
 pub mod norm;
 pub mod rng;
+pub mod rope;
 pub mod shaders;
 pub mod tensor;
 pub mod tolerance;

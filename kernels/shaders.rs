@@ -23,7 +23,8 @@ macro_rules! shader {
 shader!(GEMM, "gemm");
 shader!(GEMM_SUBGROUP, "gemm_subgroup");
 shader!(NORM, "norm");
+shader!(ROPE, "rope");
 
 /// Every shader the engine compiles; the validation test checks this list
 /// against the files on disk.
-pub static ALL: &[&Shader] = &[&GEMM, &GEMM_SUBGROUP, &NORM];
+pub static ALL: &[&Shader] = &[&GEMM, &GEMM_SUBGROUP, &NORM, &ROPE];

@@ -1,0 +1,100 @@
+// q/k normalisation with rotary position embedding, in place:
+//
+//   x[r] <- rope(RMS(x[r], w))      (one workgroup per logical row)
+//
+// x: f32 rows of width = heads * head_dim addressed through a grouped row
+//    map (the Q or K block of a fused qkv buffer: ld may exceed the width).
+// RMS(x, w) = x / sqrt(mean(x^2) + eps) * w over the FULL width, across
+//    heads (Wan style); w is a weight bound as raw u32 words, decoded by
+//    storage type W_DT (f32 bitcast, f16 unpack2x16float, bf16 u32 << 16).
+// rope (ROPE = true): interleaved pairs (x[2k], x[2k+1]) of every head,
+//    out[2k] = a cos - b sin, out[2k+1] = a sin + b cos, with (cos, sin) read
+//    from an f32 table [n_positions, head_dim / 2, 2] that the host computes
+//    in f64. Logical row r sits at position pos_offset + r % tokens_per_sample.
+//
+// Each thread owns whole pairs (pair j = element 2j, 2j + 1): one pass sums
+// squares, the second normalises, rotates and writes back the elements the
+// same thread read, after the reduction's barriers, so in-place is safe.
+
+override WG: u32 = 128u; // threads per row; a power of two
+override W_DT: u32 = 0u;
+override ROPE: bool = true;
+
+struct Params {
+    m: u32,        // logical rows
+    width: u32,    // heads * head_dim
+    half_hd: u32,  // head_dim / 2 (pairs per head)
+    eps: f32,
+    x_off: u32,
+    x_ld: u32,
+    x_grp: u32,
+    x_gstride: u32,
+    w_off: u32,
+    tab_off: u32,  // element offset of table position 0
+    pos_offset: u32,
+    tokens_per_sample: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read_write> x: array<f32>;
+@group(0) @binding(2) var<storage, read> w: array<u32>;
+@group(0) @binding(3) var<storage, read> tab: array<f32>;
+
+var<workgroup> red: array<f32, WG>;
+
+// Element i of a buffer of the given storage type, from its u32 word.
+fn decode(word: u32, i: u32, dt: u32) -> f32 {
+    if (dt == 0u) { return bitcast<f32>(word); }
+    if (dt == 1u) { return unpack2x16float(word)[i & 1u]; }
+    return bitcast<f32>(select(word << 16u, word & 0xffff0000u, (i & 1u) == 1u));
+}
+fn word_of(i: u32, dt: u32) -> u32 { return select(i >> 1u, i, dt == 0u); }
+fn w_at(e: u32) -> f32 { return decode(w[word_of(e, W_DT)], e, W_DT); }
+
+fn x_row(r: u32) -> u32 {
+    return p.x_off + ((r / p.x_grp) * p.x_gstride + r % p.x_grp) * p.x_ld;
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn qk_norm_rope(
+    @builtin(local_invocation_id) lid: vec3<u32>,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let r = wid.x + wid.y * nwg.x;
+    if (r >= p.m) { return; }
+    let li = lid.x;
+    let xr = x_row(r);
+    let npairs = p.width / 2u;
+    var ss = 0.0;
+    for (var j = li; j < npairs; j += WG) {
+        let a = x[xr + 2u * j];
+        let b = x[xr + 2u * j + 1u];
+        ss = fma(a, a, ss);
+        ss = fma(b, b, ss);
+    }
+    red[li] = ss;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if (li < s) { red[li] += red[li + s]; }
+        workgroupBarrier();
+    }
+    let inv = 1.0 / sqrt(red[0] / f32(p.width) + p.eps);
+    let trow = p.tab_off + (p.pos_offset + r % p.tokens_per_sample) * p.half_hd * 2u;
+    for (var j = li; j < npairs; j += WG) {
+        let e = xr + 2u * j;
+        var a = x[e] * inv * w_at(p.w_off + 2u * j);
+        var b = x[e + 1u] * inv * w_at(p.w_off + 2u * j + 1u);
+        if (ROPE) {
+            let t = trow + (j % p.half_hd) * 2u;
+            let c = tab[t];
+            let s = tab[t + 1u];
+            let ra = a * c - b * s;
+            let rb = a * s + b * c;
+            a = ra;
+            b = rb;
+        }
+        x[e] = a;
+        x[e + 1u] = b;
+    }
+}

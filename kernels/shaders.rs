@@ -24,7 +24,8 @@ shader!(GEMM, "gemm");
 shader!(GEMM_SUBGROUP, "gemm_subgroup");
 shader!(NORM, "norm");
 shader!(ROPE, "rope");
+shader!(EMBED, "embed");
 
 /// Every shader the engine compiles; the validation test checks this list
 /// against the files on disk.
-pub static ALL: &[&Shader] = &[&GEMM, &GEMM_SUBGROUP, &NORM, &ROPE];
+pub static ALL: &[&Shader] = &[&GEMM, &GEMM_SUBGROUP, &NORM, &ROPE, &EMBED];

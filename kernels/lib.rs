@@ -5,6 +5,7 @@
 //! built), a plain CPU reference (`*_cpu`) and the tolerance the equivalence
 //! tests hold it to. The engine's GPU context implements [`gpu::Gpu`].
 
+pub mod elementwise;
 pub mod embed;
 pub mod error;
 pub mod gemm;

@@ -25,7 +25,8 @@ shader!(GEMM_SUBGROUP, "gemm_subgroup");
 shader!(NORM, "norm");
 shader!(ROPE, "rope");
 shader!(EMBED, "embed");
+shader!(ELEMENTWISE, "elementwise");
 
 /// Every shader the engine compiles; the validation test checks this list
 /// against the files on disk.
-pub static ALL: &[&Shader] = &[&GEMM, &GEMM_SUBGROUP, &NORM, &ROPE, &EMBED];
+pub static ALL: &[&Shader] = &[&GEMM, &GEMM_SUBGROUP, &NORM, &ROPE, &EMBED, &ELEMENTWISE];

@@ -10,7 +10,6 @@ use ewam::kernels::gemm::RowMap;
 use ewam::kernels::rng::SplitMix64;
 use ewam::kernels::{Dispatch, Dtype, Error};
 use ewam::tensor::quantize;
-use ewam::Context;
 
 const SENTINEL: f32 = -777.0;
 

@@ -11,6 +11,7 @@ pub mod error;
 pub mod gemm;
 pub mod gpu;
 pub mod norm;
+pub mod patch;
 pub mod rng;
 pub mod rope;
 pub mod shaders;

@@ -26,7 +26,16 @@ shader!(NORM, "norm");
 shader!(ROPE, "rope");
 shader!(EMBED, "embed");
 shader!(ELEMENTWISE, "elementwise");
+shader!(PATCH, "patch");
 
 /// Every shader the engine compiles; the validation test checks this list
 /// against the files on disk.
-pub static ALL: &[&Shader] = &[&GEMM, &GEMM_SUBGROUP, &NORM, &ROPE, &EMBED, &ELEMENTWISE];
+pub static ALL: &[&Shader] = &[
+    &GEMM,
+    &GEMM_SUBGROUP,
+    &NORM,
+    &ROPE,
+    &EMBED,
+    &ELEMENTWISE,
+    &PATCH,
+];

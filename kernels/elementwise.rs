@@ -212,10 +212,7 @@ pub fn silu_gpu(gpu: &dyn Gpu, a: &SiluArgs<'_>) -> Result<Dispatch> {
     let key = PipelineKey::new(&shaders::ELEMENTWISE, "silu")
         .with("X_IN_Y", ins[0].bound.is_none() as u32);
     let dummy = gpu.dummy();
-    let xr = ins[0]
-        .bound
-        .as_ref()
-        .map_or_else(|| dummy.as_entire_binding(), |b| b.resource());
+    let xr = gpu::resource_or(&ins[0].bound, dummy);
     build_launch(
         gpu,
         "silu",
@@ -263,11 +260,6 @@ pub fn axpby_gpu(gpu: &dyn Gpu, a: &AxpbyArgs<'_>) -> Result<Dispatch> {
         .with("X_IN_Y", ins[0].bound.is_none() as u32)
         .with("X2_IN_Y", ins[1].bound.is_none() as u32);
     let dummy = gpu.dummy();
-    fn res<'b>(i: &'b Input, dummy: &'b wgpu::Buffer) -> wgpu::BindingResource<'b> {
-        i.bound
-            .as_ref()
-            .map_or_else(|| dummy.as_entire_binding(), |b| b.resource())
-    }
     build_launch(
         gpu,
         "axpby",
@@ -278,9 +270,9 @@ pub fn axpby_gpu(gpu: &dyn Gpu, a: &AxpbyArgs<'_>) -> Result<Dispatch> {
         &params,
         0,
         vec![
-            (1, res(&ins[0], dummy)),
+            (1, gpu::resource_or(&ins[0].bound, dummy)),
             (2, yb.resource()),
-            (3, res(&ins[1], dummy)),
+            (3, gpu::resource_or(&ins[1].bound, dummy)),
         ],
     )
 }
@@ -384,9 +376,7 @@ pub fn copy_rows_gpu(gpu: &dyn Gpu, a: &CopyRowsArgs<'_>) -> Result<Dispatch> {
         .with("SRC_IN_Y", alias as u32)
         .with("SRC_DT", a.src.dtype.shader_code().unwrap_or(0));
     let dummy = gpu.dummy();
-    let sr = sb
-        .as_ref()
-        .map_or_else(|| dummy.as_entire_binding(), |b| b.resource());
+    let sr = gpu::resource_or(&sb, dummy);
     let weight_bytes = if alias {
         0
     } else {

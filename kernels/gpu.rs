@@ -385,3 +385,10 @@ pub fn bind_union(
         .collect::<Result<Vec<_>>>()?;
     Ok((b, offs))
 }
+
+/// The resource of an optional binding, or the context's dummy buffer for a
+/// binding the kernel variant does not read.
+pub fn resource_or<'a>(b: &'a Option<Bound>, dummy: &'a wgpu::Buffer) -> wgpu::BindingResource<'a> {
+    b.as_ref()
+        .map_or_else(|| dummy.as_entire_binding(), |b| b.resource())
+}

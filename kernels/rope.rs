@@ -208,11 +208,7 @@ pub fn qk_norm_rope_gpu(gpu: &dyn Gpu, a: &QkNormRopeArgs<'_>) -> Result<Dispatc
             bindings: vec![
                 (1, xb.resource()),
                 (2, wb.resource()),
-                (
-                    3,
-                    tb.as_ref()
-                        .map_or_else(|| dummy.as_entire_binding(), |b| b.resource()),
-                ),
+                (3, gpu::resource_or(&tb, dummy)),
             ],
         },
     )

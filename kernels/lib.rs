@@ -8,6 +8,7 @@
 pub mod elementwise;
 pub mod embed;
 pub mod error;
+pub mod flow;
 pub mod gemm;
 pub mod gpu;
 pub mod norm;

@@ -27,6 +27,7 @@ shader!(ROPE, "rope");
 shader!(EMBED, "embed");
 shader!(ELEMENTWISE, "elementwise");
 shader!(PATCH, "patch");
+shader!(FLOW, "flow");
 
 /// Every shader the engine compiles; the validation test checks this list
 /// against the files on disk.
@@ -38,4 +39,5 @@ pub static ALL: &[&Shader] = &[
     &EMBED,
     &ELEMENTWISE,
     &PATCH,
+    &FLOW,
 ];

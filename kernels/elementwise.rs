@@ -325,8 +325,10 @@ pub fn copy_rows_gpu(gpu: &dyn Gpu, a: &CopyRowsArgs<'_>) -> Result<Dispatch> {
     if a.cols == 0 {
         return Err(Error::arg(k_, "cols", "row width must be > 0"));
     }
-    a.src_rows.check(k_, "src", a.src, a.m, a.cols)?;
-    a.dst_rows.check(k_, "dst", a.dst, a.m, a.cols)?;
+    a.src_rows
+        .check(k_, "src_rows", "src", a.src, a.m, a.cols)?;
+    a.dst_rows
+        .check(k_, "dst_rows", "dst", a.dst, a.m, a.cols)?;
     if a.m > a.dst_rows.group && a.dst_rows.group_stride < a.dst_rows.group {
         return Err(Error::arg(
             k_,
@@ -368,8 +370,8 @@ pub fn copy_rows_gpu(gpu: &dyn Gpu, a: &CopyRowsArgs<'_>) -> Result<Dispatch> {
     let params = Params {
         n: total as u32,
         cols: u32_of(k_, "cols", a.cols)?,
-        src: a.src_rows.words(k_, "src", src_elem)?,
-        dst: a.dst_rows.words(k_, "dst", dst_elem)?,
+        src: a.src_rows.words(k_, "src_rows", src_elem)?,
+        dst: a.dst_rows.words(k_, "dst_rows", dst_elem)?,
         ..Params::default()
     };
     let key = PipelineKey::new(&shaders::ELEMENTWISE, "copy_rows")

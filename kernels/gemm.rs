@@ -74,10 +74,12 @@ impl RowMap {
 
     /// Check that `t` can hold `m` logical rows of `cols` columns through
     /// this map: `group > 0`, `ld >= cols` and enough elements. Errors name
-    /// the kernel and `argument` (the map's field is `{argument}_rows`).
+    /// the kernel, the map's argument (`map`, e.g. `x_rows`) and the
+    /// tensor's (`argument`).
     pub fn check(
         &self,
         kernel: &str,
+        map: &str,
         argument: &str,
         t: &Tensor,
         m: usize,
@@ -86,14 +88,14 @@ impl RowMap {
         if self.group == 0 {
             return Err(Error::arg(
                 kernel,
-                format!("{argument}_rows.group"),
+                format!("{map}.group"),
                 "group must be > 0",
             ));
         }
         if self.ld < cols {
             return Err(Error::arg(
                 kernel,
-                format!("{argument}_rows.ld"),
+                format!("{map}.ld"),
                 format!("row stride {} < row width {cols}", self.ld),
             ));
         }
@@ -103,21 +105,17 @@ impl RowMap {
     /// The four shader words of the map for a tensor whose element 0 sits
     /// at `elem_offset` in its binding: `[offset of row 0, ld, group,
     /// group_stride]`, the layout every row-mapped shader uses.
-    pub fn words(&self, kernel: &str, argument: &str, elem_offset: u32) -> Result<[u32; 4]> {
+    pub fn words(&self, kernel: &str, map: &str, elem_offset: u32) -> Result<[u32; 4]> {
         let off = elem_offset as usize + self.first * self.ld;
         Ok([
-            u32_of(kernel, argument, off)?,
-            u32_of(kernel, &format!("{argument}_rows.ld"), self.ld)?,
+            u32_of(kernel, &format!("{map}.first"), off)?,
+            u32_of(kernel, &format!("{map}.ld"), self.ld)?,
             u32_of(
                 kernel,
-                &format!("{argument}_rows.group"),
+                &format!("{map}.group"),
                 self.group.min(u32::MAX as usize),
             )?,
-            u32_of(
-                kernel,
-                &format!("{argument}_rows.group_stride"),
-                self.group_stride,
-            )?,
+            u32_of(kernel, &format!("{map}.group_stride"), self.group_stride)?,
         ])
     }
 }

@@ -192,8 +192,8 @@ fn common(
             format!("{} is not a finite non-negative number", a.eps),
         ));
     }
-    a.x_rows.check(k_, "x", a.x, a.m, a.n)?;
-    a.y_rows.check(k_, "y", a.y, a.m, a.n)?;
+    a.x_rows.check(k_, "x_rows", "x", a.x, a.m, a.n)?;
+    a.y_rows.check(k_, "y_rows", "y", a.y, a.m, a.n)?;
     let mut read = vec![("x", a.x)];
     read.extend_from_slice(inputs);
     check_no_alias(k_, &[("y", a.y)], &read)?;
@@ -203,8 +203,8 @@ fn common(
         m: u32_of(k_, "m", a.m)?,
         n: u32_of(k_, "n", a.n)?,
         eps: a.eps,
-        x: a.x_rows.words(k_, "x", xb.elem_offset)?,
-        y: a.y_rows.words(k_, "y", yb.elem_offset)?,
+        x: a.x_rows.words(k_, "x_rows", xb.elem_offset)?,
+        y: a.y_rows.words(k_, "y_rows", yb.elem_offset)?,
         ..Params::default()
     };
     Ok(Common {

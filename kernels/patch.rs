@@ -185,7 +185,7 @@ pub fn patchify_gpu(gpu: &dyn Gpu, a: &PatchifyArgs<'_>) -> Result<Dispatch> {
     a.tokens.expect_dtype(k_, "tokens", &[Dtype::F32])?;
     let rows = g.batch * g.tokens_per_sample();
     a.token_rows
-        .check(k_, "tokens", a.tokens, rows, g.features())?;
+        .check(k_, "token_rows", "tokens", a.tokens, rows, g.features())?;
     gpu::check_no_alias(k_, &[("tokens", a.tokens)], &[("latent", a.latent)])?;
     let lb = bind_storage(gpu, k_, "latent", a.latent)?;
     let tb = bind_storage(gpu, k_, "tokens", a.tokens)?;
@@ -195,7 +195,7 @@ pub fn patchify_gpu(gpu: &dyn Gpu, a: &PatchifyArgs<'_>) -> Result<Dispatch> {
         g,
         n,
         lb.elem_offset,
-        a.token_rows.words(k_, "tokens", tb.elem_offset)?,
+        a.token_rows.words(k_, "token_rows", tb.elem_offset)?,
     )?;
     launch(
         gpu,
@@ -218,7 +218,7 @@ pub fn unpatchify_gpu(gpu: &dyn Gpu, a: &UnpatchifyArgs<'_>) -> Result<Dispatch>
     a.tokens.expect_dtype(k_, "tokens", &[Dtype::F32])?;
     let rows = g.batch * g.tokens_per_sample();
     a.token_rows
-        .check(k_, "tokens", a.tokens, rows, g.features())?;
+        .check(k_, "token_rows", "tokens", a.tokens, rows, g.features())?;
     gpu::check_no_alias(k_, &[("latent", a.latent)], &[("tokens", a.tokens)])?;
     let tb = bind_storage(gpu, k_, "tokens", a.tokens)?;
     let lb = bind_storage(gpu, k_, "latent", a.latent)?;
@@ -228,7 +228,7 @@ pub fn unpatchify_gpu(gpu: &dyn Gpu, a: &UnpatchifyArgs<'_>) -> Result<Dispatch>
         g,
         n,
         lb.elem_offset,
-        a.token_rows.words(k_, "tokens", tb.elem_offset)?,
+        a.token_rows.words(k_, "token_rows", tb.elem_offset)?,
     )?;
     launch(
         gpu,

@@ -105,7 +105,7 @@ pub fn qk_norm_rope_gpu(gpu: &dyn Gpu, a: &QkNormRopeArgs<'_>) -> Result<Dispatc
     let width = a.heads * a.head_dim;
     let half = a.head_dim / 2;
     a.x.expect_dtype(k_, "x", &[Dtype::F32])?;
-    a.rows.check(k_, "x", a.x, a.m, width)?;
+    a.rows.check(k_, "rows", "x", a.x, a.m, width)?;
     a.weight
         .expect_dtype(k_, "weight", &[Dtype::F32, Dtype::F16, Dtype::BF16])?;
     if a.weight.numel() != width {
@@ -180,7 +180,7 @@ pub fn qk_norm_rope_gpu(gpu: &dyn Gpu, a: &QkNormRopeArgs<'_>) -> Result<Dispatc
         width: u32_of(k_, "heads * head_dim", width)?,
         half_hd: u32_of(k_, "head_dim", half)?,
         eps: a.eps,
-        x: a.rows.words(k_, "x", xb.elem_offset)?,
+        x: a.rows.words(k_, "rows", xb.elem_offset)?,
         w_off: wb.elem_offset,
         tab_off: tb.as_ref().map_or(0, |b| b.elem_offset),
         pos_offset: u32_of(k_, "rope.pos_offset", pos_offset)?,

@@ -222,7 +222,7 @@ fn patch_rejects_bad_arguments_by_name() {
     expect_err(patchify_gpu(ctx, &a), &["`tokens`", "at least 32"]);
     let mut a = base;
     a.token_rows = RowMap::dense(7);
-    expect_err(patchify_gpu(ctx, &a), &["`tokens_rows.ld`"]);
+    expect_err(patchify_gpu(ctx, &a), &["`token_rows.ld`"]);
     let u = UnpatchifyArgs {
         label: "bad",
         tokens: &tok,

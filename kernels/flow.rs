@@ -208,6 +208,17 @@ pub fn flow_step_gpu(gpu: &dyn Gpu, a: &FlowStepArgs<'_>) -> Result<Dispatch> {
         &[("x_video", a.x_video), ("x_action", a.x_action)],
         &read,
     )?;
+    if std::sync::Arc::ptr_eq(&a.x_video.buffer, &a.x_action.buffer) {
+        let (v0, v1) = (a.x_video.offset, a.x_video.offset + 4 * n_v as u64);
+        let (a0, a1) = (a.x_action.offset, a.x_action.offset + 4 * n_a as u64);
+        if n_v > 0 && v0 < a1 && a0 < v1 {
+            return Err(Error::arg(
+                k_,
+                "x_action",
+                "overlaps `x_video` in their shared buffer",
+            ));
+        }
+    }
 
     let xvb = bind_storage(gpu, k_, "x_video", a.x_video)?;
     let vvb = bind_storage(gpu, k_, "v_video", a.v_video)?;

@@ -303,4 +303,17 @@ fn flow_step_rejects_bad_arguments_by_name() {
         flow_step_gpu(ctx, &a),
         &["`v_video`", "shares a buffer with the output `x_video`"],
     );
+    // Both latents in one buffer is fine unless they overlap.
+    let xs = ctx.zeros("xs", &[40], Dtype::F32).unwrap();
+    let mut a = base;
+    let (xv_in, xa_in) = (
+        xs.slice(0, &[10], "x_v").unwrap(),
+        xs.slice(8, &[2, 4, 3], "x_a").unwrap(),
+    );
+    a.x_video = &xv_in;
+    a.x_action = &xa_in;
+    expect_err(
+        flow_step_gpu(ctx, &a),
+        &["`x_action`", "overlaps `x_video`"],
+    );
 }

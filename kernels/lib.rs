@@ -7,11 +7,17 @@
 
 pub mod attention;
 pub mod attention_naive;
+pub mod elementwise;
+pub mod embed;
 pub mod error;
+pub mod flow;
 pub mod gemm;
 pub mod gpu;
+pub mod norm;
+pub mod patch;
 pub mod reduce;
 pub mod rng;
+pub mod rope;
 pub mod shaders;
 pub mod tensor;
 pub mod tolerance;

@@ -24,8 +24,26 @@ shader!(GEMM, "gemm");
 shader!(GEMM_SUBGROUP, "gemm_subgroup");
 shader!(ATTENTION, "attention");
 shader!(ATTENTION_NAIVE, "attention_naive");
+shader!(NORM, "norm");
+shader!(ROPE, "rope");
+shader!(EMBED, "embed");
+shader!(ELEMENTWISE, "elementwise");
+shader!(PATCH, "patch");
+shader!(FLOW, "flow");
 shader!(REDUCE, "reduce");
 
 /// Every shader the engine compiles; the validation test checks this list
 /// against the files on disk.
-pub static ALL: &[&Shader] = &[&GEMM, &GEMM_SUBGROUP, &ATTENTION, &ATTENTION_NAIVE, &REDUCE];
+pub static ALL: &[&Shader] = &[
+    &GEMM,
+    &GEMM_SUBGROUP,
+    &ATTENTION,
+    &ATTENTION_NAIVE,
+    &NORM,
+    &ROPE,
+    &EMBED,
+    &ELEMENTWISE,
+    &PATCH,
+    &FLOW,
+    &REDUCE,
+];

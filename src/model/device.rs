@@ -1,0 +1,103 @@
+//! Weights on the device, stored as they are in the file.
+//!
+//! Each tensor of a [`WeightFile`] is read from disk alone, uploaded into
+//! its own buffer in its stored dtype (f32, f16 or bf16; never widened) and
+//! dropped from host memory before the next one is read, so a ~10 GB bf16
+//! `paper` checkpoint is never held twice. wgpu stages `write_buffer` data
+//! until the next submit, so the upload flushes the queue every
+//! [`FLUSH_BYTES`] to keep that staging memory bounded.
+
+use std::collections::HashMap;
+
+use ewam_kernels::{Error, Gpu, Result, Tensor};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::config::Config;
+use super::weights::WeightFile;
+use crate::context::Context;
+
+/// Upload bytes between queue flushes.
+pub const FLUSH_BYTES: u64 = 256 << 20;
+
+/// The model's tensors on the device, by SPEC name.
+#[derive(Debug)]
+pub struct DeviceWeights {
+    pub config: Config,
+    tensors: HashMap<String, Tensor>,
+    /// Device bytes of all weights.
+    pub bytes: u64,
+}
+
+impl DeviceWeights {
+    /// Upload every tensor of `file`; a progress bar on stderr when `progress`.
+    pub fn upload(ctx: &Context, file: &WeightFile, progress: bool) -> Result<DeviceWeights> {
+        let total = file.data_bytes();
+        let bar = if progress {
+            let b = ProgressBar::new(total);
+            b.set_style(
+                ProgressStyle::with_template(
+                    "uploading weights {bar:40} {bytes}/{total_bytes} {eta}",
+                )
+                .map_err(|e| Error::Internal(e.to_string()))?,
+            );
+            b
+        } else {
+            ProgressBar::hidden()
+        };
+        let mut tensors = HashMap::new();
+        let mut since_flush = 0u64;
+        let mut bytes = 0u64;
+        for info in file.tensors() {
+            let data = file.read_bytes(&info.name)?;
+            let t = ctx.upload_bytes(&info.name, &info.shape, info.dtype, &data)?;
+            since_flush += data.len() as u64;
+            bytes += t.byte_size();
+            bar.inc(data.len() as u64);
+            drop(data);
+            if since_flush >= FLUSH_BYTES {
+                ctx.flush("upload weights")?;
+                since_flush = 0;
+            }
+            tensors.insert(info.name.clone(), t);
+        }
+        ctx.flush("upload weights")?;
+        bar.finish_and_clear();
+        Ok(DeviceWeights {
+            config: file.config().clone(),
+            tensors,
+            bytes,
+        })
+    }
+
+    /// A tensor by name.
+    pub fn get(&self, name: &str) -> Result<&Tensor> {
+        self.tensors.get(name).ok_or_else(|| Error::Tensor {
+            file: "device weights".into(),
+            name: name.into(),
+            message: "not in the model".into(),
+        })
+    }
+
+    /// The tensor if the model has it (optional tensors: cross-attention, phase head).
+    pub fn opt(&self, name: &str) -> Option<&Tensor> {
+        self.tensors.get(name)
+    }
+
+    /// Number of tensors.
+    pub fn len(&self) -> usize {
+        self.tensors.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.tensors.is_empty()
+    }
+}
+
+impl Context {
+    /// Submit nothing and wait: frees the staging memory of earlier
+    /// `write_buffer` calls.
+    pub fn flush(&self, label: &str) -> Result<()> {
+        let idx = ewam_kernels::gpu::scoped(self.device(), label, || self.queue().submit([]))?;
+        self.wait(label, Some(idx))
+    }
+}

@@ -62,6 +62,7 @@ fn setup() -> Setup {
         o_base: 0,
         o_ld: HD,
         inject_row0: 0,
+        q_place: None,
     };
     let mut vl = stream("vl", 3, VL, Source::VlText);
     vl.o_base = (FUTURE + ACTION) * HD;

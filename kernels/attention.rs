@@ -320,6 +320,10 @@ pub struct Stream {
     pub o_ld: usize,
     /// Row of sample 0 row 0 in an injected K/V buffer for this stream.
     pub inject_row0: usize,
+    /// Queries read from elsewhere than the keys' slot: `(slot, element
+    /// base of sample 0 row 0, row stride)`, same rows per sample. `None`:
+    /// `slot`, `q_base`, `ld`.
+    pub q_place: Option<(usize, usize, usize)>,
 }
 
 /// `query stream -> key streams`.
@@ -409,6 +413,7 @@ pub fn joint_segments(
                     format!("no visibility entry for `{qn}`"),
                 )
             })?;
+            let (q_slot, q_base, q_ld) = q.q_place.unwrap_or((q.slot, q.q_base, q.ld));
             let mut keys = Vec::new();
             for kn in keys_of {
                 let k = find(kn, "key")?;
@@ -416,9 +421,9 @@ pub fn joint_segments(
             }
             out.push(QuerySeg {
                 name: format!("{}[{b}]", q.name),
-                slot: q.slot,
-                q_base: q.q_base + b * q.sample_rows * q.ld,
-                q_ld: q.ld,
+                slot: q_slot,
+                q_base: q_base + b * q.sample_rows * q_ld,
+                q_ld,
                 rows: q.rows[b],
                 width: q.width,
                 o_base: q.o_base + b * q.sample_rows * q.o_ld,
@@ -485,6 +490,14 @@ pub struct Params {
     tel_step_stride: u32,
     slot_off: [u32; 5],
     o_off: u32,
+}
+
+impl Params {
+    /// The same launch with another set of sources hidden from action queries.
+    pub fn with_hide_mask(mut self, mask: u32) -> Params {
+        self.hide_mask = mask;
+        self
+    }
 }
 
 /// Injected K/V read by action queries for one source.

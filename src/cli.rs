@@ -242,16 +242,14 @@ pub fn infer_cpu(file: &WeightFile, inputs: &Inputs, call: &CallOptions) -> Resu
 
 /// One call on the GPU.
 pub fn infer_gpu(
-    _choice: &AdapterChoice,
-    _file: &WeightFile,
-    _inputs: &Inputs,
-    _call: &CallOptions,
+    choice: &AdapterChoice,
+    file: &WeightFile,
+    inputs: &Inputs,
+    call: &CallOptions,
 ) -> Result<Outputs> {
-    Err(Error::arg(
-        "infer",
-        "--cpu",
-        "the GPU path is not built yet; pass --cpu to run the CPU reference",
-    ))
+    let ctx = Context::with_choice(choice)?;
+    let engine = crate::graph::Engine::new(ctx, file, true)?;
+    engine.run(inputs, call)
 }
 
 fn info(choice: &AdapterChoice, all: bool) -> Result<()> {

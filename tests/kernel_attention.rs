@@ -85,6 +85,7 @@ impl Scenario {
             o_base: o_row0 * hd,
             o_ld: hd,
             inject_row0: 0,
+            q_place: None,
         };
         let mut cond = stream(
             "condition",

@@ -1,12 +1,15 @@
 //! Intermediate buffers placed by liveness.
 //!
 //! A plan declares every temporary with the interval of op indices in which
-//! it is live (`first..=last`). [`ArenaBuilder::build`] places them in one
-//! device buffer, greedily (largest first, lowest offset that overlaps no
-//! placed temporary whose interval intersects), so temporaries that are never
-//! live at the same time share memory. The result is a set of [`Tensor`]
-//! views created once; bind groups built on them stay valid for the plan's
-//! lifetime.
+//! it is live (`first..=last`). [`ArenaBuilder::build`] colours the interval
+//! graph greedily (in order of first use, each temporary takes a free buffer
+//! whose size is closest to its own): a buffer holds at most one live
+//! temporary at a time, so temporaries never live together share memory.
+//! Whole buffers, not ranges, are shared because wgpu tracks read-only and
+//! read-write use per buffer: an op reading one temporary and writing another
+//! (both live) must see two buffers. Buffers are sized by their largest
+//! temporary. The result is a set of [`Tensor`] views created once; bind
+//! groups built on them stay valid for the plan's lifetime.
 
 use std::sync::Arc;
 
@@ -64,42 +67,39 @@ impl ArenaBuilder {
         Temp(self.items.len() - 1)
     }
 
-    /// Byte offsets of every item, and the total size.
-    fn place(&self) -> (Vec<u64>, u64) {
+    /// The buffer (colour) of every item and the size of every buffer.
+    fn place(&self) -> (Vec<usize>, Vec<u64>) {
         let mut order: Vec<usize> = (0..self.items.len()).collect();
-        order.sort_by(|&a, &b| {
-            self.items[b]
-                .bytes
-                .cmp(&self.items[a].bytes)
-                .then(a.cmp(&b))
-        });
-        let mut offsets = vec![0u64; self.items.len()];
-        let mut placed: Vec<usize> = Vec::new();
-        let mut total = 0u64;
+        order.sort_by_key(|&i| (self.items[i].first, i));
+        let mut color = vec![usize::MAX; self.items.len()];
+        let mut sizes: Vec<u64> = Vec::new();
+        // Per colour, the last op index of its current occupant.
+        let mut busy_until: Vec<usize> = Vec::new();
         for &i in &order {
             let it = &self.items[i];
-            // Memory ranges of placed items whose lifetimes intersect this one.
-            let mut busy: Vec<(u64, u64)> = placed
-                .iter()
-                .filter(|&&j| {
-                    let o = &self.items[j];
-                    o.first <= it.last && it.first <= o.last
-                })
-                .map(|&j| (offsets[j], offsets[j] + self.items[j].bytes))
-                .collect();
-            busy.sort();
-            let mut off = 0u64;
-            for (s, e) in busy {
-                if off + it.bytes <= s {
-                    break;
+            let free = (0..sizes.len()).filter(|&c| busy_until[c] < it.first);
+            // Closest size: prefer the smallest buffer that fits, else the largest.
+            let pick = free.min_by_key(|&c| {
+                let s = sizes[c];
+                if s >= it.bytes {
+                    (0, s - it.bytes)
+                } else {
+                    (1, it.bytes - s)
                 }
-                off = off.max(e.div_ceil(ALIGN) * ALIGN);
-            }
-            offsets[i] = off;
-            total = total.max(off + it.bytes);
-            placed.push(i);
+            });
+            let c = match pick {
+                Some(c) => c,
+                None => {
+                    sizes.push(0);
+                    busy_until.push(0);
+                    sizes.len() - 1
+                }
+            };
+            sizes[c] = sizes[c].max(it.bytes.div_ceil(ALIGN) * ALIGN);
+            busy_until[c] = it.last;
+            color[i] = c;
         }
-        (offsets, total.div_ceil(ALIGN) * ALIGN)
+        (color, sizes)
     }
 
     /// Bytes the temporaries would need without sharing.
@@ -110,29 +110,32 @@ impl ArenaBuilder {
             .sum()
     }
 
-    /// Allocate the arena buffer and its views.
+    /// Allocate the buffers and their views.
     pub fn build(self, ctx: &Context, label: &str) -> Result<Arena> {
-        let (offsets, total) = self.place();
+        let (color, sizes) = self.place();
         let max = ctx.limits().max_buffer_size;
-        if total > max {
-            return Err(Error::Limit {
-                kernel: format!("plan `{label}`"),
-                argument: "intermediate buffers".into(),
-                limit: "max_buffer_size",
-                value: total,
-                max,
-            });
+        let mut buffers: Vec<Arc<wgpu::Buffer>> = Vec::new();
+        for (c, &size) in sizes.iter().enumerate() {
+            if size > max {
+                return Err(Error::Limit {
+                    kernel: format!("plan `{label}`"),
+                    argument: format!("intermediate buffer {c}"),
+                    limit: "max_buffer_size",
+                    value: size,
+                    max,
+                });
+            }
+            let t = ctx.empty(&format!("{label}#{c}"), &[(size / 4) as usize], Dtype::F32)?;
+            buffers.push(t.buffer.clone());
         }
-        let base = ctx.empty(label, &[(total / 4) as usize], Dtype::F32)?;
-        let buffer: Arc<wgpu::Buffer> = base.buffer.clone();
         let unshared = self.unshared_bytes();
         let tensors = self
             .items
             .iter()
-            .zip(&offsets)
-            .map(|(it, &off)| Tensor {
-                buffer: buffer.clone(),
-                offset: off,
+            .zip(&color)
+            .map(|(it, &c)| Tensor {
+                buffer: buffers[c].clone(),
+                offset: 0,
                 shape: it.shape.clone(),
                 dtype: it.dtype,
                 name: it.name.as_str().into(),
@@ -140,8 +143,9 @@ impl ArenaBuilder {
             .collect();
         Ok(Arena {
             tensors,
-            bytes: total,
+            bytes: sizes.iter().sum(),
             unshared_bytes: unshared,
+            buffers: sizes.len(),
         })
     }
 }
@@ -154,6 +158,8 @@ pub struct Arena {
     pub bytes: u64,
     /// What the same temporaries would take without liveness sharing.
     pub unshared_bytes: u64,
+    /// Number of physical buffers.
+    pub buffers: usize,
 }
 
 impl Arena {
@@ -166,12 +172,8 @@ impl Arena {
 mod tests {
     use super::*;
 
-    fn overlap(a: (u64, u64), b: (u64, u64)) -> bool {
-        a.0 < b.1 && b.0 < a.1
-    }
-
     /// Guards the placement invariant: temporaries live at the same time
-    /// never share bytes, and disjoint lifetimes do reuse memory.
+    /// never share a buffer, and disjoint lifetimes do reuse memory.
     #[test]
     fn placement_respects_liveness() {
         let mut b = ArenaBuilder::new();
@@ -180,19 +182,18 @@ mod tests {
         for (i, (&n, &(f, l))) in sizes.iter().zip(&lives).enumerate() {
             b.declare(&format!("t{i}"), &[n], Dtype::F32, f, l);
         }
-        let (off, total) = b.place();
+        let (color, bufs) = b.place();
         for i in 0..sizes.len() {
             for j in 0..i {
                 let live = lives[i].0 <= lives[j].1 && lives[j].0 <= lives[i].1;
-                let ri = (off[i], off[i] + 4 * sizes[i] as u64);
-                let rj = (off[j], off[j] + 4 * sizes[j] as u64);
                 assert!(
-                    !(live && overlap(ri, rj)),
-                    "t{i} and t{j} overlap while both live"
+                    !(live && color[i] == color[j]),
+                    "t{i} and t{j} share a buffer while both live"
                 );
             }
-            assert_eq!(off[i] % ALIGN, 0);
+            assert!(bufs[color[i]] >= 4 * sizes[i] as u64);
         }
+        let total: u64 = bufs.iter().sum();
         assert!(
             total < b.unshared_bytes(),
             "no reuse: {total} >= {}",

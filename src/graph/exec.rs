@@ -1,0 +1,353 @@
+//! One policy call on a [`Plan`]: upload the call's inputs and tables,
+//! record every step into one command buffer, submit once, read back.
+//!
+//! Per call the host writes: the inputs (VL hidden states transposed to
+//! layer-major, latents, state, text, RTC prefix/delay/soft mask), the
+//! timestep pieces of every slot, the per-step sigmas and step indices, the
+//! per-row timestep slots, the attention tile lists (they depend on the VL
+//! lengths and image masks) and the per-block hide masks of interventions.
+//! Nothing is read back until the end of the call.
+
+use std::time::Instant;
+
+use ewam_kernels::attention::{joint_segments, TileList, Visibility};
+use ewam_kernels::embed::time_pieces;
+use ewam_kernels::flow::rtc_soft_mask;
+use ewam_kernels::{Error, Gpu, Result};
+
+use super::plan::{joint_queries, joint_streams, write_tiles, Plan};
+use crate::call::{hidden_sources, CallOptions, Outputs};
+use crate::context::Context;
+use crate::flow::{sigmas, timestep, RtcMode};
+use crate::io::Inputs;
+
+/// Host-side timings of one call.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct CallTiming {
+    /// Writing inputs and tables.
+    pub upload_ms: f64,
+    /// Submit to completion (GPU work of all steps).
+    pub gpu_ms: f64,
+    /// Reading the outputs back.
+    pub readback_ms: f64,
+}
+
+impl Plan {
+    /// Check that `inputs` fit this plan.
+    pub fn check_inputs(&self, inputs: &Inputs, call: &CallOptions) -> Result<()> {
+        let s = &self.shape;
+        let bad = |arg: &str, m: String| Err(Error::arg("plan", arg, m));
+        if inputs.batch != s.batch {
+            return bad(
+                "batch",
+                format!("inputs hold {} samples, the plan {}", inputs.batch, s.batch),
+            );
+        }
+        if inputs.vl_tokens != s.vl_tokens {
+            return bad(
+                "vl.hidden",
+                format!(
+                    "{} tokens per sample, the plan {}",
+                    inputs.vl_tokens, s.vl_tokens
+                ),
+            );
+        }
+        if inputs.text_len != s.text_len {
+            return bad(
+                "text.context",
+                format!(
+                    "{} rows per sample, the plan {}",
+                    inputs.text_len, s.text_len
+                ),
+            );
+        }
+        if call.steps > s.max_steps {
+            return bad(
+                "--steps",
+                format!(
+                    "{} steps, the plan holds at most {}",
+                    call.steps, s.max_steps
+                ),
+            );
+        }
+        if call.rtc.is_some() && inputs.rtc.is_none() {
+            return bad(
+                "--rtc",
+                "needs rtc.prefix and rtc.delay in the inputs".into(),
+            );
+        }
+        call.validate(&self.cfg)
+    }
+
+    /// Run one call: inputs must be resolved (noise present).
+    pub fn run(
+        &self,
+        ctx: &Context,
+        inputs: &Inputs,
+        call: &CallOptions,
+    ) -> Result<(Outputs, CallTiming)> {
+        self.check_inputs(inputs, call)?;
+        let t0 = Instant::now();
+        self.upload(ctx, inputs, call)?;
+        let flow = self.flow_dispatch(ctx, call.rtc.as_ref())?;
+        let t1 = Instant::now();
+
+        let mut enc = ctx.encoder("policy call");
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("once"),
+                timestamp_writes: None,
+            });
+            for d in &self.once {
+                d.record(&mut pass);
+            }
+        }
+        for j in 0..call.steps {
+            for c in &self.step_copies {
+                enc.copy_buffer_to_buffer(
+                    &c.src.buffer,
+                    c.src.offset + c.src_base + j as u64 * c.src_step,
+                    &c.dst.buffer,
+                    c.dst.offset + c.dst_off,
+                    c.bytes,
+                );
+            }
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("step"),
+                timestamp_writes: None,
+            });
+            for d in &self.step {
+                d.record(&mut pass);
+            }
+            flow.record(&mut pass);
+        }
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("tail"),
+                timestamp_writes: None,
+            });
+            for d in &self.tail {
+                d.record(&mut pass);
+            }
+        }
+        ctx.submit_wait("policy call", enc)?;
+        let t2 = Instant::now();
+        let out = self.read_outputs(ctx, inputs, call)?;
+        let t3 = Instant::now();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        Ok((
+            out,
+            CallTiming {
+                upload_ms: ms(t0, t1),
+                gpu_ms: ms(t1, t2),
+                readback_ms: ms(t2, t3),
+            },
+        ))
+    }
+
+    pub(crate) fn upload(&self, ctx: &Context, inp: &Inputs, call: &CallOptions) -> Result<()> {
+        let cfg = &self.cfg;
+        let g = self.geom();
+        let b = &self.bufs;
+        let f32s = |v: &[f32]| bytemuck::cast_slice::<f32, u8>(v).to_vec();
+        // vl.hidden [B, S, N, D] -> [S, B, N, D].
+        let (s_l, n, dvl) = (cfg.vl.source_layers, g.n, cfg.vl.dim);
+        let per = n * dvl;
+        let mut vl = vec![0.0f32; inp.vl_hidden.len()];
+        for bi in 0..g.b {
+            for l in 0..s_l {
+                vl[(l * g.b + bi) * per..][..per]
+                    .copy_from_slice(&inp.vl_hidden[(bi * s_l + l) * per..][..per]);
+            }
+        }
+        ctx.write_bytes(&b.vl_hidden, &f32s(&vl))?;
+        ctx.write_bytes(&b.cond_latent, &f32s(&inp.cond_latent))?;
+        ctx.write_bytes(&b.state, &f32s(&inp.state))?;
+        if let Some(t) = &b.text {
+            ctx.write_bytes(t, &f32s(&inp.text_context))?;
+        }
+        ctx.write_bytes(&b.x_video, &f32s(&inp.video_noise))?;
+
+        // Action chunk, RTC inputs and per-row slots.
+        let (chunk, adim) = (g.chunk, cfg.action.action_dim);
+        let mut x_a = inp.action_noise.clone();
+        let mut delay = vec![0u32; g.b];
+        let mut prefix = vec![0.0f32; g.b * chunk * adim];
+        let mut weights = vec![0.0f32; g.b * chunk];
+        if let (Some(r), Some(ri)) = (&call.rtc, &inp.rtc) {
+            prefix.copy_from_slice(&ri.prefix);
+            for bi in 0..g.b {
+                let d = ri.delay[bi].min(chunk);
+                delay[bi] = d as u32;
+                weights[bi * chunk..][..chunk].copy_from_slice(&rtc_soft_mask(chunk, r.horizon, d));
+                if r.mode == RtcMode::Inpaint {
+                    // x[:d] = Y[:d] before the first step (the flow step re-pins after each).
+                    let o = bi * chunk * adim;
+                    x_a[o..o + d * adim].copy_from_slice(&ri.prefix[o..o + d * adim]);
+                }
+            }
+        }
+        ctx.write_bytes(&b.x_action, &f32s(&x_a))?;
+        ctx.write_bytes(&b.rtc_prefix, &f32s(&prefix))?;
+        ctx.write_bytes(&b.rtc_delay, bytemuck::cast_slice(&delay))?;
+        ctx.write_bytes(&b.rtc_weights, &f32s(&weights))?;
+        let inpaint = call.rtc.is_some_and(|r| r.mode == RtcMode::Inpaint);
+        let pinned = |bi: usize, i: usize| inpaint && i < delay[bi] as usize;
+        let mut sv = Vec::with_capacity(g.b * g.tv);
+        for _ in 0..g.b {
+            sv.extend((0..g.tv).map(|i| u32::from(i >= g.f0)));
+        }
+        let mut sa = Vec::with_capacity(g.b * g.ta);
+        let mut sc = Vec::with_capacity(g.b * chunk);
+        for bi in 0..g.b {
+            // Token 0 is the state, 1..=chunk the chunk, then registers.
+            sa.extend((0..g.ta).map(|i| u32::from(!(i >= 1 && i <= chunk && pinned(bi, i - 1)))));
+            sc.extend((0..chunk).map(|i| u32::from(!pinned(bi, i))));
+        }
+        ctx.write_bytes(&b.slots_video, bytemuck::cast_slice(&sv))?;
+        ctx.write_bytes(&b.slots_action, bytemuck::cast_slice(&sa))?;
+        ctx.write_bytes(&b.slots_chunk, bytemuck::cast_slice(&sc))?;
+
+        // Timestep slots [0, t_0, .., t_{N-1}] (padded), sigmas and step indices.
+        let sig_v = sigmas(call.steps, cfg.video.shift);
+        let sig_a = sigmas(call.steps, cfg.action.shift);
+        for (tb, sig) in [(&self.time_v, &sig_v), (&self.time_a, &sig_a)] {
+            let mut t = vec![0.0f64; g.slots];
+            for j in 0..call.steps {
+                t[1 + j] = timestep(sig[j]);
+            }
+            ctx.write_bytes(&tb.times, &f32s(&time_pieces(&t)))?;
+        }
+        let mut table = vec![0.0f32; self.shape.max_steps * 4];
+        for j in 0..call.steps {
+            table[j * 4..][..4].copy_from_slice(&[
+                sig_v[j] as f32,
+                sig_v[j + 1] as f32,
+                sig_a[j] as f32,
+                sig_a[j + 1] as f32,
+            ]);
+        }
+        ctx.write_bytes(&b.sigmas_all, &f32s(&table))?;
+        let idx: Vec<u32> = (0..self.shape.max_steps as u32).collect();
+        ctx.write_bytes(&b.steps_all, bytemuck::cast_slice(&idx))?;
+
+        // Tile lists.
+        let masks: Vec<Vec<bool>> = (0..g.b)
+            .map(|bi| inp.image_mask_of(bi).iter().map(|&m| m == 1).collect())
+            .collect();
+        let streams = joint_streams(self, &inp.vl_lengths, &masks);
+        let slot_len = self.slot_lengths();
+        let (queries, vis) = joint_queries(self);
+        let segs = joint_segments(&streams, queries, &vis, g.b, true)?;
+        let tl = TileList::build(&segs, g.hd, &slot_len.joint)?;
+        if tl.tel_segment.len() != self.tel_tiles {
+            return Err(Error::Internal(format!(
+                "{} telemetry tiles, plan has {}",
+                tl.tel_segment.len(),
+                self.tel_tiles
+            )));
+        }
+        write_tiles(ctx, &self.tiles_joint, &tl, "joint")?;
+        let segs = joint_segments(&streams, &["vl"], &vis, g.b, false)?;
+        write_tiles(
+            ctx,
+            &self.tiles_vl,
+            &TileList::build(&segs, g.hd, &slot_len.vl)?,
+            "vl",
+        )?;
+        if let Some(tb) = &self.tiles_cond {
+            let segs = joint_segments(
+                &streams,
+                &["condition"],
+                &Visibility::spec(false),
+                g.b,
+                false,
+            )?;
+            write_tiles(
+                ctx,
+                tb,
+                &TileList::build(&segs, g.hd, &slot_len.cond)?,
+                "condition",
+            )?;
+        }
+        for (tb, rows) in [(&self.tiles_cross, g.tv), (&self.tiles_cross_cond, g.tc)] {
+            if let Some(tb) = tb {
+                let streams = self.cross_streams(rows);
+                let vis = Visibility::default().with("video", &["text"]);
+                let segs = joint_segments(&streams, &["video"], &vis, g.b, false)?;
+                write_tiles(
+                    ctx,
+                    tb,
+                    &TileList::build(&segs, g.hd, &slot_len.cross(rows))?,
+                    "cross",
+                )?;
+            }
+        }
+        // Interventions: hide masks per block.
+        for j in &self.joint {
+            let hidden = hidden_sources(&call.interventions, j.layer);
+            let mask = hidden
+                .iter()
+                .enumerate()
+                .filter(|(_, &h)| h)
+                .fold(0u32, |m, (i, _)| m | 1 << i);
+            self.step[j.index].rewrite_params(ctx.queue(), &j.params.with_hide_mask(mask));
+        }
+        Ok(())
+    }
+
+    fn read_outputs(&self, ctx: &Context, inp: &Inputs, call: &CallOptions) -> Result<Outputs> {
+        let g = self.geom();
+        let b = &self.bufs;
+        let action = ctx.download(&b.x_action)?;
+        let future_latent = ctx.download(&b.x_video)?;
+        let phase = ctx.download(&b.phase)?;
+        let allocation = if call.telemetry {
+            let tel = ctx.download(&b.telemetry)?;
+            let (layers, heads) = (self.cfg.layers, self.cfg.heads);
+            let per_step = layers * self.tel_tiles * heads * 5;
+            // Telemetry tiles are in segment order: sample-major, and within a
+            // sample only the action segment carries telemetry, in row order.
+            let tiles_per_sample = self.tel_tiles / g.b;
+            let mut out = vec![0.0f32; g.b * call.steps * layers * 5];
+            for bi in 0..g.b {
+                for j in 0..call.steps {
+                    for l in 0..layers {
+                        let mut sum = [0.0f64; 5];
+                        for t in 0..tiles_per_sample {
+                            let tile = bi * tiles_per_sample + t;
+                            for h in 0..heads {
+                                let o =
+                                    j * per_step + ((l * self.tel_tiles + tile) * heads + h) * 5;
+                                for (s, v) in sum.iter_mut().enumerate() {
+                                    *v += tel[o + s] as f64;
+                                }
+                            }
+                        }
+                        let total: f64 = sum.iter().sum();
+                        let o = ((bi * call.steps + j) * layers + l) * 5;
+                        for s in 0..5 {
+                            out[o + s] = if total > 0.0 {
+                                (sum[s] / total) as f32
+                            } else {
+                                0.0
+                            };
+                        }
+                    }
+                }
+            }
+            Some(out)
+        } else {
+            None
+        };
+        let _ = inp;
+        Ok(Outputs {
+            batch: g.b,
+            steps: call.steps,
+            action,
+            future_latent,
+            phase,
+            allocation,
+        })
+    }
+}

@@ -49,6 +49,21 @@ pub enum Command {
     },
     /// Run one policy call: inputs file in, outputs file out.
     Infer(InferArgs),
+    /// The demo: random `small` weights (cached on disk) and a synthetic
+    /// observation through a 5-step call; prints the action chunk, the latency
+    /// split and the attention allocation of the action queries by stage.
+    Demo {
+        /// Flow steps.
+        #[arg(long, default_value_t = 5)]
+        steps: usize,
+        /// Where the random weights are cached (default: $EWAM_CACHE,
+        /// $XDG_CACHE_HOME/ewam or ~/.cache/ewam).
+        #[arg(long, value_name = "DIR")]
+        cache: Option<PathBuf>,
+        /// Seed of the weights and of the observation.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
 }
 
 /// Arguments of `ewam infer`.
@@ -173,6 +188,7 @@ pub fn run(cli: Cli) -> Result<()> {
             out,
         } => init_weights(&preset, seed, &dtype, &out),
         Command::Infer(args) => infer(&choice, &args),
+        Command::Demo { steps, cache, seed } => demo(&choice, steps, cache, seed),
     }
 }
 
@@ -231,6 +247,120 @@ fn infer(choice: &AdapterChoice, args: &InferArgs) -> Result<()> {
         if args.cpu { "CPU reference" } else { "GPU" },
         start.elapsed().as_secs_f64()
     );
+    Ok(())
+}
+
+/// The cache directory of the demo's weights.
+pub fn cache_dir(explicit: Option<PathBuf>) -> PathBuf {
+    if let Some(d) = explicit {
+        return d;
+    }
+    if let Some(d) = std::env::var_os("EWAM_CACHE") {
+        return PathBuf::from(d);
+    }
+    if let Some(d) = std::env::var_os("XDG_CACHE_HOME") {
+        return PathBuf::from(d).join("ewam");
+    }
+    match std::env::var_os("HOME") {
+        Some(h) => PathBuf::from(h).join(".cache").join("ewam"),
+        None => std::env::temp_dir().join("ewam-cache"),
+    }
+}
+
+/// Random weights of a preset in the cache, written on first use.
+pub fn cached_weights(
+    dir: &std::path::Path,
+    preset: &str,
+    seed: u64,
+    dtype: Dtype,
+) -> Result<PathBuf> {
+    std::fs::create_dir_all(dir).map_err(|source| Error::Io {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    let path = dir.join(format!("{preset}-seed{seed}-{dtype}.safetensors"));
+    if WeightFile::open(&path).is_ok() {
+        return Ok(path);
+    }
+    let cfg = Config::preset(preset)?;
+    eprintln!(
+        "demo: writing random `{preset}` weights to {} (once)",
+        path.display()
+    );
+    crate::model::init_weights(&cfg, seed, dtype, &path, true)?;
+    Ok(path)
+}
+
+/// `ewam demo`.
+fn demo(choice: &AdapterChoice, steps: usize, cache: Option<PathBuf>, seed: u64) -> Result<()> {
+    use crate::graph::exec::Profile;
+    let path = cached_weights(&cache_dir(cache), "small", seed, Dtype::F32)?;
+    let file = WeightFile::open(&path)?;
+    let cfg = file.config().clone();
+    let ctx = Context::with_choice(choice)?;
+    let adapter = ctx.describe();
+    let engine = crate::graph::Engine::new(ctx, &file, true)?;
+    // A synthetic observation at the paper's VL size: 192 tokens.
+    let inputs = Inputs::synthetic(&cfg, 1, 192, seed);
+    let call = CallOptions {
+        steps,
+        telemetry: true,
+        ..Default::default()
+    };
+    call.validate(&cfg)?;
+    let plan = engine.plan(engine.shape_for(&inputs, &call), Default::default())?;
+    // Warm-up: compiles every pipeline once.
+    plan.run(&engine.ctx, &inputs, &call)?;
+    let (out, prof) = plan.run_profiled(&engine.ctx, &inputs, &call, Profile::Passes)?;
+    println!("ewam demo: `small` preset ({} blocks, video {}, action {}, VL {}), random weights, seed {seed}", cfg.layers, cfg.video.dim, cfg.action.dim, cfg.vl.dim);
+    println!("adapter: {adapter}");
+    println!(
+        "tokens: condition {}, future {}, action {}, VL {} ({} image)",
+        cfg.cond_tokens(),
+        cfg.future_tokens(),
+        cfg.action_tokens(),
+        inputs.vl_lengths[0],
+        inputs.image_mask_of(0).iter().filter(|&&m| m == 1).count()
+    );
+    let ad = cfg.action.action_dim;
+    println!("\naction chunk [{}, {ad}], first 4 rows:", cfg.action.chunk);
+    for r in 0..4.min(cfg.action.chunk) {
+        let row: Vec<String> = out.action[r * ad..(r + 1) * ad]
+            .iter()
+            .take(8)
+            .map(|v| format!("{v:+.3}"))
+            .collect();
+        println!("  {r:>2}: {} ...", row.join(" "));
+    }
+    println!("phase: {:+.4}", out.phase[0]);
+    let per_step = prof.step_ms.iter().sum::<f64>() / prof.step_ms.len().max(1) as f64;
+    println!("\nlatency ({}):", prof.source.map_or("-", |s| s.describe()));
+    println!(
+        "  once per call (VL stream, condition frame, time embeddings): {:>9.1} ms",
+        prof.once_ms
+    );
+    println!(
+        "  per flow step (future video + action rows, heads, update):  {:>9.1} ms  x {steps}",
+        per_step
+    );
+    println!(
+        "  phase head:                                                 {:>9.1} ms",
+        prof.tail_ms
+    );
+    println!(
+        "  total chunk:                                                {:>9.1} ms",
+        prof.total_ms()
+    );
+    if let Some(a) = &out.allocation {
+        let blocks = crate::analysis::per_block(a, 0, steps, cfg.layers);
+        println!(
+            "\nattention allocation of the action queries by stage (mean over steps and blocks):"
+        );
+        print!(
+            "{}",
+            crate::analysis::stage_table(&blocks, &crate::analysis::thirds(cfg.layers))
+        );
+    }
     Ok(())
 }
 

@@ -11,6 +11,7 @@
 //! - [`graph`]: the GPU graph executor (plans, buffers by liveness, recording);
 //! - [`cli`]: the `ewam` command line.
 
+pub mod analysis;
 pub mod call;
 pub mod cli;
 pub mod context;

@@ -32,6 +32,56 @@ pub struct CallTiming {
     pub readback_ms: f64,
 }
 
+/// How finely to time a call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Profile {
+    Off,
+    /// The once-per-call pass, each step, the tail.
+    Passes,
+    /// Passes, plus every dispatch of the once pass and of step 0.
+    Dispatches,
+}
+
+/// Where profile figures come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TimingSource {
+    /// GPU timestamp queries.
+    Timestamps,
+    /// Host clock around separate submissions (the adapter has no
+    /// timestamp queries; submit overhead is included).
+    HostSubmits,
+}
+
+impl TimingSource {
+    pub fn describe(self) -> &'static str {
+        match self {
+            TimingSource::Timestamps => "GPU timestamp queries",
+            TimingSource::HostSubmits => "host timing around separate submits",
+        }
+    }
+}
+
+/// Measured split of one call.
+#[derive(Debug, Clone, Default)]
+pub struct CallProfile {
+    pub source: Option<TimingSource>,
+    /// The once-per-call part (time embeddings, VL, text, condition).
+    pub once_ms: f64,
+    /// Each flow step.
+    pub step_ms: Vec<f64>,
+    /// The phase head.
+    pub tail_ms: f64,
+    /// Per-dispatch times (label, family, ms) of the once pass and step 0
+    /// (`Profile::Dispatches` with timestamps inside passes only).
+    pub dispatches: Vec<(String, ewam_kernels::Family, f64, bool)>,
+}
+
+impl CallProfile {
+    pub fn total_ms(&self) -> f64 {
+        self.once_ms + self.step_ms.iter().sum::<f64>() + self.tail_ms
+    }
+}
+
 impl Plan {
     /// Check that `inputs` fit this plan.
     pub fn check_inputs(&self, inputs: &Inputs, call: &CallOptions) -> Result<()> {
@@ -92,45 +142,7 @@ impl Plan {
         let flow = self.flow_dispatch(ctx, call.rtc.as_ref())?;
         let t1 = Instant::now();
 
-        let mut enc = ctx.encoder("policy call");
-        {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("once"),
-                timestamp_writes: None,
-            });
-            for d in &self.once {
-                d.record(&mut pass);
-            }
-        }
-        for j in 0..call.steps {
-            for c in &self.step_copies {
-                enc.copy_buffer_to_buffer(
-                    &c.src.buffer,
-                    c.src.offset + c.src_base + j as u64 * c.src_step,
-                    &c.dst.buffer,
-                    c.dst.offset + c.dst_off,
-                    c.bytes,
-                );
-            }
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("step"),
-                timestamp_writes: None,
-            });
-            for d in &self.step {
-                d.record(&mut pass);
-            }
-            flow.record(&mut pass);
-        }
-        {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("tail"),
-                timestamp_writes: None,
-            });
-            for d in &self.tail {
-                d.record(&mut pass);
-            }
-        }
-        ctx.submit_wait("policy call", enc)?;
+        self.record_submit(ctx, call.steps, &flow, None)?;
         let t2 = Instant::now();
         let out = self.read_outputs(ctx, inputs, call)?;
         let t3 = Instant::now();
@@ -143,6 +155,226 @@ impl Plan {
                 readback_ms: ms(t2, t3),
             },
         ))
+    }
+
+    /// Run one call and measure its parts (see [`Profile`]).
+    pub fn run_profiled(
+        &self,
+        ctx: &Context,
+        inputs: &Inputs,
+        call: &CallOptions,
+        profile: Profile,
+    ) -> Result<(Outputs, CallProfile)> {
+        self.check_inputs(inputs, call)?;
+        self.upload(ctx, inputs, call)?;
+        let flow = self.flow_dispatch(ctx, call.rtc.as_ref())?;
+        let features = ctx.features();
+        let prof = if profile == Profile::Off {
+            self.record_submit(ctx, call.steps, &flow, None)?;
+            CallProfile::default()
+        } else if features.contains(wgpu::Features::TIMESTAMP_QUERY) {
+            let inside = profile == Profile::Dispatches
+                && features.contains(wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES);
+            let mut p = CallProfile::default();
+            self.record_submit(ctx, call.steps, &flow, Some((&mut p, inside)))?;
+            p
+        } else {
+            self.host_profile(ctx, call.steps, &flow)?
+        };
+        let out = self.read_outputs(ctx, inputs, call)?;
+        Ok((out, prof))
+    }
+
+    /// Record once / steps / tail into one command buffer and submit it. With
+    /// `timing`, write timestamps around every pass (and, when `inside`,
+    /// around every dispatch of the once pass and step 0) and read them back.
+    fn record_submit(
+        &self,
+        ctx: &Context,
+        steps: usize,
+        flow: &ewam_kernels::Dispatch,
+        timing: Option<(&mut CallProfile, bool)>,
+    ) -> Result<()> {
+        let inside = timing.as_ref().is_some_and(|t| t.1);
+        let passes = steps + 2;
+        let per_dispatch = if inside {
+            self.once.len() + self.step.len() + 1 + 2
+        } else {
+            0
+        };
+        let count = (2 * passes + per_dispatch) as u32;
+        let device = ctx.device();
+        let qs = match &timing {
+            Some(_) => Some(ewam_kernels::gpu::scoped(
+                device,
+                "timestamp queries",
+                || {
+                    device.create_query_set(&wgpu::QuerySetDescriptor {
+                        label: Some("call timestamps"),
+                        ty: wgpu::QueryType::Timestamp,
+                        count,
+                    })
+                },
+            )?),
+            None => None,
+        };
+        let tw = |pass: usize| {
+            qs.as_ref().map(|q| wgpu::ComputePassTimestampWrites {
+                query_set: q,
+                beginning_of_pass_write_index: Some(2 * pass as u32),
+                end_of_pass_write_index: Some(2 * pass as u32 + 1),
+            })
+        };
+        let mut next_inside = 2 * passes as u32;
+        let mut enc = ctx.encoder("policy call");
+        let mut record = |pass: &mut wgpu::ComputePass<'_>,
+                          list: &mut dyn Iterator<Item = &ewam_kernels::Dispatch>,
+                          timed: bool| {
+            for d in list {
+                if timed {
+                    if let Some(q) = &qs {
+                        pass.write_timestamp(q, next_inside);
+                        next_inside += 1;
+                    }
+                }
+                d.record(pass);
+            }
+            if timed {
+                if let Some(q) = &qs {
+                    pass.write_timestamp(q, next_inside);
+                    next_inside += 1;
+                }
+            }
+        };
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("once"),
+                timestamp_writes: tw(0),
+            });
+            record(&mut pass, &mut self.once.iter(), inside);
+        }
+        for j in 0..steps {
+            for c in &self.step_copies {
+                enc.copy_buffer_to_buffer(
+                    &c.src.buffer,
+                    c.src.offset + c.src_base + j as u64 * c.src_step,
+                    &c.dst.buffer,
+                    c.dst.offset + c.dst_off,
+                    c.bytes,
+                );
+            }
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("step"),
+                timestamp_writes: tw(1 + j),
+            });
+            record(
+                &mut pass,
+                &mut self.step.iter().chain(std::iter::once(flow)),
+                inside && j == 0,
+            );
+        }
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("tail"),
+                timestamp_writes: tw(steps + 1),
+            });
+            record(&mut pass, &mut self.tail.iter(), false);
+        }
+        let Some((prof, _)) = timing else {
+            return ctx.submit_wait("policy call", enc);
+        };
+        let qs = qs.expect("query set exists when timing");
+        let bytes = count as u64 * 8;
+        let resolve = ctx.empty(
+            "timestamps",
+            &[count as usize * 2],
+            ewam_kernels::Dtype::U32,
+        )?;
+        let resolve_buf = ewam_kernels::gpu::scoped(device, "timestamp buffer", || {
+            device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("timestamp resolve"),
+                size: bytes.div_ceil(256) * 256,
+                usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+                mapped_at_creation: false,
+            })
+        })?;
+        enc.resolve_query_set(&qs, 0..count, &resolve_buf, 0);
+        enc.copy_buffer_to_buffer(&resolve_buf, 0, &resolve.buffer, 0, bytes);
+        ctx.submit_wait("policy call", enc)?;
+        let raw = ctx.download_u32(&resolve)?;
+        let ts: Vec<u64> = raw
+            .chunks_exact(2)
+            .map(|c| c[0] as u64 | (c[1] as u64) << 32)
+            .collect();
+        let period = ctx.queue().get_timestamp_period() as f64 * 1e-6; // ms per tick
+        let span = |a: usize, b: usize| ts[b].saturating_sub(ts[a]) as f64 * period;
+        prof.source = Some(TimingSource::Timestamps);
+        prof.once_ms = span(0, 1);
+        prof.step_ms = (0..steps).map(|j| span(2 + 2 * j, 3 + 2 * j)).collect();
+        prof.tail_ms = span(2 * (steps + 1), 2 * (steps + 1) + 1);
+        if inside {
+            let base = 2 * passes;
+            let mut k = base;
+            for (list, is_step) in [
+                (self.once.iter().collect::<Vec<_>>(), false),
+                (
+                    self.step.iter().chain(std::iter::once(flow)).collect(),
+                    true,
+                ),
+            ] {
+                for d in list {
+                    prof.dispatches
+                        .push((d.label.clone(), d.family, span(k, k + 1), is_step));
+                    k += 1;
+                }
+                k += 1; // the closing timestamp of that pass
+            }
+        }
+        Ok(())
+    }
+
+    /// Profile by separate submissions timed on the host.
+    fn host_profile(
+        &self,
+        ctx: &Context,
+        steps: usize,
+        flow: &ewam_kernels::Dispatch,
+    ) -> Result<CallProfile> {
+        let mut p = CallProfile {
+            source: Some(TimingSource::HostSubmits),
+            ..Default::default()
+        };
+        let t = Instant::now();
+        ctx.run("once", &self.once)?;
+        p.once_ms = t.elapsed().as_secs_f64() * 1e3;
+        for j in 0..steps {
+            let t = Instant::now();
+            let mut enc = ctx.encoder("step");
+            for c in &self.step_copies {
+                enc.copy_buffer_to_buffer(
+                    &c.src.buffer,
+                    c.src.offset + c.src_base + j as u64 * c.src_step,
+                    &c.dst.buffer,
+                    c.dst.offset + c.dst_off,
+                    c.bytes,
+                );
+            }
+            {
+                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("step"),
+                    timestamp_writes: None,
+                });
+                for d in self.step.iter().chain(std::iter::once(flow)) {
+                    d.record(&mut pass);
+                }
+            }
+            ctx.submit_wait("step", enc)?;
+            p.step_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let t = Instant::now();
+        ctx.run("tail", &self.tail)?;
+        p.tail_ms = t.elapsed().as_secs_f64() * 1e3;
+        Ok(p)
     }
 
     pub(crate) fn upload(&self, ctx: &Context, inp: &Inputs, call: &CallOptions) -> Result<()> {

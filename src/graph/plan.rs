@@ -682,7 +682,7 @@ impl Plan {
             ctx,
             list: Vec::new(),
         };
-        for l in 0..layers {
+        for (l, kv) in vl_cache.iter().enumerate() {
             let p = format!("vl.blocks.{l}.");
             let q_src = vl_layer(l)?;
             if l == 0 {
@@ -721,7 +721,6 @@ impl Plan {
                 w.get(&format!("{p}norm.weight"))?,
             ))?;
             let last = l + 1 == layers;
-            let kv = &vl_cache[l];
             if !last {
                 vl_ops.gemm(
                     &format!("{p}q"),
@@ -1183,8 +1182,7 @@ impl Plan {
                 pos_offset: 0,
                 tokens_per_sample: g.tc,
             };
-            for l in 0..layers {
-                let kv = &cond_cache[l];
+            for (l, kv) in cond_cache.iter().enumerate() {
                 block_qkv(
                     &mut cond_ops,
                     "video",
@@ -1363,7 +1361,7 @@ impl Plan {
         };
         let mut joint = Vec::new();
         let qkv3 = RowMap::dense(3 * hd);
-        for l in 0..layers {
+        for (l, vl_kv) in vl_cache.iter().enumerate() {
             block_qkv(
                 &mut step,
                 "video",
@@ -1415,7 +1413,7 @@ impl Plan {
                     Some(&qkv_v),
                     Some(&qkv_a),
                     cond_cache.get(l),
-                    Some(&vl_cache[l]),
+                    Some(vl_kv),
                     None,
                 ],
                 out: &attn_o,

@@ -131,7 +131,6 @@ fn failed_infer_writes_nothing() {
         &["--cpu", "--rtc", "guided"],                        // no horizon
         &["--cpu", "--rtc-beta", "3"],                        // no --rtc
         &["--cpu", "--steps", "0"],
-        &[], // GPU path not built yet
     ];
     for extra in bad {
         let argv: Vec<&str> = base.iter().chain(extra.iter()).copied().collect();

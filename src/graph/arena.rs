@@ -1,8 +1,10 @@
 //! Intermediate buffers placed by liveness.
 //!
-//! A plan declares every temporary with the interval of op indices in which
-//! it is live (`first..=last`). [`ArenaBuilder::build`] colours the interval
-//! graph greedily (in order of first use, each temporary takes a free buffer
+//! A plan declares every temporary, then builds once with every temporary in
+//! its own buffer to find, from the buffers each dispatch binds, the interval
+//! of op indices in which each temporary is live (`first..=last`, see
+//! `Plan::new`). [`ArenaBuilder::build`] then colours the interval graph
+//! greedily (in order of first use, each temporary takes a free buffer
 //! whose size is closest to its own): a buffer holds at most one live
 //! temporary at a time, so temporaries never live together share memory.
 //! Whole buffers, not ranges, are shared because wgpu tracks read-only and
@@ -27,9 +29,11 @@ struct Item {
     shape: Vec<usize>,
     dtype: Dtype,
     bytes: u64,
-    first: usize,
-    last: usize,
 }
+
+/// Live interval of a temporary: op indices `first..=last`, or `None` for a
+/// temporary no op touches (it gets no memory of its own).
+pub type Live = Option<(usize, usize)>;
 
 /// Collects temporaries and their live intervals.
 #[derive(Debug, Default)]
@@ -46,38 +50,32 @@ impl ArenaBuilder {
         Self::default()
     }
 
-    /// Declare a temporary live from op `first` to op `last` inclusive.
-    pub fn declare(
-        &mut self,
-        name: &str,
-        shape: &[usize],
-        dtype: Dtype,
-        first: usize,
-        last: usize,
-    ) -> Temp {
+    /// Declare a temporary.
+    pub fn declare(&mut self, name: &str, shape: &[usize], dtype: Dtype) -> Temp {
         let n: usize = shape.iter().product();
         self.items.push(Item {
             name: name.into(),
             shape: shape.to_vec(),
             dtype,
             bytes: dtype.bytes_for(n).max(4),
-            first: first.min(last),
-            last: first.max(last),
         });
         Temp(self.items.len() - 1)
     }
 
     /// The buffer (colour) of every item and the size of every buffer.
-    fn place(&self) -> (Vec<usize>, Vec<u64>) {
-        let mut order: Vec<usize> = (0..self.items.len()).collect();
-        order.sort_by_key(|&i| (self.items[i].first, i));
+    fn place(&self, live: &[Live]) -> (Vec<usize>, Vec<u64>) {
+        let mut order: Vec<usize> = (0..self.items.len())
+            .filter(|&i| live[i].is_some())
+            .collect();
+        order.sort_by_key(|&i| (live[i].map_or(0, |l| l.0), i));
         let mut color = vec![usize::MAX; self.items.len()];
         let mut sizes: Vec<u64> = Vec::new();
         // Per colour, the last op index of its current occupant.
         let mut busy_until: Vec<usize> = Vec::new();
         for &i in &order {
             let it = &self.items[i];
-            let free = (0..sizes.len()).filter(|&c| busy_until[c] < it.first);
+            let (first, last) = live[i].expect("filtered to live items");
+            let free = (0..sizes.len()).filter(|&c| busy_until[c] < first);
             // Closest size: prefer the smallest buffer that fits, else the largest.
             let pick = free.min_by_key(|&c| {
                 let s = sizes[c];
@@ -96,7 +94,7 @@ impl ArenaBuilder {
                 }
             };
             sizes[c] = sizes[c].max(it.bytes.div_ceil(ALIGN) * ALIGN);
-            busy_until[c] = it.last;
+            busy_until[c] = last;
             color[i] = c;
         }
         (color, sizes)
@@ -110,9 +108,26 @@ impl ArenaBuilder {
             .sum()
     }
 
-    /// Allocate the buffers and their views.
-    pub fn build(self, ctx: &Context, label: &str) -> Result<Arena> {
-        let (color, sizes) = self.place();
+    /// Allocate the buffers and their views. `live: None` gives every
+    /// temporary its own buffer (the probe build that measures liveness).
+    pub fn build(self, ctx: &Context, label: &str, live: Option<&[Live]>) -> Result<Arena> {
+        let (color, mut sizes) = match live {
+            Some(l) => self.place(l),
+            None => (
+                (0..self.items.len()).collect(),
+                self.items
+                    .iter()
+                    .map(|i| i.bytes.div_ceil(ALIGN) * ALIGN)
+                    .collect(),
+            ),
+        };
+        // Temporaries no op touches share one minimal buffer.
+        let unused = sizes.len();
+        sizes.push(ALIGN);
+        let color: Vec<usize> = color
+            .into_iter()
+            .map(|c| if c == usize::MAX { unused } else { c })
+            .collect();
         let max = ctx.limits().max_buffer_size;
         let mut buffers: Vec<Arc<wgpu::Buffer>> = Vec::new();
         for (c, &size) in sizes.iter().enumerate() {
@@ -166,6 +181,11 @@ impl Arena {
     pub fn get(&self, t: Temp) -> &Tensor {
         &self.tensors[t.0]
     }
+
+    /// Every temporary, in declaration order.
+    pub fn tensors(&self) -> &[Tensor] {
+        &self.tensors
+    }
 }
 
 #[cfg(test)]
@@ -177,15 +197,29 @@ mod tests {
     #[test]
     fn placement_respects_liveness() {
         let mut b = ArenaBuilder::new();
-        let sizes = [1000usize, 64, 5000, 300, 5000, 7, 2048];
-        let lives = [(0, 3), (1, 2), (2, 5), (4, 6), (6, 9), (0, 9), (7, 8)];
-        for (i, (&n, &(f, l))) in sizes.iter().zip(&lives).enumerate() {
-            b.declare(&format!("t{i}"), &[n], Dtype::F32, f, l);
+        let sizes = [1000usize, 64, 5000, 300, 5000, 7, 2048, 99];
+        let lives: [Live; 8] = [
+            Some((0, 3)),
+            Some((1, 2)),
+            Some((2, 5)),
+            Some((4, 6)),
+            Some((6, 9)),
+            Some((0, 9)),
+            Some((7, 8)),
+            None,
+        ];
+        for (i, &n) in sizes.iter().enumerate() {
+            b.declare(&format!("t{i}"), &[n], Dtype::F32);
         }
-        let (color, bufs) = b.place();
+        let (color, bufs) = b.place(&lives);
         for i in 0..sizes.len() {
+            let Some((fi, li)) = lives[i] else {
+                assert_eq!(color[i], usize::MAX, "an unused temporary got a buffer");
+                continue;
+            };
             for j in 0..i {
-                let live = lives[i].0 <= lives[j].1 && lives[j].0 <= lives[i].1;
+                let Some((fj, lj)) = lives[j] else { continue };
+                let live = fi <= lj && fj <= li;
                 assert!(
                     !(live && color[i] == color[j]),
                     "t{i} and t{j} share a buffer while both live"

@@ -42,7 +42,7 @@ use ewam_kernels::reduce::{mean_rows_gpu, MeanRowsArgs};
 use ewam_kernels::rope::{qk_norm_rope_gpu, rope1d_table, rope3d_table, QkNormRopeArgs, Rope};
 use ewam_kernels::{Dispatch, Dtype, Error, Result, Tensor};
 
-use super::arena::{Arena, ArenaBuilder, Temp};
+use super::arena::{Arena, ArenaBuilder, Live, Temp};
 use crate::context::Context;
 use crate::model::{ActionRope, ConditionAttention, Config, DeviceWeights, VlRope};
 
@@ -305,11 +305,51 @@ struct QkvOut<'a> {
 
 impl Plan {
     /// Build the plan: allocate every buffer and create every dispatch.
+    ///
+    /// Built twice: first with every temporary in its own buffer, to read
+    /// from the buffers each dispatch binds the op interval in which each
+    /// temporary is live (ops in call order: once, step, tail); then for
+    /// real, with temporaries sharing buffers by those intervals.
     pub fn new(
         ctx: &Context,
         w: &DeviceWeights,
         shape: PlanShape,
         options: PlanOptions,
+    ) -> Result<Plan> {
+        let probe = Plan::build(ctx, w, shape, options, None)?;
+        let live = probe.liveness();
+        drop(probe);
+        Plan::build(ctx, w, shape, options, Some(&live))
+    }
+
+    /// The live interval of every temporary over the call's op sequence.
+    fn liveness(&self) -> Vec<Live> {
+        let ops: Vec<&Dispatch> = self
+            .once
+            .iter()
+            .chain(&self.step)
+            .chain(&self.tail)
+            .collect();
+        self.arena
+            .tensors()
+            .iter()
+            .map(|t| {
+                let uses = |(i, d): (usize, &&Dispatch)| {
+                    d.buffers.iter().any(|b| *b == *t.buffer).then_some(i)
+                };
+                let first = ops.iter().enumerate().find_map(uses)?;
+                let last = ops.iter().enumerate().rev().find_map(uses)?;
+                Some((first, last))
+            })
+            .collect()
+    }
+
+    fn build(
+        ctx: &Context,
+        w: &DeviceWeights,
+        shape: PlanShape,
+        options: PlanOptions,
+        live: Option<&[Live]>,
     ) -> Result<Plan> {
         let cfg = w.config.clone();
         if shape.batch == 0 || shape.vl_tokens == 0 || shape.max_steps == 0 {
@@ -453,37 +493,35 @@ impl Plan {
         let rows_v = b * g.tv;
         let rows_a = b * g.ta;
         let big_v = rows_v.max(b * g.tc);
-        let h_v = ab.declare("h.video", &[big_v, dv], f32_, 0, 9);
-        let h_a = ab.declare("h.action", &[rows_a, da], f32_, 0, 9);
-        let qkv_v = ab.declare("qkv.video", &[rows_v, 3 * hd], f32_, 1, 4);
-        let qkv_a = ab.declare("qkv.action", &[rows_a, 3 * hd], f32_, 1, 4);
-        let q_c = ab.declare("q.condition", &[b * g.tc, hd], f32_, 1, 4);
-        let attn_o = ab.declare("attn.out", &[rows_v.max(b * g.tc) + rows_a, hd], f32_, 4, 5);
-        let ffn_v = ab.declare("ffn.video", &[big_v, cfg.video.ffn_dim], f32_, 7, 8);
-        let ffn_a = ab.declare("ffn.action", &[rows_a, cfg.action.ffn_dim], f32_, 7, 8);
-        let cross_q = ab.declare("cross.q", &[big_v, hd], f32_, 5, 6);
-        let cross_o = ab.declare("cross.out", &[big_v, hd], f32_, 6, 7);
-        let h_vl = ab.declare("h.vl", &[b * n, dvl], f32_, 0, 2);
-        let q_vl = ab.declare("q.vl", &[b * n, hd], f32_, 1, 4);
-        let o_vl = ab.declare("attn.vl", &[b * n, hd], f32_, 4, 5);
-        let tok = ab.declare("tokens", &[b * g.tf.max(g.tc), cpp], f32_, 0, 1);
-        let vhead = ab.declare("head.video", &[b * g.tf, cpp], f32_, 8, 9);
-        let ahead = ab.declare("head.action", &[b * g.chunk, adim], f32_, 8, 9);
+        let h_v = ab.declare("h.video", &[big_v, dv], f32_);
+        let h_a = ab.declare("h.action", &[rows_a, da], f32_);
+        let qkv_v = ab.declare("qkv.video", &[rows_v, 3 * hd], f32_);
+        let qkv_a = ab.declare("qkv.action", &[rows_a, 3 * hd], f32_);
+        let q_c = ab.declare("q.condition", &[b * g.tc, hd], f32_);
+        let attn_o = ab.declare("attn.out", &[rows_v.max(b * g.tc) + rows_a, hd], f32_);
+        let ffn_v = ab.declare("ffn.video", &[big_v, cfg.video.ffn_dim], f32_);
+        let ffn_a = ab.declare("ffn.action", &[rows_a, cfg.action.ffn_dim], f32_);
+        let cross_q = ab.declare("cross.q", &[big_v, hd], f32_);
+        let cross_o = ab.declare("cross.out", &[big_v, hd], f32_);
+        let h_vl = ab.declare("h.vl", &[b * n, dvl], f32_);
+        let q_vl = ab.declare("q.vl", &[b * n, hd], f32_);
+        let o_vl = ab.declare("attn.vl", &[b * n, hd], f32_);
+        let tok = ab.declare("tokens", &[b * g.tf.max(g.tc), cpp], f32_);
+        let vhead = ab.declare("head.video", &[b * g.tf, cpp], f32_);
+        let ahead = ab.declare("head.action", &[b * g.chunk, adim], f32_);
         let t_emb = ab.declare(
             "time.emb",
             &[g.slots, cfg.video.freq_dim.max(cfg.action.freq_dim)],
             f32_,
-            0,
-            1,
         );
-        let t_hid = ab.declare("time.hidden", &[g.slots, dv.max(da)], f32_, 1, 2);
-        let t_silu = ab.declare("time.silu", &[g.slots, dv.max(da)], f32_, 2, 3);
-        let ctx_hid = ab.declare("text.hidden", &[b * g.lt.max(1), dv], f32_, 0, 1);
-        let ctx_emb = ab.declare("text.embedded", &[b * g.lt.max(1), dv], f32_, 1, 9);
-        let phase_mean = ab.declare("phase.mean", &[b, da], f32_, 0, 1);
+        let t_hid = ab.declare("time.hidden", &[g.slots, dv.max(da)], f32_);
+        let t_silu = ab.declare("time.silu", &[g.slots, dv.max(da)], f32_);
+        let ctx_hid = ab.declare("text.hidden", &[b * g.lt.max(1), dv], f32_);
+        let ctx_emb = ab.declare("text.embedded", &[b * g.lt.max(1), dv], f32_);
+        let phase_mean = ab.declare("phase.mean", &[b, da], f32_);
         let phd = cfg.action.phase_head_dim.max(1);
-        let phase_hid = ab.declare("phase.hidden", &[b, phd], f32_, 1, 2);
-        let arena = ab.build(ctx, "plan")?;
+        let phase_hid = ab.declare("phase.hidden", &[b, phd], f32_);
+        let arena = ab.build(ctx, "plan", live)?;
         let t = |x: Temp| arena.get(x).clone();
         let (h_v, h_a, qkv_v, qkv_a, q_c, attn_o) =
             (t(h_v), t(h_a), t(qkv_v), t(qkv_a), t(q_c), t(attn_o));

@@ -1,0 +1,492 @@
+//! The GPU graph executor against the reference fixtures (through the real
+//! `ewam infer` binary) and against the CPU reference model across a sweep
+//! of shapes, head dims, batch sizes, both condition modes, cross-attention,
+//! weight dtypes, both RTC modes, interventions and telemetry; the caches
+//! against recomputation; determinism; and bad input at the plan and CLI.
+
+mod common;
+#[path = "support/mod.rs"]
+mod support;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use ewam::call::{CallOptions, Intervention, Outputs};
+use ewam::flow::{Rtc, RtcMode};
+use ewam::graph::{Engine, PlanOptions};
+use ewam::io::{read_arrays, Inputs, RtcInputs};
+use ewam::kernels::rng::SplitMix64;
+use ewam::kernels::tolerance::rel_l2;
+use ewam::kernels::Dtype;
+use ewam::model::{ActionRope, ConditionAttention, Config, WeightFile, Weights};
+use ewam::Context;
+
+/// SPEC's bar for the fixtures and for GPU vs CPU in f32.
+const REL_L2: f64 = 1e-4;
+
+fn exe() -> &'static str {
+    env!("CARGO_BIN_EXE_ewam")
+}
+
+fn f32_array(path: &Path, name: &str) -> Vec<f32> {
+    let a = read_arrays(path).unwrap();
+    a.get(name)
+        .unwrap_or_else(|| panic!("{} has no `{name}`", path.display()))
+        .as_f32()
+        .unwrap()
+        .to_vec()
+}
+
+/// `ewam infer --steps 5 --attention-allocation` (plus each case's RTC flags)
+/// on the five fixtures computed by an independent float64 implementation.
+#[test]
+fn infer_matches_every_reference_fixture() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let dir = support::scratch("infer_fixtures");
+    for case in support::CASES {
+        let out = dir.join(format!("{case}.safetensors"));
+        let mut cmd = Command::new(exe());
+        cmd.args([
+            "infer",
+            "--steps",
+            "5",
+            "--attention-allocation",
+            "--weights",
+        ])
+        .arg(support::fixture(case, "model"))
+        .arg("--inputs")
+        .arg(support::fixture(case, "inputs"))
+        .arg("--out")
+        .arg(&out);
+        match *case {
+            "tiny-rtc-inpaint" => {
+                cmd.args(["--rtc", "inpaint", "--rtc-horizon", "5"]);
+            }
+            "tiny-rtc-guided" => {
+                cmd.args(["--rtc", "guided", "--rtc-horizon", "5", "--rtc-beta", "5"]);
+            }
+            _ => {}
+        }
+        let st = cmd.output().unwrap();
+        assert!(
+            st.status.success(),
+            "{case}: {}",
+            String::from_utf8_lossy(&st.stderr)
+        );
+        let expected = support::fixture(case, "expected");
+        for name in [
+            "action",
+            "video.future_latent",
+            "phase",
+            "attention.allocation",
+        ] {
+            let e = rel_l2(&f32_array(&out, name), &f32_array(&expected, name));
+            eprintln!("{case:<18} {name:<22} rel L2 {e:.2e}");
+            assert!(e < REL_L2, "{case}: `{name}` rel L2 {e:.3e}");
+        }
+    }
+}
+
+/// A model variant of the sweep.
+struct Variant {
+    name: &'static str,
+    cfg: Config,
+    dtype: Dtype,
+    batch: usize,
+    vl_tokens: usize,
+    call: CallOptions,
+    seed: u64,
+}
+
+fn tiny() -> Config {
+    Config::tiny()
+}
+
+fn variants() -> Vec<Variant> {
+    let mut v = Vec::new();
+    let opts = |steps, telemetry| CallOptions {
+        steps,
+        telemetry,
+        ..Default::default()
+    };
+    v.push(Variant {
+        name: "isolated b1 f32",
+        cfg: tiny(),
+        dtype: Dtype::F32,
+        batch: 1,
+        vl_tokens: 9,
+        call: opts(3, true),
+        seed: 1,
+    });
+    let mut full = tiny();
+    full.video.condition_attention = ConditionAttention::Full;
+    v.push(Variant {
+        name: "full b3 bf16 interventions",
+        cfg: full.clone(),
+        dtype: Dtype::BF16,
+        batch: 3,
+        vl_tokens: 11,
+        call: CallOptions {
+            interventions: vec![
+                Intervention::parse("future@0-1", 3).unwrap(),
+                Intervention::parse("vl_image,condition@2", 3).unwrap(),
+            ],
+            ..opts(3, true)
+        },
+        seed: 2,
+    });
+    let mut cross = tiny();
+    cross.video.cross_attn = true;
+    v.push(Variant {
+        name: "isolated cross b2 f16",
+        cfg: cross.clone(),
+        dtype: Dtype::F16,
+        batch: 2,
+        vl_tokens: 6,
+        call: opts(2, true),
+        seed: 3,
+    });
+    let mut full_cross = full.clone();
+    full_cross.video.cross_attn = true;
+    v.push(Variant {
+        name: "full cross b3 inpaint",
+        cfg: full_cross,
+        dtype: Dtype::F32,
+        batch: 3,
+        vl_tokens: 8,
+        call: CallOptions {
+            rtc: Some(Rtc {
+                mode: RtcMode::Inpaint,
+                horizon: 4,
+                beta: 5.0,
+            }),
+            ..opts(3, true)
+        },
+        seed: 4,
+    });
+    // Other shapes: one 64-wide head, no registers, no action rope, a
+    // temporal patch of 2 over 2 condition frames; guided RTC.
+    let mut odd = tiny();
+    odd.heads = 1;
+    odd.head_dim = 64;
+    odd.action.registers = 0;
+    odd.action.rope = ActionRope::None;
+    odd.video.patch = [2, 2, 2];
+    odd.video.cond_frames = 2;
+    odd.video.future_frames = 2;
+    odd.video.latent_width = 4;
+    v.push(Variant {
+        name: "hd64 patch222 guided b2",
+        cfg: odd,
+        dtype: Dtype::F32,
+        batch: 2,
+        vl_tokens: 5,
+        call: CallOptions {
+            rtc: Some(Rtc {
+                mode: RtcMode::Guided,
+                horizon: 3,
+                beta: 2.0,
+            }),
+            ..opts(2, true)
+        },
+        seed: 5,
+    });
+    // head_dim 128 (the paper's), 4 layers over 2 source layers, more
+    // tokens than one attention tile everywhere.
+    let mut hd128 = tiny();
+    hd128.heads = 1;
+    hd128.head_dim = 128;
+    hd128.layers = 4;
+    hd128.vl.layer_map = vec![0, 1, 1, 0];
+    hd128.video.latent_height = 8;
+    hd128.video.latent_width = 10;
+    hd128.action.phase_head_dim = 0;
+    v.push(Variant {
+        name: "hd128 4 layers b1 bf16",
+        cfg: hd128,
+        dtype: Dtype::BF16,
+        batch: 1,
+        vl_tokens: 37,
+        call: opts(2, true),
+        seed: 6,
+    });
+    v
+}
+
+/// Random weights of `cfg` in `dtype`, written to a scratch file.
+fn weights_file(dir: &Path, name: &str, cfg: &Config, dtype: Dtype, seed: u64) -> PathBuf {
+    let path = dir.join(format!("{}.safetensors", name.replace(' ', "_")));
+    ewam::model::init_weights(cfg, seed, dtype, &path, false).unwrap();
+    path
+}
+
+/// Synthetic inputs with RTC arrays when the call asks for them.
+fn inputs_for(v: &Variant) -> Inputs {
+    let mut inp = Inputs::synthetic(&v.cfg, v.batch, v.vl_tokens, v.seed);
+    if v.call.rtc.is_some() {
+        let mut rng = SplitMix64::new(v.seed + 100);
+        let n = v.batch * v.cfg.action.chunk * v.cfg.action.action_dim;
+        inp.rtc = Some(RtcInputs {
+            prefix: rng.normals(n),
+            delay: (0..v.batch).map(|b| (b + 2) % v.cfg.action.chunk).collect(),
+        });
+    }
+    inp
+}
+
+fn compare(tag: &str, g: &Outputs, c: &Outputs) {
+    let pairs = [
+        ("action", &g.action, &c.action),
+        ("video.future_latent", &g.future_latent, &c.future_latent),
+        ("phase", &g.phase, &c.phase),
+    ];
+    for (name, a, b) in pairs {
+        let e = rel_l2(a, b);
+        assert!(e < REL_L2, "{tag}: `{name}` GPU vs CPU rel L2 {e:.3e}");
+    }
+    let (ga, ca) = (
+        g.allocation.as_ref().unwrap(),
+        c.allocation.as_ref().unwrap(),
+    );
+    let e = rel_l2(ga, ca);
+    assert!(e < REL_L2, "{tag}: allocation GPU vs CPU rel L2 {e:.3e}");
+    eprintln!(
+        "{tag:<32} action {:.1e} video {:.1e} phase {:.1e} allocation {e:.1e}",
+        rel_l2(&g.action, &c.action),
+        rel_l2(&g.future_latent, &c.future_latent),
+        rel_l2(&g.phase, &c.phase)
+    );
+}
+
+#[test]
+fn gpu_matches_cpu_reference_across_the_sweep() {
+    let Some(_) = common::ctx() else { return };
+    let dir = support::scratch("gpu_vs_cpu");
+    for v in variants() {
+        let path = weights_file(&dir, v.name, &v.cfg, v.dtype, v.seed);
+        let file = WeightFile::open(&path).unwrap();
+        let engine = Engine::new(Context::new().unwrap(), &file, false).unwrap();
+        let inputs = inputs_for(&v);
+        let gpu = engine
+            .run(&inputs, &v.call)
+            .unwrap_or_else(|e| panic!("{}: {e}", v.name));
+        let cpu =
+            ewam::reference::policy_call(&Weights::from_file(&file).unwrap(), &inputs, &v.call)
+                .unwrap();
+        compare(v.name, &gpu, &cpu);
+        // Telemetry: every (sample, step, block) sums to 1, hidden sources get 0.
+        let a = gpu.allocation.as_ref().unwrap();
+        let layers = v.cfg.layers;
+        for (i, row) in a.chunks_exact(5).enumerate() {
+            let s: f32 = row.iter().sum();
+            assert!(
+                (s - 1.0).abs() < 1e-4,
+                "{}: allocation row {i} sums to {s}",
+                v.name
+            );
+            let block = i % layers;
+            let hidden = ewam::call::hidden_sources(&v.call.interventions, block);
+            for (src, &h) in hidden.iter().enumerate() {
+                if h {
+                    assert_eq!(
+                        row[src], 0.0,
+                        "{}: hidden source {src} has mass in block {block}",
+                        v.name
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// The per-call K/V caches (VL, text, isolated condition) give what
+/// recomputing those rows at every step gives.
+#[test]
+fn cached_call_equals_recomputing_every_step() {
+    let Some(_) = common::ctx() else { return };
+    let dir = support::scratch("cache");
+    let mut cfg = tiny();
+    cfg.video.cross_attn = true;
+    let path = weights_file(&dir, "cache", &cfg, Dtype::F32, 7);
+    let file = WeightFile::open(&path).unwrap();
+    let engine = Engine::new(Context::new().unwrap(), &file, false).unwrap();
+    let inputs = Inputs::synthetic(&cfg, 2, 7, 7);
+    let call = CallOptions {
+        steps: 3,
+        telemetry: true,
+        ..Default::default()
+    };
+    let (cached, _) = engine
+        .run_with(&inputs, &call, PlanOptions { recompute: false })
+        .unwrap();
+    let (recomputed, _) = engine
+        .run_with(&inputs, &call, PlanOptions { recompute: true })
+        .unwrap();
+    assert_eq!(cached, recomputed, "cached and recomputed calls differ");
+    let plan = engine
+        .plan(
+            engine.shape_for(&inputs, &call),
+            PlanOptions { recompute: true },
+        )
+        .unwrap();
+    let cached_plan = engine
+        .plan(engine.shape_for(&inputs, &call), PlanOptions::default())
+        .unwrap();
+    assert!(
+        plan.dispatch_counts().1 > cached_plan.dispatch_counts().1,
+        "recompute mode must do more per step"
+    );
+}
+
+/// Same inputs, seed and adapter: bit-identical outputs, also from a fresh engine.
+#[test]
+fn calls_are_bit_identical_run_to_run() {
+    let Some(_) = common::ctx() else { return };
+    let dir = support::scratch("determinism");
+    let path = weights_file(&dir, "det", &tiny(), Dtype::BF16, 8);
+    let file = WeightFile::open(&path).unwrap();
+    let inputs = Inputs::synthetic(&tiny(), 3, 9, 8);
+    let call = CallOptions {
+        steps: 4,
+        telemetry: true,
+        ..Default::default()
+    };
+    let engine = Engine::new(Context::new().unwrap(), &file, false).unwrap();
+    let a = engine.run(&inputs, &call).unwrap();
+    let b = engine.run(&inputs, &call).unwrap();
+    let c = Engine::new(Context::new().unwrap(), &file, false)
+        .unwrap()
+        .run(&inputs, &call)
+        .unwrap();
+    assert_eq!(a, b, "two calls on one plan differ");
+    assert_eq!(a, c, "a fresh engine differs");
+}
+
+#[test]
+fn plan_rejects_inputs_it_was_not_built_for() {
+    let Some(_) = common::ctx() else { return };
+    let file = WeightFile::open(support::fixture("tiny-isolated", "model")).unwrap();
+    let engine = Engine::new(Context::new().unwrap(), &file, false).unwrap();
+    let cfg = engine.config().clone();
+    let call = CallOptions {
+        steps: 2,
+        ..Default::default()
+    };
+    let inputs = Inputs::synthetic(&cfg, 2, 9, 1);
+    let plan = engine
+        .plan(engine.shape_for(&inputs, &call), PlanOptions::default())
+        .unwrap();
+    let other = Inputs::synthetic(&cfg, 3, 9, 1);
+    let e = plan
+        .run(&engine.ctx, &other, &call)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("batch") && e.contains('3'), "{e}");
+    let longer = Inputs::synthetic(&cfg, 2, 12, 1);
+    let e = plan
+        .run(&engine.ctx, &longer, &call)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("vl.hidden") && e.contains("12"), "{e}");
+    let many = CallOptions {
+        steps: 100,
+        ..Default::default()
+    };
+    let e = plan
+        .run(&engine.ctx, &inputs, &many)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("--steps") && e.contains("100"), "{e}");
+}
+
+/// Bad files and inputs at the CLI: a clear error, non-zero exit, and
+/// nothing written to the output path.
+#[test]
+fn cli_errors_write_nothing() {
+    let Some(_) = common::ctx() else { return };
+    let dir = support::scratch("cli_errors");
+    let out = dir.join("out.safetensors");
+    let truncated = dir.join("truncated.safetensors");
+    let bytes = std::fs::read(support::fixture("tiny-isolated", "model")).unwrap();
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    let garbage = dir.join("garbage.safetensors");
+    std::fs::write(&garbage, b"not a safetensors file at all").unwrap();
+    let nan_inputs = support::edited(
+        "tiny-isolated",
+        "inputs",
+        &dir,
+        "nan.safetensors",
+        |h, data| {
+            let off = h["video.cond_latent"]["data_offsets"][0].as_u64().unwrap() as usize;
+            data[off..off + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+        },
+    );
+    let good_w = support::fixture("tiny-isolated", "model");
+    let good_i = support::fixture("tiny-isolated", "inputs");
+    let cases: Vec<(&str, PathBuf, PathBuf, Vec<&str>, &str)> = vec![
+        (
+            "truncated weights",
+            truncated,
+            good_i.clone(),
+            vec![],
+            "truncated",
+        ),
+        (
+            "not safetensors",
+            garbage,
+            good_i.clone(),
+            vec![],
+            "garbage.safetensors",
+        ),
+        (
+            "NaN input",
+            good_w.clone(),
+            nan_inputs,
+            vec![],
+            "video.cond_latent",
+        ),
+        (
+            "unknown source",
+            good_w.clone(),
+            good_i.clone(),
+            vec!["--intervene", "pixels@0-1"],
+            "pixels",
+        ),
+        (
+            "block range",
+            good_w.clone(),
+            good_i.clone(),
+            vec!["--intervene", "future@0-9"],
+            "0-9",
+        ),
+        (
+            "rtc without prefix",
+            good_w,
+            good_i,
+            vec!["--rtc", "inpaint", "--rtc-horizon", "4"],
+            "rtc",
+        ),
+    ];
+    for (what, w, i, extra, needle) in cases {
+        let st = Command::new(exe())
+            .arg("infer")
+            .arg("--weights")
+            .arg(&w)
+            .arg("--inputs")
+            .arg(&i)
+            .arg("--out")
+            .arg(&out)
+            .args(&extra)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&st.stderr);
+        assert!(!st.status.success(), "{what}: exit code 0");
+        assert!(
+            err.contains(needle),
+            "{what}: stderr {err:?} should mention {needle:?}"
+        );
+        assert!(!out.exists(), "{what}: wrote {}", out.display());
+    }
+}

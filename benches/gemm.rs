@@ -8,7 +8,7 @@
 //! minutes there); `EWAM_BENCH_FULL=1` runs everything. The CPU reference is
 //! timed only up to 2 GFLOP per call.
 //!
-//! `cargo bench --bench gemm` (criterion filters work: `-- 21x`).
+//! `cargo bench --bench gemm` (a criterion filter selects shapes: `-- '21x|384x'`).
 
 use std::time::{Duration, Instant};
 
@@ -68,9 +68,11 @@ fn main() {
     let adapter = ctx.describe();
     let mut table = Vec::new();
     let mut rng = SplitMix64::new(5);
+    // The criterion filter (a regex); `a|b` alternatives are honoured here too.
     let filters: Vec<String> = std::env::args()
         .skip(1)
         .filter(|a| !a.starts_with('-'))
+        .flat_map(|a| a.split('|').map(str::to_string).collect::<Vec<_>>())
         .collect();
     for s in shapes(ctx.is_software()) {
         let (m, n, k) = (s.m, s.n, s.k);
@@ -100,7 +102,7 @@ fn main() {
                 b.iter(|| ctx.run("gemm", &d).expect("gemm"))
             });
             let best = min_time(|| ctx.run("gemm", &d).expect("gemm"), 3);
-            row.push(format!("{} {:.2}", dt, flops / best / 1e9));
+            row.push(format!("{:.2}", flops / best / 1e9));
             if dt == Dtype::F32 {
                 row.push(format!("{strategy:?}").chars().take(24).collect());
             }

@@ -18,7 +18,7 @@
 //! heads divided by `rows * heads`.
 //!
 //! Interventions act on action query tiles only: a hide mask (bit per
-//! source) drops those key tiles; an injected source reads its K/V from slot
+//! source) drops those key tiles; injected sources read their K/V from slot
 //! 4 (`[rows, 2, heads*head_dim]` per step) instead of the live buffers.
 
 use std::collections::BTreeMap;
@@ -482,7 +482,7 @@ pub struct Params {
     n_qtiles: u32,
     scale: f32,
     hide_mask: u32,
-    inject_source: u32,
+    inject_mask: u32,
     inject_base: u32,
     inject_step_stride: u32,
     inject_ld: u32,
@@ -503,8 +503,10 @@ impl Params {
 /// Injected K/V read by action queries for one source.
 #[derive(Debug, Clone, Copy)]
 pub struct Inject {
-    pub source: Source,
-    /// Element base within slot 4, elements between steps, elements per row.
+    /// Sources read from slot 4 ([`Source::bit`]s).
+    pub sources: u32,
+    /// Element base within slot 4 of the K of row 0 (V follows K at
+    /// `heads * head_dim`), elements between steps, elements per row.
     pub base: usize,
     pub step_stride: usize,
     pub ld: usize,
@@ -563,7 +565,7 @@ pub fn attention_params(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Params> 
         n_qtiles: a.n_qtiles as u32,
         scale: 1.0 / (a.head_dim as f32).sqrt(),
         hide_mask: a.hide_mask,
-        inject_source: a.inject.map_or(NONE, |i| i.source as u32),
+        inject_mask: a.inject.map_or(0, |i| i.sources),
         inject_base: a.inject.map_or(0, |i| i.base as u32),
         inject_step_stride: a.inject.map_or(0, |i| i.step_stride as u32),
         inject_ld: a.inject.map_or(0, |i| i.ld as u32),
@@ -738,7 +740,9 @@ pub fn attention_cpu(
             }
             for j in 0..k.rows {
                 match inject {
-                    Some(inj) if q.action && k.source == Some(inj.source) => {
+                    Some(inj)
+                        if q.action && k.source.is_some_and(|s| inj.sources & s.bit() != 0) =>
+                    {
                         let b = inj.base + step * inj.step_stride + (k.inject_row0 + j) * inj.ld;
                         keys.push((4, b, b + width, k.source));
                     }

@@ -20,7 +20,8 @@
 //
 // Interventions: query tiles flagged as action queries skip key tiles whose
 // source bit is set in p.hide_mask, and read key tiles of source
-// p.inject_source from slot 4 (injected K/V) instead.
+// a source whose bit is set in p.inject_mask from slot 4 (injected K/V)
+// instead.
 
 override D: u32 = 64u;          // head_dim, multiple of 8, <= 128
 override KV_F16: bool = false;  // K/V slots stored as packed f16
@@ -39,7 +40,7 @@ struct Params {
     n_qtiles: u32,
     scale: f32,
     hide_mask: u32,
-    inject_source: u32,      // NONE when no injection
+    inject_mask: u32,        // bit per source read from slot 4; 0 = none
     inject_base: u32,        // element base of the injected K/V in slot 4
     inject_step_stride: u32, // elements between steps of the injected K/V
     inject_ld: u32,          // elements per injected row (K then V: 2 * heads * D)
@@ -155,7 +156,7 @@ fn attention(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid
         // Uniform across the workgroup: the same decision in every thread.
         if (is_action && source < 5u && ((p.hide_mask >> source) & 1u) != 0u) { continue; }
         var f16 = KV_F16;
-        if (is_action && source == p.inject_source) {
+        if (is_action && source < 5u && ((p.inject_mask >> source) & 1u) != 0u) {
             k_slot = 4u;
             k_ld = p.inject_ld;
             k_base = p.inject_base + step[0] * p.inject_step_stride + inj_row * k_ld;

@@ -120,6 +120,101 @@ pub fn hidden_sources(interventions: &[Intervention], block: usize) -> [bool; 5]
     h
 }
 
+/// A stream whose post-rope K/V can be captured and injected (SPEC section 8).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KvSource {
+    Condition,
+    Future,
+    Action,
+    /// The VL stream (text and image tokens).
+    Vl,
+}
+
+impl KvSource {
+    pub fn parse(s: &str) -> Option<KvSource> {
+        Some(match s {
+            "condition" => KvSource::Condition,
+            "future" => KvSource::Future,
+            "action" => KvSource::Action,
+            "vl" => KvSource::Vl,
+            _ => return None,
+        })
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            KvSource::Condition => "condition",
+            KvSource::Future => "future",
+            KvSource::Action => "action",
+            KvSource::Vl => "vl",
+        }
+    }
+
+    /// The telemetry sources whose keys come from this stream.
+    pub fn sources(self) -> &'static [Source] {
+        match self {
+            KvSource::Condition => &[Source::Condition],
+            KvSource::Future => &[Source::Future],
+            KvSource::Action => &[Source::Action],
+            KvSource::Vl => &[Source::VlText, Source::VlImage],
+        }
+    }
+}
+
+/// Which K/V to capture: a stream in blocks `first_block..=last_block`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct KvCapture {
+    pub source: KvSource,
+    pub first_block: usize,
+    pub last_block: usize,
+}
+
+impl KvCapture {
+    /// Parse `SOURCE@FIRST-LAST` (sources condition, future, action, vl).
+    pub fn parse(spec: &str, layers: usize, arg: &str) -> Result<KvCapture> {
+        let bad = |m: String| Error::arg(arg, spec, m);
+        let (name, range) = spec
+            .split_once('@')
+            .ok_or_else(|| bad("expected SOURCE@FIRST-LAST, e.g. future@10-19".into()))?;
+        let source = KvSource::parse(name.trim()).ok_or_else(|| {
+            bad(format!(
+                "unknown source `{name}`; expected condition, future, action or vl"
+            ))
+        })?;
+        let i = Intervention::parse(&format!("action@{range}"), layers).map_err(|_| {
+            bad(format!(
+                "block range `{range}` is not within the model's blocks 0-{}",
+                layers.saturating_sub(1)
+            ))
+        })?;
+        Ok(KvCapture {
+            source,
+            first_block: i.first_block,
+            last_block: i.last_block,
+        })
+    }
+
+    pub fn blocks(&self) -> usize {
+        self.last_block + 1 - self.first_block
+    }
+}
+
+/// Captured post-rope K/V, in the live layout of its stream so that it can be
+/// injected back: `data [steps, blocks, rows, ld]` where row r holds K at
+/// elements `k_offset..k_offset + heads*head_dim` and V right after it.
+/// Streams computed once per call (VL, the isolated condition frame) have
+/// `steps == 1` and are read at every step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KvData {
+    pub capture: KvCapture,
+    pub per_step: bool,
+    pub steps: usize,
+    pub rows: usize,
+    pub ld: usize,
+    pub k_offset: usize,
+    pub data: Vec<f32>,
+}
+
 /// Options of one policy call.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CallOptions {
@@ -129,6 +224,11 @@ pub struct CallOptions {
     pub telemetry: bool,
     pub interventions: Vec<Intervention>,
     pub rtc: Option<Rtc>,
+    /// Return the post-rope K/V of a stream in a block range at every step.
+    pub capture: Option<KvCapture>,
+    /// Let action queries read these K/V (from another call) instead of the
+    /// live ones, in the captured blocks.
+    pub inject: Option<std::sync::Arc<KvData>>,
 }
 
 impl Default for CallOptions {
@@ -138,6 +238,8 @@ impl Default for CallOptions {
             telemetry: false,
             interventions: Vec::new(),
             rtc: None,
+            capture: None,
+            inject: None,
         }
     }
 }
@@ -153,6 +255,39 @@ impl CallOptions {
         }
         if let Some(r) = &self.rtc {
             r.validate(cfg.action.chunk)?;
+        }
+        for (arg, c) in [
+            ("--capture", self.capture),
+            ("--inject", self.inject.as_ref().map(|k| k.capture)),
+        ] {
+            if let Some(c) = c {
+                if c.first_block > c.last_block || c.last_block >= cfg.layers {
+                    return Err(Error::arg(
+                        "call",
+                        arg,
+                        format!(
+                            "blocks {}-{} outside the model's 0-{}",
+                            c.first_block,
+                            c.last_block,
+                            cfg.layers - 1
+                        ),
+                    ));
+                }
+            }
+        }
+        if let Some(k) = &self.inject {
+            if k.per_step && k.steps < self.steps {
+                return Err(Error::arg(
+                    "call",
+                    "--inject",
+                    format!(
+                        "holds {} steps of {} K/V, the call runs {}",
+                        k.steps,
+                        k.capture.source.name(),
+                        self.steps
+                    ),
+                ));
+            }
         }
         Ok(())
     }
@@ -171,6 +306,8 @@ pub struct Outputs {
     pub phase: Vec<f32>,
     /// `[B, steps, layers, 5]` when telemetry was asked for.
     pub allocation: Option<Vec<f32>>,
+    /// The captured K/V when `CallOptions::capture` asked for it.
+    pub captured: Option<KvData>,
 }
 
 #[cfg(test)]

@@ -157,6 +157,7 @@ impl InferArgs {
             telemetry: self.attention_allocation,
             interventions,
             rtc,
+            ..Default::default()
         };
         call.validate(cfg)?;
         Ok(call)

@@ -757,3 +757,94 @@ impl Outputs {
         write_arrays(path, &self.to_arrays(cfg), &meta)
     }
 }
+
+/// Metadata key of a K/V capture file's layout.
+pub const CAPTURE_KEY: &str = "ewam.capture";
+
+impl crate::call::KvData {
+    /// Write the capture as safetensors: array `kv [blocks, steps, rows, ld]`,
+    /// metadata `ewam.capture` (layout) and `ewam.config` (the model's config,
+    /// checked on injection).
+    pub fn write(&self, path: &Path, cfg: &Config) -> Result<()> {
+        let slices = if self.per_step { self.steps } else { 1 };
+        let blocks = self.capture.blocks();
+        let mut arrays = Arrays::new();
+        arrays.insert(
+            "kv".into(),
+            Array::f32(&[blocks, slices, self.rows, self.ld], self.data.clone()),
+        );
+        let layout = serde_json::json!({
+            "source": self.capture.source.name(),
+            "first_block": self.capture.first_block,
+            "last_block": self.capture.last_block,
+            "per_step": self.per_step,
+            "steps": self.steps,
+            "rows": self.rows,
+            "ld": self.ld,
+            "k_offset": self.k_offset,
+        });
+        let mut meta = BTreeMap::new();
+        meta.insert(CAPTURE_KEY.to_string(), layout.to_string());
+        meta.insert(crate::model::weights::CONFIG_KEY.to_string(), cfg.to_json());
+        write_arrays(path, &arrays, &meta)
+    }
+
+    /// Read a capture written by [`KvData::write`] for a model with config
+    /// `cfg`; a file from another config is an error naming `--inject`.
+    pub fn read(path: &Path, cfg: &Config) -> Result<crate::call::KvData> {
+        use crate::call::{KvCapture, KvData, KvSource};
+        let bad = |m: String| Error::arg("--inject", path.display().to_string(), m);
+        let (_, header) = stfile::read_header(path)?;
+        let layout = header.metadata.get(CAPTURE_KEY).ok_or_else(|| {
+            bad(format!(
+                "no `{CAPTURE_KEY}` metadata: not a K/V capture file"
+            ))
+        })?;
+        let their = header
+            .metadata
+            .get(crate::model::weights::CONFIG_KEY)
+            .ok_or_else(|| bad("no model config in the capture's metadata".into()))?;
+        match Config::from_json(their) {
+            Ok(c) if c == *cfg => {}
+            Ok(_) => return Err(bad("captured with a different model config".into())),
+            Err(e) => return Err(bad(format!("unreadable model config: {e}"))),
+        }
+        let v: serde_json::Value =
+            serde_json::from_str(layout).map_err(|e| bad(format!("bad `{CAPTURE_KEY}`: {e}")))?;
+        let num = |k: &str| {
+            v.get(k)
+                .and_then(|x| x.as_u64())
+                .map(|x| x as usize)
+                .ok_or_else(|| bad(format!("`{CAPTURE_KEY}` lacks `{k}`")))
+        };
+        let source = v
+            .get("source")
+            .and_then(|s| s.as_str())
+            .and_then(KvSource::parse)
+            .ok_or_else(|| bad(format!("`{CAPTURE_KEY}` has no valid `source`")))?;
+        let capture = KvCapture {
+            source,
+            first_block: num("first_block")?,
+            last_block: num("last_block")?,
+        };
+        let per_step = v
+            .get("per_step")
+            .and_then(|x| x.as_bool())
+            .ok_or_else(|| bad("no `per_step`".into()))?;
+        let arrays = read_arrays(path)?;
+        let data = arrays
+            .get("kv")
+            .and_then(|a| a.as_f32())
+            .ok_or_else(|| bad("no f32 array `kv`".into()))?
+            .to_vec();
+        Ok(KvData {
+            capture,
+            per_step,
+            steps: num("steps")?,
+            rows: num("rows")?,
+            ld: num("ld")?,
+            k_offset: num("k_offset")?,
+            data,
+        })
+    }
+}

@@ -948,6 +948,13 @@ pub fn policy_call(w: &Weights, inputs: &Inputs, opts: &CallOptions) -> Result<O
     let cfg = &w.config;
     opts.validate(cfg)?;
     inputs.check(cfg)?;
+    if opts.capture.is_some() || opts.inject.is_some() {
+        return Err(Error::arg(
+            "call",
+            "--capture/--inject",
+            "K/V capture and injection run on the GPU executor only",
+        ));
+    }
     if opts.rtc.is_some() && inputs.rtc.is_none() {
         return Err(missing_rtc_inputs());
     }
@@ -959,6 +966,7 @@ pub fn policy_call(w: &Weights, inputs: &Inputs, opts: &CallOptions) -> Result<O
         future_latent: Vec::with_capacity(inputs.batch * cfg.future_latent_len()),
         phase: Vec::with_capacity(inputs.batch),
         allocation: opts.telemetry.then(Vec::new),
+        captured: None,
     };
     for b in 0..inputs.batch {
         let s = model.sample(inputs, b, opts)?;

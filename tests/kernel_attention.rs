@@ -143,7 +143,7 @@ impl Scenario {
 
     fn inject(&self) -> Inject {
         Inject {
-            source: Source::Future,
+            sources: Source::Future.bit(),
             base: 0,
             step_stride: self.s.batch
                 * (self.s.cond + self.s.future)

@@ -490,3 +490,160 @@ fn cli_errors_write_nothing() {
         assert!(!out.exists(), "{what}: wrote {}", out.display());
     }
 }
+
+/// Capture then inject of a call's own K/V reproduces that call exactly, for
+/// every stream in both condition modes; K/V of another observation change
+/// the actions; K/V of another batch size are rejected by name.
+#[test]
+fn capture_then_inject_reproduces_the_call() {
+    use ewam::call::{KvCapture, KvSource};
+    use std::sync::Arc;
+    let Some(_) = common::ctx() else { return };
+    let dir = support::scratch("capture_inject");
+    for mode in [ConditionAttention::Isolated, ConditionAttention::Full] {
+        let mut cfg = tiny();
+        cfg.video.condition_attention = mode;
+        let path = weights_file(&dir, &format!("{mode:?}"), &cfg, Dtype::F32, 9);
+        let file = WeightFile::open(&path).unwrap();
+        let engine = Engine::new(Context::new().unwrap(), &file, false).unwrap();
+        let inputs = Inputs::synthetic(&cfg, 2, 8, 9);
+        let other = Inputs::synthetic(&cfg, 2, 8, 10);
+        for source in [
+            KvSource::Future,
+            KvSource::Condition,
+            KvSource::Action,
+            KvSource::Vl,
+        ] {
+            let tag = format!("{mode:?} {}", source.name());
+            let capture = KvCapture {
+                source,
+                first_block: 1,
+                last_block: 2,
+            };
+            let call = CallOptions {
+                steps: 3,
+                telemetry: true,
+                capture: Some(capture),
+                ..Default::default()
+            };
+            let base = engine.run(&inputs, &call).unwrap();
+            let kv = base
+                .captured
+                .clone()
+                .unwrap_or_else(|| panic!("{tag}: nothing captured"));
+            assert!(kv.data.iter().any(|&v| v != 0.0), "{tag}: captured zeros");
+            let inject = CallOptions {
+                steps: 3,
+                telemetry: true,
+                inject: Some(Arc::new(kv)),
+                ..Default::default()
+            };
+            let again = engine.run(&inputs, &inject).unwrap();
+            assert_eq!(
+                again.action, base.action,
+                "{tag}: own K/V changed the actions"
+            );
+            assert_eq!(
+                again.future_latent, base.future_latent,
+                "{tag}: own K/V changed the video"
+            );
+            assert_eq!(
+                again.allocation, base.allocation,
+                "{tag}: own K/V changed the allocation"
+            );
+            // Counterfactual: the other observation's K/V.
+            let foreign = engine.run(&other, &call).unwrap().captured.unwrap();
+            let swapped = CallOptions {
+                steps: 3,
+                inject: Some(Arc::new(foreign)),
+                ..Default::default()
+            };
+            let changed = engine.run(&inputs, &swapped).unwrap();
+            let d = rel_l2(&changed.action, &base.action);
+            assert!(
+                d > 1e-6,
+                "{tag}: foreign K/V left the actions unchanged ({d:.1e})"
+            );
+            eprintln!("{tag:<22} own K/V: identical; foreign K/V: action rel change {d:.3e}");
+        }
+        // Another batch size does not fit.
+        let cap = KvCapture {
+            source: KvSource::Future,
+            first_block: 0,
+            last_block: 0,
+        };
+        let kv = engine
+            .run(
+                &Inputs::synthetic(&cfg, 1, 8, 9),
+                &CallOptions {
+                    steps: 2,
+                    capture: Some(cap),
+                    ..Default::default()
+                },
+            )
+            .unwrap()
+            .captured
+            .unwrap();
+        let e = engine
+            .run(
+                &inputs,
+                &CallOptions {
+                    steps: 2,
+                    inject: Some(Arc::new(kv)),
+                    ..Default::default()
+                },
+            )
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--inject") && e.contains("rows"), "{e}");
+    }
+}
+
+/// A capture survives the file round trip; a file from another config is
+/// rejected naming `--inject`.
+#[test]
+fn capture_files_round_trip_and_check_the_config() {
+    use ewam::call::{KvCapture, KvData, KvSource};
+    let Some(_) = common::ctx() else { return };
+    let dir = support::scratch("capture_file");
+    let cfg = tiny();
+    let path = weights_file(&dir, "cf", &cfg, Dtype::F32, 11);
+    let engine = Engine::new(
+        Context::new().unwrap(),
+        &WeightFile::open(&path).unwrap(),
+        false,
+    )
+    .unwrap();
+    let call = CallOptions {
+        steps: 2,
+        capture: Some(KvCapture {
+            source: KvSource::Future,
+            first_block: 0,
+            last_block: 1,
+        }),
+        ..Default::default()
+    };
+    let kv = engine
+        .run(&Inputs::synthetic(&cfg, 1, 5, 1), &call)
+        .unwrap()
+        .captured
+        .unwrap();
+    let file = dir.join("kv.safetensors");
+    kv.write(&file, &cfg).unwrap();
+    assert_eq!(KvData::read(&file, &cfg).unwrap(), kv);
+    let mut other = cfg.clone();
+    other.layers = 2;
+    other.vl.layer_map = vec![0, 1];
+    let e = KvData::read(&file, &other).unwrap_err().to_string();
+    assert!(
+        e.contains("--inject") && e.contains("different model config"),
+        "{e}"
+    );
+    let e = KvData::read(&support::fixture("tiny-isolated", "inputs"), &cfg)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("--inject") && e.contains("not a K/V capture"),
+        "{e}"
+    );
+}

@@ -68,6 +68,7 @@ fn reference_matches_every_fixture() {
             telemetry: true,
             interventions: vec![],
             rtc: rtc_of(case),
+            ..Default::default()
         };
         let out = policy_call(&w, &inputs, &opts).unwrap();
         for (name, e) in compare(case, &out.to_arrays(&w.config)) {
@@ -157,6 +158,7 @@ fn hiding_everything_but_action_gives_action_allocation_one() {
         telemetry: true,
         interventions: vec![all],
         rtc: None,
+        ..Default::default()
     };
     let out = policy_call(&w, &inputs, &opts).unwrap();
     let alloc = out.allocation.unwrap();

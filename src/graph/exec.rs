@@ -10,13 +10,15 @@
 
 use std::time::Instant;
 
-use ewam_kernels::attention::{joint_segments, TileList, Visibility};
+use ewam_kernels::attention::{
+    attention_gpu, joint_segments, AttentionArgs, Inject, TelemetryOut, TileList, Visibility,
+};
 use ewam_kernels::embed::time_pieces;
 use ewam_kernels::flow::rtc_soft_mask;
-use ewam_kernels::{Error, Gpu, Result};
+use ewam_kernels::{Dispatch, Error, Gpu, Result, Tensor};
 
 use super::plan::{joint_queries, joint_streams, write_tiles, Plan};
-use crate::call::{hidden_sources, CallOptions, Outputs};
+use crate::call::{hidden_sources, CallOptions, KvCapture, KvData, KvSource, Outputs};
 use crate::context::Context;
 use crate::flow::{sigmas, timestep, RtcMode};
 use crate::io::Inputs;
@@ -30,6 +32,40 @@ pub struct CallTiming {
     pub gpu_ms: f64,
     /// Reading the outputs back.
     pub readback_ms: f64,
+}
+
+/// Per-call additions to the recorded plan: K/V capture and injection.
+#[derive(Default)]
+pub(crate) struct Extras {
+    /// Step-list indices whose dispatch is replaced (attention with slot 4).
+    overrides: std::collections::HashMap<usize, Dispatch>,
+    capture: Option<CaptureRun>,
+    inject_buffer: Option<Tensor>,
+}
+
+pub(crate) struct CaptureRun {
+    capture: KvCapture,
+    per_step: bool,
+    /// `[blocks, steps, rows, ld]`
+    buffer: Tensor,
+    /// The per-step source (one block's rows) copied after each captured block.
+    src: Tensor,
+    /// (step-list index after which to copy, block index within the capture).
+    after: Vec<(usize, usize)>,
+    /// Call-constant sources: the captured layers' caches.
+    caches: Vec<Tensor>,
+    rows: usize,
+    ld: usize,
+    k_offset: usize,
+}
+
+/// The hide mask of block `layer` under `interventions`.
+pub(crate) fn hidden_mask(interventions: &[crate::call::Intervention], layer: usize) -> u32 {
+    hidden_sources(interventions, layer)
+        .iter()
+        .enumerate()
+        .filter(|(_, &h)| h)
+        .fold(0u32, |m, (i, _)| m | 1 << i)
 }
 
 /// How finely to time a call.
@@ -140,11 +176,12 @@ impl Plan {
         let t0 = Instant::now();
         self.upload(ctx, inputs, call)?;
         let flow = self.flow_dispatch(ctx, call.rtc.as_ref())?;
+        let extras = self.extras(ctx, call)?;
         let t1 = Instant::now();
-
-        self.record_submit(ctx, call.steps, &flow, None)?;
+        self.record_submit(ctx, call.steps, &flow, &extras, None)?;
         let t2 = Instant::now();
-        let out = self.read_outputs(ctx, inputs, call)?;
+        let mut out = self.read_outputs(ctx, call)?;
+        out.captured = self.read_capture(ctx, call, &extras)?;
         let t3 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         Ok((
@@ -168,31 +205,43 @@ impl Plan {
         self.check_inputs(inputs, call)?;
         self.upload(ctx, inputs, call)?;
         let flow = self.flow_dispatch(ctx, call.rtc.as_ref())?;
+        let extras = self.extras(ctx, call)?;
         let features = ctx.features();
         let prof = if profile == Profile::Off {
-            self.record_submit(ctx, call.steps, &flow, None)?;
+            self.record_submit(ctx, call.steps, &flow, &extras, None)?;
             CallProfile::default()
         } else if features.contains(wgpu::Features::TIMESTAMP_QUERY) {
             let inside = profile == Profile::Dispatches
                 && features.contains(wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES);
             let mut p = CallProfile::default();
-            self.record_submit(ctx, call.steps, &flow, Some((&mut p, inside)))?;
+            self.record_submit(ctx, call.steps, &flow, &extras, Some((&mut p, inside)))?;
             p
         } else {
+            if call.capture.is_some() || call.inject.is_some() {
+                return Err(Error::arg(
+                    "profile",
+                    "--capture/--inject",
+                    "host-timed profiling runs plain calls only",
+                ));
+            }
             self.host_profile(ctx, call.steps, &flow)?
         };
-        let out = self.read_outputs(ctx, inputs, call)?;
+        let mut out = self.read_outputs(ctx, call)?;
+        out.captured = self.read_capture(ctx, call, &extras)?;
         Ok((out, prof))
     }
 
     /// Record once / steps / tail into one command buffer and submit it. With
     /// `timing`, write timestamps around every pass (and, when `inside`,
     /// around every dispatch of the once pass and step 0) and read them back.
+    /// `extras` substitutes injected attention dispatches and adds the K/V
+    /// capture copies (a step's pass is split after each captured block).
     fn record_submit(
         &self,
         ctx: &Context,
         steps: usize,
-        flow: &ewam_kernels::Dispatch,
+        flow: &Dispatch,
+        extras: &Extras,
         timing: Option<(&mut CallProfile, bool)>,
     ) -> Result<()> {
         let inside = timing.as_ref().is_some_and(|t| t.1);
@@ -218,40 +267,44 @@ impl Plan {
             )?),
             None => None,
         };
-        let tw = |pass: usize| {
+        // Timestamp writes of a (possibly split) pass: begin on its first
+        // part, end on its last.
+        let tw = |pass: usize, first: bool, last: bool| {
             qs.as_ref().map(|q| wgpu::ComputePassTimestampWrites {
                 query_set: q,
-                beginning_of_pass_write_index: Some(2 * pass as u32),
-                end_of_pass_write_index: Some(2 * pass as u32 + 1),
+                beginning_of_pass_write_index: first.then_some(2 * pass as u32),
+                end_of_pass_write_index: last.then_some(2 * pass as u32 + 1),
             })
         };
         let mut next_inside = 2 * passes as u32;
-        let mut enc = ctx.encoder("policy call");
-        let mut record = |pass: &mut wgpu::ComputePass<'_>,
-                          list: &mut dyn Iterator<Item = &ewam_kernels::Dispatch>,
-                          timed: bool| {
-            for d in list {
-                if timed {
-                    if let Some(q) = &qs {
-                        pass.write_timestamp(q, next_inside);
-                        next_inside += 1;
-                    }
-                }
-                d.record(pass);
-            }
-            if timed {
-                if let Some(q) = &qs {
-                    pass.write_timestamp(q, next_inside);
-                    next_inside += 1;
-                }
+        let mut stamp = |pass: &mut wgpu::ComputePass<'_>| {
+            if let Some(q) = &qs {
+                pass.write_timestamp(q, next_inside);
+                next_inside += 1;
             }
         };
+        let step_list: Vec<&Dispatch> = self
+            .step
+            .iter()
+            .enumerate()
+            .map(|(i, d)| extras.overrides.get(&i).unwrap_or(d))
+            .chain(std::iter::once(flow))
+            .collect();
+        let mut enc = ctx.encoder("policy call");
         {
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some("once"),
-                timestamp_writes: tw(0),
+                timestamp_writes: tw(0, true, true),
             });
-            record(&mut pass, &mut self.once.iter(), inside);
+            for d in &self.once {
+                if inside {
+                    stamp(&mut pass);
+                }
+                d.record(&mut pass);
+            }
+            if inside {
+                stamp(&mut pass);
+            }
         }
         for j in 0..steps {
             for c in &self.step_copies {
@@ -263,22 +316,70 @@ impl Plan {
                     c.bytes,
                 );
             }
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("step"),
-                timestamp_writes: tw(1 + j),
-            });
-            record(
-                &mut pass,
-                &mut self.step.iter().chain(std::iter::once(flow)),
-                inside && j == 0,
-            );
+            let timed = inside && j == 0;
+            let mut start = 0;
+            let cuts: Vec<usize> = extras
+                .capture
+                .as_ref()
+                .map_or(Vec::new(), |c| c.after.iter().map(|a| a.0 + 1).collect());
+            for (part, &end) in cuts
+                .iter()
+                .chain(std::iter::once(&step_list.len()))
+                .enumerate()
+            {
+                let first = part == 0;
+                let last = end == step_list.len();
+                {
+                    let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some("step"),
+                        timestamp_writes: tw(1 + j, first, last),
+                    });
+                    for d in &step_list[start..end] {
+                        if timed {
+                            stamp(&mut pass);
+                        }
+                        d.record(&mut pass);
+                    }
+                    if timed && last {
+                        stamp(&mut pass);
+                    }
+                }
+                if let (Some(c), false) = (&extras.capture, last) {
+                    let (_, bi) = c.after[part];
+                    let bytes = c.src.byte_size();
+                    let dst = c.buffer.offset + ((bi * steps + j) as u64) * bytes;
+                    enc.copy_buffer_to_buffer(
+                        &c.src.buffer,
+                        c.src.offset,
+                        &c.buffer.buffer,
+                        dst,
+                        bytes,
+                    );
+                }
+                start = end;
+            }
         }
         {
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some("tail"),
-                timestamp_writes: tw(steps + 1),
+                timestamp_writes: tw(steps + 1, true, true),
             });
-            record(&mut pass, &mut self.tail.iter(), false);
+            for d in &self.tail {
+                d.record(&mut pass);
+            }
+        }
+        // Call-constant sources: copy the cached K/V of the captured blocks.
+        if let Some(c) = &extras.capture {
+            for (bi, t) in c.caches.iter().enumerate() {
+                let bytes = t.byte_size();
+                enc.copy_buffer_to_buffer(
+                    &t.buffer,
+                    t.offset,
+                    &c.buffer.buffer,
+                    c.buffer.offset + bi as u64 * bytes,
+                    bytes,
+                );
+            }
         }
         let Some((prof, _)) = timing else {
             return ctx.submit_wait("policy call", enc);
@@ -313,14 +414,10 @@ impl Plan {
         prof.step_ms = (0..steps).map(|j| span(2 + 2 * j, 3 + 2 * j)).collect();
         prof.tail_ms = span(2 * (steps + 1), 2 * (steps + 1) + 1);
         if inside {
-            let base = 2 * passes;
-            let mut k = base;
+            let mut k = 2 * passes;
             for (list, is_step) in [
                 (self.once.iter().collect::<Vec<_>>(), false),
-                (
-                    self.step.iter().chain(std::iter::once(flow)).collect(),
-                    true,
-                ),
+                (step_list.clone(), true),
             ] {
                 for d in list {
                     prof.dispatches
@@ -331,6 +428,154 @@ impl Plan {
             }
         }
         Ok(())
+    }
+
+    /// Capture buffers and injected dispatches of one call.
+    fn extras(&self, ctx: &Context, call: &CallOptions) -> Result<Extras> {
+        let mut ex = Extras::default();
+        let g = self.geom();
+        let hd = g.hd;
+        let cs = &self.capture_src;
+        // Where a stream's K/V live: (per step, tensor of one block or the
+        // per-layer caches, rows, ld, k offset).
+        let layout = |src: KvSource| -> (bool, Option<&Tensor>, &[Tensor], usize, usize, usize) {
+            match src {
+                KvSource::Future => (true, Some(&cs.qkv_video), &[], g.b * g.tv, 3 * hd, hd),
+                KvSource::Condition if g.full => {
+                    (true, Some(&cs.qkv_video), &[], g.b * g.tv, 3 * hd, hd)
+                }
+                KvSource::Condition => (false, None, &cs.cond_cache, g.b * g.tc, 2 * hd, 0),
+                KvSource::Action => (true, Some(&cs.qkv_action), &[], g.b * g.ta, 3 * hd, hd),
+                KvSource::Vl => (false, None, &cs.vl_cache, g.b * g.n, 2 * hd, 0),
+            }
+        };
+        if let Some(cap) = call.capture {
+            let (per_step, live, caches, rows, ld, k_offset) = layout(cap.source);
+            let blocks = cap.blocks();
+            let slices = if per_step { call.steps } else { 1 };
+            let buffer = ctx.zeros(
+                "kv capture",
+                &[blocks, slices, rows, ld],
+                ewam_kernels::Dtype::F32,
+            )?;
+            let mut run = CaptureRun {
+                capture: cap,
+                per_step,
+                buffer,
+                src: live.cloned().unwrap_or_else(|| caches[0].clone()),
+                after: Vec::new(),
+                caches: Vec::new(),
+                rows,
+                ld,
+                k_offset,
+            };
+            if per_step {
+                for j in &self.joint {
+                    if (cap.first_block..=cap.last_block).contains(&j.layer) {
+                        run.after.push((j.index, j.layer - cap.first_block));
+                    }
+                }
+            } else {
+                run.caches = caches[cap.first_block..=cap.last_block].to_vec();
+            }
+            ex.capture = Some(run);
+        }
+        if let Some(kv) = &call.inject {
+            let (per_step, _, _, rows, ld, k_offset) = layout(kv.capture.source);
+            if kv.per_step != per_step || kv.rows != rows || kv.ld != ld || kv.k_offset != k_offset
+            {
+                return Err(Error::arg(
+                    "call",
+                    "--inject",
+                    format!(
+                        "captured {} K/V of {} rows x {} (per step: {}) do not fit this model and batch ({} rows x {}, per step: {per_step}): another config or token count",
+                        kv.capture.source.name(), kv.rows, kv.ld, kv.per_step, rows, ld
+                    ),
+                ));
+            }
+            let blocks = kv.capture.blocks();
+            let slices = if per_step { kv.steps } else { 1 };
+            if kv.data.len() != blocks * slices * rows * ld {
+                return Err(Error::arg(
+                    "call",
+                    "--inject",
+                    format!(
+                        "{} values for [{blocks}, {slices}, {rows}, {ld}]",
+                        kv.data.len()
+                    ),
+                ));
+            }
+            let buf = ctx.upload_f32("kv inject", &[kv.data.len()], &kv.data)?;
+            let mask = kv
+                .capture
+                .source
+                .sources()
+                .iter()
+                .fold(0u32, |m, s| m | s.bit());
+            let per_block = slices * rows * ld;
+            for j in &self.joint {
+                if !(kv.capture.first_block..=kv.capture.last_block).contains(&j.layer) {
+                    continue;
+                }
+                let bi = j.layer - kv.capture.first_block;
+                let slice = buf.slice(bi * per_block, &[per_block], "kv inject[block]")?;
+                let tel = TelemetryOut {
+                    buffer: &self.bufs.telemetry,
+                    base: j.tel_base,
+                    step_stride: cs.tel_per_step,
+                };
+                let args = AttentionArgs {
+                    label: &format!("blocks.{}.joint_attn(injected)", j.layer),
+                    heads: self.cfg.heads,
+                    head_dim: self.cfg.head_dim,
+                    slots: [
+                        j.slots[0].as_ref(),
+                        j.slots[1].as_ref(),
+                        j.slots[2].as_ref(),
+                        j.slots[3].as_ref(),
+                        Some(&slice),
+                    ],
+                    out: &cs.attn_out,
+                    qtiles: &self.tiles_joint.qt,
+                    ktiles: &self.tiles_joint.kt,
+                    n_qtiles: self.tiles_joint.q_cap,
+                    telemetry: Some(tel),
+                    step: Some(&self.bufs.cur_step),
+                    hide_mask: hidden_mask(&call.interventions, j.layer),
+                    inject: Some(Inject {
+                        sources: mask,
+                        base: k_offset,
+                        step_stride: if per_step { rows * ld } else { 0 },
+                        ld,
+                    }),
+                    kv_f16: false,
+                };
+                ex.overrides.insert(j.index, attention_gpu(ctx, &args)?);
+            }
+            ex.inject_buffer = Some(buf);
+        }
+        Ok(ex)
+    }
+
+    /// Read back the captured K/V.
+    fn read_capture(
+        &self,
+        ctx: &Context,
+        call: &CallOptions,
+        ex: &Extras,
+    ) -> Result<Option<KvData>> {
+        let Some(c) = &ex.capture else {
+            return Ok(None);
+        };
+        Ok(Some(KvData {
+            capture: c.capture,
+            per_step: c.per_step,
+            steps: if c.per_step { call.steps } else { 1 },
+            rows: c.rows,
+            ld: c.ld,
+            k_offset: c.k_offset,
+            data: ctx.download(&c.buffer)?,
+        }))
     }
 
     /// Profile by separate submissions timed on the host.
@@ -528,7 +773,7 @@ impl Plan {
         Ok(())
     }
 
-    fn read_outputs(&self, ctx: &Context, inp: &Inputs, call: &CallOptions) -> Result<Outputs> {
+    fn read_outputs(&self, ctx: &Context, call: &CallOptions) -> Result<Outputs> {
         let g = self.geom();
         let b = &self.bufs;
         let action = ctx.download(&b.x_action)?;
@@ -572,7 +817,7 @@ impl Plan {
         } else {
             None
         };
-        let _ = inp;
+
         Ok(Outputs {
             batch: g.b,
             steps: call.steps,
@@ -580,6 +825,7 @@ impl Plan {
             future_latent,
             phase,
             allocation,
+            captured: None,
         })
     }
 }

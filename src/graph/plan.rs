@@ -141,6 +141,23 @@ pub(crate) struct JointAttention {
     pub index: usize,
     pub layer: usize,
     pub params: attention::Params,
+    /// Slots 0-3 as bound (fresh video and action q/k/v, condition and VL
+    /// caches of this layer), to rebind with injected K/V in slot 4.
+    pub slots: [Option<Tensor>; 4],
+    pub tel_base: usize,
+}
+
+/// Tensors K/V capture copies from.
+#[derive(Debug)]
+pub(crate) struct CaptureSources {
+    /// Fresh fused q/k/v rows of the video and action streams (one block's).
+    pub qkv_video: Tensor,
+    pub qkv_action: Tensor,
+    /// Per-layer caches (empty when the mode has none).
+    pub cond_cache: Vec<Tensor>,
+    pub vl_cache: Vec<Tensor>,
+    pub attn_out: Tensor,
+    pub tel_per_step: usize,
 }
 
 /// Everything of one policy call on the device.
@@ -170,6 +187,7 @@ pub struct Plan {
     pub(crate) v_action: Tensor,
     pub arena: Arena,
     pub(crate) slot_len: SlotLens,
+    pub(crate) capture_src: CaptureSources,
     /// Device bytes: K/V caches, persistent activations and tables.
     pub cache_bytes: u64,
     pub persistent_bytes: u64,
@@ -1469,6 +1487,13 @@ impl Plan {
             joint.push(JointAttention {
                 index,
                 layer: l,
+                slots: [
+                    Some(qkv_v.clone()),
+                    Some(qkv_a.clone()),
+                    cond_cache.get(l).cloned(),
+                    Some(vl_kv.clone()),
+                ],
+                tel_base: l * tel_tiles * cfg.heads * 5,
                 params,
             });
             let o_video = attn_o.slice(0, &[rows_v, hd], "attn.out(video)")?;
@@ -1660,10 +1685,19 @@ impl Plan {
             cross_q: cross_q.numel(),
             cross_k: ctx_cache.first().map_or(0, |t| t.numel()),
         };
+        let capture_src = CaptureSources {
+            qkv_video: qkv_v.clone(),
+            qkv_action: qkv_a.clone(),
+            cond_cache: cond_cache.clone(),
+            vl_cache: vl_cache.clone(),
+            attn_out: attn_o.clone(),
+            tel_per_step,
+        };
         Ok(Plan {
             cfg,
             shape,
             slot_len,
+            capture_src,
             options,
             once: once_list,
             step: step_list,
@@ -1847,7 +1881,8 @@ pub(crate) fn joint_streams(
             image_mask: None,
             o_base: g.f0 * hd,
             o_ld: hd,
-            inject_row0: 0,
+            // Injected K/V mirror the live video rows: future rows start at f0.
+            inject_row0: g.f0,
             q_place: None,
         },
         Stream {

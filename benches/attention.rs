@@ -131,6 +131,7 @@ fn prepare(ctx: &Context, s: &Setup, gpu_slots: &[Tensor], queries: &[&str]) -> 
             hide_mask: 0,
             inject: None,
             kv_f16: false,
+            strategy: Default::default(),
         },
     )
     .expect("fused dispatch");

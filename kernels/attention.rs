@@ -520,6 +520,31 @@ pub struct TelemetryOut<'a> {
     pub step_stride: usize,
 }
 
+/// Which kernel runs the attention.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum AttentionStrategy {
+    /// `Subgroup` on software adapters that have subgroups, else `Tiled`.
+    #[default]
+    Auto,
+    /// `attention.wgsl`: 64 threads, K/V tiles staged in workgroup memory.
+    Tiled,
+    /// `attention_subgroup.wgsl`: one 8-lane subgroup, register broadcasts
+    /// (head_dim % 32 == 0).
+    Subgroup,
+}
+
+/// The strategy `Auto` resolves to on this adapter for this head dim.
+pub fn auto_strategy(gpu: &dyn Gpu, head_dim: usize) -> AttentionStrategy {
+    if gpu.adapter_info().device_type == wgpu::DeviceType::Cpu
+        && crate::gemm::subgroup_available(gpu)
+        && head_dim % 32 == 0
+    {
+        AttentionStrategy::Subgroup
+    } else {
+        AttentionStrategy::Tiled
+    }
+}
+
 /// Everything an attention launch needs. Slot 4 is the injection slot.
 #[derive(Debug, Clone)]
 pub struct AttentionArgs<'a> {
@@ -540,6 +565,7 @@ pub struct AttentionArgs<'a> {
     pub inject: Option<Inject>,
     /// K/V slots hold packed f16 (Q rows must then live in an f32 slot).
     pub kv_f16: bool,
+    pub strategy: AttentionStrategy,
 }
 
 /// The parameter block for `a` (rewrite it per call with
@@ -684,7 +710,31 @@ pub fn attention_gpu(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Dispatch> {
         sb.as_ref()
             .map_or_else(|| dummy.as_entire_binding(), |b| b.resource()),
     ));
-    let key = PipelineKey::new(&shaders::ATTENTION, "attention")
+    let strategy = match a.strategy {
+        AttentionStrategy::Auto => auto_strategy(gpu, d),
+        s => s,
+    };
+    let key = match strategy {
+        AttentionStrategy::Subgroup => {
+            if d % 32 != 0 {
+                return Err(Error::arg(
+                    &k,
+                    "strategy",
+                    format!("the subgroup kernel needs head_dim % 32 == 0, not {d}"),
+                ));
+            }
+            if !crate::gemm::subgroup_available(gpu) {
+                return Err(Error::MissingFeature {
+                    kernel: k,
+                    feature: "subgroups (at least 8 lanes)",
+                    adapter: gpu.adapter_info().name.clone(),
+                });
+            }
+            PipelineKey::new(&shaders::ATTENTION_SUBGROUP, "attention_subgroup")
+        }
+        _ => PipelineKey::new(&shaders::ATTENTION, "attention"),
+    };
+    let key = key
         .with("D", d as u32)
         .with("KV_F16", if a.kv_f16 { 1.0 } else { 0.0 })
         .with("TELEMETRY", if a.telemetry.is_some() { 1.0 } else { 0.0 });

@@ -24,6 +24,7 @@ shader!(GEMM, "gemm");
 shader!(GEMM_SUBGROUP, "gemm_subgroup");
 shader!(ATTENTION, "attention");
 shader!(ATTENTION_NAIVE, "attention_naive");
+shader!(ATTENTION_SUBGROUP, "attention_subgroup");
 shader!(NORM, "norm");
 shader!(ROPE, "rope");
 shader!(EMBED, "embed");
@@ -39,6 +40,7 @@ pub static ALL: &[&Shader] = &[
     &GEMM_SUBGROUP,
     &ATTENTION,
     &ATTENTION_NAIVE,
+    &ATTENTION_SUBGROUP,
     &NORM,
     &ROPE,
     &EMBED,

@@ -49,6 +49,39 @@ pub enum Command {
     },
     /// Run one policy call: inputs file in, outputs file out.
     Infer(InferArgs),
+    /// Chunk latency, per-step split, kernel families, FLOPs, memory.
+    Bench {
+        /// small or paper (random weights, cached like the demo's).
+        #[arg(long, default_value = "small", conflicts_with = "weights")]
+        preset: String,
+        /// Benchmark this weights file instead of a preset.
+        #[arg(long, value_name = "FILE")]
+        weights: Option<PathBuf>,
+        /// Flow steps, comma-separated.
+        #[arg(long, default_value = "5", value_delimiter = ',')]
+        steps: Vec<usize>,
+        /// Batch sizes, comma-separated.
+        #[arg(long, default_value = "1", value_delimiter = ',')]
+        batch: Vec<usize>,
+        /// Weight dtype of the preset (default: bf16 for paper, f32 otherwise).
+        #[arg(long)]
+        dtype: Option<String>,
+        /// Measured repetitions after the warm-up (min and median reported).
+        #[arg(long, default_value_t = 3)]
+        reps: usize,
+        /// VL tokens per sample of the synthetic observation.
+        #[arg(long, default_value_t = 192)]
+        vl_tokens: usize,
+        /// Also measure recomputing the cached rows every step.
+        #[arg(long)]
+        recompute: bool,
+        /// Write every figure as JSON.
+        #[arg(long, value_name = "FILE")]
+        json: Option<PathBuf>,
+        /// Where preset weights are cached (as for the demo).
+        #[arg(long, value_name = "DIR")]
+        cache: Option<PathBuf>,
+    },
     /// The demo: random `small` weights (cached on disk) and a synthetic
     /// observation through a 5-step call; prints the action chunk, the latency
     /// split and the attention allocation of the action queries by stage.
@@ -190,6 +223,79 @@ pub fn run(cli: Cli) -> Result<()> {
         } => init_weights(&preset, seed, &dtype, &out),
         Command::Infer(args) => infer(&choice, &args),
         Command::Demo { steps, cache, seed } => demo(&choice, steps, cache, seed),
+        Command::Bench {
+            preset,
+            weights,
+            steps,
+            batch,
+            dtype,
+            reps,
+            vl_tokens,
+            recompute,
+            json,
+            cache,
+        } => {
+            let dtype = match dtype {
+                Some(d) => Dtype::parse_weight(&d).map_err(|_| {
+                    Error::arg(
+                        "bench",
+                        "--dtype",
+                        format!("`{d}`: expected f32, f16 or bf16"),
+                    )
+                })?,
+                None if preset == "paper" => Dtype::BF16,
+                None => Dtype::F32,
+            };
+            if steps.contains(&0) || batch.contains(&0) {
+                return Err(Error::arg(
+                    "bench",
+                    "--steps/--batch",
+                    "every value must be >= 1",
+                ));
+            }
+            let path = match weights {
+                Some(w) => w,
+                None => {
+                    if !["small", "paper", "tiny"].contains(&preset.as_str()) {
+                        return Err(Error::arg(
+                            "bench",
+                            "--preset",
+                            format!("`{preset}`: expected small, paper or tiny"),
+                        ));
+                    }
+                    cached_weights(&cache_dir(cache), &preset, 0, dtype)?
+                }
+            };
+            let file = WeightFile::open(&path)?;
+            let wdtype = file
+                .tensors()
+                .iter()
+                .map(|t| t.dtype)
+                .max_by_key(|d| d.size())
+                .unwrap_or(Dtype::F32);
+            let engine = crate::graph::Engine::new(Context::with_choice(&choice)?, &file, true)?;
+            let opts = crate::bench::BenchOptions {
+                steps,
+                batches: batch,
+                reps,
+                vl_tokens,
+                recompute,
+                progress: true,
+            };
+            let mut report = crate::bench::run(&engine, &opts)?;
+            report.weights_dtype = wdtype.name().to_string();
+            print!("{}", crate::bench::render(&report));
+            if let Some(j) = json {
+                let text = serde_json::to_string_pretty(&report)
+                    .map_err(|e| Error::Internal(e.to_string()))?;
+                std::fs::write(&j, text).map_err(|source| Error::Io {
+                    path: j.clone(),
+                    source,
+                })?;
+                eprintln!("wrote {}", j.display());
+            }
+            Ok(())
+        }
     }
 }
 

@@ -12,6 +12,7 @@
 //! - [`cli`]: the `ewam` command line.
 
 pub mod analysis;
+pub mod bench;
 pub mod call;
 pub mod cli;
 pub mod context;

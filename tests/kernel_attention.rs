@@ -178,7 +178,9 @@ fn run_case(
         .map(|(i, v)| ctx.upload_f32(&format!("slot{i}"), &[v.len()], v).unwrap())
         .collect();
     let sentinel = vec![-7.0f32; sc.out_len];
-    let out = ctx.upload_f32("out", &[sc.out_len], &sentinel).unwrap();
+    let mut want = sentinel.clone();
+    let host: [&[f32]; 5] = std::array::from_fn(|i| &sc.slots[i][..]);
+    let tel_want = attention_cpu(host, segs, heads, d, hide_mask, inject, step, &mut want);
     let qt = ctx
         .upload_u32("qtiles", &[tl.qtiles.len().max(1)], &pad(&tl.qtiles))
         .unwrap();
@@ -186,51 +188,66 @@ fn run_case(
         .upload_u32("ktiles", &[tl.ktiles.len().max(1)], &pad(&tl.ktiles))
         .unwrap();
     let tel_len = tl.tel_len(heads).max(1);
-    let tel = ctx.zeros("tel", &[2 * tel_len], Dtype::F32).unwrap();
     let stepb = ctx.upload_u32("step", &[1], &[step as u32]).unwrap();
-    let args = AttentionArgs {
-        label,
-        heads,
-        head_dim: d,
-        slots: std::array::from_fn(|i| Some(&tensors[i])),
-        out: &out,
-        qtiles: &qt,
-        ktiles: &kt,
-        n_qtiles: tl.n_qtiles,
-        telemetry: Some(TelemetryOut {
-            buffer: &tel,
-            base: 0,
-            step_stride: tel_len,
-        }),
-        step: Some(&stepb),
-        hide_mask,
-        inject,
-        kv_f16: false,
-    };
-    let dispatch = attention_gpu(ctx, &args).unwrap_or_else(|e| panic!("{label}: {e}"));
-    ctx.run(label, &[dispatch]).unwrap();
-    let got = ctx.download(&out).unwrap();
-    let tel_all = ctx.download(&tel).unwrap();
-    let tel_got = tl.reduce_telemetry(&tel_all[step * tel_len..], heads);
-
-    let mut want = sentinel.clone();
-    let host: [&[f32]; 5] = std::array::from_fn(|i| &sc.slots[i][..]);
-    let tel_want = attention_cpu(host, segs, heads, d, hide_mask, inject, step, &mut want);
-    let r = TOLERANCE.compare(&got, &want);
-    assert!(r.ok, "{label} {:?}: {r}", sc.s);
-    for (i, (g, w)) in tel_got.iter().zip(&tel_want).enumerate() {
-        for s in 0..5 {
-            let denom = (segs[i].rows * heads).max(1) as f64;
-            assert!(
-                (g[s] - w[s]).abs() / denom < 1e-5,
-                "{label}: telemetry of {} source {s}: gpu {} cpu {}",
-                segs[i].name,
-                g[s],
-                w[s]
-            );
+    let mut tel_got = Vec::new();
+    for strategy in strategies(ctx) {
+        let out = ctx.upload_f32("out", &[sc.out_len], &sentinel).unwrap();
+        let tel = ctx.zeros("tel", &[2 * tel_len], Dtype::F32).unwrap();
+        let args = AttentionArgs {
+            label,
+            heads,
+            head_dim: d,
+            slots: std::array::from_fn(|i| Some(&tensors[i])),
+            out: &out,
+            qtiles: &qt,
+            ktiles: &kt,
+            n_qtiles: tl.n_qtiles,
+            telemetry: Some(TelemetryOut {
+                buffer: &tel,
+                base: 0,
+                step_stride: tel_len,
+            }),
+            step: Some(&stepb),
+            hide_mask,
+            inject,
+            kv_f16: false,
+            strategy,
+        };
+        let dispatch =
+            attention_gpu(ctx, &args).unwrap_or_else(|e| panic!("{label} {strategy:?}: {e}"));
+        ctx.run(label, &[dispatch]).unwrap();
+        let got = ctx.download(&out).unwrap();
+        let tel_all = ctx.download(&tel).unwrap();
+        tel_got = tl.reduce_telemetry(&tel_all[step * tel_len..], heads);
+        let r = TOLERANCE.compare(&got, &want);
+        assert!(r.ok, "{label} {strategy:?} {:?}: {r}", sc.s);
+        for (i, (g, w)) in tel_got.iter().zip(&tel_want).enumerate() {
+            for s in 0..5 {
+                let denom = (segs[i].rows * heads).max(1) as f64;
+                assert!(
+                    (g[s] - w[s]).abs() / denom < 1e-5,
+                    "{label} {strategy:?}: telemetry of {} source {s}: gpu {} cpu {}",
+                    segs[i].name,
+                    g[s],
+                    w[s]
+                );
+            }
         }
     }
     tel_got
+}
+
+/// Every attention kernel this adapter can run, each tested explicitly.
+fn strategies(ctx: &Context) -> Vec<AttentionStrategy> {
+    let mut v = vec![AttentionStrategy::Tiled];
+    if ewam::kernels::gemm::subgroup_available(ctx) {
+        v.push(AttentionStrategy::Subgroup);
+    } else {
+        eprintln!(
+            "adapter lacks subgroups of >= 8 lanes: AttentionStrategy::Subgroup not tested here"
+        );
+    }
+    v
 }
 
 fn pad(v: &[u32]) -> Vec<u32> {
@@ -530,28 +547,10 @@ fn f16_kv_storage() {
         let ktl = ctx
             .upload_u32("kt", &[tl.ktiles.len()], &tl.ktiles)
             .unwrap();
-        let args = AttentionArgs {
-            label: "f16",
-            heads,
-            head_dim: d,
-            slots: [Some(&qt), Some(&kvt), None, None, None],
-            out: &out,
-            qtiles: &qtl,
-            ktiles: &ktl,
-            n_qtiles: tl.n_qtiles,
-            telemetry: None,
-            step: None,
-            hide_mask: 0,
-            inject: None,
-            kv_f16: true,
-        };
-        ctx.run("f16", &[attention_gpu(ctx, &args).unwrap()])
-            .unwrap();
-        let got = ctx.download(&out).unwrap();
         let mut want = vec![0.0; nq * hd];
         attention_cpu(
             [&q, &kv, &[], &[], &[]],
-            &[seg],
+            std::slice::from_ref(&seg),
             heads,
             d,
             0,
@@ -559,8 +558,29 @@ fn f16_kv_storage() {
             0,
             &mut want,
         );
-        let r = TOLERANCE.compare(&got, &want);
-        assert!(r.ok, "f16 K/V nq={nq} nk={nk}: {r}");
+        for strategy in strategies(ctx) {
+            let args = AttentionArgs {
+                label: "f16",
+                heads,
+                head_dim: d,
+                slots: [Some(&qt), Some(&kvt), None, None, None],
+                out: &out,
+                qtiles: &qtl,
+                ktiles: &ktl,
+                n_qtiles: tl.n_qtiles,
+                telemetry: None,
+                step: None,
+                hide_mask: 0,
+                inject: None,
+                kv_f16: true,
+                strategy,
+            };
+            ctx.run("f16", &[attention_gpu(ctx, &args).unwrap()])
+                .unwrap();
+            let got = ctx.download(&out).unwrap();
+            let r = TOLERANCE.compare(&got, &want);
+            assert!(r.ok, "f16 K/V nq={nq} nk={nk} {strategy:?}: {r}");
+        }
     }
 }
 

@@ -549,6 +549,7 @@ impl Plan {
                         ld,
                     }),
                     kv_f16: false,
+                    strategy: Default::default(),
                 };
                 ex.overrides.insert(j.index, attention_gpu(ctx, &args)?);
             }

@@ -865,6 +865,7 @@ impl Plan {
                         hide_mask: 0,
                         inject: None,
                         kv_f16: false,
+                        strategy: Default::default(),
                     },
                 ))?;
                 vl_ops.gemm(
@@ -1018,6 +1019,7 @@ impl Plan {
                         hide_mask: 0,
                         inject: None,
                         kv_f16: false,
+                        strategy: Default::default(),
                     },
                 ))?;
                 ops.gemm(
@@ -1278,6 +1280,7 @@ impl Plan {
                         hide_mask: 0,
                         inject: None,
                         kv_f16: false,
+                        strategy: Default::default(),
                     },
                 ))?;
                 block_out(
@@ -1481,6 +1484,7 @@ impl Plan {
                 hide_mask: 0,
                 inject: None,
                 kv_f16: false,
+                strategy: Default::default(),
             };
             let params = attention::attention_params(ctx, &args)?;
             let index = step.push(attention::attention_gpu(ctx, &args))?;

@@ -1,0 +1,503 @@
+//! `ewam bench`: chunk latency and where it goes.
+//!
+//! For each (batch, steps) configuration: a warm-up call (compiles every
+//! pipeline), then `reps` measured calls; reports the minimum and median of
+//! the chunk latency split into the once-per-call part (VL stream, text
+//! context, condition frame, time embeddings) and the per-step part, the
+//! per-kernel-family time of one step (GPU timestamps around every dispatch
+//! where the adapter has them, else host timing of separate submits), the
+//! dispatches, weight bytes and FLOPs of a step, achieved GFLOP/s and GB/s,
+//! memory, and throughput. `--recompute` also measures the mode that
+//! recomputes the cached rows every step, against the FLOP ratio.
+//!
+//! FLOP model (per step, per sample): every GEMM `2 M N K` of the step's
+//! dispatches, plus attention `4 * pairs * heads * head_dim` over the
+//! (query row, key row) pairs the tile lists visit (QK^T and PV), with the
+//! same counts for the once-per-call part. Norms, rope, embeddings and the
+//! flow update are bandwidth-bound and not counted as FLOPs.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use ewam_kernels::attention::{joint_segments, TileList};
+use ewam_kernels::Family;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+
+use crate::call::CallOptions;
+use crate::graph::exec::{CallProfile, Profile};
+use crate::graph::{Engine, Plan, PlanOptions};
+use crate::io::Inputs;
+use crate::{Error, Result};
+
+/// The paper's reference figures (appendix "Inference Latency and Real-Time
+/// Deployment"): one RTX 5090, compiled PyTorch, bfloat16, batch 1.
+pub const PAPER_REFERENCE: &[(usize, f64, f64)] = &[(5, 258.0, 41.2), (10, 464.0, 41.2)];
+pub const PAPER_GPU: &str = "paper: 1x RTX 5090, torch.compile bf16, batch 1 (not ours)";
+
+/// What to measure.
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    pub steps: Vec<usize>,
+    pub batches: Vec<usize>,
+    pub reps: usize,
+    pub vl_tokens: usize,
+    pub recompute: bool,
+    pub progress: bool,
+}
+
+/// min / median of repeated measurements.
+#[derive(Debug, Clone, Copy, Serialize, Default)]
+pub struct Stat {
+    pub min: f64,
+    pub median: f64,
+}
+
+impl Stat {
+    pub fn of(v: &[f64]) -> Stat {
+        let mut s = v.to_vec();
+        s.sort_by(|a, b| a.total_cmp(b));
+        let median = if s.is_empty() {
+            0.0
+        } else if s.len() % 2 == 1 {
+            s[s.len() / 2]
+        } else {
+            (s[s.len() / 2 - 1] + s[s.len() / 2]) / 2.0
+        };
+        Stat {
+            min: s.first().copied().unwrap_or(0.0),
+            median,
+        }
+    }
+}
+
+/// Figures of one (batch, steps) configuration.
+#[derive(Debug, Clone, Serialize)]
+pub struct ConfigResult {
+    pub batch: usize,
+    pub steps: usize,
+    pub recompute: bool,
+    /// Chunk latency, its once-per-call part and the per-step part (ms).
+    pub chunk_ms: Stat,
+    pub once_ms: Stat,
+    pub step_ms: Stat,
+    pub chunks_per_s: f64,
+    /// Per-kernel-family time of one step (ms) and how it was measured.
+    pub family_ms: BTreeMap<String, f64>,
+    pub family_source: String,
+    pub dispatches_per_step: usize,
+    pub dispatches_once: usize,
+    pub weight_bytes_per_step: u64,
+    pub flops_per_step: f64,
+    pub flops_once: f64,
+    pub gflops_per_s: f64,
+    pub weight_gb_per_s: f64,
+    pub memory: Memory,
+}
+
+/// Device memory of a plan (bytes) and the process's peak resident memory.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Memory {
+    pub weights: u64,
+    pub activations: u64,
+    pub caches: u64,
+    pub device_total: u64,
+    /// Peak resident set of this process (Linux `VmHWM`; on a software
+    /// adapter this includes the "device" memory).
+    pub host_peak: Option<u64>,
+}
+
+/// Everything `ewam bench` prints, for `--json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    pub adapter: String,
+    pub model: String,
+    pub weights_dtype: String,
+    pub timing_source: String,
+    pub results: Vec<ConfigResult>,
+    pub paper_reference: Vec<BTreeMap<String, serde_json::Value>>,
+}
+
+/// Peak resident memory of this process, if the OS says.
+pub fn host_peak_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// FLOPs of a plan's once-per-call part and of one step for `inputs`.
+pub fn flop_model(plan: &Plan, inputs: &Inputs) -> Result<(f64, f64)> {
+    let gemm = |list: &[ewam_kernels::Dispatch]| list.iter().map(|d| d.flops as f64).sum::<f64>();
+    let (once_d, step_d) = plan.dispatch_lists();
+    let cfg = &plan.cfg;
+    let width = (cfg.heads * cfg.head_dim) as f64;
+    let pairs = |tl: &TileList| tl.visited_pairs(0).0 as f64;
+    let tl = plan.tile_lists(inputs)?;
+    let att = |p: f64| 4.0 * p * width;
+    let layers = cfg.layers as f64;
+    // The VL attention of the last block is skipped (only its K/V are read),
+    // as is the isolated condition frame's.
+    let once_att = att(pairs(&tl.vl) + tl.cond.as_ref().map_or(0.0, pairs)) * (layers - 1.0)
+        + tl.cross_cond
+            .as_ref()
+            .map_or(0.0, |t| att(pairs(t)) * (layers - 1.0));
+    let step_att =
+        att(pairs(&tl.joint)) * layers + tl.cross.as_ref().map_or(0.0, |t| att(pairs(t)) * layers);
+    let (once, step) = (gemm(once_d) + once_att, gemm(step_d) + step_att);
+    if plan.options.recompute {
+        // The recomputed rows are inside the step list already (GEMMs); add
+        // their attention.
+        return Ok((gemm(once_d), step + once_att));
+    }
+    Ok((once, step))
+}
+
+/// Run the benchmark on a loaded engine.
+pub fn run(engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
+    let cfg = engine.config().clone();
+    let mut results = Vec::new();
+    let modes: Vec<bool> = if opts.recompute {
+        vec![false, true]
+    } else {
+        vec![false]
+    };
+    let total = (opts.batches.len() * opts.steps.len() * modes.len() * (opts.reps + 2)) as u64;
+    let bar = if opts.progress {
+        let b = ProgressBar::new(total);
+        b.set_style(
+            ProgressStyle::with_template(
+                "bench {bar:30} {pos}/{len} calls {msg} [{elapsed_precise}]",
+            )
+            .map_err(|e| Error::Internal(e.to_string()))?,
+        );
+        b
+    } else {
+        ProgressBar::hidden()
+    };
+    let mut source = String::new();
+    for &batch in &opts.batches {
+        let inputs = Inputs::synthetic(&cfg, batch, opts.vl_tokens, 7);
+        for &steps in &opts.steps {
+            for &recompute in &modes {
+                bar.set_message(format!(
+                    "batch {batch}, {steps} steps{}",
+                    if recompute { ", recompute" } else { "" }
+                ));
+                let call = CallOptions {
+                    steps,
+                    ..Default::default()
+                };
+                let plan =
+                    engine.plan(engine.shape_for(&inputs, &call), PlanOptions { recompute })?;
+                // Warm-up: compiles every pipeline.
+                let t = Instant::now();
+                plan.run(&engine.ctx, &inputs, &call)?;
+                let warm = t.elapsed().as_secs_f64();
+                bar.inc(1);
+                // Long calls (the paper preset on a software adapter): fewer reps.
+                let reps = if warm > 120.0 { 1 } else { opts.reps.max(1) };
+                let mut profs: Vec<CallProfile> = Vec::new();
+                for _ in 0..reps {
+                    let (_, p) = plan.run_profiled(&engine.ctx, &inputs, &call, Profile::Passes)?;
+                    profs.push(p);
+                    bar.inc(1);
+                }
+                bar.inc((opts.reps.max(1) - reps) as u64);
+                // Per-family split of one step from per-dispatch timestamps.
+                let (_, dp) =
+                    plan.run_profiled(&engine.ctx, &inputs, &call, Profile::Dispatches)?;
+                bar.inc(1);
+                let mut family_ms: BTreeMap<String, f64> = Family::ALL
+                    .iter()
+                    .map(|f| (f.name().to_string(), 0.0))
+                    .collect();
+                let family_source = if dp.dispatches.is_empty() {
+                    // No timestamps inside passes: attribute the measured step
+                    // time to families by their share of dispatches' FLOPs is
+                    // not a measurement, so time each family's dispatches alone.
+                    for (name, ms) in plan.family_host_times(&engine.ctx)? {
+                        family_ms.insert(name, ms);
+                    }
+                    "host timing around each family's dispatches, submitted alone".to_string()
+                } else {
+                    for (_, fam, ms, is_step) in &dp.dispatches {
+                        if *is_step {
+                            *family_ms.entry(fam.name().to_string()).or_default() += ms;
+                        }
+                    }
+                    "GPU timestamps around every dispatch of one step".to_string()
+                };
+                source = profs
+                    .first()
+                    .and_then(|p| p.source)
+                    .map_or("-".into(), |s| s.describe().to_string());
+                let once: Vec<f64> = profs.iter().map(|p| p.once_ms).collect();
+                let per_step: Vec<f64> = profs
+                    .iter()
+                    .map(|p| p.step_ms.iter().sum::<f64>() / steps as f64)
+                    .collect();
+                let chunk: Vec<f64> = profs.iter().map(|p| p.total_ms()).collect();
+                let (flops_once, flops_step) = flop_model(&plan, &inputs)?;
+                let (d_once, d_step, _) = plan.dispatch_counts();
+                let wbytes: u64 = plan.dispatch_lists().1.iter().map(|d| d.weight_bytes).sum();
+                let step_stat = Stat::of(&per_step);
+                let chunk_stat = Stat::of(&chunk);
+                let memory = Memory {
+                    weights: engine.weights.bytes,
+                    activations: plan.arena.bytes + plan.persistent_bytes,
+                    caches: plan.cache_bytes,
+                    device_total: engine.weights.bytes
+                        + plan.arena.bytes
+                        + plan.persistent_bytes
+                        + plan.cache_bytes,
+                    host_peak: host_peak_bytes(),
+                };
+                results.push(ConfigResult {
+                    batch,
+                    steps,
+                    recompute,
+                    chunk_ms: chunk_stat,
+                    once_ms: Stat::of(&once),
+                    step_ms: step_stat,
+                    chunks_per_s: batch as f64 / (chunk_stat.min / 1e3),
+                    family_ms,
+                    family_source,
+                    dispatches_per_step: d_step,
+                    dispatches_once: d_once,
+                    weight_bytes_per_step: wbytes,
+                    flops_per_step: flops_step,
+                    flops_once,
+                    gflops_per_s: flops_step / (step_stat.min / 1e3) / 1e9,
+                    weight_gb_per_s: wbytes as f64 / (step_stat.min / 1e3) / 1e9,
+                    memory,
+                });
+            }
+        }
+    }
+    bar.finish_and_clear();
+    let paper_reference = PAPER_REFERENCE
+        .iter()
+        .map(|&(steps, chunk, step)| {
+            let mut m = BTreeMap::new();
+            m.insert("gpu".into(), serde_json::Value::from(PAPER_GPU));
+            m.insert("steps".into(), serde_json::Value::from(steps));
+            m.insert("chunk_ms".into(), serde_json::Value::from(chunk));
+            m.insert("step_ms".into(), serde_json::Value::from(step));
+            m
+        })
+        .collect();
+    Ok(BenchReport {
+        adapter: engine.ctx.describe(),
+        model: format!(
+            "{} blocks, heads {}x{}, video {}/{}, action {}/{}, VL {}",
+            cfg.layers,
+            cfg.heads,
+            cfg.head_dim,
+            cfg.video.dim,
+            cfg.video.ffn_dim,
+            cfg.action.dim,
+            cfg.action.ffn_dim,
+            cfg.vl.dim
+        ),
+        weights_dtype: String::new(),
+        timing_source: source,
+        results,
+        paper_reference,
+    })
+}
+
+fn mib(b: u64) -> f64 {
+    b as f64 / (1u64 << 20) as f64
+}
+
+/// The report as printed tables.
+pub fn render(r: &BenchReport) -> String {
+    let mut s = String::new();
+    s.push_str(&format!(
+        "adapter: {}\nmodel:   {} ({} weights)\ntiming:  {}\n\n",
+        r.adapter, r.model, r.weights_dtype, r.timing_source
+    ));
+    s.push_str(&format!(
+        "{:>5} {:>5} {:>9} | {:>21} | {:>17} | {:>17} | {:>9}\n",
+        "batch",
+        "steps",
+        "mode",
+        "chunk ms (min / med)",
+        "once ms (min/med)",
+        "step ms (min/med)",
+        "chunks/s"
+    ));
+    for c in &r.results {
+        s.push_str(&format!(
+            "{:>5} {:>5} {:>9} | {:>10.1} / {:>8.1} | {:>8.1} / {:>6.1} | {:>8.1} / {:>6.1} | {:>9.3}\n",
+            c.batch,
+            c.steps,
+            if c.recompute { "recompute" } else { "cached" },
+            c.chunk_ms.min,
+            c.chunk_ms.median,
+            c.once_ms.min,
+            c.once_ms.median,
+            c.step_ms.min,
+            c.step_ms.median,
+            c.chunks_per_s
+        ));
+    }
+    for (steps, chunk, step) in PAPER_REFERENCE {
+        s.push_str(&format!("{:>5} {:>5} {:>9} | {:>10.1}            | {:>17} | {:>8.1}          | {:>9}   <- {PAPER_GPU}\n", 1, steps, "reference", chunk, "-", step, "-"));
+    }
+    s.push_str("\nper step: work, throughput, kernel families\n");
+    for c in &r.results {
+        let fam: Vec<String> = c
+            .family_ms
+            .iter()
+            .map(|(k, v)| format!("{k} {v:.1}"))
+            .collect();
+        s.push_str(&format!(
+            "  batch {} steps {} {}: {} dispatches ({} once), {:.2} GFLOP ({:.2} once), {:.1} MiB weights read -> {:.2} GFLOP/s, {:.2} GB/s of weights\n    family ms: {} ({})\n",
+            c.batch,
+            c.steps,
+            if c.recompute { "recompute" } else { "cached" },
+            c.dispatches_per_step,
+            c.dispatches_once,
+            c.flops_per_step / 1e9,
+            c.flops_once / 1e9,
+            mib(c.weight_bytes_per_step),
+            c.gflops_per_s,
+            c.weight_gb_per_s,
+            fam.join(", "),
+            c.family_source
+        ));
+    }
+    s.push_str("\nmemory (MiB): weights / activations / caches / device total / host peak RSS\n");
+    for c in &r.results {
+        let m = c.memory;
+        s.push_str(&format!(
+            "  batch {} steps {}: {:.1} / {:.1} / {:.1} / {:.1} / {}\n",
+            c.batch,
+            c.steps,
+            mib(m.weights),
+            mib(m.activations),
+            mib(m.caches),
+            mib(m.device_total),
+            m.host_peak
+                .map_or("-".to_string(), |b| format!("{:.1}", mib(b)))
+        ));
+    }
+    // The cache comparison.
+    for c in r.results.iter().filter(|c| c.recompute) {
+        if let Some(base) = r
+            .results
+            .iter()
+            .find(|b| !b.recompute && b.batch == c.batch && b.steps == c.steps)
+        {
+            s.push_str(&format!(
+                "\ncaches, batch {} steps {}: per-step time cached / recompute = {:.1} / {:.1} ms = {:.3}; FLOP ratio {:.3} ({:.2} / {:.2} GFLOP)\n",
+                c.batch,
+                c.steps,
+                base.step_ms.min,
+                c.step_ms.min,
+                base.step_ms.min / c.step_ms.min,
+                base.flops_per_step / c.flops_per_step,
+                base.flops_per_step / 1e9,
+                c.flops_per_step / 1e9
+            ));
+        }
+    }
+    s
+}
+
+/// Tile lists of a call on `inputs` (for the FLOP model).
+pub struct CallTiles {
+    pub joint: TileList,
+    pub vl: TileList,
+    pub cond: Option<TileList>,
+    pub cross: Option<TileList>,
+    pub cross_cond: Option<TileList>,
+}
+
+impl Plan {
+    /// The once and step dispatch lists.
+    pub fn dispatch_lists(&self) -> (&[ewam_kernels::Dispatch], &[ewam_kernels::Dispatch]) {
+        (&self.once, &self.step)
+    }
+
+    /// The attention tile lists a call on `inputs` uses.
+    pub fn tile_lists(&self, inputs: &Inputs) -> Result<CallTiles> {
+        let g = self.geom();
+        let masks: Vec<Vec<bool>> = (0..g.b)
+            .map(|bi| inputs.image_mask_of(bi).iter().map(|&m| m == 1).collect())
+            .collect();
+        let streams = crate::graph::plan::joint_streams(self, &inputs.vl_lengths, &masks);
+        let sl = self.slot_lengths();
+        let (queries, vis) = crate::graph::plan::joint_queries(self);
+        let joint = TileList::build(
+            &joint_segments(&streams, queries, &vis, g.b, true)?,
+            g.hd,
+            &sl.joint,
+        )?;
+        let vl = TileList::build(
+            &joint_segments(&streams, &["vl"], &vis, g.b, false)?,
+            g.hd,
+            &sl.vl,
+        )?;
+        let cond = if g.full {
+            None
+        } else {
+            let v = ewam_kernels::attention::Visibility::spec(false);
+            Some(TileList::build(
+                &joint_segments(&streams, &["condition"], &v, g.b, false)?,
+                g.hd,
+                &sl.cond,
+            )?)
+        };
+        let cross_of = |rows: usize| -> Result<TileList> {
+            let s = self.cross_streams(rows);
+            let v = ewam_kernels::attention::Visibility::default().with("video", &["text"]);
+            TileList::build(
+                &joint_segments(&s, &["video"], &v, g.b, false)?,
+                g.hd,
+                &sl.cross(rows),
+            )
+        };
+        let (cross, cross_cond) = if g.lt > 0 {
+            (
+                Some(cross_of(g.tv)?),
+                if g.full { None } else { Some(cross_of(g.tc)?) },
+            )
+        } else {
+            (None, None)
+        };
+        Ok(CallTiles {
+            joint,
+            vl,
+            cond,
+            cross,
+            cross_cond,
+        })
+    }
+
+    /// Without timestamps inside passes: each family's dispatches of one step
+    /// submitted alone, host-timed (ms), with the step's tables in place.
+    pub fn family_host_times(&self, ctx: &crate::Context) -> Result<Vec<(String, f64)>> {
+        let mut out = Vec::new();
+        for fam in Family::ALL {
+            let list: Vec<&ewam_kernels::Dispatch> =
+                self.step.iter().filter(|d| d.family == fam).collect();
+            let t = Instant::now();
+            let mut enc = ctx.encoder("family");
+            {
+                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("family"),
+                    timestamp_writes: None,
+                });
+                for d in &list {
+                    d.record(&mut pass);
+                }
+            }
+            ctx.submit_wait("family", enc)?;
+            out.push((fam.name().to_string(), t.elapsed().as_secs_f64() * 1e3));
+        }
+        Ok(out)
+    }
+}

@@ -9,6 +9,7 @@
 //! - [`io`]: inputs and outputs files; [`flow`]: schedule and RTC;
 //! - [`call`]: call options and outputs; [`reference`]: the CPU reference model;
 //! - [`graph`]: the GPU graph executor (plans, buffers by liveness, recording);
+//! - [`analysis`], [`plot`]: attention-routing analysis and its pictures;
 //! - [`cli`]: the `ewam` command line.
 
 pub mod analysis;
@@ -19,6 +20,7 @@ pub mod flow;
 pub mod graph;
 pub mod io;
 pub mod model;
+pub mod plot;
 pub mod reference;
 pub mod stfile;
 pub mod tensor;

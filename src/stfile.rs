@@ -393,3 +393,27 @@ pub fn write_blobs(out: &Path, metadata: &BTreeMap<String, String>, blobs: &[Blo
     }
     w.finish()
 }
+
+/// Write `bytes` to `out` atomically (any file, not only safetensors): a
+/// temporary `.<name>.partial-<pid>` beside it, synced, renamed into place;
+/// removed on error.
+pub fn write_atomic(out: &Path, bytes: &[u8]) -> Result<()> {
+    let name = out
+        .file_name()
+        .ok_or_else(|| Error::arg("write", out.display().to_string(), "not a file path"))?;
+    let mut tmp_name = std::ffi::OsString::from(".");
+    tmp_name.push(name);
+    tmp_name.push(format!(".partial-{}", std::process::id()));
+    let tmp = out.with_file_name(tmp_name);
+    let done = (|| {
+        let mut f = File::create(&tmp).map_err(io_err(&tmp))?;
+        f.write_all(bytes).map_err(io_err(&tmp))?;
+        f.sync_all().map_err(io_err(&tmp))?;
+        drop(f);
+        std::fs::rename(&tmp, out).map_err(io_err(out))
+    })();
+    if done.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    done
+}

@@ -49,6 +49,12 @@ pub enum Command {
     },
     /// Run one policy call: inputs file in, outputs file out.
     Infer(InferArgs),
+    /// Attention-routing analysis of one call (the paper's depth-wise
+    /// specialisation): allocation and enrichment per sample, step, block and
+    /// source (CSV, JSON), a stage table, step-to-step stability, a routing
+    /// heatmap and the handoff curve (PNG); with --intervene, the same call
+    /// with keys hidden and a before/after report.
+    Probe(ProbeArgs),
     /// The demo: random `small` weights (cached on disk) and a synthetic
     /// observation through a 5-step call; prints the action chunk, the latency
     /// split and the attention allocation of the action queries by stage.
@@ -64,6 +70,41 @@ pub enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+}
+
+/// Arguments of `ewam probe`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ProbeArgs {
+    /// Weights file (safetensors with `ewam.config` metadata).
+    #[arg(long, value_name = "FILE")]
+    pub weights: PathBuf,
+    /// Inputs file (SPEC section 6 arrays).
+    #[arg(long, value_name = "FILE")]
+    pub inputs: PathBuf,
+    /// Flow steps.
+    #[arg(long, default_value_t = 5)]
+    pub steps: usize,
+    /// Seed of the noise the inputs do not carry.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output folder (created; files in it are replaced).
+    #[arg(long, value_name = "DIR", default_value = crate::probe::DEFAULT_OUT)]
+    pub out: PathBuf,
+    /// Extra stages besides the thirds, e.g. `0-9,10-19,20-29` (blocks
+    /// 0-based, inclusive).
+    #[arg(long, value_name = "RANGES")]
+    pub stages: Option<String>,
+    /// Also run the call with sources hidden from action queries in a block
+    /// range, e.g. `future@10-19` (sources: vl, vl_text, vl_image,
+    /// condition, future, video, action; several joined by commas;
+    /// repeatable, all united into one intervened call), and report the
+    /// change.
+    #[arg(long, value_name = "SOURCE@FIRST-LAST")]
+    pub intervene: Vec<String>,
+    // K/V capture and injection (`--capture SOURCE@FIRST-LAST`, `--inject
+    // FILE`, issue 6 item 3) belong here, as a third kind of run beside the
+    // baseline and the intervened call; they are added together with the
+    // executor support for writing and reading post-rope K/V.
 }
 
 /// Arguments of `ewam infer`.
@@ -188,6 +229,7 @@ pub fn run(cli: Cli) -> Result<()> {
             out,
         } => init_weights(&preset, seed, &dtype, &out),
         Command::Infer(args) => infer(&choice, &args),
+        Command::Probe(args) => probe(&choice, &args),
         Command::Demo { steps, cache, seed } => demo(&choice, steps, cache, seed),
     }
 }
@@ -247,6 +289,38 @@ fn infer(choice: &AdapterChoice, args: &InferArgs) -> Result<()> {
         if args.cpu { "CPU reference" } else { "GPU" },
         start.elapsed().as_secs_f64()
     );
+    Ok(())
+}
+
+/// `ewam probe`: check every argument, run, render, and only then write
+/// `--out`.
+fn probe(choice: &AdapterChoice, args: &ProbeArgs) -> Result<()> {
+    use crate::probe::{self, ProbeSpec, Provenance};
+    let file = WeightFile::open(&args.weights)?;
+    let cfg = file.config().clone();
+    let spec = ProbeSpec::new(&cfg, args.steps, args.stages.as_deref(), &args.intervene)?;
+    let inputs = Inputs::read(&args.inputs, &cfg, args.seed)?;
+    let ctx = Context::with_choice(choice)?;
+    let engine = crate::graph::Engine::new(ctx, &file, true)?;
+    let provenance = Provenance {
+        weights: args.weights.display().to_string(),
+        inputs: args.inputs.display().to_string(),
+        seed: args.seed,
+    };
+    let result = probe::run(&engine, &inputs, spec, provenance)?;
+    print!("{}", result.report());
+    let written = result.write(&args.out)?;
+    println!(
+        "
+wrote {} files to {}:",
+        written.len(),
+        args.out.display()
+    );
+    for p in &written {
+        if let Some(n) = p.file_name() {
+            println!("  {}", n.to_string_lossy());
+        }
+    }
     Ok(())
 }
 

@@ -9,7 +9,8 @@
 //! - [`io`]: inputs and outputs files; [`flow`]: schedule and RTC;
 //! - [`call`]: call options and outputs; [`reference`]: the CPU reference model;
 //! - [`graph`]: the GPU graph executor (plans, buffers by liveness, recording);
-//! - [`analysis`], [`plot`]: attention-routing analysis and its pictures;
+//! - [`analysis`], [`probe`], [`plot`]: attention-routing analysis, `ewam probe`
+//!   and its pictures;
 //! - [`cli`]: the `ewam` command line.
 
 pub mod analysis;
@@ -21,6 +22,7 @@ pub mod graph;
 pub mod io;
 pub mod model;
 pub mod plot;
+pub mod probe;
 pub mod reference;
 pub mod stfile;
 pub mod tensor;

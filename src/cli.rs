@@ -428,7 +428,7 @@ fn demo(choice: &AdapterChoice, steps: usize, cache: Option<PathBuf>, seed: u64)
     if let Some(a) = &out.allocation {
         let blocks = crate::analysis::per_block(a, 0, steps, cfg.layers);
         println!(
-            "\nattention allocation of the action queries by stage (mean over steps and blocks):"
+            "\nattention allocation of the action queries by stage (% of their attention, mean over steps and blocks):"
         );
         print!(
             "{}",

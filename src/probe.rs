@@ -282,7 +282,7 @@ struct StageJson {
     name: String,
     first: usize,
     last: usize,
-    /// Percent-free fractions: VL, video, then the five sources.
+    /// Fractions (not percent) of VL, video and the five sources.
     allocation: BTreeMap<&'static str, f64>,
     enrichment: BTreeMap<&'static str, Option<f64>>,
 }

@@ -134,10 +134,16 @@ pub struct ProbeArgs {
     /// change.
     #[arg(long, value_name = "SOURCE@FIRST-LAST")]
     pub intervene: Vec<String>,
-    // K/V capture and injection (`--capture SOURCE@FIRST-LAST`, `--inject
-    // FILE`, issue 6 item 3) belong here, as a third kind of run beside the
-    // baseline and the intervened call; they are added together with the
-    // executor support for writing and reading post-rope K/V.
+    /// Write the post-rope K/V of a stream (condition, future, action, vl)
+    /// in a block range at every step of the baseline call to
+    /// `DIR/kv-SOURCE-FIRST-LAST.safetensors`, e.g. `future@10-19`.
+    #[arg(long, value_name = "SOURCE@FIRST-LAST")]
+    pub capture: Option<String>,
+    /// Also run the call with the action queries reading the K/V of a
+    /// capture file (from another call of this model) instead of the live
+    /// ones, and report the change.
+    #[arg(long, value_name = "FILE")]
+    pub inject: Option<PathBuf>,
 }
 
 /// Arguments of `ewam infer`.
@@ -405,7 +411,20 @@ fn probe(choice: &AdapterChoice, args: &ProbeArgs) -> Result<()> {
     use crate::probe::{self, ProbeSpec, Provenance};
     let file = WeightFile::open(&args.weights)?;
     let cfg = file.config().clone();
-    let spec = ProbeSpec::new(&cfg, args.steps, args.stages.as_deref(), &args.intervene)?;
+    let capture = args
+        .capture
+        .as_deref()
+        .map(|c| crate::call::KvCapture::parse(c, cfg.layers, "--capture"))
+        .transpose()?;
+    let inject = match &args.inject {
+        Some(p) => Some((
+            p.display().to_string(),
+            std::sync::Arc::new(crate::call::KvData::read(p, &cfg)?),
+        )),
+        None => None,
+    };
+    let spec = ProbeSpec::new(&cfg, args.steps, args.stages.as_deref(), &args.intervene)?
+        .with_kv(&cfg, capture, inject)?;
     let inputs = Inputs::read(&args.inputs, &cfg, args.seed)?;
     let ctx = Context::with_choice(choice)?;
     let engine = crate::graph::Engine::new(ctx, &file, true)?;

@@ -11,16 +11,12 @@
 //! | `routing.png` | heatmap of the per-block allocation (blocks down, sources across, absolute 0-1 colour) |
 //! | `handoff.png` | future minus VL-image allocation per block, crossover marked |
 //! | `allocation-intervened.{csv,json}`, `routing-intervened.png` | the same for the intervened call (with `--intervene`); its JSON adds the per-sample action change |
+//! | `kv-SOURCE-FIRST-LAST.safetensors` | with `--capture`: the baseline call's post-rope K/V of that stream in those blocks at every step |
+//! | `allocation-injected.{csv,json}`, `routing-injected.png` | with `--inject FILE`: the call whose action queries read the injected K/V (the paper's counterfactual feature injection); its JSON adds the action change |
 //!
 //! Everything is validated, run and rendered in memory before the folder is
 //! created, so bad input writes nothing. The printed report is
 //! [`Probe::report`].
-//!
-//! K/V capture and injection (`--capture`, `--inject`; issue 6 item 3) are
-//! not here yet: they need the executor to write and read post-rope K/V.
-//! They will be a third kind of run beside the baseline and the intervened
-//! call (a donor call that captures, a target call that injects) and reuse
-//! [`Probe::report`]'s action-change table.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -30,7 +26,7 @@ use serde::Serialize;
 use crate::analysis::{
     key_counts, parse_stages, table, thirds, Cells, Crossover, Routing, Stability, Stage,
 };
-use crate::call::{CallOptions, Intervention, Outputs, Source};
+use crate::call::{CallOptions, Intervention, KvCapture, KvData, Outputs, Source};
 use crate::graph::Engine;
 use crate::io::Inputs;
 use crate::model::Config;
@@ -49,6 +45,23 @@ pub const INTERVENED_FILES: [&str; 3] = [
     "routing-intervened.png",
 ];
 
+/// The same for an injected call.
+pub const INJECTED_FILES: [&str; 3] = [
+    "allocation-injected.csv",
+    "allocation-injected.json",
+    "routing-injected.png",
+];
+
+/// The capture file name of `c`.
+pub fn capture_file(c: &KvCapture) -> String {
+    format!(
+        "kv-{}-{}-{}.safetensors",
+        c.source.name(),
+        c.first_block,
+        c.last_block
+    )
+}
+
 /// What a probe is asked for, checked against the model.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ProbeSpec {
@@ -58,6 +71,10 @@ pub struct ProbeSpec {
     /// `--intervene` arguments as given (united into one intervened call).
     pub intervene: Vec<String>,
     pub interventions: Vec<Intervention>,
+    /// `--capture`: the baseline call also returns these K/V.
+    pub capture: Option<KvCapture>,
+    /// `--inject FILE`: the file name and its K/V, read by a third call.
+    pub inject: Option<(String, std::sync::Arc<KvData>)>,
 }
 
 impl ProbeSpec {
@@ -85,28 +102,81 @@ impl ProbeSpec {
             stages: st,
             intervene: intervene.to_vec(),
             interventions,
+            capture: None,
+            inject: None,
         };
-        spec.baseline_call().validate(cfg)?;
-        if let Some(c) = spec.intervened_call() {
+        spec.check(cfg)?;
+        Ok(spec)
+    }
+
+    /// Add `--capture` and `--inject` (already parsed and read) and check
+    /// them against the model.
+    pub fn with_kv(
+        mut self,
+        cfg: &Config,
+        capture: Option<KvCapture>,
+        inject: Option<(String, std::sync::Arc<KvData>)>,
+    ) -> Result<ProbeSpec> {
+        self.capture = capture;
+        self.inject = inject;
+        self.check(cfg)?;
+        Ok(self)
+    }
+
+    fn check(&self, cfg: &Config) -> Result<()> {
+        self.baseline_call().validate(cfg)?;
+        if let Some(c) = self.intervened_call() {
             c.validate(cfg)?;
         }
-        Ok(spec)
+        if let Some(c) = self.injected_call() {
+            c.validate(cfg)?;
+        }
+        Ok(())
     }
 
     pub fn baseline_call(&self) -> CallOptions {
         CallOptions {
             steps: self.steps,
             telemetry: true,
+            capture: self.capture,
             ..Default::default()
         }
+    }
+
+    /// The call whose action queries read `--inject`'s K/V, if given.
+    pub fn injected_call(&self) -> Option<CallOptions> {
+        self.inject.as_ref().map(|(_, kv)| CallOptions {
+            steps: self.steps,
+            telemetry: true,
+            inject: Some(kv.clone()),
+            ..Default::default()
+        })
     }
 
     /// The intervened call, if any `--intervene` was given.
     pub fn intervened_call(&self) -> Option<CallOptions> {
         (!self.interventions.is_empty()).then(|| CallOptions {
             interventions: self.interventions.clone(),
+            capture: None,
             ..self.baseline_call()
         })
+    }
+
+    /// What a non-baseline run changed, for titles and reports.
+    pub fn describe(&self, label: &str) -> String {
+        match label {
+            "intervened" => format!("intervened: {}", self.intervene.join(" ")),
+            "injected" => match &self.inject {
+                Some((f, kv)) => format!(
+                    "injected: {} K/V of blocks {}-{} from {f}",
+                    kv.capture.source.name(),
+                    kv.capture.first_block,
+                    kv.capture.last_block
+                ),
+                None => "injected".into(),
+            },
+            other => other.to_string(),
+        }
     }
 }
 
@@ -121,7 +191,7 @@ pub struct Provenance {
 /// One call of a probe and its analysis.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Run {
-    /// `baseline` or `intervened`.
+    /// `baseline`, `intervened` or `injected`.
     pub label: &'static str,
     pub outputs: Outputs,
     pub routing: Routing,
@@ -179,6 +249,10 @@ pub struct Probe {
     pub keys: Vec<[usize; 5]>,
     pub baseline: Run,
     pub intervened: Option<Run>,
+    pub injected: Option<Run>,
+    /// The baseline's K/V when `--capture` asked for them, and the config to
+    /// stamp the capture file with.
+    pub captured: Option<(KvData, Config)>,
 }
 
 /// Run a probe on `engine`: the baseline call, then the intervened call.
@@ -188,12 +262,20 @@ pub fn run(
     spec: ProbeSpec,
     provenance: Provenance,
 ) -> Result<Probe> {
-    let base = engine.run(inputs, &spec.baseline_call())?;
+    let mut base = engine.run(inputs, &spec.baseline_call())?;
+    let captured = base.captured.take();
     let other = match spec.intervened_call() {
         Some(call) => Some(engine.run(inputs, &call)?),
         None => None,
     };
-    from_outputs(engine.config(), inputs, spec, provenance, base, other)
+    let injected = match spec.injected_call() {
+        Some(call) => Some(engine.run(inputs, &call)?),
+        None => None,
+    };
+    let mut p = from_outputs(engine.config(), inputs, spec, provenance, base, other)?;
+    p.with_injected(engine.config(), injected)?;
+    p.captured = captured.map(|k| (k, engine.config().clone()));
+    Ok(p)
 }
 
 /// Build a probe from calls already made (with telemetry).
@@ -229,6 +311,8 @@ pub fn from_outputs(
         None => None,
     };
     Ok(Probe {
+        injected: None,
+        captured: None,
         layers: cfg.layers,
         chunk_len: cfg.chunk_len(),
         chunk_shape: [cfg.action.chunk, cfg.action.action_dim],
@@ -371,12 +455,27 @@ const JSON_COLUMNS: [&str; 8] = [
 ];
 
 impl Probe {
+    /// Add the injected call's outputs (with telemetry).
+    pub fn with_injected(&mut self, cfg: &Config, out: Option<Outputs>) -> Result<()> {
+        let Some(out) = out else { return Ok(()) };
+        let alloc = out.allocation.clone().ok_or_else(|| {
+            Error::Internal("the injected call returned no attention allocation".into())
+        })?;
+        let routing = Routing::new(alloc, self.spec.steps, cfg.layers, self.keys.clone(), &[])?;
+        self.injected = Some(Run {
+            label: "injected",
+            outputs: out,
+            routing,
+        });
+        Ok(())
+    }
+
     fn json(&self, run: &Run) -> Result<Vec<u8>> {
         let r = &run.routing;
-        let interventions = if run.label == "baseline" {
-            Vec::new()
-        } else {
+        let interventions = if run.label == "intervened" {
             self.spec.intervene.clone()
+        } else {
+            Vec::new()
         };
         let mut allocation = Vec::with_capacity(r.batch);
         let mut enrichment = Vec::with_capacity(r.batch);
@@ -475,7 +574,7 @@ impl Probe {
             if b == 1 { "" } else { "s" },
         );
         if run.label != "baseline" {
-            s.push_str(&format!(", intervened: {}", self.spec.intervene.join(" ")));
+            s.push_str(&format!(", {}", self.spec.describe(run.label)));
         }
         s
     }
@@ -485,6 +584,7 @@ impl Probe {
         let mut files = Vec::new();
         let runs: Vec<&Run> = std::iter::once(&self.baseline)
             .chain(self.intervened.as_ref())
+            .chain(self.injected.as_ref())
             .collect();
         for run in &runs {
             let suffix = if run.label == "baseline" {
@@ -513,7 +613,7 @@ impl Probe {
                 label: if run.label == "baseline" {
                     "baseline".to_string()
                 } else {
-                    format!("intervened ({})", self.spec.intervene.join(" "))
+                    self.spec.describe(run.label)
                 },
                 diff: run.routing.handoff(),
                 crossover: run.routing.crossover(),
@@ -547,8 +647,19 @@ impl Probe {
             crate::stfile::write_atomic(&p, &bytes)?;
             written.push(p);
         }
-        if self.intervened.is_none() {
-            for name in INTERVENED_FILES {
+        if let Some((kv, cfg)) = &self.captured {
+            let p = dir.join(capture_file(&kv.capture));
+            kv.write(&p, cfg)?;
+            written.push(p);
+        }
+        for (present, names) in [
+            (self.intervened.is_some(), INTERVENED_FILES),
+            (self.injected.is_some(), INJECTED_FILES),
+        ] {
+            if present {
+                continue;
+            }
+            for name in names {
                 let p = dir.join(name);
                 if p.is_file() {
                     std::fs::remove_file(&p).map_err(|source| Error::Io { path: p, source })?;
@@ -633,6 +744,53 @@ impl Probe {
         s
     }
 
+    /// Action change, routing and allocation change of a non-baseline run.
+    fn variant_report(&self, run: &Run) -> String {
+        let mut s = format!(
+            "action chunk change (L2 over each sample's [{}, {}] chunk):\n",
+            self.chunk_shape[0], self.chunk_shape[1]
+        );
+        s.push_str(&format!(
+            "{:<8} {:>12} {:>12} {:>12} {:>9}\n",
+            "sample",
+            "|baseline|",
+            format!("|{}|", run.label),
+            "L2 change",
+            "relative"
+        ));
+        for c in self.action_changes(run) {
+            s.push_str(&format!(
+                "{:<8} {:>12.4} {:>12.4} {:>12.4} {:>8.1}%\n",
+                c.sample,
+                c.baseline_norm,
+                c.other_norm,
+                c.l2,
+                100.0 * c.relative
+            ));
+        }
+        s.push('\n');
+        s.push_str(&self.routing_report(run));
+        s.push_str(&format!(
+            "\nchange of allocation, {} minus baseline (percentage points):\n",
+            run.label
+        ));
+        let base = self.stage_rows(&self.baseline.routing);
+        let rows: Vec<(String, [Option<f64>; 8])> = self
+            .stage_rows(&run.routing)
+            .into_iter()
+            .zip(base)
+            .map(|((n, a), (_, b))| {
+                let mut d = [None; 8];
+                for c in 0..8 {
+                    d[c] = Some(a[c].unwrap_or(0.0) - b[c].unwrap_or(0.0));
+                }
+                (n, d)
+            })
+            .collect();
+        s.push_str(&table(&rows, Cells::Points));
+        s
+    }
+
     /// The report `ewam probe` prints.
     pub fn report(&self) -> String {
         let mut s = format!(
@@ -662,41 +820,14 @@ impl Probe {
                 "\n---- intervention: {} (hidden from the action queries only; |K| of those blocks counts only the visible keys) ----\n",
                 self.spec.intervene.join(" ")
             ));
+            s.push_str(&self.variant_report(iv));
+        }
+        if let Some(ij) = &self.injected {
             s.push_str(&format!(
-                "action chunk change (L2 over each sample's [{}, {}] chunk):\n",
-                self.chunk_shape[0], self.chunk_shape[1]
+                "\n---- {} (read by the action queries only; other queries see the live K/V) ----\n",
+                self.spec.describe("injected")
             ));
-            s.push_str(&format!(
-                "{:<8} {:>12} {:>12} {:>12} {:>9}\n",
-                "sample", "|baseline|", "|intervened|", "L2 change", "relative"
-            ));
-            for c in self.action_changes(iv) {
-                s.push_str(&format!(
-                    "{:<8} {:>12.4} {:>12.4} {:>12.4} {:>8.1}%\n",
-                    c.sample,
-                    c.baseline_norm,
-                    c.other_norm,
-                    c.l2,
-                    100.0 * c.relative
-                ));
-            }
-            s.push('\n');
-            s.push_str(&self.routing_report(iv));
-            s.push_str("\nchange of allocation, intervened minus baseline (percentage points):\n");
-            let base = self.stage_rows(&self.baseline.routing);
-            let rows: Vec<(String, [Option<f64>; 8])> = self
-                .stage_rows(&iv.routing)
-                .into_iter()
-                .zip(base)
-                .map(|((n, a), (_, b))| {
-                    let mut d = [None; 8];
-                    for c in 0..8 {
-                        d[c] = Some(a[c].unwrap_or(0.0) - b[c].unwrap_or(0.0));
-                    }
-                    (n, d)
-                })
-                .collect();
-            s.push_str(&table(&rows, Cells::Points));
+            s.push_str(&self.variant_report(ij));
         }
         s
     }

@@ -554,3 +554,143 @@ fn bad_probe_input_names_the_argument_and_writes_nothing() {
     assert!(String::from_utf8_lossy(&st.stderr).contains("no-such.safetensors"));
     assert!(!out.exists());
 }
+
+/// `--capture` writes the baseline's K/V; `--inject` of that file in another
+/// probe of the same call reproduces its actions exactly (action change 0,
+/// allocation equal); a capture of another observation changes them; bad
+/// capture specs and a file from another config are refused by name.
+#[test]
+fn capture_then_inject_through_the_cli() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let dir = support::scratch("probe_capture");
+    let (cfg, w, i) = tiny_files(&dir);
+    let a = dir.join("a");
+    let out = probe(&[
+        "--weights",
+        s(&w),
+        "--inputs",
+        s(&i),
+        "--steps",
+        "3",
+        "--out",
+        s(&a),
+        "--capture",
+        "future@1-2",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let kv = a.join("kv-future-1-2.safetensors");
+    assert!(kv.is_file(), "no capture file");
+    let b = dir.join("b");
+    let out = probe(&[
+        "--weights",
+        s(&w),
+        "--inputs",
+        s(&i),
+        "--steps",
+        "3",
+        "--out",
+        s(&b),
+        "--inject",
+        s(&kv),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        report.contains("injected: future K/V of blocks 1-2"),
+        "{report}"
+    );
+    let j = read_json(&b.join("allocation-injected.json"));
+    for c in j["action_change"].as_array().unwrap() {
+        assert_eq!(
+            c["l2"].as_f64().unwrap(),
+            0.0,
+            "own K/V changed the actions: {c}"
+        );
+    }
+    let base = read_json(&b.join("allocation.json"));
+    assert_eq!(
+        flat_f32(&base["allocation"]),
+        flat_f32(&j["allocation"]),
+        "own K/V changed the allocation"
+    );
+    // Another observation's K/V.
+    let i2 = dir.join("inputs2.safetensors");
+    Inputs::synthetic(&cfg, 2, 7, 12).write(&i2, &cfg).unwrap();
+    let c = dir.join("c");
+    assert!(probe(&[
+        "--weights",
+        s(&w),
+        "--inputs",
+        s(&i2),
+        "--steps",
+        "3",
+        "--out",
+        s(&c),
+        "--capture",
+        "future@1-2"
+    ])
+    .status
+    .success());
+    let d = dir.join("d");
+    let out = probe(&[
+        "--weights",
+        s(&w),
+        "--inputs",
+        s(&i),
+        "--steps",
+        "3",
+        "--out",
+        s(&d),
+        "--inject",
+        s(&c.join("kv-future-1-2.safetensors")),
+    ]);
+    assert!(out.status.success());
+    let j = read_json(&d.join("allocation-injected.json"));
+    let moved: f64 = j["action_change"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["l2"].as_f64().unwrap())
+        .sum();
+    assert!(moved > 0.0, "foreign K/V left the actions unchanged");
+    // Bad input.
+    let mut other = cfg.clone();
+    other.video.condition_attention = ewam::model::ConditionAttention::Full;
+    let w_full = dir.join("weights-full.safetensors");
+    ewam::model::init_weights(&other, 11, Dtype::F32, &w_full, false).unwrap();
+    let e = dir.join("e");
+    for (args, needle) in [
+        (
+            vec!["--weights", s(&w), "--capture", "pixels@0-1"],
+            "--capture",
+        ),
+        (
+            vec!["--weights", s(&w), "--capture", "future@0-9"],
+            "--capture",
+        ),
+        (
+            vec!["--weights", s(&w_full), "--inject", s(&kv)],
+            "--inject",
+        ),
+    ] {
+        let mut full = args.clone();
+        full.extend(["--inputs", s(&i), "--steps", "3", "--out", s(&e)]);
+        let out = probe(&full);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(needle),
+            "{args:?}: {err}"
+        );
+        assert!(!e.exists(), "{args:?} created the output folder");
+    }
+}

@@ -49,6 +49,9 @@ pub enum Command {
     },
     /// Run one policy call: inputs file in, outputs file out.
     Infer(InferArgs),
+    /// Serve the policy over openpi's WebSocket protocol, batching
+    /// concurrent clients into one forward pass (until Ctrl-C / SIGTERM).
+    Serve(ServeArgs),
     /// The demo: random `small` weights (cached on disk) and a synthetic
     /// observation through a 5-step call; prints the action chunk, the latency
     /// split and the attention allocation of the action queries by stage.
@@ -106,47 +109,60 @@ pub struct InferArgs {
     pub rtc_beta: Option<f64>,
 }
 
+/// Arguments of `ewam serve`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ServeArgs {
+    /// Weights file (safetensors with `ewam.config` metadata).
+    #[arg(long, value_name = "FILE")]
+    pub weights: PathBuf,
+    /// Address to listen on.
+    #[arg(long, default_value = "127.0.0.1")]
+    pub host: String,
+    /// Port to listen on (0: any free port, printed at start-up).
+    #[arg(long, default_value_t = 8000)]
+    pub port: u16,
+    /// Flow steps of every call.
+    #[arg(long, default_value_t = 5)]
+    pub steps: usize,
+    /// Most observations run as one batch (plans for 1..=B are built at start-up).
+    #[arg(long, default_value_t = 8, value_name = "B")]
+    pub max_batch: usize,
+    /// How long the first request of a batch waits for others (0: take only
+    /// what is already queued).
+    #[arg(long, default_value_t = 2.0, value_name = "MS")]
+    pub batch_window_ms: f64,
+    /// VL rows every observation is padded to; longer VL sequences are rejected.
+    #[arg(long, default_value_t = crate::serve::DEFAULT_VL_TOKENS, value_name = "N")]
+    pub vl_tokens: usize,
+    /// Most text-context rows of an observation (cross-attention models).
+    #[arg(long, default_value_t = crate::serve::DEFAULT_MAX_TEXT_LEN, value_name = "L")]
+    pub max_text_len: usize,
+    /// Largest message accepted (default: the largest valid observation plus 64 KiB).
+    #[arg(long, value_name = "BYTES")]
+    pub max_message_bytes: Option<usize>,
+    /// Real-time chunking for observations with `rtc/prefix` and `rtc/delay`: inpaint or guided.
+    #[arg(long, value_name = "MODE")]
+    pub rtc: Option<String>,
+    /// RTC execution horizon s (required with --rtc).
+    #[arg(long, value_name = "S")]
+    pub rtc_horizon: Option<usize>,
+    /// Guided RTC weight clip beta (default 5).
+    #[arg(long, value_name = "B")]
+    pub rtc_beta: Option<f64>,
+    /// Print a line for every connection opened and closed.
+    #[arg(long)]
+    pub verbose: bool,
+}
+
 impl InferArgs {
     /// The call options these arguments ask of a model with config `cfg`.
     pub fn call_options(&self, cfg: &Config) -> Result<CallOptions> {
-        let rtc = match (&self.rtc, self.rtc_horizon, self.rtc_beta) {
-            (None, None, None) => None,
-            (None, _, _) => {
-                return Err(Error::arg(
-                    "infer",
-                    "--rtc-horizon/--rtc-beta",
-                    "given without --rtc inpaint|guided",
-                ))
-            }
-            (Some(mode), horizon, beta) => {
-                let mode = RtcMode::parse(mode).map_err(|_| {
-                    Error::arg(
-                        "infer",
-                        "--rtc",
-                        format!("`{mode}`: expected inpaint or guided"),
-                    )
-                })?;
-                let horizon = horizon.ok_or_else(|| {
-                    Error::arg(
-                        "infer",
-                        "--rtc-horizon",
-                        "required with --rtc (the execution horizon s)",
-                    )
-                })?;
-                if mode == RtcMode::Inpaint && beta.is_some() {
-                    return Err(Error::arg(
-                        "infer",
-                        "--rtc-beta",
-                        "applies to --rtc guided only",
-                    ));
-                }
-                Some(Rtc {
-                    mode,
-                    horizon,
-                    beta: beta.unwrap_or(5.0),
-                })
-            }
-        };
+        let rtc = rtc_options(
+            "infer",
+            self.rtc.as_deref(),
+            self.rtc_horizon,
+            self.rtc_beta,
+        )?;
         let interventions = self
             .intervene
             .iter()
@@ -161,6 +177,54 @@ impl InferArgs {
         call.validate(cfg)?;
         Ok(call)
     }
+}
+
+/// The RTC options of `--rtc MODE --rtc-horizon S [--rtc-beta B]` (`command`
+/// names the subcommand in errors).
+pub fn rtc_options(
+    command: &str,
+    mode: Option<&str>,
+    horizon: Option<usize>,
+    beta: Option<f64>,
+) -> Result<Option<Rtc>> {
+    Ok(match (mode, horizon, beta) {
+        (None, None, None) => None,
+        (None, _, _) => {
+            return Err(Error::arg(
+                command,
+                "--rtc-horizon/--rtc-beta",
+                "given without --rtc inpaint|guided",
+            ))
+        }
+        (Some(mode), horizon, beta) => {
+            let mode = RtcMode::parse(mode).map_err(|_| {
+                Error::arg(
+                    command,
+                    "--rtc",
+                    format!("`{mode}`: expected inpaint or guided"),
+                )
+            })?;
+            let horizon = horizon.ok_or_else(|| {
+                Error::arg(
+                    command,
+                    "--rtc-horizon",
+                    "required with --rtc (the execution horizon s)",
+                )
+            })?;
+            if mode == RtcMode::Inpaint && beta.is_some() {
+                return Err(Error::arg(
+                    command,
+                    "--rtc-beta",
+                    "applies to --rtc guided only",
+                ));
+            }
+            Some(Rtc {
+                mode,
+                horizon,
+                beta: beta.unwrap_or(5.0),
+            })
+        }
+    })
 }
 
 /// Run the CLI; returns the process exit code.
@@ -188,6 +252,7 @@ pub fn run(cli: Cli) -> Result<()> {
             out,
         } => init_weights(&preset, seed, &dtype, &out),
         Command::Infer(args) => infer(&choice, &args),
+        Command::Serve(args) => serve(&choice, &args),
         Command::Demo { steps, cache, seed } => demo(&choice, steps, cache, seed),
     }
 }
@@ -247,6 +312,56 @@ fn infer(choice: &AdapterChoice, args: &InferArgs) -> Result<()> {
         if args.cpu { "CPU reference" } else { "GPU" },
         start.elapsed().as_secs_f64()
     );
+    Ok(())
+}
+
+/// `ewam serve`: load once, build plans, serve until interrupted.
+fn serve(choice: &AdapterChoice, args: &ServeArgs) -> Result<()> {
+    let file = WeightFile::open(&args.weights)?;
+    let cfg = file.config().clone();
+    let rtc = rtc_options(
+        "serve",
+        args.rtc.as_deref(),
+        args.rtc_horizon,
+        args.rtc_beta,
+    )?;
+    if let Some(r) = &rtc {
+        r.validate(cfg.action.chunk)?;
+    }
+    if !(args.batch_window_ms.is_finite() && args.batch_window_ms >= 0.0) {
+        return Err(Error::arg(
+            "serve",
+            "--batch-window-ms",
+            format!("{} must be finite and >= 0", args.batch_window_ms),
+        ));
+    }
+    let opts = crate::serve::ServeOptions {
+        host: args.host.clone(),
+        port: args.port,
+        steps: args.steps,
+        max_batch: args.max_batch,
+        batch_window: std::time::Duration::from_secs_f64(args.batch_window_ms / 1e3),
+        vl_tokens: args.vl_tokens,
+        max_text_len: args.max_text_len,
+        max_message_bytes: args.max_message_bytes,
+        rtc,
+        verbose: args.verbose,
+    };
+    let ctx = Context::with_choice(choice)?;
+    let adapter = ctx.describe();
+    let engine = crate::graph::Engine::new(ctx, &file, true)?;
+    let server = crate::serve::Server::start(engine, &opts, true)?;
+    eprintln!(
+        "ewam serve: listening on ws://{} ({adapter}; {} steps, batches of 1..={} within {} ms, VL padded to {} tokens, messages up to {} bytes); GET /healthz answers 200",
+        server.local_addr(),
+        opts.steps,
+        opts.max_batch,
+        args.batch_window_ms,
+        opts.vl_tokens,
+        opts.message_limit(&cfg),
+    );
+    let summary = server.wait();
+    eprintln!("ewam serve: stopped: {summary}");
     Ok(())
 }
 

@@ -676,6 +676,66 @@ impl Inputs {
         Ok(())
     }
 
+    /// One batch of the samples of `parts`, in order (the server's batching).
+    /// All parts must have the same padded VL length and text rows, and
+    /// either all or none carry RTC inputs; every sample keeps its own
+    /// lengths, mask and noise.
+    pub fn stack(parts: &[&Inputs]) -> Result<Inputs> {
+        let Some(first) = parts.first() else {
+            return Err(Error::Internal("stacking an empty batch".into()));
+        };
+        if let Some(p) = parts.iter().find(|p| {
+            p.vl_tokens != first.vl_tokens
+                || p.text_len != first.text_len
+                || p.rtc.is_some() != first.rtc.is_some()
+        }) {
+            return Err(Error::Internal(format!(
+                "stacking inputs of different layouts: VL {} / {}, text {} / {}, rtc {} / {}",
+                first.vl_tokens,
+                p.vl_tokens,
+                first.text_len,
+                p.text_len,
+                first.rtc.is_some(),
+                p.rtc.is_some()
+            )));
+        }
+        let cat = |f: &dyn Fn(&Inputs) -> &[f32]| -> Vec<f32> {
+            parts.iter().flat_map(|p| f(p).iter().copied()).collect()
+        };
+        let rtc = first.rtc.as_ref().map(|_| RtcInputs {
+            prefix: parts
+                .iter()
+                .flat_map(|p| p.rtc.as_ref().map_or(&[][..], |r| &r.prefix[..]))
+                .copied()
+                .collect(),
+            delay: parts
+                .iter()
+                .flat_map(|p| p.rtc.as_ref().map_or(&[][..], |r| &r.delay[..]))
+                .copied()
+                .collect(),
+        });
+        Ok(Inputs {
+            batch: parts.iter().map(|p| p.batch).sum(),
+            vl_tokens: first.vl_tokens,
+            vl_hidden: cat(&|p| &p.vl_hidden),
+            vl_lengths: parts
+                .iter()
+                .flat_map(|p| p.vl_lengths.iter().copied())
+                .collect(),
+            vl_image_mask: parts
+                .iter()
+                .flat_map(|p| p.vl_image_mask.iter().copied())
+                .collect(),
+            cond_latent: cat(&|p| &p.cond_latent),
+            state: cat(&|p| &p.state),
+            video_noise: cat(&|p| &p.video_noise),
+            action_noise: cat(&|p| &p.action_noise),
+            text_len: first.text_len,
+            text_context: cat(&|p| &p.text_context),
+            rtc,
+        })
+    }
+
     // ---- per-sample views ----
 
     /// `[source_layers, N, vl.dim]` of sample `b`.

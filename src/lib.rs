@@ -9,6 +9,7 @@
 //! - [`io`]: inputs and outputs files; [`flow`]: schedule and RTC;
 //! - [`call`]: call options and outputs; [`reference`]: the CPU reference model;
 //! - [`graph`]: the GPU graph executor (plans, buffers by liveness, recording);
+//! - [`serve`]: `ewam serve`, the openpi-compatible WebSocket policy server;
 //! - [`cli`]: the `ewam` command line.
 
 pub mod analysis;
@@ -20,6 +21,7 @@ pub mod graph;
 pub mod io;
 pub mod model;
 pub mod reference;
+pub mod serve;
 pub mod stfile;
 pub mod tensor;
 

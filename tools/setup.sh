@@ -1,9 +1,15 @@
 #!/usr/bin/env bash
-# One-time set-up of a fresh Debian/Ubuntu machine for ewam-wgpu, idempotent:
-# installs the Vulkan loader and Mesa's llvmpipe software adapter when no
-# Vulkan driver is present (machines without a GPU, CI), so every kernel runs.
-# Safe to run on every invocation: it does nothing when a driver is found.
+# One-time set-up of a fresh Debian/Ubuntu machine for ewam-wgpu, idempotent
+# (safe to run on every invocation: each part does nothing when already done):
+# 1. installs the Vulkan loader and Mesa's llvmpipe software adapter when no
+#    Vulkan driver is present (machines without a GPU, CI), so every kernel runs;
+# 2. creates .venv-openpi/ with openpi's Python client (`openpi-client` from
+#    PyPI, pinned in tools/openpi-client-requirements.txt) for the serve
+#    end-to-end test. Without Python it warns and goes on (the test then skips),
+#    except under CI=true, where every failure is fatal.
 set -euo pipefail
+ROOT="$(cd "$(dirname "$0")/.." && pwd)"
+in_ci() { [ "${CI:-}" = "true" ] || [ "${CI:-}" = "1" ]; }
 
 have_loader() { ldconfig -p 2>/dev/null | grep -q 'libvulkan\.so\.1'; }
 have_icd() {
@@ -14,13 +20,14 @@ have_icd() {
     return 1
 }
 
+setup_vulkan() {
 if have_loader && have_icd; then
-    exit 0
+    return 0
 fi
 
 if [ "$(uname -s)" != "Linux" ]; then
     echo "setup: no Vulkan driver found; install your GPU's Vulkan (or Metal/DX12) driver" >&2
-    exit 0
+    return 0
 fi
 if ! command -v apt-get >/dev/null 2>&1; then
     echo "setup: no Vulkan driver found and no apt-get; install libvulkan1 and mesa-vulkan-drivers (llvmpipe) by hand" >&2
@@ -38,3 +45,42 @@ export DEBIAN_FRONTEND=noninteractive
 $SUDO apt-get update -qq
 $SUDO apt-get install -y -qq --no-install-recommends libvulkan1 mesa-vulkan-drivers >/dev/null
 have_loader && have_icd || { echo "setup: Vulkan driver still missing after install" >&2; exit 1; }
+}
+
+setup_openpi_venv() {
+    local venv="$ROOT/.venv-openpi"
+    local req="$ROOT/tools/openpi-client-requirements.txt"
+    local stamp="$venv/.ewam-requirements"
+    if [ -x "$venv/bin/python" ] && cmp -s "$req" "$stamp" \
+        && "$venv/bin/python" -c "import openpi_client.websocket_client_policy" 2>/dev/null; then
+        return 0
+    fi
+    local py=""
+    for c in python3.11 python3; do
+        if command -v "$c" >/dev/null 2>&1; then py="$c"; break; fi
+    done
+    if [ -z "$py" ]; then
+        echo "setup: no python3 found; the openpi-client end-to-end test will be skipped" >&2
+        return 1
+    fi
+    echo "setup: creating $venv with openpi-client (PyPI) for the serve end-to-end test" >&2
+    rm -rf "$venv"
+    if ! "$py" -m venv "$venv" 2>/dev/null; then
+        # Debian's python3 without python3-venv: fall back to virtualenv.
+        rm -rf "$venv"
+        "$py" -m pip install -q --disable-pip-version-check --user virtualenv >&2 || return 1
+        "$py" -m virtualenv -q "$venv" >&2 || return 1
+    fi
+    "$venv/bin/python" -m pip install -q --disable-pip-version-check -r "$req" >&2 || return 1
+    "$venv/bin/python" -c "import openpi_client.websocket_client_policy" || return 1
+    cp "$req" "$stamp"
+}
+
+setup_vulkan
+if ! setup_openpi_venv; then
+    if in_ci; then
+        echo "setup: could not create .venv-openpi (CI=true: failing)" >&2
+        exit 1
+    fi
+    echo "setup: could not create .venv-openpi; the openpi-client end-to-end test will be skipped" >&2
+fi

@@ -1,0 +1,162 @@
+//! The GPU worker: one thread owns the [`Engine`] and runs every call, so
+//! calls on the device are serialised. It gathers requests into batches:
+//!
+//! - it blocks for the first request, then keeps taking requests until
+//!   `max_batch` are gathered or the batch window has passed since the first
+//!   one *arrived* (a request that waited behind a running batch does not
+//!   wait again); with a window of 0 it takes exactly what is already queued;
+//! - requests whose client has gone away are dropped before the call;
+//! - the gathered requests are split by [`GroupKey`] (text rows, RTC use),
+//!   arrival order kept, and each group runs as one call on the plan for its
+//!   batch size; sample i of the call gets reply i.
+//!
+//! Each sample's noise was resolved from its own seed at parse time and every
+//! per-sample quantity (VL length, image mask, RTC delay) travels with it, so
+//! a sample's reply does not depend on the other samples of its batch
+//! (`tests/serve.rs` checks this bit for bit).
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, TryRecvError};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use tokio::sync::oneshot;
+
+use super::observation::GroupKey;
+use crate::call::CallOptions;
+use crate::flow::Rtc;
+use crate::graph::{Engine, PlanOptions};
+use crate::io::Inputs;
+
+/// Server timings of one reply (`server_timing` in the reply).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Timing {
+    /// The whole batch on the worker: stacking, upload, GPU, readback.
+    pub infer_ms: f64,
+    /// Submit to completion of the call's command buffer (host clock).
+    pub gpu_ms: f64,
+    /// From the request's arrival at the worker's queue to its batch's start.
+    pub queue_ms: f64,
+    /// Samples in the call that produced this reply.
+    pub batch_size: usize,
+}
+
+/// The result of one request.
+#[derive(Debug, Clone)]
+pub struct Reply {
+    /// `[chunk, action_dim]`
+    pub action: Vec<f32>,
+    pub phase: f32,
+    pub timing: Timing,
+}
+
+/// One queued request.
+pub struct Job {
+    pub inputs: Inputs,
+    pub key: GroupKey,
+    pub arrived: Instant,
+    pub reply: oneshot::Sender<Result<Reply, String>>,
+}
+
+/// How the worker batches and calls.
+#[derive(Debug, Clone)]
+pub struct BatchConfig {
+    pub max_batch: usize,
+    pub window: Duration,
+    pub steps: usize,
+    pub rtc: Option<Rtc>,
+}
+
+/// Counters, shared with the server for its summary.
+#[derive(Debug, Default)]
+pub struct Stats {
+    pub requests: AtomicU64,
+    pub calls: AtomicU64,
+    pub cancelled: AtomicU64,
+    pub failed_calls: AtomicU64,
+}
+
+/// Run until every sender of `rx` is gone.
+pub fn worker(engine: Engine, cfg: BatchConfig, rx: Receiver<Job>, stats: Arc<Stats>) {
+    while let Ok(first) = rx.recv() {
+        let deadline = first.arrived + cfg.window;
+        let mut pending = vec![first];
+        while pending.len() < cfg.max_batch {
+            match rx.try_recv() {
+                Ok(j) => {
+                    pending.push(j);
+                    continue;
+                }
+                Err(TryRecvError::Disconnected) => break,
+                Err(TryRecvError::Empty) => {}
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                break;
+            }
+            match rx.recv_timeout(deadline - now) {
+                Ok(j) => pending.push(j),
+                Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => break,
+            }
+        }
+        let before = pending.len();
+        pending.retain(|j| !j.reply.is_closed());
+        stats
+            .cancelled
+            .fetch_add((before - pending.len()) as u64, Ordering::Relaxed);
+        // Groups in order of first appearance.
+        let mut groups: Vec<(GroupKey, Vec<Job>)> = Vec::new();
+        for j in pending {
+            match groups.iter_mut().find(|(k, _)| *k == j.key) {
+                Some((_, g)) => g.push(j),
+                None => groups.push((j.key, vec![j])),
+            }
+        }
+        for (key, jobs) in groups {
+            run_group(&engine, &cfg, key, jobs, &stats);
+        }
+    }
+}
+
+fn run_group(engine: &Engine, cfg: &BatchConfig, key: GroupKey, jobs: Vec<Job>, stats: &Stats) {
+    let start = Instant::now();
+    let call = CallOptions {
+        steps: cfg.steps,
+        rtc: if key.rtc { cfg.rtc } else { None },
+        ..Default::default()
+    };
+    let result = Inputs::stack(&jobs.iter().map(|j| &j.inputs).collect::<Vec<_>>())
+        .and_then(|batch| engine.run_with(&batch, &call, PlanOptions::default()));
+    let infer_ms = start.elapsed().as_secs_f64() * 1e3;
+    stats.calls.fetch_add(1, Ordering::Relaxed);
+    stats
+        .requests
+        .fetch_add(jobs.len() as u64, Ordering::Relaxed);
+    let n = jobs.len();
+    match result {
+        Ok((out, t)) => {
+            let per = engine.config().chunk_len();
+            for (i, j) in jobs.into_iter().enumerate() {
+                let reply = Reply {
+                    action: out.action[i * per..(i + 1) * per].to_vec(),
+                    phase: out.phase[i],
+                    timing: Timing {
+                        infer_ms,
+                        gpu_ms: t.gpu_ms,
+                        queue_ms: start.saturating_duration_since(j.arrived).as_secs_f64() * 1e3,
+                        batch_size: n,
+                    },
+                };
+                // The client may have gone away meanwhile: nobody to tell.
+                let _ = j.reply.send(Ok(reply));
+            }
+        }
+        Err(e) => {
+            stats.failed_calls.fetch_add(1, Ordering::Relaxed);
+            eprintln!("ewam serve: a call of batch {n} failed: {e}");
+            for j in jobs {
+                let _ = j.reply.send(Err(format!("inference failed: {e}")));
+            }
+        }
+    }
+}

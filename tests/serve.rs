@@ -1,0 +1,720 @@
+//! `ewam serve` end to end, as a separate process on a loopback port:
+//! replies against `ewam infer` and `Engine::run` on the same inputs (bit for
+//! bit), openpi's real Python client, 8 concurrent clients batched into one
+//! forward pass with every reply exactly what its observation gets alone,
+//! every kind of bad input closing only its own connection, and a clean
+//! shutdown on SIGTERM that still answers the request in flight.
+//!
+//! Model: the `tiny-isolated` fixture; plans padded to 16 VL tokens.
+
+mod common;
+#[path = "serve_support/mod.rs"]
+mod ss;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::{Mutex, OnceLock};
+use std::time::Duration;
+
+use ewam::call::{CallOptions, Outputs};
+use ewam::graph::Engine;
+use ewam::io::{read_arrays, write_arrays};
+use ewam::model::{Config, WeightFile};
+use rmpv::Value;
+use ss::{Client, Obs, Rejected, ServerProcess};
+use tokio_tungstenite::tungstenite::Message;
+
+const VL: usize = 16;
+
+/// An observation's entries, as `Obs::fields` gives them.
+type Fields = Vec<(String, Value)>;
+
+fn exe() -> &'static str {
+    env!("CARGO_BIN_EXE_ewam")
+}
+
+fn cfg() -> Config {
+    WeightFile::open(ss::tiny_weights())
+        .unwrap()
+        .config()
+        .clone()
+}
+
+/// The reference engine of this test binary (calls serialised).
+fn engine() -> &'static Mutex<Engine> {
+    static E: OnceLock<Mutex<Engine>> = OnceLock::new();
+    E.get_or_init(|| {
+        let file = WeightFile::open(ss::tiny_weights()).unwrap();
+        Mutex::new(Engine::new(ewam::Context::new().unwrap(), &file, false).unwrap())
+    })
+}
+
+/// What this observation gets alone: batch 1, unpadded, `Engine::run`.
+fn alone(obs: &Obs, steps: usize) -> Outputs {
+    let cfg = cfg();
+    let call = CallOptions {
+        steps,
+        ..Default::default()
+    };
+    engine()
+        .lock()
+        .unwrap()
+        .run(&obs.to_inputs(&cfg), &call)
+        .unwrap()
+}
+
+fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+fn assert_exact(what: &str, reply: &ss::Reply, out: &Outputs) {
+    assert_eq!(reply.shape, vec![16, 16], "{what}: actions shape");
+    assert_eq!(
+        bits(&reply.actions),
+        bits(&out.action),
+        "{what}: actions differ from the observation alone"
+    );
+    assert_eq!(
+        reply.phase.to_bits(),
+        out.phase[0].to_bits(),
+        "{what}: phase"
+    );
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d =
+        Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("serve-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// `ewam infer --steps S --seed SEED` on the observation's arrays.
+fn ewam_infer(obs: &Obs, steps: usize, dir: &Path, name: &str) -> (Vec<f32>, f32) {
+    let cfg = cfg();
+    let inputs = dir.join(format!("{name}-inputs.safetensors"));
+    let out = dir.join(format!("{name}-out.safetensors"));
+    write_arrays(&inputs, &obs.to_arrays(&cfg), &Default::default()).unwrap();
+    let st = Command::new(exe())
+        .args(["infer", "--steps", &steps.to_string(), "--seed"])
+        .arg(obs.seed.unwrap_or(0).to_string())
+        .arg("--weights")
+        .arg(ss::tiny_weights())
+        .arg("--inputs")
+        .arg(&inputs)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let a = read_arrays(&out).unwrap();
+    (
+        a["action"].as_f32().unwrap().to_vec(),
+        a["phase"].as_f32().unwrap()[0],
+    )
+}
+
+fn meta<'a>(m: &'a Value, key: &str) -> &'a Value {
+    let Value::Map(e) = m else {
+        panic!("metadata is not a map")
+    };
+    e.iter()
+        .find(|(k, _)| k.as_str() == Some(key))
+        .map(|(_, v)| v)
+        .unwrap_or_else(|| panic!("metadata has no `{key}`"))
+}
+
+/// Healthz, metadata, and a sweep of observations (VL lengths, optional
+/// inputs, float16 / bool / int64 wire dtypes, seeds) against `Engine::run`
+/// alone and, for some, the `ewam infer` binary; bit for bit.
+#[test]
+fn replies_match_ewam_infer_bit_for_bit() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let steps = 3;
+    let mut server = ServerProcess::start(
+        exe(),
+        &ss::tiny_weights(),
+        &[
+            "--steps",
+            "3",
+            "--max-batch",
+            "2",
+            "--batch-window-ms",
+            "0",
+            "--vl-tokens",
+            "16",
+        ],
+    );
+    // GET /healthz on the same port.
+    {
+        use std::io::{Read, Write};
+        let mut s = std::net::TcpStream::connect(server.addr).unwrap();
+        s.write_all(b"GET /healthz HTTP/1.1\r\nHost: localhost\r\n\r\n")
+            .unwrap();
+        let mut resp = String::new();
+        s.read_to_string(&mut resp).unwrap();
+        assert!(resp.starts_with("HTTP/1.1 200"), "{resp}");
+    }
+    let cfg = cfg();
+    let dir = scratch("infer");
+    let rt = runtime();
+    rt.block_on(async {
+        let mut c = Client::connect(server.addr).await;
+        let m = &c.metadata;
+        assert_eq!(
+            meta(m, "action_shape"),
+            &Value::Array(vec![Value::from(16), Value::from(16)])
+        );
+        assert_eq!(meta(m, "steps").as_u64(), Some(3));
+        assert_eq!(meta(m, "vl_tokens").as_u64(), Some(VL as u64));
+        assert!(meta(m, "adapter").as_str().is_some());
+        assert_eq!(
+            meta(meta(m, "model"), "layers").as_u64(),
+            Some(cfg.layers as u64)
+        );
+        for (i, n) in [1usize, 16, 9, 5, 12, 16, 3, 8, 16, 2, 7, 11]
+            .into_iter()
+            .enumerate()
+        {
+            let obs = Obs::random(&cfg, n, 100 + i as u64, i);
+            let reply = c.infer(obs.to_msg(&cfg)).await.unwrap();
+            assert_eq!(reply.batch_size, 1);
+            assert!(
+                reply.infer_ms >= reply.gpu_ms && reply.gpu_ms > 0.0,
+                "{reply:?}"
+            );
+            let what = format!("observation {i} (n {n}, variant {i})");
+            assert_exact(&what, &reply, &alone(&obs, steps));
+            if i % 4 == 1 || i == 6 {
+                let (action, phase) = ewam_infer(&obs, steps, &dir, &format!("o{i}"));
+                assert_eq!(bits(&reply.actions), bits(&action), "{what}: vs ewam infer");
+                assert_eq!(
+                    reply.phase.to_bits(),
+                    phase.to_bits(),
+                    "{what}: phase vs ewam infer"
+                );
+            }
+        }
+    });
+    let (status, log) = server.terminate();
+    assert!(status.success(), "{log}");
+    assert!(log.contains("stopped: 1 connections, 12 requests"), "{log}");
+}
+
+/// 8 clients, 3 to 8 requests each (so later calls are partial batches), all
+/// different: every reply is bit-identical to its observation run alone, and
+/// calls carried several clients.
+#[test]
+fn concurrent_clients_share_calls_and_get_their_own_answers() {
+    if common::ctx().is_none() {
+        return;
+    }
+    const CLIENTS: usize = 8;
+    let steps = 2;
+    let mut server = ServerProcess::start(
+        exe(),
+        &ss::tiny_weights(),
+        &[
+            "--steps",
+            "2",
+            "--max-batch",
+            "8",
+            "--batch-window-ms",
+            "25",
+            "--vl-tokens",
+            "16",
+        ],
+    );
+    let cfg = cfg();
+    let observations: Vec<Vec<Obs>> = (0..CLIENTS)
+        .map(|c| {
+            (0..3 + c * 5 / 7)
+                .map(|r| {
+                    let n = 1 + (c * 5 + r * 3) % VL;
+                    Obs::random(&cfg, n, (1000 + c * 100 + r) as u64, c + r)
+                })
+                .collect()
+        })
+        .collect();
+    let rt = runtime();
+    let addr = server.addr;
+    let replies: Vec<Vec<ss::Reply>> = rt.block_on(async {
+        let tasks: Vec<_> = observations
+            .iter()
+            .map(|list| {
+                let msgs: Vec<Vec<u8>> = list.iter().map(|o| o.to_msg(&cfg)).collect();
+                tokio::spawn(async move {
+                    let mut c = Client::connect(addr).await;
+                    let mut out = Vec::new();
+                    for m in msgs {
+                        out.push(c.infer(m).await.expect("reply"));
+                    }
+                    out
+                })
+            })
+            .collect();
+        let mut all = Vec::new();
+        for t in tasks {
+            all.push(t.await.unwrap());
+        }
+        all
+    });
+    let mut sizes = vec![0usize; 9];
+    for (c, list) in replies.iter().enumerate() {
+        for (r, reply) in list.iter().enumerate() {
+            sizes[reply.batch_size] += 1;
+            let o = &observations[c][r];
+            assert_exact(
+                &format!("client {c} request {r} (batch {})", reply.batch_size),
+                reply,
+                &alone(o, steps),
+            );
+        }
+    }
+    eprintln!("replies by batch size (1..=8): {:?}", &sizes[1..]);
+    assert!(
+        sizes[2..].iter().sum::<usize>() > 0,
+        "no call carried more than one client: {sizes:?}"
+    );
+    let (status, log) = server.terminate();
+    assert!(status.success(), "{log}");
+    eprintln!("{}", log.lines().last().unwrap_or(""));
+}
+
+/// A bad observation of each kind gets a text frame naming the problem and
+/// close 1011; a fresh connection then succeeds, and a bystander connection
+/// open all along still works. A client that vanishes with a request in
+/// flight disturbs nobody.
+#[test]
+fn bad_inputs_close_only_their_own_connection() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let steps = 1;
+    let mut server = ServerProcess::start(
+        exe(),
+        &ss::tiny_weights(),
+        &[
+            "--steps",
+            "1",
+            "--max-batch",
+            "2",
+            "--batch-window-ms",
+            "0",
+            "--vl-tokens",
+            "16",
+        ],
+    );
+    let cfg = cfg();
+    let good = Obs::random(&cfg, 9, 7, 0);
+    let expected = alone(&good, steps);
+    let with = |edit: &dyn Fn(&mut Fields)| {
+        let mut f = good.fields(&cfg);
+        edit(&mut f);
+        Message::Binary(ss::encode(&f).into())
+    };
+    let set = |key: &'static str, v: Value| {
+        move |f: &mut Fields| {
+            f.retain(|(k, _)| k != key);
+            f.push((key.to_string(), v.clone()));
+        }
+    };
+    let mut nan = good.cond.clone();
+    nan[5] = f32::NAN;
+    let mut inf_hidden = good.hidden.clone();
+    inf_hidden[3] = f32::INFINITY;
+    let big = Obs::random(&cfg, 16, 1, 0);
+    let mut oversized = big.fields(&cfg);
+    oversized.retain(|(k, _)| k != "vl/hidden");
+    oversized.push((
+        "vl/hidden".into(),
+        ss::f32_nd(&[2, 1000, 40], &vec![0.0; 2 * 1000 * 40]),
+    ));
+    let v = &cfg.video;
+    let cases: Vec<(&str, Message, &str)> = vec![
+        (
+            "not msgpack",
+            Message::Binary(vec![0xc1, 0x00].into()),
+            "malformed message",
+        ),
+        (
+            "not a map",
+            Message::Binary(vec![0x2a].into()),
+            "malformed message",
+        ),
+        ("a text frame", Message::Text("{}".into()), "text frame"),
+        (
+            "missing vl/hidden",
+            with(&|f| f.retain(|(k, _)| k != "vl/hidden")),
+            "`vl/hidden`: missing",
+        ),
+        (
+            "misshapen cond_latent",
+            with(&set(
+                "video/cond_latent",
+                ss::f32_nd(
+                    &[v.latent_channels, 1, v.latent_height, v.latent_width - 1],
+                    &vec![0.0; 4 * 4 * 5],
+                ),
+            )),
+            "`video/cond_latent`: shape [4, 1, 4, 5], expected [4, 1, 4, 6]",
+        ),
+        (
+            "float64 state",
+            with(&set("action/state", ss::ndarray("<f8", &[8], vec![0; 64]))),
+            "`action/state`: dtype <f8 (float64)",
+        ),
+        (
+            "float32 mask",
+            with(&set("vl/image_mask", ss::f32_nd(&[9], &[0.0; 9]))),
+            "`vl/image_mask`: dtype <f4",
+        ),
+        (
+            "NaN in cond_latent",
+            with(&set("video/cond_latent", ss::f32_nd(&[4, 1, 4, 6], &nan))),
+            "`video/cond_latent`: holds a non-finite value (NaN) at flat index 5",
+        ),
+        (
+            "Inf in vl/hidden",
+            with(&set("vl/hidden", ss::f32_nd(&[2, 9, 40], &inf_hidden))),
+            "`vl/hidden`: holds a non-finite value (inf) at flat index 3",
+        ),
+        (
+            "oversized message",
+            Message::Binary(ss::encode(&oversized).into()),
+            "oversized message",
+        ),
+        (
+            "VL longer than the plan",
+            with(&set(
+                "vl/hidden",
+                ss::f32_nd(&[2, 17, 40], &vec![0.0; 2 * 17 * 40]),
+            )),
+            "`vl/hidden`: 17 VL tokens",
+        ),
+        (
+            "unknown key",
+            with(&set("vl/hiden", Value::from(1))),
+            "`vl/hiden`: not an observation key",
+        ),
+        (
+            "length 0",
+            with(&set("vl/lengths", Value::from(0))),
+            "`vl/lengths`: 0 is outside 1..=9",
+        ),
+        (
+            "mask value 2",
+            with(&set("vl/image_mask", ss::ndarray("|u1", &[9], vec![2; 9]))),
+            "`vl/image_mask`: value 2",
+        ),
+        (
+            "data shorter than the shape",
+            with(&set("action/state", ss::ndarray("<f4", &[8], vec![0; 28]))),
+            "`action/state`: `data` holds 28 bytes",
+        ),
+        (
+            "negative seed",
+            with(&set("seed", Value::from(-1))),
+            "`seed`: -1 is outside",
+        ),
+        (
+            "rtc without --rtc",
+            with(&|f| {
+                f.push(("rtc/prefix".into(), ss::f32_nd(&[16, 16], &[0.0; 256])));
+                f.push(("rtc/delay".into(), Value::from(2)));
+            }),
+            "`rtc/prefix`: this server runs without real-time chunking",
+        ),
+        (
+            "a list instead of an array",
+            with(&set(
+                "action/state",
+                Value::Array(vec![Value::from(1.0); 8]),
+            )),
+            "`action/state`: expected a NumPy array",
+        ),
+    ];
+    let rt = runtime();
+    let n_cases = cases.len();
+    rt.block_on(async {
+        let mut bystander = Client::connect(server.addr).await;
+        assert_exact(
+            "bystander",
+            &bystander.infer(good.to_msg(&cfg)).await.unwrap(),
+            &expected,
+        );
+        for (name, msg, want) in cases {
+            let mut c = Client::connect(server.addr).await;
+            match c.send(msg).await {
+                Ok(r) => panic!("{name}: got a reply {r:?}"),
+                Err(Rejected { text, close_code }) => {
+                    assert!(
+                        text.contains(want),
+                        "{name}: `{text}` does not contain `{want}`"
+                    );
+                    assert_eq!(close_code, Some(1011), "{name}: close code ({text})");
+                }
+            }
+            let mut fresh = Client::connect(server.addr).await;
+            let r = fresh
+                .infer(good.to_msg(&cfg))
+                .await
+                .unwrap_or_else(|e| panic!("after {name}: {e:?}"));
+            assert_exact(&format!("after {name}"), &r, &expected);
+        }
+        // Clients that vanish with a request in flight.
+        for _ in 0..3 {
+            let mut gone = Client::connect(server.addr).await;
+            use futures_util::SinkExt;
+            gone.ws
+                .send(Message::Binary(good.to_msg(&cfg).into()))
+                .await
+                .unwrap();
+            drop(gone);
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        assert_exact(
+            "bystander after all",
+            &bystander.infer(good.to_msg(&cfg)).await.unwrap(),
+            &expected,
+        );
+    });
+    let (status, log) = server.terminate();
+    assert!(status.success(), "{log}");
+    assert!(log.contains(&format!("{n_cases} rejected")), "{log}");
+}
+
+/// SIGTERM while a request waits in the batch window: its reply still
+/// arrives, then the connection closes with 1001 and the process exits 0.
+#[test]
+fn sigterm_answers_the_request_in_flight_then_exits() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let mut server = ServerProcess::start(
+        exe(),
+        &ss::tiny_weights(),
+        &[
+            "--steps",
+            "1",
+            "--max-batch",
+            "2",
+            "--batch-window-ms",
+            "1500",
+            "--vl-tokens",
+            "16",
+        ],
+    );
+    let cfg = cfg();
+    let obs = Obs::random(&cfg, 6, 3, 1);
+    let expected = alone(&obs, 1);
+    let rt = runtime();
+    let addr = server.addr;
+    rt.block_on(async {
+        let mut c = Client::connect(addr).await;
+        use futures_util::SinkExt;
+        c.ws.send(Message::Binary(obs.to_msg(&cfg).into()))
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(400)).await;
+        let term = std::thread::spawn(move || server.terminate());
+        let reply = c
+            .receive()
+            .await
+            .expect("the request in flight is answered");
+        assert_exact("in flight at SIGTERM", &reply, &expected);
+        match c.receive().await {
+            Err(Rejected { close_code, .. }) => assert_eq!(close_code, Some(1001)),
+            Ok(r) => panic!("a second reply {r:?}"),
+        }
+        let (status, log) = term.join().unwrap();
+        assert!(status.success(), "{log}");
+        assert!(log.contains("stopped: 1 connections, 1 requests"), "{log}");
+    });
+}
+
+/// openpi's own Python client (`openpi-client` from PyPI, in .venv-openpi
+/// made by tools/setup.sh): `WebsocketClientPolicy(host, port).infer(obs)`
+/// with arrays NumPy packs itself (float32, float16, bool, uint8, int64 and
+/// NumPy scalars), an error raised as an exception with close 1011, and the
+/// replies bit-identical to `ewam infer`.
+#[test]
+fn openpi_client_end_to_end() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-openpi/bin/python");
+    let usable = python.exists()
+        && Command::new(&python)
+            .args(["-c", "import openpi_client.websocket_client_policy"])
+            .status()
+            .is_ok_and(|s| s.success());
+    if !usable {
+        let ci = std::env::var("CI").is_ok_and(|v| v == "true" || v == "1");
+        assert!(
+            !ci,
+            "CI=true but {} cannot import openpi_client: run tools/setup.sh",
+            python.display()
+        );
+        eprintln!(
+            "skipping the openpi-client test: {} cannot import openpi_client (run tools/setup.sh)",
+            python.display()
+        );
+        return;
+    }
+    let steps = 3;
+    let mut server = ServerProcess::start(
+        exe(),
+        &ss::tiny_weights(),
+        &[
+            "--steps",
+            "3",
+            "--max-batch",
+            "2",
+            "--batch-window-ms",
+            "0",
+            "--vl-tokens",
+            "16",
+        ],
+    );
+    let cfg = cfg();
+    let good: Vec<Obs> = (0..4)
+        .map(|i| Obs::random(&cfg, [9, 16, 4, 12][i], 50 + i as u64, i))
+        .collect();
+    let mut bad = good[0].clone();
+    bad.cond[7] = f32::NAN;
+    let to_json = |o: &Obs| -> serde_json::Value {
+        let mut m = serde_json::Map::new();
+        for (k, v) in o.fields(&cfg) {
+            m.insert(k, json_spec(&v));
+        }
+        serde_json::Value::Object(m)
+    };
+    let cases = serde_json::json!({
+        "good": good.iter().map(to_json).collect::<Vec<_>>(),
+        "bad": [{"obs": to_json(&bad), "expect": "`video/cond_latent`: holds a non-finite value"}],
+    });
+    let dir = scratch("openpi");
+    let path = dir.join("cases.json");
+    std::fs::write(&path, serde_json::to_vec(&cases).unwrap()).unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/openpi_client_check.py");
+    let out = Command::new(&python)
+        .arg(&script)
+        .arg(server.addr.ip().to_string())
+        .arg(server.addr.port().to_string())
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "openpi client script failed:\n{}\nserver:\n{}",
+        String::from_utf8_lossy(&out.stderr),
+        server.log()
+    );
+    let res: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(res["metadata"]["action_shape"], serde_json::json!([16, 16]));
+    assert_eq!(res["metadata"]["server"], "ewam-wgpu");
+    let check = |what: &str, r: &serde_json::Value, o: &Obs| {
+        assert_eq!(r["shape"], serde_json::json!([16, 16]), "{what}");
+        assert_eq!(r["dtype"], "<f4", "{what}");
+        let hex = r["actions_hex"].as_str().unwrap();
+        let bytes: Vec<u8> = (0..hex.len() / 2)
+            .map(|i| u8::from_str_radix(&hex[2 * i..2 * i + 2], 16).unwrap())
+            .collect();
+        let actions: Vec<f32> = bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect();
+        let want = alone(o, steps);
+        assert_eq!(
+            bits(&actions),
+            bits(&want.action),
+            "{what}: actions vs Engine::run"
+        );
+        assert_eq!(
+            r["phase"].as_f64().unwrap() as f32,
+            want.phase[0],
+            "{what}: phase"
+        );
+        for k in ["infer_ms", "gpu_ms", "queue_ms", "batch_size"] {
+            assert!(
+                r["server_timing"][k].is_number(),
+                "{what}: server_timing.{k}"
+            );
+        }
+        actions
+    };
+    let replies = res["good"].as_array().unwrap();
+    assert_eq!(replies.len(), good.len());
+    for (i, (r, o)) in replies.iter().zip(&good).enumerate() {
+        let actions = check(&format!("good {i}"), r, o);
+        if i < 2 {
+            let (action, _) = ewam_infer(o, steps, &dir, &format!("py{i}"));
+            assert_eq!(bits(&actions), bits(&action), "good {i}: vs ewam infer");
+        }
+    }
+    let b = &res["bad"][0];
+    assert_eq!(b["close_code"], 1011, "{b}");
+    assert!(
+        b["error"].as_str().unwrap().contains("video/cond_latent"),
+        "{b}"
+    );
+    let after = res["after_bad"].as_array().unwrap();
+    check("fresh connection after the error", &after[0], &good[0]);
+    check("first connection after the error", &after[1], &good[3]);
+    let (status, log) = server.terminate();
+    assert!(status.success(), "{log}");
+}
+
+/// A msgpack field value as the Python script's JSON spec.
+fn json_spec(v: &Value) -> serde_json::Value {
+    let get = |m: &Value, key: &[u8]| -> Option<Value> {
+        let Value::Map(e) = m else { return None };
+        e.iter()
+            .find(|(k, _)| matches!(k, Value::Binary(b) if b == key))
+            .map(|(_, v)| v.clone())
+    };
+    match v {
+        Value::Integer(i) => serde_json::json!({"int": i.as_i64().unwrap()}),
+        Value::Map(_) if get(v, b"__ndarray__").is_some() => {
+            let data = get(v, b"data").unwrap();
+            let hex: String = data
+                .as_slice()
+                .unwrap()
+                .iter()
+                .map(|b| format!("{b:02x}"))
+                .collect();
+            let shape: Vec<u64> = get(v, b"shape")
+                .unwrap()
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|d| d.as_u64().unwrap())
+                .collect();
+            serde_json::json!({
+                "dtype": get(v, b"dtype").unwrap().as_str().unwrap(),
+                "shape": shape,
+                "hex": hex,
+            })
+        }
+        Value::Map(_) if get(v, b"__npgeneric__").is_some() => serde_json::json!({
+            "npgeneric": get(v, b"dtype").unwrap().as_str().unwrap(),
+            "value": get(v, b"data").unwrap().as_u64().unwrap(),
+        }),
+        other => panic!("no JSON spec for {other:?}"),
+    }
+}

@@ -1,0 +1,463 @@
+//! Shared by the serve tests and the load benchmark: the `ewam serve` process,
+//! a minimal openpi-protocol WebSocket client, observations built from
+//! seeded data, and their expected replies from `Engine::run` (batch 1,
+//! unpadded) on the same arrays.
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use ewam::io::{Array, Arrays, Inputs};
+use ewam::kernels::rng::SplitMix64;
+use ewam::model::Config;
+use futures_util::{SinkExt, StreamExt};
+use rmpv::Value;
+use tokio::net::TcpStream;
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::WebSocketStream;
+
+pub fn tiny_weights() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-isolated/model.safetensors")
+}
+
+/// A running `ewam serve` process (SIGTERM on drop).
+pub struct ServerProcess {
+    pub child: Child,
+    pub addr: SocketAddr,
+    pub stderr: Arc<Mutex<String>>,
+}
+
+impl ServerProcess {
+    /// Start `ewam serve --port 0 ARGS` and wait until it listens.
+    pub fn start(exe: &str, weights: &Path, args: &[&str]) -> ServerProcess {
+        let mut child = Command::new(exe)
+            .arg("serve")
+            .arg("--weights")
+            .arg(weights)
+            .args(["--host", "127.0.0.1", "--port", "0"])
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn ewam serve");
+        let stderr = Arc::new(Mutex::new(String::new()));
+        let (tx, rx) = std::sync::mpsc::channel();
+        let pipe = child.stderr.take().unwrap();
+        let log = stderr.clone();
+        std::thread::spawn(move || {
+            let mut tx = Some(tx);
+            for line in BufReader::new(pipe).lines() {
+                let Ok(line) = line else { break };
+                if let Some(rest) = line.split("listening on ws://").nth(1) {
+                    let addr: SocketAddr = rest.split_whitespace().next().unwrap().parse().unwrap();
+                    if let Some(tx) = tx.take() {
+                        let _ = tx.send(addr);
+                    }
+                }
+                let mut l = log.lock().unwrap();
+                l.push_str(&line);
+                l.push('\n');
+            }
+        });
+        let addr = match rx.recv_timeout(Duration::from_secs(120)) {
+            Ok(a) => a,
+            Err(_) => {
+                let _ = child.kill();
+                panic!(
+                    "ewam serve did not start listening:\n{}",
+                    stderr.lock().unwrap()
+                );
+            }
+        };
+        ServerProcess {
+            child,
+            addr,
+            stderr,
+        }
+    }
+
+    /// SIGTERM; wait for the exit status (and the stderr it printed).
+    pub fn terminate(&mut self) -> (std::process::ExitStatus, String) {
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status();
+        let deadline = Instant::now() + Duration::from_secs(60);
+        loop {
+            if let Some(st) = self.child.try_wait().unwrap() {
+                std::thread::sleep(Duration::from_millis(50)); // let the reader finish
+                return (st, self.stderr.lock().unwrap().clone());
+            }
+            if Instant::now() > deadline {
+                let _ = self.child.kill();
+                panic!(
+                    "ewam serve ignored SIGTERM:\n{}",
+                    self.stderr.lock().unwrap()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    pub fn log(&self) -> String {
+        self.stderr.lock().unwrap().clone()
+    }
+}
+
+impl Drop for ServerProcess {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// One decoded reply.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reply {
+    pub actions: Vec<f32>,
+    pub shape: Vec<usize>,
+    pub phase: f32,
+    pub infer_ms: f64,
+    pub gpu_ms: f64,
+    pub queue_ms: f64,
+    pub batch_size: usize,
+}
+
+/// What a rejected request got: the text frame and the close code.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rejected {
+    pub text: String,
+    pub close_code: Option<u16>,
+}
+
+fn get<'a>(m: &'a Value, key: &[u8]) -> Option<&'a Value> {
+    let Value::Map(entries) = m else { return None };
+    entries
+        .iter()
+        .find(|(k, _)| match k {
+            Value::String(s) => s.as_bytes() == key,
+            Value::Binary(b) => b == key,
+            _ => false,
+        })
+        .map(|(_, v)| v)
+}
+
+fn num(v: &Value) -> f64 {
+    match v {
+        Value::F32(x) => *x as f64,
+        Value::F64(x) => *x,
+        Value::Integer(i) => i.as_f64().unwrap(),
+        other => panic!("not a number: {other:?}"),
+    }
+}
+
+/// Decode a reply exactly as msgpack_numpy.unpackb would see it (binary
+/// array keys checked).
+pub fn decode_reply(bytes: &[u8]) -> Reply {
+    let v = rmpv::decode::read_value(&mut &bytes[..]).expect("reply is msgpack");
+    let a = get(&v, b"actions").expect("actions");
+    let Value::Map(entries) = a else {
+        panic!("actions is not a map")
+    };
+    for (k, _) in entries {
+        assert!(
+            matches!(k, Value::Binary(_)),
+            "msgpack-numpy keys must be binary: {k:?}"
+        );
+    }
+    assert_eq!(get(a, b"__ndarray__"), Some(&Value::Boolean(true)));
+    assert_eq!(get(a, b"dtype").and_then(|d| d.as_str()), Some("<f4"));
+    let shape: Vec<usize> = get(a, b"shape")
+        .and_then(|s| s.as_array())
+        .unwrap()
+        .iter()
+        .map(|d| d.as_u64().unwrap() as usize)
+        .collect();
+    let data = get(a, b"data").and_then(|d| d.as_slice()).unwrap();
+    let actions = data
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    let t = get(&v, b"server_timing").expect("server_timing");
+    Reply {
+        actions,
+        shape,
+        phase: match get(&v, b"phase") {
+            Some(Value::F32(p)) => *p,
+            other => panic!("phase: {other:?}"),
+        },
+        infer_ms: num(get(t, b"infer_ms").unwrap()),
+        gpu_ms: num(get(t, b"gpu_ms").unwrap()),
+        queue_ms: num(get(t, b"queue_ms").unwrap()),
+        batch_size: get(t, b"batch_size").unwrap().as_u64().unwrap() as usize,
+    }
+}
+
+/// A minimal client of the openpi protocol.
+pub struct Client {
+    pub ws: WebSocketStream<TcpStream>,
+    pub metadata: Value,
+}
+
+impl Client {
+    pub async fn connect(addr: SocketAddr) -> Client {
+        let stream = TcpStream::connect(addr).await.expect("connect");
+        stream.set_nodelay(true).unwrap();
+        let (mut ws, _) = tokio_tungstenite::client_async(format!("ws://{addr}/"), stream)
+            .await
+            .expect("websocket handshake");
+        let metadata = match ws.next().await {
+            Some(Ok(Message::Binary(b))) => rmpv::decode::read_value(&mut &b[..]).unwrap(),
+            other => panic!("expected the metadata message, got {other:?}"),
+        };
+        Client { ws, metadata }
+    }
+
+    /// Send one message; the reply, or the rejection (text + close code).
+    pub async fn send(&mut self, msg: Message) -> Result<Reply, Rejected> {
+        self.ws.send(msg).await.expect("send");
+        self.receive().await
+    }
+
+    pub async fn infer(&mut self, bytes: Vec<u8>) -> Result<Reply, Rejected> {
+        self.send(Message::Binary(bytes.into())).await
+    }
+
+    pub async fn receive(&mut self) -> Result<Reply, Rejected> {
+        loop {
+            match self.ws.next().await {
+                Some(Ok(Message::Binary(b))) => return Ok(decode_reply(&b)),
+                Some(Ok(Message::Text(t))) => {
+                    let close_code = loop {
+                        match self.ws.next().await {
+                            Some(Ok(Message::Close(f))) => break f.map(|f| u16::from(f.code)),
+                            Some(Ok(_)) => continue,
+                            _ => break None,
+                        }
+                    };
+                    return Err(Rejected {
+                        text: t.to_string(),
+                        close_code,
+                    });
+                }
+                Some(Ok(Message::Close(f))) => {
+                    return Err(Rejected {
+                        text: String::new(),
+                        close_code: f.map(|f| u16::from(f.code)),
+                    })
+                }
+                Some(Ok(_)) => continue,
+                other => panic!("connection ended without a reply: {other:?}"),
+            }
+        }
+    }
+}
+
+/// An observation, with a choice of wire dtypes.
+#[derive(Debug, Clone)]
+pub struct Obs {
+    /// VL rows n of `vl/hidden [S, n, D]`.
+    pub n: usize,
+    pub hidden: Vec<f32>,
+    pub length: Option<usize>,
+    pub mask: Option<Vec<u8>>,
+    pub cond: Vec<f32>,
+    pub state: Option<Vec<f32>>,
+    pub video_noise: Option<Vec<f32>>,
+    pub action_noise: Option<Vec<f32>>,
+    pub seed: Option<u64>,
+    /// Send `vl/hidden` as float16 (its values are then f16-rounded).
+    pub hidden_f16: bool,
+    /// Send `vl/lengths` as a 0-d int64 array instead of a plain integer.
+    pub length_as_array: bool,
+    /// Send `vl/image_mask` as bool instead of uint8.
+    pub mask_bool: bool,
+}
+
+impl Obs {
+    /// A seeded observation with `n` VL rows; `variant` picks which optional
+    /// inputs are present and which dtypes carry them.
+    pub fn random(cfg: &Config, n: usize, seed: u64, variant: usize) -> Obs {
+        let mut rng = SplitMix64::new(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xA5A5);
+        let s = cfg.vl.source_layers;
+        let mut hidden = rng.normals(s * n * cfg.vl.dim);
+        let hidden_f16 = variant % 4 == 1;
+        if hidden_f16 {
+            for x in &mut hidden {
+                *x = half::f16::from_f32(*x).to_f32();
+            }
+        }
+        let length = (variant % 3 != 0).then(|| 1 + (seed as usize % n));
+        let mask = (variant % 2 == 0).then(|| (0..n).map(|t| u8::from(t % 3 == 0)).collect());
+        let cond = rng.normals(cfg.cond_latent_len());
+        let state = (variant % 3 != 2).then(|| rng.normals(cfg.action.state_dim));
+        let video_noise = (variant % 5 == 3).then(|| rng.normals(cfg.future_latent_len()));
+        let action_noise = (variant % 5 == 4).then(|| rng.normals(cfg.chunk_len()));
+        Obs {
+            n,
+            hidden,
+            length,
+            mask,
+            cond,
+            state,
+            video_noise,
+            action_noise,
+            seed: (variant % 7 != 6).then_some(seed),
+            hidden_f16,
+            length_as_array: variant % 4 == 2,
+            mask_bool: variant % 4 == 3,
+        }
+    }
+
+    /// The msgpack message, as `openpi_client.msgpack_numpy.Packer` packs it.
+    pub fn to_msg(&self, cfg: &Config) -> Vec<u8> {
+        encode(&self.fields(cfg))
+    }
+
+    /// The observation map's entries.
+    pub fn fields(&self, cfg: &Config) -> Vec<(String, Value)> {
+        let v = &cfg.video;
+        let a = &cfg.action;
+        let (c, h, w) = (v.latent_channels, v.latent_height, v.latent_width);
+        let mut out = vec![];
+        let hidden = if self.hidden_f16 {
+            let bytes: Vec<u8> = self
+                .hidden
+                .iter()
+                .flat_map(|&x| half::f16::from_f32(x).to_le_bytes())
+                .collect();
+            ndarray("<f2", &[cfg.vl.source_layers, self.n, cfg.vl.dim], bytes)
+        } else {
+            f32_nd(&[cfg.vl.source_layers, self.n, cfg.vl.dim], &self.hidden)
+        };
+        out.push(("vl/hidden".to_string(), hidden));
+        if let Some(l) = self.length {
+            let val = if self.length_as_array {
+                ndarray("<i8", &[], (l as i64).to_le_bytes().to_vec())
+            } else {
+                Value::from(l as u64)
+            };
+            out.push(("vl/lengths".into(), val));
+        }
+        if let Some(m) = &self.mask {
+            let dt = if self.mask_bool { "|b1" } else { "|u1" };
+            out.push(("vl/image_mask".into(), ndarray(dt, &[self.n], m.clone())));
+        }
+        out.push((
+            "video/cond_latent".into(),
+            f32_nd(&[c, v.cond_frames, h, w], &self.cond),
+        ));
+        if let Some(x) = &self.state {
+            out.push(("action/state".into(), f32_nd(&[a.state_dim], x)));
+        }
+        if let Some(x) = &self.video_noise {
+            out.push(("video/noise".into(), f32_nd(&[c, v.future_frames, h, w], x)));
+        }
+        if let Some(x) = &self.action_noise {
+            out.push(("action/noise".into(), f32_nd(&[a.chunk, a.action_dim], x)));
+        }
+        if let Some(sd) = self.seed {
+            // As numpy packs np.int64(seed): a `__npgeneric__` map.
+            out.push((
+                "seed".into(),
+                Value::Map(vec![
+                    (
+                        Value::Binary(b"__npgeneric__".to_vec()),
+                        Value::Boolean(true),
+                    ),
+                    (Value::Binary(b"data".to_vec()), Value::from(sd)),
+                    (Value::Binary(b"dtype".to_vec()), Value::from("<i8")),
+                ]),
+            ));
+        }
+        out
+    }
+
+    /// The same observation as the arrays of a batch-1 inputs file (no
+    /// padding), as `ewam infer` would read it.
+    pub fn to_arrays(&self, cfg: &Config) -> Arrays {
+        let v = &cfg.video;
+        let a = &cfg.action;
+        let (c, h, w) = (v.latent_channels, v.latent_height, v.latent_width);
+        let mut out = Arrays::new();
+        out.insert(
+            "vl.hidden".into(),
+            Array::f32(
+                &[1, cfg.vl.source_layers, self.n, cfg.vl.dim],
+                self.hidden.clone(),
+            ),
+        );
+        if let Some(l) = self.length {
+            out.insert("vl.lengths".into(), Array::i32(&[1], vec![l as i32]));
+        }
+        if let Some(m) = &self.mask {
+            out.insert("vl.image_mask".into(), Array::u8(&[1, self.n], m.clone()));
+        }
+        out.insert(
+            "video.cond_latent".into(),
+            Array::f32(&[1, c, v.cond_frames, h, w], self.cond.clone()),
+        );
+        if let Some(x) = &self.state {
+            out.insert(
+                "action.state".into(),
+                Array::f32(&[1, a.state_dim], x.clone()),
+            );
+        }
+        if let Some(x) = &self.video_noise {
+            out.insert(
+                "video.noise".into(),
+                Array::f32(&[1, c, v.future_frames, h, w], x.clone()),
+            );
+        }
+        if let Some(x) = &self.action_noise {
+            out.insert(
+                "action.noise".into(),
+                Array::f32(&[1, a.chunk, a.action_dim], x.clone()),
+            );
+        }
+        out
+    }
+
+    /// The resolved batch-1 inputs (`ewam infer --seed S` on `to_arrays`).
+    pub fn to_inputs(&self, cfg: &Config) -> Inputs {
+        Inputs::from_arrays(cfg, &self.to_arrays(cfg), self.seed.unwrap_or(0), "test").unwrap()
+    }
+}
+
+pub fn ndarray(dtype: &str, shape: &[usize], data: Vec<u8>) -> Value {
+    Value::Map(vec![
+        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+        (Value::Binary(b"data".to_vec()), Value::Binary(data)),
+        (Value::Binary(b"dtype".to_vec()), Value::from(dtype)),
+        (
+            Value::Binary(b"shape".to_vec()),
+            Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
+        ),
+    ])
+}
+
+pub fn f32_nd(shape: &[usize], v: &[f32]) -> Value {
+    ndarray(
+        "<f4",
+        shape,
+        v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+    )
+}
+
+pub fn encode(fields: &[(String, Value)]) -> Vec<u8> {
+    let m = Value::Map(
+        fields
+            .iter()
+            .map(|(k, v)| (Value::from(k.as_str()), v.clone()))
+            .collect(),
+    );
+    let mut out = Vec::new();
+    rmpv::encode::write_value(&mut out, &m).unwrap();
+    out
+}

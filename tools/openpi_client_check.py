@@ -1,0 +1,104 @@
+"""Drive `ewam serve` with openpi's own client (`openpi-client` from PyPI).
+
+Used by tests/serve.rs (run with .venv-openpi/bin/python, made by
+tools/setup.sh):
+
+    python tools/openpi_client_check.py HOST PORT CASES.json
+
+CASES.json: {"good": [obs, ...], "bad": [{"obs": obs, "expect": "substring"}, ...]}
+where obs maps observation keys to
+    {"dtype": "<f4", "shape": [..], "hex": "..."}   a NumPy array
+    {"npgeneric": "<i8", "value": 3}                a NumPy scalar
+    {"int": 3}                                      a plain Python int
+Every array is rebuilt with NumPy and packed by the client itself
+(openpi_client.msgpack_numpy), so this checks the wire format from the
+Python side. Prints one JSON object on stdout:
+    {"metadata": {...}, "good": [{"actions_hex", "shape", "dtype", "phase", "server_timing"}],
+     "bad": [{"error": str, "close_code": int}], "after_bad": [...same as good...]}
+"""
+
+import json
+import sys
+
+import numpy as np
+from openpi_client import websocket_client_policy
+import websockets.exceptions
+
+
+def build(obs):
+    out = {}
+    for key, spec in obs.items():
+        if "hex" in spec:
+            dtype = np.dtype(spec["dtype"])
+            arr = np.frombuffer(bytes.fromhex(spec["hex"]), dtype=dtype)
+            out[key] = arr.reshape(spec["shape"]).copy()
+        elif "npgeneric" in spec:
+            out[key] = np.dtype(spec["npgeneric"]).type(spec["value"])
+        else:
+            out[key] = int(spec["int"])
+    return out
+
+
+def result(reply):
+    actions = reply["actions"]
+    assert isinstance(actions, np.ndarray), type(actions)
+    return {
+        "actions_hex": actions.astype("<f4").tobytes().hex(),
+        "shape": list(actions.shape),
+        "dtype": actions.dtype.str,
+        "phase": float(reply["phase"]),
+        "server_timing": {k: float(v) for k, v in reply["server_timing"].items()},
+    }
+
+
+def jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, (bytes, bytearray)):
+        return x.hex()
+    return x
+
+
+def main():
+    host, port, cases_path = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+    with open(cases_path) as f:
+        cases = json.load(f)
+    out = {"good": [], "bad": [], "after_bad": []}
+
+    client = websocket_client_policy.WebsocketClientPolicy(host=host, port=port)
+    meta = client.get_server_metadata()
+    assert isinstance(meta, dict), type(meta)
+    out["metadata"] = jsonable(meta)
+    for obs in cases["good"]:
+        out["good"].append(result(client.infer(build(obs))))
+
+    for case in cases["bad"]:
+        bad = websocket_client_policy.WebsocketClientPolicy(host=host, port=port)
+        try:
+            bad.infer(build(case["obs"]))
+        except RuntimeError as e:
+            error = str(e)
+        else:
+            raise AssertionError("a bad observation got a reply")
+        assert case["expect"] in error, (case["expect"], error)
+        # The close that follows the error frame.
+        try:
+            bad._ws.recv()
+        except websockets.exceptions.ConnectionClosed as e:
+            code = e.rcvd.code if e.rcvd is not None else None
+        else:
+            raise AssertionError("the connection stayed open after an error")
+        out["bad"].append({"error": error, "close_code": code})
+        # A fresh connection still works.
+        fresh = websocket_client_policy.WebsocketClientPolicy(host=host, port=port)
+        out["after_bad"].append(result(fresh.infer(build(cases["good"][0]))))
+
+    # The first connection was not disturbed.
+    out["after_bad"].append(result(client.infer(build(cases["good"][-1]))))
+    json.dump(out, sys.stdout)
+
+
+if __name__ == "__main__":
+    main()

@@ -544,6 +544,16 @@ fn is_healthz(head: &[u8]) -> Option<bool> {
     (path == "/healthz").then_some(method == "HEAD")
 }
 
+/// Whether the request asks for a WebSocket (`Upgrade: websocket`); the
+/// handshake itself is checked by tungstenite.
+fn is_upgrade(head: &[u8]) -> bool {
+    let text = String::from_utf8_lossy(head).to_ascii_lowercase();
+    text.lines().any(|l| {
+        l.strip_prefix("upgrade:")
+            .is_some_and(|v| v.split(',').any(|p| p.trim() == "websocket"))
+    })
+}
+
 type Ws = WebSocketStream<Prefixed>;
 
 async fn connection(
@@ -559,6 +569,17 @@ async fn connection(
         let body = if head_only { "" } else { "OK\n" };
         let resp = format!(
             "HTTP/1.1 200 OK\r\nContent-Type: text/plain\r\nContent-Length: 3\r\nConnection: close\r\n\r\n{body}"
+        );
+        let _ = stream.write_all(resp.as_bytes()).await;
+        let _ = stream.shutdown().await;
+        return;
+    }
+    if !is_upgrade(&head) {
+        let body =
+            "ewam serve: a WebSocket endpoint (openpi policy protocol); GET /healthz for health\n";
+        let resp = format!(
+            "HTTP/1.1 426 Upgrade Required\r\nUpgrade: websocket\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+            body.len()
         );
         let _ = stream.write_all(resp.as_bytes()).await;
         let _ = stream.shutdown().await;

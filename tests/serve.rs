@@ -51,16 +51,54 @@ fn engine() -> &'static Mutex<Engine> {
 
 /// What this observation gets alone: batch 1, unpadded, `Engine::run`.
 fn alone(obs: &Obs, steps: usize) -> Outputs {
-    let cfg = cfg();
     let call = CallOptions {
         steps,
         ..Default::default()
     };
-    engine()
-        .lock()
-        .unwrap()
-        .run(&obs.to_inputs(&cfg), &call)
-        .unwrap()
+    alone_on(engine(), obs, &call)
+}
+
+fn alone_on(engine: &Mutex<Engine>, obs: &Obs, call: &CallOptions) -> Outputs {
+    let e = engine.lock().unwrap();
+    let inputs = obs.to_inputs(e.config());
+    e.run(&inputs, call).unwrap()
+}
+
+fn cross_weights() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-cross/model.safetensors")
+}
+
+/// The reference engine of the cross-attention fixture.
+fn cross_engine() -> &'static Mutex<Engine> {
+    static E: OnceLock<Mutex<Engine>> = OnceLock::new();
+    E.get_or_init(|| {
+        let file = WeightFile::open(cross_weights()).unwrap();
+        Mutex::new(Engine::new(ewam::Context::new().unwrap(), &file, false).unwrap())
+    })
+}
+
+/// Concurrent clients, each sending its list of messages in order.
+fn concurrently(addr: std::net::SocketAddr, msgs: Vec<Vec<Vec<u8>>>) -> Vec<Vec<ss::Reply>> {
+    runtime().block_on(async {
+        let tasks: Vec<_> = msgs
+            .into_iter()
+            .map(|list| {
+                tokio::spawn(async move {
+                    let mut c = Client::connect(addr).await;
+                    let mut out = Vec::new();
+                    for m in list {
+                        out.push(c.infer(m).await.expect("reply"));
+                    }
+                    out
+                })
+            })
+            .collect();
+        let mut all = Vec::new();
+        for t in tasks {
+            all.push(t.await.unwrap());
+        }
+        all
+    })
 }
 
 fn bits(v: &[f32]) -> Vec<u32> {
@@ -136,7 +174,7 @@ fn meta<'a>(m: &'a Value, key: &str) -> &'a Value {
         .unwrap_or_else(|| panic!("metadata has no `{key}`"))
 }
 
-/// Healthz, metadata, and a sweep of observations (VL lengths, optional
+/// Healthz (and 426 for plain HTTP), metadata, and a sweep of observations (VL lengths, optional
 /// inputs, float16 / bool / int64 wire dtypes, seeds) against `Engine::run`
 /// alone and, for some, the `ewam infer` binary; bit for bit.
 #[test]
@@ -168,6 +206,13 @@ fn replies_match_ewam_infer_bit_for_bit() {
         let mut resp = String::new();
         s.read_to_string(&mut resp).unwrap();
         assert!(resp.starts_with("HTTP/1.1 200"), "{resp}");
+        // Plain HTTP elsewhere is told to upgrade.
+        let mut s = std::net::TcpStream::connect(server.addr).unwrap();
+        s.write_all(b"GET / HTTP/1.1\r\nHost: localhost\r\n\r\n")
+            .unwrap();
+        let mut resp = String::new();
+        s.read_to_string(&mut resp).unwrap();
+        assert!(resp.starts_with("HTTP/1.1 426"), "{resp}");
     }
     let cfg = cfg();
     let dir = scratch("infer");
@@ -250,29 +295,11 @@ fn concurrent_clients_share_calls_and_get_their_own_answers() {
                 .collect()
         })
         .collect();
-    let rt = runtime();
-    let addr = server.addr;
-    let replies: Vec<Vec<ss::Reply>> = rt.block_on(async {
-        let tasks: Vec<_> = observations
-            .iter()
-            .map(|list| {
-                let msgs: Vec<Vec<u8>> = list.iter().map(|o| o.to_msg(&cfg)).collect();
-                tokio::spawn(async move {
-                    let mut c = Client::connect(addr).await;
-                    let mut out = Vec::new();
-                    for m in msgs {
-                        out.push(c.infer(m).await.expect("reply"));
-                    }
-                    out
-                })
-            })
-            .collect();
-        let mut all = Vec::new();
-        for t in tasks {
-            all.push(t.await.unwrap());
-        }
-        all
-    });
+    let msgs = observations
+        .iter()
+        .map(|list| list.iter().map(|o| o.to_msg(&cfg)).collect())
+        .collect();
+    let replies = concurrently(server.addr, msgs);
     let mut sizes = vec![0usize; 9];
     for (c, list) in replies.iter().enumerate() {
         for (r, reply) in list.iter().enumerate() {
@@ -293,6 +320,138 @@ fn concurrent_clients_share_calls_and_get_their_own_answers() {
     let (status, log) = server.terminate();
     assert!(status.success(), "{log}");
     eprintln!("{}", log.lines().last().unwrap_or(""));
+}
+
+/// Requests that cannot share a call are grouped apart within one batch
+/// window: with `--rtc guided`, observations with and without `rtc/prefix`;
+/// on a cross-attention model, observations with different text-context
+/// rows (their plans are built on first use). Every reply is exactly the
+/// observation alone, with the matching call options.
+#[test]
+fn rtc_and_text_context_requests_are_grouped_and_exact() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let steps = 2;
+    let cfg = cfg();
+    // RTC: guided with horizon 5, delays 0..=5, mixed with plain requests.
+    let mut server = ServerProcess::start(
+        exe(),
+        &ss::tiny_weights(),
+        &[
+            "--steps",
+            "2",
+            "--max-batch",
+            "8",
+            "--batch-window-ms",
+            "150",
+            "--vl-tokens",
+            "16",
+            "--rtc",
+            "guided",
+            "--rtc-horizon",
+            "5",
+            "--rtc-beta",
+            "5",
+        ],
+    );
+    let rtc = ewam::flow::Rtc {
+        mode: ewam::flow::RtcMode::Guided,
+        horizon: 5,
+        beta: 5.0,
+    };
+    let obs: Vec<Vec<Obs>> = (0..6)
+        .map(|c| {
+            (0..2)
+                .map(|r| {
+                    let mut o = Obs::random(&cfg, 4 + c + r, (300 + c * 10 + r) as u64, c);
+                    if (c + r) % 2 == 0 {
+                        let prefix = ewam::kernels::rng::SplitMix64::new(400 + c as u64)
+                            .normals(cfg.chunk_len());
+                        o.rtc = Some((prefix, (c + r) % 6));
+                    }
+                    o
+                })
+                .collect()
+        })
+        .collect();
+    let replies = concurrently(
+        server.addr,
+        obs.iter()
+            .map(|l| l.iter().map(|o| o.to_msg(&cfg)).collect())
+            .collect(),
+    );
+    let mut shared = 0;
+    for (c, list) in replies.iter().enumerate() {
+        for (r, reply) in list.iter().enumerate() {
+            let o = &obs[c][r];
+            let call = CallOptions {
+                steps,
+                rtc: o.rtc.as_ref().map(|_| rtc),
+                ..Default::default()
+            };
+            assert_exact(
+                &format!("rtc client {c} request {r}"),
+                reply,
+                &alone_on(engine(), o, &call),
+            );
+            shared += usize::from(reply.batch_size > 1);
+        }
+    }
+    assert!(shared > 0, "no call carried several RTC or plain requests");
+    let (status, log) = server.terminate();
+    assert!(status.success(), "{log}");
+
+    // Cross-attention: text rows 3 and 5 in the same windows.
+    let cross_cfg = WeightFile::open(cross_weights()).unwrap().config().clone();
+    let mut server = ServerProcess::start(
+        exe(),
+        &cross_weights(),
+        &[
+            "--steps",
+            "2",
+            "--max-batch",
+            "4",
+            "--batch-window-ms",
+            "150",
+            "--vl-tokens",
+            "16",
+        ],
+    );
+    let obs: Vec<Vec<Obs>> = (0..4)
+        .map(|c| {
+            (0..2)
+                .map(|r| {
+                    let mut o =
+                        Obs::random(&cross_cfg, 3 + 2 * c + r, (500 + c * 10 + r) as u64, c + r);
+                    let lt = if c % 2 == 0 { 3 } else { 5 };
+                    let text = ewam::kernels::rng::SplitMix64::new(600 + c as u64)
+                        .normals(lt * cross_cfg.video.text_dim);
+                    o.text = Some((lt, text));
+                    o
+                })
+                .collect()
+        })
+        .collect();
+    let replies = concurrently(
+        server.addr,
+        obs.iter()
+            .map(|l| l.iter().map(|o| o.to_msg(&cross_cfg)).collect())
+            .collect(),
+    );
+    for (c, list) in replies.iter().enumerate() {
+        for (r, reply) in list.iter().enumerate() {
+            let call = CallOptions {
+                steps,
+                ..Default::default()
+            };
+            let want = alone_on(cross_engine(), &obs[c][r], &call);
+            assert_exact(&format!("text client {c} request {r}"), reply, &want);
+            assert!(reply.batch_size <= 2, "text rows 3 and 5 shared a call");
+        }
+    }
+    let (status, log) = server.terminate();
+    assert!(status.success(), "{log}");
 }
 
 /// A bad observation of each kind gets a text frame naming the problem and

@@ -272,6 +272,10 @@ pub struct Obs {
     pub video_noise: Option<Vec<f32>>,
     pub action_noise: Option<Vec<f32>>,
     pub seed: Option<u64>,
+    /// `text/context [Lt, text_dim]` (cross-attention models).
+    pub text: Option<(usize, Vec<f32>)>,
+    /// `rtc/prefix [chunk, action_dim]` and `rtc/delay`.
+    pub rtc: Option<(Vec<f32>, usize)>,
     /// Send `vl/hidden` as float16 (its values are then f16-rounded).
     pub hidden_f16: bool,
     /// Send `vl/lengths` as a 0-d int64 array instead of a plain integer.
@@ -309,6 +313,8 @@ impl Obs {
             video_noise,
             action_noise,
             seed: (variant % 7 != 6).then_some(seed),
+            text: None,
+            rtc: None,
             hidden_f16,
             length_as_array: variant % 4 == 2,
             mask_bool: variant % 4 == 3,
@@ -361,6 +367,13 @@ impl Obs {
         }
         if let Some(x) = &self.action_noise {
             out.push(("action/noise".into(), f32_nd(&[a.chunk, a.action_dim], x)));
+        }
+        if let Some((lt, t)) = &self.text {
+            out.push(("text/context".into(), f32_nd(&[*lt, v.text_dim], t)));
+        }
+        if let Some((p, d)) = &self.rtc {
+            out.push(("rtc/prefix".into(), f32_nd(&[a.chunk, a.action_dim], p)));
+            out.push(("rtc/delay".into(), Value::from(*d as u64)));
         }
         if let Some(sd) = self.seed {
             // As numpy packs np.int64(seed): a `__npgeneric__` map.
@@ -420,6 +433,19 @@ impl Obs {
                 "action.noise".into(),
                 Array::f32(&[1, a.chunk, a.action_dim], x.clone()),
             );
+        }
+        if let Some((lt, t)) = &self.text {
+            out.insert(
+                "text.context".into(),
+                Array::f32(&[1, *lt, v.text_dim], t.clone()),
+            );
+        }
+        if let Some((p, d)) = &self.rtc {
+            out.insert(
+                "rtc.prefix".into(),
+                Array::f32(&[1, a.chunk, a.action_dim], p.clone()),
+            );
+            out.insert("rtc.delay".into(), Array::i32(&[1], vec![*d as i32]));
         }
         out
     }

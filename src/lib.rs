@@ -11,6 +11,7 @@
 //! - [`graph`]: the GPU graph executor (plans, buffers by liveness, recording);
 //! - [`analysis`], [`probe`], [`plot`]: attention-routing analysis, `ewam probe`
 //!   and its pictures;
+//! - [`serve`]: `ewam serve`, the openpi-compatible WebSocket policy server;
 //! - [`cli`]: the `ewam` command line.
 
 pub mod analysis;
@@ -25,6 +26,7 @@ pub mod model;
 pub mod plot;
 pub mod probe;
 pub mod reference;
+pub mod serve;
 pub mod stfile;
 pub mod tensor;
 

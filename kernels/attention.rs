@@ -534,7 +534,16 @@ pub enum AttentionStrategy {
 }
 
 /// The strategy `Auto` resolves to on this adapter for this head dim.
+/// `EWAM_ATTENTION=tiled` (or `subgroup`) overrides the per-adapter choice,
+/// to turn a fast path off on a driver that misbehaves or to compare them.
 pub fn auto_strategy(gpu: &dyn Gpu, head_dim: usize) -> AttentionStrategy {
+    match crate::gpu::env_override("EWAM_ATTENTION") {
+        Some("tiled") => return AttentionStrategy::Tiled,
+        Some("subgroup") if head_dim % 32 == 0 && crate::gemm::subgroup_available(gpu) => {
+            return AttentionStrategy::Subgroup
+        }
+        _ => {}
+    }
     if gpu.adapter_info().device_type == wgpu::DeviceType::Cpu
         && crate::gemm::subgroup_available(gpu)
         && head_dim % 32 == 0

@@ -243,9 +243,13 @@ pub fn subgroup_available(gpu: &dyn Gpu) -> bool {
 /// a gather: there the subgroup-broadcast kernel is 4-8x faster than any
 /// shared-memory tile. GPUs get shared-memory tiles sized to the shape, the
 /// short wide tile for skinny M (the 21-token action GEMMs).
+///
+/// `EWAM_GEMM=tiled` (or `subgroup`) overrides the adapter's choice.
 pub fn auto_strategy(gpu: &dyn Gpu, m: usize, n: usize, k: usize) -> Strategy {
+    let forced = crate::gpu::env_override("EWAM_GEMM");
     let cpu = gpu.adapter_info().device_type == wgpu::DeviceType::Cpu;
-    if cpu && k % 8 == 0 && subgroup_available(gpu) {
+    let sub_ok = k % 8 == 0 && subgroup_available(gpu);
+    if sub_ok && (forced == Some("subgroup") || (cpu && forced != Some("tiled"))) {
         return Strategy::Subgroup;
     }
     let skinny = m <= 48;

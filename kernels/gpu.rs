@@ -67,6 +67,23 @@ pub trait Gpu {
     fn dummy_rw(&self) -> &wgpu::Buffer;
 }
 
+/// A strategy override from the environment (`EWAM_GEMM`, `EWAM_ATTENTION`),
+/// read once per variable.
+pub fn env_override(var: &'static str) -> Option<&'static str> {
+    use std::collections::HashMap;
+    use std::sync::{Mutex, OnceLock};
+    static CACHE: OnceLock<Mutex<HashMap<&'static str, Option<&'static str>>>> = OnceLock::new();
+    let mut m = CACHE
+        .get_or_init(|| Mutex::new(HashMap::new()))
+        .lock()
+        .ok()?;
+    *m.entry(var).or_insert_with(|| {
+        std::env::var(var)
+            .ok()
+            .map(|v| &*Box::leak(v.into_boxed_str()))
+    })
+}
+
 /// Run `f` with validation, out-of-memory and internal error scopes pushed and
 /// turn the first captured error into an [`Error::Gpu`] naming `context`.
 pub fn scoped<T>(device: &wgpu::Device, context: &str, f: impl FnOnce() -> T) -> Result<T> {

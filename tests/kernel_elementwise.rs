@@ -5,10 +5,12 @@
 
 mod common;
 
+use common::expect_err;
+
 use ewam::kernels::elementwise::*;
 use ewam::kernels::gemm::RowMap;
 use ewam::kernels::rng::SplitMix64;
-use ewam::kernels::{Dispatch, Dtype, Error};
+use ewam::kernels::Dtype;
 use ewam::tensor::quantize;
 
 const SENTINEL: f32 = -777.0;
@@ -235,18 +237,6 @@ fn copy_rows_within_one_buffer() {
         copy_rows_cpu(&buf, src_rows, &mut want, dst_rows, m, cols);
         let r = COPY_TOLERANCE.compare(&got, &want);
         assert!(r.ok, "copy_rows in one buffer m={m} cols={cols}: {r}");
-    }
-}
-
-fn expect_err(r: Result<Dispatch, Error>, needle: &[&str]) {
-    match r {
-        Ok(_) => panic!("expected an error mentioning {needle:?}"),
-        Err(e) => {
-            let s = e.to_string();
-            for n in needle {
-                assert!(s.contains(n), "error {s:?} should mention {n:?}");
-            }
-        }
     }
 }
 

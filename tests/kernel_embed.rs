@@ -5,9 +5,11 @@
 
 mod common;
 
+use common::expect_err;
+
 use ewam::kernels::embed::*;
 use ewam::kernels::rng::SplitMix64;
-use ewam::kernels::{Dispatch, Dtype, Error};
+use ewam::kernels::Dtype;
 use ewam::Context;
 
 const SENTINEL: f32 = -777.0;
@@ -102,18 +104,6 @@ fn timestep_embedding_small_widths() {
         for m in [1, 3, 65] {
             let t: Vec<f64> = (0..m).map(|_| T_MAX * rng.uniform()).collect();
             check(ctx, &t, freq_dim);
-        }
-    }
-}
-
-fn expect_err(r: Result<Dispatch, Error>, needle: &[&str]) {
-    match r {
-        Ok(_) => panic!("expected an error mentioning {needle:?}"),
-        Err(e) => {
-            let s = e.to_string();
-            for n in needle {
-                assert!(s.contains(n), "error {s:?} should mention {n:?}");
-            }
         }
     }
 }

@@ -7,9 +7,11 @@
 
 mod common;
 
+use common::expect_err;
+
 use ewam::kernels::flow::*;
 use ewam::kernels::rng::SplitMix64;
-use ewam::kernels::{Dispatch, Dtype, Error};
+use ewam::kernels::Dtype;
 use ewam::Context;
 
 /// sigma_j = shift u_j / (1 + (shift - 1) u_j), u_j = 1 - j / N.
@@ -213,18 +215,6 @@ fn flow_step_small_chunks() {
                 shared_x: false,
             };
             run(ctx, 100 + i as u64 + chunk as u64, c, 4);
-        }
-    }
-}
-
-fn expect_err(r: Result<Dispatch, Error>, needle: &[&str]) {
-    match r {
-        Ok(_) => panic!("expected an error mentioning {needle:?}"),
-        Err(e) => {
-            let s = e.to_string();
-            for n in needle {
-                assert!(s.contains(n), "error {s:?} should mention {n:?}");
-            }
         }
     }
 }

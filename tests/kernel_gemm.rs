@@ -4,9 +4,11 @@
 
 mod common;
 
+use common::expect_err;
+
 use ewam::kernels::gemm::*;
 use ewam::kernels::rng::SplitMix64;
-use ewam::kernels::{Dtype, Error, Gpu, Tensor};
+use ewam::kernels::{Dtype, Gpu, Tensor};
 use ewam::tensor::quantize;
 use ewam::Context;
 
@@ -284,18 +286,6 @@ fn gemm_splits_weights_over_the_binding_limit() {
         (n * k * 4) >> 20,
         limit >> 20
     );
-}
-
-fn expect_err(r: Result<Vec<ewam::kernels::Dispatch>, Error>, needle: &[&str]) {
-    match r {
-        Ok(_) => panic!("expected an error mentioning {needle:?}"),
-        Err(e) => {
-            let s = e.to_string();
-            for n in needle {
-                assert!(s.contains(n), "error {s:?} should mention {n:?}");
-            }
-        }
-    }
 }
 
 /// Bad input at the launcher is an error naming the kernel and argument.

@@ -5,10 +5,12 @@
 
 mod common;
 
+use common::expect_err;
+
 use ewam::kernels::gemm::RowMap;
 use ewam::kernels::norm::*;
 use ewam::kernels::rng::SplitMix64;
-use ewam::kernels::{Dispatch, Dtype, Error};
+use ewam::kernels::Dtype;
 use ewam::tensor::quantize;
 use ewam::Context;
 
@@ -214,18 +216,6 @@ fn layernorm_rows_with_a_large_mean() {
             };
             let worst = check(ctx, 5000 + (3 * i + j) as u64, kind, c);
             eprintln!("{kind:?} n={n}, mean 30: worst abs error {worst:.2e}");
-        }
-    }
-}
-
-fn expect_err(r: Result<Dispatch, Error>, needle: &[&str]) {
-    match r {
-        Ok(_) => panic!("expected an error mentioning {needle:?}"),
-        Err(e) => {
-            let s = e.to_string();
-            for n in needle {
-                assert!(s.contains(n), "error {s:?} should mention {n:?}");
-            }
         }
     }
 }

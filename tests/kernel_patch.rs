@@ -5,10 +5,12 @@
 
 mod common;
 
+use common::expect_err;
+
 use ewam::kernels::gemm::RowMap;
 use ewam::kernels::patch::*;
 use ewam::kernels::rng::SplitMix64;
-use ewam::kernels::{Dispatch, Dtype, Error};
+use ewam::kernels::Dtype;
 use ewam::Context;
 
 const SENTINEL: f32 = -777.0;
@@ -167,18 +169,6 @@ fn patch_orderings_by_hand() {
     // Token 3 = (f 1, row 0, col 1); feature ((p * 2 + q) * 2 + r) * C + c.
     assert_eq!(o(1, 1, 1, 2), (3 * k + 2 * 2 + 1) as f32); // q 1, r 0, c 1
     assert_eq!(o(0, 1, 0, 3), (3 * k + 2) as f32); // q 0, r 1, c 0
-}
-
-fn expect_err(r: Result<Dispatch, Error>, needle: &[&str]) {
-    match r {
-        Ok(_) => panic!("expected an error mentioning {needle:?}"),
-        Err(e) => {
-            let s = e.to_string();
-            for n in needle {
-                assert!(s.contains(n), "error {s:?} should mention {n:?}");
-            }
-        }
-    }
 }
 
 /// Bad input at the launcher is an error naming the kernel and argument.

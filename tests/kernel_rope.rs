@@ -6,10 +6,12 @@
 
 mod common;
 
+use common::expect_err;
+
 use ewam::kernels::gemm::RowMap;
 use ewam::kernels::rng::SplitMix64;
 use ewam::kernels::rope::*;
-use ewam::kernels::{Dispatch, Dtype, Error};
+use ewam::kernels::Dtype;
 use ewam::tensor::quantize;
 use ewam::Context;
 
@@ -201,18 +203,6 @@ fn qk_norm_rope_full_width() {
         };
         let worst = check(ctx, 900 + i as u64, c);
         eprintln!("24 x 128 {mode:?}: worst abs error {worst:.2e}");
-    }
-}
-
-fn expect_err(r: Result<Dispatch, Error>, needle: &[&str]) {
-    match r {
-        Ok(_) => panic!("expected an error mentioning {needle:?}"),
-        Err(e) => {
-            let s = e.to_string();
-            for n in needle {
-                assert!(s.contains(n), "error {s:?} should mention {n:?}");
-            }
-        }
     }
 }
 

@@ -274,6 +274,63 @@ impl<'a> Ops<'a> {
         self.list.push(d?);
         Ok(self.list.len() - 1)
     }
+    /// `y = act(x W^T + b)` with `{name}.weight [N, K]` and `{name}.bias`,
+    /// dense rows: the common case of [`Ops::gemm`].
+    fn linear(
+        &mut self,
+        w: &DeviceWeights,
+        name: &str,
+        x: &Tensor,
+        y: &Tensor,
+        m: usize,
+        act: Activation,
+    ) -> Result<()> {
+        let wt = w.get(&format!("{name}.weight"))?;
+        let (n, k) = (wt.dim_from_end(1), wt.dim_from_end(0));
+        let b = w.get(&format!("{name}.bias"))?;
+        self.gemm(
+            name,
+            x,
+            RowMap::dense(k),
+            wt,
+            Some(b),
+            y,
+            RowMap::dense(n),
+            m,
+            act,
+            Output::Store,
+            None,
+        )
+    }
+
+    /// [`Ops::linear`] writing rows through `y_rows` (no activation).
+    fn linear_rows(
+        &mut self,
+        w: &DeviceWeights,
+        name: &str,
+        x: &Tensor,
+        y: &Tensor,
+        y_rows: RowMap,
+        m: usize,
+    ) -> Result<()> {
+        let wt = w.get(&format!("{name}.weight"))?;
+        let k = wt.dim_from_end(0);
+        let b = w.get(&format!("{name}.bias"))?;
+        self.gemm(
+            name,
+            x,
+            RowMap::dense(k),
+            wt,
+            Some(b),
+            y,
+            y_rows,
+            m,
+            Activation::None,
+            Output::Store,
+            None,
+        )
+    }
+
     fn extend(&mut self, d: Result<Vec<Dispatch>>) -> Result<()> {
         self.list.extend(d?);
         Ok(())
@@ -526,7 +583,6 @@ impl Plan {
         let o_vl = ab.declare("attn.vl", &[b * n, hd], f32_);
         let tok = ab.declare("tokens", &[b * g.tf.max(g.tc), cpp], f32_);
         let vhead = ab.declare("head.video", &[b * g.tf, cpp], f32_);
-        let ahead = ab.declare("head.action", &[b * g.chunk, adim], f32_);
         let t_emb = ab.declare(
             "time.emb",
             &[g.slots, cfg.video.freq_dim.max(cfg.action.freq_dim)],
@@ -544,8 +600,7 @@ impl Plan {
         let (h_v, h_a, qkv_v, qkv_a, q_c, attn_o) =
             (t(h_v), t(h_a), t(qkv_v), t(qkv_a), t(q_c), t(attn_o));
         let (ffn_v, ffn_a, cross_q, cross_o) = (t(ffn_v), t(ffn_a), t(cross_q), t(cross_o));
-        let (h_vl, q_vl, o_vl, tok, vhead, ahead) =
-            (t(h_vl), t(q_vl), t(o_vl), t(tok), t(vhead), t(ahead));
+        let (h_vl, q_vl, o_vl, tok, vhead) = (t(h_vl), t(q_vl), t(o_vl), t(tok), t(vhead));
         let (t_emb, t_hid, t_silu, ctx_hid, ctx_emb) =
             (t(t_emb), t(t_hid), t(t_silu), t(ctx_hid), t(ctx_emb));
         let (phase_mean, phase_hid) = (t(phase_mean), t(phase_hid));
@@ -623,31 +678,21 @@ impl Plan {
                 },
             ))?;
             // e = Linear2(SiLU(Linear1(emb)))
-            once.gemm(
+            once.linear(
+                w,
                 &format!("{p}time_embedding.0"),
                 &emb,
-                RowMap::dense(freq_dim),
-                w.get(&format!("{p}time_embedding.0.weight"))?,
-                Some(w.get(&format!("{p}time_embedding.0.bias"))?),
                 &hid,
-                RowMap::dense(dim),
                 g.slots,
                 Activation::Silu,
-                Output::Store,
-                None,
             )?;
-            once.gemm(
+            once.linear(
+                w,
                 &format!("{p}time_embedding.2"),
                 &hid,
-                RowMap::dense(dim),
-                w.get(&format!("{p}time_embedding.2.weight"))?,
-                Some(w.get(&format!("{p}time_embedding.2.bias"))?),
                 &tb.e,
-                RowMap::dense(dim),
                 g.slots,
                 Activation::None,
-                Output::Store,
-                None,
             )?;
             // e0 = Linear3(SiLU(e))  [slots, 6 dim]
             once.push(silu_gpu(
@@ -661,18 +706,13 @@ impl Plan {
                     n: g.slots * dim,
                 },
             ))?;
-            once.gemm(
+            once.linear(
+                w,
                 &format!("{p}time_projection.1"),
                 &sil,
-                RowMap::dense(dim),
-                w.get(&format!("{p}time_projection.1.weight"))?,
-                Some(w.get(&format!("{p}time_projection.1.bias"))?),
                 &tb.e0,
-                RowMap::dense(6 * dim),
                 g.slots,
                 Activation::None,
-                Output::Store,
-                None,
             )?;
         }
         // Per-step copies of the step's rows (slot 1 + j) into the current tables.
@@ -891,61 +931,28 @@ impl Plan {
         };
         if let Some(text) = &bufs.text {
             let m = b * g.lt;
-            let td = cfg.video.text_dim;
-            ctx_ops.gemm(
+            ctx_ops.linear(
+                w,
                 "video.text_embedding.0",
                 text,
-                RowMap::dense(td),
-                w.get("video.text_embedding.0.weight")?,
-                Some(w.get("video.text_embedding.0.bias")?),
                 &ctx_hid,
-                RowMap::dense(dv),
                 m,
                 Activation::Gelu,
-                Output::Store,
-                None,
             )?;
-            ctx_ops.gemm(
+            ctx_ops.linear(
+                w,
                 "video.text_embedding.2",
                 &ctx_hid,
-                RowMap::dense(dv),
-                w.get("video.text_embedding.2.weight")?,
-                Some(w.get("video.text_embedding.2.bias")?),
                 &ctx_emb,
-                RowMap::dense(dv),
                 m,
                 Activation::None,
-                Output::Store,
-                None,
             )?;
             for (l, kv) in ctx_cache.iter().enumerate() {
                 let p = format!("video.blocks.{l}.cross_attn.");
-                ctx_ops.gemm(
-                    &format!("{p}k"),
-                    &ctx_emb,
-                    RowMap::dense(dv),
-                    w.get(&format!("{p}k.weight"))?,
-                    Some(w.get(&format!("{p}k.bias"))?),
-                    &cols(kv, 0)?,
-                    RowMap::dense(2 * hd),
-                    m,
-                    Activation::None,
-                    Output::Store,
-                    None,
-                )?;
-                ctx_ops.gemm(
-                    &format!("{p}v"),
-                    &ctx_emb,
-                    RowMap::dense(dv),
-                    w.get(&format!("{p}v.weight"))?,
-                    Some(w.get(&format!("{p}v.bias"))?),
-                    &cols(kv, hd)?,
-                    RowMap::dense(2 * hd),
-                    m,
-                    Activation::None,
-                    Output::Store,
-                    None,
-                )?;
+                // K and V side by side in the cache rows (ld 2 hd).
+                let kv_rows = RowMap::dense(2 * hd);
+                ctx_ops.linear_rows(w, &format!("{p}k"), &ctx_emb, &cols(kv, 0)?, kv_rows, m)?;
+                ctx_ops.linear_rows(w, &format!("{p}v"), &ctx_emb, &cols(kv, hd)?, kv_rows, m)?;
                 ctx_ops.push(qk_norm_rope_gpu(
                     ctx,
                     &QkNormRopeArgs {
@@ -1545,18 +1552,13 @@ impl Plan {
             &na,
             &Modulation::head(hmod_v, &time_v.cur_e, &slots_future, dv),
         ))?;
-        step.gemm(
+        step.linear(
+            w,
             "video.head.head",
             &h_v,
-            RowMap::dense(dv),
-            w.get("video.head.head.weight")?,
-            Some(w.get("video.head.head.bias")?),
             &vhead,
-            RowMap::dense(cpp),
             b * g.tf,
             Activation::None,
-            Output::Store,
-            None,
         )?;
         step.push(unpatchify_gpu(
             ctx,
@@ -1582,32 +1584,15 @@ impl Plan {
                 da,
             ),
         ))?;
-        step.gemm(
+        // Its rows [B*chunk, action_dim] are v_action's layout: written in place.
+        step.linear(
+            w,
             "action.head.head",
             &h_a,
-            RowMap::dense(da),
-            w.get("action.head.head.weight")?,
-            Some(w.get("action.head.head.bias")?),
-            &ahead,
-            RowMap::dense(adim),
+            &v_action,
             b * g.chunk,
             Activation::None,
-            Output::Store,
-            None,
         )?;
-        // The action head writes [B*chunk, action_dim] = v_action's layout.
-        step.push(copy_rows_gpu(
-            ctx,
-            &CopyRowsArgs {
-                label: "v.action",
-                src: &ahead,
-                src_rows: RowMap::dense(adim),
-                dst: &v_action,
-                dst_rows: RowMap::dense(adim),
-                m: b * g.chunk,
-                cols: adim,
-            },
-        ))?;
 
         // ---- tail: phase head -------------------------------------------------------
         if cfg.action.phase_head_dim > 0 {
@@ -1622,31 +1607,21 @@ impl Plan {
                     cols: da,
                 },
             ))?;
-            tail.gemm(
+            tail.linear(
+                w,
                 "action.phase_head.0",
                 &phase_mean,
-                RowMap::dense(da),
-                w.get("action.phase_head.0.weight")?,
-                Some(w.get("action.phase_head.0.bias")?),
                 &phase_hid,
-                RowMap::dense(phd),
                 b,
                 Activation::Silu,
-                Output::Store,
-                None,
             )?;
-            tail.gemm(
+            tail.linear(
+                w,
                 "action.phase_head.2",
                 &phase_hid,
-                RowMap::dense(phd),
-                w.get("action.phase_head.2.weight")?,
-                Some(w.get("action.phase_head.2.bias")?),
                 &bufs.phase,
-                RowMap::dense(1),
                 b,
                 Activation::None,
-                Output::Store,
-                None,
             )?;
         }
 

@@ -67,6 +67,33 @@ pub trait Gpu {
     fn dummy_rw(&self) -> &wgpu::Buffer;
 }
 
+/// Threads per row of the row kernels (norms, q/k norm + rope): one 8-lane
+/// SIMD group on software adapters, where every workgroup barrier is a
+/// coroutine switch per SIMD group (8 threads: 5x faster norms on llvmpipe
+/// than 128), and 128 on GPUs, where a row wants many threads.
+pub fn row_threads(gpu: &dyn Gpu) -> u32 {
+    if gpu.adapter_info().device_type == wgpu::DeviceType::Cpu {
+        8
+    } else {
+        128
+    }
+}
+
+/// The threads per row a row kernel runs with: `explicit` if given (a power
+/// of two within the adapter's workgroup limit), else [`row_threads`].
+pub fn row_threads_for(gpu: &dyn Gpu, kernel: &str, explicit: Option<u32>) -> Result<u32> {
+    let t = explicit.unwrap_or_else(|| row_threads(gpu));
+    let max = gpu.limits().max_compute_invocations_per_workgroup;
+    if !t.is_power_of_two() || t > max {
+        return Err(Error::arg(
+            kernel,
+            "threads",
+            format!("{t} (a power of two up to {max})"),
+        ));
+    }
+    Ok(t)
+}
+
 /// A strategy override from the environment (`EWAM_GEMM`, `EWAM_ATTENTION`),
 /// read once per variable.
 pub fn env_override(var: &'static str) -> Option<&'static str> {

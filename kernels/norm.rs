@@ -37,8 +37,9 @@ use crate::tolerance::Tolerance;
 /// variance (4e-4 on those rows) or any indexing error (O(1)) fails.
 pub const TOLERANCE: Tolerance = Tolerance::new(2e-5, 2e-5);
 
-/// Threads per row (one workgroup per logical row).
-pub const WG: u32 = 128;
+/// Threads per row the tests sweep besides the adapter's choice
+/// ([`crate::gpu::row_threads`]); each is a power of two.
+pub const THREAD_CHOICES: [u32; 3] = [8, 32, 128];
 
 const WEIGHT_DTYPES: &[Dtype] = &[Dtype::F32, Dtype::F16, Dtype::BF16];
 
@@ -57,6 +58,8 @@ pub struct NormArgs<'a> {
     /// Row width (the normalised dimension).
     pub n: usize,
     pub eps: f32,
+    /// Threads per row (a power of two); `None`: the adapter's choice.
+    pub threads: Option<u32>,
 }
 
 impl<'a> NormArgs<'a> {
@@ -71,6 +74,7 @@ impl<'a> NormArgs<'a> {
             m,
             n,
             eps,
+            threads: None,
         }
     }
 }
@@ -237,7 +241,7 @@ fn launch(
 ) -> Result<Dispatch> {
     let label = format!("{kernel}:{}", a.label);
     let key = PipelineKey::new(&shaders::NORM, kernel)
-        .with("WG", WG)
+        .with("WG", crate::gpu::row_threads_for(gpu, a.label, a.threads)?)
         .with("W_DT", w_dt.shader_code().unwrap_or(0))
         .with("B_DT", b_dt.shader_code().unwrap_or(0));
     let groups = gpu::grid(gpu, &c.kname, "m", a.m)?;

@@ -32,8 +32,9 @@ use crate::tolerance::Tolerance;
 /// pair, head or position is off by O(1).
 pub const TOLERANCE: Tolerance = Tolerance::new(1e-5, 1e-5);
 
-/// Threads per row (one workgroup per logical row).
-pub const WG: u32 = 128;
+/// Threads per row the tests sweep besides the adapter's choice
+/// ([`crate::gpu::row_threads`]); each is a power of two.
+pub const THREAD_CHOICES: [u32; 3] = [8, 32, 128];
 
 /// Where the rotation angles come from.
 #[derive(Debug, Clone, Copy)]
@@ -72,6 +73,8 @@ pub struct QkNormRopeArgs<'a> {
     pub weight: &'a Tensor,
     pub eps: f32,
     pub rope: Rope<'a>,
+    /// Threads per row (a power of two); `None`: the adapter's choice.
+    pub threads: Option<u32>,
 }
 
 #[repr(C)]
@@ -189,7 +192,7 @@ pub fn qk_norm_rope_gpu(gpu: &dyn Gpu, a: &QkNormRopeArgs<'_>) -> Result<Dispatc
     let rope = tb.is_some();
     let label = format!("qk_norm_rope:{}", a.label);
     let key = PipelineKey::new(&shaders::ROPE, "qk_norm_rope")
-        .with("WG", WG)
+        .with("WG", crate::gpu::row_threads_for(gpu, a.label, a.threads)?)
         .with("W_DT", a.weight.dtype.shader_code().unwrap_or(0))
         .with("ROPE", if rope { 1.0 } else { 0.0 });
     let groups = gpu::grid(gpu, k_, "m", a.m)?;

@@ -36,6 +36,8 @@ struct Case {
     grouped: bool,
     /// Added to every x (rows with a large mean relative to their spread).
     offset: f32,
+    /// Threads per row (None: the adapter's choice).
+    threads: Option<u32>,
 }
 
 /// Row maps of a case: x rows 1..1+3 of every 5-row block (ld = n + 2),
@@ -86,6 +88,7 @@ fn check(ctx: &Context, seed: u64, kind: Kind, c: Case) -> f32 {
     let bt = ctx.upload("b", &[n], c.dt, &b).unwrap();
 
     let mut a = NormArgs::new("test", &xt, &yt, m, n, eps);
+    a.threads = c.threads;
     a.x_rows = xmap;
     a.y_rows = ymap;
     let md = match kind {
@@ -124,11 +127,10 @@ fn check(ctx: &Context, seed: u64, kind: Kind, c: Case) -> f32 {
     r.worst_abs
 }
 
-/// Widths 1, WG - 1, WG + 1 and large non-powers of two; row counts 1, odd
-/// and above the workgroup size.
+/// Widths 1, threads - 1, threads + 1 for 8 and 128 threads per row, and
+/// large non-powers of two; row counts 1, odd and above the workgroup size.
 fn sweep() -> Vec<(usize, usize)> {
-    let wg = WG as usize;
-    let ns = [1, 5, wg - 1, wg + 1, 1000, 3072];
+    let ns = [1, 5, 7, 9, 127, 129, 1000, 3072];
     let ms = [1, 3, 17, 130];
     let mut v = Vec::new();
     for (i, &n) in ns.iter().enumerate() {
@@ -153,6 +155,13 @@ fn run_kind(ctx: &Context, kind: Kind, seed0: u64) {
                 dt: DTYPES[(i + grouped as usize) % 3],
                 grouped,
                 offset: 0.0,
+                // Every thread count explicitly, and the adapter's choice.
+                threads: [
+                    None,
+                    Some(THREAD_CHOICES[0]),
+                    Some(THREAD_CHOICES[1]),
+                    Some(THREAD_CHOICES[2]),
+                ][(i + grouped as usize) % 4],
             };
             worst = worst.max(check(ctx, seed0 + 2 * i as u64 + grouped as u64, kind, c));
             count += 1;
@@ -173,6 +182,7 @@ fn layernorm_mod_block_matches_cpu() {
             dt,
             grouped: true,
             offset: 0.0,
+            threads: None,
         };
         check(ctx, 1500 + i as u64, Kind::ModBlock { shift_chunk: 3 }, c);
     }
@@ -213,6 +223,7 @@ fn layernorm_rows_with_a_large_mean() {
                 dt: DTYPES[(i + j) % 3],
                 grouped: j == 1,
                 offset: 30.0,
+                threads: None,
             };
             let worst = check(ctx, 5000 + (3 * i + j) as u64, kind, c);
             eprintln!("{kind:?} n={n}, mean 30: worst abs error {worst:.2e}");

@@ -45,6 +45,8 @@ struct Case {
     block: usize,
     /// Address the rows through a grouped map instead of densely.
     grouped: bool,
+    /// Threads per row (None: the adapter's choice).
+    threads: Option<u32>,
 }
 
 fn check(ctx: &Context, seed: u64, c: Case) -> f32 {
@@ -104,6 +106,7 @@ fn check(ctx: &Context, seed: u64, c: Case) -> f32 {
         weight: &wt,
         eps,
         rope,
+        threads: c.threads,
     };
     let d = qk_norm_rope_gpu(ctx, &a).unwrap_or_else(|e| panic!("{c:?}: {e}"));
     ctx.run("rope test", &[d]).unwrap();
@@ -165,6 +168,13 @@ fn qk_norm_rope_matches_cpu() {
                         mode,
                         block: (j + k) % 2,
                         grouped,
+                        // Every thread count explicitly, and the adapter's choice.
+                        threads: [
+                            None,
+                            Some(THREAD_CHOICES[0]),
+                            Some(THREAD_CHOICES[1]),
+                            Some(THREAD_CHOICES[2]),
+                        ][(i + j + k + m) % 4],
                     };
                     seed += 1;
                     worst = worst.max(check(ctx, seed, c));
@@ -200,6 +210,7 @@ fn qk_norm_rope_full_width() {
             mode,
             block: 1,
             grouped: true,
+            threads: None,
         };
         let worst = check(ctx, 900 + i as u64, c);
         eprintln!("24 x 128 {mode:?}: worst abs error {worst:.2e}");
@@ -225,6 +236,7 @@ fn qk_norm_rope_rejects_bad_arguments_by_name() {
         weight: &w,
         eps: 1e-6,
         rope: Rope::None,
+        threads: None,
     };
     let mut a = base;
     a.head_dim = 31;

@@ -871,6 +871,7 @@ impl Plan {
                         weight: w.get(&format!("{p}self_attn.norm_q.weight"))?,
                         eps,
                         rope: vl_rope,
+                        threads: None,
                     },
                 ))?;
             }
@@ -886,6 +887,7 @@ impl Plan {
                     weight: w.get(&format!("{p}self_attn.norm_k.weight"))?,
                     eps,
                     rope: vl_rope,
+                    threads: None,
                 },
             ))?;
             if !last {
@@ -965,6 +967,7 @@ impl Plan {
                         weight: w.get(&format!("{p}norm_k.weight"))?,
                         eps,
                         rope: Rope::None,
+                        threads: None,
                     },
                 ))?;
             }
@@ -1008,6 +1011,7 @@ impl Plan {
                         weight: w.get(&format!("{p}cross_attn.norm_q.weight"))?,
                         eps,
                         rope: Rope::None,
+                        threads: None,
                     },
                 ))?;
                 ops.push(attention::attention_gpu(
@@ -1099,6 +1103,7 @@ impl Plan {
                         weight: w.get(&format!("{p}self_attn.norm_{nm}.weight"))?,
                         eps,
                         rope,
+                        threads: None,
                     },
                 ))?;
             }

@@ -577,6 +577,39 @@ pub struct AttentionArgs<'a> {
     pub strategy: AttentionStrategy,
 }
 
+impl<'a> AttentionArgs<'a> {
+    /// A launch without telemetry, interventions or injection, f32 K/V, the
+    /// adapter's kernel; set the other fields with struct update syntax.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        label: &'a str,
+        heads: usize,
+        head_dim: usize,
+        slots: [Option<&'a Tensor>; 5],
+        out: &'a Tensor,
+        qtiles: &'a Tensor,
+        ktiles: &'a Tensor,
+        n_qtiles: usize,
+    ) -> Self {
+        AttentionArgs {
+            label,
+            heads,
+            head_dim,
+            slots,
+            out,
+            qtiles,
+            ktiles,
+            n_qtiles,
+            telemetry: None,
+            step: None,
+            hide_mask: 0,
+            inject: None,
+            kv_f16: false,
+            strategy: AttentionStrategy::Auto,
+        }
+    }
+}
+
 /// The parameter block for `a` (rewrite it per call with
 /// [`Dispatch::rewrite_params`] when the hide mask or injection change).
 pub fn attention_params(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Params> {

@@ -108,9 +108,10 @@ pub enum Command {
     },
 }
 
-/// Arguments of `ewam probe`.
+/// The weights, the observation and the call's length and seed: shared by
+/// `infer` and `probe`.
 #[derive(clap::Args, Debug, Clone)]
-pub struct ProbeArgs {
+pub struct CallFiles {
     /// Weights file (safetensors with `ewam.config` metadata).
     #[arg(long, value_name = "FILE")]
     pub weights: PathBuf,
@@ -123,6 +124,13 @@ pub struct ProbeArgs {
     /// Seed of the noise the inputs do not carry.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+}
+
+/// Arguments of `ewam probe`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ProbeArgs {
+    #[command(flatten)]
+    pub call: CallFiles,
     /// Output folder (created; files in it are replaced).
     #[arg(long, value_name = "DIR", default_value = crate::probe::DEFAULT_OUT)]
     pub out: PathBuf,
@@ -152,21 +160,11 @@ pub struct ProbeArgs {
 /// Arguments of `ewam infer`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct InferArgs {
-    /// Weights file (safetensors with `ewam.config` metadata).
-    #[arg(long, value_name = "FILE")]
-    pub weights: PathBuf,
-    /// Inputs file (SPEC section 6 arrays).
-    #[arg(long, value_name = "FILE")]
-    pub inputs: PathBuf,
+    #[command(flatten)]
+    pub call: CallFiles,
     /// Outputs file; written only when the call succeeds.
     #[arg(long, value_name = "FILE")]
     pub out: PathBuf,
-    /// Flow steps.
-    #[arg(long, default_value_t = 5)]
-    pub steps: usize,
-    /// Seed of the noise the inputs do not carry.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
     /// Run the plain CPU reference instead of the GPU.
     #[arg(long)]
     pub cpu: bool,
@@ -249,7 +247,7 @@ impl InferArgs {
             .map(|s| Intervention::parse(s, cfg.layers))
             .collect::<Result<Vec<_>>>()?;
         let call = CallOptions {
-            steps: self.steps,
+            steps: self.call.steps,
             telemetry: self.attention_allocation,
             interventions,
             rtc,
@@ -441,15 +439,18 @@ fn init_weights(preset: &str, seed: u64, dtype: &str, out: &std::path::Path) -> 
 
 /// `ewam infer`: check everything, run, and only then write `--out`.
 fn infer(choice: &AdapterChoice, args: &InferArgs) -> Result<()> {
-    let file = WeightFile::open(&args.weights)?;
+    let file = WeightFile::open(&args.call.weights)?;
     let cfg = file.config().clone();
     let call = args.call_options(&cfg)?;
-    let inputs = Inputs::read(&args.inputs, &cfg, args.seed)?;
+    let inputs = Inputs::read(&args.call.inputs, &cfg, args.call.seed)?;
     if call.rtc.is_some() && inputs.rtc.is_none() {
         return Err(Error::arg(
             "infer",
             "--rtc",
-            format!("{} has no `rtc.prefix`/`rtc.delay`", args.inputs.display()),
+            format!(
+                "{} has no `rtc.prefix`/`rtc.delay`",
+                args.call.inputs.display()
+            ),
         ));
     }
     let start = std::time::Instant::now();
@@ -474,7 +475,7 @@ fn infer(choice: &AdapterChoice, args: &InferArgs) -> Result<()> {
 /// `--out`.
 fn probe(choice: &AdapterChoice, args: &ProbeArgs) -> Result<()> {
     use crate::probe::{self, ProbeSpec, Provenance};
-    let file = WeightFile::open(&args.weights)?;
+    let file = WeightFile::open(&args.call.weights)?;
     let cfg = file.config().clone();
     let capture = args
         .capture
@@ -488,15 +489,20 @@ fn probe(choice: &AdapterChoice, args: &ProbeArgs) -> Result<()> {
         )),
         None => None,
     };
-    let spec = ProbeSpec::new(&cfg, args.steps, args.stages.as_deref(), &args.intervene)?
-        .with_kv(&cfg, capture, inject)?;
-    let inputs = Inputs::read(&args.inputs, &cfg, args.seed)?;
+    let spec = ProbeSpec::new(
+        &cfg,
+        args.call.steps,
+        args.stages.as_deref(),
+        &args.intervene,
+    )?
+    .with_kv(&cfg, capture, inject)?;
+    let inputs = Inputs::read(&args.call.inputs, &cfg, args.call.seed)?;
     let ctx = Context::with_choice(choice)?;
     let engine = crate::graph::Engine::new(ctx, &file, true)?;
     let provenance = Provenance {
-        weights: args.weights.display().to_string(),
-        inputs: args.inputs.display().to_string(),
-        seed: args.seed,
+        weights: args.call.weights.display().to_string(),
+        inputs: args.call.inputs.display().to_string(),
+        seed: args.call.seed,
     };
     let result = probe::run(&engine, &inputs, spec, provenance)?;
     print!("{}", result.report());

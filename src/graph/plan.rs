@@ -893,22 +893,16 @@ impl Plan {
             if !last {
                 vl_ops.push(attention::attention_gpu(
                     ctx,
-                    &AttentionArgs {
-                        label: &format!("{p}attn"),
-                        heads: cfg.heads,
-                        head_dim: cfg.head_dim,
-                        slots: [Some(&q_vl), None, None, Some(kv), None],
-                        out: &o_vl,
-                        qtiles: &tiles_vl.qt,
-                        ktiles: &tiles_vl.kt,
-                        n_qtiles: tiles_vl.q_cap,
-                        telemetry: None,
-                        step: None,
-                        hide_mask: 0,
-                        inject: None,
-                        kv_f16: false,
-                        strategy: Default::default(),
-                    },
+                    &AttentionArgs::new(
+                        &format!("{p}attn"),
+                        cfg.heads,
+                        cfg.head_dim,
+                        [Some(&q_vl), None, None, Some(kv), None],
+                        &o_vl,
+                        &tiles_vl.qt,
+                        &tiles_vl.kt,
+                        tiles_vl.q_cap,
+                    ),
                 ))?;
                 vl_ops.gemm(
                     &format!("{p}o"),
@@ -1016,22 +1010,16 @@ impl Plan {
                 ))?;
                 ops.push(attention::attention_gpu(
                     ctx,
-                    &AttentionArgs {
-                        label: &format!("{p}cross_attn"),
-                        heads: cfg.heads,
-                        head_dim: cfg.head_dim,
-                        slots: [Some(&cross_q), Some(&ctx_cache[l]), None, None, None],
-                        out: &cross_o,
-                        qtiles: &tiles.qt,
-                        ktiles: &tiles.kt,
-                        n_qtiles: tiles.q_cap,
-                        telemetry: None,
-                        step: None,
-                        hide_mask: 0,
-                        inject: None,
-                        kv_f16: false,
-                        strategy: Default::default(),
-                    },
+                    &AttentionArgs::new(
+                        &format!("{p}cross_attn"),
+                        cfg.heads,
+                        cfg.head_dim,
+                        [Some(&cross_q), Some(&ctx_cache[l]), None, None, None],
+                        &cross_o,
+                        &tiles.qt,
+                        &tiles.kt,
+                        tiles.q_cap,
+                    ),
                 ))?;
                 ops.gemm(
                     &format!("{p}cross_attn.o"),
@@ -1278,22 +1266,16 @@ impl Plan {
                 let o = attn_o.slice(0, &[m, hd], "attn.out(condition)")?;
                 cond_ops.push(attention::attention_gpu(
                     ctx,
-                    &AttentionArgs {
-                        label: &format!("video.blocks.{l}.attn(condition)"),
-                        heads: cfg.heads,
-                        head_dim: cfg.head_dim,
-                        slots: [Some(&q_c), None, Some(kv), None, None],
-                        out: &o,
-                        qtiles: &tiles.qt,
-                        ktiles: &tiles.kt,
-                        n_qtiles: tiles.q_cap,
-                        telemetry: None,
-                        step: None,
-                        hide_mask: 0,
-                        inject: None,
-                        kv_f16: false,
-                        strategy: Default::default(),
-                    },
+                    &AttentionArgs::new(
+                        &format!("video.blocks.{l}.attn(condition)"),
+                        cfg.heads,
+                        cfg.head_dim,
+                        [Some(&q_c), None, Some(kv), None, None],
+                        &o,
+                        &tiles.qt,
+                        &tiles.kt,
+                        tiles.q_cap,
+                    ),
                 ))?;
                 block_out(
                     &mut cond_ops,
@@ -1476,27 +1458,26 @@ impl Plan {
                 base: l * tel_tiles * cfg.heads * 5,
                 step_stride: tel_per_step,
             };
+            let label = format!("blocks.{l}.joint_attn");
             let args = AttentionArgs {
-                label: &format!("blocks.{l}.joint_attn"),
-                heads: cfg.heads,
-                head_dim: cfg.head_dim,
-                slots: [
-                    Some(&qkv_v),
-                    Some(&qkv_a),
-                    cond_cache.get(l),
-                    Some(vl_kv),
-                    None,
-                ],
-                out: &attn_o,
-                qtiles: &tiles_joint.qt,
-                ktiles: &tiles_joint.kt,
-                n_qtiles: tiles_joint.q_cap,
                 telemetry: Some(tel),
                 step: Some(&bufs.cur_step),
-                hide_mask: 0,
-                inject: None,
-                kv_f16: false,
-                strategy: Default::default(),
+                ..AttentionArgs::new(
+                    &label,
+                    cfg.heads,
+                    cfg.head_dim,
+                    [
+                        Some(&qkv_v),
+                        Some(&qkv_a),
+                        cond_cache.get(l),
+                        Some(vl_kv),
+                        None,
+                    ],
+                    &attn_o,
+                    &tiles_joint.qt,
+                    &tiles_joint.kt,
+                    tiles_joint.q_cap,
+                )
             };
             let params = attention::attention_params(ctx, &args)?;
             let index = step.push(attention::attention_gpu(ctx, &args))?;

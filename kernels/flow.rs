@@ -304,6 +304,14 @@ pub fn guidance_weight(sigma: f64, beta: f64) -> f64 {
 /// `d <= i < H - s`, and 0 beyond. A delay of at least `H - s` leaves no
 /// middle band (ones, then zeros); a delay of at least `H` is all ones.
 pub fn rtc_soft_mask(chunk: usize, horizon: usize, delay: usize) -> Vec<f32> {
+    rtc_soft_mask_f64(chunk, horizon, delay)
+        .into_iter()
+        .map(|w| w as f32)
+        .collect()
+}
+
+/// [`rtc_soft_mask`] in f64 (the CPU reference's weights).
+pub fn rtc_soft_mask_f64(chunk: usize, horizon: usize, delay: usize) -> Vec<f64> {
     let hs = chunk as i64 - horizon as i64; // H - s
     let d = delay as i64;
     (0..chunk as i64)
@@ -312,7 +320,7 @@ pub fn rtc_soft_mask(chunk: usize, horizon: usize, delay: usize) -> Vec<f32> {
                 1.0
             } else if i < hs {
                 let c = (hs - i) as f64 / (hs - d + 1) as f64;
-                (c * (c.exp() - 1.0) / (std::f64::consts::E - 1.0)) as f32
+                c * (c.exp() - 1.0) / (std::f64::consts::E - 1.0)
             } else {
                 0.0
             }

@@ -90,33 +90,13 @@ impl Rtc {
     }
 }
 
-/// Guided-RTC soft mask `W_i`, `i < chunk`, for horizon `s` and delay `d`.
-pub fn rtc_prefix_weights(chunk: usize, horizon: usize, delay: usize) -> Vec<f64> {
-    let (h, s, d) = (chunk as f64, horizon as f64, delay as f64);
-    let e = std::f64::consts::E;
-    (0..chunk)
-        .map(|i| {
-            if i < delay {
-                1.0
-            } else if i + horizon < chunk {
-                let c = (h - s - i as f64) / (h - s - d + 1.0);
-                c * (c.exp() - 1.0) / (e - 1.0)
-            } else {
-                0.0
-            }
-        })
-        .collect()
-}
+/// Guided-RTC soft mask `W_i`, `i < chunk`, for horizon `s` and delay `d`
+/// (the same function the GPU path uploads, in f64).
+pub use ewam_kernels::flow::rtc_soft_mask_f64 as rtc_prefix_weights;
 
 /// Guidance weight `w(sigma) = min(beta, ((1-sigma)^2 + sigma^2) / ((1-sigma) sigma))`,
 /// `beta` at sigma = 1 (and at sigma = 0, where the ratio diverges as well).
-pub fn rtc_guidance_weight(sigma: f64, beta: f64) -> f64 {
-    if sigma >= 1.0 || sigma <= 0.0 {
-        return beta;
-    }
-    let r = ((1.0 - sigma).powi(2) + sigma * sigma) / ((1.0 - sigma) * sigma);
-    beta.min(r)
-}
+pub use ewam_kernels::flow::guidance_weight as rtc_guidance_weight;
 
 /// One Euler step `x <- x + (sigma_next - sigma) v` (f64 arithmetic, f32 storage).
 pub fn euler_step(x: &mut [f32], v: &[f32], sigma: f64, sigma_next: f64) {

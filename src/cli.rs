@@ -47,6 +47,24 @@ pub enum Command {
         #[arg(long, value_name = "FILE")]
         out: PathBuf,
     },
+    /// Write a synthetic observation (random VL hidden states, condition
+    /// latent and state, seeded noise) for a weights file's model, to try
+    /// `infer`, `probe` or `serve` without a robot. Sample b's VL length is
+    /// `--vl-tokens` minus b mod 3, its first half image tokens.
+    InitInputs {
+        /// The model the observation is for.
+        #[arg(long, value_name = "FILE")]
+        weights: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        batch: usize,
+        /// VL tokens per sample (the longest sample).
+        #[arg(long, default_value_t = 192)]
+        vl_tokens: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
+    },
     /// Run one policy call: inputs file in, outputs file out.
     Infer(InferArgs),
     /// Chunk latency, per-step split, kernel families, FLOPs, memory.
@@ -330,6 +348,28 @@ pub fn run(cli: Cli) -> Result<()> {
             dtype,
             out,
         } => init_weights(&preset, seed, &dtype, &out),
+        Command::InitInputs {
+            weights,
+            batch,
+            vl_tokens,
+            seed,
+            out,
+        } => {
+            let cfg = WeightFile::open(&weights)?.config().clone();
+            if batch == 0 || vl_tokens == 0 {
+                return Err(Error::arg(
+                    "init-inputs",
+                    "--batch/--vl-tokens",
+                    "must be >= 1",
+                ));
+            }
+            Inputs::synthetic(&cfg, batch, vl_tokens, seed).write(&out, &cfg)?;
+            eprintln!(
+                "wrote {} (batch {batch}, {vl_tokens} VL tokens, seed {seed})",
+                out.display()
+            );
+            Ok(())
+        }
         Command::Infer(args) => infer(&choice, &args),
         Command::Probe(args) => probe(&choice, &args),
         Command::Serve(args) => serve(&choice, &args),

@@ -647,3 +647,61 @@ fn capture_files_round_trip_and_check_the_config() {
         "{e}"
     );
 }
+
+/// `ewam init-inputs` writes an observation `ewam infer` accepts, and the
+/// same seed gives the same file.
+#[test]
+fn init_inputs_feeds_infer() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let dir = support::scratch("init_inputs");
+    let w = support::fixture("tiny-isolated", "model");
+    let mk = |name: &str| {
+        let p = dir.join(name);
+        let st = Command::new(exe())
+            .args([
+                "init-inputs",
+                "--batch",
+                "2",
+                "--vl-tokens",
+                "7",
+                "--seed",
+                "3",
+                "--weights",
+            ])
+            .arg(&w)
+            .arg("--out")
+            .arg(&p)
+            .output()
+            .unwrap();
+        assert!(
+            st.status.success(),
+            "{}",
+            String::from_utf8_lossy(&st.stderr)
+        );
+        p
+    };
+    let (a, b) = (mk("a.safetensors"), mk("b.safetensors"));
+    assert_eq!(
+        std::fs::read(&a).unwrap(),
+        std::fs::read(&b).unwrap(),
+        "init-inputs is not deterministic"
+    );
+    let out = dir.join("out.safetensors");
+    let st = Command::new(exe())
+        .args(["infer", "--steps", "2", "--weights"])
+        .arg(&w)
+        .arg("--inputs")
+        .arg(&a)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    assert_eq!(f32_array(&out, "action").len(), 2 * 16 * 16);
+}

@@ -303,7 +303,8 @@ impl<'a> Ops<'a> {
         )
     }
 
-    /// [`Ops::linear`] writing rows through `y_rows` (no activation).
+    /// `y = x W^T (+ b)` with `{name}.weight [N, K]` and, when the model has
+    /// it, `{name}.bias`; dense x rows, y rows through `y_rows`.
     fn linear_rows(
         &mut self,
         w: &DeviceWeights,
@@ -315,13 +316,13 @@ impl<'a> Ops<'a> {
     ) -> Result<()> {
         let wt = w.get(&format!("{name}.weight"))?;
         let k = wt.dim_from_end(0);
-        let b = w.get(&format!("{name}.bias"))?;
+        let b = w.opt(&format!("{name}.bias"));
         self.gemm(
             name,
             x,
             RowMap::dense(k),
             wt,
-            Some(b),
+            b,
             y,
             y_rows,
             m,
@@ -818,45 +819,30 @@ impl Plan {
             ))?;
             let last = l + 1 == layers;
             if !last {
-                vl_ops.gemm(
-                    &format!("{p}q"),
+                vl_ops.linear_rows(
+                    w,
+                    &format!("{p}self_attn.q"),
                     &h_vl,
-                    RowMap::dense(dvl),
-                    w.get(&format!("{p}self_attn.q.weight"))?,
-                    None,
                     &q_vl,
                     RowMap::dense(hd),
                     b * n,
-                    Activation::None,
-                    Output::Store,
-                    None,
                 )?;
             }
-            vl_ops.gemm(
-                &format!("{p}k"),
+            vl_ops.linear_rows(
+                w,
+                &format!("{p}self_attn.k"),
                 &h_vl,
-                RowMap::dense(dvl),
-                w.get(&format!("{p}self_attn.k.weight"))?,
-                None,
                 &cols(kv, 0)?,
                 RowMap::dense(2 * hd),
                 b * n,
-                Activation::None,
-                Output::Store,
-                None,
             )?;
-            vl_ops.gemm(
-                &format!("{p}v"),
+            vl_ops.linear_rows(
+                w,
+                &format!("{p}self_attn.v"),
                 &h_vl,
-                RowMap::dense(dvl),
-                w.get(&format!("{p}self_attn.v.weight"))?,
-                None,
                 &cols(kv, hd)?,
                 RowMap::dense(2 * hd),
                 b * n,
-                Activation::None,
-                Output::Store,
-                None,
             )?;
             if !last {
                 vl_ops.push(qk_norm_rope_gpu(
@@ -1058,25 +1044,12 @@ impl Plan {
                 &NormArgs::new(&format!("{p}norm1"), x, h, m, dim, eps),
                 &Modulation::block(md, e0, slots, dim, 0),
             ))?;
-            let dense = RowMap::dense(dim);
             for (nm, y, rows) in [
                 ("q", out.q, out.q_rows),
                 ("k", out.k, out.kv_rows),
                 ("v", out.v, out.kv_rows),
             ] {
-                ops.gemm(
-                    &format!("{p}self_attn.{nm}"),
-                    h,
-                    dense,
-                    w.get(&format!("{p}self_attn.{nm}.weight"))?,
-                    Some(w.get(&format!("{p}self_attn.{nm}.bias"))?),
-                    y,
-                    rows,
-                    m,
-                    Activation::None,
-                    Output::Store,
-                    None,
-                )?;
+                ops.linear_rows(w, &format!("{p}self_attn.{nm}"), h, y, rows, m)?;
             }
             for (nm, y, rows) in [("q", out.q, out.q_rows), ("k", out.k, out.kv_rows)] {
                 ops.push(qk_norm_rope_gpu(

@@ -20,9 +20,9 @@ mod ss;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use ewam::graph::Engine;
 use ewam::model::WeightFile;
 use ewam::serve::{ServeOptions, Server};
+use ewam::Engine;
 use ss::{Client, Obs};
 
 struct Args {

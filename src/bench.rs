@@ -19,15 +19,14 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-use ewam_kernels::attention::{joint_segments, TileList};
+use ewam_kernels::attention::TileList;
 use ewam_kernels::Family;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
 use crate::call::CallOptions;
-use crate::graph::exec::{CallProfile, Profile};
-use crate::graph::{Engine, Plan, PlanOptions};
 use crate::io::Inputs;
+use crate::models::ewam::{CallProfile, Engine, Plan, PlanOptions, Profile};
 use crate::{Error, Result};
 
 /// The paper's reference figures (appendix "Inference Latency and Real-Time
@@ -188,8 +187,11 @@ pub fn run(engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
                     steps,
                     ..Default::default()
                 };
-                let plan =
+                let shared =
                     engine.plan(engine.shape_for(&inputs, &call), PlanOptions { recompute })?;
+                let mut plan = shared
+                    .lock()
+                    .map_err(|_| Error::Internal("plan lock poisoned".into()))?;
                 // Warm-up: compiles every pipeline.
                 let t = Instant::now();
                 plan.run(&engine.ctx, &inputs, &call)?;
@@ -245,12 +247,9 @@ pub fn run(engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
                 let chunk_stat = Stat::of(&chunk);
                 let memory = Memory {
                     weights: engine.weights.bytes,
-                    activations: plan.arena.bytes + plan.persistent_bytes,
-                    caches: plan.cache_bytes,
-                    device_total: engine.weights.bytes
-                        + plan.arena.bytes
-                        + plan.persistent_bytes
-                        + plan.cache_bytes,
+                    activations: plan.memory.temporaries + plan.memory.persistent,
+                    caches: plan.memory.caches,
+                    device_total: engine.weights.bytes + plan.device_bytes(),
                     host_peak: host_peak_bytes(),
                 };
                 results.push(ConfigResult {
@@ -407,76 +406,7 @@ pub fn render(r: &BenchReport) -> String {
     s
 }
 
-/// Tile lists of a call on `inputs` (for the FLOP model).
-pub struct CallTiles {
-    pub joint: TileList,
-    pub vl: TileList,
-    pub cond: Option<TileList>,
-    pub cross: Option<TileList>,
-    pub cross_cond: Option<TileList>,
-}
-
 impl Plan {
-    /// The once and step dispatch lists.
-    pub fn dispatch_lists(&self) -> (&[ewam_kernels::Dispatch], &[ewam_kernels::Dispatch]) {
-        (&self.once, &self.step)
-    }
-
-    /// The attention tile lists a call on `inputs` uses.
-    pub fn tile_lists(&self, inputs: &Inputs) -> Result<CallTiles> {
-        let g = self.geom();
-        let masks: Vec<Vec<bool>> = (0..g.b)
-            .map(|bi| inputs.image_mask_of(bi).iter().map(|&m| m == 1).collect())
-            .collect();
-        let streams = crate::graph::plan::joint_streams(self, &inputs.vl_lengths, &masks);
-        let sl = self.slot_lengths();
-        let (queries, vis) = crate::graph::plan::joint_queries(self);
-        let joint = TileList::build(
-            &joint_segments(&streams, queries, &vis, g.b, true)?,
-            g.hd,
-            &sl.joint,
-        )?;
-        let vl = TileList::build(
-            &joint_segments(&streams, &["vl"], &vis, g.b, false)?,
-            g.hd,
-            &sl.vl,
-        )?;
-        let cond = if g.full {
-            None
-        } else {
-            let v = ewam_kernels::attention::Visibility::spec(false);
-            Some(TileList::build(
-                &joint_segments(&streams, &["condition"], &v, g.b, false)?,
-                g.hd,
-                &sl.cond,
-            )?)
-        };
-        let cross_of = |rows: usize| -> Result<TileList> {
-            let s = self.cross_streams(rows);
-            let v = ewam_kernels::attention::Visibility::default().with("video", &["text"]);
-            TileList::build(
-                &joint_segments(&s, &["video"], &v, g.b, false)?,
-                g.hd,
-                &sl.cross(rows),
-            )
-        };
-        let (cross, cross_cond) = if g.lt > 0 {
-            (
-                Some(cross_of(g.tv)?),
-                if g.full { None } else { Some(cross_of(g.tc)?) },
-            )
-        } else {
-            (None, None)
-        };
-        Ok(CallTiles {
-            joint,
-            vl,
-            cond,
-            cross,
-            cross_cond,
-        })
-    }
-
     /// Without timestamps inside passes: each family's dispatches of one step
     /// submitted alone, host-timed (ms), with the step's tables in place.
     pub fn family_host_times(&self, ctx: &crate::Context) -> Result<Vec<(String, f64)>> {

@@ -424,7 +424,8 @@ pub fn run(cli: Cli) -> Result<()> {
                 .map(|t| t.dtype)
                 .max_by_key(|d| d.size())
                 .unwrap_or(Dtype::F32);
-            let engine = crate::graph::Engine::new(Context::with_choice(&choice)?, &file, true)?;
+            let engine =
+                crate::models::ewam::Engine::new(Context::with_choice(&choice)?, &file, true)?;
             let opts = crate::bench::BenchOptions {
                 steps,
                 batches: batch,
@@ -538,7 +539,7 @@ fn probe(choice: &AdapterChoice, args: &ProbeArgs) -> Result<()> {
     .with_kv(&cfg, capture, inject)?;
     let inputs = Inputs::read(&args.call.inputs, &cfg, args.call.seed)?;
     let ctx = Context::with_choice(choice)?;
-    let engine = crate::graph::Engine::new(ctx, &file, true)?;
+    let engine = crate::models::ewam::Engine::new(ctx, &file, true)?;
     let provenance = Provenance {
         weights: args.call.weights.display().to_string(),
         inputs: args.call.inputs.display().to_string(),
@@ -595,7 +596,7 @@ fn serve(choice: &AdapterChoice, args: &ServeArgs) -> Result<()> {
     };
     let ctx = Context::with_choice(choice)?;
     let adapter = ctx.describe();
-    let engine = crate::graph::Engine::new(ctx, &file, true)?;
+    let engine = crate::models::ewam::Engine::new(ctx, &file, true)?;
     let server = crate::serve::Server::start(engine, &opts, true)?;
     eprintln!(
         "ewam serve: listening on ws://{} ({adapter}; {} steps, batches of 1..={} within {} ms, VL padded to {} tokens, messages up to {} bytes); GET /healthz answers 200",
@@ -654,13 +655,13 @@ pub fn cached_weights(
 
 /// `ewam demo`.
 fn demo(choice: &AdapterChoice, steps: usize, cache: Option<PathBuf>, seed: u64) -> Result<()> {
-    use crate::graph::exec::Profile;
+    use crate::models::ewam::Profile;
     let path = cached_weights(&cache_dir(cache), "small", seed, Dtype::F32)?;
     let file = WeightFile::open(&path)?;
     let cfg = file.config().clone();
     let ctx = Context::with_choice(choice)?;
     let adapter = ctx.describe();
-    let engine = crate::graph::Engine::new(ctx, &file, true)?;
+    let engine = crate::models::ewam::Engine::new(ctx, &file, true)?;
     // A synthetic observation at the paper's VL size: 192 tokens.
     let inputs = Inputs::synthetic(&cfg, 1, 192, seed);
     let call = CallOptions {
@@ -670,6 +671,9 @@ fn demo(choice: &AdapterChoice, steps: usize, cache: Option<PathBuf>, seed: u64)
     };
     call.validate(&cfg)?;
     let plan = engine.plan(engine.shape_for(&inputs, &call), Default::default())?;
+    let mut plan = plan
+        .lock()
+        .map_err(|_| Error::Internal("plan lock poisoned".into()))?;
     // Warm-up: compiles every pipeline once.
     plan.run(&engine.ctx, &inputs, &call)?;
     let (out, prof) = plan.run_profiled(&engine.ctx, &inputs, &call, Profile::Passes)?;
@@ -739,7 +743,7 @@ pub fn infer_gpu(
     call: &CallOptions,
 ) -> Result<Outputs> {
     let ctx = Context::with_choice(choice)?;
-    let engine = crate::graph::Engine::new(ctx, file, true)?;
+    let engine = crate::models::ewam::Engine::new(ctx, file, true)?;
     engine.run(inputs, call)
 }
 

@@ -8,7 +8,10 @@
 //! - [`model`]: configuration, tensor schema, weights files;
 //! - [`io`]: inputs and outputs files; [`flow`]: schedule and RTC;
 //! - [`call`]: call options and outputs; [`reference`]: the CPU reference model;
-//! - [`graph`]: the GPU graph executor (plans, buffers by liveness, recording);
+//! - [`graph`]: the model-agnostic graph layer (symbolic buffers, typed
+//!   launches, liveness, resolution into dispatch lists);
+//! - [`models`]: the models on the graph layer: [`models::ewam`] (typed
+//!   weights, joint-attention layout, block, forward, plans, calls, [`Engine`]);
 //! - [`analysis`], [`probe`], [`plot`]: attention-routing analysis, `ewam probe`
 //!   and its pictures;
 //! - [`serve`]: `ewam serve`, the openpi-compatible WebSocket policy server;
@@ -23,6 +26,7 @@ pub mod flow;
 pub mod graph;
 pub mod io;
 pub mod model;
+pub mod models;
 pub mod plot;
 pub mod probe;
 pub mod reference;
@@ -33,3 +37,4 @@ pub mod tensor;
 pub use context::Context;
 pub use ewam_kernels as kernels;
 pub use ewam_kernels::{Error, Result};
+pub use models::ewam::{Engine, Plan, PlanOptions, PlanShape, DEFAULT_MAX_STEPS};

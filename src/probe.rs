@@ -27,9 +27,9 @@ use crate::analysis::{
     key_counts, parse_stages, table, thirds, Cells, Crossover, Routing, Stability, Stage,
 };
 use crate::call::{CallOptions, Intervention, KvCapture, KvData, Outputs, Source};
-use crate::graph::Engine;
 use crate::io::Inputs;
 use crate::model::Config;
+use crate::models::ewam::Engine;
 use crate::plot;
 use crate::{Error, Result};
 

@@ -47,9 +47,9 @@ use self::batch::{BatchConfig, Job, Reply, Stats};
 use self::observation::Limits;
 use self::wire::{f32_ndarray, map, s};
 use crate::flow::Rtc;
-use crate::graph::{Engine, PlanOptions, PlanShape, DEFAULT_MAX_STEPS};
 use crate::io::Inputs;
 use crate::model::Config;
+use crate::models::ewam::{Engine, PlanOptions, PlanShape, DEFAULT_MAX_STEPS};
 use crate::{Error, Result};
 
 /// Default VL rows every observation is padded to: the paper's longest

@@ -13,13 +13,13 @@ use std::process::Command;
 
 use ewam::call::{CallOptions, Intervention, Outputs};
 use ewam::flow::{Rtc, RtcMode};
-use ewam::graph::{Engine, PlanOptions};
 use ewam::io::{read_arrays, Inputs, RtcInputs};
 use ewam::kernels::rng::SplitMix64;
 use ewam::kernels::tolerance::rel_l2;
 use ewam::kernels::Dtype;
 use ewam::model::{ActionRope, ConditionAttention, Config, WeightFile, Weights};
 use ewam::Context;
+use ewam::{Engine, PlanOptions};
 
 /// SPEC's bar for the fixtures and for GPU vs CPU in f32.
 const REL_L2: f64 = 1e-4;
@@ -331,9 +331,11 @@ fn cached_call_equals_recomputing_every_step() {
             PlanOptions { recompute: true },
         )
         .unwrap();
+    let plan = plan.lock().unwrap();
     let cached_plan = engine
         .plan(engine.shape_for(&inputs, &call), PlanOptions::default())
         .unwrap();
+    let cached_plan = cached_plan.lock().unwrap();
     assert!(
         plan.dispatch_counts().1 > cached_plan.dispatch_counts().1,
         "recompute mode must do more per step"
@@ -378,6 +380,7 @@ fn plan_rejects_inputs_it_was_not_built_for() {
     let plan = engine
         .plan(engine.shape_for(&inputs, &call), PlanOptions::default())
         .unwrap();
+    let mut plan = plan.lock().unwrap();
     let other = Inputs::synthetic(&cfg, 3, 9, 1);
     let e = plan
         .run(&engine.ctx, &other, &call)

@@ -11,12 +11,12 @@ use std::process::{Command, Output};
 
 use ewam::analysis::{crossover, enrichment, key_counts, pearson, visible_keys, Routing};
 use ewam::call::{CallOptions, Intervention};
-use ewam::graph::Engine;
 use ewam::io::Inputs;
 use ewam::kernels::Dtype;
 use ewam::model::{Config, WeightFile};
 use ewam::plot;
 use ewam::Context;
+use ewam::Engine;
 use serde_json::Value;
 
 fn exe() -> &'static str {

@@ -17,9 +17,9 @@ use std::sync::{Mutex, OnceLock};
 use std::time::Duration;
 
 use ewam::call::{CallOptions, Outputs};
-use ewam::graph::Engine;
 use ewam::io::{read_arrays, write_arrays};
 use ewam::model::{Config, WeightFile};
+use ewam::Engine;
 use rmpv::Value;
 use ss::{Client, Obs, Rejected, ServerProcess};
 use tokio_tungstenite::tungstenite::Message;

@@ -1,9 +1,8 @@
 //! Intermediate buffers placed by liveness.
 //!
-//! A plan declares every temporary, then builds once with every temporary in
-//! its own buffer to find, from the buffers each dispatch binds, the interval
-//! of op indices in which each temporary is live (`first..=last`, see
-//! `Plan::new`). [`ArenaBuilder::build`] then colours the interval graph
+//! The recorder knows, from the ops that name each temporary, the interval
+//! of op positions in which it is live (`first..=last`, see
+//! [`super::resolve`]). [`ArenaBuilder::build`] colours the interval graph
 //! greedily (in order of first use, each temporary takes a free buffer
 //! whose size is closest to its own): a buffer holds at most one live
 //! temporary at a time, so temporaries never live together share memory.
@@ -108,19 +107,17 @@ impl ArenaBuilder {
             .sum()
     }
 
-    /// Allocate the buffers and their views. `live: None` gives every
-    /// temporary its own buffer (the probe build that measures liveness).
-    pub fn build(self, ctx: &Context, label: &str, live: Option<&[Live]>) -> Result<Arena> {
-        let (color, mut sizes) = match live {
-            Some(l) => self.place(l),
-            None => (
-                (0..self.items.len()).collect(),
-                self.items
-                    .iter()
-                    .map(|i| i.bytes.div_ceil(ALIGN) * ALIGN)
-                    .collect(),
-            ),
-        };
+    /// Allocate the buffers and their views, temporaries sharing buffers by
+    /// their live intervals `live` (one per declared temporary).
+    pub fn build(self, ctx: &Context, label: &str, live: &[Live]) -> Result<Arena> {
+        if live.len() != self.items.len() {
+            return Err(Error::Internal(format!(
+                "{} live intervals for {} temporaries",
+                live.len(),
+                self.items.len()
+            )));
+        }
+        let (color, mut sizes) = self.place(live);
         // Temporaries no op touches share one minimal buffer.
         let unused = sizes.len();
         sizes.push(ALIGN);

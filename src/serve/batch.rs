@@ -25,8 +25,8 @@ use tokio::sync::oneshot;
 use super::observation::GroupKey;
 use crate::call::CallOptions;
 use crate::flow::Rtc;
-use crate::graph::{Engine, PlanOptions};
 use crate::io::Inputs;
+use crate::models::ewam::{Engine, PlanOptions};
 
 /// Server timings of one reply (`server_timing` in the reply).
 #[derive(Debug, Clone, Copy, PartialEq)]

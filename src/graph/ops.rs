@@ -1,0 +1,800 @@
+//! Typed launch descriptions with builder-style arguments: what a model's
+//! forward records. Each names its buffers as [`Val`]s (so the recorder
+//! knows what it touches) and, at resolution, becomes the kernel crate's
+//! launch on the real tensors.
+//!
+//! ```ignore
+//! g.op(Gemm::new("video.blocks.0.ffn.0", &h, &w.ffn_in.weight, &ffn).rows(m).bias(&b).act(Gelu));
+//! ```
+
+use ewam_kernels::attention::{attention_gpu, AttentionArgs, TelemetryOut};
+use ewam_kernels::elementwise::{
+    axpby_gpu, copy_rows_gpu, silu_gpu, AxpbyArgs, CopyRowsArgs, SiluArgs,
+};
+use ewam_kernels::embed::{timestep_embedding_gpu, TimestepEmbeddingArgs};
+use ewam_kernels::gemm::{gemm_gpu, Activation, GemmArgs, Output, RowMap};
+use ewam_kernels::norm::{
+    layernorm_affine_gpu, layernorm_mod_gpu, rmsnorm_gpu, Modulation as ModArgs, NormArgs,
+};
+use ewam_kernels::patch::{
+    patchify_gpu, unpatchify_gpu, PatchGeometry, PatchifyArgs, UnpatchifyArgs,
+};
+use ewam_kernels::reduce::{mean_rows_gpu, MeanRowsArgs};
+use ewam_kernels::rope::{qk_norm_rope_gpu, QkNormRopeArgs, Rope as RopeArgs};
+use ewam_kernels::{Dispatch, Error, Result};
+
+use super::recorder::{BufId, Val};
+use super::resolve::Env;
+use crate::context::Context;
+
+/// A recorded launch.
+pub trait Kernel {
+    fn label(&self) -> &str;
+    /// Every buffer the launch binds.
+    fn uses(&self) -> Vec<BufId>;
+    /// The launch on the resolved tensors.
+    fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>>;
+}
+
+fn ids<'a>(vals: impl IntoIterator<Item = Option<&'a Val>>) -> Vec<BufId> {
+    vals.into_iter().flatten().map(|v| v.id).collect()
+}
+
+/// The per-row gate of a gated-residual GEMM: `y += (weight[off..] +
+/// table[slots[row]][table_offset..]) * v`.
+#[derive(Debug, Clone)]
+pub struct Gate {
+    pub weight: Option<(Val, usize)>,
+    pub table: Val,
+    pub table_offset: usize,
+    pub table_ld: usize,
+    pub slots: Val,
+}
+
+/// `y (op)= act(x W^T + b)` ([`gemm_gpu`]).
+#[derive(Debug, Clone)]
+pub struct Gemm {
+    label: String,
+    x: Val,
+    x_rows: RowMap,
+    w: Val,
+    bias: Option<Val>,
+    y: Val,
+    y_rows: RowMap,
+    m: usize,
+    act: Activation,
+    out: Output,
+    gate: Option<Gate>,
+}
+
+impl Gemm {
+    /// Dense `y = x W^T` over the rows set by [`Gemm::rows`].
+    pub fn new(label: &str, x: &Val, w: &Val, y: &Val) -> Gemm {
+        let (n, k) = (w.dim_from_end(1), w.dim_from_end(0));
+        Gemm {
+            label: label.into(),
+            x: x.clone(),
+            x_rows: RowMap::dense(k),
+            w: w.clone(),
+            bias: None,
+            y: y.clone(),
+            y_rows: RowMap::dense(n),
+            m: 0,
+            act: Activation::None,
+            out: Output::Store,
+            gate: None,
+        }
+    }
+    /// Logical rows.
+    pub fn rows(mut self, m: usize) -> Self {
+        self.m = m;
+        self
+    }
+    pub fn bias(mut self, b: Option<&Val>) -> Self {
+        self.bias = b.cloned();
+        self
+    }
+    pub fn x_rows(mut self, r: RowMap) -> Self {
+        self.x_rows = r;
+        self
+    }
+    pub fn y_rows(mut self, r: RowMap) -> Self {
+        self.y_rows = r;
+        self
+    }
+    pub fn act(mut self, a: Activation) -> Self {
+        self.act = a;
+        self
+    }
+    /// `y += v`.
+    pub fn residual(mut self) -> Self {
+        self.out = Output::Residual;
+        self
+    }
+    /// `y += gate * v`.
+    pub fn gated(mut self, g: Gate) -> Self {
+        self.out = Output::Gated;
+        self.gate = Some(g);
+        self
+    }
+}
+
+impl Kernel for Gemm {
+    fn label(&self) -> &str {
+        &self.label
+    }
+    fn uses(&self) -> Vec<BufId> {
+        let g = self.gate.as_ref();
+        ids([
+            Some(&self.x),
+            Some(&self.w),
+            self.bias.as_ref(),
+            Some(&self.y),
+            g.and_then(|g| g.weight.as_ref().map(|w| &w.0)),
+            g.map(|g| &g.table),
+            g.map(|g| &g.slots),
+        ])
+    }
+    fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
+        if self.m == 0 {
+            return Err(Error::Internal(format!(
+                "gemm `{}`: rows not set",
+                self.label
+            )));
+        }
+        let (x, w, y) = (env.t(&self.x)?, env.t(&self.w)?, env.t(&self.y)?);
+        let bias = self.bias.as_ref().map(|b| env.t(b)).transpose()?;
+        let gate = match &self.gate {
+            Some(g) => Some((
+                g.weight
+                    .as_ref()
+                    .map(|(w, o)| Ok::<_, Error>((env.t(w)?, *o)))
+                    .transpose()?,
+                env.t(&g.table)?,
+                env.t(&g.slots)?,
+                g,
+            )),
+            None => None,
+        };
+        let mut a = GemmArgs::new(&self.label, &x, &w, &y, self.m);
+        a.x_rows = self.x_rows;
+        a.y_rows = self.y_rows;
+        a.bias = bias.as_ref();
+        a.act = self.act;
+        a.out = self.out;
+        a.gate = gate
+            .as_ref()
+            .map(|(w, table, slots, g)| ewam_kernels::gemm::Gate {
+                weight: w.as_ref().map(|(t, o)| (t, *o)),
+                table,
+                table_offset: g.table_offset,
+                table_ld: g.table_ld,
+                slots,
+            });
+        gemm_gpu(ctx, &a)
+    }
+}
+
+/// The affine part of a row norm.
+#[derive(Debug, Clone)]
+pub enum NormKind {
+    /// `LN(x)(1 + scale) + shift` with a block's or head's modulation.
+    Modulated(Modulation),
+    /// `LN(x) w + b`.
+    Affine { weight: Val, bias: Val },
+    /// `RMS(x) w`.
+    Rms { weight: Val },
+}
+
+/// A modulation table read per row (see [`ewam_kernels::norm::Modulation`]).
+#[derive(Debug, Clone)]
+pub struct Modulation {
+    pub weight: Val,
+    pub weight_scale: usize,
+    pub weight_shift: usize,
+    pub table: Val,
+    pub table_ld: usize,
+    pub table_scale: usize,
+    pub table_shift: usize,
+    pub slots: Val,
+}
+
+impl Modulation {
+    /// A block's: `modulation [1, 6, dim] + e0[slot]`, shift chunk `shift`
+    /// and scale chunk `shift + 1`.
+    pub fn block(weight: &Val, e0: &Val, slots: &Val, dim: usize, shift: usize) -> Modulation {
+        Modulation {
+            weight: weight.clone(),
+            weight_scale: (shift + 1) * dim,
+            weight_shift: shift * dim,
+            table: e0.clone(),
+            table_ld: 6 * dim,
+            table_scale: (shift + 1) * dim,
+            table_shift: shift * dim,
+            slots: slots.clone(),
+        }
+    }
+    /// A head's: `(shift, scale) = modulation [1, 2, dim] + e[slot]`.
+    pub fn head(weight: &Val, e: &Val, slots: &Val, dim: usize) -> Modulation {
+        Modulation {
+            weight: weight.clone(),
+            weight_scale: dim,
+            weight_shift: 0,
+            table: e.clone(),
+            table_ld: dim,
+            table_scale: 0,
+            table_shift: 0,
+            slots: slots.clone(),
+        }
+    }
+}
+
+/// A row norm `y = norm(x)` over `n` columns of `m` rows.
+#[derive(Debug, Clone)]
+pub struct Norm {
+    label: String,
+    x: Val,
+    x_rows: RowMap,
+    y: Val,
+    m: usize,
+    n: usize,
+    eps: f32,
+    kind: NormKind,
+}
+
+impl Norm {
+    fn new(label: &str, x: &Val, y: &Val, kind: NormKind) -> Norm {
+        let n = x.dim_from_end(0);
+        Norm {
+            label: label.into(),
+            x: x.clone(),
+            x_rows: RowMap::dense(n),
+            y: y.clone(),
+            m: 0,
+            n,
+            eps: 0.0,
+            kind,
+        }
+    }
+    /// Modulated LayerNorm.
+    pub fn modulated(label: &str, x: &Val, y: &Val, m: Modulation) -> Norm {
+        Norm::new(label, x, y, NormKind::Modulated(m))
+    }
+    /// LayerNorm with weight and bias.
+    pub fn affine(label: &str, x: &Val, y: &Val, weight: &Val, bias: &Val) -> Norm {
+        let kind = NormKind::Affine {
+            weight: weight.clone(),
+            bias: bias.clone(),
+        };
+        Norm::new(label, x, y, kind)
+    }
+    /// RMSNorm with weight.
+    pub fn rms(label: &str, x: &Val, y: &Val, weight: &Val) -> Norm {
+        Norm::new(
+            label,
+            x,
+            y,
+            NormKind::Rms {
+                weight: weight.clone(),
+            },
+        )
+    }
+    /// `m` rows (of `x`'s last dimension; dense unless [`Norm::x_rows`]).
+    pub fn rows(mut self, m: usize) -> Self {
+        self.m = m;
+        self
+    }
+    pub fn x_rows(mut self, r: RowMap) -> Self {
+        self.x_rows = r;
+        self
+    }
+    pub fn eps(mut self, eps: f32) -> Self {
+        self.eps = eps;
+        self
+    }
+}
+
+impl Kernel for Norm {
+    fn label(&self) -> &str {
+        &self.label
+    }
+    fn uses(&self) -> Vec<BufId> {
+        let mut v = ids([Some(&self.x), Some(&self.y)]);
+        match &self.kind {
+            NormKind::Modulated(m) => {
+                v.extend(ids([Some(&m.weight), Some(&m.table), Some(&m.slots)]))
+            }
+            NormKind::Affine { weight, bias } => v.extend(ids([Some(weight), Some(bias)])),
+            NormKind::Rms { weight } => v.push(weight.id),
+        }
+        v
+    }
+    fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
+        let (x, y) = (env.t(&self.x)?, env.t(&self.y)?);
+        let mut a = NormArgs::new(&self.label, &x, &y, self.m, self.n, self.eps);
+        a.x_rows = self.x_rows;
+        let d = match &self.kind {
+            NormKind::Modulated(m) => {
+                let (w, table, slots) = (env.t(&m.weight)?, env.t(&m.table)?, env.t(&m.slots)?);
+                let md = ModArgs {
+                    weight: &w,
+                    weight_scale: m.weight_scale,
+                    weight_shift: m.weight_shift,
+                    table: &table,
+                    table_ld: m.table_ld,
+                    table_scale: m.table_scale,
+                    table_shift: m.table_shift,
+                    slots: &slots,
+                };
+                layernorm_mod_gpu(ctx, &a, &md)?
+            }
+            NormKind::Affine { weight, bias } => {
+                layernorm_affine_gpu(ctx, &a, &env.t(weight)?, &env.t(bias)?)?
+            }
+            NormKind::Rms { weight } => rmsnorm_gpu(ctx, &a, &env.t(weight)?)?,
+        };
+        Ok(vec![d])
+    }
+}
+
+/// RoPE of a q/k norm: a `(cos, sin)` table read at `pos_offset + r % tokens_per_sample`.
+#[derive(Debug, Clone)]
+pub struct RopeTable {
+    pub table: Val,
+    pub pos_offset: usize,
+    pub tokens_per_sample: usize,
+}
+
+/// Per-head RMS norm over the full width, then RoPE, in place on `m` rows of `x`.
+#[derive(Debug, Clone)]
+pub struct QkNorm {
+    label: String,
+    x: Val,
+    rows: RowMap,
+    m: usize,
+    heads: usize,
+    head_dim: usize,
+    weight: Val,
+    eps: f32,
+    rope: Option<RopeTable>,
+}
+
+impl QkNorm {
+    pub fn new(label: &str, x: &Val, weight: &Val, heads: usize, head_dim: usize) -> QkNorm {
+        QkNorm {
+            label: label.into(),
+            x: x.clone(),
+            rows: RowMap::dense(heads * head_dim),
+            m: 0,
+            heads,
+            head_dim,
+            weight: weight.clone(),
+            eps: 0.0,
+            rope: None,
+        }
+    }
+    /// `m` rows laid out by `r`.
+    pub fn rows(mut self, m: usize, r: RowMap) -> Self {
+        self.m = m;
+        self.rows = r;
+        self
+    }
+    pub fn eps(mut self, eps: f32) -> Self {
+        self.eps = eps;
+        self
+    }
+    pub fn rope(mut self, rope: Option<&RopeTable>) -> Self {
+        self.rope = rope.cloned();
+        self
+    }
+}
+
+impl Kernel for QkNorm {
+    fn label(&self) -> &str {
+        &self.label
+    }
+    fn uses(&self) -> Vec<BufId> {
+        ids([
+            Some(&self.x),
+            Some(&self.weight),
+            self.rope.as_ref().map(|r| &r.table),
+        ])
+    }
+    fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
+        let (x, weight) = (env.t(&self.x)?, env.t(&self.weight)?);
+        let table = self.rope.as_ref().map(|r| env.t(&r.table)).transpose()?;
+        let rope = match (&self.rope, &table) {
+            (Some(r), Some(table)) => RopeArgs::Table {
+                table,
+                pos_offset: r.pos_offset,
+                tokens_per_sample: r.tokens_per_sample,
+            },
+            _ => RopeArgs::None,
+        };
+        let a = QkNormRopeArgs {
+            label: &self.label,
+            x: &x,
+            rows: self.rows,
+            m: self.m,
+            heads: self.heads,
+            head_dim: self.head_dim,
+            weight: &weight,
+            eps: self.eps,
+            rope,
+            threads: None,
+        };
+        Ok(vec![qk_norm_rope_gpu(ctx, &a)?])
+    }
+}
+
+/// Telemetry output of an attention launch: per-step stride and base.
+#[derive(Debug, Clone)]
+pub struct Telemetry {
+    pub buffer: Val,
+    pub base: usize,
+    pub step_stride: usize,
+}
+
+/// Segmented flash attention over tile lists ([`attention_gpu`]): query and
+/// key/value rows come from the five input bindings, as the tile lists say.
+#[derive(Debug, Clone)]
+pub struct Attention {
+    pub label: String,
+    pub heads: usize,
+    pub head_dim: usize,
+    pub inputs: [Option<Val>; 5],
+    pub out: Val,
+    pub qtiles: Val,
+    pub ktiles: Val,
+    pub n_qtiles: usize,
+    pub telemetry: Option<Telemetry>,
+    /// The current step index (telemetry rows per step).
+    pub step: Option<Val>,
+}
+
+/// Tile lists of one attention family (query tiles, key tiles, capacity).
+#[derive(Debug, Clone)]
+pub struct Tiles {
+    pub qt: Val,
+    pub kt: Val,
+    pub q_cap: usize,
+    pub k_cap: usize,
+}
+
+impl Attention {
+    pub fn new(label: &str, heads: usize, head_dim: usize, out: &Val, tiles: &Tiles) -> Attention {
+        Attention {
+            label: label.into(),
+            heads,
+            head_dim,
+            inputs: Default::default(),
+            out: out.clone(),
+            qtiles: tiles.qt.clone(),
+            ktiles: tiles.kt.clone(),
+            n_qtiles: tiles.q_cap,
+            telemetry: None,
+            step: None,
+        }
+    }
+    /// Bind `v` as input `i`.
+    pub fn input(mut self, i: usize, v: Option<&Val>) -> Self {
+        self.inputs[i] = v.cloned();
+        self
+    }
+    pub fn telemetry(mut self, t: Telemetry, step: &Val) -> Self {
+        self.telemetry = Some(t);
+        self.step = Some(step.clone());
+        self
+    }
+}
+
+/// The resolved tensors of an [`Attention`], to rebuild its launch per call.
+#[derive(Clone)]
+pub struct AttentionTensors {
+    pub inputs: [Option<ewam_kernels::Tensor>; 5],
+    pub out: ewam_kernels::Tensor,
+    pub qtiles: ewam_kernels::Tensor,
+    pub ktiles: ewam_kernels::Tensor,
+    pub telemetry: Option<ewam_kernels::Tensor>,
+    pub step: Option<ewam_kernels::Tensor>,
+}
+
+impl Attention {
+    /// Its tensors after resolution.
+    pub fn tensors(&self, env: &Env) -> Result<AttentionTensors> {
+        let opt = |v: &Option<Val>| v.as_ref().map(|v| env.t(v)).transpose();
+        let mut inputs: [Option<ewam_kernels::Tensor>; 5] = Default::default();
+        for (t, v) in inputs.iter_mut().zip(&self.inputs) {
+            *t = opt(v)?;
+        }
+        Ok(AttentionTensors {
+            inputs,
+            out: env.t(&self.out)?,
+            qtiles: env.t(&self.qtiles)?,
+            ktiles: env.t(&self.ktiles)?,
+            telemetry: opt(&self.telemetry.as_ref().map(|t| t.buffer.clone()))?,
+            step: opt(&self.step)?,
+        })
+    }
+
+    /// The kernel arguments on resolved tensors `t`.
+    pub fn args<'a>(&'a self, t: &'a AttentionTensors) -> AttentionArgs<'a> {
+        let inputs = [0, 1, 2, 3, 4].map(|i| t.inputs[i].as_ref());
+        let mut a = AttentionArgs::new(
+            &self.label,
+            self.heads,
+            self.head_dim,
+            inputs,
+            &t.out,
+            &t.qtiles,
+            &t.ktiles,
+            self.n_qtiles,
+        );
+        if let (Some(tel), Some(buffer)) = (&self.telemetry, &t.telemetry) {
+            a.telemetry = Some(TelemetryOut {
+                buffer,
+                base: tel.base,
+                step_stride: tel.step_stride,
+            });
+        }
+        a.step = t.step.as_ref();
+        a
+    }
+}
+
+impl Kernel for Attention {
+    fn label(&self) -> &str {
+        &self.label
+    }
+    fn uses(&self) -> Vec<BufId> {
+        let mut v = ids(self.inputs.iter().map(|i| i.as_ref()));
+        v.extend(ids([
+            Some(&self.out),
+            Some(&self.qtiles),
+            Some(&self.ktiles),
+            self.telemetry.as_ref().map(|t| &t.buffer),
+            self.step.as_ref(),
+        ]));
+        v
+    }
+    fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
+        let t = self.tensors(env)?;
+        Ok(vec![attention_gpu(ctx, &self.args(&t))?])
+    }
+}
+
+/// Copy `m` rows of `cols` columns between row maps.
+#[derive(Debug, Clone)]
+pub struct CopyRows {
+    label: String,
+    src: Val,
+    src_rows: RowMap,
+    dst: Val,
+    dst_rows: RowMap,
+    m: usize,
+    cols: usize,
+}
+
+impl CopyRows {
+    /// `m` dense rows of `cols` columns (set other layouts with the builders).
+    pub fn new(label: &str, src: &Val, dst: &Val, m: usize, cols: usize) -> CopyRows {
+        CopyRows {
+            label: label.into(),
+            src: src.clone(),
+            src_rows: RowMap::dense(cols),
+            dst: dst.clone(),
+            dst_rows: RowMap::dense(cols),
+            m,
+            cols,
+        }
+    }
+    pub fn src_rows(mut self, r: RowMap) -> Self {
+        self.src_rows = r;
+        self
+    }
+    pub fn dst_rows(mut self, r: RowMap) -> Self {
+        self.dst_rows = r;
+        self
+    }
+}
+
+impl Kernel for CopyRows {
+    fn label(&self) -> &str {
+        &self.label
+    }
+    fn uses(&self) -> Vec<BufId> {
+        ids([Some(&self.src), Some(&self.dst)])
+    }
+    fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
+        let (src, dst) = (env.t(&self.src)?, env.t(&self.dst)?);
+        let a = CopyRowsArgs {
+            label: &self.label,
+            src: &src,
+            src_rows: self.src_rows,
+            dst: &dst,
+            dst_rows: self.dst_rows,
+            m: self.m,
+            cols: self.cols,
+        };
+        Ok(vec![copy_rows_gpu(ctx, &a)?])
+    }
+}
+
+/// `y = a x1 + b x2` over the first `n` elements.
+#[derive(Debug, Clone)]
+pub struct Axpby {
+    pub label: String,
+    pub a: f32,
+    pub x1: Val,
+    pub b: f32,
+    pub x2: Val,
+    pub y: Val,
+    pub n: usize,
+}
+
+impl Kernel for Axpby {
+    fn label(&self) -> &str {
+        &self.label
+    }
+    fn uses(&self) -> Vec<BufId> {
+        ids([Some(&self.x1), Some(&self.x2), Some(&self.y)])
+    }
+    fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
+        let (x1, x2, y) = (env.t(&self.x1)?, env.t(&self.x2)?, env.t(&self.y)?);
+        let a = AxpbyArgs {
+            label: &self.label,
+            a: self.a,
+            x1: &x1,
+            x1_offset: 0,
+            b: self.b,
+            x2: &x2,
+            x2_offset: 0,
+            y: &y,
+            y_offset: 0,
+            n: self.n,
+        };
+        Ok(vec![axpby_gpu(ctx, &a)?])
+    }
+}
+
+/// `y = SiLU(x)` over the first `n` elements.
+#[derive(Debug, Clone)]
+pub struct Silu {
+    pub label: String,
+    pub x: Val,
+    pub y: Val,
+    pub n: usize,
+}
+
+impl Kernel for Silu {
+    fn label(&self) -> &str {
+        &self.label
+    }
+    fn uses(&self) -> Vec<BufId> {
+        ids([Some(&self.x), Some(&self.y)])
+    }
+    fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
+        let (x, y) = (env.t(&self.x)?, env.t(&self.y)?);
+        let a = SiluArgs {
+            label: &self.label,
+            x: &x,
+            x_offset: 0,
+            y: &y,
+            y_offset: 0,
+            n: self.n,
+        };
+        Ok(vec![silu_gpu(ctx, &a)?])
+    }
+}
+
+/// Sinusoidal embedding of `m` timesteps (given as pieces) into `out`.
+#[derive(Debug, Clone)]
+pub struct TimeEmbed {
+    pub label: String,
+    pub times: Val,
+    pub freqs: Val,
+    pub out: Val,
+    pub m: usize,
+    pub freq_dim: usize,
+}
+
+impl Kernel for TimeEmbed {
+    fn label(&self) -> &str {
+        &self.label
+    }
+    fn uses(&self) -> Vec<BufId> {
+        ids([Some(&self.times), Some(&self.freqs), Some(&self.out)])
+    }
+    fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
+        let (times, freqs, out) = (env.t(&self.times)?, env.t(&self.freqs)?, env.t(&self.out)?);
+        let a = TimestepEmbeddingArgs {
+            label: &self.label,
+            times: &times,
+            freqs: &freqs,
+            out: &out,
+            m: self.m,
+            freq_dim: self.freq_dim,
+        };
+        Ok(vec![timestep_embedding_gpu(ctx, &a)?])
+    }
+}
+
+/// Latent `[B, C, F, H, W]` to patch tokens (`Unpatchify: false`) or back.
+#[derive(Debug, Clone)]
+pub struct Patch {
+    pub label: String,
+    pub latent: Val,
+    pub geometry: PatchGeometry,
+    pub tokens: Val,
+    pub token_rows: RowMap,
+    /// Tokens to latent instead.
+    pub inverse: bool,
+}
+
+impl Kernel for Patch {
+    fn label(&self) -> &str {
+        &self.label
+    }
+    fn uses(&self) -> Vec<BufId> {
+        ids([Some(&self.latent), Some(&self.tokens)])
+    }
+    fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
+        let (latent, tokens) = (env.t(&self.latent)?, env.t(&self.tokens)?);
+        let d = if self.inverse {
+            unpatchify_gpu(
+                ctx,
+                &UnpatchifyArgs {
+                    label: &self.label,
+                    tokens: &tokens,
+                    token_rows: self.token_rows,
+                    geometry: self.geometry,
+                    latent: &latent,
+                },
+            )?
+        } else {
+            patchify_gpu(
+                ctx,
+                &PatchifyArgs {
+                    label: &self.label,
+                    latent: &latent,
+                    geometry: self.geometry,
+                    tokens: &tokens,
+                    token_rows: self.token_rows,
+                },
+            )?
+        };
+        Ok(vec![d])
+    }
+}
+
+/// Mean of each group of `rows` rows: `out [groups, cols]`.
+#[derive(Debug, Clone)]
+pub struct MeanRows {
+    pub label: String,
+    pub x: Val,
+    pub out: Val,
+    pub groups: usize,
+    pub rows: usize,
+    pub cols: usize,
+}
+
+impl Kernel for MeanRows {
+    fn label(&self) -> &str {
+        &self.label
+    }
+    fn uses(&self) -> Vec<BufId> {
+        ids([Some(&self.x), Some(&self.out)])
+    }
+    fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
+        let (x, out) = (env.t(&self.x)?, env.t(&self.out)?);
+        let a = MeanRowsArgs {
+            x: &x,
+            x_rows: RowMap::dense(self.cols),
+            out: &out,
+            groups: self.groups,
+            rows: self.rows,
+            cols: self.cols,
+        };
+        Ok(vec![mean_rows_gpu(ctx, &a)?])
+    }
+}

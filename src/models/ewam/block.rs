@@ -1,0 +1,234 @@
+//! One transformer block on the GPU, in the order and with the names of
+//! `reference::Model::forward`: per stream a modulated LayerNorm, Q/K/V,
+//! q/k RMS norm + RoPE; the ONE joint attention of all query streams;
+//! per stream the gated output projection, (video) the text
+//! cross-attention, and the FFN with its gated residual.
+
+use ewam_kernels::gemm::{Activation, RowMap};
+use ewam_kernels::Result;
+
+use super::forward::Fwd;
+use super::layout::input;
+use super::weights::{BlockWeights, CrossWeights, Linear};
+use crate::graph::{
+    Attention, Gate, Gemm, Graph, Modulation, Norm, QkNorm, RopeTable, Telemetry, Tiles, Val,
+};
+
+/// Where a block writes one stream's Q, K and V.
+#[derive(Debug, Clone)]
+pub struct QkvOut {
+    pub q: Val,
+    pub q_rows: RowMap,
+    pub k: Val,
+    pub v: Val,
+    pub kv_rows: RowMap,
+}
+
+/// One stream's rows in a pass through the blocks.
+#[derive(Debug, Clone)]
+pub struct StreamRows {
+    /// `video` or `action` (labels).
+    pub stream: &'static str,
+    /// Residual stream `[m, dim]`, updated in place.
+    pub x: Val,
+    /// Normalised rows `[m, dim]`.
+    pub h: Val,
+    /// FFN hidden rows `[m, ffn_dim]`.
+    pub ffn: Val,
+    /// Rows and widths.
+    pub m: usize,
+    pub dim: usize,
+    pub ffn_dim: usize,
+    /// Time-embedding projections `[timestep rows, 6 dim]` and each row's timestep row.
+    pub e0: Val,
+    pub timestep: Val,
+    pub qkv: QkvOut,
+    pub rope: Option<RopeTable>,
+    /// This stream's rows of the attention output `[m, HD]`.
+    pub attn_out: Val,
+    /// Cross-attention of these rows: tile lists and query rows per sample.
+    pub cross: Option<(Tiles, usize)>,
+}
+
+/// `y = x W^T + b` as a GEMM launch.
+pub fn linear(label: &str, x: &Val, w: &Linear, y: &Val, m: usize) -> Gemm {
+    Gemm::new(label, x, &w.weight, y)
+        .bias(w.bias.as_ref())
+        .rows(m)
+}
+
+fn gate(w: &BlockWeights, s: &StreamRows, chunk: usize) -> Gate {
+    Gate {
+        weight: Some((w.modulation.clone(), chunk * s.dim)),
+        table: s.e0.clone(),
+        table_offset: chunk * s.dim,
+        table_ld: 6 * s.dim,
+        slots: s.timestep.clone(),
+    }
+}
+
+/// Pre-attention half: `h = LN(x)(1 + m1) + m0`; Q, K, V; q/k norm + RoPE.
+pub fn attention_in(
+    g: &mut Graph,
+    f: &Fwd,
+    s: &StreamRows,
+    w: &BlockWeights,
+    l: usize,
+) -> Result<()> {
+    let p = format!("{}.blocks.{l}.", s.stream);
+    let (heads, head_dim, eps) = (f.heads, f.head_dim, f.eps);
+    let o = &s.qkv;
+    let md = Modulation::block(&w.modulation, &s.e0, &s.timestep, s.dim, 0);
+    g.op(Norm::modulated(&format!("{p}norm1"), &s.x, &s.h, md)
+        .rows(s.m)
+        .eps(eps));
+    g.op(linear(&format!("{p}self_attn.q"), &s.h, &w.q, &o.q, s.m).y_rows(o.q_rows));
+    g.op(linear(&format!("{p}self_attn.k"), &s.h, &w.k, &o.k, s.m).y_rows(o.kv_rows));
+    g.op(linear(&format!("{p}self_attn.v"), &s.h, &w.v, &o.v, s.m).y_rows(o.kv_rows));
+    let rope = s.rope.as_ref();
+    g.op(
+        QkNorm::new(&format!("{p}norm_q"), &o.q, &w.norm_q, heads, head_dim)
+            .rows(s.m, o.q_rows)
+            .eps(eps)
+            .rope(rope),
+    );
+    g.op(
+        QkNorm::new(&format!("{p}norm_k"), &o.k, &w.norm_k, heads, head_dim)
+            .rows(s.m, o.kv_rows)
+            .eps(eps)
+            .rope(rope),
+    );
+    Ok(())
+}
+
+/// Post-attention half: `x += m2 * O(attn)`, (cross-attention), `x += m5 * FFN(LN(x)(1 + m4) + m3)`.
+pub fn attention_out(
+    g: &mut Graph,
+    f: &Fwd,
+    s: &StreamRows,
+    w: &BlockWeights,
+    l: usize,
+) -> Result<()> {
+    let p = format!("{}.blocks.{l}.", s.stream);
+    let hd = f.layout.g.hd;
+    g.op(
+        linear(&format!("{p}self_attn.o"), &s.attn_out, &w.o, &s.x, s.m)
+            .x_rows(RowMap::dense(hd))
+            .gated(gate(w, s, 2)),
+    );
+    if let (Some(c), Some((tiles, rows))) = (&w.cross, &s.cross) {
+        cross_attention(g, f, s, c, l, tiles, *rows)?;
+    }
+    let md = Modulation::block(&w.modulation, &s.e0, &s.timestep, s.dim, 3);
+    g.op(Norm::modulated(&format!("{p}norm2"), &s.x, &s.h, md)
+        .rows(s.m)
+        .eps(f.eps));
+    g.op(linear(&format!("{p}ffn.0"), &s.h, &w.ffn_in, &s.ffn, s.m).act(Activation::Gelu));
+    g.op(linear(&format!("{p}ffn.2"), &s.ffn, &w.ffn_out, &s.x, s.m).gated(gate(w, s, 5)));
+    Ok(())
+}
+
+/// `x += O(attn(RMS(Q(LN3(x))), text K/V))` for `rows` video rows per sample.
+fn cross_attention(
+    g: &mut Graph,
+    f: &Fwd,
+    s: &StreamRows,
+    w: &CrossWeights,
+    l: usize,
+    tiles: &Tiles,
+    rows: usize,
+) -> Result<()> {
+    let p = format!("video.blocks.{l}.");
+    let (m, t) = (f.layout.g.b * rows, &f.t);
+    let text_kv = &f.b.text_cache[l];
+    g.op(Norm::affine(
+        &format!("{p}norm3"),
+        &s.x,
+        &s.h,
+        &w.norm3_weight,
+        &w.norm3_bias,
+    )
+    .rows(m)
+    .eps(f.eps));
+    g.op(linear(
+        &format!("{p}cross_attn.q"),
+        &s.h,
+        &w.q,
+        &t.cross_q,
+        m,
+    ));
+    g.op(QkNorm::new(
+        &format!("{p}cross_attn.norm_q"),
+        &t.cross_q,
+        &w.norm_q,
+        f.heads,
+        f.head_dim,
+    )
+    .rows(m, RowMap::dense(f.layout.g.hd))
+    .eps(f.eps));
+    g.op(Attention::new(
+        &format!("{p}cross_attn"),
+        f.heads,
+        f.head_dim,
+        &t.cross_o,
+        tiles,
+    )
+    .input(0, Some(&t.cross_q))
+    .input(1, Some(text_kv)));
+    g.op(linear(&format!("{p}cross_attn.o"), &t.cross_o, &w.o, &s.x, m).residual());
+    Ok(())
+}
+
+/// The joint masked attention of block `l`: future (+ condition) and action
+/// queries over condition, future, action and VL keys; telemetry of the
+/// action queries. Marked `blocks.{l}.joint_attn` for the executor.
+pub fn joint_attention(g: &mut Graph, f: &Fwd, l: usize) -> Result<Attention> {
+    let (b, t, lay) = (&f.b, &f.t, &f.layout);
+    let tel = Telemetry {
+        buffer: b.telemetry.clone(),
+        base: l * lay.telemetry_tiles() * f.heads * 5,
+        step_stride: f.telemetry_per_step,
+    };
+    let a = Attention::new(
+        &format!("blocks.{l}.joint_attn"),
+        f.heads,
+        f.head_dim,
+        &t.attn_out,
+        &b.tiles_joint,
+    )
+    .input(input::VIDEO, Some(&t.qkv_video))
+    .input(input::ACTION, Some(&t.qkv_action))
+    .input(input::CONDITION, b.cond_cache.get(l))
+    .input(input::VL, Some(&b.vl_cache[l]))
+    .telemetry(tel, &b.cur_step);
+    g.op(a.clone());
+    g.mark(joint_mark(l))?;
+    Ok(a)
+}
+
+/// The mark of block `l`'s joint attention.
+pub fn joint_mark(l: usize) -> String {
+    format!("blocks.{l}.joint_attn")
+}
+
+/// Block `l` of the per-step pass: both streams, one joint attention.
+pub fn block(
+    g: &mut Graph,
+    f: &Fwd,
+    video: &StreamRows,
+    action: &StreamRows,
+    l: usize,
+) -> Result<Attention> {
+    let (wv, wa) = (&f.w.video.blocks[l], &f.w.action.blocks[l]);
+    // ---- video pre-attention ----
+    attention_in(g, f, video, wv, l)?;
+    // ---- action pre-attention ----
+    attention_in(g, f, action, wa, l)?;
+    // ---- joint masked attention ----
+    let joint = joint_attention(g, f, l)?;
+    // ---- video: residual, cross-attention, FFN ----
+    attention_out(g, f, video, wv, l)?;
+    // ---- action: residual, FFN ----
+    attention_out(g, f, action, wa, l)?;
+    Ok(joint)
+}

@@ -1,0 +1,99 @@
+//! [`Engine`]: a loaded model on one device and the plans built so far.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use super::exec::CallTiming;
+use super::plan::{Plan, PlanOptions, PlanShape};
+use crate::call::{CallOptions, Outputs};
+use crate::context::Context;
+use crate::io::Inputs;
+use crate::model::{Config, DeviceWeights, WeightFile};
+use crate::Result;
+
+/// Default step capacity of a plan; calls with more steps get a larger plan.
+pub const DEFAULT_MAX_STEPS: usize = 16;
+
+/// A plan shared by the engine's callers; a call locks it (it rewrites the
+/// plan's buffers), so calls on one shape run one at a time.
+pub type SharedPlan = Arc<Mutex<Plan>>;
+
+/// A loaded model ready to serve calls on one device.
+pub struct Engine {
+    pub ctx: Context,
+    pub weights: DeviceWeights,
+    plans: Mutex<HashMap<(PlanShape, PlanOptions), SharedPlan>>,
+}
+
+impl std::fmt::Debug for Engine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Engine")
+            .field("adapter", &self.ctx.describe())
+            .finish()
+    }
+}
+
+fn poisoned<T>(_: T) -> crate::Error {
+    crate::Error::Internal("a call panicked while holding the plan".into())
+}
+
+impl Engine {
+    /// Upload the weights of `file` to `ctx`'s device.
+    pub fn new(ctx: Context, file: &WeightFile, progress: bool) -> Result<Engine> {
+        let weights = DeviceWeights::upload(&ctx, file, progress)?;
+        Ok(Engine {
+            ctx,
+            weights,
+            plans: Mutex::new(HashMap::new()),
+        })
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.weights.config
+    }
+
+    /// A new plan for this shape, not cached (benchmarks of the build).
+    pub fn build_plan(&self, shape: PlanShape, options: PlanOptions) -> Result<Plan> {
+        Plan::new(&self.ctx, &self.weights, shape, options)
+    }
+
+    /// The plan for this shape (built on first use).
+    pub fn plan(&self, shape: PlanShape, options: PlanOptions) -> Result<SharedPlan> {
+        let mut plans = self.plans.lock().map_err(poisoned)?;
+        if let Some(p) = plans.get(&(shape, options)) {
+            return Ok(p.clone());
+        }
+        let p = Arc::new(Mutex::new(self.build_plan(shape, options)?));
+        plans.insert((shape, options), p.clone());
+        Ok(p)
+    }
+
+    /// The plan shape a call on `inputs` needs.
+    pub fn shape_for(&self, inputs: &Inputs, call: &CallOptions) -> PlanShape {
+        PlanShape {
+            batch: inputs.batch,
+            vl_tokens: inputs.vl_tokens,
+            text_len: inputs.text_len,
+            max_steps: call.steps.max(DEFAULT_MAX_STEPS),
+        }
+    }
+
+    /// One policy call.
+    pub fn run(&self, inputs: &Inputs, call: &CallOptions) -> Result<Outputs> {
+        self.run_with(inputs, call, PlanOptions::default())
+            .map(|(o, _)| o)
+    }
+
+    /// One policy call with plan options, returning host timings too.
+    pub fn run_with(
+        &self,
+        inputs: &Inputs,
+        call: &CallOptions,
+        options: PlanOptions,
+    ) -> Result<(Outputs, CallTiming)> {
+        inputs.check(self.config())?;
+        let plan = self.plan(self.shape_for(inputs, call), options)?;
+        let mut plan = plan.lock().map_err(poisoned)?;
+        plan.run(&self.ctx, inputs, call)
+    }
+}

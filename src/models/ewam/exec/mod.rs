@@ -1,0 +1,182 @@
+//! One policy call on a [`Plan`], split by job:
+//! - `upload`: the call's inputs and tables (VL hidden states transposed to
+//!   layer-major, latents, state, text, RTC prefix/delay/soft mask, the
+//!   timestep pieces of every timestep row, per-step sigmas and indices,
+//!   per-row timestep rows, attention tile lists, intervention hide masks);
+//! - `record`: once / steps / tail into one command buffer, one submission,
+//!   optionally with timestamps;
+//! - `profile`: the split of a call's time (timestamps or host submits);
+//! - `capture`: K/V capture copies and injected attention launches.
+//!
+//! A call rewrites the plan's buffers and parameter blocks, so it takes the
+//! plan `&mut`: two calls can never share one plan at once.
+
+mod capture;
+mod profile;
+mod record;
+mod upload;
+
+use std::time::Instant;
+
+use ewam_kernels::{Error, Result};
+
+pub use profile::{CallProfile, Profile, TimingSource};
+
+use super::plan::Plan;
+use crate::call::{hidden_sources, CallOptions, Outputs};
+use crate::context::Context;
+use crate::io::Inputs;
+
+/// Host-side timings of one call.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct CallTiming {
+    /// Writing inputs and tables.
+    pub upload_ms: f64,
+    /// Submit to completion (GPU work of all steps).
+    pub gpu_ms: f64,
+    /// Reading the outputs back.
+    pub readback_ms: f64,
+}
+
+/// The hide mask of block `layer` under `interventions`.
+pub(crate) fn hidden_mask(interventions: &[crate::call::Intervention], layer: usize) -> u32 {
+    hidden_sources(interventions, layer)
+        .iter()
+        .enumerate()
+        .filter(|(_, &h)| h)
+        .fold(0u32, |m, (i, _)| m | 1 << i)
+}
+
+impl Plan {
+    /// Check that `inputs` fit this plan.
+    pub fn check_inputs(&self, inputs: &Inputs, call: &CallOptions) -> Result<()> {
+        let s = &self.shape;
+        let bad = |arg: &str, m: String| Err(Error::arg("plan", arg, m));
+        if inputs.batch != s.batch {
+            return bad(
+                "batch",
+                format!("inputs hold {} samples, the plan {}", inputs.batch, s.batch),
+            );
+        }
+        if inputs.vl_tokens != s.vl_tokens {
+            return bad(
+                "vl.hidden",
+                format!(
+                    "{} tokens per sample, the plan {}",
+                    inputs.vl_tokens, s.vl_tokens
+                ),
+            );
+        }
+        if inputs.text_len != s.text_len {
+            return bad(
+                "text.context",
+                format!(
+                    "{} rows per sample, the plan {}",
+                    inputs.text_len, s.text_len
+                ),
+            );
+        }
+        if call.steps > s.max_steps {
+            return bad(
+                "--steps",
+                format!(
+                    "{} steps, the plan holds at most {}",
+                    call.steps, s.max_steps
+                ),
+            );
+        }
+        if call.rtc.is_some() && inputs.rtc.is_none() {
+            return bad(
+                "--rtc",
+                "needs rtc.prefix and rtc.delay in the inputs".into(),
+            );
+        }
+        call.validate(&self.cfg)
+    }
+
+    /// Run one call: inputs must be resolved (noise present).
+    pub fn run(
+        &mut self,
+        ctx: &Context,
+        inputs: &Inputs,
+        call: &CallOptions,
+    ) -> Result<(Outputs, CallTiming)> {
+        self.check_inputs(inputs, call)?;
+        let t0 = Instant::now();
+        self.upload(ctx, inputs, call)?;
+        let flow = self.flow_dispatch(ctx, call.rtc.as_ref())?;
+        let extras = self.extras(ctx, call)?;
+        let t1 = Instant::now();
+        self.record_submit(ctx, call.steps, &flow, &extras, None)?;
+        let t2 = Instant::now();
+        let mut out = self.read_outputs(ctx, call)?;
+        out.captured = self.read_capture(ctx, call, &extras)?;
+        let t3 = Instant::now();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        Ok((
+            out,
+            CallTiming {
+                upload_ms: ms(t0, t1),
+                gpu_ms: ms(t1, t2),
+                readback_ms: ms(t2, t3),
+            },
+        ))
+    }
+
+    /// The attention allocation `[B, steps, layers, 5]` of the action queries
+    /// from the raw telemetry (per step, layer, tile, head, source).
+    fn allocation(&self, tel: &[f32], steps: usize) -> Vec<f32> {
+        let g = self.geom();
+        let (layers, heads, tiles) = (self.cfg.layers, self.cfg.heads, self.telemetry_tiles());
+        let per_step = layers * tiles * heads * 5;
+        // Telemetry tiles are in segment order: sample-major, and within a
+        // sample only the action segment carries telemetry, in row order.
+        let tiles_per_sample = tiles / g.b;
+        let mut out = vec![0.0f32; g.b * steps * layers * 5];
+        for bi in 0..g.b {
+            for j in 0..steps {
+                for l in 0..layers {
+                    let mut sum = [0.0f64; 5];
+                    for t in 0..tiles_per_sample {
+                        let tile = bi * tiles_per_sample + t;
+                        for h in 0..heads {
+                            let o = j * per_step + ((l * tiles + tile) * heads + h) * 5;
+                            for (s, v) in sum.iter_mut().enumerate() {
+                                *v += tel[o + s] as f64;
+                            }
+                        }
+                    }
+                    let total: f64 = sum.iter().sum();
+                    let o = ((bi * steps + j) * layers + l) * 5;
+                    for s in 0..5 {
+                        out[o + s] = if total > 0.0 {
+                            (sum[s] / total) as f32
+                        } else {
+                            0.0
+                        };
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn read_outputs(&self, ctx: &Context, call: &CallOptions) -> Result<Outputs> {
+        let b = &self.bufs;
+        let allocation = if call.telemetry {
+            let tel = ctx.download(&self.t(&b.telemetry)?)?;
+            Some(self.allocation(&tel, call.steps))
+        } else {
+            None
+        };
+        Ok(Outputs {
+            batch: self.shape.batch,
+            steps: call.steps,
+            action: ctx.download(&self.t(&b.x_action)?)?,
+            future_latent: ctx.download(&self.t(&b.x_video)?)?,
+            phase: ctx.download(&self.t(&b.phase)?)?,
+            allocation,
+            captured: None,
+        })
+    }
+}

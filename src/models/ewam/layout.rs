@@ -1,0 +1,413 @@
+//! Row counts of a plan and the one owner of the joint-attention layout.
+//!
+//! Every step, the video rows (future, plus condition in `full` mode) and the
+//! action rows write their Q, K and V side by side into one fused buffer per
+//! stream (`[rows, 3 HD]`: Q at column 0, K at HD, V at 2 HD); the call-
+//! constant streams (VL, the isolated condition frame, the text context) keep
+//! K and V side by side in per-layer caches (`[rows, 2 HD]`). [`JointLayout`]
+//! derives from that one description the projection row maps, the attention
+//! input bindings and their streams, the output placement, the tile-list
+//! capacities and the K/V capture layout.
+
+use ewam_kernels::attention::{joint_segments, Source, Stream, TileList, Visibility, BK, BQ};
+use ewam_kernels::gemm::RowMap;
+use ewam_kernels::Result;
+
+use super::plan::PlanShape;
+use crate::call::KvSource;
+use crate::model::{ConditionAttention, Config};
+
+/// Rows and sizes of one plan.
+#[derive(Debug, Clone, Copy)]
+pub struct Geom {
+    /// Samples per call.
+    pub b: usize,
+    /// VL rows per sample (the longest VL sequence; shorter ones are padded).
+    pub n: usize,
+    /// Text-context rows per sample (0 without cross-attention).
+    pub lt: usize,
+    /// Attention width: heads x head_dim.
+    pub hd: usize,
+    /// Condition tokens per sample.
+    pub tc: usize,
+    /// Future tokens per sample.
+    pub tf: usize,
+    /// Video rows per sample run every step: tf (isolated) or tc + tf (full).
+    pub tv: usize,
+    /// First future row within a sample's per-step video rows.
+    pub f0: usize,
+    /// Action tokens per sample: state, chunk, registers.
+    pub ta: usize,
+    /// Action chunk rows per sample.
+    pub chunk: usize,
+    /// Condition frame in the joint attention every step (`full`).
+    pub full: bool,
+    /// Timestep rows of the time-embedding tables: `1 + max_steps`.
+    pub timestep_rows: usize,
+}
+
+impl Geom {
+    pub fn new(cfg: &Config, s: &PlanShape) -> Geom {
+        let full = cfg.video.condition_attention == ConditionAttention::Full;
+        let (tc, tf) = (cfg.cond_tokens(), cfg.future_tokens());
+        Geom {
+            b: s.batch,
+            n: s.vl_tokens,
+            lt: s.text_len,
+            hd: cfg.hd(),
+            tc,
+            tf,
+            tv: if full { tc + tf } else { tf },
+            f0: if full { tc } else { 0 },
+            ta: cfg.action_tokens(),
+            chunk: cfg.action.chunk,
+            full,
+            timestep_rows: 1 + s.max_steps,
+        }
+    }
+}
+
+/// Attention tile-list capacities (query tiles, key tiles).
+#[derive(Debug, Clone, Copy)]
+pub struct TileCaps {
+    pub q: usize,
+    pub k: usize,
+}
+
+/// Where one stream's K/V lives, for capture and injection.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct KvLayout {
+    /// Recomputed every step (fresh fused rows) or call-constant (a cache).
+    pub per_step: bool,
+    /// Which fused buffer holds it when per step.
+    pub fused: Option<Fused>,
+    pub rows: usize,
+    pub ld: usize,
+    pub k_offset: usize,
+}
+
+/// The per-step fused Q/K/V buffers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fused {
+    Video,
+    Action,
+}
+
+/// Attention input bindings of the joint attention.
+pub mod input {
+    /// Fresh video rows `[B tv, 3 HD]`.
+    pub const VIDEO: usize = 0;
+    /// Fresh action rows `[B ta, 3 HD]`.
+    pub const ACTION: usize = 1;
+    /// The isolated condition frame's cache of this layer `[B tc, 2 HD]`.
+    pub const CONDITION: usize = 2;
+    /// The VL cache of this layer `[B n, 2 HD]`.
+    pub const VL: usize = 3;
+    /// Injected K/V.
+    pub const INJECT: usize = 4;
+}
+
+/// The joint-attention layout of a plan.
+#[derive(Debug, Clone, Copy)]
+pub struct JointLayout {
+    pub g: Geom,
+}
+
+impl JointLayout {
+    pub fn new(g: Geom) -> JointLayout {
+        JointLayout { g }
+    }
+
+    /// Row map of the fused Q/K/V rows (`ld` 3 HD).
+    pub fn fused_rows(&self) -> RowMap {
+        RowMap::dense(3 * self.g.hd)
+    }
+    /// Row map of cache rows (K then V, `ld` 2 HD).
+    pub fn cache_rows(&self) -> RowMap {
+        RowMap::dense(2 * self.g.hd)
+    }
+    /// Columns of Q, K and V in a fused row.
+    pub fn fused_cols(&self) -> [usize; 3] {
+        [0, self.g.hd, 2 * self.g.hd]
+    }
+    /// Columns of K and V in a cache row.
+    pub fn cache_cols(&self) -> [usize; 2] {
+        [0, self.g.hd]
+    }
+    /// Per-step video and action rows.
+    pub fn video_rows(&self) -> usize {
+        self.g.b * self.g.tv
+    }
+    pub fn action_rows(&self) -> usize {
+        self.g.b * self.g.ta
+    }
+    /// Rows of the joint attention's output: video rows, then action rows
+    /// (at least the isolated condition pass's rows, which reuse it).
+    pub fn out_rows(&self) -> usize {
+        self.video_rows().max(self.g.b * self.g.tc) + self.action_rows()
+    }
+    /// First element of the action rows in the output.
+    pub fn action_out_offset(&self) -> usize {
+        self.video_rows() * self.g.hd
+    }
+
+    /// Element counts of the joint attention's five inputs (what tile lists
+    /// are validated against).
+    pub fn input_lens(&self) -> [usize; 5] {
+        let g = &self.g;
+        let cond = if g.full { 0 } else { g.b * g.tc * 2 * g.hd };
+        [
+            self.video_rows() * 3 * g.hd,
+            self.action_rows() * 3 * g.hd,
+            cond,
+            g.b * g.n * 2 * g.hd,
+            0,
+        ]
+    }
+    /// Of the VL stream's own attention (queries `[B n, HD]` in input 0).
+    pub fn vl_input_lens(&self) -> [usize; 5] {
+        let g = &self.g;
+        [g.b * g.n * g.hd, 0, 0, g.b * g.n * 2 * g.hd, 0]
+    }
+    /// Of the isolated condition pass (queries `[B tc, HD]` in input 0).
+    pub fn cond_input_lens(&self) -> [usize; 5] {
+        let g = &self.g;
+        [g.b * g.tc * g.hd, 0, g.b * g.tc * 2 * g.hd, 0, 0]
+    }
+    /// Of the cross-attention (queries in input 0, text cache in input 1).
+    pub fn cross_input_lens(&self) -> [usize; 5] {
+        let g = &self.g;
+        let q_rows = self.video_rows().max(g.b * g.tc);
+        [q_rows * g.hd, g.b * g.lt * 2 * g.hd, 0, 0, 0]
+    }
+
+    /// Tile capacities of the joint attention: per sample, query segments
+    /// future + action (+ condition in full mode), each listing its key
+    /// tiles; VL keys may split into up to N runs.
+    pub fn joint_caps(&self) -> TileCaps {
+        let g = &self.g;
+        let q = |r: usize| r.div_ceil(BQ);
+        let k = |r: usize| r.div_ceil(BK);
+        let per_seg = k(g.tc) + k(g.tf) + k(g.ta) + g.n;
+        TileCaps {
+            q: g.b * (q(g.tf) + q(g.ta) + if g.full { q(g.tc) } else { 0 }),
+            k: g.b * 3 * per_seg,
+        }
+    }
+    pub fn vl_caps(&self) -> TileCaps {
+        let g = &self.g;
+        TileCaps {
+            q: g.b * g.n.div_ceil(BQ),
+            k: g.b * g.n,
+        }
+    }
+    pub fn cond_caps(&self) -> TileCaps {
+        let g = &self.g;
+        TileCaps {
+            q: g.b * g.tc.div_ceil(BQ),
+            k: g.b * g.tc.div_ceil(BK),
+        }
+    }
+    /// Of the cross-attention for `rows` query rows per sample.
+    pub fn cross_caps(&self, rows: usize) -> TileCaps {
+        let g = &self.g;
+        TileCaps {
+            q: g.b * rows.div_ceil(BQ),
+            k: g.b * g.lt.div_ceil(BK),
+        }
+    }
+    /// Telemetry tiles per (step, layer): action query tiles of all samples.
+    pub fn telemetry_tiles(&self) -> usize {
+        self.g.b * self.g.ta.div_ceil(BQ)
+    }
+
+    /// The streams of the joint attention for these VL lengths and image masks.
+    pub fn streams(&self, vl_lengths: &[usize], image_mask: &[Vec<bool>]) -> Vec<Stream> {
+        let g = &self.g;
+        let hd = g.hd;
+        let fused = |name: &str,
+                     input: usize,
+                     base_row: usize,
+                     rows: usize,
+                     sample_rows: usize,
+                     source: Source| Stream {
+            name: name.into(),
+            slot: input,
+            q_base: base_row * 3 * hd,
+            k_base: base_row * 3 * hd + hd,
+            v_base: base_row * 3 * hd + 2 * hd,
+            ld: 3 * hd,
+            sample_rows,
+            rows: vec![rows; g.b],
+            width: hd,
+            source: Some(source),
+            image_mask: None,
+            o_base: 0,
+            o_ld: hd,
+            inject_row0: 0,
+            q_place: None,
+        };
+        let cached =
+            |name: &str, input: usize, rows: Vec<usize>, sample_rows: usize, source: Source| {
+                Stream {
+                    name: name.into(),
+                    slot: input,
+                    q_base: 0,
+                    k_base: 0,
+                    v_base: hd,
+                    ld: 2 * hd,
+                    sample_rows,
+                    rows,
+                    width: hd,
+                    source: Some(source),
+                    image_mask: None,
+                    o_base: 0,
+                    o_ld: hd,
+                    inject_row0: 0,
+                    q_place: Some((0, 0, hd)),
+                }
+            };
+        let future = Stream {
+            o_base: g.f0 * hd,
+            // Injected K/V mirror the live video rows: future rows start at f0.
+            inject_row0: g.f0,
+            ..fused("future", input::VIDEO, g.f0, g.tf, g.tv, Source::Future)
+        };
+        let action = Stream {
+            o_base: self.action_out_offset(),
+            ..fused("action", input::ACTION, 0, g.ta, g.ta, Source::Action)
+        };
+        let vl = Stream {
+            image_mask: Some(image_mask.to_vec()),
+            ..cached("vl", input::VL, vl_lengths.to_vec(), g.n, Source::VlText)
+        };
+        let condition = if g.full {
+            fused("condition", input::VIDEO, 0, g.tc, g.tv, Source::Condition)
+        } else {
+            cached(
+                "condition",
+                input::CONDITION,
+                vec![g.tc; g.b],
+                g.tc,
+                Source::Condition,
+            )
+        };
+        vec![future, action, vl, condition]
+    }
+
+    /// Query streams of the per-step joint attention and the visibility table.
+    pub fn queries(&self) -> (&'static [&'static str], Visibility) {
+        let vis = Visibility::spec(self.g.full);
+        if self.g.full {
+            (&["condition", "future", "action"], vis)
+        } else {
+            (&["future", "action"], vis)
+        }
+    }
+
+    /// Streams of the cross-attention: `rows` video query rows per sample in
+    /// input 0, all text-context keys in input 1 (the text cache).
+    pub fn cross_streams(&self, rows: usize) -> Vec<Stream> {
+        let g = &self.g;
+        let hd = g.hd;
+        let s = |name: &str, input: usize, v_base: usize, ld: usize, rows: usize| Stream {
+            name: name.into(),
+            slot: input,
+            q_base: 0,
+            k_base: 0,
+            v_base,
+            ld,
+            sample_rows: rows,
+            rows: vec![rows; g.b],
+            width: hd,
+            source: None,
+            image_mask: None,
+            o_base: 0,
+            o_ld: hd,
+            inject_row0: 0,
+            q_place: None,
+        };
+        vec![s("video", 0, 0, hd, rows), s("text", 1, hd, 2 * hd, g.lt)]
+    }
+
+    /// Every tile list of a call on these VL lengths and image masks.
+    pub fn tile_lists(&self, vl_lengths: &[usize], masks: &[Vec<bool>]) -> Result<CallTiles> {
+        let g = &self.g;
+        let streams = self.streams(vl_lengths, masks);
+        let (queries, vis) = self.queries();
+        let joint = TileList::build(
+            &joint_segments(&streams, queries, &vis, g.b, true)?,
+            g.hd,
+            &self.input_lens(),
+        )?;
+        let vl = TileList::build(
+            &joint_segments(&streams, &["vl"], &vis, g.b, false)?,
+            g.hd,
+            &self.vl_input_lens(),
+        )?;
+        let cond = if g.full {
+            None
+        } else {
+            let v = Visibility::spec(false);
+            Some(TileList::build(
+                &joint_segments(&streams, &["condition"], &v, g.b, false)?,
+                g.hd,
+                &self.cond_input_lens(),
+            )?)
+        };
+        let cross_of = |rows: usize| -> Result<TileList> {
+            let s = self.cross_streams(rows);
+            let v = Visibility::default().with("video", &["text"]);
+            TileList::build(
+                &joint_segments(&s, &["video"], &v, g.b, false)?,
+                g.hd,
+                &self.cross_input_lens(),
+            )
+        };
+        let cross = (g.lt > 0).then(|| cross_of(g.tv)).transpose()?;
+        let cross_cond = (g.lt > 0 && !g.full).then(|| cross_of(g.tc)).transpose()?;
+        Ok(CallTiles {
+            joint,
+            vl,
+            cond,
+            cross,
+            cross_cond,
+        })
+    }
+
+    /// Where `src`'s K/V live.
+    pub fn kv(&self, src: KvSource) -> KvLayout {
+        let g = &self.g;
+        let hd = g.hd;
+        let fused = |f: Fused, rows: usize| KvLayout {
+            per_step: true,
+            fused: Some(f),
+            rows,
+            ld: 3 * hd,
+            k_offset: hd,
+        };
+        let cached = |rows: usize| KvLayout {
+            per_step: false,
+            fused: None,
+            rows,
+            ld: 2 * hd,
+            k_offset: 0,
+        };
+        match src {
+            KvSource::Future => fused(Fused::Video, self.video_rows()),
+            KvSource::Condition if g.full => fused(Fused::Video, self.video_rows()),
+            KvSource::Condition => cached(g.b * g.tc),
+            KvSource::Action => fused(Fused::Action, self.action_rows()),
+            KvSource::Vl => cached(g.b * g.n),
+        }
+    }
+}
+
+/// The attention tile lists of one call.
+pub struct CallTiles {
+    pub joint: TileList,
+    pub vl: TileList,
+    pub cond: Option<TileList>,
+    pub cross: Option<TileList>,
+    pub cross_cond: Option<TileList>,
+}

@@ -1,0 +1,3 @@
+//! The models the engine runs on the graph layer, one module each.
+
+pub mod ewam;

@@ -11,7 +11,7 @@ use super::forward::Fwd;
 use super::layout::input;
 use super::weights::{BlockWeights, CrossWeights, Linear};
 use crate::graph::{
-    Attention, Gate, Gemm, Graph, Modulation, Norm, QkNorm, RopeTable, Telemetry, Tiles, Val,
+    Attention, Gate, Gemm, Graph, Modulation, Norm, RopeTable, Telemetry, Tiles, Val,
 };
 
 /// Where a block writes one stream's Q, K and V.
@@ -75,29 +75,18 @@ pub fn attention_in(
     w: &BlockWeights,
     l: usize,
 ) -> Result<()> {
-    let p = format!("{}.blocks.{l}.", s.stream);
-    let (heads, head_dim, eps) = (f.heads, f.head_dim, f.eps);
-    let o = &s.qkv;
+    let (p, o, rope) = (format!("{}.blocks.{l}.", s.stream), &s.qkv, s.rope.as_ref());
     let md = Modulation::block(&w.modulation, &s.e0, &s.timestep, s.dim, 0);
-    g.op(Norm::modulated(&format!("{p}norm1"), &s.x, &s.h, md)
-        .rows(s.m)
-        .eps(eps));
+    g.op(f.modulated_ln(&format!("{p}norm1"), &s.x, &s.h, md, s.m));
     g.op(linear(&format!("{p}self_attn.q"), &s.h, &w.q, &o.q, s.m).y_rows(o.q_rows));
     g.op(linear(&format!("{p}self_attn.k"), &s.h, &w.k, &o.k, s.m).y_rows(o.kv_rows));
     g.op(linear(&format!("{p}self_attn.v"), &s.h, &w.v, &o.v, s.m).y_rows(o.kv_rows));
-    let rope = s.rope.as_ref();
-    g.op(
-        QkNorm::new(&format!("{p}norm_q"), &o.q, &w.norm_q, heads, head_dim)
-            .rows(s.m, o.q_rows)
-            .eps(eps)
-            .rope(rope),
-    );
-    g.op(
-        QkNorm::new(&format!("{p}norm_k"), &o.k, &w.norm_k, heads, head_dim)
-            .rows(s.m, o.kv_rows)
-            .eps(eps)
-            .rope(rope),
-    );
+    g.op(f
+        .qk_norm(&format!("{p}norm_q"), &o.q, &w.norm_q, s.m, o.q_rows)
+        .rope(rope));
+    g.op(f
+        .qk_norm(&format!("{p}norm_k"), &o.k, &w.norm_k, s.m, o.kv_rows)
+        .rope(rope));
     Ok(())
 }
 
@@ -110,19 +99,12 @@ pub fn attention_out(
     l: usize,
 ) -> Result<()> {
     let p = format!("{}.blocks.{l}.", s.stream);
-    let hd = f.layout.g.hd;
-    g.op(
-        linear(&format!("{p}self_attn.o"), &s.attn_out, &w.o, &s.x, s.m)
-            .x_rows(RowMap::dense(hd))
-            .gated(gate(w, s, 2)),
-    );
+    g.op(linear(&format!("{p}self_attn.o"), &s.attn_out, &w.o, &s.x, s.m).gated(gate(w, s, 2)));
     if let (Some(c), Some((tiles, rows))) = (&w.cross, &s.cross) {
         cross_attention(g, f, s, c, l, tiles, *rows)?;
     }
     let md = Modulation::block(&w.modulation, &s.e0, &s.timestep, s.dim, 3);
-    g.op(Norm::modulated(&format!("{p}norm2"), &s.x, &s.h, md)
-        .rows(s.m)
-        .eps(f.eps));
+    g.op(f.modulated_ln(&format!("{p}norm2"), &s.x, &s.h, md, s.m));
     g.op(linear(&format!("{p}ffn.0"), &s.h, &w.ffn_in, &s.ffn, s.m).act(Activation::Gelu));
     g.op(linear(&format!("{p}ffn.2"), &s.ffn, &w.ffn_out, &s.x, s.m).gated(gate(w, s, 5)));
     Ok(())
@@ -138,9 +120,8 @@ fn cross_attention(
     tiles: &Tiles,
     rows: usize,
 ) -> Result<()> {
-    let p = format!("video.blocks.{l}.");
-    let (m, t) = (f.layout.g.b * rows, &f.t);
-    let text_kv = &f.b.text_cache[l];
+    let (p, m, t) = (format!("video.blocks.{l}."), f.layout.g.b * rows, &f.t);
+    let (q_rows, text_kv) = (RowMap::dense(f.layout.g.hd), &f.b.text_cache[l]);
     g.op(Norm::affine(
         &format!("{p}norm3"),
         &s.x,
@@ -157,24 +138,17 @@ fn cross_attention(
         &t.cross_q,
         m,
     ));
-    g.op(QkNorm::new(
+    g.op(f.qk_norm(
         &format!("{p}cross_attn.norm_q"),
         &t.cross_q,
         &w.norm_q,
-        f.heads,
-        f.head_dim,
-    )
-    .rows(m, RowMap::dense(f.layout.g.hd))
-    .eps(f.eps));
-    g.op(Attention::new(
-        &format!("{p}cross_attn"),
-        f.heads,
-        f.head_dim,
-        &t.cross_o,
-        tiles,
-    )
-    .input(0, Some(&t.cross_q))
-    .input(1, Some(text_kv)));
+        m,
+        q_rows,
+    ));
+    g.op(f
+        .attention(&format!("{p}cross_attn"), &t.cross_o, tiles)
+        .input(0, Some(&t.cross_q))
+        .input(1, Some(text_kv)));
     g.op(linear(&format!("{p}cross_attn.o"), &t.cross_o, &w.o, &s.x, m).residual());
     Ok(())
 }
@@ -189,18 +163,13 @@ pub fn joint_attention(g: &mut Graph, f: &Fwd, l: usize) -> Result<Attention> {
         base: l * lay.telemetry_tiles() * f.heads * 5,
         step_stride: f.telemetry_per_step,
     };
-    let a = Attention::new(
-        &format!("blocks.{l}.joint_attn"),
-        f.heads,
-        f.head_dim,
-        &t.attn_out,
-        &b.tiles_joint,
-    )
-    .input(input::VIDEO, Some(&t.qkv_video))
-    .input(input::ACTION, Some(&t.qkv_action))
-    .input(input::CONDITION, b.cond_cache.get(l))
-    .input(input::VL, Some(&b.vl_cache[l]))
-    .telemetry(tel, &b.cur_step);
+    let a = f
+        .attention(&joint_mark(l), &t.attn_out, &b.tiles_joint)
+        .input(input::VIDEO, Some(&t.qkv_video))
+        .input(input::ACTION, Some(&t.qkv_action))
+        .input(input::CONDITION, b.cond_cache.get(l))
+        .input(input::VL, Some(&b.vl_cache[l]))
+        .telemetry(tel, &b.cur_step);
     g.op(a.clone());
     g.mark(joint_mark(l))?;
     Ok(a)

@@ -322,6 +322,23 @@ impl Fwd {
         &self.layout.g
     }
 
+    /// A modulated LayerNorm of `m` rows of `x` into `y`.
+    pub fn modulated_ln(&self, label: &str, x: &Val, y: &Val, md: Modulation, m: usize) -> Norm {
+        Norm::modulated(label, x, y, md).rows(m).eps(self.eps)
+    }
+
+    /// A per-head q/k RMS norm of `m` rows laid out by `rows` (RoPE set with `.rope`).
+    pub fn qk_norm(&self, label: &str, x: &Val, w: &Val, m: usize, rows: RowMap) -> QkNorm {
+        QkNorm::new(label, x, w, self.heads, self.head_dim)
+            .rows(m, rows)
+            .eps(self.eps)
+    }
+
+    /// An attention launch over tile lists `tiles` into `out` (inputs set with `.input`).
+    pub fn attention(&self, label: &str, out: &Val, tiles: &Tiles) -> Attention {
+        Attention::new(label, self.heads, self.head_dim, out, tiles)
+    }
+
     fn patch_geometry(&self, frames: usize) -> PatchGeometry {
         let v = &self.cfg.video;
         PatchGeometry {

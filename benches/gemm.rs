@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use criterion::{BenchmarkId, Criterion, Throughput};
 use ewam::kernels::gemm::*;
 use ewam::kernels::rng::SplitMix64;
-use ewam::kernels::Dtype;
+use ewam::kernels::{Dtype, RowMap};
 use ewam::Context;
 
 struct Shape {

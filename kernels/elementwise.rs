@@ -16,12 +16,11 @@
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gemm::{u32_of, RowMap};
 use crate::gpu::{
     self, bind_storage, bind_union, Bound, Dispatch, Family, Gpu, Launch, PipelineKey,
 };
 use crate::shaders;
-use crate::tensor::{Dtype, Tensor};
+use crate::tensor::{u32_of, Dtype, RowMap, Tensor};
 use crate::tolerance::Tolerance;
 
 /// Tolerance of [`silu_gpu`] and [`axpby_gpu`] against their f64 references.

@@ -17,10 +17,9 @@
 //! reference over the whole range.
 
 use crate::error::{Error, Result};
-use crate::gemm::u32_of;
 use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey};
 use crate::shaders;
-use crate::tensor::{Dtype, Tensor};
+use crate::tensor::{u32_of, Dtype, Tensor};
 use crate::tolerance::Tolerance;
 
 /// Tolerance of [`timestep_embedding_gpu`] against the f64

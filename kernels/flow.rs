@@ -20,10 +20,9 @@
 //!   `W [B, chunk]` from [`rtc_soft_mask`], computed on the host.
 
 use crate::error::{Error, Result};
-use crate::gemm::u32_of;
 use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey};
 use crate::shaders;
-use crate::tensor::{Dtype, Tensor};
+use crate::tensor::{u32_of, Dtype, Tensor};
 use crate::tolerance::Tolerance;
 
 /// Tolerance of [`flow_step_gpu`] against [`flow_step_cpu`] (f64): the

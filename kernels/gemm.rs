@@ -15,110 +15,22 @@
 //! several dispatches, each binding its own range of W.
 
 use crate::error::{Error, Result};
-use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey};
+use crate::gpu::{
+    self, bind_storage, subgroup_available, Dispatch, Family, Gpu, Launch, PipelineKey,
+};
 use crate::shaders;
-use crate::tensor::{Dtype, Tensor};
+use crate::tensor::{u32_of, Dtype, Tensor};
 use crate::tolerance::Tolerance;
+
+/// Re-exported from [`crate::tensor`] for the graph rewrite's imports; use
+/// `ewam_kernels::RowMap`. To be removed.
+pub use crate::tensor::RowMap;
 
 /// Tolerance of GEMM against [`gemm_cpu`]: f32 accumulation over K terms in a
 /// different order than the f64 reference gives errors ~ sqrt(K) * eps * |x||w|;
 /// for K <= 16k and unit-scale data 2e-4 relative / 2e-4 absolute is ample
 /// while still catching any indexing error (which is O(1)).
 pub const TOLERANCE: Tolerance = Tolerance::new(2e-4, 2e-4);
-
-/// How physical rows of a matrix buffer map from logical rows `r`:
-/// `phys(r) = first + (r / group) * group_stride + r % group`, element
-/// `(r, c)` at `phys(r) * ld + c`. This lets a GEMM read or write a subset of
-/// rows of a larger stream buffer (e.g. the 16 chunk tokens inside each
-/// sample's 21 action tokens) without copies.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct RowMap {
-    pub ld: usize,
-    pub group: usize,
-    pub group_stride: usize,
-    pub first: usize,
-}
-
-impl RowMap {
-    /// Consecutive rows of length `ld`.
-    pub fn dense(ld: usize) -> Self {
-        RowMap {
-            ld,
-            group: u32::MAX as usize,
-            group_stride: 0,
-            first: 0,
-        }
-    }
-
-    /// Rows `first .. first + group` of every block of `group_stride` rows.
-    pub fn grouped(ld: usize, group: usize, group_stride: usize, first: usize) -> Self {
-        RowMap {
-            ld,
-            group,
-            group_stride,
-            first,
-        }
-    }
-
-    pub fn phys(&self, r: usize) -> usize {
-        self.first + (r / self.group) * self.group_stride + r % self.group
-    }
-
-    /// Elements a buffer must hold for `m` logical rows of `cols` columns.
-    pub fn extent(&self, m: usize, cols: usize) -> usize {
-        if m == 0 {
-            return 0;
-        }
-        self.phys(m - 1) * self.ld + cols
-    }
-
-    /// Check that `t` can hold `m` logical rows of `cols` columns through
-    /// this map: `group > 0`, `ld >= cols` and enough elements. Errors name
-    /// the kernel, the map's argument (`map`, e.g. `x_rows`) and the
-    /// tensor's (`argument`).
-    pub fn check(
-        &self,
-        kernel: &str,
-        map: &str,
-        argument: &str,
-        t: &Tensor,
-        m: usize,
-        cols: usize,
-    ) -> Result<()> {
-        if self.group == 0 {
-            return Err(Error::arg(
-                kernel,
-                format!("{map}.group"),
-                "group must be > 0",
-            ));
-        }
-        if self.ld < cols {
-            return Err(Error::arg(
-                kernel,
-                format!("{map}.ld"),
-                format!("row stride {} < row width {cols}", self.ld),
-            ));
-        }
-        t.expect_len(kernel, argument, self.extent(m, cols))
-    }
-
-    /// The four shader words of the map for a tensor whose element 0 sits
-    /// at `elem_offset` in its binding: `[offset of row 0, ld, group,
-    /// group_stride]`, the layout every row-mapped shader uses.
-    pub fn words(&self, kernel: &str, map: &str, elem_offset: u32) -> Result<[u32; 4]> {
-        let off = elem_offset as usize + self.first * self.ld;
-        Ok([
-            u32_of(kernel, &format!("{map}.first"), off)?,
-            u32_of(kernel, &format!("{map}.ld"), self.ld)?,
-            u32_of(
-                kernel,
-                &format!("{map}.group"),
-                self.group.min(u32::MAX as usize),
-            )?,
-            u32_of(kernel, &format!("{map}.group_stride"), self.group_stride)?,
-        ])
-    }
-}
 
 /// Activation applied after the bias.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -233,11 +145,6 @@ pub enum Strategy {
     Subgroup,
 }
 
-/// True when the subgroup kernel can run on this adapter at all.
-pub fn subgroup_available(gpu: &dyn Gpu) -> bool {
-    gpu.features().contains(wgpu::Features::SUBGROUP) && gpu.adapter_info().subgroup_min_size >= 8
-}
-
 /// The per-adapter choice. Software adapters (device type CPU, e.g. llvmpipe)
 /// run a workgroup per core with SIMD across invocations, where every load is
 /// a gather: there the subgroup-broadcast kernel is 4-8x faster than any
@@ -337,17 +244,6 @@ struct Params {
     gt_ld: u32,
     slot_off: u32,
     _pad: [u32; 2],
-}
-
-/// `v` as a u32 shader index, or an error naming the kernel and argument.
-pub(crate) fn u32_of(kernel: &str, argument: &str, v: usize) -> Result<u32> {
-    u32::try_from(v).map_err(|_| Error::Limit {
-        kernel: kernel.into(),
-        argument: argument.into(),
-        limit: "u32 index range",
-        value: v as u64,
-        max: u32::MAX as u64,
-    })
 }
 
 fn check_tile(gpu: &dyn Gpu, kname: &str, tile: TileConfig) -> Result<()> {
@@ -748,33 +644,4 @@ pub fn gelu_cpu(v: f32) -> f32 {
 pub fn silu_cpu(v: f32) -> f32 {
     let x = v as f64;
     (x / (1.0 + (-x).exp())) as f32
-}
-
-impl Tensor {
-    /// Rows `r0 .. r0 + rows` of a row-major `[_, cols]` tensor of any dtype,
-    /// as a view starting at the enclosing 4-byte word plus the number of
-    /// leading elements to skip (non-zero only for half dtypes with an odd
-    /// start element).
-    pub fn rows_view(&self, r0: usize, rows: usize, cols: usize) -> Result<(Tensor, usize)> {
-        let start = r0 * cols;
-        if start + rows * cols > self.numel() {
-            return Err(Error::arg(
-                "rows_view",
-                &*self.name,
-                format!("rows {}..{} beyond {:?}", r0, r0 + rows, self.shape),
-            ));
-        }
-        let esize = self.dtype.size();
-        let byte = start * esize;
-        let aligned = byte / 4 * 4;
-        let lead = (byte - aligned) / esize;
-        let view = Tensor {
-            buffer: self.buffer.clone(),
-            offset: self.offset + aligned as u64,
-            shape: vec![lead + rows * cols],
-            dtype: self.dtype,
-            name: self.name.clone(),
-        };
-        Ok((view, lead))
-    }
 }

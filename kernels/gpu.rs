@@ -67,6 +67,11 @@ pub trait Gpu {
     fn dummy_rw(&self) -> &wgpu::Buffer;
 }
 
+/// True when the subgroup kernel can run on this adapter at all.
+pub fn subgroup_available(gpu: &dyn Gpu) -> bool {
+    gpu.features().contains(wgpu::Features::SUBGROUP) && gpu.adapter_info().subgroup_min_size >= 8
+}
+
 /// Threads per row of the row kernels (norms, q/k norm + rope): one 8-lane
 /// SIMD group on software adapters, where every workgroup barrier is a
 /// coroutine switch per SIMD group (8 threads: 5x faster norms on llvmpipe

@@ -24,5 +24,5 @@ pub mod tolerance;
 
 pub use error::{Error, GpuErrorKind, Result};
 pub use gpu::{Dispatch, Family, Gpu, PipelineKey};
-pub use tensor::{Dtype, Tensor};
+pub use tensor::{Dtype, RowMap, Tensor};
 pub use tolerance::{Report, Tolerance};

@@ -21,10 +21,9 @@
 //! `shaders/norm.wgsl`); the CPU references use f64.
 
 use crate::error::{Error, Result};
-use crate::gemm::{u32_of, RowMap};
 use crate::gpu::{self, bind_storage, check_no_alias, Dispatch, Family, Gpu, Launch, PipelineKey};
 use crate::shaders;
-use crate::tensor::{Dtype, Tensor};
+use crate::tensor::{u32_of, Dtype, RowMap, Tensor};
 use crate::tolerance::Tolerance;
 
 /// Tolerance of the norms against their f64 CPU references. On unit-scale

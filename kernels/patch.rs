@@ -15,10 +15,9 @@
 //! Both are pure data movement and exact.
 
 use crate::error::{Error, Result};
-use crate::gemm::{u32_of, RowMap};
 use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey};
 use crate::shaders;
-use crate::tensor::{Dtype, Tensor};
+use crate::tensor::{u32_of, Dtype, RowMap, Tensor};
 use crate::tolerance::Tolerance;
 
 /// Exact: both kernels only move f32 values.

@@ -4,10 +4,9 @@
 //! action-stream tokens.
 
 use crate::error::{Error, Result};
-use crate::gemm::RowMap;
 use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey};
 use crate::shaders;
-use crate::tensor::{Dtype, Tensor};
+use crate::tensor::{Dtype, RowMap, Tensor};
 use crate::tolerance::Tolerance;
 
 /// f32 summation of at most a few hundred O(1) rows against an f64 reference.

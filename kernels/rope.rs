@@ -15,10 +15,9 @@
 //! (the VL stream's q/k norms).
 
 use crate::error::{Error, Result};
-use crate::gemm::{u32_of, RowMap};
 use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey};
 use crate::shaders;
-use crate::tensor::{Dtype, Tensor};
+use crate::tensor::{u32_of, Dtype, RowMap, Tensor};
 use crate::tolerance::Tolerance;
 
 /// Tolerance of [`qk_norm_rope_gpu`] against [`qk_norm_rope_cpu`] (f64).

@@ -2,7 +2,8 @@
 //!
 //! Half-precision tensors (f16, bf16) are packed two elements per u32 word,
 //! element 2i in the low 16 bits; shaders decode them on load. Byte sizes are
-//! rounded up to whole words so every tensor is bindable.
+//! rounded up to whole words so every tensor is bindable. [`RowMap`] maps a
+//! kernel's logical rows onto the physical rows of a tensor.
 
 use std::sync::Arc;
 
@@ -178,4 +179,136 @@ impl Tensor {
             &self.shape,
         ))
     }
+
+    /// Rows `r0 .. r0 + rows` of a row-major `[_, cols]` tensor of any dtype,
+    /// as a view starting at the enclosing 4-byte word plus the number of
+    /// leading elements to skip (non-zero only for half dtypes with an odd
+    /// start element).
+    pub fn rows_view(&self, r0: usize, rows: usize, cols: usize) -> Result<(Tensor, usize)> {
+        let start = r0 * cols;
+        if start + rows * cols > self.numel() {
+            return Err(Error::arg(
+                "rows_view",
+                &*self.name,
+                format!("rows {}..{} beyond {:?}", r0, r0 + rows, self.shape),
+            ));
+        }
+        let esize = self.dtype.size();
+        let byte = start * esize;
+        let aligned = byte / 4 * 4;
+        let lead = (byte - aligned) / esize;
+        let view = Tensor {
+            buffer: self.buffer.clone(),
+            offset: self.offset + aligned as u64,
+            shape: vec![lead + rows * cols],
+            dtype: self.dtype,
+            name: self.name.clone(),
+        };
+        Ok((view, lead))
+    }
+}
+
+/// How physical rows of a matrix buffer map from logical rows `r`:
+/// `phys(r) = first + (r / group) * group_stride + r % group`, element
+/// `(r, c)` at `phys(r) * ld + c`. This lets a GEMM read or write a subset of
+/// rows of a larger stream buffer (e.g. the 16 chunk tokens inside each
+/// sample's 21 action tokens) without copies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RowMap {
+    pub ld: usize,
+    pub group: usize,
+    pub group_stride: usize,
+    pub first: usize,
+}
+
+impl RowMap {
+    /// Consecutive rows of length `ld`.
+    pub fn dense(ld: usize) -> Self {
+        RowMap {
+            ld,
+            group: u32::MAX as usize,
+            group_stride: 0,
+            first: 0,
+        }
+    }
+
+    /// Rows `first .. first + group` of every block of `group_stride` rows.
+    pub fn grouped(ld: usize, group: usize, group_stride: usize, first: usize) -> Self {
+        RowMap {
+            ld,
+            group,
+            group_stride,
+            first,
+        }
+    }
+
+    pub fn phys(&self, r: usize) -> usize {
+        self.first + (r / self.group) * self.group_stride + r % self.group
+    }
+
+    /// Elements a buffer must hold for `m` logical rows of `cols` columns.
+    pub fn extent(&self, m: usize, cols: usize) -> usize {
+        if m == 0 {
+            return 0;
+        }
+        self.phys(m - 1) * self.ld + cols
+    }
+
+    /// Check that `t` can hold `m` logical rows of `cols` columns through
+    /// this map: `group > 0`, `ld >= cols` and enough elements. Errors name
+    /// the kernel, the map's argument (`map`, e.g. `x_rows`) and the
+    /// tensor's (`argument`).
+    pub fn check(
+        &self,
+        kernel: &str,
+        map: &str,
+        argument: &str,
+        t: &Tensor,
+        m: usize,
+        cols: usize,
+    ) -> Result<()> {
+        if self.group == 0 {
+            return Err(Error::arg(
+                kernel,
+                format!("{map}.group"),
+                "group must be > 0",
+            ));
+        }
+        if self.ld < cols {
+            return Err(Error::arg(
+                kernel,
+                format!("{map}.ld"),
+                format!("row stride {} < row width {cols}", self.ld),
+            ));
+        }
+        t.expect_len(kernel, argument, self.extent(m, cols))
+    }
+
+    /// The four shader words of the map for a tensor whose element 0 sits
+    /// at `elem_offset` in its binding: `[offset of row 0, ld, group,
+    /// group_stride]`, the layout every row-mapped shader uses.
+    pub fn words(&self, kernel: &str, map: &str, elem_offset: u32) -> Result<[u32; 4]> {
+        let off = elem_offset as usize + self.first * self.ld;
+        Ok([
+            u32_of(kernel, &format!("{map}.first"), off)?,
+            u32_of(kernel, &format!("{map}.ld"), self.ld)?,
+            u32_of(
+                kernel,
+                &format!("{map}.group"),
+                self.group.min(u32::MAX as usize),
+            )?,
+            u32_of(kernel, &format!("{map}.group_stride"), self.group_stride)?,
+        ])
+    }
+}
+
+/// `v` as a u32 shader index, or an error naming the kernel and argument.
+pub(crate) fn u32_of(kernel: &str, argument: &str, v: usize) -> Result<u32> {
+    u32::try_from(v).map_err(|_| Error::Limit {
+        kernel: kernel.into(),
+        argument: argument.into(),
+        limit: "u32 index range",
+        value: v as u64,
+        max: u32::MAX as u64,
+    })
 }

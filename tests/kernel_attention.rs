@@ -240,7 +240,7 @@ fn run_case(
 /// Every attention kernel this adapter can run, each tested explicitly.
 fn strategies(ctx: &Context) -> Vec<AttentionStrategy> {
     let mut v = vec![AttentionStrategy::Tiled];
-    if ewam::kernels::gemm::subgroup_available(ctx) {
+    if ewam::kernels::gpu::subgroup_available(ctx) {
         v.push(AttentionStrategy::Subgroup);
     } else {
         eprintln!(

@@ -8,9 +8,8 @@ mod common;
 use common::expect_err;
 
 use ewam::kernels::elementwise::*;
-use ewam::kernels::gemm::RowMap;
 use ewam::kernels::rng::SplitMix64;
-use ewam::kernels::Dtype;
+use ewam::kernels::{Dtype, RowMap};
 use ewam::tensor::quantize;
 
 const SENTINEL: f32 = -777.0;

@@ -7,8 +7,9 @@ mod common;
 use common::expect_err;
 
 use ewam::kernels::gemm::*;
+use ewam::kernels::gpu::subgroup_available;
 use ewam::kernels::rng::SplitMix64;
-use ewam::kernels::{Dtype, Gpu, Tensor};
+use ewam::kernels::{Dtype, Gpu, RowMap, Tensor};
 use ewam::tensor::quantize;
 use ewam::Context;
 

@@ -7,10 +7,9 @@ mod common;
 
 use common::expect_err;
 
-use ewam::kernels::gemm::RowMap;
 use ewam::kernels::patch::*;
 use ewam::kernels::rng::SplitMix64;
-use ewam::kernels::Dtype;
+use ewam::kernels::{Dtype, RowMap};
 use ewam::Context;
 
 const SENTINEL: f32 = -777.0;

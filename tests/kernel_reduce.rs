@@ -2,10 +2,9 @@
 
 mod common;
 
-use ewam::kernels::gemm::RowMap;
 use ewam::kernels::reduce::*;
 use ewam::kernels::rng::SplitMix64;
-use ewam::kernels::Dtype;
+use ewam::kernels::{Dtype, RowMap};
 
 #[test]
 fn mean_rows_matches_cpu() {

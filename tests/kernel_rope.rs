@@ -8,10 +8,9 @@ mod common;
 
 use common::expect_err;
 
-use ewam::kernels::gemm::RowMap;
 use ewam::kernels::rng::SplitMix64;
 use ewam::kernels::rope::*;
-use ewam::kernels::Dtype;
+use ewam::kernels::{Dtype, RowMap};
 use ewam::tensor::quantize;
 use ewam::Context;
 

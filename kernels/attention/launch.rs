@@ -1,0 +1,334 @@
+//! The parameter block and the GPU launcher of the attention kernels
+//! (`shaders/attention.wgsl`, `shaders/attention_subgroup.wgsl`).
+
+use super::QT;
+use crate::error::{Error, Result};
+use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey};
+use crate::shaders;
+use crate::tensor::{Dtype, Tensor};
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct Params {
+    heads: u32,
+    n_qtiles: u32,
+    scale: f32,
+    hide_mask: u32,
+    inject_mask: u32,
+    inject_base: u32,
+    inject_step_stride: u32,
+    inject_ld: u32,
+    tel_base: u32,
+    tel_step_stride: u32,
+    slot_off: [u32; 5],
+    o_off: u32,
+}
+
+impl Params {
+    /// The same launch with another set of sources hidden from action queries.
+    pub fn with_hide_mask(mut self, mask: u32) -> Params {
+        self.hide_mask = mask;
+        self
+    }
+}
+
+/// Injected K/V read by action queries for one source.
+#[derive(Debug, Clone, Copy)]
+pub struct Inject {
+    /// Sources read from slot 4 ([`Source::bit`]s).
+    pub sources: u32,
+    /// Element base within slot 4 of the K of row 0 (V follows K at
+    /// `heads * head_dim`), elements between steps, elements per row.
+    pub base: usize,
+    pub step_stride: usize,
+    pub ld: usize,
+}
+
+/// Telemetry output placement.
+#[derive(Debug, Clone, Copy)]
+pub struct TelemetryOut<'a> {
+    pub buffer: &'a Tensor,
+    pub base: usize,
+    pub step_stride: usize,
+}
+
+/// Which kernel runs the attention.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum AttentionStrategy {
+    /// `Subgroup` on software adapters that have subgroups, else `Tiled`.
+    #[default]
+    Auto,
+    /// `attention.wgsl`: 64 threads, K/V tiles staged in workgroup memory.
+    Tiled,
+    /// `attention_subgroup.wgsl`: one 8-lane subgroup, register broadcasts
+    /// (head_dim % 32 == 0).
+    Subgroup,
+}
+
+/// The strategy `Auto` resolves to on this adapter for this head dim.
+/// `EWAM_ATTENTION=tiled` (or `subgroup`) overrides the per-adapter choice,
+/// to turn a fast path off on a driver that misbehaves or to compare them.
+pub fn auto_strategy(gpu: &dyn Gpu, head_dim: usize) -> AttentionStrategy {
+    match crate::gpu::env_override("EWAM_ATTENTION") {
+        Some("tiled") => return AttentionStrategy::Tiled,
+        Some("subgroup") if head_dim % 32 == 0 && crate::gpu::subgroup_available(gpu) => {
+            return AttentionStrategy::Subgroup
+        }
+        _ => {}
+    }
+    if gpu.adapter_info().device_type == wgpu::DeviceType::Cpu
+        && crate::gpu::subgroup_available(gpu)
+        && head_dim % 32 == 0
+    {
+        AttentionStrategy::Subgroup
+    } else {
+        AttentionStrategy::Tiled
+    }
+}
+
+/// Everything an attention launch needs. Slot 4 is the injection slot.
+#[derive(Debug, Clone)]
+pub struct AttentionArgs<'a> {
+    pub label: &'a str,
+    pub heads: usize,
+    pub head_dim: usize,
+    pub slots: [Option<&'a Tensor>; 5],
+    pub out: &'a Tensor,
+    pub qtiles: &'a Tensor,
+    pub ktiles: &'a Tensor,
+    /// Query tiles to dispatch (the list may hold fewer; extra workgroups
+    /// see `nq = 0` and exit).
+    pub n_qtiles: usize,
+    pub telemetry: Option<TelemetryOut<'a>>,
+    /// u32 `[1]` holding the current step (telemetry and injection offsets).
+    pub step: Option<&'a Tensor>,
+    pub hide_mask: u32,
+    pub inject: Option<Inject>,
+    /// K/V slots hold packed f16 (Q rows must then live in an f32 slot).
+    pub kv_f16: bool,
+    pub strategy: AttentionStrategy,
+}
+
+impl<'a> AttentionArgs<'a> {
+    /// A launch without telemetry, interventions or injection, f32 K/V, the
+    /// adapter's kernel; set the other fields with struct update syntax.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        label: &'a str,
+        heads: usize,
+        head_dim: usize,
+        slots: [Option<&'a Tensor>; 5],
+        out: &'a Tensor,
+        qtiles: &'a Tensor,
+        ktiles: &'a Tensor,
+        n_qtiles: usize,
+    ) -> Self {
+        AttentionArgs {
+            label,
+            heads,
+            head_dim,
+            slots,
+            out,
+            qtiles,
+            ktiles,
+            n_qtiles,
+            telemetry: None,
+            step: None,
+            hide_mask: 0,
+            inject: None,
+            kv_f16: false,
+            strategy: AttentionStrategy::Auto,
+        }
+    }
+}
+
+/// The parameter block for `a` (rewrite it per call with
+/// [`Dispatch::rewrite_params`] when the hide mask or injection change).
+pub fn attention_params(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Params> {
+    let k = format!("attention `{}`", a.label);
+    let mut slot_off = [0u32; 5];
+    for (i, s) in a.slots.iter().enumerate() {
+        if let Some(t) = s {
+            slot_off[i] = bind_storage(gpu, &k, &format!("slot {i}"), t)?.elem_offset;
+        }
+    }
+    let o_off = bind_storage(gpu, &k, "out", a.out)?.elem_offset;
+    let (tel_base, tel_step_stride) = match &a.telemetry {
+        Some(t) => (
+            bind_storage(gpu, &k, "telemetry", t.buffer)?.elem_offset as usize + t.base,
+            t.step_stride,
+        ),
+        None => (0, 0),
+    };
+    Ok(Params {
+        heads: a.heads as u32,
+        n_qtiles: a.n_qtiles as u32,
+        scale: 1.0 / (a.head_dim as f32).sqrt(),
+        hide_mask: a.hide_mask,
+        inject_mask: a.inject.map_or(0, |i| i.sources),
+        inject_base: a.inject.map_or(0, |i| i.base as u32),
+        inject_step_stride: a.inject.map_or(0, |i| i.step_stride as u32),
+        inject_ld: a.inject.map_or(0, |i| i.ld as u32),
+        tel_base: tel_base as u32,
+        tel_step_stride: tel_step_stride as u32,
+        slot_off,
+        o_off,
+    })
+}
+
+/// Validate and build the attention dispatch (grid: query tiles x heads).
+pub fn attention_gpu(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Dispatch> {
+    let k = format!("attention `{}`", a.label);
+    let d = a.head_dim;
+    if !matches!(d, 8..=128) || d % 8 != 0 {
+        return Err(Error::arg(
+            &k,
+            "head_dim",
+            format!("{d} (multiple of 8, at most 128)"),
+        ));
+    }
+    if a.heads == 0 {
+        return Err(Error::arg(&k, "heads", "must be > 0"));
+    }
+    let unit = if a.kv_f16 { 8 } else { 4 };
+    for (i, s) in a.slots.iter().enumerate() {
+        if let Some(t) = s {
+            let want: &[Dtype] = if a.kv_f16 && i != 4 {
+                &[Dtype::F16, Dtype::F32]
+            } else {
+                &[Dtype::F32]
+            };
+            t.expect_dtype(&k, &format!("slot {i}"), want)?;
+            let off = bind_storage(gpu, &k, &format!("slot {i}"), t)?.elem_offset as usize;
+            let u = if t.dtype == Dtype::F16 { unit } else { 4 };
+            if off % u != 0 {
+                return Err(Error::arg(
+                    &k,
+                    format!("slot {i}"),
+                    format!("element offset {off} not a multiple of {u}"),
+                ));
+            }
+        }
+    }
+    a.out.expect_dtype(&k, "out", &[Dtype::F32])?;
+    a.qtiles.expect_dtype(&k, "qtiles", &[Dtype::U32])?;
+    a.ktiles.expect_dtype(&k, "ktiles", &[Dtype::U32])?;
+    a.qtiles.expect_len(&k, "qtiles", a.n_qtiles * QT)?;
+    if a.inject.is_some() && a.slots[4].is_none() {
+        return Err(Error::arg(&k, "inject", "injection needs slot 4 bound"));
+    }
+    if (a.telemetry.is_some() || a.inject.is_some()) && a.step.is_none() {
+        return Err(Error::arg(
+            &k,
+            "step",
+            "telemetry and injection need the step buffer",
+        ));
+    }
+    let limits = gpu.limits();
+    if limits.max_storage_buffers_per_shader_stage < 10 {
+        return Err(Error::Limit {
+            kernel: k,
+            argument: "bindings".into(),
+            limit: "max_storage_buffers_per_shader_stage",
+            value: 10,
+            max: limits.max_storage_buffers_per_shader_stage as u64,
+        });
+    }
+    let params = attention_params(gpu, a)?;
+    let dummy = gpu.dummy();
+    let mut bound = Vec::new();
+    for (i, s) in a.slots.iter().enumerate() {
+        bound.push(
+            s.map(|t| bind_storage(gpu, &k, &format!("slot {i}"), t))
+                .transpose()?,
+        );
+    }
+    let ob = bind_storage(gpu, &k, "out", a.out)?;
+    let qb = bind_storage(gpu, &k, "qtiles", a.qtiles)?;
+    let kb = bind_storage(gpu, &k, "ktiles", a.ktiles)?;
+    let tb = a
+        .telemetry
+        .as_ref()
+        .map(|t| bind_storage(gpu, &k, "telemetry", t.buffer))
+        .transpose()?;
+    let sb = a
+        .step
+        .map(|t| bind_storage(gpu, &k, "step", t))
+        .transpose()?;
+    if qb.elem_offset != 0 || kb.elem_offset != 0 || sb.as_ref().is_some_and(|b| b.elem_offset != 0)
+    {
+        return Err(Error::arg(
+            &k,
+            "qtiles/ktiles/step",
+            "must start at an aligned offset",
+        ));
+    }
+    let mut bindings: Vec<(u32, wgpu::BindingResource)> = Vec::new();
+    for (i, b) in bound.iter().enumerate() {
+        bindings.push((
+            1 + i as u32,
+            b.as_ref()
+                .map_or_else(|| dummy.as_entire_binding(), |b| b.resource()),
+        ));
+    }
+    bindings.push((6, ob.resource()));
+    bindings.push((7, qb.resource()));
+    bindings.push((8, kb.resource()));
+    bindings.push((
+        9,
+        tb.as_ref()
+            .map_or_else(|| gpu.dummy_rw().as_entire_binding(), |b| b.resource()),
+    ));
+    bindings.push((
+        10,
+        sb.as_ref()
+            .map_or_else(|| dummy.as_entire_binding(), |b| b.resource()),
+    ));
+    let strategy = match a.strategy {
+        AttentionStrategy::Auto => auto_strategy(gpu, d),
+        s => s,
+    };
+    let key = match strategy {
+        AttentionStrategy::Subgroup => {
+            if d % 32 != 0 {
+                return Err(Error::arg(
+                    &k,
+                    "strategy",
+                    format!("the subgroup kernel needs head_dim % 32 == 0, not {d}"),
+                ));
+            }
+            if !crate::gpu::subgroup_available(gpu) {
+                return Err(Error::MissingFeature {
+                    kernel: k,
+                    feature: "subgroups (at least 8 lanes)",
+                    adapter: gpu.adapter_info().name.clone(),
+                });
+            }
+            PipelineKey::new(&shaders::ATTENTION_SUBGROUP, "attention_subgroup")
+        }
+        _ => PipelineKey::new(&shaders::ATTENTION, "attention"),
+    };
+    let key = key
+        .with("D", d as u32)
+        .with("KV_F16", if a.kv_f16 { 1.0 } else { 0.0 })
+        .with("TELEMETRY", if a.telemetry.is_some() { 1.0 } else { 0.0 });
+    let label = format!("attention:{}", a.label);
+    gpu::build(
+        gpu,
+        Launch {
+            label: label.clone(),
+            family: Family::Attention,
+            key,
+            workgroups: [a.n_qtiles.max(1) as u32, a.heads as u32, 1],
+            flops: 0,
+            weight_bytes: 0,
+            params: Some(gpu::uniform(gpu, &label, &params)),
+            bindings,
+        },
+    )
+}
+
+/// FLOPs of the visited tiles (`4 * pairs * head_dim * heads`: QK^T and PV).
+pub fn attention_flops(pairs: u64, heads: usize, head_dim: usize) -> u64 {
+    4 * pairs * (heads * head_dim) as u64
+}

@@ -1,0 +1,55 @@
+//! Fused masked trimodal attention: segmented, block-skipping flash attention
+//! with per-source telemetry, interventions and K/V injection.
+//!
+//! Math (SPEC sections 3, 4 "Joint attention", 8): per head,
+//! `O = softmax(Q K^T / sqrt(head_dim)) V` over the keys a query may see.
+//! Queries and keys come in *segments*: rows of one stream of one sample,
+//! living in one of five buffers (*slots*: fresh fused q/k/v buffers, K/V
+//! caches, injected K/V). A query segment lists the key segments it sees
+//! ([`Visibility`], SPEC's table by default). The host splits query segments
+//! into tiles of [`BQ`] rows and key segments into tiles of at most [`BK`]
+//! rows ([`TileList`]); each workgroup runs one (query tile, head) over its
+//! key tiles only, so a hidden (query tile, key tile) pair is never loaded.
+//!
+//! Telemetry: for query segments flagged `telemetry`, the kernel also returns
+//! the softmax mass on each [`Source`], summed over the tile's rows, per
+//! (tile, head); [`TileList::reduce_telemetry`] sums tiles per segment.
+//! SPEC's allocation `R_l^m` is that sum over a sample's action queries and
+//! heads divided by `rows * heads`.
+//!
+//! Interventions act on action query tiles only: a hide mask (bit per
+//! source) drops those key tiles; injected sources read their K/V from slot
+//! 4 (`[rows, 2, heads*head_dim]` per step) instead of the live buffers.
+//!
+//! The module is split by role: `tiles` (streams, visibility, segments and
+//! the tile lists the host builds), `launch` (the parameter block and the
+//! GPU launcher) and `cpu` (the plain reference). Everything is re-exported
+//! here, so `ewam_kernels::attention::X` names every public item.
+
+mod cpu;
+mod launch;
+mod tiles;
+
+pub use cpu::attention_cpu;
+pub use launch::{
+    attention_flops, attention_gpu, attention_params, auto_strategy, AttentionArgs,
+    AttentionStrategy, Inject, Params, TelemetryOut,
+};
+pub use tiles::{joint_segments, KeySeg, QuerySeg, Source, Stream, TileList, Visibility};
+
+use crate::tolerance::Tolerance;
+
+/// Query rows per tile (one workgroup).
+pub const BQ: usize = 16;
+/// Keys per tile.
+pub const BK: usize = 16;
+/// u32 fields per query tile / key tile in the tile lists.
+pub const QT: usize = 10;
+pub const KT: usize = 8;
+/// Tile-list marker for "no telemetry index" / "no source".
+const NONE: u32 = u32::MAX;
+
+/// Tolerance against [`attention_cpu`]: the online softmax rescales partial
+/// sums in a different order than the plain two-pass reference (f64), giving
+/// errors of a few f32 ulps of the largest |v| (values here are O(1)).
+pub const TOLERANCE: Tolerance = Tolerance::new(1e-4, 2e-5);

@@ -1,0 +1,436 @@
+//! Streams, visibility, segments and the host-built tile lists of one
+//! attention call.
+
+use std::collections::BTreeMap;
+
+use super::{BK, BQ, KT, NONE, QT};
+use crate::error::{Error, Result};
+
+/// The key sources of the telemetry, in SPEC order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Source {
+    VlText = 0,
+    VlImage = 1,
+    Condition = 2,
+    Future = 3,
+    Action = 4,
+}
+
+impl Source {
+    pub const ALL: [Source; 5] = [
+        Source::VlText,
+        Source::VlImage,
+        Source::Condition,
+        Source::Future,
+        Source::Action,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Source::VlText => "vl_text",
+            Source::VlImage => "vl_image",
+            Source::Condition => "condition",
+            Source::Future => "future",
+            Source::Action => "action",
+        }
+    }
+
+    pub fn bit(self) -> u32 {
+        1 << self as u32
+    }
+
+    /// Position in telemetry order.
+    pub fn index(self) -> usize {
+        self as usize
+    }
+}
+
+/// Rows of one stream of one sample, as keys.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KeySeg {
+    pub name: String,
+    pub slot: usize,
+    /// Element offsets (within the slot tensor) of K and V of row 0.
+    pub k_base: usize,
+    pub v_base: usize,
+    /// Elements between consecutive rows.
+    pub ld: usize,
+    pub rows: usize,
+    /// heads * head_dim of the stream.
+    pub width: usize,
+    /// Telemetry source (None: not counted, e.g. text-context keys).
+    pub source: Option<Source>,
+    /// Row index of this segment's row 0 in an injected K/V buffer.
+    pub inject_row0: usize,
+}
+
+/// Rows of one stream of one sample, as queries, with the keys they see.
+#[derive(Debug, Clone, PartialEq)]
+pub struct QuerySeg {
+    pub name: String,
+    pub slot: usize,
+    pub q_base: usize,
+    pub q_ld: usize,
+    pub rows: usize,
+    pub width: usize,
+    /// Element offset of row 0 in the output and elements between rows.
+    pub o_base: usize,
+    pub o_ld: usize,
+    pub keys: Vec<KeySeg>,
+    pub telemetry: bool,
+    /// Action queries: interventions and injection apply.
+    pub action: bool,
+}
+
+/// Host-built work lists of one attention call.
+#[derive(Debug, Clone, Default)]
+pub struct TileList {
+    pub qtiles: Vec<u32>,
+    pub ktiles: Vec<u32>,
+    pub n_qtiles: usize,
+    /// For each telemetry index, the query segment it belongs to.
+    pub tel_segment: Vec<usize>,
+    /// Rows of each query segment (to normalise telemetry).
+    pub seg_rows: Vec<usize>,
+}
+
+impl TileList {
+    /// Split segments into tiles; validates every segment against the slot
+    /// tensors' element counts (`slot_len`) and the stream width.
+    pub fn build(segs: &[QuerySeg], width: usize, slot_len: &[usize; 5]) -> Result<TileList> {
+        let mut tl = TileList::default();
+        for (si, q) in segs.iter().enumerate() {
+            let ctx = format!("attention segment `{}`", q.name);
+            if q.width != width {
+                return Err(Error::arg(
+                    &ctx,
+                    "width",
+                    format!("{} != heads*head_dim = {width}", q.width),
+                ));
+            }
+            check_extent(
+                &ctx, "queries", q.slot, q.q_base, q.q_ld, q.rows, width, slot_len,
+            )?;
+            let kv_begin = tl.ktiles.len() / KT;
+            for k in &q.keys {
+                let kctx = format!("attention key segment `{}` (seen by `{}`)", k.name, q.name);
+                if k.width != width {
+                    return Err(Error::arg(
+                        &kctx,
+                        "width",
+                        format!("{} != heads*head_dim = {width}", k.width),
+                    ));
+                }
+                check_extent(
+                    &kctx, "keys", k.slot, k.k_base, k.ld, k.rows, width, slot_len,
+                )?;
+                check_extent(
+                    &kctx, "values", k.slot, k.v_base, k.ld, k.rows, width, slot_len,
+                )?;
+                let mut r0 = 0;
+                while r0 < k.rows {
+                    let nk = BK.min(k.rows - r0);
+                    tl.ktiles.extend_from_slice(&[
+                        k.slot as u32,
+                        u(k.k_base + r0 * k.ld),
+                        u(k.v_base + r0 * k.ld),
+                        u(k.ld),
+                        nk as u32,
+                        k.source.map_or(NONE, |s| s as u32),
+                        u(k.inject_row0 + r0),
+                        0,
+                    ]);
+                    r0 += nk;
+                }
+            }
+            let kv_end = tl.ktiles.len() / KT;
+            let mut r0 = 0;
+            while r0 < q.rows {
+                let nq = BQ.min(q.rows - r0);
+                let tel = if q.telemetry {
+                    tl.tel_segment.push(si);
+                    (tl.tel_segment.len() - 1) as u32
+                } else {
+                    NONE
+                };
+                tl.qtiles.extend_from_slice(&[
+                    q.slot as u32,
+                    u(q.q_base + r0 * q.q_ld),
+                    u(q.q_ld),
+                    nq as u32,
+                    u(q.o_base + r0 * q.o_ld),
+                    u(q.o_ld),
+                    kv_begin as u32,
+                    kv_end as u32,
+                    tel,
+                    q.action as u32,
+                ]);
+                tl.n_qtiles += 1;
+                r0 += nq;
+            }
+            tl.seg_rows.push(q.rows);
+        }
+        Ok(tl)
+    }
+
+    /// Sum per-(tile, head) telemetry (`[n_tel, heads, 5]`) into per-segment
+    /// totals `[segments][5]` (summed over rows and heads, not normalised).
+    pub fn reduce_telemetry(&self, tel: &[f32], heads: usize) -> Vec<[f64; 5]> {
+        let mut out = vec![[0.0f64; 5]; self.seg_rows.len()];
+        for (ti, &seg) in self.tel_segment.iter().enumerate() {
+            for h in 0..heads {
+                for s in 0..5 {
+                    out[seg][s] += tel[(ti * heads + h) * 5 + s] as f64;
+                }
+            }
+        }
+        out
+    }
+
+    /// Number of telemetry entries (`tiles * heads * 5` floats).
+    pub fn tel_len(&self, heads: usize) -> usize {
+        self.tel_segment.len() * heads * 5
+    }
+
+    /// (query rows, key rows) pairs visited, summed over tiles, counting
+    /// whole tiles as the kernel computes them (for FLOP accounting).
+    pub fn visited_pairs(&self, hide_mask: u32) -> (u64, u64) {
+        let mut exact = 0u64;
+        let mut padded = 0u64;
+        for t in 0..self.n_qtiles {
+            let q = &self.qtiles[t * QT..][..QT];
+            let (nq, b, e, action) = (q[3] as u64, q[6] as usize, q[7] as usize, q[9] & 1 == 1);
+            for k in b..e {
+                let kt = &self.ktiles[k * KT..][..KT];
+                if action && kt[5] < 5 && (hide_mask >> kt[5]) & 1 == 1 {
+                    continue;
+                }
+                exact += nq * kt[4] as u64;
+                padded += (BQ * BK) as u64;
+            }
+        }
+        (exact, padded)
+    }
+}
+
+fn u(v: usize) -> u32 {
+    v as u32
+}
+
+#[allow(clippy::too_many_arguments)]
+fn check_extent(
+    ctx: &str,
+    what: &str,
+    slot: usize,
+    base: usize,
+    ld: usize,
+    rows: usize,
+    width: usize,
+    slot_len: &[usize; 5],
+) -> Result<()> {
+    if slot >= 5 {
+        return Err(Error::arg(ctx, "slot", format!("slot {slot} (0..=4)")));
+    }
+    if rows == 0 {
+        return Ok(());
+    }
+    let need = base + (rows - 1) * ld + width;
+    if need > slot_len[slot] || base + rows * ld > u32::MAX as usize {
+        return Err(Error::arg(
+            ctx,
+            what,
+            format!(
+                "{rows} rows at element {base} (ld {ld}) need {need} elements; slot {slot} holds {}",
+                slot_len[slot]
+            ),
+        ));
+    }
+    if ld < width {
+        return Err(Error::arg(
+            ctx,
+            what,
+            format!("row stride {ld} < width {width}"),
+        ));
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------
+// Visibility: which key streams each query stream reads.
+
+/// A stream of the joint attention, laid out the same way for every sample.
+#[derive(Debug, Clone)]
+pub struct Stream {
+    pub name: String,
+    pub slot: usize,
+    /// Element offsets of Q, K and V of sample 0, row 0 within the slot.
+    pub q_base: usize,
+    pub k_base: usize,
+    pub v_base: usize,
+    pub ld: usize,
+    /// Rows between samples in the slot.
+    pub sample_rows: usize,
+    /// Valid rows per sample (VL lengths vary; other streams are constant).
+    pub rows: Vec<usize>,
+    pub width: usize,
+    pub source: Option<Source>,
+    /// For the VL stream: per sample, per row, true for image tokens; key rows
+    /// are split into runs of equal source (vl_text / vl_image).
+    pub image_mask: Option<Vec<Vec<bool>>>,
+    /// Output placement (element offset of sample 0 row 0, row stride) when
+    /// this stream is queried.
+    pub o_base: usize,
+    pub o_ld: usize,
+    /// Row of sample 0 row 0 in an injected K/V buffer for this stream.
+    pub inject_row0: usize,
+    /// Queries read from elsewhere than the keys' slot: `(slot, element
+    /// base of sample 0 row 0, row stride)`, same rows per sample. `None`:
+    /// `slot`, `q_base`, `ld`.
+    pub q_place: Option<(usize, usize, usize)>,
+}
+
+/// `query stream -> key streams`.
+#[derive(Debug, Clone, Default)]
+pub struct Visibility(pub BTreeMap<String, Vec<String>>);
+
+impl Visibility {
+    /// SPEC's table: action reads all; future reads condition + future;
+    /// condition reads condition (`isolated`) or condition + future (`full`);
+    /// VL reads VL.
+    pub fn spec(full: bool) -> Visibility {
+        let mut m = BTreeMap::new();
+        let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+        m.insert("action".into(), s(&["condition", "future", "action", "vl"]));
+        m.insert("future".into(), s(&["condition", "future"]));
+        m.insert(
+            "condition".into(),
+            if full {
+                s(&["condition", "future"])
+            } else {
+                s(&["condition"])
+            },
+        );
+        m.insert("vl".into(), s(&["vl"]));
+        Visibility(m)
+    }
+
+    pub fn with(mut self, query: &str, keys: &[&str]) -> Self {
+        self.0
+            .insert(query.into(), keys.iter().map(|s| s.to_string()).collect());
+        self
+    }
+}
+
+/// Query segments for `queries` (stream names) over `streams`, one per sample,
+/// with keys per `vis`. `telemetry` flags the action stream's tiles.
+pub fn joint_segments(
+    streams: &[Stream],
+    queries: &[&str],
+    vis: &Visibility,
+    batch: usize,
+    telemetry: bool,
+) -> Result<Vec<QuerySeg>> {
+    let find = |name: &str, arg: &str| {
+        streams.iter().find(|s| s.name == name).ok_or_else(|| {
+            let known: Vec<_> = streams.iter().map(|s| s.name.as_str()).collect();
+            Error::arg(
+                "attention visibility",
+                arg,
+                format!("unknown segment `{name}`; known: {known:?}"),
+            )
+        })
+    };
+    for (q, ks) in &vis.0 {
+        find(q, "query")?;
+        for k in ks {
+            find(k, "key")?;
+        }
+    }
+    for s in streams {
+        if s.rows.len() != batch {
+            return Err(Error::arg(
+                format!("attention stream `{}`", s.name),
+                "rows",
+                format!("{} per-sample lengths for batch {batch}", s.rows.len()),
+            ));
+        }
+        if let Some(b) = s.rows.iter().find(|&&r| r > s.sample_rows) {
+            return Err(Error::arg(
+                format!("attention stream `{}`", s.name),
+                "rows",
+                format!(
+                    "length {b} is longer than its buffer of {} rows per sample",
+                    s.sample_rows
+                ),
+            ));
+        }
+    }
+    let mut out = Vec::new();
+    for b in 0..batch {
+        for &qn in queries {
+            let q = find(qn, "queries")?;
+            let keys_of = vis.0.get(qn).ok_or_else(|| {
+                Error::arg(
+                    "attention visibility",
+                    "query",
+                    format!("no visibility entry for `{qn}`"),
+                )
+            })?;
+            let (q_slot, q_base, q_ld) = q.q_place.unwrap_or((q.slot, q.q_base, q.ld));
+            let mut keys = Vec::new();
+            for kn in keys_of {
+                let k = find(kn, "key")?;
+                keys.extend(key_runs(k, b));
+            }
+            out.push(QuerySeg {
+                name: format!("{}[{b}]", q.name),
+                slot: q_slot,
+                q_base: q_base + b * q.sample_rows * q_ld,
+                q_ld,
+                rows: q.rows[b],
+                width: q.width,
+                o_base: q.o_base + b * q.sample_rows * q.o_ld,
+                o_ld: q.o_ld,
+                keys,
+                telemetry: telemetry && qn == "action",
+                action: qn == "action",
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// Key segments of stream `k` for sample `b`, split into runs of equal source.
+fn key_runs(k: &Stream, b: usize) -> Vec<KeySeg> {
+    let base_row = b * k.sample_rows;
+    let seg = |r0: usize, rows: usize, source: Option<Source>| KeySeg {
+        name: format!("{}[{b}]", k.name),
+        slot: k.slot,
+        k_base: k.k_base + (base_row + r0) * k.ld,
+        v_base: k.v_base + (base_row + r0) * k.ld,
+        ld: k.ld,
+        rows,
+        width: k.width,
+        source,
+        inject_row0: k.inject_row0 + base_row + r0,
+    };
+    let n = k.rows[b];
+    match &k.image_mask {
+        None => vec![seg(0, n, k.source)],
+        Some(mask) => {
+            let mut v = Vec::new();
+            let mut r0 = 0;
+            while r0 < n {
+                let img = mask[b].get(r0).copied().unwrap_or(false);
+                let mut r1 = r0;
+                while r1 < n && mask[b].get(r1).copied().unwrap_or(false) == img {
+                    r1 += 1;
+                }
+                let src = if img { Source::VlImage } else { Source::VlText };
+                v.push(seg(r0, r1 - r0, Some(src)));
+                r0 = r1;
+            }
+            v
+        }
+    }
+}

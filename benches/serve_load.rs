@@ -14,8 +14,8 @@
 //! process (its own runtime and GPU worker thread, as `ewam serve`); the
 //! clients run on a separate 2-thread runtime over loopback TCP.
 
-#[path = "../tests/serve_support/mod.rs"]
-mod ss;
+#[path = "../tests/common/mod.rs"]
+mod common;
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -23,7 +23,8 @@ use std::time::{Duration, Instant};
 use ewam::graph::Engine;
 use ewam::model::WeightFile;
 use ewam::serve::{ServeOptions, Server};
-use ss::{Client, Obs};
+
+use common::serve::{Client, Obs};
 
 struct Args {
     weights: PathBuf,
@@ -47,7 +48,7 @@ fn list<T: std::str::FromStr>(s: &str) -> Vec<T> {
 
 fn args() -> Args {
     let mut a = Args {
-        weights: ss::tiny_weights(),
+        weights: common::files::tiny_weights(),
         clients: vec![1, 8],
         windows: vec![0.0, 2.0, 5.0],
         seconds: 5.0,

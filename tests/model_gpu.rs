@@ -5,8 +5,6 @@
 //! against recomputation; determinism; and bad input at the plan and CLI.
 
 mod common;
-#[path = "support/mod.rs"]
-mod support;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -20,6 +18,8 @@ use ewam::kernels::tolerance::rel_l2;
 use ewam::kernels::Dtype;
 use ewam::model::{ActionRope, ConditionAttention, Config, WeightFile, Weights};
 use ewam::Context;
+
+use common::files;
 
 /// SPEC's bar for the fixtures and for GPU vs CPU in f32.
 const REL_L2: f64 = 1e-4;
@@ -44,8 +44,8 @@ fn infer_matches_every_reference_fixture() {
     if common::ctx().is_none() {
         return;
     }
-    let dir = support::scratch("infer_fixtures");
-    for case in support::CASES {
+    let dir = files::scratch("infer_fixtures");
+    for case in files::CASES {
         let out = dir.join(format!("{case}.safetensors"));
         let mut cmd = Command::new(exe());
         cmd.args([
@@ -55,9 +55,9 @@ fn infer_matches_every_reference_fixture() {
             "--attention-allocation",
             "--weights",
         ])
-        .arg(support::fixture(case, "model"))
+        .arg(files::fixture(case, "model"))
         .arg("--inputs")
-        .arg(support::fixture(case, "inputs"))
+        .arg(files::fixture(case, "inputs"))
         .arg("--out")
         .arg(&out);
         match *case {
@@ -75,7 +75,7 @@ fn infer_matches_every_reference_fixture() {
             "{case}: {}",
             String::from_utf8_lossy(&st.stderr)
         );
-        let expected = support::fixture(case, "expected");
+        let expected = files::fixture(case, "expected");
         for name in [
             "action",
             "video.future_latent",
@@ -263,7 +263,7 @@ fn compare(tag: &str, g: &Outputs, c: &Outputs) {
 #[test]
 fn gpu_matches_cpu_reference_across_the_sweep() {
     let Some(_) = common::ctx() else { return };
-    let dir = support::scratch("gpu_vs_cpu");
+    let dir = files::scratch("gpu_vs_cpu");
     for v in variants() {
         let path = weights_file(&dir, v.name, &v.cfg, v.dtype, v.seed);
         let file = WeightFile::open(&path).unwrap();
@@ -306,7 +306,7 @@ fn gpu_matches_cpu_reference_across_the_sweep() {
 #[test]
 fn cached_call_equals_recomputing_every_step() {
     let Some(_) = common::ctx() else { return };
-    let dir = support::scratch("cache");
+    let dir = files::scratch("cache");
     let mut cfg = tiny();
     cfg.video.cross_attn = true;
     let path = weights_file(&dir, "cache", &cfg, Dtype::F32, 7);
@@ -344,7 +344,7 @@ fn cached_call_equals_recomputing_every_step() {
 #[test]
 fn calls_are_bit_identical_run_to_run() {
     let Some(_) = common::ctx() else { return };
-    let dir = support::scratch("determinism");
+    let dir = files::scratch("determinism");
     let path = weights_file(&dir, "det", &tiny(), Dtype::BF16, 8);
     let file = WeightFile::open(&path).unwrap();
     let inputs = Inputs::synthetic(&tiny(), 3, 9, 8);
@@ -367,7 +367,7 @@ fn calls_are_bit_identical_run_to_run() {
 #[test]
 fn plan_rejects_inputs_it_was_not_built_for() {
     let Some(_) = common::ctx() else { return };
-    let file = WeightFile::open(support::fixture("tiny-isolated", "model")).unwrap();
+    let file = WeightFile::open(files::fixture("tiny-isolated", "model")).unwrap();
     let engine = Engine::new(Context::new().unwrap(), &file, false).unwrap();
     let cfg = engine.config().clone();
     let call = CallOptions {
@@ -406,14 +406,14 @@ fn plan_rejects_inputs_it_was_not_built_for() {
 #[test]
 fn cli_errors_write_nothing() {
     let Some(_) = common::ctx() else { return };
-    let dir = support::scratch("cli_errors");
+    let dir = files::scratch("cli_errors");
     let out = dir.join("out.safetensors");
     let truncated = dir.join("truncated.safetensors");
-    let bytes = std::fs::read(support::fixture("tiny-isolated", "model")).unwrap();
+    let bytes = std::fs::read(files::fixture("tiny-isolated", "model")).unwrap();
     std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
     let garbage = dir.join("garbage.safetensors");
     std::fs::write(&garbage, b"not a safetensors file at all").unwrap();
-    let nan_inputs = support::edited(
+    let nan_inputs = files::edited(
         "tiny-isolated",
         "inputs",
         &dir,
@@ -423,8 +423,8 @@ fn cli_errors_write_nothing() {
             data[off..off + 4].copy_from_slice(&f32::NAN.to_le_bytes());
         },
     );
-    let good_w = support::fixture("tiny-isolated", "model");
-    let good_i = support::fixture("tiny-isolated", "inputs");
+    let good_w = files::fixture("tiny-isolated", "model");
+    let good_i = files::fixture("tiny-isolated", "inputs");
     let cases: Vec<(&str, PathBuf, PathBuf, Vec<&str>, &str)> = vec![
         (
             "truncated weights",
@@ -499,7 +499,7 @@ fn capture_then_inject_reproduces_the_call() {
     use ewam::call::{KvCapture, KvSource};
     use std::sync::Arc;
     let Some(_) = common::ctx() else { return };
-    let dir = support::scratch("capture_inject");
+    let dir = files::scratch("capture_inject");
     for mode in [ConditionAttention::Isolated, ConditionAttention::Full] {
         let mut cfg = tiny();
         cfg.video.condition_attention = mode;
@@ -605,7 +605,7 @@ fn capture_then_inject_reproduces_the_call() {
 fn capture_files_round_trip_and_check_the_config() {
     use ewam::call::{KvCapture, KvData, KvSource};
     let Some(_) = common::ctx() else { return };
-    let dir = support::scratch("capture_file");
+    let dir = files::scratch("capture_file");
     let cfg = tiny();
     let path = weights_file(&dir, "cf", &cfg, Dtype::F32, 11);
     let engine = Engine::new(
@@ -639,7 +639,7 @@ fn capture_files_round_trip_and_check_the_config() {
         e.contains("--inject") && e.contains("different model config"),
         "{e}"
     );
-    let e = KvData::read(&support::fixture("tiny-isolated", "inputs"), &cfg)
+    let e = KvData::read(&files::fixture("tiny-isolated", "inputs"), &cfg)
         .unwrap_err()
         .to_string();
     assert!(
@@ -655,8 +655,8 @@ fn init_inputs_feeds_infer() {
     if common::ctx().is_none() {
         return;
     }
-    let dir = support::scratch("init_inputs");
-    let w = support::fixture("tiny-isolated", "model");
+    let dir = files::scratch("init_inputs");
+    let w = files::fixture("tiny-isolated", "model");
     let mk = |name: &str| {
         let p = dir.join(name);
         let st = Command::new(exe())

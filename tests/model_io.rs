@@ -1,12 +1,13 @@
 //! Inputs-file validation (each error names the array) and the resolution of
 //! optional inputs; outputs/inputs writers round-trip.
 
-mod support;
+mod common;
 
 use ewam::io::{read_arrays, seeded_noise, write_arrays, Array, ArrayData, Arrays, Inputs};
 use ewam::model::Config;
 use ewam::Error;
-use support::{fixture, scratch};
+
+use common::files::{fixture, scratch};
 
 fn tiny_arrays(case: &str) -> Arrays {
     read_arrays(&fixture(case, "inputs")).unwrap()

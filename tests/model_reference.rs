@@ -2,7 +2,7 @@
 //! README there), through the library and through `ewam infer --cpu`, plus
 //! interventions and random weights end to end.
 
-mod support;
+mod common;
 
 use clap::Parser;
 use ewam::call::{CallOptions, Intervention};
@@ -13,7 +13,8 @@ use ewam::kernels::tolerance::rel_l2;
 use ewam::kernels::Dtype;
 use ewam::model::{Config, Weights};
 use ewam::reference::policy_call;
-use support::{fixture, scratch, CASES};
+
+use common::files::{fixture, scratch, CASES};
 
 /// The RTC flags each fixture was computed with (tests/fixtures/README.md).
 fn rtc_of(case: &str) -> Option<Rtc> {

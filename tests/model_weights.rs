@@ -1,13 +1,14 @@
 //! The weights loader's checks, one regression test per failure it must name,
 //! and the init-weights writer (deterministic, loadable, atomic).
 
-mod support;
+mod common;
 
 use ewam::kernels::Dtype;
 use ewam::model::{init_weights, schema, Config, WeightFile, Weights};
 use ewam::Error;
 use serde_json::{json, Value};
-use support::{edited, fixture, scratch};
+
+use common::files::{edited, fixture, scratch};
 
 fn open_err(p: &std::path::Path) -> Error {
     let e = WeightFile::open(p).unwrap_err();

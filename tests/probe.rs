@@ -3,8 +3,6 @@
 //! intervention that leaves only action keys, and bad input.
 
 mod common;
-#[path = "support/mod.rs"]
-mod support;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -18,6 +16,8 @@ use ewam::model::{Config, WeightFile};
 use ewam::plot;
 use ewam::Context;
 use serde_json::Value;
+
+use common::files;
 
 fn exe() -> &'static str {
     env!("CARGO_BIN_EXE_ewam")
@@ -132,7 +132,7 @@ fn png_pixels(bytes: &[u8]) -> Vec<u8> {
 #[test]
 fn probe_files_equal_the_telemetry() {
     let Some(_) = common::ctx() else { return };
-    let dir = support::scratch("probe_files");
+    let dir = files::scratch("probe_files");
     let (cfg, w, i) = tiny_files(&dir);
     let out = dir.join("out");
     let last = cfg.layers - 1;
@@ -509,7 +509,7 @@ fn pictures_are_pngs_that_follow_the_data() {
 /// output folder. All are caught before a device is opened.
 #[test]
 fn bad_probe_input_names_the_argument_and_writes_nothing() {
-    let dir = support::scratch("probe_errors");
+    let dir = files::scratch("probe_errors");
     let (_, w, i) = tiny_files(&dir);
     let out = dir.join("never");
     let cases: &[(&[&str], &[&str])] = &[
@@ -564,7 +564,7 @@ fn capture_then_inject_through_the_cli() {
     if common::ctx().is_none() {
         return;
     }
-    let dir = support::scratch("probe_capture");
+    let dir = files::scratch("probe_capture");
     let (cfg, w, i) = tiny_files(&dir);
     let a = dir.join("a");
     let out = probe(&[

@@ -8,8 +8,6 @@
 //! Model: the `tiny-isolated` fixture; plans padded to 16 VL tokens.
 
 mod common;
-#[path = "serve_support/mod.rs"]
-mod ss;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -21,8 +19,10 @@ use ewam::graph::Engine;
 use ewam::io::{read_arrays, write_arrays};
 use ewam::model::{Config, WeightFile};
 use rmpv::Value;
-use ss::{Client, Obs, Rejected, ServerProcess};
 use tokio_tungstenite::tungstenite::Message;
+
+use common::files::{self, tiny_weights};
+use common::serve::{encode, f32_nd, ndarray, Client, Obs, Rejected, Reply, ServerProcess};
 
 const VL: usize = 16;
 
@@ -34,17 +34,14 @@ fn exe() -> &'static str {
 }
 
 fn cfg() -> Config {
-    WeightFile::open(ss::tiny_weights())
-        .unwrap()
-        .config()
-        .clone()
+    WeightFile::open(tiny_weights()).unwrap().config().clone()
 }
 
 /// The reference engine of this test binary (calls serialised).
 fn engine() -> &'static Mutex<Engine> {
     static E: OnceLock<Mutex<Engine>> = OnceLock::new();
     E.get_or_init(|| {
-        let file = WeightFile::open(ss::tiny_weights()).unwrap();
+        let file = WeightFile::open(tiny_weights()).unwrap();
         Mutex::new(Engine::new(ewam::Context::new().unwrap(), &file, false).unwrap())
     })
 }
@@ -78,7 +75,7 @@ fn cross_engine() -> &'static Mutex<Engine> {
 }
 
 /// Concurrent clients, each sending its list of messages in order.
-fn concurrently(addr: std::net::SocketAddr, msgs: Vec<Vec<Vec<u8>>>) -> Vec<Vec<ss::Reply>> {
+fn concurrently(addr: std::net::SocketAddr, msgs: Vec<Vec<Vec<u8>>>) -> Vec<Vec<Reply>> {
     runtime().block_on(async {
         let tasks: Vec<_> = msgs
             .into_iter()
@@ -105,7 +102,7 @@ fn bits(v: &[f32]) -> Vec<u32> {
     v.iter().map(|x| x.to_bits()).collect()
 }
 
-fn assert_exact(what: &str, reply: &ss::Reply, out: &Outputs) {
+fn assert_exact(what: &str, reply: &Reply, out: &Outputs) {
     assert_eq!(reply.shape, vec![16, 16], "{what}: actions shape");
     assert_eq!(
         bits(&reply.actions),
@@ -127,14 +124,6 @@ fn runtime() -> tokio::runtime::Runtime {
         .unwrap()
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let d =
-        Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("serve-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
 /// `ewam infer --steps S --seed SEED` on the observation's arrays.
 fn ewam_infer(obs: &Obs, steps: usize, dir: &Path, name: &str) -> (Vec<f32>, f32) {
     let cfg = cfg();
@@ -145,7 +134,7 @@ fn ewam_infer(obs: &Obs, steps: usize, dir: &Path, name: &str) -> (Vec<f32>, f32
         .args(["infer", "--steps", &steps.to_string(), "--seed"])
         .arg(obs.seed.unwrap_or(0).to_string())
         .arg("--weights")
-        .arg(ss::tiny_weights())
+        .arg(tiny_weights())
         .arg("--inputs")
         .arg(&inputs)
         .arg("--out")
@@ -185,7 +174,7 @@ fn replies_match_ewam_infer_bit_for_bit() {
     let steps = 3;
     let mut server = ServerProcess::start(
         exe(),
-        &ss::tiny_weights(),
+        &tiny_weights(),
         &[
             "--steps",
             "3",
@@ -215,7 +204,7 @@ fn replies_match_ewam_infer_bit_for_bit() {
         assert!(resp.starts_with("HTTP/1.1 426"), "{resp}");
     }
     let cfg = cfg();
-    let dir = scratch("infer");
+    let dir = files::scratch("serve-infer");
     let rt = runtime();
     rt.block_on(async {
         let mut c = Client::connect(server.addr).await;
@@ -272,7 +261,7 @@ fn concurrent_clients_share_calls_and_get_their_own_answers() {
     let steps = 2;
     let mut server = ServerProcess::start(
         exe(),
-        &ss::tiny_weights(),
+        &tiny_weights(),
         &[
             "--steps",
             "2",
@@ -337,7 +326,7 @@ fn rtc_and_text_context_requests_are_grouped_and_exact() {
     // RTC: guided with horizon 5, delays 0..=5, mixed with plain requests.
     let mut server = ServerProcess::start(
         exe(),
-        &ss::tiny_weights(),
+        &tiny_weights(),
         &[
             "--steps",
             "2",
@@ -466,7 +455,7 @@ fn bad_inputs_close_only_their_own_connection() {
     let steps = 1;
     let mut server = ServerProcess::start(
         exe(),
-        &ss::tiny_weights(),
+        &tiny_weights(),
         &[
             "--steps",
             "1",
@@ -484,7 +473,7 @@ fn bad_inputs_close_only_their_own_connection() {
     let with = |edit: &dyn Fn(&mut Fields)| {
         let mut f = good.fields(&cfg);
         edit(&mut f);
-        Message::Binary(ss::encode(&f).into())
+        Message::Binary(encode(&f).into())
     };
     let set = |key: &'static str, v: Value| {
         move |f: &mut Fields| {
@@ -501,7 +490,7 @@ fn bad_inputs_close_only_their_own_connection() {
     oversized.retain(|(k, _)| k != "vl/hidden");
     oversized.push((
         "vl/hidden".into(),
-        ss::f32_nd(&[2, 1000, 40], &vec![0.0; 2 * 1000 * 40]),
+        f32_nd(&[2, 1000, 40], &vec![0.0; 2 * 1000 * 40]),
     ));
     let v = &cfg.video;
     let cases: Vec<(&str, Message, &str)> = vec![
@@ -525,7 +514,7 @@ fn bad_inputs_close_only_their_own_connection() {
             "misshapen cond_latent",
             with(&set(
                 "video/cond_latent",
-                ss::f32_nd(
+                f32_nd(
                     &[v.latent_channels, 1, v.latent_height, v.latent_width - 1],
                     &vec![0.0; 4 * 4 * 5],
                 ),
@@ -534,34 +523,34 @@ fn bad_inputs_close_only_their_own_connection() {
         ),
         (
             "float64 state",
-            with(&set("action/state", ss::ndarray("<f8", &[8], vec![0; 64]))),
+            with(&set("action/state", ndarray("<f8", &[8], vec![0; 64]))),
             "`action/state`: dtype <f8 (float64)",
         ),
         (
             "float32 mask",
-            with(&set("vl/image_mask", ss::f32_nd(&[9], &[0.0; 9]))),
+            with(&set("vl/image_mask", f32_nd(&[9], &[0.0; 9]))),
             "`vl/image_mask`: dtype <f4",
         ),
         (
             "NaN in cond_latent",
-            with(&set("video/cond_latent", ss::f32_nd(&[4, 1, 4, 6], &nan))),
+            with(&set("video/cond_latent", f32_nd(&[4, 1, 4, 6], &nan))),
             "`video/cond_latent`: holds a non-finite value (NaN) at flat index 5",
         ),
         (
             "Inf in vl/hidden",
-            with(&set("vl/hidden", ss::f32_nd(&[2, 9, 40], &inf_hidden))),
+            with(&set("vl/hidden", f32_nd(&[2, 9, 40], &inf_hidden))),
             "`vl/hidden`: holds a non-finite value (inf) at flat index 3",
         ),
         (
             "oversized message",
-            Message::Binary(ss::encode(&oversized).into()),
+            Message::Binary(encode(&oversized).into()),
             "oversized message",
         ),
         (
             "VL longer than the plan",
             with(&set(
                 "vl/hidden",
-                ss::f32_nd(&[2, 17, 40], &vec![0.0; 2 * 17 * 40]),
+                f32_nd(&[2, 17, 40], &vec![0.0; 2 * 17 * 40]),
             )),
             "`vl/hidden`: 17 VL tokens",
         ),
@@ -577,12 +566,12 @@ fn bad_inputs_close_only_their_own_connection() {
         ),
         (
             "mask value 2",
-            with(&set("vl/image_mask", ss::ndarray("|u1", &[9], vec![2; 9]))),
+            with(&set("vl/image_mask", ndarray("|u1", &[9], vec![2; 9]))),
             "`vl/image_mask`: value 2",
         ),
         (
             "data shorter than the shape",
-            with(&set("action/state", ss::ndarray("<f4", &[8], vec![0; 28]))),
+            with(&set("action/state", ndarray("<f4", &[8], vec![0; 28]))),
             "`action/state`: `data` holds 28 bytes",
         ),
         (
@@ -593,7 +582,7 @@ fn bad_inputs_close_only_their_own_connection() {
         (
             "rtc without --rtc",
             with(&|f| {
-                f.push(("rtc/prefix".into(), ss::f32_nd(&[16, 16], &[0.0; 256])));
+                f.push(("rtc/prefix".into(), f32_nd(&[16, 16], &[0.0; 256])));
                 f.push(("rtc/delay".into(), Value::from(2)));
             }),
             "`rtc/prefix`: this server runs without real-time chunking",
@@ -666,7 +655,7 @@ fn sigterm_answers_the_request_in_flight_then_exits() {
     }
     let mut server = ServerProcess::start(
         exe(),
-        &ss::tiny_weights(),
+        &tiny_weights(),
         &[
             "--steps",
             "1",
@@ -723,22 +712,16 @@ fn openpi_client_end_to_end() {
             .status()
             .is_ok_and(|s| s.success());
     if !usable {
-        let ci = std::env::var("CI").is_ok_and(|v| v == "true" || v == "1");
-        assert!(
-            !ci,
-            "CI=true but {} cannot import openpi_client: run tools/setup.sh",
+        common::skip(&format!(
+            "{} cannot import openpi_client (run tools/setup.sh)",
             python.display()
-        );
-        eprintln!(
-            "skipping the openpi-client test: {} cannot import openpi_client (run tools/setup.sh)",
-            python.display()
-        );
+        ));
         return;
     }
     let steps = 3;
     let mut server = ServerProcess::start(
         exe(),
-        &ss::tiny_weights(),
+        &tiny_weights(),
         &[
             "--steps",
             "3",
@@ -767,7 +750,7 @@ fn openpi_client_end_to_end() {
         "good": good.iter().map(to_json).collect::<Vec<_>>(),
         "bad": [{"obs": to_json(&bad), "expect": "`video/cond_latent`: holds a non-finite value"}],
     });
-    let dir = scratch("openpi");
+    let dir = files::scratch("serve-openpi");
     let path = dir.join("cases.json");
     std::fs::write(&path, serde_json::to_vec(&cases).unwrap()).unwrap();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/openpi_client_check.py");

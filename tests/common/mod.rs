@@ -1,50 +1,57 @@
-//! Shared test set-up: one GPU context per test binary.
+//! Shared test plumbing, one module for every test binary (and
+//! `benches/serve_load.rs`, through a `#[path]` attribute), by job:
 //!
-//! Without an adapter a GPU test is skipped with a message, except when
-//! `CI=true`, where it fails: CI must never pass by skipping.
+//! - [`gpu`]: the shared GPU context, [`ctx`], that every GPU test starts
+//!   with;
+//! - [`data`]: seeded data and error assertions of the kernel tests;
+//! - [`files`]: reference fixtures, scratch directories, safetensors edits;
+//! - [`serve`]: the `ewam serve` process, an openpi-protocol client, and
+//!   observations with their expected replies.
+//!
+//! Skips: without an adapter (or another prerequisite), a test prints one
+//! line naming itself and the reason and returns, except when `CI=true` (or
+//! `CI=1`), where it fails with that reason: CI must never pass by skipping.
+//!
+//! Each integration test binary compiles this module on its own and uses
+//! only part of it, hence the `dead_code` (and, on the re-exports,
+//! `unused_imports`) allowance.
 #![allow(dead_code)]
 
-use std::sync::OnceLock;
+use std::io::Write;
 
-use ewam::kernels::rng::SplitMix64;
-use ewam::Context;
+pub mod data;
+pub mod files;
+pub mod gpu;
+pub mod serve;
 
-static CTX: OnceLock<Result<Context, String>> = OnceLock::new();
+// The kernel tests' short names (`common::ctx()`); unused in other binaries.
+#[allow(unused_imports)]
+pub use data::{expect_err, rand};
+#[allow(unused_imports)]
+pub use gpu::ctx;
 
-/// The shared context, or `None` (test skipped) when no adapter exists and
-/// CI is not set.
-pub fn ctx() -> Option<&'static Context> {
-    let r = CTX.get_or_init(|| Context::new().map_err(|e| e.to_string()));
-    match r {
-        Ok(c) => Some(c),
-        Err(e) => {
-            if std::env::var("CI")
-                .map(|v| v == "true" || v == "1")
-                .unwrap_or(false)
-            {
-                panic!("CI=true but no GPU adapter could be created: {e}");
-            }
-            eprintln!("skipping GPU test: {e}");
-            None
-        }
+/// `CI`'s value when it is `true` or `1`.
+fn ci() -> Option<String> {
+    std::env::var("CI").ok().filter(|v| v == "true" || v == "1")
+}
+
+/// Skip the calling test for `reason`: one line on stderr naming the test,
+/// or, under CI, a panic with the same line.
+pub fn skip(reason: &str) {
+    let line = format!("skipping {}: {reason}", test_name());
+    if let Some(v) = ci() {
+        panic!("CI={v}: {line}");
     }
+    // Straight to the process's stderr, past libtest's capture (which holds
+    // `eprintln!` output of passing tests back), so a plain `cargo test`
+    // shows what was skipped.
+    let _ = writeln!(std::io::stderr(), "{line}");
 }
 
-/// Seeded uniform data in [-1, 1).
-pub fn rand(rng: &mut SplitMix64, n: usize) -> Vec<f32> {
-    rng.uniform_f32(n, -1.0, 1.0)
-}
-
-/// Assert that `r` is an error whose message mentions every needle (the
-/// kernel, the argument, the limit...).
-pub fn expect_err<T>(r: Result<T, ewam::Error>, needle: &[&str]) {
-    match r {
-        Ok(_) => panic!("expected an error mentioning {needle:?}"),
-        Err(e) => {
-            let s = e.to_string();
-            for n in needle {
-                assert!(s.contains(n), "error {s:?} should mention {n:?}");
-            }
-        }
+/// The running test's name: libtest names each test's thread after it.
+fn test_name() -> String {
+    match std::thread::current().name() {
+        Some(n) if n != "main" => n.to_string(),
+        _ => "a test".to_string(),
     }
 }

@@ -1,12 +1,11 @@
-//! Shared by the serve tests and the load benchmark: the `ewam serve` process,
-//! a minimal openpi-protocol WebSocket client, observations built from
-//! seeded data, and their expected replies from `Engine::run` (batch 1,
-//! unpadded) on the same arrays.
-#![allow(dead_code)]
+//! The serve tests' and the load benchmark's side of `ewam serve`: the
+//! server process, a minimal openpi-protocol WebSocket client, observations
+//! built from seeded data, and their expected replies from `Engine::run`
+//! (batch 1, unpadded) on the same arrays.
 
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -19,10 +18,6 @@ use rmpv::Value;
 use tokio::net::TcpStream;
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::WebSocketStream;
-
-pub fn tiny_weights() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-isolated/model.safetensors")
-}
 
 /// A running `ewam serve` process (SIGTERM on drop).
 pub struct ServerProcess {

@@ -1,6 +1,5 @@
-//! Shared helpers of the model tests: fixture paths, scratch files and
+//! Files of the tests: the reference fixtures, scratch directories, and
 //! safetensors header surgery for the loader's error tests.
-#![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
 
@@ -16,11 +15,18 @@ pub const CASES: &[&str] = &[
     "tiny-rtc-guided",
 ];
 
+/// `tests/fixtures/CASE/FILE.safetensors` (`FILE`: `model`, `inputs`,
+/// `expected`).
 pub fn fixture(case: &str, file: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures")
         .join(case)
         .join(format!("{file}.safetensors"))
+}
+
+/// The weights of the `tiny-isolated` fixture, the serve tests' model.
+pub fn tiny_weights() -> PathBuf {
+    fixture("tiny-isolated", "model")
 }
 
 /// A fresh scratch directory for one test.

@@ -1,0 +1,20 @@
+//! The GPU context of a test binary: one per process, shared by its tests.
+
+use std::sync::OnceLock;
+
+use ewam::Context;
+
+static CTX: OnceLock<Result<Context, String>> = OnceLock::new();
+
+/// The shared context, or `None` when no adapter can be created: the test
+/// is then skipped with a message naming it and the error, or fails under
+/// CI (see [`super::skip`]). Every GPU test starts with this call.
+pub fn ctx() -> Option<&'static Context> {
+    match CTX.get_or_init(|| Context::new().map_err(|e| e.to_string())) {
+        Ok(c) => Some(c),
+        Err(e) => {
+            super::skip(&format!("no adapter: {e}"));
+            None
+        }
+    }
+}

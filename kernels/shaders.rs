@@ -1,40 +1,63 @@
-//! The WGSL sources, one file per kernel family under `shaders/`.
+//! The WGSL sources, one kernel file per family under `shaders/`, each
+//! compiled after the prelude files it declares from `shaders/common/`.
 //!
-//! Each is plain WGSL (specialised with `override` constants, never by text
-//! substitution), so naga can validate the files as they are on disk.
+//! WGSL has no includes, so the helpers several kernels share (packed weight
+//! decoding, row maps, grid indices, the GEMM and attention contracts) live
+//! once under `shaders/common/`, and each [`Shader`] is the concatenation of
+//! its prelude files and its kernel file, in that order, built at compile
+//! time. Kernels are specialised with `override` constants, never by text
+//! substitution, so the concatenated text is what naga validates
+//! (`tests/shaders.rs`) and what the pipeline cache compiles.
 
-/// A shader file compiled into the engine.
+/// A shader compiled into the engine.
 #[derive(Debug)]
 pub struct Shader {
-    /// File stem, also the pipeline label prefix: `gemm` for `shaders/gemm.wgsl`.
+    /// File stem of the kernel, also the pipeline label prefix: `gemm` for
+    /// `shaders/gemm.wgsl`.
     pub name: &'static str,
+    /// Stems of the `shaders/common/` files prepended to the kernel file, in
+    /// order: `decode` for `shaders/common/decode.wgsl`.
+    pub prelude: &'static [&'static str],
+    /// The full text compiled: the prelude files, then the kernel file.
     pub source: &'static str,
 }
 
+/// `shader!(IDENT, "stem", ["prelude", ...])`: a [`Shader`] whose source is
+/// `shaders/common/<prelude>.wgsl ...` followed by `shaders/<stem>.wgsl`.
 macro_rules! shader {
-    ($ident:ident, $name:literal) => {
+    ($ident:ident, $name:literal, [$($prelude:literal),* $(,)?]) => {
+        #[doc = concat!("`shaders/", $name, ".wgsl` after its prelude.")]
         pub static $ident: Shader = Shader {
             name: $name,
-            source: include_str!(concat!("../shaders/", $name, ".wgsl")),
+            prelude: &[$($prelude),*],
+            source: concat!(
+                $(include_str!(concat!("../shaders/common/", $prelude, ".wgsl")),)*
+                include_str!(concat!("../shaders/", $name, ".wgsl")),
+            ),
         };
     };
 }
 
-shader!(GEMM, "gemm");
-shader!(GEMM_SUBGROUP, "gemm_subgroup");
-shader!(ATTENTION, "attention");
-shader!(ATTENTION_NAIVE, "attention_naive");
-shader!(ATTENTION_SUBGROUP, "attention_subgroup");
-shader!(NORM, "norm");
-shader!(ROPE, "rope");
-shader!(EMBED, "embed");
-shader!(ELEMENTWISE, "elementwise");
-shader!(PATCH, "patch");
-shader!(FLOW, "flow");
-shader!(REDUCE, "reduce");
+shader!(GEMM, "gemm", ["decode", "rows", "gemm_io"]);
+shader!(
+    GEMM_SUBGROUP,
+    "gemm_subgroup",
+    ["decode", "rows", "gemm_io"]
+);
+shader!(ATTENTION, "attention", ["attention_io"]);
+shader!(ATTENTION_NAIVE, "attention_naive", []);
+shader!(ATTENTION_SUBGROUP, "attention_subgroup", ["attention_io"]);
+shader!(NORM, "norm", ["decode", "rows", "grid"]);
+shader!(ROPE, "rope", ["decode", "rows", "grid"]);
+shader!(EMBED, "embed", ["grid"]);
+shader!(ELEMENTWISE, "elementwise", ["decode", "rows", "grid"]);
+shader!(PATCH, "patch", ["rows", "grid"]);
+shader!(FLOW, "flow", ["grid"]);
+shader!(REDUCE, "reduce", ["rows"]);
 
 /// Every shader the engine compiles; the validation test checks this list
-/// against the files on disk.
+/// against the kernel files on disk and every prelude file against the
+/// lists' use of it.
 pub static ALL: &[&Shader] = &[
     &GEMM,
     &GEMM_SUBGROUP,

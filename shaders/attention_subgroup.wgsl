@@ -5,8 +5,8 @@
 // shared by register broadcasts instead of workgroup memory (no barriers).
 //
 // Same parameters, bindings, tile lists, telemetry, hide mask and injection
-// as attention.wgsl (WGSL has no includes: the parameter block and the slot
-// loaders are repeated; keep the two in step). A query tile of up to 16 rows
+// as attention.wgsl (both take the parameter block, bindings and slot loaders
+// from the prelude common/attention_io.wgsl). A query tile of up to 16 rows
 // runs as two groups of 8 rows; keys go by chunks of 8:
 //   scores  lane j owns key j of the chunk; lane l loads query row l; each
 //           row's 4 dims reach every lane by subgroupShuffle;
@@ -23,74 +23,6 @@ override KV_F16: bool = false;
 override TELEMETRY: bool = false;
 
 const R: u32 = 8u;              // rows per group = keys per chunk = lanes
-const QT: u32 = 10u;
-const KT: u32 = 8u;
-const NONE: u32 = 0xffffffffu;
-const NEG: f32 = -1.0e30;
-
-struct Params {
-    heads: u32,
-    n_qtiles: u32,
-    scale: f32,
-    hide_mask: u32,
-    inject_mask: u32,
-    inject_base: u32,
-    inject_step_stride: u32,
-    inject_ld: u32,
-    tel_base: u32,
-    tel_step_stride: u32,
-    slot_off0: u32,
-    slot_off1: u32,
-    slot_off2: u32,
-    slot_off3: u32,
-    slot_off4: u32,
-    o_off: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> s0: array<vec4<u32>>;
-@group(0) @binding(2) var<storage, read> s1: array<vec4<u32>>;
-@group(0) @binding(3) var<storage, read> s2: array<vec4<u32>>;
-@group(0) @binding(4) var<storage, read> s3: array<vec4<u32>>;
-@group(0) @binding(5) var<storage, read> s4: array<vec4<u32>>;
-@group(0) @binding(6) var<storage, read_write> o: array<f32>;
-@group(0) @binding(7) var<storage, read> qtiles: array<u32>;
-@group(0) @binding(8) var<storage, read> ktiles: array<u32>;
-@group(0) @binding(9) var<storage, read_write> tel: array<f32>;
-@group(0) @binding(10) var<storage, read> step: array<u32>;
-
-fn slot_off(slot: u32) -> u32 {
-    switch slot {
-        case 0u: { return p.slot_off0; }
-        case 1u: { return p.slot_off1; }
-        case 2u: { return p.slot_off2; }
-        case 3u: { return p.slot_off3; }
-        default: { return p.slot_off4; }
-    }
-}
-
-fn raw(slot: u32, i: u32) -> vec4<u32> {
-    switch slot {
-        case 0u: { return s0[i]; }
-        case 1u: { return s1[i]; }
-        case 2u: { return s2[i]; }
-        case 3u: { return s3[i]; }
-        default: { return s4[i]; }
-    }
-}
-
-// Elements e .. e+3 of a slot (e a multiple of 4), as f32.
-fn load4(slot: u32, e: u32, f16: bool) -> vec4<f32> {
-    let ea = e + slot_off(slot);
-    if (!f16) {
-        return bitcast<vec4<f32>>(raw(slot, ea / 4u));
-    }
-    let w = raw(slot, ea / 8u);
-    if ((ea & 4u) == 0u) {
-        return vec4(unpack2x16float(w.x), unpack2x16float(w.y));
-    }
-    return vec4(unpack2x16float(w.z), unpack2x16float(w.w));
-}
 
 var<private> acc: array<array<vec4<f32>, 4>, 8>;  // [row][32-dim chunk]: dims 32 c + 4 lane ..
 var<private> pr: array<f32, 8>;                   // this lane's key probability per row

@@ -16,6 +16,9 @@
 // launcher binds the output over the union of the ranges and a dummy in the
 // input's slot. Every thread reads only its own element before writing it,
 // and the launcher rejects partially overlapping ranges.
+//
+// Prelude (kernels/shaders.rs): common/decode.wgsl, common/rows.wgsl,
+// common/grid.wgsl.
 
 override WG: u32 = 64u;
 override X_IN_Y: bool = false;
@@ -48,18 +51,6 @@ struct Params {
 @group(0) @binding(3) var<storage, read> x2: array<f32>;
 @group(0) @binding(4) var<storage, read> src: array<u32>;
 
-// Element i of a buffer of the given storage type, from its u32 word.
-fn decode(word: u32, i: u32, dt: u32) -> f32 {
-    if (dt == 0u) { return bitcast<f32>(word); }
-    if (dt == 1u) { return unpack2x16float(word)[i & 1u]; }
-    return bitcast<f32>(select(word << 16u, word & 0xffff0000u, (i & 1u) == 1u));
-}
-fn word_of(i: u32, dt: u32) -> u32 { return select(i >> 1u, i, dt == 0u); }
-
-fn linear(wid: vec3<u32>, nwg: vec3<u32>, lid: vec3<u32>) -> u32 {
-    return (wid.x + wid.y * nwg.x) * WG + lid.x;
-}
-
 fn load_x1(i: u32) -> f32 {
     if (X_IN_Y) { return y[p.x1_off + i]; }
     return x1[p.x1_off + i];
@@ -75,7 +66,7 @@ fn silu(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let i = linear(wid, nwg, lid);
+    let i = invocation_index(wid, nwg, lid);
     if (i >= p.n) { return; }
     let v = load_x1(i);
     y[p.y_off + i] = v / (1.0 + exp(-v));
@@ -87,7 +78,7 @@ fn axpby(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let i = linear(wid, nwg, lid);
+    let i = invocation_index(wid, nwg, lid);
     if (i >= p.n) { return; }
     let v1 = load_x1(i);
     let v2 = load_x2(i);
@@ -100,12 +91,12 @@ fn copy_rows(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let i = linear(wid, nwg, lid);
+    let i = invocation_index(wid, nwg, lid);
     if (i >= p.n) { return; }
     let r = i / p.cols;
     let c = i % p.cols;
-    let s = p.src_off + ((r / p.src_grp) * p.src_gstride + r % p.src_grp) * p.src_ld + c;
-    let d = p.dst_off + ((r / p.dst_grp) * p.dst_gstride + r % p.dst_grp) * p.dst_ld + c;
+    let s = map_row(r, p.src_off, p.src_ld, p.src_grp, p.src_gstride) + c;
+    let d = map_row(r, p.dst_off, p.dst_ld, p.dst_grp, p.dst_gstride) + c;
     var v: f32;
     if (SRC_IN_Y) {
         v = y[s];

@@ -18,6 +18,8 @@
 // 3. s = q / 4 + u with q = round(4 s) and |u| <= 1/8 (u exact); cos and sin
 //    of 2 pi u by Taylor polynomials in u (truncation < 2e-9), then rotated
 //    by the quarter turns q.
+//
+// Prelude (kernels/shaders.rs): common/grid.wgsl.
 
 override WG: u32 = 64u;
 
@@ -69,7 +71,7 @@ fn timestep_embedding(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let i = (wid.x + wid.y * nwg.x) * WG + lid.x;
+    let i = invocation_index(wid, nwg, lid);
     if (i >= p.m * p.half) { return; }
     let r = i / p.half;
     let j = i % p.half;

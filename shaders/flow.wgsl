@@ -16,6 +16,8 @@
 //   2 guided:  before the update, x0_hat = x - sigma_a v, e = W[b, i] (Y - x0_hat),
 //              v <- v - w(sigma_a) e with w = min(beta, ((1-s)^2 + s^2) / ((1-s) s)),
 //              w = beta at s = 1 (and at s = 0, the limit), W the host's soft mask [B, chunk].
+//
+// Prelude (kernels/shaders.rs): common/grid.wgsl.
 
 override WG: u32 = 64u;
 override MODE: u32 = 0u; // 0 plain, 1 inpaint, 2 guided
@@ -61,7 +63,7 @@ fn flow_step(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let i = (wid.x + wid.y * nwg.x) * WG + lid.x;
+    let i = invocation_index(wid, nwg, lid);
     if (i < p.n_v) {
         let dt = sig[p.sig_off + 1u] - sig[p.sig_off];
         let e = p.xv_off + i;

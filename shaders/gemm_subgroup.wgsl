@@ -1,8 +1,8 @@
 // GEMM for adapters with subgroups of at least 8 lanes:
 //   y[m, n] (op)= epilogue(x[m, :] . W[n, :] + b[n])
-// with the same parameters, bindings and epilogues as gemm.wgsl (WGSL has no
-// includes, so the parameter block and epilogue are repeated here verbatim;
-// keep the two in step).
+// with the same parameters, bindings and epilogues as gemm.wgsl: both take
+// them from the prelude common/decode.wgsl, common/rows.wgsl and
+// common/gemm_io.wgsl (kernels/shaders.rs).
 //
 // Software adapters (llvmpipe) run a workgroup on one core with SIMD across
 // invocations, and every memory load, uniform or not, costs a gather. This
@@ -14,66 +14,6 @@
 // Needs K % 8 == 0; the launcher falls back to gemm.wgsl otherwise.
 
 override WG: u32 = 64u;
-override W_DT: u32 = 0u;
-override B_DT: u32 = 0u;
-override GW_DT: u32 = 0u;
-override EPI: u32 = 0u;
-
-struct Params {
-    m: u32,          // rows of this GEMM
-    n: u32,          // columns computed by this dispatch
-    k: u32,
-    n_base: u32,     // global column of this dispatch's column 0 (bias, gate, y)
-    x_off: u32,      // element offset of x row 0
-    x_ld: u32,       // elements between consecutive x rows
-    x_grp: u32,      // rows per group of the row map
-    x_gstride: u32,  // physical rows between groups
-    y_off: u32,
-    y_ld: u32,
-    y_grp: u32,
-    y_gstride: u32,
-    w_off: u32,      // element offset of W row 0 of this dispatch in its binding
-    b_off: u32,
-    gw_off: u32,
-    gt_off: u32,     // element offset of gate-table row 0
-    gt_ld: u32,      // elements per gate-table row
-    slot_off: u32,
-    _pad0: u32,
-    _pad1: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> xv: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> wv: array<vec4<u32>>;
-@group(0) @binding(3) var<storage, read> bias: array<u32>;
-@group(0) @binding(4) var<storage, read_write> y: array<f32>;
-@group(0) @binding(5) var<storage, read> gw: array<u32>;
-@group(0) @binding(6) var<storage, read> gt: array<f32>;
-@group(0) @binding(7) var<storage, read> slot: array<u32>;
-
-// Element i of a buffer of the given storage type, from its u32 word.
-fn decode(word: u32, i: u32, dt: u32) -> f32 {
-    if (dt == 0u) { return bitcast<f32>(word); }
-    if (dt == 1u) { return unpack2x16float(word)[i & 1u]; }
-    return bitcast<f32>(select(word << 16u, word & 0xffff0000u, (i & 1u) == 1u));
-}
-fn word_of(i: u32, dt: u32) -> u32 { return select(i >> 1u, i, dt == 0u); }
-
-fn x_row(r: u32) -> u32 {
-    return p.x_off + ((r / p.x_grp) * p.x_gstride + r % p.x_grp) * p.x_ld;
-}
-fn y_row(r: u32) -> u32 {
-    return p.y_off + ((r / p.y_grp) * p.y_gstride + r % p.y_grp) * p.y_ld;
-}
-
-fn gelu(v: f32) -> f32 {
-    let c = 0.7978845608028654; // sqrt(2 / pi)
-    let u = c * (v + 0.044715 * v * v * v);
-    // tanh written via exp of a non-positive argument: no overflow for large |u|.
-    let e = exp(-2.0 * abs(u));
-    let t = sign(u) * (1.0 - e) / (1.0 + e);
-    return 0.5 * v * (1.0 + t);
-}
 
 // Eight consecutive weights of row n starting at element k, as two vec4.
 fn load_w8(n: u32, k: u32) -> array<vec4<f32>, 2> {
@@ -93,29 +33,6 @@ var<private> c: array<f32, 16>;
 fn acc_row(i: u32, a0: vec4<f32>, a1: vec4<f32>, w0a: vec4<f32>, w0b: vec4<f32>, w1a: vec4<f32>, w1b: vec4<f32>) {
     c[i] += dot(a0, w0a) + dot(a1, w0b);
     c[i + 8u] += dot(a0, w1a) + dot(a1, w1b);
-}
-
-fn epilogue_store(m: u32, nl: u32, acc: f32) {
-    let n = p.n_base + nl;
-    var v = acc;
-    if ((EPI & 1u) != 0u) {
-        let e = p.b_off + n;
-        v += decode(bias[word_of(e, B_DT)], e, B_DT);
-    }
-    if ((EPI & 2u) != 0u) { v = gelu(v); }
-    if ((EPI & 4u) != 0u) { v = v / (1.0 + exp(-v)); }
-    let dst = y_row(m) + n;
-    if ((EPI & 8u) != 0u) {
-        var g = gt[p.gt_off + slot[p.slot_off + m] * p.gt_ld + n];
-        if ((EPI & 32u) != 0u) {
-            let e = p.gw_off + n;
-            g += decode(gw[word_of(e, GW_DT)], e, GW_DT);
-        }
-        v = y[dst] + g * v;
-    } else if ((EPI & 16u) != 0u) {
-        v = y[dst] + v;
-    }
-    y[dst] = v;
 }
 
 @compute @workgroup_size(WG, 1, 1)

@@ -17,6 +17,9 @@
 // (count, mean, M2) triples pairwise (Chan et al.), so the variance never
 // suffers the cancellation of sum(x^2) - n mean^2. The output pass loads x a
 // second time: two loads per element in all.
+//
+// Prelude (kernels/shaders.rs): common/decode.wgsl, common/rows.wgsl,
+// common/grid.wgsl.
 
 override WG: u32 = 128u; // threads per row; a power of two
 override W_DT: u32 = 0u; // storage type of mw / w: 0 f32, 1 f16, 2 bf16
@@ -57,22 +60,14 @@ var<workgroup> s_cnt: array<f32, WG>;
 var<workgroup> s_mean: array<f32, WG>;
 var<workgroup> s_m2: array<f32, WG>;
 
-// Element i of a buffer of the given storage type, from its u32 word.
-fn decode(word: u32, i: u32, dt: u32) -> f32 {
-    if (dt == 0u) { return bitcast<f32>(word); }
-    if (dt == 1u) { return unpack2x16float(word)[i & 1u]; }
-    return bitcast<f32>(select(word << 16u, word & 0xffff0000u, (i & 1u) == 1u));
-}
-fn word_of(i: u32, dt: u32) -> u32 { return select(i >> 1u, i, dt == 0u); }
-
 fn w_at(e: u32) -> f32 { return decode(w[word_of(e, W_DT)], e, W_DT); }
 fn b_at(e: u32) -> f32 { return decode(b[word_of(e, B_DT)], e, B_DT); }
 
 fn x_row(r: u32) -> u32 {
-    return p.x_off + ((r / p.x_grp) * p.x_gstride + r % p.x_grp) * p.x_ld;
+    return map_row(r, p.x_off, p.x_ld, p.x_grp, p.x_gstride);
 }
 fn y_row(r: u32) -> u32 {
-    return p.y_off + ((r / p.y_grp) * p.y_gstride + r % p.y_grp) * p.y_ld;
+    return map_row(r, p.y_off, p.y_ld, p.y_grp, p.y_gstride);
 }
 
 // (mean, 1 / sqrt(var + eps)) of the row starting at element xr.
@@ -116,7 +111,7 @@ fn layernorm_mod(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let r = wid.x + wid.y * nwg.x;
+    let r = workgroup_index(wid, nwg);
     if (r >= p.m) { return; }
     let li = lid.x;
     let xr = x_row(r);
@@ -136,7 +131,7 @@ fn layernorm_affine(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let r = wid.x + wid.y * nwg.x;
+    let r = workgroup_index(wid, nwg);
     if (r >= p.m) { return; }
     let li = lid.x;
     let xr = x_row(r);
@@ -153,7 +148,7 @@ fn rmsnorm(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let r = wid.x + wid.y * nwg.x;
+    let r = workgroup_index(wid, nwg);
     if (r >= p.m) { return; }
     let li = lid.x;
     let xr = x_row(r);

@@ -13,6 +13,8 @@
 // (p, q, r, c) with c fastest. Token rows go through a grouped row map
 // (row(r) = off + ((r / grp) * gstride + r % grp) * ld), so future-frame
 // tokens can land after each sample's condition tokens; latents are dense.
+//
+// Prelude (kernels/shaders.rs): common/rows.wgsl, common/grid.wgsl.
 
 override WG: u32 = 64u;
 
@@ -42,11 +44,7 @@ struct Params {
 @group(0) @binding(4) var<storage, read_write> lat_out: array<f32>;
 
 fn tok_row(r: u32) -> u32 {
-    return p.tok_off + ((r / p.tok_grp) * p.tok_gstride + r % p.tok_grp) * p.tok_ld;
-}
-
-fn linear(wid: vec3<u32>, nwg: vec3<u32>, lid: vec3<u32>) -> u32 {
-    return (wid.x + wid.y * nwg.x) * WG + lid.x;
+    return map_row(r, p.tok_off, p.tok_ld, p.tok_grp, p.tok_gstride);
 }
 
 @compute @workgroup_size(WG, 1, 1)
@@ -55,7 +53,7 @@ fn patchify(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let e = linear(wid, nwg, lid);
+    let e = invocation_index(wid, nwg, lid);
     if (e >= p.n) { return; }
     let hp = p.height / p.ph;
     let wp = p.width / p.pw;
@@ -84,7 +82,7 @@ fn unpatchify(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let e = linear(wid, nwg, lid);
+    let e = invocation_index(wid, nwg, lid);
     if (e >= p.n) { return; }
     let xx = e % p.width;
     let yy = (e / p.width) % p.height;

@@ -5,6 +5,8 @@
 // tokens for the phase head). x rows go through a grouped row map like the
 // GEMM's: phys(r) = (r / grp) * gstride + r % grp, element x_off + phys * ld + c.
 // One invocation per output element, summing in f32 in row order.
+//
+// Prelude (kernels/shaders.rs): common/rows.wgsl.
 
 struct Params {
     groups: u32,
@@ -29,8 +31,7 @@ fn mean_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
     var acc = 0.0;
     for (var i = 0u; i < p.rows; i++) {
         let r = g * p.rows + i;
-        let phys = (r / p.x_grp) * p.x_gstride + r % p.x_grp;
-        acc += x[p.x_off + phys * p.x_ld + c];
+        acc += x[map_row(r, p.x_off, p.x_ld, p.x_grp, p.x_gstride) + c];
     }
     out[p.out_off + g * p.cols + c] = acc / f32(p.rows);
 }

@@ -15,6 +15,9 @@
 // Each thread owns whole pairs (pair j = element 2j, 2j + 1): one pass sums
 // squares, the second normalises, rotates and writes back the elements the
 // same thread read, after the reduction's barriers, so in-place is safe.
+//
+// Prelude (kernels/shaders.rs): common/decode.wgsl, common/rows.wgsl,
+// common/grid.wgsl.
 
 override WG: u32 = 128u; // threads per row; a power of two
 override W_DT: u32 = 0u;
@@ -42,17 +45,10 @@ struct Params {
 
 var<workgroup> red: array<f32, WG>;
 
-// Element i of a buffer of the given storage type, from its u32 word.
-fn decode(word: u32, i: u32, dt: u32) -> f32 {
-    if (dt == 0u) { return bitcast<f32>(word); }
-    if (dt == 1u) { return unpack2x16float(word)[i & 1u]; }
-    return bitcast<f32>(select(word << 16u, word & 0xffff0000u, (i & 1u) == 1u));
-}
-fn word_of(i: u32, dt: u32) -> u32 { return select(i >> 1u, i, dt == 0u); }
 fn w_at(e: u32) -> f32 { return decode(w[word_of(e, W_DT)], e, W_DT); }
 
 fn x_row(r: u32) -> u32 {
-    return p.x_off + ((r / p.x_grp) * p.x_gstride + r % p.x_grp) * p.x_ld;
+    return map_row(r, p.x_off, p.x_ld, p.x_grp, p.x_gstride);
 }
 
 @compute @workgroup_size(WG, 1, 1)
@@ -61,7 +57,7 @@ fn qk_norm_rope(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
 ) {
-    let r = wid.x + wid.y * nwg.x;
+    let r = workgroup_index(wid, nwg);
     if (r >= p.m) { return; }
     let li = lid.x;
     let xr = x_row(r);

@@ -12,6 +12,10 @@ use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey}
 use crate::shaders;
 use crate::tensor::{Dtype, Tensor};
 
+/// Threads per workgroup of the three passes: must match their
+/// `@workgroup_size(64, 1, 1)` in `shaders/attention_naive.wgsl`.
+pub const WG: u32 = 64;
+
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct Params {
@@ -84,13 +88,13 @@ pub fn attention_naive_gpu(gpu: &dyn Gpu, a: &NaiveArgs<'_>) -> Result<Vec<Dispa
     let passes = [
         (
             "scores",
-            [nk.div_ceil(64), nq, heads],
+            [nk.div_ceil(WG), nq, heads],
             2 * (a.nq * a.nk * hd) as u64,
         ),
-        ("softmax_rows", [(heads * nq).div_ceil(64), 1, 1], 0),
+        ("softmax_rows", [(heads * nq).div_ceil(WG), 1, 1], 0),
         (
             "pv",
-            [(hd as u32).div_ceil(64), nq, 1],
+            [(hd as u32).div_ceil(WG), nq, 1],
             2 * (a.nq * a.nk * hd) as u64,
         ),
     ];

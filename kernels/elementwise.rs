@@ -35,6 +35,9 @@ pub const TOLERANCE: Tolerance = Tolerance::new(1e-5, 1e-6);
 pub const COPY_TOLERANCE: Tolerance = Tolerance::new(0.0, 0.0);
 
 /// Threads per workgroup (one thread per output element).
+///
+/// Passed to `shaders/elementwise.wgsl` as its `WG` override (every entry point
+/// has `@workgroup_size(WG, 1, 1)`); the grid is sized by it.
 pub const WG: u32 = 64;
 
 #[repr(C)]

@@ -31,6 +31,9 @@ use crate::tolerance::Tolerance;
 pub const TOLERANCE: Tolerance = Tolerance::new(0.0, 1e-6);
 
 /// Threads per workgroup (one thread per (row, frequency) pair).
+///
+/// Passed to `shaders/embed.wgsl` as its `WG` override (every entry point
+/// has `@workgroup_size(WG, 1, 1)`); the grid is sized by it.
 pub const WG: u32 = 64;
 
 /// Largest timestep the accuracy claim covers (`t = 1000 sigma`).

@@ -33,6 +33,9 @@ use crate::tolerance::Tolerance;
 pub const TOLERANCE: Tolerance = Tolerance::new(2e-6, 2e-6);
 
 /// Threads per workgroup (one thread per element of either flow).
+///
+/// Passed to `shaders/flow.wgsl` as its `WG` override (every entry point
+/// has `@workgroup_size(WG, 1, 1)`); the grid is sized by it.
 pub const WG: u32 = 64;
 
 /// Real-time chunking of the action chunk.

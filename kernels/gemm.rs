@@ -127,8 +127,35 @@ pub fn tile(name: &str) -> Result<TileConfig> {
 }
 
 /// Workgroup size of the subgroup kernel (`shaders/gemm_subgroup.wgsl`);
-/// each workgroup covers 8 rows and `2 * SUBGROUP_WG` columns.
+/// each workgroup covers [`SUBGROUP_ROWS`] rows and `2 * SUBGROUP_WG`
+/// columns. Passed to the shader as its `WG` override.
 pub const SUBGROUP_WG: u32 = 64;
+
+/// Rows per workgroup of the subgroup kernel: must match
+/// `m0 = wid.y * 8u` and the eight spelled-out `acc_row` / `store2` calls
+/// (register rows `c[0..8]`) of `shaders/gemm_subgroup.wgsl`.
+pub const SUBGROUP_ROWS: u32 = 8;
+
+/// Columns of W per lane of the subgroup kernel: must match the two columns
+/// `n_a`, `n_b = n_a + WG` each lane owns in `shaders/gemm_subgroup.wgsl`.
+pub const SUBGROUP_COLS_PER_LANE: u32 = 2;
+
+/// K-step of the subgroup kernel (K must be a multiple): must match
+/// `k += 8u` (two vec4 of x, `load_w8`) in `shaders/gemm_subgroup.wgsl`.
+pub const SUBGROUP_K_STEP: usize = 8;
+
+/// Largest register tile side (`tm`, `tn`) of the tiled kernel: must match
+/// `MAX_T`, the size of the `acc`, `a` and `b` arrays in `shaders/gemm.wgsl`.
+pub const MAX_T: u32 = 8;
+
+/// Half-precision weights per `vec4<u32>` load: the tiled kernel's `bk`
+/// must be a multiple (`kh = BK / 8u` in `shaders/gemm.wgsl`), and the vec4
+/// path needs f16/bf16 W rows aligned to it.
+pub const HALF_PER_VEC4: usize = 8;
+
+/// f32 elements per `vec4` load: the vec4 path needs x rows and f32 W rows
+/// aligned to it (`xv`, `wv` in `shaders/gemm.wgsl`).
+pub const F32_PER_VEC4: usize = 4;
 
 /// How the launcher chooses a kernel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -155,7 +182,7 @@ pub enum Strategy {
 pub fn auto_strategy(gpu: &dyn Gpu, m: usize, n: usize, k: usize) -> Strategy {
     let forced = crate::gpu::env_override("EWAM_GEMM");
     let cpu = gpu.adapter_info().device_type == wgpu::DeviceType::Cpu;
-    let sub_ok = k % 8 == 0 && subgroup_available(gpu);
+    let sub_ok = k % SUBGROUP_K_STEP == 0 && subgroup_available(gpu);
     if sub_ok && (forced == Some("subgroup") || (cpu && forced != Some("tiled"))) {
         return Strategy::Subgroup;
     }
@@ -247,11 +274,12 @@ struct Params {
 }
 
 fn check_tile(gpu: &dyn Gpu, kname: &str, tile: TileConfig) -> Result<()> {
-    if tile.bk % 8 != 0 || tile.tm > 8 || tile.tn > 8 || tile.tm == 0 || tile.tn == 0 {
+    let half = HALF_PER_VEC4 as u32;
+    if tile.bk % half != 0 || tile.tm > MAX_T || tile.tn > MAX_T || tile.tm == 0 || tile.tn == 0 {
         return Err(Error::arg(
             kname,
             "strategy",
-            format!("unsupported tile {tile:?} (bk % 8 == 0, 1 <= tm, tn <= 8)"),
+            format!("unsupported tile {tile:?} (bk % {half} == 0, 1 <= tm, tn <= {MAX_T})"),
         ));
     }
     let limits = gpu.limits();
@@ -366,11 +394,11 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
                 adapter: gpu.adapter_info().name.clone(),
             });
         }
-        if k % 8 != 0 {
+        if k % SUBGROUP_K_STEP != 0 {
             return Err(Error::arg(
                 k_,
                 "strategy",
-                format!("the subgroup kernel needs K % 8 == 0, K = {k}"),
+                format!("the subgroup kernel needs K % {SUBGROUP_K_STEP} == 0, K = {k}"),
             ));
         }
     }
@@ -378,7 +406,11 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
 
     let esize = a.w.dtype.size();
     let wcode = a.w.dtype.shader_code().unwrap_or(0);
-    let vec_unit = if a.w.dtype == Dtype::F32 { 4 } else { 8 };
+    let vec_unit = if a.w.dtype == Dtype::F32 {
+        F32_PER_VEC4
+    } else {
+        HALF_PER_VEC4
+    };
 
     // Split W along N so that each dispatch's binding fits the adapter.
     let align = limits.min_storage_buffer_offset_alignment as u64;
@@ -442,8 +474,8 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
         let wb = bind_storage(gpu, k_, "w", &wchunk)?;
         let w_off = wb.elem_offset + lead as u32;
         let vec_ok = k % vec_unit == 0
-            && a.x_rows.ld % 4 == 0
-            && (xb.elem_offset as usize + a.x_rows.first * a.x_rows.ld) % 4 == 0
+            && a.x_rows.ld % F32_PER_VEC4 == 0
+            && (xb.elem_offset as usize + a.x_rows.first * a.x_rows.ld) % F32_PER_VEC4 == 0
             && w_off as usize % vec_unit == 0;
         if strategy == Strategy::Subgroup && !vec_ok {
             return Err(Error::arg(
@@ -521,8 +553,8 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
                 (
                     key,
                     [
-                        (nc as u32).div_ceil(2 * SUBGROUP_WG),
-                        (a.m as u32).div_ceil(8),
+                        (nc as u32).div_ceil(SUBGROUP_COLS_PER_LANE * SUBGROUP_WG),
+                        (a.m as u32).div_ceil(SUBGROUP_ROWS),
                         1,
                     ],
                 )

@@ -67,10 +67,26 @@ pub trait Gpu {
     fn dummy_rw(&self) -> &wgpu::Buffer;
 }
 
-/// True when the subgroup kernel can run on this adapter at all.
+/// Lanes the subgroup kernels need in every subgroup: must match their
+/// 8-lane register broadcasts (`gemm_subgroup.wgsl`: x rows `sl % 8u`;
+/// `attention_subgroup.wgsl`: `@workgroup_size(8, 1, 1)`, `R = 8u`).
+pub const MIN_SUBGROUP_LANES: u32 = 8;
+
+/// True when the subgroup kernels can run on this adapter at all: subgroups
+/// of at least [`MIN_SUBGROUP_LANES`] lanes.
 pub fn subgroup_available(gpu: &dyn Gpu) -> bool {
-    gpu.features().contains(wgpu::Features::SUBGROUP) && gpu.adapter_info().subgroup_min_size >= 8
+    gpu.features().contains(wgpu::Features::SUBGROUP)
+        && gpu.adapter_info().subgroup_min_size >= MIN_SUBGROUP_LANES
 }
+
+/// Threads per row of the row kernels on software adapters: one 8-lane SIMD
+/// group. Passed as the `WG` override of `norm.wgsl` and `rope.wgsl`, whose
+/// tree reductions need a power of two.
+pub const ROW_THREADS_SOFTWARE: u32 = 8;
+
+/// Threads per row of the row kernels on GPUs (the `WG` override of
+/// `norm.wgsl` and `rope.wgsl`, a power of two).
+pub const ROW_THREADS_GPU: u32 = 128;
 
 /// Threads per row of the row kernels (norms, q/k norm + rope): one 8-lane
 /// SIMD group on software adapters, where every workgroup barrier is a
@@ -78,9 +94,9 @@ pub fn subgroup_available(gpu: &dyn Gpu) -> bool {
 /// than 128), and 128 on GPUs, where a row wants many threads.
 pub fn row_threads(gpu: &dyn Gpu) -> u32 {
     if gpu.adapter_info().device_type == wgpu::DeviceType::Cpu {
-        8
+        ROW_THREADS_SOFTWARE
     } else {
-        128
+        ROW_THREADS_GPU
     }
 }
 

@@ -24,6 +24,9 @@ use crate::tolerance::Tolerance;
 pub const TOLERANCE: Tolerance = Tolerance::new(0.0, 0.0);
 
 /// Threads per workgroup (one thread per output element).
+///
+/// Passed to `shaders/patch.wgsl` as its `WG` override (every entry point
+/// has `@workgroup_size(WG, 1, 1)`); the grid is sized by it.
 pub const WG: u32 = 64;
 
 /// Sizes of a latent and its patches.

@@ -12,6 +12,10 @@ use crate::tolerance::Tolerance;
 /// f32 summation of at most a few hundred O(1) rows against an f64 reference.
 pub const TOLERANCE: Tolerance = Tolerance::new(1e-5, 1e-6);
 
+/// Threads per workgroup of `mean_rows` (one per output column): must match
+/// its `@workgroup_size(64, 1, 1)` in `shaders/reduce.wgsl`.
+pub const WG: u32 = 64;
+
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct Params {
@@ -69,7 +73,7 @@ pub fn mean_rows_gpu(gpu: &dyn Gpu, a: &MeanRowsArgs<'_>) -> Result<Dispatch> {
             label: "mean_rows".into(),
             family: Family::Other,
             key: PipelineKey::new(&shaders::REDUCE, "mean_rows"),
-            workgroups: [(a.cols as u32).div_ceil(64), a.groups as u32, 1],
+            workgroups: [(a.cols as u32).div_ceil(WG), a.groups as u32, 1],
             flops: (a.groups * a.rows * a.cols) as u64,
             weight_bytes: 0,
             params: Some(gpu::uniform(gpu, k, &params)),

@@ -7,6 +7,21 @@ use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey}
 use crate::shaders;
 use crate::tensor::{Dtype, Tensor};
 
+/// Largest head_dim: must match the accumulators, `array<vec4<f32>, 8>` per
+/// thread with 4 threads per row in `shaders/attention.wgsl` and four
+/// 32-dim chunks per row in `shaders/attention_subgroup.wgsl`.
+const MAX_HEAD_DIM: usize = 128;
+/// head_dim must be a multiple: packed f16 K/V are loaded 8 halves per
+/// `vec4<u32>` (`load4` in `shaders/common/attention_io.wgsl`).
+const HEAD_DIM_MULTIPLE: usize = 8;
+/// head_dim multiple of the subgroup kernel: 8 lanes x 4 dims per P V chunk
+/// (`dc = D / 32u` in `shaders/attention_subgroup.wgsl`).
+const SUBGROUP_HEAD_DIM_MULTIPLE: usize = 32;
+/// Elements per `vec4` load of an f32 / packed f16 slot (`load4`): slot
+/// offsets must be multiples.
+const F32_PER_VEC4: usize = 4;
+const F16_PER_VEC4: usize = 8;
+
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct Params {
@@ -71,14 +86,17 @@ pub enum AttentionStrategy {
 pub fn auto_strategy(gpu: &dyn Gpu, head_dim: usize) -> AttentionStrategy {
     match crate::gpu::env_override("EWAM_ATTENTION") {
         Some("tiled") => return AttentionStrategy::Tiled,
-        Some("subgroup") if head_dim % 32 == 0 && crate::gpu::subgroup_available(gpu) => {
+        Some("subgroup")
+            if head_dim % SUBGROUP_HEAD_DIM_MULTIPLE == 0
+                && crate::gpu::subgroup_available(gpu) =>
+        {
             return AttentionStrategy::Subgroup
         }
         _ => {}
     }
     if gpu.adapter_info().device_type == wgpu::DeviceType::Cpu
         && crate::gpu::subgroup_available(gpu)
-        && head_dim % 32 == 0
+        && head_dim % SUBGROUP_HEAD_DIM_MULTIPLE == 0
     {
         AttentionStrategy::Subgroup
     } else {
@@ -180,17 +198,17 @@ pub fn attention_params(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Params> 
 pub fn attention_gpu(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Dispatch> {
     let k = format!("attention `{}`", a.label);
     let d = a.head_dim;
-    if !matches!(d, 8..=128) || d % 8 != 0 {
+    if !(HEAD_DIM_MULTIPLE..=MAX_HEAD_DIM).contains(&d) || d % HEAD_DIM_MULTIPLE != 0 {
         return Err(Error::arg(
             &k,
             "head_dim",
-            format!("{d} (multiple of 8, at most 128)"),
+            format!("{d} (multiple of {HEAD_DIM_MULTIPLE}, at most {MAX_HEAD_DIM})"),
         ));
     }
     if a.heads == 0 {
         return Err(Error::arg(&k, "heads", "must be > 0"));
     }
-    let unit = if a.kv_f16 { 8 } else { 4 };
+    let unit = if a.kv_f16 { F16_PER_VEC4 } else { F32_PER_VEC4 };
     for (i, s) in a.slots.iter().enumerate() {
         if let Some(t) = s {
             let want: &[Dtype] = if a.kv_f16 && i != 4 {
@@ -200,7 +218,11 @@ pub fn attention_gpu(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Dispatch> {
             };
             t.expect_dtype(&k, &format!("slot {i}"), want)?;
             let off = bind_storage(gpu, &k, &format!("slot {i}"), t)?.elem_offset as usize;
-            let u = if t.dtype == Dtype::F16 { unit } else { 4 };
+            let u = if t.dtype == Dtype::F16 {
+                unit
+            } else {
+                F32_PER_VEC4
+            };
             if off % u != 0 {
                 return Err(Error::arg(
                     &k,
@@ -290,11 +312,13 @@ pub fn attention_gpu(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Dispatch> {
     };
     let key = match strategy {
         AttentionStrategy::Subgroup => {
-            if d % 32 != 0 {
+            if d % SUBGROUP_HEAD_DIM_MULTIPLE != 0 {
                 return Err(Error::arg(
                     &k,
                     "strategy",
-                    format!("the subgroup kernel needs head_dim % 32 == 0, not {d}"),
+                    format!(
+                        "the subgroup kernel needs head_dim % {SUBGROUP_HEAD_DIM_MULTIPLE} == 0, not {d}"
+                    ),
                 ));
             }
             if !crate::gpu::subgroup_available(gpu) {

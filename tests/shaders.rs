@@ -79,7 +79,11 @@ fn every_shader_validates_as_compiled() {
         "invalid shaders:\n{}",
         failures.join("\n")
     );
-    assert_eq!(validated, ALL.len(), "validated count != shaders::ALL.len()");
+    assert_eq!(
+        validated,
+        ALL.len(),
+        "validated count != shaders::ALL.len()"
+    );
     assert_eq!(
         validated,
         kernels.len(),

@@ -16,12 +16,11 @@
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gemm::{u32_of, RowMap};
 use crate::gpu::{
     self, bind_storage, bind_union, Bound, Dispatch, Family, Gpu, Launch, PipelineKey,
 };
 use crate::shaders;
-use crate::tensor::{Dtype, Tensor};
+use crate::tensor::{u32_of, Dtype, RowMap, Tensor};
 use crate::tolerance::Tolerance;
 
 /// Tolerance of [`silu_gpu`] and [`axpby_gpu`] against their f64 references.
@@ -36,6 +35,9 @@ pub const TOLERANCE: Tolerance = Tolerance::new(1e-5, 1e-6);
 pub const COPY_TOLERANCE: Tolerance = Tolerance::new(0.0, 0.0);
 
 /// Threads per workgroup (one thread per output element).
+///
+/// Passed to `shaders/elementwise.wgsl` as its `WG` override (every entry point
+/// has `@workgroup_size(WG, 1, 1)`); the grid is sized by it.
 pub const WG: u32 = 64;
 
 #[repr(C)]

@@ -17,10 +17,9 @@
 //! reference over the whole range.
 
 use crate::error::{Error, Result};
-use crate::gemm::u32_of;
 use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey};
 use crate::shaders;
-use crate::tensor::{Dtype, Tensor};
+use crate::tensor::{u32_of, Dtype, Tensor};
 use crate::tolerance::Tolerance;
 
 /// Tolerance of [`timestep_embedding_gpu`] against the f64
@@ -32,6 +31,9 @@ use crate::tolerance::Tolerance;
 pub const TOLERANCE: Tolerance = Tolerance::new(0.0, 1e-6);
 
 /// Threads per workgroup (one thread per (row, frequency) pair).
+///
+/// Passed to `shaders/embed.wgsl` as its `WG` override (every entry point
+/// has `@workgroup_size(WG, 1, 1)`); the grid is sized by it.
 pub const WG: u32 = 64;
 
 /// Largest timestep the accuracy claim covers (`t = 1000 sigma`).

@@ -20,10 +20,9 @@
 //!   `W [B, chunk]` from [`rtc_soft_mask`], computed on the host.
 
 use crate::error::{Error, Result};
-use crate::gemm::u32_of;
 use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey};
 use crate::shaders;
-use crate::tensor::{Dtype, Tensor};
+use crate::tensor::{u32_of, Dtype, Tensor};
 use crate::tolerance::Tolerance;
 
 /// Tolerance of [`flow_step_gpu`] against [`flow_step_cpu`] (f64): the
@@ -34,6 +33,9 @@ use crate::tolerance::Tolerance;
 pub const TOLERANCE: Tolerance = Tolerance::new(2e-6, 2e-6);
 
 /// Threads per workgroup (one thread per element of either flow).
+///
+/// Passed to `shaders/flow.wgsl` as its `WG` override (every entry point
+/// has `@workgroup_size(WG, 1, 1)`); the grid is sized by it.
 pub const WG: u32 = 64;
 
 /// Real-time chunking of the action chunk.

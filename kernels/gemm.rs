@@ -15,110 +15,22 @@
 //! several dispatches, each binding its own range of W.
 
 use crate::error::{Error, Result};
-use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey};
+use crate::gpu::{
+    self, bind_storage, subgroup_available, Dispatch, Family, Gpu, Launch, PipelineKey,
+};
 use crate::shaders;
-use crate::tensor::{Dtype, Tensor};
+use crate::tensor::{u32_of, Dtype, Tensor};
 use crate::tolerance::Tolerance;
+
+/// Re-exported from [`crate::tensor`] for the graph rewrite's imports; use
+/// `ewam_kernels::RowMap`. To be removed.
+pub use crate::tensor::RowMap;
 
 /// Tolerance of GEMM against [`gemm_cpu`]: f32 accumulation over K terms in a
 /// different order than the f64 reference gives errors ~ sqrt(K) * eps * |x||w|;
 /// for K <= 16k and unit-scale data 2e-4 relative / 2e-4 absolute is ample
 /// while still catching any indexing error (which is O(1)).
 pub const TOLERANCE: Tolerance = Tolerance::new(2e-4, 2e-4);
-
-/// How physical rows of a matrix buffer map from logical rows `r`:
-/// `phys(r) = first + (r / group) * group_stride + r % group`, element
-/// `(r, c)` at `phys(r) * ld + c`. This lets a GEMM read or write a subset of
-/// rows of a larger stream buffer (e.g. the 16 chunk tokens inside each
-/// sample's 21 action tokens) without copies.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct RowMap {
-    pub ld: usize,
-    pub group: usize,
-    pub group_stride: usize,
-    pub first: usize,
-}
-
-impl RowMap {
-    /// Consecutive rows of length `ld`.
-    pub fn dense(ld: usize) -> Self {
-        RowMap {
-            ld,
-            group: u32::MAX as usize,
-            group_stride: 0,
-            first: 0,
-        }
-    }
-
-    /// Rows `first .. first + group` of every block of `group_stride` rows.
-    pub fn grouped(ld: usize, group: usize, group_stride: usize, first: usize) -> Self {
-        RowMap {
-            ld,
-            group,
-            group_stride,
-            first,
-        }
-    }
-
-    pub fn phys(&self, r: usize) -> usize {
-        self.first + (r / self.group) * self.group_stride + r % self.group
-    }
-
-    /// Elements a buffer must hold for `m` logical rows of `cols` columns.
-    pub fn extent(&self, m: usize, cols: usize) -> usize {
-        if m == 0 {
-            return 0;
-        }
-        self.phys(m - 1) * self.ld + cols
-    }
-
-    /// Check that `t` can hold `m` logical rows of `cols` columns through
-    /// this map: `group > 0`, `ld >= cols` and enough elements. Errors name
-    /// the kernel, the map's argument (`map`, e.g. `x_rows`) and the
-    /// tensor's (`argument`).
-    pub fn check(
-        &self,
-        kernel: &str,
-        map: &str,
-        argument: &str,
-        t: &Tensor,
-        m: usize,
-        cols: usize,
-    ) -> Result<()> {
-        if self.group == 0 {
-            return Err(Error::arg(
-                kernel,
-                format!("{map}.group"),
-                "group must be > 0",
-            ));
-        }
-        if self.ld < cols {
-            return Err(Error::arg(
-                kernel,
-                format!("{map}.ld"),
-                format!("row stride {} < row width {cols}", self.ld),
-            ));
-        }
-        t.expect_len(kernel, argument, self.extent(m, cols))
-    }
-
-    /// The four shader words of the map for a tensor whose element 0 sits
-    /// at `elem_offset` in its binding: `[offset of row 0, ld, group,
-    /// group_stride]`, the layout every row-mapped shader uses.
-    pub fn words(&self, kernel: &str, map: &str, elem_offset: u32) -> Result<[u32; 4]> {
-        let off = elem_offset as usize + self.first * self.ld;
-        Ok([
-            u32_of(kernel, &format!("{map}.first"), off)?,
-            u32_of(kernel, &format!("{map}.ld"), self.ld)?,
-            u32_of(
-                kernel,
-                &format!("{map}.group"),
-                self.group.min(u32::MAX as usize),
-            )?,
-            u32_of(kernel, &format!("{map}.group_stride"), self.group_stride)?,
-        ])
-    }
-}
 
 /// Activation applied after the bias.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -215,8 +127,35 @@ pub fn tile(name: &str) -> Result<TileConfig> {
 }
 
 /// Workgroup size of the subgroup kernel (`shaders/gemm_subgroup.wgsl`);
-/// each workgroup covers 8 rows and `2 * SUBGROUP_WG` columns.
+/// each workgroup covers [`SUBGROUP_ROWS`] rows and `2 * SUBGROUP_WG`
+/// columns. Passed to the shader as its `WG` override.
 pub const SUBGROUP_WG: u32 = 64;
+
+/// Rows per workgroup of the subgroup kernel: must match
+/// `m0 = wid.y * 8u` and the eight spelled-out `acc_row` / `store2` calls
+/// (register rows `c[0..8]`) of `shaders/gemm_subgroup.wgsl`.
+pub const SUBGROUP_ROWS: u32 = 8;
+
+/// Columns of W per lane of the subgroup kernel: must match the two columns
+/// `n_a`, `n_b = n_a + WG` each lane owns in `shaders/gemm_subgroup.wgsl`.
+pub const SUBGROUP_COLS_PER_LANE: u32 = 2;
+
+/// K-step of the subgroup kernel (K must be a multiple): must match
+/// `k += 8u` (two vec4 of x, `load_w8`) in `shaders/gemm_subgroup.wgsl`.
+pub const SUBGROUP_K_STEP: usize = 8;
+
+/// Largest register tile side (`tm`, `tn`) of the tiled kernel: must match
+/// `MAX_T`, the size of the `acc`, `a` and `b` arrays in `shaders/gemm.wgsl`.
+pub const MAX_T: u32 = 8;
+
+/// Half-precision weights per `vec4<u32>` load: the tiled kernel's `bk`
+/// must be a multiple (`kh = BK / 8u` in `shaders/gemm.wgsl`), and the vec4
+/// path needs f16/bf16 W rows aligned to it.
+pub const HALF_PER_VEC4: usize = 8;
+
+/// f32 elements per `vec4` load: the vec4 path needs x rows and f32 W rows
+/// aligned to it (`xv`, `wv` in `shaders/gemm.wgsl`).
+pub const F32_PER_VEC4: usize = 4;
 
 /// How the launcher chooses a kernel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -233,11 +172,6 @@ pub enum Strategy {
     Subgroup,
 }
 
-/// True when the subgroup kernel can run on this adapter at all.
-pub fn subgroup_available(gpu: &dyn Gpu) -> bool {
-    gpu.features().contains(wgpu::Features::SUBGROUP) && gpu.adapter_info().subgroup_min_size >= 8
-}
-
 /// The per-adapter choice. Software adapters (device type CPU, e.g. llvmpipe)
 /// run a workgroup per core with SIMD across invocations, where every load is
 /// a gather: there the subgroup-broadcast kernel is 4-8x faster than any
@@ -248,7 +182,7 @@ pub fn subgroup_available(gpu: &dyn Gpu) -> bool {
 pub fn auto_strategy(gpu: &dyn Gpu, m: usize, n: usize, k: usize) -> Strategy {
     let forced = crate::gpu::env_override("EWAM_GEMM");
     let cpu = gpu.adapter_info().device_type == wgpu::DeviceType::Cpu;
-    let sub_ok = k % 8 == 0 && subgroup_available(gpu);
+    let sub_ok = k % SUBGROUP_K_STEP == 0 && subgroup_available(gpu);
     if sub_ok && (forced == Some("subgroup") || (cpu && forced != Some("tiled"))) {
         return Strategy::Subgroup;
     }
@@ -339,23 +273,13 @@ struct Params {
     _pad: [u32; 2],
 }
 
-/// `v` as a u32 shader index, or an error naming the kernel and argument.
-pub(crate) fn u32_of(kernel: &str, argument: &str, v: usize) -> Result<u32> {
-    u32::try_from(v).map_err(|_| Error::Limit {
-        kernel: kernel.into(),
-        argument: argument.into(),
-        limit: "u32 index range",
-        value: v as u64,
-        max: u32::MAX as u64,
-    })
-}
-
 fn check_tile(gpu: &dyn Gpu, kname: &str, tile: TileConfig) -> Result<()> {
-    if tile.bk % 8 != 0 || tile.tm > 8 || tile.tn > 8 || tile.tm == 0 || tile.tn == 0 {
+    let half = HALF_PER_VEC4 as u32;
+    if tile.bk % half != 0 || tile.tm > MAX_T || tile.tn > MAX_T || tile.tm == 0 || tile.tn == 0 {
         return Err(Error::arg(
             kname,
             "strategy",
-            format!("unsupported tile {tile:?} (bk % 8 == 0, 1 <= tm, tn <= 8)"),
+            format!("unsupported tile {tile:?} (bk % {half} == 0, 1 <= tm, tn <= {MAX_T})"),
         ));
     }
     let limits = gpu.limits();
@@ -470,11 +394,11 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
                 adapter: gpu.adapter_info().name.clone(),
             });
         }
-        if k % 8 != 0 {
+        if k % SUBGROUP_K_STEP != 0 {
             return Err(Error::arg(
                 k_,
                 "strategy",
-                format!("the subgroup kernel needs K % 8 == 0, K = {k}"),
+                format!("the subgroup kernel needs K % {SUBGROUP_K_STEP} == 0, K = {k}"),
             ));
         }
     }
@@ -482,7 +406,11 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
 
     let esize = a.w.dtype.size();
     let wcode = a.w.dtype.shader_code().unwrap_or(0);
-    let vec_unit = if a.w.dtype == Dtype::F32 { 4 } else { 8 };
+    let vec_unit = if a.w.dtype == Dtype::F32 {
+        F32_PER_VEC4
+    } else {
+        HALF_PER_VEC4
+    };
 
     // Split W along N so that each dispatch's binding fits the adapter.
     let align = limits.min_storage_buffer_offset_alignment as u64;
@@ -546,8 +474,8 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
         let wb = bind_storage(gpu, k_, "w", &wchunk)?;
         let w_off = wb.elem_offset + lead as u32;
         let vec_ok = k % vec_unit == 0
-            && a.x_rows.ld % 4 == 0
-            && (xb.elem_offset as usize + a.x_rows.first * a.x_rows.ld) % 4 == 0
+            && a.x_rows.ld % F32_PER_VEC4 == 0
+            && (xb.elem_offset as usize + a.x_rows.first * a.x_rows.ld) % F32_PER_VEC4 == 0
             && w_off as usize % vec_unit == 0;
         if strategy == Strategy::Subgroup && !vec_ok {
             return Err(Error::arg(
@@ -625,8 +553,8 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
                 (
                     key,
                     [
-                        (nc as u32).div_ceil(2 * SUBGROUP_WG),
-                        (a.m as u32).div_ceil(8),
+                        (nc as u32).div_ceil(SUBGROUP_COLS_PER_LANE * SUBGROUP_WG),
+                        (a.m as u32).div_ceil(SUBGROUP_ROWS),
                         1,
                     ],
                 )
@@ -748,33 +676,4 @@ pub fn gelu_cpu(v: f32) -> f32 {
 pub fn silu_cpu(v: f32) -> f32 {
     let x = v as f64;
     (x / (1.0 + (-x).exp())) as f32
-}
-
-impl Tensor {
-    /// Rows `r0 .. r0 + rows` of a row-major `[_, cols]` tensor of any dtype,
-    /// as a view starting at the enclosing 4-byte word plus the number of
-    /// leading elements to skip (non-zero only for half dtypes with an odd
-    /// start element).
-    pub fn rows_view(&self, r0: usize, rows: usize, cols: usize) -> Result<(Tensor, usize)> {
-        let start = r0 * cols;
-        if start + rows * cols > self.numel() {
-            return Err(Error::arg(
-                "rows_view",
-                &*self.name,
-                format!("rows {}..{} beyond {:?}", r0, r0 + rows, self.shape),
-            ));
-        }
-        let esize = self.dtype.size();
-        let byte = start * esize;
-        let aligned = byte / 4 * 4;
-        let lead = (byte - aligned) / esize;
-        let view = Tensor {
-            buffer: self.buffer.clone(),
-            offset: self.offset + aligned as u64,
-            shape: vec![lead + rows * cols],
-            dtype: self.dtype,
-            name: self.name.clone(),
-        };
-        Ok((view, lead))
-    }
 }

@@ -15,16 +15,18 @@
 //! Both are pure data movement and exact.
 
 use crate::error::{Error, Result};
-use crate::gemm::{u32_of, RowMap};
 use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey};
 use crate::shaders;
-use crate::tensor::{Dtype, Tensor};
+use crate::tensor::{u32_of, Dtype, RowMap, Tensor};
 use crate::tolerance::Tolerance;
 
 /// Exact: both kernels only move f32 values.
 pub const TOLERANCE: Tolerance = Tolerance::new(0.0, 0.0);
 
 /// Threads per workgroup (one thread per output element).
+///
+/// Passed to `shaders/patch.wgsl` as its `WG` override (every entry point
+/// has `@workgroup_size(WG, 1, 1)`); the grid is sized by it.
 pub const WG: u32 = 64;
 
 /// Sizes of a latent and its patches.

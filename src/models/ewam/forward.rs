@@ -25,7 +25,7 @@ use ewam_kernels::{Dtype, Result};
 use super::block::{self, attention_in, attention_out, linear, QkvOut, StreamRows};
 use super::layout::{input, Geom, JointLayout, TileCaps};
 use super::plan::PlanShape;
-use super::weights::{EwamWeights, TimeWeights};
+use super::weights::{EwamWeights, HeadWeights, TimeWeights};
 use crate::graph::{
     Attention, Axpby, CopyRows, Gemm, Graph, MeanRows, Modulation, Norm, Patch, QkNorm, RopeTable,
     Silu, Tiles, TimeEmbed, Val,
@@ -778,34 +778,48 @@ impl Fwd {
             .collect()
     }
 
-    /// The two heads: `v = Lin(LN(x)(1 + scale) + shift)` with `(shift,
-    /// scale) = head.modulation + e`, video on the future rows (unpatchified
-    /// into the latent layout), action on the chunk rows.
+    /// A head: `v = Lin(LN(x)(1 + scale) + shift)` with `(shift, scale) =
+    /// head.modulation + e`, on `m` rows of `x` laid out by `x_rows`.
+    #[allow(clippy::too_many_arguments)]
+    fn head(
+        &self,
+        g: &mut Graph,
+        s: &str,
+        x: &Val,
+        h: &Val,
+        e: &Val,
+        timestep: &Val,
+        x_rows: RowMap,
+        m: usize,
+        w: &HeadWeights,
+        out: &Val,
+    ) {
+        let md = Modulation::head(&w.modulation, e, timestep, x.dim_from_end(0));
+        g.op(Norm::modulated(&format!("{s}.head.norm"), x, h, md)
+            .rows(m)
+            .x_rows(x_rows)
+            .eps(self.eps));
+        g.op(linear(&format!("{s}.head.head"), h, &w.head, out, m));
+    }
+
+    /// The two heads: video on the future rows (unpatchified into the
+    /// latent layout), action on the chunk rows.
     pub fn heads(&self, g: &mut Graph) -> Result<()> {
         let (ge, b, t, w) = (self.geom(), &self.b, &self.t, &self.w);
-        let (dv, da, cpp) = (
-            self.cfg.video.dim,
-            self.cfg.action.dim,
-            self.cfg.patch_features(),
-        );
-        let (mf, mc) = (ge.b * ge.tf, ge.b * ge.chunk);
-        let mv = Modulation::head(
-            &w.video.head.modulation,
-            &b.time_video.cur_e,
-            &b.timestep_future,
-            dv,
-        );
-        g.op(Norm::modulated("video.head.norm", &b.xv, &t.h_video, mv)
-            .rows(mf)
-            .x_rows(self.future_rows())
-            .eps(self.eps));
-        g.op(linear(
-            "video.head.head",
+        let cpp = self.cfg.patch_features();
+        let (tv, ta) = (&b.time_video, &b.time_action);
+        self.head(
+            g,
+            "video",
+            &b.xv,
             &t.h_video,
-            &w.video.head.head,
+            &tv.cur_e,
+            &b.timestep_future,
+            self.future_rows(),
+            ge.b * ge.tf,
+            &w.video.head,
             &t.head_video,
-            mf,
-        ));
+        );
         let geometry = self.patch_geometry(self.cfg.video.future_frames);
         g.op(Patch {
             label: "video.head".into(),
@@ -815,24 +829,19 @@ impl Fwd {
             token_rows: RowMap::dense(cpp),
             inverse: true,
         });
-        let ma = Modulation::head(
-            &w.action.head.modulation,
-            &b.time_action.cur_e,
-            &b.timestep_chunk,
-            da,
-        );
-        g.op(Norm::modulated("action.head.norm", &b.xa, &t.h_action, ma)
-            .rows(mc)
-            .x_rows(self.chunk_rows())
-            .eps(self.eps));
         // Its rows [B chunk, action_dim] are v_action's layout: written in place.
-        g.op(linear(
-            "action.head.head",
+        self.head(
+            g,
+            "action",
+            &b.xa,
             &t.h_action,
-            &w.action.head.head,
+            &ta.cur_e,
+            &b.timestep_chunk,
+            self.chunk_rows(),
+            ge.b * ge.chunk,
+            &w.action.head,
             &b.v_action,
-            mc,
-        ));
+        );
         Ok(())
     }
 

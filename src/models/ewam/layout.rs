@@ -225,47 +225,60 @@ impl JointLayout {
     pub fn streams(&self, vl_lengths: &[usize], image_mask: &[Vec<bool>]) -> Vec<Stream> {
         let g = &self.g;
         let hd = g.hd;
+        // Fused rows hold Q, K, V side by side from row `base`; caches K, V
+        // (their queries, when queried, come from input 0).
+        let stream = |name: &str,
+                      input: usize,
+                      fused: Option<usize>,
+                      rows: Vec<usize>,
+                      sample_rows: usize,
+                      source: Source| {
+            let (q_base, k_base, v_base, ld, q_place) = match fused {
+                Some(base) => (
+                    base * 3 * hd,
+                    base * 3 * hd + hd,
+                    base * 3 * hd + 2 * hd,
+                    3 * hd,
+                    None,
+                ),
+                None => (0, 0, hd, 2 * hd, Some((0, 0, hd))),
+            };
+            Stream {
+                name: name.into(),
+                slot: input,
+                q_base,
+                k_base,
+                v_base,
+                ld,
+                sample_rows,
+                rows,
+                width: hd,
+                source: Some(source),
+                image_mask: None,
+                o_base: 0,
+                o_ld: hd,
+                inject_row0: 0,
+                q_place,
+            }
+        };
         let fused = |name: &str,
                      input: usize,
-                     base_row: usize,
+                     base: usize,
                      rows: usize,
                      sample_rows: usize,
-                     source: Source| Stream {
-            name: name.into(),
-            slot: input,
-            q_base: base_row * 3 * hd,
-            k_base: base_row * 3 * hd + hd,
-            v_base: base_row * 3 * hd + 2 * hd,
-            ld: 3 * hd,
-            sample_rows,
-            rows: vec![rows; g.b],
-            width: hd,
-            source: Some(source),
-            image_mask: None,
-            o_base: 0,
-            o_ld: hd,
-            inject_row0: 0,
-            q_place: None,
+                     source: Source| {
+            stream(
+                name,
+                input,
+                Some(base),
+                vec![rows; g.b],
+                sample_rows,
+                source,
+            )
         };
         let cached =
             |name: &str, input: usize, rows: Vec<usize>, sample_rows: usize, source: Source| {
-                Stream {
-                    name: name.into(),
-                    slot: input,
-                    q_base: 0,
-                    k_base: 0,
-                    v_base: hd,
-                    ld: 2 * hd,
-                    sample_rows,
-                    rows,
-                    width: hd,
-                    source: Some(source),
-                    image_mask: None,
-                    o_base: 0,
-                    o_ld: hd,
-                    inject_row0: 0,
-                    q_place: Some((0, 0, hd)),
-                }
+                stream(name, input, None, rows, sample_rows, source)
             };
         let future = Stream {
             o_base: g.f0 * hd,

@@ -110,15 +110,7 @@ impl Plan {
         for j in 0..steps {
             let t = Instant::now();
             let mut enc = ctx.encoder("step");
-            for c in &self.step_copies {
-                enc.copy_buffer_to_buffer(
-                    &c.src.buffer,
-                    c.src.offset + c.src_base + j as u64 * c.src_step,
-                    &c.dst.buffer,
-                    c.dst.offset + c.dst_off,
-                    c.bytes,
-                );
-            }
+            self.copy_step_rows(&mut enc, j);
             {
                 let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                     label: Some("step"),

@@ -29,6 +29,10 @@ struct Params {
     scale: f32,
 }
 
+/// `size_of` of [`Params`], for the layout check against the WGSL struct
+/// ([`crate::layout::params_layouts`]).
+pub(crate) const PARAMS_SIZE: usize = std::mem::size_of::<Params>();
+
 #[derive(Debug, Clone, Copy)]
 pub struct NaiveArgs<'a> {
     pub q: &'a Tensor,

@@ -55,6 +55,10 @@ struct Params {
     dst: [u32; 4],
 }
 
+/// `size_of` of [`Params`], for the layout check against the WGSL struct
+/// ([`crate::layout::params_layouts`]).
+pub(crate) const PARAMS_SIZE: usize = std::mem::size_of::<Params>();
+
 /// `y = SiLU(x)` over `n` elements from element offsets.
 #[derive(Debug, Clone, Copy)]
 pub struct SiluArgs<'a> {

@@ -102,6 +102,10 @@ struct Params {
     _pad: [u32; 3],
 }
 
+/// `size_of` of [`Params`], for the layout check against the WGSL struct
+/// ([`crate::layout::params_layouts`]).
+pub(crate) const PARAMS_SIZE: usize = std::mem::size_of::<Params>();
+
 /// Validate arguments and build the dispatch.
 pub fn timestep_embedding_gpu(gpu: &dyn Gpu, a: &TimestepEmbeddingArgs<'_>) -> Result<Dispatch> {
     let kname = format!("timestep_embedding `{}`", a.label);

@@ -110,6 +110,10 @@ struct Params {
     _pad: [u32; 3],
 }
 
+/// `size_of` of [`Params`], for the layout check against the WGSL struct
+/// ([`crate::layout::params_layouts`]).
+pub(crate) const PARAMS_SIZE: usize = std::mem::size_of::<Params>();
+
 /// Validate arguments and build the one dispatch of a flow step.
 pub fn flow_step_gpu(gpu: &dyn Gpu, a: &FlowStepArgs<'_>) -> Result<Dispatch> {
     let kname = format!("flow_step `{}`", a.label);

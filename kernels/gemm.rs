@@ -10,7 +10,7 @@
 //! gate row plus the token's time-embedding row; `gw` may be absent).
 //!
 //! Tiling: see `shaders/gemm.wgsl`. [`Strategy`] picks a [`TileConfig`]
-//! explicitly or by the per-adapter table in [`auto_tile`]. Weights larger than
+//! explicitly or by the per-adapter table in [`auto_strategy`]. Weights larger than
 //! the adapter's `max_storage_buffer_binding_size` are split along N into
 //! several dispatches, each binding its own range of W.
 
@@ -272,6 +272,10 @@ struct Params {
     slot_off: u32,
     _pad: [u32; 2],
 }
+
+/// `size_of` of [`Params`], for the layout check against the WGSL struct
+/// ([`crate::layout::params_layouts`]).
+pub(crate) const PARAMS_SIZE: usize = std::mem::size_of::<Params>();
 
 fn check_tile(gpu: &dyn Gpu, kname: &str, tile: TileConfig) -> Result<()> {
     let half = HALF_PER_VEC4 as u32;

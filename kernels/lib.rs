@@ -4,6 +4,8 @@
 //! launcher (`*_gpu`, returning [`gpu::Dispatch`]es with their bind groups
 //! built), a plain CPU reference (`*_cpu`) and the tolerance the equivalence
 //! tests hold it to. The engine's GPU context implements [`gpu::Gpu`].
+//! [`layout::params_layouts`] lists every parameter block's size for the
+//! check against its WGSL struct (`tests/params_layout.rs`).
 
 pub mod attention;
 pub mod attention_naive;
@@ -13,6 +15,7 @@ pub mod error;
 pub mod flow;
 pub mod gemm;
 pub mod gpu;
+pub mod layout;
 pub mod norm;
 pub mod patch;
 pub mod reduce;
@@ -24,5 +27,6 @@ pub mod tolerance;
 
 pub use error::{Error, GpuErrorKind, Result};
 pub use gpu::{Dispatch, Family, Gpu, PipelineKey};
+pub use layout::{params_layouts, ParamsLayout};
 pub use tensor::{Dtype, RowMap, Tensor};
 pub use tolerance::{Report, Tolerance};

@@ -167,6 +167,10 @@ struct Params {
     _pad1: [u32; 2],
 }
 
+/// `size_of` of [`Params`], for the layout check against the WGSL struct
+/// ([`crate::layout::params_layouts`]).
+pub(crate) const PARAMS_SIZE: usize = std::mem::size_of::<Params>();
+
 /// Checks and bindings common to the three norms.
 struct Common {
     kname: String,

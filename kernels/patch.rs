@@ -124,6 +124,10 @@ struct Params {
     _pad: [u32; 2],
 }
 
+/// `size_of` of [`Params`], for the layout check against the WGSL struct
+/// ([`crate::layout::params_layouts`]).
+pub(crate) const PARAMS_SIZE: usize = std::mem::size_of::<Params>();
+
 fn check_latent(k_: &str, t: &Tensor, g: &PatchGeometry) -> Result<()> {
     t.expect_dtype(k_, "latent", &[Dtype::F32])?;
     let want = [g.batch, g.chans, g.frames, g.height, g.width];

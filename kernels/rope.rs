@@ -90,6 +90,10 @@ struct Params {
     tokens_per_sample: u32,
 }
 
+/// `size_of` of [`Params`], for the layout check against the WGSL struct
+/// ([`crate::layout::params_layouts`]).
+pub(crate) const PARAMS_SIZE: usize = std::mem::size_of::<Params>();
+
 /// Validate arguments and build the dispatch.
 pub fn qk_norm_rope_gpu(gpu: &dyn Gpu, a: &QkNormRopeArgs<'_>) -> Result<Dispatch> {
     let kname = format!("qk_norm_rope `{}`", a.label);

@@ -39,6 +39,10 @@ pub struct Params {
     o_off: u32,
 }
 
+/// `size_of` of [`Params`], for the layout check against the WGSL struct
+/// ([`crate::layout::params_layouts`]).
+pub(crate) const PARAMS_SIZE: usize = std::mem::size_of::<Params>();
+
 impl Params {
     /// The same launch with another set of sources hidden from action queries.
     pub fn with_hide_mask(mut self, mask: u32) -> Params {
@@ -50,7 +54,7 @@ impl Params {
 /// Injected K/V read by action queries for one source.
 #[derive(Debug, Clone, Copy)]
 pub struct Inject {
-    /// Sources read from slot 4 ([`Source::bit`]s).
+    /// Sources read from slot 4 ([`super::Source::bit`]s).
     pub sources: u32,
     /// Element base within slot 4 of the K of row 0 (V follows K at
     /// `heads * head_dim`), elements between steps, elements per row.

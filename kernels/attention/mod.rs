@@ -37,6 +37,8 @@ pub use launch::{
 };
 pub use tiles::{joint_segments, KeySeg, QuerySeg, Source, Stream, TileList, Visibility};
 
+pub(crate) use launch::PARAMS_SIZE;
+
 use crate::tolerance::Tolerance;
 
 /// Query rows per tile (one workgroup): must match `BQ` in

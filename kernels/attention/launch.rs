@@ -198,6 +198,36 @@ pub fn attention_params(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Params> 
     })
 }
 
+/// The dtypes of the bound slots and the vec4 alignment of their element
+/// offsets (4 for f32, 8 for packed f16 K/V).
+fn check_slots(gpu: &dyn Gpu, k: &str, a: &AttentionArgs<'_>) -> Result<()> {
+    let unit = if a.kv_f16 { F16_PER_VEC4 } else { F32_PER_VEC4 };
+    for (i, s) in a.slots.iter().enumerate() {
+        if let Some(t) = s {
+            let want: &[Dtype] = if a.kv_f16 && i != 4 {
+                &[Dtype::F16, Dtype::F32]
+            } else {
+                &[Dtype::F32]
+            };
+            t.expect_dtype(k, &format!("slot {i}"), want)?;
+            let off = bind_storage(gpu, k, &format!("slot {i}"), t)?.elem_offset as usize;
+            let u = if t.dtype == Dtype::F16 {
+                unit
+            } else {
+                F32_PER_VEC4
+            };
+            if off % u != 0 {
+                return Err(Error::arg(
+                    k,
+                    format!("slot {i}"),
+                    format!("element offset {off} not a multiple of {u}"),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Validate and build the attention dispatch (grid: query tiles x heads).
 pub fn attention_gpu(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Dispatch> {
     let k = format!("attention `{}`", a.label);
@@ -212,30 +242,7 @@ pub fn attention_gpu(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Dispatch> {
     if a.heads == 0 {
         return Err(Error::arg(&k, "heads", "must be > 0"));
     }
-    let unit = if a.kv_f16 { F16_PER_VEC4 } else { F32_PER_VEC4 };
-    for (i, s) in a.slots.iter().enumerate() {
-        if let Some(t) = s {
-            let want: &[Dtype] = if a.kv_f16 && i != 4 {
-                &[Dtype::F16, Dtype::F32]
-            } else {
-                &[Dtype::F32]
-            };
-            t.expect_dtype(&k, &format!("slot {i}"), want)?;
-            let off = bind_storage(gpu, &k, &format!("slot {i}"), t)?.elem_offset as usize;
-            let u = if t.dtype == Dtype::F16 {
-                unit
-            } else {
-                F32_PER_VEC4
-            };
-            if off % u != 0 {
-                return Err(Error::arg(
-                    &k,
-                    format!("slot {i}"),
-                    format!("element offset {off} not a multiple of {u}"),
-                ));
-            }
-        }
-    }
+    check_slots(gpu, &k, a)?;
     a.out.expect_dtype(&k, "out", &[Dtype::F32])?;
     a.qtiles.expect_dtype(&k, "qtiles", &[Dtype::U32])?;
     a.ktiles.expect_dtype(&k, "ktiles", &[Dtype::U32])?;

@@ -31,25 +31,25 @@ const VL: usize = TEXT + IMAGE;
 const ALL: usize = COND + FUTURE + ACTION + VL;
 
 struct Setup {
-    slots: Vec<Vec<f32>>,
+    inputs: Vec<Vec<f32>>,
     streams: Vec<Stream>,
 }
 
-/// Slots as the executor lays them out: 0 future q/k/v, 1 action q/k/v,
+/// Inputs as the executor lays them out: 0 future q/k/v, 1 action q/k/v,
 /// 2 condition q/k/v (K/V cache), 3 VL q/k/v (K/V cache).
 fn setup() -> Setup {
     let mut rng = SplitMix64::new(9);
     let mut rand = |n| rng.uniform_f32(n, -1.0, 1.0);
-    let slots = vec![
+    let inputs = vec![
         rand(FUTURE * 3 * HD),
         rand(ACTION * 3 * HD),
         rand(COND * 3 * HD),
         rand(VL * 3 * HD),
         vec![0.0; 4],
     ];
-    let stream = |name: &str, slot, rows, source| Stream {
+    let stream = |name: &str, input, rows, source| Stream {
         name: String::from(name),
-        slot,
+        input,
         q_base: 0,
         k_base: HD,
         v_base: 2 * HD,
@@ -75,7 +75,7 @@ fn setup() -> Setup {
     let mut cond_s = stream("condition", 2, COND, Source::Condition);
     cond_s.o_base = 0;
     Setup {
-        slots,
+        inputs,
         streams: vec![
             cond_s,
             stream("future", 0, FUTURE, Source::Future),
@@ -96,8 +96,8 @@ struct Prepared {
 fn prepare(ctx: &Context, s: &Setup, gpu_slots: &[Tensor], queries: &[&str]) -> Prepared {
     let segs =
         joint_segments(&s.streams, queries, &Visibility::spec(false), 1, true).expect("segments");
-    let slot_len: [usize; 5] = std::array::from_fn(|i| s.slots[i].len());
-    let tiles = TileList::build(&segs, HD, &slot_len).expect("tiles");
+    let input_len: [usize; 5] = std::array::from_fn(|i| s.inputs[i].len());
+    let tiles = TileList::build(&segs, HD, &input_len).expect("tiles");
     let qt = ctx
         .upload_u32("qtiles", &[tiles.qtiles.len()], &tiles.qtiles)
         .expect("qtiles");
@@ -117,7 +117,7 @@ fn prepare(ctx: &Context, s: &Setup, gpu_slots: &[Tensor], queries: &[&str]) -> 
             label: "bench",
             heads: HEADS,
             head_dim: D,
-            slots: std::array::from_fn(|i| Some(&gpu_slots[i])),
+            inputs: std::array::from_fn(|i| Some(&gpu_slots[i])),
             out: &out,
             qtiles: &qt,
             ktiles: &kt,
@@ -136,7 +136,7 @@ fn prepare(ctx: &Context, s: &Setup, gpu_slots: &[Tensor], queries: &[&str]) -> 
     )
     .expect("fused dispatch");
     // Naive: the same query rows against every key row (dense), masked.
-    let host: [&[f32]; 5] = std::array::from_fn(|i| &s.slots[i][..]);
+    let host: [&[f32]; 5] = std::array::from_fn(|i| &s.inputs[i][..]);
     let dense = dense_from_segments(host, &segs, HD);
     let all_keys = all_key_rows(s);
     let kv = ctx
@@ -187,9 +187,9 @@ fn prepare(ctx: &Context, s: &Setup, gpu_slots: &[Tensor], queries: &[&str]) -> 
 fn all_key_rows(s: &Setup) -> Vec<f32> {
     let mut v = Vec::with_capacity(2 * ALL * HD);
     for part in [HD, 2 * HD] {
-        for (slot, rows) in [(2, COND), (0, FUTURE), (1, ACTION), (3, VL)] {
+        for (input, rows) in [(2, COND), (0, FUTURE), (1, ACTION), (3, VL)] {
             for r in 0..rows {
-                v.extend_from_slice(&s.slots[slot][r * 3 * HD + part..][..HD]);
+                v.extend_from_slice(&s.inputs[input][r * 3 * HD + part..][..HD]);
             }
         }
     }
@@ -221,12 +221,12 @@ fn main() {
         .measurement_time(Duration::from_secs(3));
     let s = setup();
     let gpu_slots: Vec<Tensor> = s
-        .slots
+        .inputs
         .iter()
         .enumerate()
         .map(|(i, v)| {
-            ctx.upload_f32(&format!("slot{i}"), &[v.len()], v)
-                .expect("slot")
+            ctx.upload_f32(&format!("input{i}"), &[v.len()], v)
+                .expect("input")
         })
         .collect();
     let dense_flops = attention_flops((ALL * ALL) as u64, HEADS, D) as f64;
@@ -261,7 +261,7 @@ fn main() {
             3,
         );
         let t_naive = min_time(|| ctx.run("naive", &p.naive).expect("naive"), 3);
-        let host: [&[f32]; 5] = std::array::from_fn(|i| &s.slots[i][..]);
+        let host: [&[f32]; 5] = std::array::from_fn(|i| &s.inputs[i][..]);
         let mut out = vec![0.0f32; (FUTURE + ACTION + VL) * HD];
         let t_cpu = min_time(
             || {

@@ -153,10 +153,10 @@ pub struct Dense {
     pub o_rows: Vec<usize>,
 }
 
-/// Gather the query rows and the distinct key rows of `segs` (f32 slots)
+/// Gather the query rows and the distinct key rows of `segs` (f32 inputs)
 /// into the dense layout, with the visibility as a mask.
 pub fn dense_from_segments(
-    slots: [&[f32]; 5],
+    inputs: [&[f32]; 5],
     segs: &[crate::attention::QuerySeg],
     width: usize,
 ) -> Dense {
@@ -166,9 +166,9 @@ pub fn dense_from_segments(
     for q in segs {
         for k in &q.keys {
             for j in 0..k.rows {
-                let id = (k.slot, k.k_base + j * k.ld);
+                let id = (k.input, k.k_base + j * k.ld);
                 key_index.entry(id).or_insert_with(|| {
-                    keys.push((k.slot, k.k_base + j * k.ld, k.v_base + j * k.ld));
+                    keys.push((k.input, k.k_base + j * k.ld, k.v_base + j * k.ld));
                     keys.len() - 1
                 });
             }
@@ -185,18 +185,18 @@ pub fn dense_from_segments(
         o_rows: Vec::with_capacity(nq),
     };
     for (i, &(s, kb, vb)) in keys.iter().enumerate() {
-        d.kv[i * width..][..width].copy_from_slice(&slots[s][kb..kb + width]);
-        d.kv[(nk + i) * width..][..width].copy_from_slice(&slots[s][vb..vb + width]);
+        d.kv[i * width..][..width].copy_from_slice(&inputs[s][kb..kb + width]);
+        d.kv[(nk + i) * width..][..width].copy_from_slice(&inputs[s][vb..vb + width]);
     }
     let mut row = 0;
     for q in segs {
         for r in 0..q.rows {
             let qb = q.q_base + r * q.q_ld;
-            d.q.extend_from_slice(&slots[q.slot][qb..qb + width]);
+            d.q.extend_from_slice(&inputs[q.input][qb..qb + width]);
             d.o_rows.push(q.o_base + r * q.o_ld);
             for k in &q.keys {
                 for j in 0..k.rows {
-                    d.mask[row * nk + key_index[&(k.slot, k.k_base + j * k.ld)]] = 1;
+                    d.mask[row * nk + key_index[&(k.input, k.k_base + j * k.ld)]] = 1;
                 }
             }
             row += 1;

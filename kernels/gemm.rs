@@ -22,9 +22,7 @@ use crate::shaders;
 use crate::tensor::{u32_of, Dtype, Tensor};
 use crate::tolerance::Tolerance;
 
-/// Re-exported from [`crate::tensor`] for the graph rewrite's imports; use
-/// `ewam_kernels::RowMap`. To be removed.
-pub use crate::tensor::RowMap;
+use crate::tensor::RowMap;
 
 /// Tolerance of GEMM against [`gemm_cpu`]: f32 accumulation over K terms in a
 /// different order than the f64 reference gives errors ~ sqrt(K) * eps * |x||w|;

@@ -212,8 +212,6 @@ pub struct Dispatch {
     /// Uniform buffer of the launch's parameters, rewritten per call when the
     /// parameters depend on the call (see [`Dispatch::rewrite_params`]).
     pub params: Option<wgpu::Buffer>,
-    /// The storage buffers bound (for liveness analysis of plans).
-    pub buffers: Vec<wgpu::Buffer>,
 }
 
 impl Dispatch {
@@ -336,11 +334,7 @@ pub fn build(gpu: &dyn Gpu, launch: Launch<'_>) -> Result<Dispatch> {
             resource: p.as_entire_binding(),
         });
     }
-    let mut buffers = Vec::new();
     for (binding, resource) in launch.bindings {
-        if let wgpu::BindingResource::Buffer(b) = &resource {
-            buffers.push(b.buffer.clone());
-        }
         entries.push(wgpu::BindGroupEntry { binding, resource });
     }
     let device = gpu.device();
@@ -360,7 +354,6 @@ pub fn build(gpu: &dyn Gpu, launch: Launch<'_>) -> Result<Dispatch> {
         flops: launch.flops,
         weight_bytes: launch.weight_bytes,
         params: launch.params,
-        buffers,
     })
 }
 

@@ -8,8 +8,8 @@
 // that query segment see that key segment, so hidden (query tile, key tile)
 // pairs are never loaded.
 //
-// Buffers ("slots") 0..4 hold Q/K/V rows of the streams (fresh fused qkv
-// buffers, per-layer caches, injected K/V); every tile names its slot and
+// Buffers ("inputs") 0..4 hold Q/K/V rows of the streams (fresh fused qkv
+// buffers, per-layer caches, injected K/V); every tile names its input and
 // element bases. Row j, head h of a tile lives at base + j * ld + h * D.
 //
 // Telemetry (TELEMETRY): for query tiles with a telemetry index, the softmax
@@ -20,14 +20,14 @@
 //
 // Interventions: query tiles flagged as action queries skip key tiles whose
 // source bit is set in p.hide_mask, and read key tiles of source
-// a source whose bit is set in p.inject_mask from slot 4 (injected K/V)
+// a source whose bit is set in p.inject_mask from input 4 (injected K/V)
 // instead.
 //
 // Prelude (kernels/shaders.rs): common/attention_io.wgsl (tile-list layout,
-// parameter block, bindings, slot loaders).
+// parameter block, bindings, input loaders).
 
 override D: u32 = 64u;          // head_dim, multiple of 8, <= 128
-override KV_F16: bool = false;  // K/V slots stored as packed f16
+override KV_F16: bool = false;  // K/V inputs stored as packed f16
 override TELEMETRY: bool = false;
 
 const BQ: u32 = 16u;
@@ -46,7 +46,7 @@ fn attention(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid
     let h = wid.y;
     if (qt >= p.n_qtiles) { return; }
     let qb = qt * QT;
-    let q_slot = qtiles[qb];
+    let q_input = qtiles[qb];
     let q_base = qtiles[qb + 1u];
     let q_ld = qtiles[qb + 2u];
     let nq = qtiles[qb + 3u];
@@ -67,7 +67,7 @@ fn attention(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid
         let row = i / d4;
         var v = vec4<f32>(0.0);
         if (row < nq) {
-            v = load4(q_slot, q_base + row * q_ld + h * D + (i % d4) * 4u, false) * p.scale;
+            v = load4(q_input, q_base + row * q_ld + h * D + (i % d4) * 4u, false) * p.scale;
         }
         qs[i] = v;
     }
@@ -81,7 +81,7 @@ fn attention(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid
 
     for (var e = kv_begin; e < kv_end; e++) {
         let kb = e * KT;
-        var k_slot = ktiles[kb];
+        var k_input = ktiles[kb];
         var k_base = ktiles[kb + 1u];
         var v_base = ktiles[kb + 2u];
         var k_ld = ktiles[kb + 3u];
@@ -92,7 +92,7 @@ fn attention(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid
         if (is_action && source < 5u && ((p.hide_mask >> source) & 1u) != 0u) { continue; }
         var f16 = KV_F16;
         if (is_action && source < 5u && ((p.inject_mask >> source) & 1u) != 0u) {
-            k_slot = 4u;
+            k_input = 4u;
             k_ld = p.inject_ld;
             k_base = p.inject_base + step[0] * p.inject_step_stride + inj_row * k_ld;
             v_base = k_base + p.heads * D;
@@ -105,8 +105,8 @@ fn attention(@builtin(local_invocation_index) t: u32, @builtin(workgroup_id) wid
             var kv = vec4<f32>(0.0);
             var vv = vec4<f32>(0.0);
             if (row < nk) {
-                kv = load4(k_slot, k_base + row * k_ld + h * D + c, f16);
-                vv = load4(k_slot, v_base + row * k_ld + h * D + c, f16);
+                kv = load4(k_input, k_base + row * k_ld + h * D + c, f16);
+                vv = load4(k_input, v_base + row * k_ld + h * D + c, f16);
             }
             ks[i] = kv;
             vs[i] = vv;

@@ -5,7 +5,7 @@
 // shared by register broadcasts instead of workgroup memory (no barriers).
 //
 // Same parameters, bindings, tile lists, telemetry, hide mask and injection
-// as attention.wgsl (both take the parameter block, bindings and slot loaders
+// as attention.wgsl (both take the parameter block, bindings and input loaders
 // from the prelude common/attention_io.wgsl). A query tile of up to 16 rows
 // runs as two groups of 8 rows; keys go by chunks of 8:
 //   scores  lane j owns key j of the chunk; lane l loads query row l; each
@@ -59,7 +59,7 @@ fn attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_i
     let h = wid.y;
     if (qt >= p.n_qtiles) { return; }
     let qb = qt * QT;
-    let q_slot = qtiles[qb];
+    let q_input = qtiles[qb];
     let q_base = qtiles[qb + 1u];
     let q_ld = qtiles[qb + 2u];
     let nq = qtiles[qb + 3u];
@@ -93,7 +93,7 @@ fn attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_i
 
         for (var e = kv_begin; e < kv_end; e++) {
             let kb = e * KT;
-            var k_slot = ktiles[kb];
+            var k_input = ktiles[kb];
             var k_base = ktiles[kb + 1u];
             var v_base = ktiles[kb + 2u];
             var k_ld = ktiles[kb + 3u];
@@ -103,7 +103,7 @@ fn attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_i
             if (is_action && source < 5u && ((p.hide_mask >> source) & 1u) != 0u) { continue; }
             var f16 = KV_F16;
             if (is_action && source < 5u && ((p.inject_mask >> source) & 1u) != 0u) {
-                k_slot = 4u;
+                k_input = 4u;
                 k_ld = p.inject_ld;
                 k_base = p.inject_base + step[0] * p.inject_step_stride + inj_row * k_ld;
                 v_base = k_base + p.heads * D;
@@ -116,7 +116,7 @@ fn attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_i
                 // Scores: s[i] = q_i . k_lane for the group's rows i.
                 for (var i = 0u; i < R; i++) { sc[i] = 0.0; }
                 for (var d = 0u; d < d4; d++) {
-                    score4(load4(q_slot, q_row + 4u * d, false), load4(k_slot, k_row + 4u * d, f16));
+                    score4(load4(q_input, q_row + 4u * d, false), load4(k_input, k_row + 4u * d, f16));
                 }
                 // Online softmax per row over this chunk's keys.
                 for (var i = 0u; i < R; i++) {
@@ -139,14 +139,14 @@ fn attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_i
                 for (var c = 0u; c < dc; c++) {
                     let col = h * D + 32u * c + 4u * lane;
                     let last = nk - 1u;
-                    pv(0u, c, load4(k_slot, v_base + min(k0, last) * k_ld + col, f16));
-                    pv(1u, c, load4(k_slot, v_base + min(k0 + 1u, last) * k_ld + col, f16));
-                    pv(2u, c, load4(k_slot, v_base + min(k0 + 2u, last) * k_ld + col, f16));
-                    pv(3u, c, load4(k_slot, v_base + min(k0 + 3u, last) * k_ld + col, f16));
-                    pv(4u, c, load4(k_slot, v_base + min(k0 + 4u, last) * k_ld + col, f16));
-                    pv(5u, c, load4(k_slot, v_base + min(k0 + 5u, last) * k_ld + col, f16));
-                    pv(6u, c, load4(k_slot, v_base + min(k0 + 6u, last) * k_ld + col, f16));
-                    pv(7u, c, load4(k_slot, v_base + min(k0 + 7u, last) * k_ld + col, f16));
+                    pv(0u, c, load4(k_input, v_base + min(k0, last) * k_ld + col, f16));
+                    pv(1u, c, load4(k_input, v_base + min(k0 + 1u, last) * k_ld + col, f16));
+                    pv(2u, c, load4(k_input, v_base + min(k0 + 2u, last) * k_ld + col, f16));
+                    pv(3u, c, load4(k_input, v_base + min(k0 + 3u, last) * k_ld + col, f16));
+                    pv(4u, c, load4(k_input, v_base + min(k0 + 4u, last) * k_ld + col, f16));
+                    pv(5u, c, load4(k_input, v_base + min(k0 + 5u, last) * k_ld + col, f16));
+                    pv(6u, c, load4(k_input, v_base + min(k0 + 6u, last) * k_ld + col, f16));
+                    pv(7u, c, load4(k_input, v_base + min(k0 + 7u, last) * k_ld + col, f16));
                 }
             }
         }

@@ -25,10 +25,10 @@ struct Sizes {
     vl: Vec<usize>,
 }
 
-/// Host copies of the slots plus the stream layout.
+/// Host copies of the inputs plus the stream layout.
 struct Scenario {
     s: Sizes,
-    slots: Vec<Vec<f32>>,
+    inputs: Vec<Vec<f32>>,
     streams: Vec<Stream>,
     out_len: usize,
 }
@@ -39,16 +39,16 @@ const COND_CACHE: usize = 2;
 const VL: usize = 3;
 
 impl Scenario {
-    /// Slot 0: video q/k/v `[B, cond + future, 3 HD]`; slot 1: action q/k/v;
-    /// slot 2: a condition K/V cache `[B, cond, 2 HD]` (used when
-    /// `cond_cached`); slot 3: VL q/k/v `[B, vl_max, 3 HD]`; slot 4: injected
+    /// Input 0: video q/k/v `[B, cond + future, 3 HD]`; input 1: action q/k/v;
+    /// input 2: a condition K/V cache `[B, cond, 2 HD]` (used when
+    /// `cond_cached`); input 3: VL q/k/v `[B, vl_max, 3 HD]`; input 4: injected
     /// K/V mirroring the video rows, `[steps = 2, B * (cond + future), 2 HD]`.
     /// Outputs share one buffer.
     fn new(rng: &mut SplitMix64, s: Sizes, cond_cached: bool) -> Scenario {
         let hd = s.heads * s.head_dim;
         let b = s.batch;
         let vrows = s.cond + s.future;
-        let slots = vec![
+        let inputs = vec![
             common::rand(rng, b * vrows * 3 * hd),
             common::rand(rng, b * s.action * 3 * hd),
             common::rand(rng, b * s.cond * 2 * hd),
@@ -65,14 +65,14 @@ impl Scenario {
             .collect();
         let out_rows = b * (vrows + s.action + s.vl_max);
         let stream = |name: &str,
-                      slot: usize,
+                      input: usize,
                       row0: usize,
                       sample_rows: usize,
                       rows: Vec<usize>,
                       src,
                       o_row0| Stream {
             name: name.into(),
-            slot,
+            input,
             q_base: row0 * 3 * hd,
             k_base: row0 * 3 * hd + hd,
             v_base: row0 * 3 * hd + 2 * hd,
@@ -97,8 +97,8 @@ impl Scenario {
             0,
         );
         if cond_cached {
-            // Keys from the cache; queries (if any) still from slot 0.
-            cond.slot = COND_CACHE;
+            // Keys from the cache; queries (if any) still from input 0.
+            cond.input = COND_CACHE;
             cond.k_base = 0;
             cond.v_base = hd;
             cond.ld = 2 * hd;
@@ -135,7 +135,7 @@ impl Scenario {
         vl.image_mask = Some(mask);
         Scenario {
             s,
-            slots,
+            inputs,
             streams: vec![cond, future, action, vl],
             out_len: out_rows * hd,
         }
@@ -170,16 +170,16 @@ fn run_case(
 ) -> Vec<[f64; 5]> {
     let (heads, d) = (sc.s.heads, sc.s.head_dim);
     let hd = heads * d;
-    let slot_len: [usize; 5] = std::array::from_fn(|i| sc.slots[i].len());
-    let tl = TileList::build(segs, hd, &slot_len).unwrap_or_else(|e| panic!("{label}: {e}"));
+    let input_len: [usize; 5] = std::array::from_fn(|i| sc.inputs[i].len());
+    let tl = TileList::build(segs, hd, &input_len).unwrap_or_else(|e| panic!("{label}: {e}"));
     let tensors: Vec<Tensor> = gpu_slots
         .iter()
         .enumerate()
-        .map(|(i, v)| ctx.upload_f32(&format!("slot{i}"), &[v.len()], v).unwrap())
+        .map(|(i, v)| ctx.upload_f32(&format!("input{i}"), &[v.len()], v).unwrap())
         .collect();
     let sentinel = vec![-7.0f32; sc.out_len];
     let mut want = sentinel.clone();
-    let host: [&[f32]; 5] = std::array::from_fn(|i| &sc.slots[i][..]);
+    let host: [&[f32]; 5] = std::array::from_fn(|i| &sc.inputs[i][..]);
     let tel_want = attention_cpu(host, segs, heads, d, hide_mask, inject, step, &mut want);
     let qt = ctx
         .upload_u32("qtiles", &[tl.qtiles.len().max(1)], &pad(&tl.qtiles))
@@ -197,7 +197,7 @@ fn run_case(
             label,
             heads,
             head_dim: d,
-            slots: std::array::from_fn(|i| Some(&tensors[i])),
+            inputs: std::array::from_fn(|i| Some(&tensors[i])),
             out: &out,
             qtiles: &qt,
             ktiles: &kt,
@@ -302,7 +302,7 @@ fn per_step_rows_match_reference_across_batches_modes_and_dims() {
                     0,
                     None,
                     0,
-                    &sc.slots,
+                    &sc.inputs,
                     &format!("case {i} per-step"),
                 );
                 // Action allocation sums to 1 per sample once normalised.
@@ -327,7 +327,7 @@ fn per_step_rows_match_reference_across_batches_modes_and_dims() {
                     0,
                     None,
                     0,
-                    &sc.slots,
+                    &sc.inputs,
                     &format!("case {i} once-per-call"),
                 );
             }
@@ -358,7 +358,7 @@ fn every_intervention_source_and_injection() {
             src.bit(),
             None,
             0,
-            &sc.slots,
+            &sc.inputs,
             &format!("hide {}", src.name()),
         );
         for (seg, t) in segs.iter().zip(&tel) {
@@ -384,7 +384,7 @@ fn every_intervention_source_and_injection() {
         all_but_action,
         None,
         0,
-        &sc.slots,
+        &sc.inputs,
         "only action",
     );
     for (seg, t) in segs.iter().zip(&tel) {
@@ -412,7 +412,7 @@ fn every_intervention_source_and_injection() {
         0,
         Some(sc.inject()),
         1,
-        &sc.slots,
+        &sc.inputs,
         "inject future",
     );
 }
@@ -437,7 +437,7 @@ fn hidden_tiles_are_never_read() {
     let sc = Scenario::new(&mut rng, s.clone(), false);
     let hd = s.heads * s.head_dim;
     let vrows = s.cond + s.future;
-    let mut poisoned = sc.slots.clone();
+    let mut poisoned = sc.inputs.clone();
     // VL padding rows: never keys.
     for b in 0..s.batch {
         for r in s.vl[b]..s.vl_max {
@@ -482,8 +482,8 @@ fn hidden_tiles_are_never_read() {
         "NaN future for isolated condition",
     );
 
-    // Action queries with VL hidden: the whole VL slot may be NaN.
-    let mut p3 = sc.slots.clone();
+    // Action queries with VL hidden: the whole VL input may be NaN.
+    let mut p3 = sc.inputs.clone();
     p3[VL].fill(f32::NAN);
     let segs = joint_segments(&sc.streams, &["action"], &Visibility::spec(false), 2, true).unwrap();
     let vl_bits = Source::VlText.bit() | Source::VlImage.bit();
@@ -506,12 +506,12 @@ fn f16_kv_storage() {
     let (heads, d) = (3, 64);
     let hd = heads * d;
     for (nq, nk) in [(1, 1), (15, 17), (40, 70)] {
-        // Slot 0: f32 queries; slot 1: f16 K/V `[nk, 2 HD]`.
+        // Input 0: f32 queries; input 1: f16 K/V `[nk, 2 HD]`.
         let q = common::rand(&mut rng, nq * hd);
         let kv = quantize(&common::rand(&mut rng, nk * 2 * hd), Dtype::F16);
         let seg = QuerySeg {
             name: "q".into(),
-            slot: 0,
+            input: 0,
             q_base: 0,
             q_ld: hd,
             rows: nq,
@@ -520,7 +520,7 @@ fn f16_kv_storage() {
             o_ld: hd,
             keys: vec![KeySeg {
                 name: "kv".into(),
-                slot: 1,
+                input: 1,
                 k_base: 0,
                 v_base: hd,
                 ld: 2 * hd,
@@ -563,7 +563,7 @@ fn f16_kv_storage() {
                 label: "f16",
                 heads,
                 head_dim: d,
-                slots: [Some(&qt), Some(&kvt), None, None, None],
+                inputs: [Some(&qt), Some(&kvt), None, None, None],
                 out: &out,
                 qtiles: &qtl,
                 ktiles: &ktl,
@@ -594,12 +594,12 @@ fn bad_segments_are_named() {
     let s = random_sizes(&mut rng, 2, 32);
     let sc = Scenario::new(&mut rng, s.clone(), false);
     let hd = s.heads * s.head_dim;
-    let slot_len: [usize; 5] = std::array::from_fn(|i| sc.slots[i].len());
+    let input_len: [usize; 5] = std::array::from_fn(|i| sc.inputs[i].len());
     // Mismatched width (head count or dim) of one segment.
     let mut streams = sc.streams.clone();
     streams[2].width = hd + 32;
     let segs = joint_segments(&streams, &["action"], &Visibility::spec(false), 2, true).unwrap();
-    let e = err_text(TileList::build(&segs, hd, &slot_len));
+    let e = err_text(TileList::build(&segs, hd, &input_len));
     assert!(e.contains("`action[0]`") && e.contains("width"), "{e}");
     // A VL length longer than its buffer.
     let mut streams = sc.streams.clone();
@@ -619,12 +619,15 @@ fn bad_segments_are_named() {
     let vis = Visibility::spec(false).with("action", &["future", "audio"]);
     let e = err_text(joint_segments(&sc.streams, &["action"], &vis, 2, true));
     assert!(e.contains("unknown segment `audio`"), "{e}");
-    // A segment that runs past its slot.
+    // A segment that runs past its input.
     let mut streams = sc.streams.clone();
-    streams[0].k_base += sc.slots[0].len();
+    streams[0].k_base += sc.inputs[0].len();
     let segs = joint_segments(&streams, &["future"], &Visibility::spec(false), 2, false).unwrap();
-    let e = err_text(TileList::build(&segs, hd, &slot_len));
-    assert!(e.contains("condition") && e.contains("slot 0 holds"), "{e}");
+    let e = err_text(TileList::build(&segs, hd, &input_len));
+    assert!(
+        e.contains("condition") && e.contains("input 0 holds"),
+        "{e}"
+    );
 }
 
 /// The naive materialised path (the benchmark's baseline) computes the same
@@ -645,7 +648,7 @@ fn naive_path_matches_reference() {
         false,
     )
     .unwrap();
-    let host: [&[f32]; 5] = std::array::from_fn(|i| &sc.slots[i][..]);
+    let host: [&[f32]; 5] = std::array::from_fn(|i| &sc.inputs[i][..]);
     let d = dense_from_segments(host, &segs, hd);
     let qt = ctx.upload_f32("q", &[d.q.len()], &d.q).unwrap();
     let kvt = ctx.upload_f32("kv", &[d.kv.len()], &d.kv).unwrap();

@@ -5,12 +5,12 @@ use super::tiles::{QuerySeg, Source};
 
 /// Plain reference: scores and softmax materialised per (query row, head)
 /// over the visible keys, in f64. Applies the same hide mask and injection to
-/// action segments. `slots` are f32 views of the slot tensors (f16 already
-/// decoded); `inject` reads slot 4 at `base + step * step_stride + row * ld`.
+/// action segments. `inputs` are f32 views of the input tensors (f16 already
+/// decoded); `inject` reads input 4 at `base + step * step_stride + row * ld`.
 /// Writes `out` and returns per-segment telemetry sums `[segments][5]`.
 #[allow(clippy::too_many_arguments)]
 pub fn attention_cpu(
-    slots: [&[f32]; 5],
+    inputs: [&[f32]; 5],
     segs: &[QuerySeg],
     heads: usize,
     head_dim: usize,
@@ -23,7 +23,7 @@ pub fn attention_cpu(
     let width = heads * head_dim;
     let mut tel = vec![[0.0f64; 5]; segs.len()];
     for (si, q) in segs.iter().enumerate() {
-        // Gather the visible keys: (slot, k offset, v offset, source).
+        // Gather the visible keys: (input, k offset, v offset, source).
         let mut keys: Vec<(usize, usize, usize, Option<Source>)> = Vec::new();
         for k in &q.keys {
             if q.action && k.source.is_some_and(|s| hide_mask & s.bit() != 0) {
@@ -37,18 +37,18 @@ pub fn attention_cpu(
                         let b = inj.base + step * inj.step_stride + (k.inject_row0 + j) * inj.ld;
                         keys.push((4, b, b + width, k.source));
                     }
-                    _ => keys.push((k.slot, k.k_base + j * k.ld, k.v_base + j * k.ld, k.source)),
+                    _ => keys.push((k.input, k.k_base + j * k.ld, k.v_base + j * k.ld, k.source)),
                 }
             }
         }
         for r in 0..q.rows {
-            let qrow = &slots[q.slot][q.q_base + r * q.q_ld..];
+            let qrow = &inputs[q.input][q.q_base + r * q.q_ld..];
             for h in 0..heads {
                 let qh = &qrow[h * head_dim..][..head_dim];
                 let scores: Vec<f64> = keys
                     .iter()
                     .map(|&(s, kb, _, _)| {
-                        let kh = &slots[s][kb + h * head_dim..][..head_dim];
+                        let kh = &inputs[s][kb + h * head_dim..][..head_dim];
                         qh.iter()
                             .zip(kh)
                             .map(|(&a, &b)| a as f64 * b as f64)
@@ -63,7 +63,7 @@ pub fn attention_cpu(
                 for d in 0..head_dim {
                     let mut acc = 0.0f64;
                     for (ki, &(s, _, vb, _)) in keys.iter().enumerate() {
-                        acc += e[ki] * slots[s][vb + h * head_dim + d] as f64;
+                        acc += e[ki] * inputs[s][vb + h * head_dim + d] as f64;
                     }
                     o[d] = if z > 0.0 { (acc / z) as f32 } else { 0.0 };
                 }

@@ -17,7 +17,7 @@ const HEAD_DIM_MULTIPLE: usize = 8;
 /// head_dim multiple of the subgroup kernel: 8 lanes x 4 dims per P V chunk
 /// (`dc = D / 32u` in `shaders/attention_subgroup.wgsl`).
 const SUBGROUP_HEAD_DIM_MULTIPLE: usize = 32;
-/// Elements per `vec4` load of an f32 / packed f16 slot (`load4`): slot
+/// Elements per `vec4` load of an f32 / packed f16 input (`load4`): input
 /// offsets must be multiples.
 const F32_PER_VEC4: usize = 4;
 const F16_PER_VEC4: usize = 8;
@@ -35,7 +35,7 @@ pub struct Params {
     inject_ld: u32,
     tel_base: u32,
     tel_step_stride: u32,
-    slot_off: [u32; 5],
+    input_off: [u32; 5],
     o_off: u32,
 }
 
@@ -54,9 +54,9 @@ impl Params {
 /// Injected K/V read by action queries for one source.
 #[derive(Debug, Clone, Copy)]
 pub struct Inject {
-    /// Sources read from slot 4 ([`super::Source::bit`]s).
+    /// Sources read from input 4 ([`super::Source::bit`]s).
     pub sources: u32,
-    /// Element base within slot 4 of the K of row 0 (V follows K at
+    /// Element base within input 4 of the K of row 0 (V follows K at
     /// `heads * head_dim`), elements between steps, elements per row.
     pub base: usize,
     pub step_stride: usize,
@@ -108,13 +108,13 @@ pub fn auto_strategy(gpu: &dyn Gpu, head_dim: usize) -> AttentionStrategy {
     }
 }
 
-/// Everything an attention launch needs. Slot 4 is the injection slot.
+/// Everything an attention launch needs. Input 4 is the injection input.
 #[derive(Debug, Clone)]
 pub struct AttentionArgs<'a> {
     pub label: &'a str,
     pub heads: usize,
     pub head_dim: usize,
-    pub slots: [Option<&'a Tensor>; 5],
+    pub inputs: [Option<&'a Tensor>; 5],
     pub out: &'a Tensor,
     pub qtiles: &'a Tensor,
     pub ktiles: &'a Tensor,
@@ -126,7 +126,7 @@ pub struct AttentionArgs<'a> {
     pub step: Option<&'a Tensor>,
     pub hide_mask: u32,
     pub inject: Option<Inject>,
-    /// K/V slots hold packed f16 (Q rows must then live in an f32 slot).
+    /// K/V inputs hold packed f16 (Q rows must then live in an f32 input).
     pub kv_f16: bool,
     pub strategy: AttentionStrategy,
 }
@@ -139,7 +139,7 @@ impl<'a> AttentionArgs<'a> {
         label: &'a str,
         heads: usize,
         head_dim: usize,
-        slots: [Option<&'a Tensor>; 5],
+        inputs: [Option<&'a Tensor>; 5],
         out: &'a Tensor,
         qtiles: &'a Tensor,
         ktiles: &'a Tensor,
@@ -149,7 +149,7 @@ impl<'a> AttentionArgs<'a> {
             label,
             heads,
             head_dim,
-            slots,
+            inputs,
             out,
             qtiles,
             ktiles,
@@ -168,10 +168,10 @@ impl<'a> AttentionArgs<'a> {
 /// [`Dispatch::rewrite_params`] when the hide mask or injection change).
 pub fn attention_params(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Params> {
     let k = format!("attention `{}`", a.label);
-    let mut slot_off = [0u32; 5];
-    for (i, s) in a.slots.iter().enumerate() {
+    let mut input_off = [0u32; 5];
+    for (i, s) in a.inputs.iter().enumerate() {
         if let Some(t) = s {
-            slot_off[i] = bind_storage(gpu, &k, &format!("slot {i}"), t)?.elem_offset;
+            input_off[i] = bind_storage(gpu, &k, &format!("input {i}"), t)?.elem_offset;
         }
     }
     let o_off = bind_storage(gpu, &k, "out", a.out)?.elem_offset;
@@ -193,24 +193,24 @@ pub fn attention_params(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Params> 
         inject_ld: a.inject.map_or(0, |i| i.ld as u32),
         tel_base: tel_base as u32,
         tel_step_stride: tel_step_stride as u32,
-        slot_off,
+        input_off,
         o_off,
     })
 }
 
-/// The dtypes of the bound slots and the vec4 alignment of their element
+/// The dtypes of the bound inputs and the vec4 alignment of their element
 /// offsets (4 for f32, 8 for packed f16 K/V).
 fn check_slots(gpu: &dyn Gpu, k: &str, a: &AttentionArgs<'_>) -> Result<()> {
     let unit = if a.kv_f16 { F16_PER_VEC4 } else { F32_PER_VEC4 };
-    for (i, s) in a.slots.iter().enumerate() {
+    for (i, s) in a.inputs.iter().enumerate() {
         if let Some(t) = s {
             let want: &[Dtype] = if a.kv_f16 && i != 4 {
                 &[Dtype::F16, Dtype::F32]
             } else {
                 &[Dtype::F32]
             };
-            t.expect_dtype(k, &format!("slot {i}"), want)?;
-            let off = bind_storage(gpu, k, &format!("slot {i}"), t)?.elem_offset as usize;
+            t.expect_dtype(k, &format!("input {i}"), want)?;
+            let off = bind_storage(gpu, k, &format!("input {i}"), t)?.elem_offset as usize;
             let u = if t.dtype == Dtype::F16 {
                 unit
             } else {
@@ -219,7 +219,7 @@ fn check_slots(gpu: &dyn Gpu, k: &str, a: &AttentionArgs<'_>) -> Result<()> {
             if off % u != 0 {
                 return Err(Error::arg(
                     k,
-                    format!("slot {i}"),
+                    format!("input {i}"),
                     format!("element offset {off} not a multiple of {u}"),
                 ));
             }
@@ -247,8 +247,8 @@ pub fn attention_gpu(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Dispatch> {
     a.qtiles.expect_dtype(&k, "qtiles", &[Dtype::U32])?;
     a.ktiles.expect_dtype(&k, "ktiles", &[Dtype::U32])?;
     a.qtiles.expect_len(&k, "qtiles", a.n_qtiles * QT)?;
-    if a.inject.is_some() && a.slots[4].is_none() {
-        return Err(Error::arg(&k, "inject", "injection needs slot 4 bound"));
+    if a.inject.is_some() && a.inputs[4].is_none() {
+        return Err(Error::arg(&k, "inject", "injection needs input 4 bound"));
     }
     if (a.telemetry.is_some() || a.inject.is_some()) && a.step.is_none() {
         return Err(Error::arg(
@@ -270,9 +270,9 @@ pub fn attention_gpu(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Dispatch> {
     let params = attention_params(gpu, a)?;
     let dummy = gpu.dummy();
     let mut bound = Vec::new();
-    for (i, s) in a.slots.iter().enumerate() {
+    for (i, s) in a.inputs.iter().enumerate() {
         bound.push(
-            s.map(|t| bind_storage(gpu, &k, &format!("slot {i}"), t))
+            s.map(|t| bind_storage(gpu, &k, &format!("input {i}"), t))
                 .transpose()?,
         );
     }

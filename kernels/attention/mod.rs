@@ -4,7 +4,7 @@
 //! Math (SPEC sections 3, 4 "Joint attention", 8): per head,
 //! `O = softmax(Q K^T / sqrt(head_dim)) V` over the keys a query may see.
 //! Queries and keys come in *segments*: rows of one stream of one sample,
-//! living in one of five buffers (*slots*: fresh fused q/k/v buffers, K/V
+//! living in one of five buffers (*inputs*: fresh fused q/k/v buffers, K/V
 //! caches, injected K/V). A query segment lists the key segments it sees
 //! ([`Visibility`], SPEC's table by default). The host splits query segments
 //! into tiles of [`BQ`] rows and key segments into tiles of at most [`BK`]
@@ -18,7 +18,7 @@
 //! heads divided by `rows * heads`.
 //!
 //! Interventions act on action query tiles only: a hide mask (bit per
-//! source) drops those key tiles; injected sources read their K/V from slot
+//! source) drops those key tiles; injected sources read their K/V from input
 //! 4 (`[rows, 2, heads*head_dim]` per step) instead of the live buffers.
 //!
 //! The module is split by role: `tiles` (streams, visibility, segments and

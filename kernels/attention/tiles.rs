@@ -49,8 +49,8 @@ impl Source {
 #[derive(Debug, Clone, PartialEq)]
 pub struct KeySeg {
     pub name: String,
-    pub slot: usize,
-    /// Element offsets (within the slot tensor) of K and V of row 0.
+    pub input: usize,
+    /// Element offsets (within the input tensor) of K and V of row 0.
     pub k_base: usize,
     pub v_base: usize,
     /// Elements between consecutive rows.
@@ -68,7 +68,7 @@ pub struct KeySeg {
 #[derive(Debug, Clone, PartialEq)]
 pub struct QuerySeg {
     pub name: String,
-    pub slot: usize,
+    pub input: usize,
     pub q_base: usize,
     pub q_ld: usize,
     pub rows: usize,
@@ -95,9 +95,9 @@ pub struct TileList {
 }
 
 impl TileList {
-    /// Split segments into tiles; validates every segment against the slot
-    /// tensors' element counts (`slot_len`) and the stream width.
-    pub fn build(segs: &[QuerySeg], width: usize, slot_len: &[usize; 5]) -> Result<TileList> {
+    /// Split segments into tiles; validates every segment against the input
+    /// tensors' element counts (`input_len`) and the stream width.
+    pub fn build(segs: &[QuerySeg], width: usize, input_len: &[usize; 5]) -> Result<TileList> {
         let mut tl = TileList::default();
         for (si, q) in segs.iter().enumerate() {
             let ctx = format!("attention segment `{}`", q.name);
@@ -109,7 +109,7 @@ impl TileList {
                 ));
             }
             check_extent(
-                &ctx, "queries", q.slot, q.q_base, q.q_ld, q.rows, width, slot_len,
+                &ctx, "queries", q.input, q.q_base, q.q_ld, q.rows, width, input_len,
             )?;
             let kv_begin = tl.ktiles.len() / KT;
             for k in &q.keys {
@@ -122,16 +122,16 @@ impl TileList {
                     ));
                 }
                 check_extent(
-                    &kctx, "keys", k.slot, k.k_base, k.ld, k.rows, width, slot_len,
+                    &kctx, "keys", k.input, k.k_base, k.ld, k.rows, width, input_len,
                 )?;
                 check_extent(
-                    &kctx, "values", k.slot, k.v_base, k.ld, k.rows, width, slot_len,
+                    &kctx, "values", k.input, k.v_base, k.ld, k.rows, width, input_len,
                 )?;
                 let mut r0 = 0;
                 while r0 < k.rows {
                     let nk = BK.min(k.rows - r0);
                     tl.ktiles.extend_from_slice(&[
-                        k.slot as u32,
+                        k.input as u32,
                         u(k.k_base + r0 * k.ld),
                         u(k.v_base + r0 * k.ld),
                         u(k.ld),
@@ -154,7 +154,7 @@ impl TileList {
                     NONE
                 };
                 tl.qtiles.extend_from_slice(&[
-                    q.slot as u32,
+                    q.input as u32,
                     u(q.q_base + r0 * q.q_ld),
                     u(q.q_ld),
                     nq as u32,
@@ -221,27 +221,27 @@ fn u(v: usize) -> u32 {
 fn check_extent(
     ctx: &str,
     what: &str,
-    slot: usize,
+    input: usize,
     base: usize,
     ld: usize,
     rows: usize,
     width: usize,
-    slot_len: &[usize; 5],
+    input_len: &[usize; 5],
 ) -> Result<()> {
-    if slot >= 5 {
-        return Err(Error::arg(ctx, "slot", format!("slot {slot} (0..=4)")));
+    if input >= 5 {
+        return Err(Error::arg(ctx, "input", format!("input {input} (0..=4)")));
     }
     if rows == 0 {
         return Ok(());
     }
     let need = base + (rows - 1) * ld + width;
-    if need > slot_len[slot] || base + rows * ld > u32::MAX as usize {
+    if need > input_len[input] || base + rows * ld > u32::MAX as usize {
         return Err(Error::arg(
             ctx,
             what,
             format!(
-                "{rows} rows at element {base} (ld {ld}) need {need} elements; slot {slot} holds {}",
-                slot_len[slot]
+                "{rows} rows at element {base} (ld {ld}) need {need} elements; input {input} holds {}",
+                input_len[input]
             ),
         ));
     }
@@ -262,13 +262,13 @@ fn check_extent(
 #[derive(Debug, Clone)]
 pub struct Stream {
     pub name: String,
-    pub slot: usize,
-    /// Element offsets of Q, K and V of sample 0, row 0 within the slot.
+    pub input: usize,
+    /// Element offsets of Q, K and V of sample 0, row 0 within the input.
     pub q_base: usize,
     pub k_base: usize,
     pub v_base: usize,
     pub ld: usize,
-    /// Rows between samples in the slot.
+    /// Rows between samples in the input.
     pub sample_rows: usize,
     /// Valid rows per sample (VL lengths vary; other streams are constant).
     pub rows: Vec<usize>,
@@ -283,9 +283,9 @@ pub struct Stream {
     pub o_ld: usize,
     /// Row of sample 0 row 0 in an injected K/V buffer for this stream.
     pub inject_row0: usize,
-    /// Queries read from elsewhere than the keys' slot: `(slot, element
+    /// Queries read from elsewhere than the keys' input: `(input, element
     /// base of sample 0 row 0, row stride)`, same rows per sample. `None`:
-    /// `slot`, `q_base`, `ld`.
+    /// `input`, `q_base`, `ld`.
     pub q_place: Option<(usize, usize, usize)>,
 }
 
@@ -376,7 +376,7 @@ pub fn joint_segments(
                     format!("no visibility entry for `{qn}`"),
                 )
             })?;
-            let (q_slot, q_base, q_ld) = q.q_place.unwrap_or((q.slot, q.q_base, q.ld));
+            let (q_input, q_base, q_ld) = q.q_place.unwrap_or((q.input, q.q_base, q.ld));
             let mut keys = Vec::new();
             for kn in keys_of {
                 let k = find(kn, "key")?;
@@ -384,7 +384,7 @@ pub fn joint_segments(
             }
             out.push(QuerySeg {
                 name: format!("{}[{b}]", q.name),
-                slot: q_slot,
+                input: q_input,
                 q_base: q_base + b * q.sample_rows * q_ld,
                 q_ld,
                 rows: q.rows[b],
@@ -405,7 +405,7 @@ fn key_runs(k: &Stream, b: usize) -> Vec<KeySeg> {
     let base_row = b * k.sample_rows;
     let seg = |r0: usize, rows: usize, source: Option<Source>| KeySeg {
         name: format!("{}[{b}]", k.name),
-        slot: k.slot,
+        input: k.input,
         k_base: k.k_base + (base_row + r0) * k.ld,
         v_base: k.v_base + (base_row + r0) * k.ld,
         ld: k.ld,

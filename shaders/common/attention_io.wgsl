@@ -1,7 +1,7 @@
 // shaders/common/attention_io.wgsl: the contract both attention kernels
 // (attention.wgsl, attention_subgroup.wgsl) share: the tile-list layout, the
 // parameter block (`attention::Params` in kernels/attention/launch.rs),
-// bindings 0..10 and the slot loaders. Each kernel declares its own
+// bindings 0..10 and the input loaders. Each kernel declares its own
 // overrides (D, KV_F16, TELEMETRY).
 
 const QT: u32 = 10u;            // u32 fields per query tile (attention::QT)
@@ -14,17 +14,17 @@ struct Params {
     n_qtiles: u32,
     scale: f32,
     hide_mask: u32,
-    inject_mask: u32,        // bit per source read from slot 4; 0 = none
-    inject_base: u32,        // element base of the injected K/V in slot 4
+    inject_mask: u32,        // bit per source read from input 4; 0 = none
+    inject_base: u32,        // element base of the injected K/V in input 4
     inject_step_stride: u32, // elements between steps of the injected K/V
     inject_ld: u32,          // elements per injected row (K then V: 2 * heads * D)
     tel_base: u32,
     tel_step_stride: u32,
-    slot_off0: u32,
-    slot_off1: u32,
-    slot_off2: u32,
-    slot_off3: u32,
-    slot_off4: u32,
+    input_off0: u32,
+    input_off1: u32,
+    input_off2: u32,
+    input_off3: u32,
+    input_off4: u32,
     o_off: u32,
 }
 
@@ -40,18 +40,18 @@ struct Params {
 @group(0) @binding(9) var<storage, read_write> tel: array<f32>;
 @group(0) @binding(10) var<storage, read> step: array<u32>;
 
-fn slot_off(slot: u32) -> u32 {
-    switch slot {
-        case 0u: { return p.slot_off0; }
-        case 1u: { return p.slot_off1; }
-        case 2u: { return p.slot_off2; }
-        case 3u: { return p.slot_off3; }
-        default: { return p.slot_off4; }
+fn input_off(input: u32) -> u32 {
+    switch input {
+        case 0u: { return p.input_off0; }
+        case 1u: { return p.input_off1; }
+        case 2u: { return p.input_off2; }
+        case 3u: { return p.input_off3; }
+        default: { return p.input_off4; }
     }
 }
 
-fn raw(slot: u32, i: u32) -> vec4<u32> {
-    switch slot {
+fn raw(input: u32, i: u32) -> vec4<u32> {
+    switch input {
         case 0u: { return s0[i]; }
         case 1u: { return s1[i]; }
         case 2u: { return s2[i]; }
@@ -60,13 +60,13 @@ fn raw(slot: u32, i: u32) -> vec4<u32> {
     }
 }
 
-// Elements e .. e+3 of a slot (e a multiple of 4), as f32.
-fn load4(slot: u32, e: u32, f16: bool) -> vec4<f32> {
-    let ea = e + slot_off(slot);
+// Elements e .. e+3 of a input (e a multiple of 4), as f32.
+fn load4(input: u32, e: u32, f16: bool) -> vec4<f32> {
+    let ea = e + input_off(input);
     if (!f16) {
-        return bitcast<vec4<f32>>(raw(slot, ea / 4u));
+        return bitcast<vec4<f32>>(raw(input, ea / 4u));
     }
-    let w = raw(slot, ea / 8u);
+    let w = raw(input, ea / 8u);
     if ((ea & 4u) == 0u) {
         return vec4(unpack2x16float(w.x), unpack2x16float(w.y));
     }

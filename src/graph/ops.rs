@@ -12,7 +12,7 @@ use ewam_kernels::elementwise::{
     axpby_gpu, copy_rows_gpu, silu_gpu, AxpbyArgs, CopyRowsArgs, SiluArgs,
 };
 use ewam_kernels::embed::{timestep_embedding_gpu, TimestepEmbeddingArgs};
-use ewam_kernels::gemm::{gemm_gpu, Activation, GemmArgs, Output, RowMap};
+use ewam_kernels::gemm::{gemm_gpu, Activation, GemmArgs, Output};
 use ewam_kernels::norm::{
     layernorm_affine_gpu, layernorm_mod_gpu, rmsnorm_gpu, Modulation as ModArgs, NormArgs,
 };
@@ -21,6 +21,7 @@ use ewam_kernels::patch::{
 };
 use ewam_kernels::reduce::{mean_rows_gpu, MeanRowsArgs};
 use ewam_kernels::rope::{qk_norm_rope_gpu, QkNormRopeArgs, Rope as RopeArgs};
+use ewam_kernels::RowMap;
 use ewam_kernels::{Dispatch, Error, Result};
 
 use super::recorder::{BufId, Val};

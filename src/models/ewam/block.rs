@@ -4,8 +4,9 @@
 //! per stream the gated output projection, (video) the text
 //! cross-attention, and the FFN with its gated residual.
 
-use ewam_kernels::gemm::{Activation, RowMap};
+use ewam_kernels::gemm::Activation;
 use ewam_kernels::Result;
+use ewam_kernels::RowMap;
 
 use super::forward::Fwd;
 use super::layout::input;

@@ -17,9 +17,10 @@
 use ewam_kernels::attention::KT;
 use ewam_kernels::attention::QT;
 use ewam_kernels::embed::freq_pieces;
-use ewam_kernels::gemm::{Activation, RowMap};
+use ewam_kernels::gemm::Activation;
 use ewam_kernels::patch::PatchGeometry;
 use ewam_kernels::rope::{rope1d_table, rope3d_table};
+use ewam_kernels::RowMap;
 use ewam_kernels::{Dtype, Result};
 
 use super::block::{self, attention_in, attention_out, linear, QkvOut, StreamRows};

@@ -10,8 +10,8 @@
 //! capacities and the K/V capture layout.
 
 use ewam_kernels::attention::{joint_segments, Source, Stream, TileList, Visibility, BK, BQ};
-use ewam_kernels::gemm::RowMap;
 use ewam_kernels::Result;
+use ewam_kernels::RowMap;
 
 use super::plan::PlanShape;
 use crate::call::KvSource;
@@ -245,7 +245,7 @@ impl JointLayout {
             };
             Stream {
                 name: name.into(),
-                slot: input,
+                input,
                 q_base,
                 k_base,
                 v_base,
@@ -325,7 +325,7 @@ impl JointLayout {
         let hd = g.hd;
         let s = |name: &str, input: usize, v_base: usize, ld: usize, rows: usize| Stream {
             name: name.into(),
-            slot: input,
+            input,
             q_base: 0,
             k_base: 0,
             v_base,

@@ -743,6 +743,33 @@ pub fn infer_gpu(
     engine.run(inputs, call)
 }
 
+/// `ewam info`'s cooperative-matrix line: the configurations the device was
+/// opened with, `off (EWAM_COOP=off; ...)` when the adapter has some but the
+/// switch keeps them off, else `none`.
+fn cooperative_line(ctx: &Context) -> String {
+    let list = |v: &[wgpu::CooperativeMatrixProperties]| {
+        v.iter()
+            .map(crate::context::describe_cooperative)
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let used = ctx.cooperative_matrices();
+    if !used.is_empty() {
+        return format!("{} (requested)", list(used));
+    }
+    let adapter = ctx.adapter();
+    if adapter
+        .features()
+        .contains(crate::context::COOPERATIVE_FEATURE)
+    {
+        let offered = adapter.cooperative_matrix_properties();
+        if !offered.is_empty() {
+            return format!("off (EWAM_COOP=off; the adapter has {})", list(&offered));
+        }
+    }
+    "none".into()
+}
+
 fn info(choice: &AdapterChoice, all: bool) -> Result<()> {
     if all {
         println!("adapters present (preference order):");
@@ -776,6 +803,7 @@ fn info(choice: &AdapterChoice, all: bool) -> Result<()> {
         .map(|(f, n)| format!("{}{}", if used.contains(*f) { "+" } else { "-" }, n))
         .collect();
     println!("features:     {} (+ requested, - absent)", names.join(" "));
+    println!("cooperative matrices: {}", cooperative_line(&ctx));
     println!(
         "subgroup size: {}..{}",
         i.subgroup_min_size, i.subgroup_max_size

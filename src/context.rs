@@ -14,6 +14,14 @@
 //! scopes and returns [`Error::Gpu`]; errors that escape a scope (e.g. in a
 //! submit from another thread) are collected by the uncaptured-error hook and
 //! reported by [`Context::check`].
+//!
+//! Cooperative matrices (tensor cores): when the adapter has wgpu's
+//! `EXPERIMENTAL_COOPERATIVE_MATRIX` (Vulkan `VK_KHR_cooperative_matrix`, e.g.
+//! Mesa 26's lavapipe under `tools/mesa-next-run`; Metal simdgroup matrices)
+//! the device is opened with it, and [`Context::cooperative_matrices`] lists
+//! the adapter's configurations (M x N x K, A/B and C component types).
+//! `EWAM_COOP=off` keeps the feature off. Adapters without it open exactly as
+//! before: same features, experimental features disabled.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -30,13 +38,20 @@ pub const OPTIONAL_FEATURES: wgpu::Features = wgpu::Features::SHADER_F16
     .union(wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS)
     .union(wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES);
 
+/// The cooperative-matrix feature, requested when the adapter has it (see
+/// [`Context::cooperative_matrices`]); its shaders also need `SHADER_F16`
+/// for f16 operands, which [`OPTIONAL_FEATURES`] already requests.
+pub const COOPERATIVE_FEATURE: wgpu::Features = wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX;
+
 /// The naga validation capabilities of a device opened with `features`
 /// (pass [`OPTIONAL_FEATURES`] for everything the engine may request), so
 /// the shader test validates exactly what a device would accept.
 ///
 /// `SHADER_F16 -> SHADER_FLOAT16`, `SUBGROUP -> SUBGROUP`,
 /// `SUBGROUP_BARRIER -> SUBGROUP_BARRIER` (not requested today: no shader uses
-/// subgroup barriers). `SHADER_FLOAT16_IN_FLOAT32` is always on: the kernels
+/// subgroup barriers), `EXPERIMENTAL_COOPERATIVE_MATRIX -> COOPERATIVE_MATRIX`
+/// (not in [`OPTIONAL_FEATURES`]: see [`COOPERATIVE_FEATURE`]).
+/// `SHADER_FLOAT16_IN_FLOAT32` is always on: the kernels
 /// decode f16 weights with `unpack2x16float`, which is core WebGPU; naga gates
 /// it behind this capability and wgpu grants it on every adapter with
 /// `DownlevelFlags::SHADER_F16_IN_F32`.
@@ -51,6 +66,10 @@ pub fn naga_capabilities(features: wgpu::Features) -> wgpu::naga::valid::Capabil
     caps.set(
         Caps::SUBGROUP_BARRIER,
         features.contains(wgpu::Features::SUBGROUP_BARRIER),
+    );
+    caps.set(
+        Caps::COOPERATIVE_MATRIX,
+        features.contains(COOPERATIVE_FEATURE),
     );
     caps
 }
@@ -72,6 +91,7 @@ pub struct Context {
     queue: wgpu::Queue,
     limits: wgpu::Limits,
     features: wgpu::Features,
+    cooperative: Vec<wgpu::CooperativeMatrixProperties>,
     modules: Mutex<HashMap<&'static str, Arc<wgpu::ShaderModule>>>,
     pipelines: Mutex<HashMap<String, Arc<wgpu::ComputePipeline>>>,
     uncaptured: Arc<Mutex<Vec<String>>>,
@@ -95,6 +115,51 @@ fn type_rank(t: wgpu::DeviceType, low_power: bool) -> u32 {
         (wgpu::DeviceType::Other, _) => 3,
         (wgpu::DeviceType::Cpu, _) => 4,
     }
+}
+
+/// Whether the engine may use cooperative matrices: `EWAM_COOP=off` (or
+/// `0`, `false`, `no`) says no; anything else, or unset, yes.
+pub fn cooperative_allowed() -> bool {
+    !matches!(
+        std::env::var("EWAM_COOP")
+            .map(|v| v.to_ascii_lowercase())
+            .as_deref(),
+        Ok("off" | "0" | "false" | "no")
+    )
+}
+
+/// The cooperative-matrix configurations to open `adapter` with: the
+/// adapter's own when it has the feature and [`cooperative_allowed`], else
+/// none (and the feature stays off).
+fn cooperative_configs(adapter: &wgpu::Adapter) -> Vec<wgpu::CooperativeMatrixProperties> {
+    if !adapter.features().contains(COOPERATIVE_FEATURE) || !cooperative_allowed() {
+        return Vec::new();
+    }
+    adapter.cooperative_matrix_properties()
+}
+
+/// One configuration as `MxNxK A*B->C`, e.g. `8x8x8 f16*f16->f32`
+/// (`saturating` appended when the adapter says so).
+pub fn describe_cooperative(p: &wgpu::CooperativeMatrixProperties) -> String {
+    let name = |t: wgpu::CooperativeScalarType| match t {
+        wgpu::CooperativeScalarType::F32 => "f32",
+        wgpu::CooperativeScalarType::F16 => "f16",
+        wgpu::CooperativeScalarType::I32 => "i32",
+        wgpu::CooperativeScalarType::U32 => "u32",
+    };
+    format!(
+        "{}x{}x{} {ab}*{ab}->{}{}",
+        p.m_size,
+        p.n_size,
+        p.k_size,
+        name(p.cr_type),
+        if p.saturating_accumulation {
+            " saturating"
+        } else {
+            ""
+        },
+        ab = name(p.ab_type),
+    )
 }
 
 /// The instance the engine uses: backends from `WGPU_BACKEND`, else primary.
@@ -188,13 +253,28 @@ impl Context {
     /// its full limits.
     pub fn from_adapter(adapter: wgpu::Adapter) -> Result<Context> {
         let info = adapter.get_info();
-        let features = adapter.features() & OPTIONAL_FEATURES;
+        let mut features = adapter.features() & OPTIONAL_FEATURES;
+        let cooperative = cooperative_configs(&adapter);
+        let experimental_features = if cooperative.is_empty() {
+            wgpu::ExperimentalFeatures::disabled()
+        } else {
+            features |= COOPERATIVE_FEATURE;
+            // SAFETY: the token only permits requesting EXPERIMENTAL_*
+            // features; the one requested is COOPERATIVE_FEATURE, and only
+            // on an adapter that reports it with configurations. Its unsafety
+            // is possible UB from bugs in wgpu's implementation when the
+            // feature is *used*: only shaders that declare
+            // `enable wgpu_cooperative_matrix;` use it (none of the engine's
+            // default kernels; the tests/coop_adapter.rs check does), naga
+            // validates them, and `EWAM_COOP=off` opens the device without it.
+            unsafe { wgpu::ExperimentalFeatures::enabled() }
+        };
         let limits = adapter.limits();
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("ewam"),
             required_features: features,
             required_limits: limits.clone(),
-            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            experimental_features,
             memory_hints: wgpu::MemoryHints::Performance,
             trace: wgpu::Trace::Off,
         }))
@@ -235,6 +315,7 @@ impl Context {
             queue,
             limits,
             features,
+            cooperative,
             modules: Mutex::new(HashMap::new()),
             pipelines: Mutex::new(HashMap::new()),
             uncaptured,
@@ -245,6 +326,15 @@ impl Context {
 
     pub fn adapter(&self) -> &wgpu::Adapter {
         &self.adapter
+    }
+
+    /// The cooperative-matrix configurations the device was opened for
+    /// (`C[M,N] = A[M,K] * B[K,N] + C`: `m_size`, `n_size`, `k_size`,
+    /// `ab_type`, `cr_type`), as the adapter reports them; empty when the
+    /// adapter has no cooperative matrices or `EWAM_COOP=off`. Non-empty
+    /// means [`COOPERATIVE_FEATURE`] is enabled on the device.
+    pub fn cooperative_matrices(&self) -> &[wgpu::CooperativeMatrixProperties] {
+        &self.cooperative
     }
 
     /// True on a software adapter (device type CPU).

@@ -3,11 +3,12 @@
 //! of shapes, head dims, batch sizes, both condition modes, cross-attention,
 //! weight dtypes, both RTC modes, interventions and telemetry; the caches
 //! against recomputation; determinism; and bad input at the plan and CLI.
+//! The `ewam` children start through [`common::command`], so under
+//! `tools/mesa-next-run` they run on the same adapter as the test.
 
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use ewam::call::{CallOptions, Intervention, Outputs};
 use ewam::flow::{Rtc, RtcMode};
@@ -47,7 +48,7 @@ fn infer_matches_every_reference_fixture() {
     let dir = files::scratch("infer_fixtures");
     for case in files::CASES {
         let out = dir.join(format!("{case}.safetensors"));
-        let mut cmd = Command::new(exe());
+        let mut cmd = common::command(exe());
         cmd.args([
             "infer",
             "--steps",
@@ -470,7 +471,7 @@ fn cli_errors_write_nothing() {
         ),
     ];
     for (what, w, i, extra, needle) in cases {
-        let st = Command::new(exe())
+        let st = common::command(exe())
             .arg("infer")
             .arg("--weights")
             .arg(&w)
@@ -659,7 +660,7 @@ fn init_inputs_feeds_infer() {
     let w = files::fixture("tiny-isolated", "model");
     let mk = |name: &str| {
         let p = dir.join(name);
-        let st = Command::new(exe())
+        let st = common::command(exe())
             .args([
                 "init-inputs",
                 "--batch",
@@ -689,7 +690,7 @@ fn init_inputs_feeds_infer() {
         "init-inputs is not deterministic"
     );
     let out = dir.join("out.safetensors");
-    let st = Command::new(exe())
+    let st = common::command(exe())
         .args(["infer", "--steps", "2", "--weights"])
         .arg(&w)
         .arg("--inputs")

@@ -48,6 +48,35 @@ pub fn skip(reason: &str) {
     let _ = writeln!(std::io::stderr(), "{line}");
 }
 
+/// Skip the calling test for want of an optional capability (cooperative
+/// matrices, ...) that the system adapter need not have: one line on stderr,
+/// also under CI, but a panic when `require` (e.g. `EWAM_REQUIRE_COOP`) is
+/// `1` or `true`, for the CI step that runs on an adapter that has it.
+pub fn skip_unless_required(require: &str, reason: &str) {
+    let line = format!("skipping {}: {reason}", test_name());
+    if let Ok(v) = std::env::var(require) {
+        if v == "1" || v == "true" {
+            panic!("{require}={v}: {line}");
+        }
+    }
+    let _ = writeln!(std::io::stderr(), "{line}");
+}
+
+/// A command for `program` (the `ewam` binary, ...) that starts the way this
+/// test binary did: through `tools/mesa-next-run` when it runs under it (the
+/// runner exports `EWAM_RUNNER`; a child started with the system loader could
+/// not load its lavapipe), else directly.
+pub fn command(program: impl AsRef<std::ffi::OsStr>) -> std::process::Command {
+    match std::env::var_os("EWAM_RUNNER").filter(|r| !r.is_empty()) {
+        Some(runner) => {
+            let mut c = std::process::Command::new(runner);
+            c.arg(program);
+            c
+        }
+        None => std::process::Command::new(program),
+    }
+}
+
 /// The running test's name: libtest names each test's thread after it.
 fn test_name() -> String {
     match std::thread::current().name() {

@@ -20,7 +20,7 @@
 //!   `W [B, chunk]` from [`rtc_soft_mask`], computed on the host.
 
 use crate::error::{Error, Result};
-use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey};
+use crate::gpu::{self, bind_storage, Bound, Dispatch, Family, Gpu, Launch, PipelineKey};
 use crate::shaders;
 use crate::tensor::{u32_of, Dtype, Tensor};
 use crate::tolerance::Tolerance;
@@ -118,134 +118,21 @@ pub(crate) const PARAMS_SIZE: usize = std::mem::size_of::<Params>();
 pub fn flow_step_gpu(gpu: &dyn Gpu, a: &FlowStepArgs<'_>) -> Result<Dispatch> {
     let kname = format!("flow_step `{}`", a.label);
     let k_ = kname.as_str();
-    for (name, t) in [
-        ("x_video", a.x_video),
-        ("v_video", a.v_video),
-        ("x_action", a.x_action),
-        ("v_action", a.v_action),
-        ("sigmas", a.sigmas),
-    ] {
-        t.expect_dtype(k_, name, &[Dtype::F32])?;
-    }
-    let n_v = a.x_video.numel();
-    if a.v_video.numel() != n_v {
-        return Err(Error::shape(
-            k_,
-            "v_video",
-            format!("{:?} ({n_v} elements, as x_video)", a.x_video.shape),
-            &a.v_video.shape,
-        ));
-    }
-    if a.batch == 0 || a.chunk == 0 || a.action_dim == 0 {
-        return Err(Error::arg(
-            k_,
-            "batch, chunk, action_dim",
-            "must all be > 0",
-        ));
-    }
-    let n_a = a.batch * a.chunk * a.action_dim;
-    let want_a = format!("[{}, {}, {}]", a.batch, a.chunk, a.action_dim);
-    for (name, t) in [("x_action", a.x_action), ("v_action", a.v_action)] {
-        if t.numel() != n_a {
-            return Err(Error::shape(k_, name, want_a.clone(), &t.shape));
-        }
-    }
-    a.sigmas.expect_len(k_, "sigmas", 4)?;
+    let (n_v, n_a) = check_flows(k_, a)?;
     let mut read = vec![
         ("v_video", a.v_video),
         ("v_action", a.v_action),
         ("sigmas", a.sigmas),
     ];
-    let (mode, beta) = match a.rtc {
-        Rtc::None => (0u32, 0.0f32),
-        Rtc::Inpaint { delay, prefix } => {
-            delay.expect_dtype(k_, "rtc.delay", &[Dtype::U32])?;
-            delay.expect_len(k_, "rtc.delay", a.batch)?;
-            prefix.expect_dtype(k_, "rtc.prefix", &[Dtype::F32])?;
-            if prefix.numel() != n_a {
-                return Err(Error::shape(
-                    k_,
-                    "rtc.prefix",
-                    want_a.clone(),
-                    &prefix.shape,
-                ));
-            }
-            read.push(("rtc.delay", delay));
-            read.push(("rtc.prefix", prefix));
-            (1, 0.0)
-        }
-        Rtc::Guided {
-            weights,
-            prefix,
-            beta,
-        } => {
-            weights.expect_dtype(k_, "rtc.weights", &[Dtype::F32])?;
-            if weights.numel() != a.batch * a.chunk {
-                return Err(Error::shape(
-                    k_,
-                    "rtc.weights",
-                    format!("[{}, {}]", a.batch, a.chunk),
-                    &weights.shape,
-                ));
-            }
-            prefix.expect_dtype(k_, "rtc.prefix", &[Dtype::F32])?;
-            if prefix.numel() != n_a {
-                return Err(Error::shape(
-                    k_,
-                    "rtc.prefix",
-                    want_a.clone(),
-                    &prefix.shape,
-                ));
-            }
-            if !(beta.is_finite() && beta >= 0.0) {
-                return Err(Error::arg(
-                    k_,
-                    "rtc.beta",
-                    format!("{beta} is not a finite non-negative number"),
-                ));
-            }
-            read.push(("rtc.weights", weights));
-            read.push(("rtc.prefix", prefix));
-            (2, beta)
-        }
-    };
-    gpu::check_no_alias(
-        k_,
-        &[("x_video", a.x_video), ("x_action", a.x_action)],
-        &read,
-    )?;
-    if std::sync::Arc::ptr_eq(&a.x_video.buffer, &a.x_action.buffer) {
-        let (v0, v1) = (a.x_video.offset, a.x_video.offset + 4 * n_v as u64);
-        let (a0, a1) = (a.x_action.offset, a.x_action.offset + 4 * n_a as u64);
-        if n_v > 0 && v0 < a1 && a0 < v1 {
-            return Err(Error::arg(
-                k_,
-                "x_action",
-                "overlaps `x_video` in their shared buffer",
-            ));
-        }
-    }
+    let (mode, beta) = check_rtc(k_, a, n_a, &mut read)?;
+    check_written(k_, a, n_v, n_a, &read)?;
 
     let xvb = bind_storage(gpu, k_, "x_video", a.x_video)?;
     let vvb = bind_storage(gpu, k_, "v_video", a.v_video)?;
     let xab = bind_storage(gpu, k_, "x_action", a.x_action)?;
     let vab = bind_storage(gpu, k_, "v_action", a.v_action)?;
     let sb = bind_storage(gpu, k_, "sigmas", a.sigmas)?;
-    let (db, yb, wb) = match a.rtc {
-        Rtc::None => (None, None, None),
-        Rtc::Inpaint { delay, prefix } => (
-            Some(bind_storage(gpu, k_, "rtc.delay", delay)?),
-            Some(bind_storage(gpu, k_, "rtc.prefix", prefix)?),
-            None,
-        ),
-        Rtc::Guided {
-            weights, prefix, ..
-        } => (
-            None,
-            Some(bind_storage(gpu, k_, "rtc.prefix", prefix)?),
-            Some(bind_storage(gpu, k_, "rtc.weights", weights)?),
-        ),
-    };
+    let (db, yb, wb) = bind_rtc(gpu, k_, a.rtc)?;
     let total = n_v + n_a;
     let params = Params {
         n_v: u32_of(k_, "x_video", n_v)?,
@@ -292,6 +179,163 @@ pub fn flow_step_gpu(gpu: &dyn Gpu, a: &FlowStepArgs<'_>) -> Result<Dispatch> {
             ],
         },
     )
+}
+
+/// The action chunk's shape in errors: `[batch, chunk, action_dim]`.
+fn action_shape(a: &FlowStepArgs<'_>) -> String {
+    format!("[{}, {}, {}]", a.batch, a.chunk, a.action_dim)
+}
+
+/// Check the dtypes and sizes of both flows and the sigmas; returns the
+/// element counts `(n_v, n_a)` of the video and action flows.
+fn check_flows(k_: &str, a: &FlowStepArgs<'_>) -> Result<(usize, usize)> {
+    for (name, t) in [
+        ("x_video", a.x_video),
+        ("v_video", a.v_video),
+        ("x_action", a.x_action),
+        ("v_action", a.v_action),
+        ("sigmas", a.sigmas),
+    ] {
+        t.expect_dtype(k_, name, &[Dtype::F32])?;
+    }
+    let n_v = a.x_video.numel();
+    if a.v_video.numel() != n_v {
+        return Err(Error::shape(
+            k_,
+            "v_video",
+            format!("{:?} ({n_v} elements, as x_video)", a.x_video.shape),
+            &a.v_video.shape,
+        ));
+    }
+    if a.batch == 0 || a.chunk == 0 || a.action_dim == 0 {
+        return Err(Error::arg(
+            k_,
+            "batch, chunk, action_dim",
+            "must all be > 0",
+        ));
+    }
+    let n_a = a.batch * a.chunk * a.action_dim;
+    let want_a = action_shape(a);
+    for (name, t) in [("x_action", a.x_action), ("v_action", a.v_action)] {
+        if t.numel() != n_a {
+            return Err(Error::shape(k_, name, want_a.clone(), &t.shape));
+        }
+    }
+    a.sigmas.expect_len(k_, "sigmas", 4)?;
+    Ok((n_v, n_a))
+}
+
+/// Check the RTC tensors (adding them to `read`); returns the shader's
+/// `MODE` (0 none, 1 inpaint, 2 guided) and the guidance cap `beta`.
+fn check_rtc<'t>(
+    k_: &str,
+    a: &FlowStepArgs<'t>,
+    n_a: usize,
+    read: &mut Vec<(&'static str, &'t Tensor)>,
+) -> Result<(u32, f32)> {
+    match a.rtc {
+        Rtc::None => Ok((0u32, 0.0f32)),
+        Rtc::Inpaint { delay, prefix } => {
+            delay.expect_dtype(k_, "rtc.delay", &[Dtype::U32])?;
+            delay.expect_len(k_, "rtc.delay", a.batch)?;
+            check_prefix(k_, a, prefix, n_a)?;
+            read.push(("rtc.delay", delay));
+            read.push(("rtc.prefix", prefix));
+            Ok((1, 0.0))
+        }
+        Rtc::Guided {
+            weights,
+            prefix,
+            beta,
+        } => {
+            weights.expect_dtype(k_, "rtc.weights", &[Dtype::F32])?;
+            if weights.numel() != a.batch * a.chunk {
+                return Err(Error::shape(
+                    k_,
+                    "rtc.weights",
+                    format!("[{}, {}]", a.batch, a.chunk),
+                    &weights.shape,
+                ));
+            }
+            check_prefix(k_, a, prefix, n_a)?;
+            if !(beta.is_finite() && beta >= 0.0) {
+                return Err(Error::arg(
+                    k_,
+                    "rtc.beta",
+                    format!("{beta} is not a finite non-negative number"),
+                ));
+            }
+            read.push(("rtc.weights", weights));
+            read.push(("rtc.prefix", prefix));
+            Ok((2, beta))
+        }
+    }
+}
+
+/// Check the RTC prefix: f32 with the action chunk's `n_a` elements.
+fn check_prefix(k_: &str, a: &FlowStepArgs<'_>, prefix: &Tensor, n_a: usize) -> Result<()> {
+    prefix.expect_dtype(k_, "rtc.prefix", &[Dtype::F32])?;
+    if prefix.numel() != n_a {
+        return Err(Error::shape(
+            k_,
+            "rtc.prefix",
+            action_shape(a),
+            &prefix.shape,
+        ));
+    }
+    Ok(())
+}
+
+/// Check that the two flows written in place alias none of the tensors in
+/// `read` and do not overlap each other.
+fn check_written(
+    k_: &str,
+    a: &FlowStepArgs<'_>,
+    n_v: usize,
+    n_a: usize,
+    read: &[(&str, &Tensor)],
+) -> Result<()> {
+    gpu::check_no_alias(
+        k_,
+        &[("x_video", a.x_video), ("x_action", a.x_action)],
+        read,
+    )?;
+    if std::sync::Arc::ptr_eq(&a.x_video.buffer, &a.x_action.buffer) {
+        let (v0, v1) = (a.x_video.offset, a.x_video.offset + 4 * n_v as u64);
+        let (a0, a1) = (a.x_action.offset, a.x_action.offset + 4 * n_a as u64);
+        if n_v > 0 && v0 < a1 && a0 < v1 {
+            return Err(Error::arg(
+                k_,
+                "x_action",
+                "overlaps `x_video` in their shared buffer",
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Bind the RTC tensors: `(delay, prefix, weights)`, each where the mode
+/// has it.
+fn bind_rtc(
+    gpu: &dyn Gpu,
+    k_: &str,
+    rtc: Rtc<'_>,
+) -> Result<(Option<Bound>, Option<Bound>, Option<Bound>)> {
+    Ok(match rtc {
+        Rtc::None => (None, None, None),
+        Rtc::Inpaint { delay, prefix } => (
+            Some(bind_storage(gpu, k_, "rtc.delay", delay)?),
+            Some(bind_storage(gpu, k_, "rtc.prefix", prefix)?),
+            None,
+        ),
+        Rtc::Guided {
+            weights, prefix, ..
+        } => (
+            None,
+            Some(bind_storage(gpu, k_, "rtc.prefix", prefix)?),
+            Some(bind_storage(gpu, k_, "rtc.weights", weights)?),
+        ),
+    })
 }
 
 /// The guidance weight `min(beta, ((1 - s)^2 + s^2) / ((1 - s) s))`, `beta`

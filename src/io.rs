@@ -300,6 +300,211 @@ impl Checker<'_> {
         self.shape(name, a, want, meaning)?;
         Ok(v)
     }
+
+    /// Reject arrays that are not inputs (the first such, in name order).
+    fn input_names(&self, arrays: &Arrays) -> Result<()> {
+        for name in arrays.keys() {
+            if !INPUT_NAMES.contains(&name.as_str()) {
+                return Err(self.err(
+                    name,
+                    format!("not an input array; expected {}", INPUT_NAMES.join(", ")),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The array `name`, which must be given.
+    fn required<'b>(&self, arrays: &'b Arrays, name: &str) -> Result<&'b Array> {
+        arrays
+            .get(name)
+            .ok_or_else(|| self.err(name, "missing (a required input)"))
+    }
+}
+
+/// `vl.hidden`, which fixes B and N: `(B, N, [B, source_layers, N, vl.dim])`.
+fn resolve_vl_hidden(
+    ck: &Checker,
+    cfg: &Config,
+    arrays: &Arrays,
+) -> Result<(usize, usize, Vec<f32>)> {
+    let hidden = ck.required(arrays, "vl.hidden")?;
+    if hidden.shape.len() != 4 || hidden.shape[0] == 0 || hidden.shape[2] == 0 {
+        return Err(ck.err(
+            "vl.hidden",
+            format!(
+                "shape {:?}, expected [B >= 1, source_layers = {}, N >= 1, vl.dim = {}]",
+                hidden.shape, cfg.vl.source_layers, cfg.vl.dim
+            ),
+        ));
+    }
+    let b = hidden.shape[0];
+    let n = hidden.shape[2];
+    let vl_hidden = ck
+        .f32(
+            "vl.hidden",
+            hidden,
+            &[b, cfg.vl.source_layers, n, cfg.vl.dim],
+            "B, source_layers, N, vl.dim",
+        )?
+        .to_vec();
+    Ok((b, n, vl_hidden))
+}
+
+/// `vl.lengths` `[B]`, each in `1..=N` (all N when not given).
+fn resolve_vl_lengths(ck: &Checker, arrays: &Arrays, b: usize, n: usize) -> Result<Vec<usize>> {
+    match arrays.get("vl.lengths") {
+        None => Ok(vec![n; b]),
+        Some(arr) => {
+            let l = ck.i32("vl.lengths", arr, &[b], "B")?;
+            if let Some((i, &x)) = l.iter().enumerate().find(|(_, &x)| x < 1 || x as usize > n) {
+                return Err(ck.err(
+                    "vl.lengths",
+                    format!("sample {i} has length {x}, outside 1..={n} (N, the VL tokens of vl.hidden)"),
+                ));
+            }
+            Ok(l.iter().map(|&x| x as usize).collect())
+        }
+    }
+}
+
+/// `vl.image_mask` `[B, N]` of 0s and 1s (all text when not given).
+fn resolve_vl_image_mask(ck: &Checker, arrays: &Arrays, b: usize, n: usize) -> Result<Vec<u8>> {
+    match arrays.get("vl.image_mask") {
+        None => Ok(vec![0; b * n]),
+        Some(arr) => {
+            let m = ck.u8("vl.image_mask", arr, &[b, n], "B, N")?;
+            if let Some(i) = m.iter().position(|&x| x > 1) {
+                return Err(ck.err(
+                    "vl.image_mask",
+                    format!(
+                        "value {} at flat index {i}; the mask holds 0 (text) or 1 (image)",
+                        m[i]
+                    ),
+                ));
+            }
+            Ok(m.to_vec())
+        }
+    }
+}
+
+/// `(video.noise, action.noise)`: the arrays given, the rest from `seed`
+/// ([`seeded_noise`], drawn only when one is missing).
+fn resolve_noise(
+    ck: &Checker,
+    cfg: &Config,
+    arrays: &Arrays,
+    b: usize,
+    seed: u64,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    let v = &cfg.video;
+    let a = &cfg.action;
+    let (c, h, w) = (v.latent_channels, v.latent_height, v.latent_width);
+    let given_video = match arrays.get("video.noise") {
+        None => None,
+        Some(arr) => Some(
+            ck.f32(
+                "video.noise",
+                arr,
+                &[b, c, v.future_frames, h, w],
+                "B, C, future_frames, H, W",
+            )?
+            .to_vec(),
+        ),
+    };
+    let given_action = match arrays.get("action.noise") {
+        None => None,
+        Some(arr) => Some(
+            ck.f32(
+                "action.noise",
+                arr,
+                &[b, a.chunk, a.action_dim],
+                "B, chunk, action_dim",
+            )?
+            .to_vec(),
+        ),
+    };
+    Ok(match (given_video, given_action) {
+        (Some(vn), Some(an)) => (vn, an),
+        (gv, ga) => {
+            let (sv, sa) = seeded_noise(cfg, b, seed);
+            (gv.unwrap_or(sv), ga.unwrap_or(sa))
+        }
+    })
+}
+
+/// `text.context`, required iff the model has cross-attention: `(Lt,
+/// [B, Lt, text_dim])`, `(0, [])` without cross-attention.
+fn resolve_text(
+    ck: &Checker,
+    cfg: &Config,
+    arrays: &Arrays,
+    b: usize,
+) -> Result<(usize, Vec<f32>)> {
+    let v = &cfg.video;
+    match (v.cross_attn, arrays.get("text.context")) {
+        (false, None) => Ok((0, Vec::new())),
+        (false, Some(_)) => Err(ck.err(
+            "text.context",
+            "given, but the model has no cross-attention (video.cross_attn = false)",
+        )),
+        (true, None) => Err(ck.err(
+            "text.context",
+            "missing (required: the model has video.cross_attn = true)",
+        )),
+        (true, Some(arr)) => {
+            if arr.shape.len() != 3 || arr.shape[1] == 0 {
+                return Err(ck.err(
+                    "text.context",
+                    format!(
+                        "shape {:?}, expected [B = {b}, Lt >= 1, text_dim = {}]",
+                        arr.shape, v.text_dim
+                    ),
+                ));
+            }
+            let lt = arr.shape[1];
+            let t = ck.f32("text.context", arr, &[b, lt, v.text_dim], "B, Lt, text_dim")?;
+            Ok((lt, t.to_vec()))
+        }
+    }
+}
+
+/// `rtc.prefix` and `rtc.delay`, both or neither; each delay in `0..=chunk`.
+fn resolve_rtc(ck: &Checker, cfg: &Config, arrays: &Arrays, b: usize) -> Result<Option<RtcInputs>> {
+    let a = &cfg.action;
+    match (arrays.get("rtc.prefix"), arrays.get("rtc.delay")) {
+        (None, None) => Ok(None),
+        (Some(_), None) => Err(ck.err("rtc.delay", "missing (rtc.prefix is given)")),
+        (None, Some(_)) => Err(ck.err("rtc.prefix", "missing (rtc.delay is given)")),
+        (Some(p), Some(d)) => {
+            let prefix = ck
+                .f32(
+                    "rtc.prefix",
+                    p,
+                    &[b, a.chunk, a.action_dim],
+                    "B, chunk, action_dim",
+                )?
+                .to_vec();
+            let d = ck.i32("rtc.delay", d, &[b], "B")?;
+            if let Some((i, &x)) = d
+                .iter()
+                .enumerate()
+                .find(|(_, &x)| x < 0 || x as usize > a.chunk)
+            {
+                return Err(ck.err(
+                    "rtc.delay",
+                    format!(
+                        "sample {i} has delay {x}, outside 0..={} (action.chunk)",
+                        a.chunk
+                    ),
+                ));
+            }
+            Ok(Some(RtcInputs {
+                prefix,
+                delay: d.iter().map(|&x| x as usize).collect(),
+            }))
+        }
+    }
 }
 
 impl Inputs {
@@ -313,184 +518,32 @@ impl Inputs {
     /// Check and resolve named arrays (`file` names their origin in errors).
     pub fn from_arrays(cfg: &Config, arrays: &Arrays, seed: u64, file: &str) -> Result<Inputs> {
         let ck = Checker { file };
-        for name in arrays.keys() {
-            if !INPUT_NAMES.contains(&name.as_str()) {
-                return Err(ck.err(
-                    name,
-                    format!("not an input array; expected {}", INPUT_NAMES.join(", ")),
-                ));
-            }
-        }
+        ck.input_names(arrays)?;
         let v = &cfg.video;
         let a = &cfg.action;
-        let get = |name: &str| arrays.get(name);
-        let required =
-            |name: &str| get(name).ok_or_else(|| ck.err(name, "missing (a required input)"));
 
-        // vl.hidden fixes B and N.
-        let hidden = required("vl.hidden")?;
-        if hidden.shape.len() != 4 || hidden.shape[0] == 0 || hidden.shape[2] == 0 {
-            return Err(ck.err(
-                "vl.hidden",
-                format!(
-                    "shape {:?}, expected [B >= 1, source_layers = {}, N >= 1, vl.dim = {}]",
-                    hidden.shape, cfg.vl.source_layers, cfg.vl.dim
-                ),
-            ));
-        }
-        let b = hidden.shape[0];
-        let n = hidden.shape[2];
-        let vl_hidden = ck
-            .f32(
-                "vl.hidden",
-                hidden,
-                &[b, cfg.vl.source_layers, n, cfg.vl.dim],
-                "B, source_layers, N, vl.dim",
-            )?
-            .to_vec();
-
-        let vl_lengths = match get("vl.lengths") {
-            None => vec![n; b],
-            Some(arr) => {
-                let l = ck.i32("vl.lengths", arr, &[b], "B")?;
-                if let Some((i, &x)) = l.iter().enumerate().find(|(_, &x)| x < 1 || x as usize > n)
-                {
-                    return Err(ck.err(
-                        "vl.lengths",
-                        format!("sample {i} has length {x}, outside 1..={n} (N, the VL tokens of vl.hidden)"),
-                    ));
-                }
-                l.iter().map(|&x| x as usize).collect()
-            }
-        };
-        let vl_image_mask = match get("vl.image_mask") {
-            None => vec![0; b * n],
-            Some(arr) => {
-                let m = ck.u8("vl.image_mask", arr, &[b, n], "B, N")?;
-                if let Some(i) = m.iter().position(|&x| x > 1) {
-                    return Err(ck.err(
-                        "vl.image_mask",
-                        format!(
-                            "value {} at flat index {i}; the mask holds 0 (text) or 1 (image)",
-                            m[i]
-                        ),
-                    ));
-                }
-                m.to_vec()
-            }
-        };
+        let (b, n, vl_hidden) = resolve_vl_hidden(&ck, cfg, arrays)?;
+        let vl_lengths = resolve_vl_lengths(&ck, arrays, b, n)?;
+        let vl_image_mask = resolve_vl_image_mask(&ck, arrays, b, n)?;
 
         let (c, h, w) = (v.latent_channels, v.latent_height, v.latent_width);
         let cond_latent = ck
             .f32(
                 "video.cond_latent",
-                required("video.cond_latent")?,
+                ck.required(arrays, "video.cond_latent")?,
                 &[b, c, v.cond_frames, h, w],
                 "B, C, cond_frames, H, W",
             )?
             .to_vec();
-        let state = match get("action.state") {
+        let state = match arrays.get("action.state") {
             None => vec![0.0; b * a.state_dim],
             Some(arr) => ck
                 .f32("action.state", arr, &[b, a.state_dim], "B, state_dim")?
                 .to_vec(),
         };
-
-        let given_video = match get("video.noise") {
-            None => None,
-            Some(arr) => Some(
-                ck.f32(
-                    "video.noise",
-                    arr,
-                    &[b, c, v.future_frames, h, w],
-                    "B, C, future_frames, H, W",
-                )?
-                .to_vec(),
-            ),
-        };
-        let given_action = match get("action.noise") {
-            None => None,
-            Some(arr) => Some(
-                ck.f32(
-                    "action.noise",
-                    arr,
-                    &[b, a.chunk, a.action_dim],
-                    "B, chunk, action_dim",
-                )?
-                .to_vec(),
-            ),
-        };
-        let (video_noise, action_noise) = match (given_video, given_action) {
-            (Some(vn), Some(an)) => (vn, an),
-            (gv, ga) => {
-                let (sv, sa) = seeded_noise(cfg, b, seed);
-                (gv.unwrap_or(sv), ga.unwrap_or(sa))
-            }
-        };
-
-        let (text_len, text_context) = match (v.cross_attn, get("text.context")) {
-            (false, None) => (0, Vec::new()),
-            (false, Some(_)) => {
-                return Err(ck.err(
-                    "text.context",
-                    "given, but the model has no cross-attention (video.cross_attn = false)",
-                ))
-            }
-            (true, None) => {
-                return Err(ck.err(
-                    "text.context",
-                    "missing (required: the model has video.cross_attn = true)",
-                ))
-            }
-            (true, Some(arr)) => {
-                if arr.shape.len() != 3 || arr.shape[1] == 0 {
-                    return Err(ck.err(
-                        "text.context",
-                        format!(
-                            "shape {:?}, expected [B = {b}, Lt >= 1, text_dim = {}]",
-                            arr.shape, v.text_dim
-                        ),
-                    ));
-                }
-                let lt = arr.shape[1];
-                let t = ck.f32("text.context", arr, &[b, lt, v.text_dim], "B, Lt, text_dim")?;
-                (lt, t.to_vec())
-            }
-        };
-
-        let rtc = match (get("rtc.prefix"), get("rtc.delay")) {
-            (None, None) => None,
-            (Some(_), None) => return Err(ck.err("rtc.delay", "missing (rtc.prefix is given)")),
-            (None, Some(_)) => return Err(ck.err("rtc.prefix", "missing (rtc.delay is given)")),
-            (Some(p), Some(d)) => {
-                let prefix = ck
-                    .f32(
-                        "rtc.prefix",
-                        p,
-                        &[b, a.chunk, a.action_dim],
-                        "B, chunk, action_dim",
-                    )?
-                    .to_vec();
-                let d = ck.i32("rtc.delay", d, &[b], "B")?;
-                if let Some((i, &x)) = d
-                    .iter()
-                    .enumerate()
-                    .find(|(_, &x)| x < 0 || x as usize > a.chunk)
-                {
-                    return Err(ck.err(
-                        "rtc.delay",
-                        format!(
-                            "sample {i} has delay {x}, outside 0..={} (action.chunk)",
-                            a.chunk
-                        ),
-                    ));
-                }
-                Some(RtcInputs {
-                    prefix,
-                    delay: d.iter().map(|&x| x as usize).collect(),
-                })
-            }
-        };
+        let (video_noise, action_noise) = resolve_noise(&ck, cfg, arrays, b, seed)?;
+        let (text_len, text_context) = resolve_text(&ck, cfg, arrays, b)?;
+        let rtc = resolve_rtc(&ck, cfg, arrays, b)?;
 
         Ok(Inputs {
             batch: b,

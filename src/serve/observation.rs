@@ -71,24 +71,87 @@ pub struct Request {
 /// Parse and check one observation message.
 pub fn parse(cfg: &Config, limits: &Limits, bytes: &[u8]) -> Result<Request, FieldError> {
     let fields = decode_observation(bytes)?;
-    for (name, _) in &fields {
-        if !KEYS.iter().any(|(k, _)| k == name) {
-            let keys: Vec<&str> = KEYS.iter().map(|(k, _)| *k).collect();
-            return Err(FieldError::field(
-                name,
-                format!("not an observation key; expected {}", keys.join(", ")),
-            ));
+    let fields = Fields(&fields);
+    fields.check_keys()?;
+    let vl = vl_fields(cfg, limits, &fields)?;
+    let streams = stream_fields(cfg, &fields)?;
+    let text = text_field(cfg, limits, &fields)?;
+    let rtc = rtc_fields(cfg, limits, &fields)?;
+    let seed = match fields.get("seed") {
+        None => 0,
+        Some(f) => int_scalar("seed", f, 0..=u64::MAX as i128, "the noise seed")? as u64,
+    };
+
+    let key = GroupKey {
+        text_len: text.as_ref().map_or(0, |t| t.0),
+        rtc: rtc.is_some(),
+    };
+    let arrays = batch_arrays(cfg, limits.vl_tokens, vl, streams, text, rtc);
+    let inputs = Inputs::from_arrays(cfg, &arrays, seed, "observation").map_err(|e| match e {
+        Error::Tensor { name, message, .. } => FieldError::field(&name.replace('.', "/"), message),
+        other => FieldError::message(other.to_string()),
+    })?;
+    Ok(Request { inputs, key })
+}
+
+/// The decoded fields of one message, looked up by key.
+struct Fields<'f, 'a>(&'f [(String, Field<'a>)]);
+
+impl<'f, 'a> Fields<'f, 'a> {
+    /// Reject a key that is not in [`KEYS`] (the first such, in message order).
+    fn check_keys(&self) -> Result<(), FieldError> {
+        for (name, _) in self.0 {
+            if !KEYS.iter().any(|(k, _)| k == name) {
+                let keys: Vec<&str> = KEYS.iter().map(|(k, _)| *k).collect();
+                return Err(FieldError::field(
+                    name,
+                    format!("not an observation key; expected {}", keys.join(", ")),
+                ));
+            }
         }
+        Ok(())
     }
-    let get = |name: &str| fields.iter().find(|(n, _)| n == name).map(|(_, f)| f);
-    let required =
-        |name: &str| get(name).ok_or_else(|| FieldError::field(name, "missing (a required input)"));
-    let v = &cfg.video;
-    let a = &cfg.action;
+
+    fn get(&self, name: &str) -> Option<&'f Field<'a>> {
+        self.0.iter().find(|(n, _)| n == name).map(|(_, f)| f)
+    }
+
+    fn required(&self, name: &str) -> Result<&'f Field<'a>, FieldError> {
+        self.get(name)
+            .ok_or_else(|| FieldError::field(name, "missing (a required input)"))
+    }
+
+    /// An optional float array of exactly `shape`.
+    fn optional_f32(
+        &self,
+        name: &str,
+        shape: &[usize],
+        meaning: &str,
+    ) -> Result<Option<Vec<f32>>, FieldError> {
+        self.get(name)
+            .map(|f| f32_array(name, f, shape, meaning))
+            .transpose()
+    }
+}
+
+/// The VL fields of one observation, before padding.
+struct VlFields {
+    /// n: the rows of `vl/hidden`, at most the plan's VL tokens.
+    n: usize,
+    /// `[source_layers, n, vl.dim]`
+    hidden: Vec<f32>,
+    /// `vl/lengths` (n when not given).
+    length: usize,
+    /// `[n]` (all text when not given).
+    mask: Vec<u8>,
+}
+
+/// Check `vl/hidden` (which fixes n), `vl/lengths` and `vl/image_mask`.
+fn vl_fields(cfg: &Config, limits: &Limits, fields: &Fields) -> Result<VlFields, FieldError> {
     let (s_l, dvl, np) = (cfg.vl.source_layers, cfg.vl.dim, limits.vl_tokens);
 
     // vl/hidden fixes n, the sample's VL rows.
-    let hidden = required("vl/hidden")?;
+    let hidden = fields.required("vl/hidden")?;
     let n = match hidden {
         Field::Array(arr) if arr.shape.len() == 3 && arr.shape[0] == s_l && arr.shape[2] == dvl => {
             arr.shape[1]
@@ -106,7 +169,7 @@ pub fn parse(cfg: &Config, limits: &Limits, bytes: &[u8]) -> Result<Request, Fie
     }
     let hidden = f32_array("vl/hidden", hidden, &[s_l, n.max(1), dvl], &meaning)?;
 
-    let length = match get("vl/lengths") {
+    let length = match fields.get("vl/lengths") {
         None => n,
         Some(f) => int_scalar(
             "vl/lengths",
@@ -115,49 +178,79 @@ pub fn parse(cfg: &Config, limits: &Limits, bytes: &[u8]) -> Result<Request, Fie
             &format!("valid VL tokens, at most the n = {n} rows of vl/hidden"),
         )? as usize,
     };
-    let mask = match get("vl/image_mask") {
+    let mask = match fields.get("vl/image_mask") {
         None => vec![0u8; n],
         Some(f) => mask_array("vl/image_mask", f, &[n], "n, the VL tokens of vl/hidden")?,
     };
+    Ok(VlFields {
+        n,
+        hidden,
+        length,
+        mask,
+    })
+}
+
+/// The video and action streams' own fields of one observation.
+struct StreamFields {
+    /// `[C, cond_frames, H, W]`
+    cond: Vec<f32>,
+    /// `[state_dim]`
+    state: Option<Vec<f32>>,
+    /// `[C, future_frames, H, W]`
+    video_noise: Option<Vec<f32>>,
+    /// `[chunk, action_dim]`
+    action_noise: Option<Vec<f32>>,
+}
+
+/// Check `video/cond_latent`, `action/state`, `video/noise` and `action/noise`.
+fn stream_fields(cfg: &Config, fields: &Fields) -> Result<StreamFields, FieldError> {
+    let v = &cfg.video;
+    let a = &cfg.action;
     let (c, h, w) = (v.latent_channels, v.latent_height, v.latent_width);
     let cond = f32_array(
         "video/cond_latent",
-        required("video/cond_latent")?,
+        fields.required("video/cond_latent")?,
         &[c, v.cond_frames, h, w],
         "C, cond_frames, H, W",
     )?;
-    let optional =
-        |name: &str, shape: &[usize], meaning: &str| -> Result<Option<Vec<f32>>, FieldError> {
-            get(name)
-                .map(|f| f32_array(name, f, shape, meaning))
-                .transpose()
-        };
-    let state = optional("action/state", &[a.state_dim], "state_dim")?;
-    let video_noise = optional(
+    let state = fields.optional_f32("action/state", &[a.state_dim], "state_dim")?;
+    let video_noise = fields.optional_f32(
         "video/noise",
         &[c, v.future_frames, h, w],
         "C, future_frames, H, W",
     )?;
-    let action_noise = optional(
+    let action_noise = fields.optional_f32(
         "action/noise",
         &[a.chunk, a.action_dim],
         "chunk, action_dim",
     )?;
+    Ok(StreamFields {
+        cond,
+        state,
+        video_noise,
+        action_noise,
+    })
+}
 
-    let text = match (v.cross_attn, get("text/context")) {
-        (false, None) => None,
-        (false, Some(_)) => {
-            return Err(FieldError::field(
-                "text/context",
-                "given, but the model has no cross-attention (video.cross_attn = false)",
-            ))
-        }
-        (true, None) => {
-            return Err(FieldError::field(
-                "text/context",
-                "missing (required: the model has video.cross_attn = true)",
-            ))
-        }
+/// Check `text/context` against the model's cross-attention and the
+/// server's `--max-text-len`: `(Lt, [Lt, text_dim])`, or `None` without
+/// cross-attention.
+fn text_field(
+    cfg: &Config,
+    limits: &Limits,
+    fields: &Fields,
+) -> Result<Option<(usize, Vec<f32>)>, FieldError> {
+    let v = &cfg.video;
+    match (v.cross_attn, fields.get("text/context")) {
+        (false, None) => Ok(None),
+        (false, Some(_)) => Err(FieldError::field(
+            "text/context",
+            "given, but the model has no cross-attention (video.cross_attn = false)",
+        )),
+        (true, None) => Err(FieldError::field(
+            "text/context",
+            "missing (required: the model has video.cross_attn = true)",
+        )),
         (true, Some(f)) => {
             let lt = match f {
                 Field::Array(arr) if arr.shape.len() == 2 && arr.shape[1] == v.text_dim => {
@@ -179,24 +272,29 @@ pub fn parse(cfg: &Config, limits: &Limits, bytes: &[u8]) -> Result<Request, Fie
                 limits.max_text_len
             );
             let t = f32_array("text/context", f, &[lt.max(1), v.text_dim], &meaning)?;
-            Some((lt, t))
+            Ok(Some((lt, t)))
         }
-    };
+    }
+}
 
-    let rtc = match (get("rtc/prefix"), get("rtc/delay")) {
-        (None, None) => None,
-        (Some(_), None) => {
-            return Err(FieldError::field(
-                "rtc/delay",
-                "missing (rtc/prefix is given)",
-            ))
-        }
-        (None, Some(_)) => {
-            return Err(FieldError::field(
-                "rtc/prefix",
-                "missing (rtc/delay is given)",
-            ))
-        }
+/// Check `rtc/prefix` and `rtc/delay` (both or neither, and only when the
+/// server runs real-time chunking): `(prefix [chunk, action_dim], delay)`.
+fn rtc_fields(
+    cfg: &Config,
+    limits: &Limits,
+    fields: &Fields,
+) -> Result<Option<(Vec<f32>, i32)>, FieldError> {
+    let a = &cfg.action;
+    match (fields.get("rtc/prefix"), fields.get("rtc/delay")) {
+        (None, None) => Ok(None),
+        (Some(_), None) => Err(FieldError::field(
+            "rtc/delay",
+            "missing (rtc/prefix is given)",
+        )),
+        (None, Some(_)) => Err(FieldError::field(
+            "rtc/prefix",
+            "missing (rtc/delay is given)",
+        )),
         (Some(p), Some(d)) => {
             if !limits.rtc {
                 return Err(FieldError::field(
@@ -216,61 +314,59 @@ pub fn parse(cfg: &Config, limits: &Limits, bytes: &[u8]) -> Result<Request, Fie
                 0..=a.chunk as i128,
                 "the delay d, in 0..=action.chunk",
             )?;
-            Some((prefix, delay as i32))
+            Ok(Some((prefix, delay as i32)))
         }
-    };
-    let seed = match get("seed") {
-        None => 0,
-        Some(f) => int_scalar("seed", f, 0..=u64::MAX as i128, "the noise seed")? as u64,
-    };
+    }
+}
 
-    // The batch-1 arrays, VL rows padded to the plan length.
-    let mut vl = vec![0.0f32; s_l * np * dvl];
+/// The batch-1 input arrays of the checked fields, VL rows padded to the
+/// plan length `np`.
+fn batch_arrays(
+    cfg: &Config,
+    np: usize,
+    vl: VlFields,
+    streams: StreamFields,
+    text: Option<(usize, Vec<f32>)>,
+    rtc: Option<(Vec<f32>, i32)>,
+) -> Arrays {
+    let v = &cfg.video;
+    let a = &cfg.action;
+    let (s_l, dvl, n) = (cfg.vl.source_layers, cfg.vl.dim, vl.n);
+    let (c, h, w) = (v.latent_channels, v.latent_height, v.latent_width);
+    let mut padded = vec![0.0f32; s_l * np * dvl];
     for l in 0..s_l {
-        vl[l * np * dvl..][..n * dvl].copy_from_slice(&hidden[l * n * dvl..][..n * dvl]);
+        padded[l * np * dvl..][..n * dvl].copy_from_slice(&vl.hidden[l * n * dvl..][..n * dvl]);
     }
     let mut padded_mask = vec![0u8; np];
-    padded_mask[..n].copy_from_slice(&mask);
+    padded_mask[..n].copy_from_slice(&vl.mask);
     let mut arrays = Arrays::new();
     let mut put = |name: &str, arr: Array| {
         arrays.insert(name.to_string(), arr);
     };
-    put("vl.hidden", Array::f32(&[1, s_l, np, dvl], vl));
-    put("vl.lengths", Array::i32(&[1], vec![length as i32]));
+    put("vl.hidden", Array::f32(&[1, s_l, np, dvl], padded));
+    put("vl.lengths", Array::i32(&[1], vec![vl.length as i32]));
     put("vl.image_mask", Array::u8(&[1, np], padded_mask));
     put(
         "video.cond_latent",
-        Array::f32(&[1, c, v.cond_frames, h, w], cond),
+        Array::f32(&[1, c, v.cond_frames, h, w], streams.cond),
     );
-    if let Some(x) = state {
+    if let Some(x) = streams.state {
         put("action.state", Array::f32(&[1, a.state_dim], x));
     }
-    if let Some(x) = video_noise {
+    if let Some(x) = streams.video_noise {
         put("video.noise", Array::f32(&[1, c, v.future_frames, h, w], x));
     }
-    if let Some(x) = action_noise {
+    if let Some(x) = streams.action_noise {
         put("action.noise", Array::f32(&[1, a.chunk, a.action_dim], x));
     }
-    let text_len = text.as_ref().map_or(0, |t| t.0);
     if let Some((lt, t)) = text {
         put("text.context", Array::f32(&[1, lt, v.text_dim], t));
     }
-    let has_rtc = rtc.is_some();
     if let Some((p, d)) = rtc {
         put("rtc.prefix", Array::f32(&[1, a.chunk, a.action_dim], p));
         put("rtc.delay", Array::i32(&[1], vec![d]));
     }
-    let inputs = Inputs::from_arrays(cfg, &arrays, seed, "observation").map_err(|e| match e {
-        Error::Tensor { name, message, .. } => FieldError::field(&name.replace('.', "/"), message),
-        other => FieldError::message(other.to_string()),
-    })?;
-    Ok(Request {
-        inputs,
-        key: GroupKey {
-            text_len,
-            rtc: has_rtc,
-        },
-    })
+    arrays
 }
 
 /// The size in bytes of the largest valid observation (every array present,

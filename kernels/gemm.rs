@@ -168,7 +168,50 @@ pub enum Strategy {
     /// `gemm_subgroup.wgsl`: register broadcasts instead of workgroup memory.
     /// Needs subgroups of at least 8 lanes and K % 8 == 0.
     Subgroup,
+    /// `gemm_coop8.wgsl` / `gemm_coop16.wgsl`: the matrix units (cooperative
+    /// matrices of this side), f16 operands, f32 accumulation. Needs the
+    /// adapter's configuration ([`crate::gpu::coop_tile`]) and f16 W.
+    Coop(CoopTile),
 }
+
+/// Side of the cooperative-matrix tiles of [`Strategy::Coop`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum CoopTile {
+    /// 8x8x8 (Apple, Mesa's lavapipe).
+    T8,
+    /// 16x16x16 (NVIDIA, AMD).
+    T16,
+}
+
+impl CoopTile {
+    pub fn side(self) -> u32 {
+        match self {
+            CoopTile::T8 => 8,
+            CoopTile::T16 => 16,
+        }
+    }
+
+    /// The tile of a side reported by [`crate::gpu::coop_tile`].
+    pub fn of_side(side: u32) -> Option<CoopTile> {
+        match side {
+            8 => Some(CoopTile::T8),
+            16 => Some(CoopTile::T16),
+            _ => None,
+        }
+    }
+
+    fn feature(self) -> &'static str {
+        match self {
+            CoopTile::T8 => "cooperative matrices 8x8x8 f16 -> f32 with a fixed subgroup size",
+            CoopTile::T16 => "cooperative matrices 16x16x16 f16 -> f32 with a fixed subgroup size",
+        }
+    }
+}
+
+/// Cooperative tiles per side of a workgroup tile of the matrix-unit kernel:
+/// must match `BT = 2u * T` and the 2 x 2 accumulators of
+/// `shaders/common/gemm_coop.wgsl`.
+pub const COOP_TILES_PER_SIDE: u32 = 2;
 
 /// The per-adapter choice. Software adapters (device type CPU, e.g. llvmpipe)
 /// run a workgroup per core with SIMD across invocations, where every load is
@@ -308,10 +351,8 @@ fn check_tile(gpu: &dyn Gpu, kname: &str, tile: TileConfig) -> Result<()> {
     Ok(())
 }
 
-/// Validate arguments and build the dispatches of one GEMM.
-pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
-    let kname = format!("gemm `{}`", a.label);
-    let k_ = kname.as_str();
+/// Check shapes, dtypes, lengths and row maps; returns `(N, K)`.
+fn check_shapes(k_: &str, a: &GemmArgs<'_>) -> Result<(usize, usize)> {
     if a.w.shape.len() != 2 {
         return Err(Error::shape(k_, "w", "[N, K]", &a.w.shape));
     }
@@ -349,6 +390,11 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
             return Err(Error::shape(k_, "bias", format!("[{n}]"), &b.shape));
         }
     }
+    Ok((n, k))
+}
+
+/// The gate of a gated output, checked.
+fn check_gate<'a>(k_: &str, a: &GemmArgs<'a>, n: usize) -> Result<Option<Gate<'a>>> {
     let gate = match (a.out, a.gate) {
         (Output::Gated, Some(g)) => Some(g),
         (Output::Gated, None) => return Err(Error::arg(k_, "gate", "Output::Gated needs a gate")),
@@ -377,79 +423,93 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
             gw.expect_len(k_, "gate.weight", off + n)?;
         }
     }
-    if a.m == 0 {
-        return Ok(Vec::new());
-    }
+    Ok(gate)
+}
 
+/// The strategy that runs, checked against the adapter and the shape.
+fn resolve_strategy(
+    gpu: &dyn Gpu,
+    kname: &str,
+    a: &GemmArgs<'_>,
+    n: usize,
+    k: usize,
+) -> Result<Strategy> {
     let strategy = match a.strategy {
         Strategy::Auto => auto_strategy(gpu, a.m, n, k),
         s => s,
     };
-    if let Strategy::Tile(tile) | Strategy::TileScalar(tile) = strategy {
-        check_tile(gpu, &kname, tile)?;
-    }
-    if strategy == Strategy::Subgroup {
-        if !subgroup_available(gpu) {
-            return Err(Error::MissingFeature {
-                kernel: kname.clone(),
-                feature: "subgroups (at least 8 lanes)",
-                adapter: gpu.adapter_info().name.clone(),
-            });
+    match strategy {
+        Strategy::Tile(tile) | Strategy::TileScalar(tile) => check_tile(gpu, kname, tile)?,
+        Strategy::Subgroup => {
+            if !subgroup_available(gpu) {
+                return Err(Error::MissingFeature {
+                    kernel: kname.to_string(),
+                    feature: "subgroups (at least 8 lanes)",
+                    adapter: gpu.adapter_info().name.clone(),
+                });
+            }
+            if k % SUBGROUP_K_STEP != 0 {
+                return Err(Error::arg(
+                    kname,
+                    "strategy",
+                    format!("the subgroup kernel needs K % {SUBGROUP_K_STEP} == 0, K = {k}"),
+                ));
+            }
         }
-        if k % SUBGROUP_K_STEP != 0 {
-            return Err(Error::arg(
-                k_,
-                "strategy",
-                format!("the subgroup kernel needs K % {SUBGROUP_K_STEP} == 0, K = {k}"),
-            ));
-        }
+        Strategy::Coop(t) => check_coop(gpu, kname, a, t)?,
+        Strategy::Auto => {}
     }
-    let limits = gpu.limits();
+    Ok(strategy)
+}
 
-    let esize = a.w.dtype.size();
-    let wcode = a.w.dtype.shader_code().unwrap_or(0);
-    let vec_unit = if a.w.dtype == Dtype::F32 {
-        F32_PER_VEC4
-    } else {
-        HALF_PER_VEC4
-    };
-
-    // Split W along N so that each dispatch's binding fits the adapter.
-    let align = limits.min_storage_buffer_offset_alignment as u64;
-    let cap = a
-        .max_w_binding
-        .unwrap_or(limits.max_storage_buffer_binding_size)
-        .min(limits.max_storage_buffer_binding_size);
-    let row_bytes = (k * esize) as u64;
-    let rows_per_chunk = (cap.saturating_sub(align + 4) / row_bytes) as usize;
-    if rows_per_chunk == 0 {
-        return Err(Error::Limit {
-            kernel: kname.clone(),
-            argument: "w".into(),
-            limit: "max_storage_buffer_binding_size",
-            value: row_bytes,
-            max: cap,
+/// The cooperative-matrix kernel's needs: the adapter's tile, f16 W.
+fn check_coop(gpu: &dyn Gpu, kname: &str, a: &GemmArgs<'_>, t: CoopTile) -> Result<()> {
+    if crate::gpu::coop_tile(gpu).is_none() || !has_coop_side(gpu, t.side()) {
+        return Err(Error::MissingFeature {
+            kernel: kname.to_string(),
+            feature: t.feature(),
+            adapter: gpu.adapter_info().name.clone(),
         });
     }
+    if a.w.dtype != Dtype::F16 {
+        return Err(Error::arg(
+            kname,
+            "w",
+            format!(
+                "the matrix-unit kernel reads f16 weights, `{}` is {} (load the model with f16 precision)",
+                a.w.name, a.w.dtype
+            ),
+        ));
+    }
+    Ok(())
+}
 
-    let xb = bind_storage(gpu, k_, "x", a.x)?;
-    let yb = bind_storage(gpu, k_, "y", a.y)?;
-    let dummy = gpu.dummy();
-    let bb = a
-        .bias
-        .map(|b| bind_storage(gpu, k_, "bias", b))
-        .transpose()?;
-    let gwb = gate
-        .and_then(|g| g.weight)
-        .map(|(t, _)| bind_storage(gpu, k_, "gate.weight", t))
-        .transpose()?;
-    let gtb = gate
-        .map(|g| bind_storage(gpu, k_, "gate.table", g.table))
-        .transpose()?;
-    let slb = gate
-        .map(|g| bind_storage(gpu, k_, "gate.slots", g.slots))
-        .transpose()?;
+/// The matrix-unit tiles this device runs (empty without cooperative
+/// matrices or without a fixed subgroup size).
+pub fn coop_tiles(gpu: &dyn Gpu) -> Vec<CoopTile> {
+    if crate::gpu::coop_tile(gpu).is_none() {
+        return Vec::new();
+    }
+    [CoopTile::T8, CoopTile::T16]
+        .into_iter()
+        .filter(|t| has_coop_side(gpu, t.side()))
+        .collect()
+}
 
+/// Whether the device has the square f16 -> f32 configuration of side `t`.
+fn has_coop_side(gpu: &dyn Gpu, t: u32) -> bool {
+    use wgpu::CooperativeScalarType as S;
+    gpu.cooperative_matrices().iter().any(|c| {
+        c.ab_type == S::F16
+            && c.cr_type == S::F32
+            && c.m_size == t
+            && c.n_size == t
+            && c.k_size == t
+    })
+}
+
+/// The epilogue bits of `shaders/common/gemm_io.wgsl`.
+fn epilogue_bits(a: &GemmArgs<'_>, gate_weight: bool) -> u32 {
     let mut epi = 0u32;
     if a.bias.is_some() {
         epi |= 1;
@@ -464,9 +524,190 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
         Output::Gated => epi |= 8,
         Output::Residual => epi |= 16,
     }
-    if gwb.is_some() {
+    if gate_weight {
         epi |= 32;
     }
+    epi
+}
+
+/// Rows of W one dispatch binds, so that its binding fits the adapter.
+fn w_rows_per_dispatch(gpu: &dyn Gpu, kname: &str, a: &GemmArgs<'_>, k: usize) -> Result<usize> {
+    let limits = gpu.limits();
+    let align = limits.min_storage_buffer_offset_alignment as u64;
+    let cap = a
+        .max_w_binding
+        .unwrap_or(limits.max_storage_buffer_binding_size)
+        .min(limits.max_storage_buffer_binding_size);
+    let row_bytes = (k * a.w.dtype.size()) as u64;
+    let rows = (cap.saturating_sub(align + 4) / row_bytes) as usize;
+    if rows == 0 {
+        return Err(Error::Limit {
+            kernel: kname.to_string(),
+            argument: "w".into(),
+            limit: "max_storage_buffer_binding_size",
+            value: row_bytes,
+            max: cap,
+        });
+    }
+    Ok(rows)
+}
+
+/// The bindings every dispatch of one GEMM shares.
+struct Bound {
+    x: gpu::Bound,
+    y: gpu::Bound,
+    bias: Option<gpu::Bound>,
+    gate_w: Option<gpu::Bound>,
+    gate_t: Option<gpu::Bound>,
+    slots: Option<gpu::Bound>,
+}
+
+impl Bound {
+    fn new(gpu: &dyn Gpu, k_: &str, a: &GemmArgs<'_>, gate: Option<Gate<'_>>) -> Result<Bound> {
+        Ok(Bound {
+            x: bind_storage(gpu, k_, "x", a.x)?,
+            y: bind_storage(gpu, k_, "y", a.y)?,
+            bias: a
+                .bias
+                .map(|b| bind_storage(gpu, k_, "bias", b))
+                .transpose()?,
+            gate_w: gate
+                .and_then(|g| g.weight)
+                .map(|(t, _)| bind_storage(gpu, k_, "gate.weight", t))
+                .transpose()?,
+            gate_t: gate
+                .map(|g| bind_storage(gpu, k_, "gate.table", g.table))
+                .transpose()?,
+            slots: gate
+                .map(|g| bind_storage(gpu, k_, "gate.slots", g.slots))
+                .transpose()?,
+        })
+    }
+}
+
+/// The parameter block of the dispatch over W rows `n0..n0 + nc`.
+fn params(
+    k_: &str,
+    a: &GemmArgs<'_>,
+    gate: Option<Gate<'_>>,
+    b: &Bound,
+    w_off: u32,
+    n0: usize,
+    nc: usize,
+    k: usize,
+) -> Result<Params> {
+    Ok(Params {
+        m: u32_of(k_, "m", a.m)?,
+        n: u32_of(k_, "n", nc)?,
+        k: u32_of(k_, "k", k)?,
+        n_base: u32_of(k_, "n", n0)?,
+        x_off: u32_of(
+            k_,
+            "x",
+            b.x.elem_offset as usize + a.x_rows.first * a.x_rows.ld,
+        )?,
+        x_ld: u32_of(k_, "x_rows.ld", a.x_rows.ld)?,
+        x_grp: u32_of(k_, "x_rows.group", a.x_rows.group.min(u32::MAX as usize))?,
+        x_gstride: u32_of(k_, "x_rows.group_stride", a.x_rows.group_stride)?,
+        y_off: u32_of(
+            k_,
+            "y",
+            b.y.elem_offset as usize + a.y_rows.first * a.y_rows.ld,
+        )?,
+        y_ld: u32_of(k_, "y_rows.ld", a.y_rows.ld)?,
+        y_grp: u32_of(k_, "y_rows.group", a.y_rows.group.min(u32::MAX as usize))?,
+        y_gstride: u32_of(k_, "y_rows.group_stride", a.y_rows.group_stride)?,
+        w_off,
+        b_off: b.bias.as_ref().map_or(0, |b| b.elem_offset),
+        gw_off: match (gate.and_then(|g| g.weight), &b.gate_w) {
+            (Some((_, off)), Some(b)) => u32_of(k_, "gate.weight", b.elem_offset as usize + off)?,
+            _ => 0,
+        },
+        gt_off: match (gate, &b.gate_t) {
+            (Some(g), Some(b)) => {
+                u32_of(k_, "gate.table", b.elem_offset as usize + g.table_offset)?
+            }
+            _ => 0,
+        },
+        gt_ld: gate.map_or(0, |g| g.table_ld as u32),
+        slot_off: b.slots.as_ref().map_or(0, |b| b.elem_offset),
+        _pad: [0; 2],
+    })
+}
+
+/// The pipeline and workgroup grid of one dispatch of `nc` columns.
+fn pipeline(
+    gpu: &dyn Gpu,
+    strategy: Strategy,
+    use_vec: bool,
+    m: usize,
+    nc: usize,
+) -> (PipelineKey, [u32; 3]) {
+    match strategy {
+        Strategy::Tile(t) | Strategy::TileScalar(t) => {
+            let key = PipelineKey::new(&shaders::GEMM, "gemm")
+                .with("TM", t.tm)
+                .with("TN", t.tn)
+                .with("WG_M", t.wg_m)
+                .with("WG_N", t.wg_n)
+                .with("BK", t.bk)
+                .with("VEC", if use_vec { 1.0 } else { 0.0 });
+            (
+                key,
+                [(nc as u32).div_ceil(t.bn()), (m as u32).div_ceil(t.bm()), 1],
+            )
+        }
+        Strategy::Coop(t) => {
+            let shader = match t {
+                CoopTile::T8 => &shaders::GEMM_COOP8,
+                CoopTile::T16 => &shaders::GEMM_COOP16,
+            };
+            let key = PipelineKey::new(shader, "gemm_coop")
+                .with("WG", gpu.adapter_info().subgroup_max_size);
+            let bt = COOP_TILES_PER_SIDE * t.side();
+            (key, [(nc as u32).div_ceil(bt), (m as u32).div_ceil(bt), 1])
+        }
+        _ => {
+            let key =
+                PipelineKey::new(&shaders::GEMM_SUBGROUP, "gemm_subgroup").with("WG", SUBGROUP_WG);
+            (
+                key,
+                [
+                    (nc as u32).div_ceil(SUBGROUP_COLS_PER_LANE * SUBGROUP_WG),
+                    (m as u32).div_ceil(SUBGROUP_ROWS),
+                    1,
+                ],
+            )
+        }
+    }
+}
+
+/// Validate arguments and build the dispatches of one GEMM.
+pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
+    let kname = format!("gemm `{}`", a.label);
+    let k_ = kname.as_str();
+    let (n, k) = check_shapes(k_, a)?;
+    let gate = check_gate(k_, a, n)?;
+    if a.m == 0 {
+        return Ok(Vec::new());
+    }
+    let strategy = resolve_strategy(gpu, k_, a, n, k)?;
+    let esize = a.w.dtype.size();
+    let wcode = a.w.dtype.shader_code().unwrap_or(0);
+    let vec_unit = if a.w.dtype == Dtype::F32 {
+        F32_PER_VEC4
+    } else {
+        HALF_PER_VEC4
+    };
+    let rows_per_chunk = w_rows_per_dispatch(gpu, k_, a, k)?;
+    let b = Bound::new(gpu, k_, a, gate)?;
+    let dummy = gpu.dummy();
+    let epi = epilogue_bits(a, b.gate_w.is_some());
+    let b_dt = a.bias.and_then(|b| b.dtype.shader_code()).unwrap_or(0);
+    let gw_dt = gate
+        .and_then(|g| g.weight)
+        .and_then(|(t, _)| t.dtype.shader_code())
+        .unwrap_or(0);
 
     let mut out = Vec::new();
     let mut n0 = 0usize;
@@ -477,7 +718,7 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
         let w_off = wb.elem_offset + lead as u32;
         let vec_ok = k % vec_unit == 0
             && a.x_rows.ld % F32_PER_VEC4 == 0
-            && (xb.elem_offset as usize + a.x_rows.first * a.x_rows.ld) % F32_PER_VEC4 == 0
+            && (b.x.elem_offset as usize + a.x_rows.first * a.x_rows.ld) % F32_PER_VEC4 == 0
             && w_off as usize % vec_unit == 0;
         if strategy == Strategy::Subgroup && !vec_ok {
             return Err(Error::arg(
@@ -486,82 +727,9 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
                 "the subgroup kernel needs 4-aligned x rows and 8-aligned W rows",
             ));
         }
-        let params = Params {
-            m: u32_of(k_, "m", a.m)?,
-            n: u32_of(k_, "n", nc)?,
-            k: u32_of(k_, "k", k)?,
-            n_base: u32_of(k_, "n", n0)?,
-            x_off: u32_of(
-                k_,
-                "x",
-                xb.elem_offset as usize + a.x_rows.first * a.x_rows.ld,
-            )?,
-            x_ld: u32_of(k_, "x_rows.ld", a.x_rows.ld)?,
-            x_grp: u32_of(k_, "x_rows.group", a.x_rows.group.min(u32::MAX as usize))?,
-            x_gstride: u32_of(k_, "x_rows.group_stride", a.x_rows.group_stride)?,
-            y_off: u32_of(
-                k_,
-                "y",
-                yb.elem_offset as usize + a.y_rows.first * a.y_rows.ld,
-            )?,
-            y_ld: u32_of(k_, "y_rows.ld", a.y_rows.ld)?,
-            y_grp: u32_of(k_, "y_rows.group", a.y_rows.group.min(u32::MAX as usize))?,
-            y_gstride: u32_of(k_, "y_rows.group_stride", a.y_rows.group_stride)?,
-            w_off,
-            b_off: bb.as_ref().map_or(0, |b| b.elem_offset),
-            gw_off: match (gate.and_then(|g| g.weight), &gwb) {
-                (Some((_, off)), Some(b)) => {
-                    u32_of(k_, "gate.weight", b.elem_offset as usize + off)?
-                }
-                _ => 0,
-            },
-            gt_off: match (gate, &gtb) {
-                (Some(g), Some(b)) => {
-                    u32_of(k_, "gate.table", b.elem_offset as usize + g.table_offset)?
-                }
-                _ => 0,
-            },
-            gt_ld: gate.map_or(0, |g| g.table_ld as u32),
-            slot_off: slb.as_ref().map_or(0, |b| b.elem_offset),
-            _pad: [0; 2],
-        };
-        let b_dt = a.bias.and_then(|b| b.dtype.shader_code()).unwrap_or(0);
-        let gw_dt = gate
-            .and_then(|g| g.weight)
-            .and_then(|(t, _)| t.dtype.shader_code())
-            .unwrap_or(0);
-        let (key, groups) = match strategy {
-            Strategy::Tile(t) | Strategy::TileScalar(t) => {
-                let use_vec = matches!(strategy, Strategy::Tile(_)) && vec_ok;
-                let key = PipelineKey::new(&shaders::GEMM, "gemm")
-                    .with("TM", t.tm)
-                    .with("TN", t.tn)
-                    .with("WG_M", t.wg_m)
-                    .with("WG_N", t.wg_n)
-                    .with("BK", t.bk)
-                    .with("VEC", if use_vec { 1.0 } else { 0.0 });
-                (
-                    key,
-                    [
-                        (nc as u32).div_ceil(t.bn()),
-                        (a.m as u32).div_ceil(t.bm()),
-                        1,
-                    ],
-                )
-            }
-            _ => {
-                let key = PipelineKey::new(&shaders::GEMM_SUBGROUP, "gemm_subgroup")
-                    .with("WG", SUBGROUP_WG);
-                (
-                    key,
-                    [
-                        (nc as u32).div_ceil(SUBGROUP_COLS_PER_LANE * SUBGROUP_WG),
-                        (a.m as u32).div_ceil(SUBGROUP_ROWS),
-                        1,
-                    ],
-                )
-            }
-        };
+        let params = params(k_, a, gate, &b, w_off, n0, nc, k)?;
+        let use_vec = matches!(strategy, Strategy::Tile(_)) && vec_ok;
+        let (key, groups) = pipeline(gpu, strategy, use_vec, a.m, nc);
         let key = key
             .with("W_DT", wcode)
             .with("B_DT", b_dt)
@@ -575,16 +743,22 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
         let ub = gpu::uniform(gpu, &label, &params);
         let dummy_res = || dummy.as_entire_binding();
         let mut bindings = vec![
-            (1, xb.resource()),
+            (1, b.x.resource()),
             (2, wb.resource()),
-            (3, bb.as_ref().map_or_else(dummy_res, |b| b.resource())),
-            (4, yb.resource()),
-            (5, gwb.as_ref().map_or_else(dummy_res, |b| b.resource())),
-            (6, gtb.as_ref().map_or_else(dummy_res, |b| b.resource())),
-            (7, slb.as_ref().map_or_else(dummy_res, |b| b.resource())),
+            (3, b.bias.as_ref().map_or_else(dummy_res, |b| b.resource())),
+            (4, b.y.resource()),
+            (
+                5,
+                b.gate_w.as_ref().map_or_else(dummy_res, |b| b.resource()),
+            ),
+            (
+                6,
+                b.gate_t.as_ref().map_or_else(dummy_res, |b| b.resource()),
+            ),
+            (7, b.slots.as_ref().map_or_else(dummy_res, |b| b.resource())),
         ];
-        if strategy != Strategy::Subgroup {
-            bindings.push((8, xb.resource()));
+        if matches!(strategy, Strategy::Tile(_) | Strategy::TileScalar(_)) {
+            bindings.push((8, b.x.resource()));
             bindings.push((9, wb.resource()));
         }
         out.push(gpu::build(

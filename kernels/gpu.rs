@@ -58,6 +58,11 @@ pub trait Gpu {
     fn limits(&self) -> &wgpu::Limits;
     fn features(&self) -> wgpu::Features;
     fn adapter_info(&self) -> &wgpu::AdapterInfo;
+    /// The cooperative-matrix configurations the device was opened with
+    /// (empty without the feature).
+    fn cooperative_matrices(&self) -> &[wgpu::CooperativeMatrixProperties] {
+        &[]
+    }
     /// A compiled pipeline from the cache (compiled on first use).
     fn pipeline(&self, key: &PipelineKey) -> Result<Arc<wgpu::ComputePipeline>>;
     /// A small buffer bound to read-only bindings a kernel variant does not read.
@@ -459,4 +464,28 @@ pub fn bind_union(
 pub fn resource_or<'a>(b: &'a Option<Bound>, dummy: &'a wgpu::Buffer) -> wgpu::BindingResource<'a> {
     b.as_ref()
         .map_or_else(|| dummy.as_entire_binding(), |b| b.resource())
+}
+
+/// Side of the cooperative-matrix tiles the matrix-unit kernels use: the
+/// largest square f16 x f16 -> f32 configuration of size 8 or 16 the device
+/// has, or `None`. The kernels run one subgroup per workgroup, so they also
+/// need a fixed subgroup size (`subgroup_min_size == subgroup_max_size`) that
+/// fits a workgroup.
+pub fn coop_tile(gpu: &dyn Gpu) -> Option<u32> {
+    use wgpu::CooperativeScalarType as S;
+    let info = gpu.adapter_info();
+    let lanes = info.subgroup_max_size;
+    if info.subgroup_min_size != lanes
+        || lanes == 0
+        || lanes > gpu.limits().max_compute_invocations_per_workgroup
+    {
+        return None;
+    }
+    gpu.cooperative_matrices()
+        .iter()
+        .filter(|c| c.ab_type == S::F16 && c.cr_type == S::F32)
+        .filter(|c| c.m_size == c.n_size && c.n_size == c.k_size)
+        .map(|c| c.m_size)
+        .filter(|&t| t == 8 || t == 16)
+        .max()
 }

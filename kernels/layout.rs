@@ -30,6 +30,8 @@ pub fn params_layouts() -> Vec<ParamsLayout> {
     vec![
         entry(&shaders::GEMM, gemm::PARAMS_SIZE),
         entry(&shaders::GEMM_SUBGROUP, gemm::PARAMS_SIZE),
+        entry(&shaders::GEMM_COOP8, gemm::PARAMS_SIZE),
+        entry(&shaders::GEMM_COOP16, gemm::PARAMS_SIZE),
         entry(&shaders::ATTENTION, attention::PARAMS_SIZE),
         entry(&shaders::ATTENTION_SUBGROUP, attention::PARAMS_SIZE),
         entry(&shaders::ATTENTION_NAIVE, attention_naive::PARAMS_SIZE),

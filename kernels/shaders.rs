@@ -44,6 +44,16 @@ shader!(
     "gemm_subgroup",
     ["decode", "rows", "gemm_io"]
 );
+shader!(
+    GEMM_COOP8,
+    "gemm_coop8",
+    ["coop_enable", "decode", "rows", "gemm_io", "gemm_coop"]
+);
+shader!(
+    GEMM_COOP16,
+    "gemm_coop16",
+    ["coop_enable", "decode", "rows", "gemm_io", "gemm_coop"]
+);
 shader!(ATTENTION, "attention", ["attention_io"]);
 shader!(ATTENTION_NAIVE, "attention_naive", []);
 shader!(ATTENTION_SUBGROUP, "attention_subgroup", ["attention_io"]);
@@ -61,6 +71,8 @@ shader!(REDUCE, "reduce", ["rows"]);
 pub static ALL: &[&Shader] = &[
     &GEMM,
     &GEMM_SUBGROUP,
+    &GEMM_COOP8,
+    &GEMM_COOP16,
     &ATTENTION,
     &ATTENTION_NAIVE,
     &ATTENTION_SUBGROUP,

@@ -19,6 +19,10 @@
 // common/gemm_io.wgsl (parameter block, bindings 0..7, epilogue, the W_DT,
 // B_DT, GW_DT and EPI overrides).
 
+// x rows and W as 16-byte words (vec4 loads).
+@group(0) @binding(1) var<storage, read> xv: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> wv: array<vec4<u32>>;
+
 override TM: u32 = 4u;
 override TN: u32 = 4u;
 override WG_M: u32 = 16u;

@@ -13,6 +13,10 @@
 // so one K-step costs 2 x-loads + 2-4 W-loads for 128 multiply-adds.
 // Needs K % 8 == 0; the launcher falls back to gemm.wgsl otherwise.
 
+// x rows and W as 16-byte words (vec4 loads).
+@group(0) @binding(1) var<storage, read> xv: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> wv: array<vec4<u32>>;
+
 override WG: u32 = 64u;
 
 // Eight consecutive weights of row n starting at element k, as two vec4.

@@ -464,6 +464,9 @@ impl Gpu for Context {
     fn dummy(&self) -> &wgpu::Buffer {
         &self.dummy
     }
+    fn cooperative_matrices(&self) -> &[wgpu::CooperativeMatrixProperties] {
+        &self.cooperative
+    }
     fn dummy_rw(&self) -> &wgpu::Buffer {
         &self.dummy_rw
     }

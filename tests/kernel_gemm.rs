@@ -195,6 +195,7 @@ fn gemm_matches_cpu_for_every_strategy_shape_and_dtype() {
             Strategy::TileScalar(t) => (t.bm() as usize, t.bn() as usize, 7),
             Strategy::Subgroup => (8, 2 * SUBGROUP_WG as usize, 8),
             Strategy::Auto => (16, 64, 8),
+            Strategy::Coop(_) => unreachable!("tests/kernel_gemm_coop.rs covers the matrix units"),
         };
         let mut worst = String::new();
         for (i, (m, n, k)) in edge_shapes(bm, bn, k_unit).into_iter().enumerate() {

@@ -8,7 +8,7 @@
 
 use std::path::Path;
 
-use ewam::context::{naga_capabilities, OPTIONAL_FEATURES};
+use ewam::context::{naga_capabilities, COOPERATIVE_FEATURE, OPTIONAL_FEATURES};
 use ewam::kernels::shaders::{Shader, ALL};
 
 /// `(stem, text)` of every `.wgsl` file directly under `dir`, sorted.
@@ -46,7 +46,7 @@ fn text_of<'a>(files: &'a [(String, String)], name: &str, what: &str) -> &'a str
 
 /// naga's verdict on one compiled-in source: its entry points, or the error.
 fn validate(s: &Shader) -> Result<Vec<String>, String> {
-    let caps = naga_capabilities(OPTIONAL_FEATURES);
+    let caps = naga_capabilities(OPTIONAL_FEATURES | COOPERATIVE_FEATURE);
     let module = naga::front::wgsl::parse_str(s.source)
         .map_err(|e| format!("{}: {}", s.name, e.emit_to_string(s.source)))?;
     let mut v = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps);

@@ -1,6 +1,7 @@
-// shaders/common/gemm_io.wgsl: the contract both GEMM kernels (gemm.wgsl,
-// gemm_subgroup.wgsl) share: storage-type and epilogue overrides, the
-// parameter block (`gemm::Params` in kernels/gemm.rs), bindings 0..7, the row
+// shaders/common/gemm_io.wgsl: the contract every GEMM kernel (gemm.wgsl,
+// gemm_subgroup.wgsl, gemm_coop8/16.wgsl) shares: storage-type and epilogue overrides, the
+// parameter block (`gemm::Params` in kernels/gemm.rs), bindings 0 and 3..7
+// (each kernel declares how it reads x (1) and W (2)), the row
 // maps of x and y, and the epilogue. Needs decode.wgsl and rows.wgsl.
 //
 // Epilogue bits (override EPI), applied in this order:
@@ -40,8 +41,6 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> xv: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> wv: array<vec4<u32>>;
 @group(0) @binding(3) var<storage, read> bias: array<u32>;
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 @group(0) @binding(5) var<storage, read> gw: array<u32>;

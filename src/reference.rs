@@ -30,7 +30,7 @@
 //! ```
 
 use crate::call::{hidden_sources, CallOptions, Outputs, Source};
-use crate::flow::{self, RtcMode};
+use crate::flow::{self, Rtc, RtcMode};
 use crate::io::Inputs;
 use crate::model::{ActionRope, ConditionAttention, Config, VlRope, Weights};
 use crate::{Error, Result};
@@ -768,10 +768,52 @@ impl<'a> Model<'a> {
     /// One sample's policy call.
     fn sample(&self, inputs: &Inputs, b: usize, opts: &CallOptions) -> Result<SampleOut> {
         let cfg = self.cfg;
+        let ctx = self.sample_context(inputs, b, opts)?;
+
+        // ---- flow state ----
+        let mut x_video = inputs.video_noise_of(cfg, b).to_vec(); // [C, F, H, W]
+        let mut x_action = inputs.action_noise_of(cfg, b).to_vec(); // [chunk, action_dim]
+        let sig_v = flow::sigmas(opts.steps, cfg.video.shift);
+        let sig_a = flow::sigmas(opts.steps, cfg.action.shift);
+
+        let mut allocs = Vec::with_capacity(opts.steps * cfg.layers * 5);
+        let mut xa_last = Vec::new();
+        for j in 0..opts.steps {
+            let (alloc, xa) = self.step(
+                &ctx,
+                opts,
+                &mut x_video,
+                &mut x_action,
+                (sig_v[j], sig_v[j + 1]),
+                (sig_a[j], sig_a[j + 1]),
+            )?;
+            allocs.extend(alloc);
+            xa_last = xa;
+        }
+        ctx.pin_prefix(&mut x_action, cfg.action.action_dim);
+
+        let phase = self.phase(&xa_last)?;
+        Ok(SampleOut {
+            action: x_action,
+            future_latent: x_video,
+            phase,
+            allocation: allocs,
+        })
+    }
+
+    /// What every step of sample `b` shares: the VL and text context
+    /// (computed once), the fixed tokens and the sample's RTC inputs.
+    fn sample_context<'s>(
+        &'s self,
+        inputs: &'s Inputs,
+        b: usize,
+        opts: &'s CallOptions,
+    ) -> Result<SampleContext<'s>> {
+        let cfg = self.cfg;
         let v = &cfg.video;
         let a = &cfg.action;
         let (vdim, adim) = (v.dim, a.dim);
-        let (nc, na, chunk, ad) = (self.nc, self.na, a.chunk, a.action_dim);
+        let (chunk, ad) = (a.chunk, a.action_dim);
 
         // ---- VL (once) ----
         let nl = inputs.vl_lengths[b];
@@ -795,12 +837,7 @@ impl<'a> Model<'a> {
         };
 
         // ---- fixed tokens ----
-        let (c, fv, h, wd) = (
-            v.latent_channels,
-            v.future_frames,
-            v.latent_height,
-            v.latent_width,
-        );
+        let (c, h, wd) = (v.latent_channels, v.latent_height, v.latent_width);
         let pe_w = self.t("video.patch_embedding.weight")?; // [vdim, C*pt*ph*pw]
         let pe_b = self.t("video.patch_embedding.bias")?;
         let x_cond = linear(
@@ -819,11 +856,7 @@ impl<'a> Model<'a> {
         let state_tok = self.lin("action.state_embedding", inputs.state_of(cfg, b), adim)?; // [1, adim]
         let registers = self.t("action.registers")?; // [registers, adim]
 
-        // ---- flow state ----
-        let mut x_video = inputs.video_noise_of(cfg, b).to_vec(); // [C, F, H, W]
-        let mut x_action = inputs.action_noise_of(cfg, b).to_vec(); // [chunk, action_dim]
-        let sig_v = flow::sigmas(opts.steps, v.shift);
-        let sig_a = flow::sigmas(opts.steps, a.shift);
+        // ---- RTC ----
         let rtc = match (&opts.rtc, &inputs.rtc) {
             (None, _) => None,
             (Some(r), Some(ri)) => {
@@ -833,105 +866,181 @@ impl<'a> Model<'a> {
             }
             (Some(_), None) => return Err(missing_rtc_inputs()),
         };
+        Ok(SampleContext {
+            vl,
+            vl_src,
+            cross,
+            pe_w,
+            pe_b,
+            x_cond,
+            state_tok,
+            registers,
+            rtc,
+        })
+    }
 
-        let mut allocs = Vec::with_capacity(opts.steps * cfg.layers * 5);
-        let mut xa_last = Vec::new();
-        for j in 0..opts.steps {
-            let (sv, sa) = (sig_v[j], sig_a[j]);
-            if let Some((r, d, y, _)) = &rtc {
-                if r.mode == RtcMode::Inpaint {
-                    x_action[..d * ad].copy_from_slice(&y[..d * ad]);
-                }
+    /// One Euler step of both flows, from sigmas `sig_v.0`/`sig_a.0` to
+    /// `sig_v.1`/`sig_a.1`: embed the tokens, run the blocks and the heads,
+    /// apply RTC and update `x_video` and `x_action` in place. Returns the
+    /// step's allocation `[layers, 5]` and the action stream `[na, adim]`
+    /// after the last block.
+    fn step(
+        &self,
+        ctx: &SampleContext<'_>,
+        opts: &CallOptions,
+        x_video: &mut [f32],
+        x_action: &mut [f32],
+        sig_v: (f64, f64),
+        sig_a: (f64, f64),
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let cfg = self.cfg;
+        let v = &cfg.video;
+        let a = &cfg.action;
+        let (vdim, adim) = (v.dim, a.dim);
+        let (sv, sa) = (sig_v.0, sig_a.0);
+        ctx.pin_prefix(x_action, a.action_dim);
+
+        // per-token timesteps: condition t = 0, future 1000 sigma_v; action 1000 sigma_a
+        let mut tv = vec![0.0; self.nc];
+        tv.extend(std::iter::repeat_n(flow::timestep(sv), self.nf));
+        let mut ta = vec![flow::timestep(sa); self.na];
+        if let Some((r, d, _, _)) = &ctx.rtc {
+            if r.mode == RtcMode::Inpaint {
+                ta[1..1 + d].fill(0.0); // pinned chunk tokens are clean
             }
-
-            // per-token timesteps: condition t = 0, future 1000 sigma_v; action 1000 sigma_a
-            let mut tv = vec![0.0; nc];
-            tv.extend(std::iter::repeat_n(flow::timestep(sv), self.nf));
-            let mut ta = vec![flow::timestep(sa); na];
-            if let Some((r, d, _, _)) = &rtc {
-                if r.mode == RtcMode::Inpaint {
-                    ta[1..1 + d].fill(0.0); // pinned chunk tokens are clean
-                }
-            }
-            let (ev, e0v) = time_embedding(self.w, "video", &tv, v.freq_dim, vdim)?; // [nv, vdim], [nv, 6, vdim]
-            let (ea, e0a) = time_embedding(self.w, "action", &ta, a.freq_dim, adim)?; // [na, adim], [na, 6, adim]
-
-            let x_fut = linear(
-                &patchify(&x_video, c, fv, h, wd, v.patch),
-                pe_w,
-                Some(pe_b),
-                vdim,
-            ); // [nf, vdim]
-            let mut xv = [x_cond.clone(), x_fut].concat(); // [nv, vdim]
-            let act_tok = self.lin("action.action_embedding", &x_action, adim)?; // [chunk, adim]
-            let mut xa = [state_tok.clone(), act_tok, registers.to_vec()].concat(); // [na, adim]
-
-            let alloc = self.forward(
-                &mut xv,
-                &e0v,
-                &mut xa,
-                &e0a,
-                &vl,
-                &vl_src,
-                cross.as_ref(),
-                opts,
-            )?;
-            allocs.extend(alloc);
-
-            // heads: video on the future tokens, action on the chunk tokens
-            let vh = self.head(
-                "video",
-                &xv[nc * vdim..],
-                &ev[nc * vdim..],
-                vdim,
-                cfg.patch_features(),
-            )?; // [nf, P]
-            let v_video = unpatchify(&vh, c, fv, h, wd, v.patch); // [C, F, H, W]
-            let mut v_action = self.head(
-                "action",
-                &xa[adim..(1 + chunk) * adim],
-                &ea[adim..(1 + chunk) * adim],
-                adim,
-                ad,
-            )?; // [chunk, ad]
-
-            if let Some((r, _, y, wrows)) = &rtc {
-                if r.mode == RtcMode::Guided {
-                    flow::rtc_guide(&mut v_action, &x_action, y, wrows, ad, sa, r.beta);
-                }
-            }
-            flow::euler_step(&mut x_video, &v_video, sv, sig_v[j + 1]);
-            flow::euler_step(&mut x_action, &v_action, sa, sig_a[j + 1]);
-            xa_last = xa;
         }
-        if let Some((r, d, y, _)) = &rtc {
+        let (ev, e0v) = time_embedding(self.w, "video", &tv, v.freq_dim, vdim)?; // [nv, vdim], [nv, 6, vdim]
+        let (ea, e0a) = time_embedding(self.w, "action", &ta, a.freq_dim, adim)?; // [na, adim], [na, 6, adim]
+
+        let (c, fv, h, wd) = (
+            v.latent_channels,
+            v.future_frames,
+            v.latent_height,
+            v.latent_width,
+        );
+        let x_fut = linear(
+            &patchify(x_video, c, fv, h, wd, v.patch),
+            ctx.pe_w,
+            Some(ctx.pe_b),
+            vdim,
+        ); // [nf, vdim]
+        let mut xv = [ctx.x_cond.clone(), x_fut].concat(); // [nv, vdim]
+        let act_tok = self.lin("action.action_embedding", x_action, adim)?; // [chunk, adim]
+        let mut xa = [ctx.state_tok.clone(), act_tok, ctx.registers.to_vec()].concat(); // [na, adim]
+
+        let alloc = self.forward(
+            &mut xv,
+            &e0v,
+            &mut xa,
+            &e0a,
+            &ctx.vl,
+            &ctx.vl_src,
+            ctx.cross.as_ref(),
+            opts,
+        )?;
+        let (v_video, mut v_action) = self.velocities(&xv, &ev, &xa, &ea)?;
+
+        if let Some((r, _, y, wrows)) = &ctx.rtc {
+            if r.mode == RtcMode::Guided {
+                flow::rtc_guide(&mut v_action, x_action, y, wrows, a.action_dim, sa, r.beta);
+            }
+        }
+        flow::euler_step(x_video, &v_video, sv, sig_v.1);
+        flow::euler_step(x_action, &v_action, sa, sig_a.1);
+        Ok((alloc, xa))
+    }
+
+    /// The heads after the last block: the video velocity `[C, F, H, W]` from
+    /// the future tokens and the action velocity `[chunk, action_dim]` from
+    /// the chunk tokens (`xv`, `ev` `[nv, vdim]`; `xa`, `ea` `[na, adim]`).
+    fn velocities(
+        &self,
+        xv: &[f32],
+        ev: &[f32],
+        xa: &[f32],
+        ea: &[f32],
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let cfg = self.cfg;
+        let v = &cfg.video;
+        let a = &cfg.action;
+        let (vdim, adim) = (v.dim, a.dim);
+        let (nc, chunk, ad) = (self.nc, a.chunk, a.action_dim);
+        let (c, fv, h, wd) = (
+            v.latent_channels,
+            v.future_frames,
+            v.latent_height,
+            v.latent_width,
+        );
+        let vh = self.head(
+            "video",
+            &xv[nc * vdim..],
+            &ev[nc * vdim..],
+            vdim,
+            cfg.patch_features(),
+        )?; // [nf, P]
+        let v_video = unpatchify(&vh, c, fv, h, wd, v.patch); // [C, F, H, W]
+        let v_action = self.head(
+            "action",
+            &xa[adim..(1 + chunk) * adim],
+            &ea[adim..(1 + chunk) * adim],
+            adim,
+            ad,
+        )?; // [chunk, ad]
+        Ok((v_video, v_action))
+    }
+
+    /// The phase head on the mean of the action stream `xa_last` `[na, adim]`
+    /// (after the last block of the last step); 0 without a phase head.
+    fn phase(&self, xa_last: &[f32]) -> Result<f32> {
+        let a = &self.cfg.action;
+        let (adim, na) = (a.dim, self.na);
+        if a.phase_head_dim == 0 {
+            return Ok(0.0);
+        }
+        let mut mean = vec![0f32; adim];
+        for (i, m) in mean.iter_mut().enumerate() {
+            *m = ((0..na).map(|t| xa_last[t * adim + i] as f64).sum::<f64>() / na as f64) as f32;
+        }
+        let hph: Vec<f32> = self
+            .lin("action.phase_head.0", &mean, a.phase_head_dim)?
+            .into_iter()
+            .map(silu_cpu)
+            .collect();
+        Ok(self.lin("action.phase_head.2", &hph, 1)?[0])
+    }
+}
+
+/// What every step of one sample reads ([`Model::sample_context`]).
+struct SampleContext<'s> {
+    /// Per-layer VL K/V `[nl, hd]`.
+    vl: LayerKv,
+    /// The source of each VL key `[nl]` (image or text).
+    vl_src: Vec<Source>,
+    /// Per-layer text K/V (cross-attention models only).
+    cross: Option<LayerKv>,
+    /// Patch embedding `[vdim, C*pt*ph*pw]` and its bias `[vdim]`.
+    pe_w: &'s [f32],
+    pe_b: &'s [f32],
+    /// The condition tokens `[nc, vdim]`.
+    x_cond: Vec<f32>,
+    /// The state token `[1, adim]`.
+    state_tok: Vec<f32>,
+    /// The register tokens `[registers, adim]`.
+    registers: &'s [f32],
+    /// RTC: the options, the delay d, the prefix `[chunk, action_dim]` and
+    /// its soft-mask weights `[chunk]`.
+    rtc: Option<(&'s Rtc, usize, &'s [f32], Vec<f64>)>,
+}
+
+impl SampleContext<'_> {
+    /// Inpainting RTC: set the first d rows of `x_action` `[chunk, ad]` to
+    /// the prefix (no-op otherwise).
+    fn pin_prefix(&self, x_action: &mut [f32], ad: usize) {
+        if let Some((r, d, y, _)) = &self.rtc {
             if r.mode == RtcMode::Inpaint {
                 x_action[..d * ad].copy_from_slice(&y[..d * ad]);
             }
         }
-
-        // phase from the action stream after the last block of the last step
-        let phase = if a.phase_head_dim > 0 {
-            let mut mean = vec![0f32; adim];
-            for (i, m) in mean.iter_mut().enumerate() {
-                *m =
-                    ((0..na).map(|t| xa_last[t * adim + i] as f64).sum::<f64>() / na as f64) as f32;
-            }
-            let hph: Vec<f32> = self
-                .lin("action.phase_head.0", &mean, a.phase_head_dim)?
-                .into_iter()
-                .map(silu_cpu)
-                .collect();
-            self.lin("action.phase_head.2", &hph, 1)?[0]
-        } else {
-            0.0
-        };
-        Ok(SampleOut {
-            action: x_action,
-            future_latent: x_video,
-            phase,
-            allocation: allocs,
-        })
     }
 }
 

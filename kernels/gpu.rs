@@ -63,6 +63,10 @@ pub trait Gpu {
     fn cooperative_matrices(&self) -> &[wgpu::CooperativeMatrixProperties] {
         &[]
     }
+    /// The arithmetic of GEMM and attention launches built on this context.
+    fn precision(&self) -> Precision {
+        Precision::F32
+    }
     /// A compiled pipeline from the cache (compiled on first use).
     fn pipeline(&self, key: &PipelineKey) -> Result<Arc<wgpu::ComputePipeline>>;
     /// A small buffer bound to read-only bindings a kernel variant does not read.
@@ -488,4 +492,40 @@ pub fn coop_tile(gpu: &dyn Gpu) -> Option<u32> {
         .map(|c| c.m_size)
         .filter(|&t| t == 8 || t == 16)
         .max()
+}
+
+/// The arithmetic of the GEMM and attention kernels a plan is built with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum Precision {
+    /// SIMT kernels: f32 operands and accumulation (weights decoded from
+    /// their stored dtype).
+    #[default]
+    F32,
+    /// The matrix units (cooperative matrices): f16 operands, f32
+    /// accumulation; weights are held as f16 on the device.
+    F16,
+}
+
+impl Precision {
+    /// `f32` or `f16`.
+    pub fn parse(s: &str) -> Result<Precision> {
+        match s {
+            "f32" => Ok(Precision::F32),
+            "f16" => Ok(Precision::F16),
+            _ => Err(Error::arg("--precision", s, "expected f32 or f16")),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::F16 => "f16",
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }

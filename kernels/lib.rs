@@ -26,7 +26,7 @@ pub mod tensor;
 pub mod tolerance;
 
 pub use error::{Error, GpuErrorKind, Result};
-pub use gpu::{Dispatch, Family, Gpu, PipelineKey};
+pub use gpu::{Dispatch, Family, Gpu, PipelineKey, Precision};
 pub use layout::{params_layouts, ParamsLayout};
 pub use tensor::{Dtype, RowMap, Tensor};
 pub use tolerance::{Report, Tolerance};

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
-use ewam_kernels::{Dtype, Gpu};
+use ewam_kernels::{Dtype, Gpu, Precision};
 
 use crate::call::{CallOptions, Intervention, Outputs};
 use crate::context::{AdapterChoice, Context, OPTIONAL_FEATURES};
@@ -22,6 +22,12 @@ pub struct Cli {
     /// Use the adapter whose name contains NAME (case-insensitive).
     #[arg(long, global = true, value_name = "NAME")]
     pub adapter: Option<String>,
+    /// Arithmetic of GEMM and attention: f16 on the matrix units
+    /// (cooperative matrices; f32 accumulation, weights held as f16) or f32
+    /// on the SIMT units. Default: f16 where the adapter has cooperative
+    /// matrices, else f32 (see docs/DECISIONS.md, "Precision").
+    #[arg(long, global = true, value_name = "f32|f16")]
+    pub precision: Option<String>,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -336,9 +342,23 @@ pub fn main() -> i32 {
     }
 }
 
+/// The context of a command: the chosen adapter, with the precision asked
+/// for or, when none was, f16 where the adapter has the matrix units.
+pub fn open(choice: &AdapterChoice) -> Result<Context> {
+    let ctx = Context::with_choice(choice)?;
+    match choice.precision {
+        Some(_) => Ok(ctx),
+        None => {
+            let p = ctx.default_precision();
+            ctx.with_precision(p)
+        }
+    }
+}
+
 pub fn run(cli: Cli) -> Result<()> {
     let choice = AdapterChoice {
         name: cli.adapter.clone(),
+        precision: cli.precision.as_deref().map(Precision::parse).transpose()?,
     };
     match cli.command {
         Command::Info { all } => info(&choice, all),
@@ -424,8 +444,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 .map(|t| t.dtype)
                 .max_by_key(|d| d.size())
                 .unwrap_or(Dtype::F32);
-            let engine =
-                crate::models::ewam::Engine::new(Context::with_choice(&choice)?, &file, true)?;
+            let engine = crate::models::ewam::Engine::new(open(&choice)?, &file, true)?;
             let opts = crate::bench::BenchOptions {
                 steps,
                 batches: batch,
@@ -538,7 +557,7 @@ fn probe(choice: &AdapterChoice, args: &ProbeArgs) -> Result<()> {
     )?
     .with_kv(&cfg, capture, inject)?;
     let inputs = Inputs::read(&args.call.inputs, &cfg, args.call.seed)?;
-    let ctx = Context::with_choice(choice)?;
+    let ctx = open(choice)?;
     let engine = crate::models::ewam::Engine::new(ctx, &file, true)?;
     let provenance = Provenance {
         weights: args.call.weights.display().to_string(),
@@ -594,7 +613,7 @@ fn serve(choice: &AdapterChoice, args: &ServeArgs) -> Result<()> {
         rtc,
         verbose: args.verbose,
     };
-    let ctx = Context::with_choice(choice)?;
+    let ctx = open(choice)?;
     let adapter = ctx.describe();
     let engine = crate::models::ewam::Engine::new(ctx, &file, true)?;
     let server = crate::serve::Server::start(engine, &opts, true)?;
@@ -659,7 +678,7 @@ fn demo(choice: &AdapterChoice, steps: usize, cache: Option<PathBuf>, seed: u64)
     let path = cached_weights(&cache_dir(cache), "small", seed, Dtype::F32)?;
     let file = WeightFile::open(&path)?;
     let cfg = file.config().clone();
-    let ctx = Context::with_choice(choice)?;
+    let ctx = open(choice)?;
     let adapter = ctx.describe();
     let engine = crate::models::ewam::Engine::new(ctx, &file, true)?;
     // A synthetic observation at the paper's VL size: 192 tokens.
@@ -742,7 +761,7 @@ pub fn infer_gpu(
     inputs: &Inputs,
     call: &CallOptions,
 ) -> Result<Outputs> {
-    let ctx = Context::with_choice(choice)?;
+    let ctx = open(choice)?;
     let engine = crate::models::ewam::Engine::new(ctx, file, true)?;
     engine.run(inputs, call)
 }
@@ -789,7 +808,7 @@ fn info(choice: &AdapterChoice, all: bool) -> Result<()> {
             );
         }
     }
-    let ctx = Context::with_choice(choice)?;
+    let ctx = open(choice)?;
     let i = ctx.adapter_info();
     let l = ctx.limits();
     println!("adapter:      {}", i.name);
@@ -808,6 +827,19 @@ fn info(choice: &AdapterChoice, all: bool) -> Result<()> {
         .collect();
     println!("features:     {} (+ requested, - absent)", names.join(" "));
     println!("cooperative matrices: {}", cooperative_line(&ctx));
+    println!(
+        "precision:    {} (GEMM {}){}",
+        ctx.precision(),
+        match ctx.precision() {
+            Precision::F16 => "on the matrix units",
+            Precision::F32 => "on the SIMT units",
+        },
+        if choice.precision.is_none() {
+            ", the adapter's default"
+        } else {
+            ""
+        }
+    );
     println!(
         "subgroup size: {}..{}",
         i.subgroup_min_size, i.subgroup_max_size

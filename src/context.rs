@@ -29,7 +29,7 @@ use std::sync::{Arc, Mutex};
 
 use ewam_kernels::gpu::{scoped, Dispatch, Gpu, PipelineKey};
 use ewam_kernels::shaders::Shader;
-use ewam_kernels::{Error, GpuErrorKind, Result};
+use ewam_kernels::{Error, GpuErrorKind, Precision, Result};
 
 /// Features the kernels use when the adapter offers them.
 pub const OPTIONAL_FEATURES: wgpu::Features = wgpu::Features::SHADER_F16
@@ -79,6 +79,9 @@ pub fn naga_capabilities(features: wgpu::Features) -> wgpu::naga::valid::Capabil
 pub struct AdapterChoice {
     /// Case-insensitive substring of the adapter name.
     pub name: Option<String>,
+    /// Arithmetic of GEMM and attention (default f32; the command line
+    /// defaults to f16 where the adapter has cooperative matrices).
+    pub precision: Option<Precision>,
 }
 
 static SOFTWARE_NOTICE: AtomicBool = AtomicBool::new(false);
@@ -92,6 +95,7 @@ pub struct Context {
     limits: wgpu::Limits,
     features: wgpu::Features,
     cooperative: Vec<wgpu::CooperativeMatrixProperties>,
+    precision: Precision,
     modules: Mutex<HashMap<&'static str, Arc<wgpu::ShaderModule>>>,
     pipelines: Mutex<HashMap<String, Arc<wgpu::ComputePipeline>>>,
     uncaptured: Arc<Mutex<Vec<String>>>,
@@ -246,7 +250,32 @@ impl Context {
             }
             None => list.into_iter().next().expect("non-empty adapter list"),
         };
-        Context::from_adapter(adapter)
+        let ctx = Context::from_adapter(adapter)?;
+        ctx.with_precision(choice.precision.unwrap_or_default())
+    }
+
+    /// This context with GEMM and attention built for `precision`; f16 needs
+    /// the matrix units ([`ewam_kernels::gpu::coop_tile`]).
+    pub fn with_precision(mut self, precision: Precision) -> Result<Context> {
+        if precision == Precision::F16 && ewam_kernels::gpu::coop_tile(&self).is_none() {
+            return Err(Error::MissingFeature {
+                kernel: "--precision f16".into(),
+                feature: "cooperative matrices (f16 x f16 -> f32, 8x8 or 16x16) with a fixed subgroup size; use --precision f32",
+                adapter: self.info.name.clone(),
+            });
+        }
+        self.precision = precision;
+        Ok(self)
+    }
+
+    /// The precision the command line uses when none is asked for: f16 where
+    /// the matrix units are there, else f32.
+    pub fn default_precision(&self) -> Precision {
+        if ewam_kernels::gpu::coop_tile(self).is_some() {
+            Precision::F16
+        } else {
+            Precision::F32
+        }
     }
 
     /// Open a device on this adapter with the optional features it has and
@@ -316,6 +345,7 @@ impl Context {
             limits,
             features,
             cooperative,
+            precision: Precision::F32,
             modules: Mutex::new(HashMap::new()),
             pipelines: Mutex::new(HashMap::new()),
             uncaptured,
@@ -466,6 +496,9 @@ impl Gpu for Context {
     }
     fn cooperative_matrices(&self) -> &[wgpu::CooperativeMatrixProperties] {
         &self.cooperative
+    }
+    fn precision(&self) -> Precision {
+        self.precision
     }
     fn dummy_rw(&self) -> &wgpu::Buffer {
         &self.dummy_rw

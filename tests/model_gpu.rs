@@ -38,29 +38,27 @@ fn f32_array(path: &Path, name: &str) -> Vec<f32> {
         .to_vec()
 }
 
-/// `ewam infer --steps 5 --attention-allocation` (plus each case's RTC flags)
-/// on the five fixtures computed by an independent float64 implementation.
-#[test]
-fn infer_matches_every_reference_fixture() {
-    if common::ctx().is_none() {
-        return;
-    }
-    let dir = files::scratch("infer_fixtures");
+/// `ewam --precision P infer --steps 5 --attention-allocation` (plus each
+/// case's RTC flags) on the five fixtures computed by an independent float64
+/// implementation, every output held to `tol`.
+fn infer_fixtures(precision: &str, tol: f64) {
+    let dir = files::scratch(&format!("infer_fixtures_{precision}"));
     for case in files::CASES {
         let out = dir.join(format!("{case}.safetensors"));
         let mut cmd = common::command(exe());
-        cmd.args([
-            "infer",
-            "--steps",
-            "5",
-            "--attention-allocation",
-            "--weights",
-        ])
-        .arg(files::fixture(case, "model"))
-        .arg("--inputs")
-        .arg(files::fixture(case, "inputs"))
-        .arg("--out")
-        .arg(&out);
+        cmd.args(["--precision", precision])
+            .args([
+                "infer",
+                "--steps",
+                "5",
+                "--attention-allocation",
+                "--weights",
+            ])
+            .arg(files::fixture(case, "model"))
+            .arg("--inputs")
+            .arg(files::fixture(case, "inputs"))
+            .arg("--out")
+            .arg(&out);
         match *case {
             "tiny-rtc-inpaint" => {
                 cmd.args(["--rtc", "inpaint", "--rtc-horizon", "5"]);
@@ -84,10 +82,39 @@ fn infer_matches_every_reference_fixture() {
             "attention.allocation",
         ] {
             let e = rel_l2(&f32_array(&out, name), &f32_array(&expected, name));
-            eprintln!("{case:<18} {name:<22} rel L2 {e:.2e}");
-            assert!(e < REL_L2, "{case}: `{name}` rel L2 {e:.3e}");
+            eprintln!("{precision} {case:<18} {name:<22} rel L2 {e:.2e}");
+            assert!(
+                e < tol,
+                "{precision} {case}: `{name}` rel L2 {e:.3e} > {tol:e}"
+            );
         }
     }
+}
+
+#[test]
+fn infer_matches_every_reference_fixture() {
+    if common::ctx().is_none() {
+        return;
+    }
+    infer_fixtures("f32", REL_L2);
+}
+
+/// The f16 path (matrix units) on every fixture, within its documented
+/// tolerance ([`ewam::call::F16_REL_L2`]); needs cooperative matrices.
+#[test]
+fn infer_on_the_matrix_units_matches_every_fixture_within_the_f16_tolerance() {
+    let Some(ctx) = common::ctx() else { return };
+    if ewam::kernels::gpu::coop_tile(ctx).is_none() {
+        common::skip_unless_required(
+            "EWAM_REQUIRE_COOP",
+            &format!(
+                "no matrix units on {} (run under tools/mesa-next-run)",
+                ctx.describe()
+            ),
+        );
+        return;
+    }
+    infer_fixtures("f16", ewam::call::F16_REL_L2);
 }
 
 /// A model variant of the sweep.

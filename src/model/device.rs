@@ -1,4 +1,6 @@
-//! Weights on the device, stored as they are in the file.
+//! Weights on the device, stored as they are in the file, or as f16 for the
+//! matrix units (the context's precision f16: every tensor converted at
+//! upload, a value outside f16's range an error naming the tensor).
 //!
 //! Each tensor of a [`WeightFile`] is read from disk alone, uploaded into
 //! its own buffer in its stored dtype (f32, f16 or bf16; never widened) and
@@ -9,12 +11,13 @@
 
 use std::collections::HashMap;
 
-use ewam_kernels::{Error, Gpu, Result, Tensor};
+use ewam_kernels::{Dtype, Error, Gpu, Precision, Result, Tensor};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::config::Config;
 use super::weights::WeightFile;
 use crate::context::Context;
+use crate::tensor::decode;
 
 /// Upload bytes between queue flushes.
 pub const FLUSH_BYTES: u64 = 256 << 20;
@@ -26,6 +29,30 @@ pub struct DeviceWeights {
     tensors: HashMap<String, Tensor>,
     /// Device bytes of all weights.
     pub bytes: u64,
+}
+
+/// Largest finite f16.
+const F16_MAX: f32 = 65504.0;
+
+/// `values` checked to fit f16 (the matrix units' operand type): a finite
+/// value beyond f16's range would become an infinity, so it is an error
+/// naming the tensor. Non-finite values pass as they are.
+fn to_f16_range(name: &str, values: Vec<f32>) -> Result<Vec<f32>> {
+    if let Some((i, v)) = values
+        .iter()
+        .enumerate()
+        .find(|(_, v)| v.is_finite() && v.abs() > F16_MAX)
+    {
+        return Err(Error::Tensor {
+            file: "device weights".into(),
+            name: name.into(),
+            message: format!(
+                "element {i} = {v:e} is outside f16's range (+-{F16_MAX}); the f16 precision \
+                 holds weights as f16: run this model with --precision f32"
+            ),
+        });
+    }
+    Ok(values)
 }
 
 impl DeviceWeights {
@@ -47,9 +74,16 @@ impl DeviceWeights {
         let mut tensors = HashMap::new();
         let mut since_flush = 0u64;
         let mut bytes = 0u64;
+        let as_f16 = ctx.precision() == Precision::F16;
         for info in file.tensors() {
             let data = file.read_bytes(&info.name)?;
-            let t = ctx.upload_bytes(&info.name, &info.shape, info.dtype, &data)?;
+            let t = if as_f16 && info.dtype != Dtype::F16 {
+                let n = info.shape.iter().product();
+                let values = to_f16_range(&info.name, decode(&data, info.dtype, n))?;
+                ctx.upload(&info.name, &info.shape, Dtype::F16, &values)?
+            } else {
+                ctx.upload_bytes(&info.name, &info.shape, info.dtype, &data)?
+            };
             since_flush += data.len() as u64;
             bytes += t.byte_size();
             bar.inc(data.len() as u64);

@@ -16,7 +16,7 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::{
-    self, bind_storage, subgroup_available, Dispatch, Family, Gpu, Launch, PipelineKey,
+    self, bind_storage, subgroup_available, Dispatch, Family, Gpu, Launch, PipelineKey, Precision,
 };
 use crate::shaders;
 use crate::tensor::{u32_of, Dtype, Tensor};
@@ -236,6 +236,111 @@ pub fn auto_strategy(gpu: &dyn Gpu, m: usize, n: usize, k: usize) -> Strategy {
     })
 }
 
+impl Strategy {
+    /// A stable name (tuner cache, reports): `tile:t64x64`,
+    /// `tile-scalar:t64x64`, `subgroup`, `coop8`, `coop16`, `auto`.
+    pub fn name(&self) -> String {
+        let tile = |t: &TileConfig| {
+            TILES
+                .iter()
+                .find(|(_, c)| c == t)
+                .map_or_else(|| format!("{t:?}"), |(n, _)| n.to_string())
+        };
+        match self {
+            Strategy::Auto => "auto".into(),
+            Strategy::Tile(t) => format!("tile:{}", tile(t)),
+            Strategy::TileScalar(t) => format!("tile-scalar:{}", tile(t)),
+            Strategy::Subgroup => "subgroup".into(),
+            Strategy::Coop(t) => format!("coop{}", t.side()),
+        }
+    }
+
+    /// The strategy of a [`Strategy::name`] (named tiles only).
+    pub fn parse(name: &str) -> Option<Strategy> {
+        let named = |n: &str| TILES.iter().find(|(t, _)| *t == n).map(|(_, c)| *c);
+        Some(match name {
+            "auto" => Strategy::Auto,
+            "subgroup" => Strategy::Subgroup,
+            "coop8" => Strategy::Coop(CoopTile::T8),
+            "coop16" => Strategy::Coop(CoopTile::T16),
+            _ => match name.split_once(':')? {
+                ("tile", t) => Strategy::Tile(named(t)?),
+                ("tile-scalar", t) => Strategy::TileScalar(named(t)?),
+                _ => return None,
+            },
+        })
+    }
+
+    /// Whether it runs on the matrix units.
+    pub fn matrix_units(&self) -> bool {
+        matches!(self, Strategy::Coop(_))
+    }
+}
+
+/// What the tuner keys a GEMM by: its shape class (M rounded up to a power
+/// of two; N and K exact), the stored dtype of W and the precision.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct GemmShape {
+    pub m: usize,
+    pub n: usize,
+    pub k: usize,
+    pub w: Dtype,
+    pub precision: Precision,
+}
+
+impl GemmShape {
+    pub fn new(m: usize, n: usize, k: usize, w: Dtype, precision: Precision) -> GemmShape {
+        GemmShape {
+            m: m.max(1).next_power_of_two(),
+            n,
+            k,
+            w,
+            precision,
+        }
+    }
+
+    /// The cache key: `gemm m64 n3072 k1024 bf16 f32`.
+    pub fn key(&self) -> String {
+        format!(
+            "gemm m{} n{} k{} {} {}",
+            self.m, self.n, self.k, self.w, self.precision
+        )
+    }
+}
+
+/// The kernels that can run a GEMM of inner size `k` with W stored as `w` at
+/// `precision`: the matrix units' tiles for f16 (f16 W), the tiled configs
+/// and the subgroup kernel for f32. The tuner times these.
+pub fn candidates(gpu: &dyn Gpu, k: usize, w: Dtype, precision: Precision) -> Vec<Strategy> {
+    match precision {
+        Precision::F16 if w == Dtype::F16 => {
+            coop_tiles(gpu).into_iter().map(Strategy::Coop).collect()
+        }
+        Precision::F16 => Vec::new(),
+        Precision::F32 => {
+            let mut v: Vec<Strategy> = TILES.iter().map(|(_, t)| Strategy::Tile(*t)).collect();
+            if k % SUBGROUP_K_STEP == 0 && subgroup_available(gpu) {
+                v.push(Strategy::Subgroup);
+            }
+            v
+        }
+    }
+}
+
+/// The kernel of [`Strategy::Auto`]: the tuner's measured choice when the
+/// context has one for this shape class, else the fixed heuristics: the
+/// largest matrix-unit tile at f16 precision (f16 W), [`auto_strategy`] at f32.
+pub fn choose(gpu: &dyn Gpu, m: usize, n: usize, k: usize, w: Dtype) -> Strategy {
+    let precision = gpu.precision();
+    if let Some(s) = gpu.tuned_gemm(&GemmShape::new(m, n, k, w, precision)) {
+        return s;
+    }
+    match (precision, coop_tiles(gpu).last()) {
+        (Precision::F16, Some(t)) if w == Dtype::F16 => Strategy::Coop(*t),
+        _ => auto_strategy(gpu, m, n, k),
+    }
+}
+
 /// The gate of [`Output::Gated`]: `g[m, n] = weight[weight_offset + n] +
 /// table[table_offset + slots[m] * table_ld + n]`.
 #[derive(Debug, Clone, Copy)]
@@ -435,7 +540,7 @@ fn resolve_strategy(
     k: usize,
 ) -> Result<Strategy> {
     let strategy = match a.strategy {
-        Strategy::Auto => auto_strategy(gpu, a.m, n, k),
+        Strategy::Auto => choose(gpu, a.m, n, k, a.w.dtype),
         s => s,
     };
     match strategy {
@@ -585,17 +690,25 @@ impl Bound {
     }
 }
 
-/// The parameter block of the dispatch over W rows `n0..n0 + nc`.
+/// The W rows one dispatch covers: `n0..n0 + nc` of K columns, element
+/// `w_off` of its binding.
+#[derive(Clone, Copy)]
+struct Chunk {
+    w_off: u32,
+    n0: usize,
+    nc: usize,
+    k: usize,
+}
+
+/// The parameter block of the dispatch over one chunk of W rows.
 fn params(
     k_: &str,
     a: &GemmArgs<'_>,
     gate: Option<Gate<'_>>,
     b: &Bound,
-    w_off: u32,
-    n0: usize,
-    nc: usize,
-    k: usize,
+    c: Chunk,
 ) -> Result<Params> {
+    let Chunk { w_off, n0, nc, k } = c;
     Ok(Params {
         m: u32_of(k_, "m", a.m)?,
         n: u32_of(k_, "n", nc)?,
@@ -727,7 +840,7 @@ pub fn gemm_gpu(gpu: &dyn Gpu, a: &GemmArgs<'_>) -> Result<Vec<Dispatch>> {
                 "the subgroup kernel needs 4-aligned x rows and 8-aligned W rows",
             ));
         }
-        let params = params(k_, a, gate, &b, w_off, n0, nc, k)?;
+        let params = params(k_, a, gate, &b, Chunk { w_off, n0, nc, k })?;
         let use_vec = matches!(strategy, Strategy::Tile(_)) && vec_ok;
         let (key, groups) = pipeline(gpu, strategy, use_vec, a.m, nc);
         let key = key

@@ -67,6 +67,12 @@ pub trait Gpu {
     fn precision(&self) -> Precision {
         Precision::F32
     }
+    /// The measured best GEMM kernel for this shape class, if the context
+    /// has a tuner with (or, when allowed, measuring) an entry for it;
+    /// `None` falls back to the fixed heuristics.
+    fn tuned_gemm(&self, _shape: &crate::gemm::GemmShape) -> Option<crate::gemm::Strategy> {
+        None
+    }
     /// A compiled pipeline from the cache (compiled on first use).
     fn pipeline(&self, key: &PipelineKey) -> Result<Arc<wgpu::ComputePipeline>>;
     /// A small buffer bound to read-only bindings a kernel variant does not read.
@@ -221,6 +227,12 @@ pub struct Dispatch {
     /// Uniform buffer of the launch's parameters, rewritten per call when the
     /// parameters depend on the call (see [`Dispatch::rewrite_params`]).
     pub params: Option<wgpu::Buffer>,
+    /// The kernel variant that runs: its shader's name (`gemm_subgroup`,
+    /// `gemm_coop8`, ...).
+    pub variant: &'static str,
+    /// Whether it runs on the matrix units (its shader uses cooperative
+    /// matrices).
+    pub matrix_units: bool,
 }
 
 impl Dispatch {
@@ -363,6 +375,8 @@ pub fn build(gpu: &dyn Gpu, launch: Launch<'_>) -> Result<Dispatch> {
         flops: launch.flops,
         weight_bytes: launch.weight_bytes,
         params: launch.params,
+        variant: launch.key.shader.name,
+        matrix_units: launch.key.shader.prelude.contains(&"coop_enable"),
     })
 }
 

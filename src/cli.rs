@@ -10,6 +10,7 @@ use crate::context::{AdapterChoice, Context, OPTIONAL_FEATURES};
 use crate::flow::{Rtc, RtcMode};
 use crate::io::Inputs;
 use crate::model::{Config, WeightFile, Weights};
+use crate::tune::TuneMode;
 use crate::{Error, Result};
 
 #[derive(Parser, Debug)]
@@ -102,6 +103,33 @@ pub enum Command {
         /// Write every figure as JSON.
         #[arg(long, value_name = "FILE")]
         json: Option<PathBuf>,
+        /// Where preset weights are cached (as for the demo).
+        #[arg(long, value_name = "DIR")]
+        cache: Option<PathBuf>,
+    },
+    /// Measure the fastest correct kernel of every GEMM shape a model's plan
+    /// uses on this adapter (each candidate self-checked against the CPU
+    /// reference first) and print the tuner's table; winners are cached on
+    /// disk (`$EWAM_CACHE/tune.json`) and used by later runs.
+    Tune {
+        /// small, paper or tiny (random weights, cached like the demo's).
+        #[arg(long, default_value = "small", conflicts_with = "weights")]
+        preset: String,
+        /// Tune for this weights file instead of a preset.
+        #[arg(long, value_name = "FILE")]
+        weights: Option<PathBuf>,
+        /// Batch sizes, comma-separated.
+        #[arg(long, default_value = "1", value_delimiter = ',')]
+        batch: Vec<usize>,
+        /// VL tokens per sample.
+        #[arg(long, default_value_t = 192)]
+        vl_tokens: usize,
+        /// Weight dtype of the preset (default: bf16 for paper, f32 otherwise).
+        #[arg(long)]
+        dtype: Option<String>,
+        /// Five timed runs per candidate instead of two.
+        #[arg(long)]
+        full: bool,
         /// Where preset weights are cached (as for the demo).
         #[arg(long, value_name = "DIR")]
         cache: Option<PathBuf>,
@@ -342,6 +370,84 @@ pub fn main() -> i32 {
     }
 }
 
+/// The weights file of a preset (random, cached in `cache`) or `weights`.
+fn preset_weights(
+    cmd: &str,
+    preset: &str,
+    weights: Option<PathBuf>,
+    dtype: Option<String>,
+    cache: Option<PathBuf>,
+) -> Result<PathBuf> {
+    let dtype = match dtype {
+        Some(d) => Dtype::parse_weight(&d)
+            .map_err(|_| Error::arg(cmd, "--dtype", format!("`{d}`: expected f32, f16 or bf16")))?,
+        None if preset == "paper" => Dtype::BF16,
+        None => Dtype::F32,
+    };
+    match weights {
+        Some(w) => Ok(w),
+        None => {
+            if !["small", "paper", "tiny"].contains(&preset) {
+                return Err(Error::arg(
+                    cmd,
+                    "--preset",
+                    format!("`{preset}`: expected small, paper or tiny"),
+                ));
+            }
+            cached_weights(&cache_dir(cache), preset, 0, dtype)
+        }
+    }
+}
+
+/// `ewam tune`: build the plans of `batches` (each GEMM launch measures its
+/// shape class on first use), then print the tuner's table.
+fn tune(
+    choice: &AdapterChoice,
+    weights: &std::path::Path,
+    batches: &[usize],
+    vl_tokens: usize,
+) -> Result<()> {
+    if batches.contains(&0) || vl_tokens == 0 {
+        return Err(Error::arg(
+            "tune",
+            "--batch/--vl-tokens",
+            "every value must be >= 1",
+        ));
+    }
+    let file = WeightFile::open(weights)?;
+    let ctx = open(choice)?;
+    println!(
+        "adapter: {} (precision {})",
+        ctx.describe(),
+        ctx.precision()
+    );
+    let engine = crate::models::ewam::Engine::new(ctx, &file, true)?;
+    for &batch in batches {
+        let shape = crate::PlanShape {
+            batch,
+            vl_tokens,
+            text_len: if engine.config().video.cross_attn {
+                16
+            } else {
+                0
+            },
+            max_steps: crate::DEFAULT_MAX_STEPS,
+        };
+        engine.build_plan(shape, Default::default())?;
+    }
+    let tuner = engine
+        .ctx
+        .tuner()
+        .ok_or_else(|| Error::Internal("the context has no tuner".into()))?;
+    print!("{}", tuner.report());
+    println!(
+        "{} shape classes measured now, {} in the cache",
+        tuner.measured().len(),
+        tuner.entries().len()
+    );
+    Ok(())
+}
+
 /// The context of a command: the chosen adapter, with the precision asked
 /// for or, when none was, f16 where the adapter has the matrix units.
 pub fn open(choice: &AdapterChoice) -> Result<Context> {
@@ -359,6 +465,7 @@ pub fn run(cli: Cli) -> Result<()> {
     let choice = AdapterChoice {
         name: cli.adapter.clone(),
         precision: cli.precision.as_deref().map(Precision::parse).transpose()?,
+        tune: None,
     };
     match cli.command {
         Command::Info { all } => info(&choice, all),
@@ -394,6 +501,31 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Probe(args) => probe(&choice, &args),
         Command::Serve(args) => serve(&choice, &args),
         Command::Demo { steps, cache, seed } => demo(&choice, steps, cache, seed),
+        Command::Tune {
+            preset,
+            weights,
+            batch,
+            vl_tokens,
+            dtype,
+            full,
+            cache,
+        } => {
+            let path = preset_weights("tune", &preset, weights, dtype, cache)?;
+            let mode = if full {
+                TuneMode::Full
+            } else {
+                TuneMode::Quick
+            };
+            tune(
+                &AdapterChoice {
+                    tune: Some(mode),
+                    ..choice
+                },
+                &path,
+                &batch,
+                vl_tokens,
+            )
+        }
         Command::Bench {
             preset,
             weights,
@@ -406,17 +538,6 @@ pub fn run(cli: Cli) -> Result<()> {
             json,
             cache,
         } => {
-            let dtype = match dtype {
-                Some(d) => Dtype::parse_weight(&d).map_err(|_| {
-                    Error::arg(
-                        "bench",
-                        "--dtype",
-                        format!("`{d}`: expected f32, f16 or bf16"),
-                    )
-                })?,
-                None if preset == "paper" => Dtype::BF16,
-                None => Dtype::F32,
-            };
             if steps.contains(&0) || batch.contains(&0) {
                 return Err(Error::arg(
                     "bench",
@@ -424,19 +545,7 @@ pub fn run(cli: Cli) -> Result<()> {
                     "every value must be >= 1",
                 ));
             }
-            let path = match weights {
-                Some(w) => w,
-                None => {
-                    if !["small", "paper", "tiny"].contains(&preset.as_str()) {
-                        return Err(Error::arg(
-                            "bench",
-                            "--preset",
-                            format!("`{preset}`: expected small, paper or tiny"),
-                        ));
-                    }
-                    cached_weights(&cache_dir(cache), &preset, 0, dtype)?
-                }
-            };
+            let path = preset_weights("bench", &preset, weights, dtype, cache)?;
             let file = WeightFile::open(&path)?;
             let wdtype = file
                 .tensors()

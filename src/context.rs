@@ -31,6 +31,8 @@ use ewam_kernels::gpu::{scoped, Dispatch, Gpu, PipelineKey};
 use ewam_kernels::shaders::Shader;
 use ewam_kernels::{Error, GpuErrorKind, Precision, Result};
 
+use crate::tune::{self, TuneMode, Tuner};
+
 /// Features the kernels use when the adapter offers them.
 pub const OPTIONAL_FEATURES: wgpu::Features = wgpu::Features::SHADER_F16
     .union(wgpu::Features::SUBGROUP)
@@ -82,6 +84,8 @@ pub struct AdapterChoice {
     /// Arithmetic of GEMM and attention (default f32; the command line
     /// defaults to f16 where the adapter has cooperative matrices).
     pub precision: Option<Precision>,
+    /// What the autotuner may do (default: `EWAM_TUNE`, see [`crate::tune`]).
+    pub tune: Option<TuneMode>,
 }
 
 static SOFTWARE_NOTICE: AtomicBool = AtomicBool::new(false);
@@ -96,6 +100,7 @@ pub struct Context {
     features: wgpu::Features,
     cooperative: Vec<wgpu::CooperativeMatrixProperties>,
     precision: Precision,
+    tuner: Option<Tuner>,
     modules: Mutex<HashMap<&'static str, Arc<wgpu::ShaderModule>>>,
     pipelines: Mutex<HashMap<String, Arc<wgpu::ComputePipeline>>>,
     uncaptured: Arc<Mutex<Vec<String>>>,
@@ -250,8 +255,23 @@ impl Context {
             }
             None => list.into_iter().next().expect("non-empty adapter list"),
         };
-        let ctx = Context::from_adapter(adapter)?;
+        let mode = match choice.tune {
+            Some(m) => m,
+            None => TuneMode::from_env()?,
+        };
+        let ctx = Context::from_adapter(adapter)?.with_tuner(mode, &tune::default_path())?;
         ctx.with_precision(choice.precision.unwrap_or_default())
+    }
+
+    /// This context with an autotuner in `mode` whose cache is `path`.
+    pub fn with_tuner(mut self, mode: TuneMode, path: &std::path::Path) -> Result<Context> {
+        self.tuner = Some(Tuner::new(mode, path, &self.info)?);
+        Ok(self)
+    }
+
+    /// The autotuner, if the context has one.
+    pub fn tuner(&self) -> Option<&Tuner> {
+        self.tuner.as_ref()
     }
 
     /// This context with GEMM and attention built for `precision`; f16 needs
@@ -346,6 +366,7 @@ impl Context {
             features,
             cooperative,
             precision: Precision::F32,
+            tuner: None,
             modules: Mutex::new(HashMap::new()),
             pipelines: Mutex::new(HashMap::new()),
             uncaptured,
@@ -499,6 +520,12 @@ impl Gpu for Context {
     }
     fn precision(&self) -> Precision {
         self.precision
+    }
+    fn tuned_gemm(
+        &self,
+        shape: &ewam_kernels::gemm::GemmShape,
+    ) -> Option<ewam_kernels::gemm::Strategy> {
+        self.tuner.as_ref()?.gemm(self, shape)
     }
     fn dummy_rw(&self) -> &wgpu::Buffer {
         &self.dummy_rw

@@ -33,6 +33,7 @@ pub mod reference;
 pub mod serve;
 pub mod stfile;
 pub mod tensor;
+pub mod tune;
 
 pub use context::Context;
 pub use ewam_kernels as kernels;

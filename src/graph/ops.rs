@@ -12,7 +12,7 @@ use ewam_kernels::elementwise::{
     axpby_gpu, copy_rows_gpu, silu_gpu, AxpbyArgs, CopyRowsArgs, SiluArgs,
 };
 use ewam_kernels::embed::{timestep_embedding_gpu, TimestepEmbeddingArgs};
-use ewam_kernels::gemm::{coop_tiles, gemm_gpu, Activation, GemmArgs, Output, Strategy};
+use ewam_kernels::gemm::{gemm_gpu, Activation, GemmArgs, Output};
 use ewam_kernels::norm::{
     layernorm_affine_gpu, layernorm_mod_gpu, rmsnorm_gpu, Modulation as ModArgs, NormArgs,
 };
@@ -22,7 +22,7 @@ use ewam_kernels::patch::{
 use ewam_kernels::reduce::{mean_rows_gpu, MeanRowsArgs};
 use ewam_kernels::rope::{qk_norm_rope_gpu, QkNormRopeArgs, Rope as RopeArgs};
 use ewam_kernels::RowMap;
-use ewam_kernels::{Dispatch, Error, Gpu, Precision, Result};
+use ewam_kernels::{Dispatch, Error, Result};
 
 use super::recorder::{BufId, Val};
 use super::resolve::Env;
@@ -158,12 +158,6 @@ impl Kernel for Gemm {
             None => None,
         };
         let mut a = GemmArgs::new(&self.label, &x, &w, &y, self.m);
-        if ctx.precision() == Precision::F16 {
-            // The largest tile of the matrix units (the context checked they exist).
-            if let Some(t) = coop_tiles(ctx).last() {
-                a.strategy = Strategy::Coop(*t);
-            }
-        }
         a.x_rows = self.x_rows;
         a.y_rows = self.y_rows;
         a.bias = bias.as_ref();

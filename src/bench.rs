@@ -92,6 +92,42 @@ pub struct ConfigResult {
     pub gflops_per_s: f64,
     pub weight_gb_per_s: f64,
     pub memory: Memory,
+    /// Per kernel family, the kernel variants that ran (shader names).
+    pub variants: BTreeMap<String, Vec<String>>,
+    /// Share of the GEMM FLOPs (once and per step) executed on the matrix
+    /// units, and of the attention launches.
+    pub gemm_matrix_share: f64,
+    pub attention_matrix_share: f64,
+}
+
+/// The variants of each family in `lists` and the matrix units' shares
+/// (GEMM by FLOPs, attention by launches: their FLOPs depend on the call).
+pub fn variants(lists: &[&[ewam_kernels::Dispatch]]) -> (BTreeMap<String, Vec<String>>, f64, f64) {
+    let mut v: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    let (mut gemm, mut gemm_mu, mut att, mut att_mu) = (0u64, 0u64, 0usize, 0usize);
+    for d in lists.iter().flat_map(|l| l.iter()) {
+        let e = v.entry(d.family.name().to_string()).or_default();
+        if !e.iter().any(|x| x == d.variant) {
+            e.push(d.variant.to_string());
+        }
+        match d.family {
+            Family::Gemm => {
+                gemm += d.flops;
+                gemm_mu += if d.matrix_units { d.flops } else { 0 };
+            }
+            Family::Attention => {
+                att += 1;
+                att_mu += usize::from(d.matrix_units);
+            }
+            _ => {}
+        }
+    }
+    let share = |a: f64, b: f64| if b > 0.0 { a / b } else { 0.0 };
+    (
+        v,
+        share(gemm_mu as f64, gemm as f64),
+        share(att_mu as f64, att as f64),
+    )
 }
 
 /// Device memory of a plan (bytes) and the process's peak resident memory.
@@ -252,7 +288,13 @@ pub fn run(engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
                     device_total: engine.weights.bytes + plan.device_bytes(),
                     host_peak: host_peak_bytes(),
                 };
+                let (once_d, step_d) = plan.dispatch_lists();
+                let (variants, gemm_matrix_share, attention_matrix_share) =
+                    variants(&[once_d, step_d]);
                 results.push(ConfigResult {
+                    variants,
+                    gemm_matrix_share,
+                    attention_matrix_share,
                     batch,
                     steps,
                     recompute,
@@ -366,6 +408,17 @@ pub fn render(r: &BenchReport) -> String {
             c.weight_gb_per_s,
             fam.join(", "),
             c.family_source
+        ));
+        let var: Vec<String> = c
+            .variants
+            .iter()
+            .map(|(k, v)| format!("{k}: {}", v.join("+")))
+            .collect();
+        s.push_str(&format!(
+            "    kernels: {}; on the matrix units: {:.1}% of GEMM FLOPs, {:.1}% of attention launches\n",
+            var.join(", "),
+            100.0 * c.gemm_matrix_share,
+            100.0 * c.attention_matrix_share
         ));
     }
     s.push_str("\nmemory (MiB): weights / activations / caches / device total / host peak RSS\n");

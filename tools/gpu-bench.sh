@@ -1,6 +1,9 @@
 #!/usr/bin/env bash
 # GPU benchmark of the paper preset: random bf16 `paper` weights, then
-#   ewam bench --preset paper --steps 5,10 --batch 1,8
+#   ewam tune --weights W --batch 1,8      (the autotuner's table, cached)
+#   ewam bench --weights W --steps 5,10 --batch 1,8
+# at the adapter's default precision (f16 on the matrix units where the GPU
+# has cooperative matrices; EWAM_BENCH_PRECISION=f32 forces the SIMT path)
 # with the JSON and the log written to $OUT (default ./gpu-bench-out).
 # Designed to finish in under 8 minutes on one datacenter GPU.
 #
@@ -23,6 +26,8 @@ PRESET="${EWAM_BENCH_PRESET:-paper}"
 STEPS="${EWAM_BENCH_STEPS:-5,10}"
 BATCH="${EWAM_BENCH_BATCH:-1,8}"
 REPS="${EWAM_BENCH_REPS:-3}"
+PRECISION=()
+[ -n "${EWAM_BENCH_PRECISION:-}" ] && PRECISION=(--precision "$EWAM_BENCH_PRECISION")
 WORK="${EWAM_BENCH_WORK:-/tmp/ewam-gpu-bench}"
 mkdir -p "$OUT" "$WORK"
 LOG="$OUT/gpu-bench.log"
@@ -70,8 +75,14 @@ if [ ! -f "$WEIGHTS" ]; then
     "$BIN" init-weights --preset "$PRESET" --seed 0 --dtype bf16 --out "$WEIGHTS" 2>&1 | tee -a "$LOG"
 fi
 
-# 4. The benchmark.
-say "ewam bench --weights $WEIGHTS --steps $STEPS --batch $BATCH --reps $REPS"
-"$BIN" bench --weights "$WEIGHTS" --steps "$STEPS" --batch "$BATCH" --reps "$REPS" \
+# 4. The tuner: every GEMM shape class of the plans, self-checked and timed;
+# the winners are cached (EWAM_TUNE_CACHE) and used by the benchmark.
+export EWAM_TUNE_CACHE="$OUT/tune.json"
+say "ewam tune --weights $WEIGHTS --batch $BATCH ${PRECISION[*]}"
+"$BIN" "${PRECISION[@]}" tune --weights "$WEIGHTS" --batch "$BATCH" 2>&1 | tee "$OUT/tune.txt" | tee -a "$LOG"
+
+# 5. The benchmark.
+say "ewam bench --weights $WEIGHTS --steps $STEPS --batch $BATCH --reps $REPS ${PRECISION[*]}"
+"$BIN" "${PRECISION[@]}" bench --weights "$WEIGHTS" --steps "$STEPS" --batch "$BATCH" --reps "$REPS" \
     --json "$OUT/bench.json" 2>&1 | tee -a "$LOG"
 say "done: $OUT/bench.json, $LOG"

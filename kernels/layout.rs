@@ -34,6 +34,8 @@ pub fn params_layouts() -> Vec<ParamsLayout> {
         entry(&shaders::GEMM_COOP16, gemm::PARAMS_SIZE),
         entry(&shaders::ATTENTION, attention::PARAMS_SIZE),
         entry(&shaders::ATTENTION_SUBGROUP, attention::PARAMS_SIZE),
+        entry(&shaders::ATTENTION_COOP8, attention::PARAMS_SIZE),
+        entry(&shaders::ATTENTION_COOP16, attention::PARAMS_SIZE),
         entry(&shaders::ATTENTION_NAIVE, attention_naive::PARAMS_SIZE),
         entry(&shaders::NORM, norm::PARAMS_SIZE),
         entry(&shaders::ROPE, rope::PARAMS_SIZE),

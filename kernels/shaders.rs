@@ -57,6 +57,16 @@ shader!(
 shader!(ATTENTION, "attention", ["attention_io"]);
 shader!(ATTENTION_NAIVE, "attention_naive", []);
 shader!(ATTENTION_SUBGROUP, "attention_subgroup", ["attention_io"]);
+shader!(
+    ATTENTION_COOP8,
+    "attention_coop8",
+    ["coop_enable", "attention_io", "attention_coop"]
+);
+shader!(
+    ATTENTION_COOP16,
+    "attention_coop16",
+    ["coop_enable", "attention_io", "attention_coop"]
+);
 shader!(NORM, "norm", ["decode", "rows", "grid"]);
 shader!(ROPE, "rope", ["decode", "rows", "grid"]);
 shader!(EMBED, "embed", ["grid"]);
@@ -76,6 +86,8 @@ pub static ALL: &[&Shader] = &[
     &ATTENTION,
     &ATTENTION_NAIVE,
     &ATTENTION_SUBGROUP,
+    &ATTENTION_COOP8,
+    &ATTENTION_COOP16,
     &NORM,
     &ROPE,
     &EMBED,

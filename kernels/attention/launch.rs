@@ -1,8 +1,10 @@
 //! The parameter block and the GPU launcher of the attention kernels
-//! (`shaders/attention.wgsl`, `shaders/attention_subgroup.wgsl`).
+//! (`shaders/attention.wgsl`, `shaders/attention_subgroup.wgsl`,
+//! `shaders/attention_coop8.wgsl` / `attention_coop16.wgsl`).
 
-use super::QT;
+use super::{BK, BQ, QT};
 use crate::error::{Error, Result};
+use crate::gemm::{coop_tiles, CoopTile};
 use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey};
 use crate::shaders;
 use crate::tensor::{Dtype, Tensor};
@@ -74,7 +76,8 @@ pub struct TelemetryOut<'a> {
 /// Which kernel runs the attention.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum AttentionStrategy {
-    /// `Subgroup` on software adapters that have subgroups, else `Tiled`.
+    /// `Coop` at f16 precision, else `Subgroup` on software adapters that
+    /// have subgroups, else `Tiled` ([`auto_strategy`]).
     #[default]
     Auto,
     /// `attention.wgsl`: 64 threads, K/V tiles staged in workgroup memory.
@@ -82,9 +85,16 @@ pub enum AttentionStrategy {
     /// `attention_subgroup.wgsl`: one 8-lane subgroup, register broadcasts
     /// (head_dim % 32 == 0).
     Subgroup,
+    /// `attention_coop8.wgsl` / `attention_coop16.wgsl`: Q K^T and P V on the
+    /// matrix units (cooperative matrices of this side; Q, K, V and P rounded
+    /// to f16, f32 accumulation and softmax). Needs the adapter's
+    /// configuration ([`crate::gemm::coop_tiles`]) and head_dim % side == 0.
+    Coop(CoopTile),
 }
 
-/// The strategy `Auto` resolves to on this adapter for this head dim.
+/// The strategy `Auto` resolves to on this adapter for this head dim: at
+/// f16 precision ([`crate::gpu::Precision::F16`]) the matrix units with the
+/// largest tile that divides head_dim; otherwise the SIMT kernels.
 /// `EWAM_ATTENTION=tiled` (or `subgroup`) overrides the per-adapter choice,
 /// to turn a fast path off on a driver that misbehaves or to compare them.
 pub fn auto_strategy(gpu: &dyn Gpu, head_dim: usize) -> AttentionStrategy {
@@ -97,6 +107,16 @@ pub fn auto_strategy(gpu: &dyn Gpu, head_dim: usize) -> AttentionStrategy {
             return AttentionStrategy::Subgroup
         }
         _ => {}
+    }
+    if gpu.precision() == crate::gpu::Precision::F16 {
+        let shared = coop_shared_bytes(head_dim) as u64;
+        let fits = shared <= gpu.limits().max_compute_workgroup_storage_size as u64;
+        let tile = coop_tiles(gpu)
+            .into_iter()
+            .rfind(|t| head_dim % t.side() as usize == 0);
+        if let (Some(t), true) = (tile, fits) {
+            return AttentionStrategy::Coop(t);
+        }
     }
     if gpu.adapter_info().device_type == wgpu::DeviceType::Cpu
         && crate::gpu::subgroup_available(gpu)
@@ -322,6 +342,7 @@ pub fn attention_gpu(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Dispatch> {
         s => s,
     };
     let key = match strategy {
+        AttentionStrategy::Coop(t) => coop_key(gpu, &k, d, t)?,
         AttentionStrategy::Subgroup => {
             if d % SUBGROUP_HEAD_DIM_MULTIPLE != 0 {
                 return Err(Error::arg(
@@ -361,6 +382,55 @@ pub fn attention_gpu(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Dispatch> {
             bindings,
         },
     )
+}
+
+/// Bytes of workgroup memory of `shaders/common/attention_coop.wgsl` at
+/// head_dim `d`: Q, K, V and P as f16, the output tile and S as f32, and the
+/// per-row max, sum, correction and five telemetry sums.
+fn coop_shared_bytes(d: usize) -> usize {
+    2 * (BQ * d + 2 * BK * d + BQ * BK) + 4 * (BQ * d + BQ * BK + BQ * (3 + 5))
+}
+
+/// The pipeline of the matrix-unit kernel with tile `t`, after its checks:
+/// the adapter's configuration, head_dim a multiple of the side, the
+/// workgroup memory.
+fn coop_key(gpu: &dyn Gpu, k: &str, d: usize, t: CoopTile) -> Result<PipelineKey> {
+    if !coop_tiles(gpu).contains(&t) {
+        return Err(Error::MissingFeature {
+            kernel: k.to_string(),
+            feature: match t {
+                CoopTile::T8 => "cooperative matrices 8x8x8 f16 -> f32 with a fixed subgroup size",
+                CoopTile::T16 => {
+                    "cooperative matrices 16x16x16 f16 -> f32 with a fixed subgroup size"
+                }
+            },
+            adapter: gpu.adapter_info().name.clone(),
+        });
+    }
+    let side = t.side() as usize;
+    if d % side != 0 {
+        return Err(Error::arg(
+            k,
+            "head_dim",
+            format!("the matrix-unit kernel with {side}x{side} tiles needs head_dim % {side} == 0, not {d}"),
+        ));
+    }
+    let shared = coop_shared_bytes(d) as u64;
+    let max = gpu.limits().max_compute_workgroup_storage_size as u64;
+    if shared > max {
+        return Err(Error::Limit {
+            kernel: k.to_string(),
+            argument: "head_dim".into(),
+            limit: "max_compute_workgroup_storage_size",
+            value: shared,
+            max,
+        });
+    }
+    let shader = match t {
+        CoopTile::T8 => &shaders::ATTENTION_COOP8,
+        CoopTile::T16 => &shaders::ATTENTION_COOP16,
+    };
+    Ok(PipelineKey::new(shader, "attention_coop").with("WG", gpu.adapter_info().subgroup_max_size))
 }
 
 /// FLOPs of the visited tiles (`4 * pairs * head_dim * heads`: QK^T and PV).

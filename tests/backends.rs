@@ -328,6 +328,36 @@ fn launches(shader: &str) -> Option<Vec<Launch>> {
             }
             v
         }
+        // kernels/attention/launch.rs, AttentionStrategy::Coop (coop_key):
+        // head_dim a multiple of the tile side up to 128, f16 K/V and
+        // telemetry on and off at WG 32; WG = the adapter's fixed subgroup
+        // size (8, 16, 32, 64) at head_dim 64.
+        "attention_coop8" | "attention_coop16" => {
+            let side = if shader == "attention_coop8" { 8 } else { 16 };
+            let mut v = Vec::new();
+            for d in (side..=128).step_by(side) {
+                for kv_f16 in [0.0, 1.0] {
+                    for telemetry in [0.0, 1.0] {
+                        v.push(l(
+                            "attention_coop",
+                            &[
+                                ("WG", 32.0),
+                                ("D", d as f64),
+                                ("KV_F16", kv_f16),
+                                ("TELEMETRY", telemetry),
+                            ],
+                        ));
+                    }
+                }
+            }
+            for wg in [8.0, 16.0, 64.0] {
+                v.push(l(
+                    "attention_coop",
+                    &[("WG", wg), ("D", 64.0), ("KV_F16", 1.0), ("TELEMETRY", 1.0)],
+                ));
+            }
+            v
+        }
         // kernels/attention/launch.rs: head_dim a multiple of 8 up to 128
         // (HEAD_DIM_MULTIPLE, MAX_HEAD_DIM), of 32 for the subgroup kernel
         // (SUBGROUP_HEAD_DIM_MULTIPLE); f16 K/V and telemetry on and off.

@@ -332,6 +332,9 @@ pub fn candidates(gpu: &dyn Gpu, k: usize, w: Dtype, precision: Precision) -> Ve
 /// largest matrix-unit tile at f16 precision (f16 W), [`auto_strategy`] at f32.
 pub fn choose(gpu: &dyn Gpu, m: usize, n: usize, k: usize, w: Dtype) -> Strategy {
     let precision = gpu.precision();
+    if crate::gpu::env_override("EWAM_GEMM").is_some() {
+        return auto_strategy(gpu, m, n, k);
+    }
     if let Some(s) = gpu.tuned_gemm(&GemmShape::new(m, n, k, w, precision)) {
         return s;
     }

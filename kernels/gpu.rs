@@ -73,6 +73,13 @@ pub trait Gpu {
     fn tuned_gemm(&self, _shape: &crate::gemm::GemmShape) -> Option<crate::gemm::Strategy> {
         None
     }
+    /// The same for an attention launch.
+    fn tuned_attention(
+        &self,
+        _shape: &crate::attention::AttentionShape,
+    ) -> Option<crate::attention::AttentionStrategy> {
+        None
+    }
     /// A compiled pipeline from the cache (compiled on first use).
     fn pipeline(&self, key: &PipelineKey) -> Result<Arc<wgpu::ComputePipeline>>;
     /// A small buffer bound to read-only bindings a kernel variant does not read.

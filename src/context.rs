@@ -527,6 +527,12 @@ impl Gpu for Context {
     ) -> Option<ewam_kernels::gemm::Strategy> {
         self.tuner.as_ref()?.gemm(self, shape)
     }
+    fn tuned_attention(
+        &self,
+        shape: &ewam_kernels::attention::AttentionShape,
+    ) -> Option<ewam_kernels::attention::AttentionStrategy> {
+        self.tuner.as_ref()?.attention(self, shape)
+    }
     fn dummy_rw(&self) -> &wgpu::Buffer {
         &self.dummy_rw
     }

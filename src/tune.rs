@@ -24,6 +24,10 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::Instant;
 
+use ewam_kernels::attention::{
+    self, attention_cpu, attention_gpu, joint_segments, AttentionArgs, AttentionShape,
+    AttentionStrategy, Source, Stream, TileList, Visibility,
+};
 use ewam_kernels::gemm::{
     self, gemm_cpu, gemm_gpu, Activation, GemmArgs, GemmShape, Output, Strategy,
 };
@@ -83,6 +87,19 @@ pub struct Trial {
     pub ms: Option<f64>,
     /// Worst error of the self-check, or why it failed.
     pub check: String,
+}
+
+impl Trial {
+    fn new(strategy: &str, ms: Option<f64>, check: Result<f64>) -> Trial {
+        Trial {
+            strategy: strategy.to_string(),
+            ms,
+            check: match check {
+                Ok(e) => format!("ok (worst abs {e:.1e})"),
+                Err(e) => format!("rejected: {e}"),
+            },
+        }
+    }
 }
 
 /// The winner of one shape class and every trial.
@@ -225,7 +242,6 @@ impl Tuner {
 
     /// Self-check and time `cands` on `shape`, record and save the winner.
     pub fn measure(&self, ctx: &Context, shape: &GemmShape, cands: &[Candidate]) -> Result<Entry> {
-        let key = shape.key();
         let mut trials = Vec::new();
         for c in cands {
             let check = self_check(ctx, shape, c);
@@ -233,15 +249,47 @@ impl Tuner {
                 Ok(_) => Some(time(ctx, shape, c, self.mode.reps())?),
                 Err(_) => None,
             };
-            trials.push(Trial {
-                strategy: c.name.clone(),
-                ms,
-                check: match check {
-                    Ok(e) => format!("ok (worst abs {e:.1e})"),
-                    Err(e) => format!("rejected: {e}"),
-                },
-            });
+            trials.push(Trial::new(&c.name, ms, check));
         }
+        self.record(shape.key(), trials)
+    }
+
+    /// The strategy for an attention class: cached, or measured when the
+    /// mode allows (as [`Tuner::gemm`]).
+    pub fn attention(&self, ctx: &Context, shape: &AttentionShape) -> Option<AttentionStrategy> {
+        if self.mode == TuneMode::Off {
+            return None;
+        }
+        let key = shape.key();
+        if let Some(e) = self.table.lock().ok()?.get(&key) {
+            return AttentionStrategy::parse(&e.strategy);
+        }
+        if !self.mode.measures() {
+            return None;
+        }
+        let result = (|| {
+            let mut trials = Vec::new();
+            for s in attention::candidates(ctx, shape) {
+                let check = attention_check(ctx, shape, s);
+                let ms = match &check {
+                    Ok(_) => Some(attention_time(ctx, shape, s, self.mode.reps())?),
+                    Err(_) => None,
+                };
+                trials.push(Trial::new(&s.name(), ms, check));
+            }
+            self.record(key.clone(), trials)
+        })();
+        match result {
+            Ok(e) => AttentionStrategy::parse(&e.strategy),
+            Err(err) => {
+                eprintln!("ewam tune: {key}: {err}; using the fixed heuristics");
+                None
+            }
+        }
+    }
+
+    /// Pick the fastest trial that passed, record it and save the cache.
+    fn record(&self, key: String, trials: Vec<Trial>) -> Result<Entry> {
         let best = trials
             .iter()
             .filter_map(|t| t.ms.map(|ms| (ms, t.strategy.clone())))
@@ -414,6 +462,125 @@ fn self_check(ctx: &Context, shape: &GemmShape, c: &Candidate) -> Result<f64> {
 fn time(ctx: &Context, shape: &GemmShape, c: &Candidate, reps: usize) -> Result<f64> {
     let p = Problem::new(ctx, shape.m, shape.n, shape.k, shape.w, 23)?;
     let d = (c.build)(ctx, &p.args())?;
+    ctx.run("tune warm-up", &d)?;
+    let mut best = f64::INFINITY;
+    for _ in 0..reps.max(1) {
+        let t = Instant::now();
+        ctx.run("tune", &d)?;
+        best = best.min(t.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(best)
+}
+
+/// A self-attention problem over one fused Q/K/V stream of `rows` rows.
+struct AttentionProblem {
+    qkv: Vec<f32>,
+    segs: Vec<ewam_kernels::attention::QuerySeg>,
+    x: ewam_kernels::Tensor,
+    out: ewam_kernels::Tensor,
+    qt: ewam_kernels::Tensor,
+    kt: ewam_kernels::Tensor,
+    n_qtiles: usize,
+}
+
+impl AttentionProblem {
+    fn new(ctx: &Context, s: &AttentionShape, rows: usize, seed: u64) -> Result<AttentionProblem> {
+        let width = s.heads * s.head_dim;
+        let mut rng = SplitMix64::new(seed);
+        let dtype = if s.kv_f16 { Dtype::F16 } else { Dtype::F32 };
+        let qkv = quantize(&rng.uniform_f32(rows * 3 * width, -1.0, 1.0), dtype);
+        let stream = Stream {
+            name: "x".into(),
+            input: 0,
+            q_base: 0,
+            k_base: width,
+            v_base: 2 * width,
+            ld: 3 * width,
+            sample_rows: rows,
+            rows: vec![rows],
+            width,
+            source: Some(Source::Future),
+            image_mask: None,
+            o_base: 0,
+            o_ld: width,
+            inject_row0: 0,
+            q_place: None,
+        };
+        let vis = Visibility::default().with("x", &["x"]);
+        let segs = joint_segments(&[stream], &["x"], &vis, 1, false)?;
+        let tl = TileList::build(&segs, width, &[rows * 3 * width, 0, 0, 0, 0])?;
+        Ok(AttentionProblem {
+            x: ctx.upload("tune.qkv", &[rows, 3 * width], dtype, &qkv)?,
+            out: ctx.zeros("tune.out", &[rows, width], Dtype::F32)?,
+            qt: ctx.upload_u32("tune.qtiles", &[tl.qtiles.len().max(1)], &tl.qtiles)?,
+            kt: ctx.upload_u32("tune.ktiles", &[tl.ktiles.len().max(1)], &tl.ktiles)?,
+            n_qtiles: tl.n_qtiles,
+            qkv,
+            segs,
+        })
+    }
+
+    fn dispatch(
+        &self,
+        ctx: &Context,
+        s: &AttentionShape,
+        strategy: AttentionStrategy,
+    ) -> Result<Vec<Dispatch>> {
+        let mut a = AttentionArgs::new(
+            "tune",
+            s.heads,
+            s.head_dim,
+            [Some(&self.x), None, None, None, None],
+            &self.out,
+            &self.qt,
+            &self.kt,
+            self.n_qtiles,
+        );
+        a.kv_f16 = s.kv_f16;
+        a.strategy = strategy;
+        Ok(vec![attention_gpu(ctx, &a)?])
+    }
+}
+
+/// Self-check of an attention kernel on 53 rows (off every tile edge)
+/// against `attention_cpu` (Q, K, V rounded to f16 on the matrix units).
+fn attention_check(ctx: &Context, s: &AttentionShape, strategy: AttentionStrategy) -> Result<f64> {
+    let p = AttentionProblem::new(ctx, s, 53, 29)?;
+    ctx.run("tune self-check", &p.dispatch(ctx, s, strategy)?)?;
+    let got = ctx.download(&p.out)?;
+    let (qkv, tol) = match s.precision {
+        Precision::F16 => (quantize(&p.qkv, Dtype::F16), attention::COOP_TOLERANCE),
+        Precision::F32 => (p.qkv.clone(), attention::TOLERANCE),
+    };
+    let mut want = vec![0.0f32; got.len()];
+    attention_cpu(
+        [&qkv, &[], &[], &[], &[]],
+        &p.segs,
+        s.heads,
+        s.head_dim,
+        0,
+        None,
+        0,
+        &mut want,
+    );
+    let r = tol.compare(&got, &want);
+    if !r.ok {
+        return Err(Error::Internal(format!(
+            "disagrees with the CPU reference: {r}"
+        )));
+    }
+    Ok(r.worst_abs as f64)
+}
+
+/// Best wall time (ms) of an attention kernel over 256 rows.
+fn attention_time(
+    ctx: &Context,
+    s: &AttentionShape,
+    strategy: AttentionStrategy,
+    reps: usize,
+) -> Result<f64> {
+    let p = AttentionProblem::new(ctx, s, 256, 31)?;
+    let d = p.dispatch(ctx, s, strategy)?;
     ctx.run("tune warm-up", &d)?;
     let mut best = f64::INFINITY;
     for _ in 0..reps.max(1) {

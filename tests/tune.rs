@@ -1,11 +1,13 @@
 //! The autotuner on the adapter: it picks by measurement (on a software
-//! adapter the subgroup kernel), a deliberately wrong candidate is rejected
+//! adapter the subgroup GEMM kernel), attention classes too, a deliberately
+//! wrong candidate is rejected
 //! by its self-check, the winners are cached on disk and a second tuner reads
 //! them without measuring, and a corrupt cache or a bad `EWAM_TUNE` is a
 //! named error.
 
 mod common;
 
+use ewam::kernels::attention::{candidates as attention_candidates, AttentionShape};
 use ewam::kernels::gemm::{candidates, gemm_gpu, GemmShape, Strategy};
 use ewam::kernels::{Dtype, Gpu, Precision};
 use ewam::tune::{Candidate, TuneMode, Tuner};
@@ -58,6 +60,31 @@ fn tuner_picks_by_measurement_and_caches_the_winner() {
     let other = GemmShape::new(5, 40, 24, Dtype::F32, Precision::F32);
     assert!(cached.gemm(ctx, &other).is_none());
     assert!(cached.measured().is_empty());
+}
+
+#[test]
+fn attention_classes_are_measured_once_and_cached() {
+    let Some(ctx) = common::ctx() else { return };
+    let path = cache_path("tune_attention");
+    let shape = AttentionShape {
+        heads: 2,
+        head_dim: 32,
+        kv_f16: false,
+        precision: Precision::F32,
+    };
+    let tuner = Tuner::new(TuneMode::Quick, &path, ctx.adapter_info()).unwrap();
+    let got = tuner.attention(ctx, &shape).expect("a measured winner");
+    let e = tuner.entries()[&shape.key()].clone();
+    assert_eq!(e.strategy, got.name());
+    assert_eq!(e.trials.len(), attention_candidates(ctx, &shape).len());
+    assert!(e.trials.iter().all(|t| t.ms.is_some()), "{e:?}");
+    assert_eq!(tuner.measured(), vec![shape.key()]);
+    let again = Tuner::new(TuneMode::Quick, &path, ctx.adapter_info()).unwrap();
+    assert_eq!(again.attention(ctx, &shape), Some(got));
+    assert!(
+        again.measured().is_empty(),
+        "a cached class was measured again"
+    );
 }
 
 #[test]

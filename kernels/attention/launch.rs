@@ -128,6 +128,79 @@ pub fn auto_strategy(gpu: &dyn Gpu, head_dim: usize) -> AttentionStrategy {
     }
 }
 
+/// What the tuner keys an attention launch by: heads, head dim, K/V storage
+/// and the precision (the tile lists vary per call; the kernel's cost per
+/// visited tile pair does not).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct AttentionShape {
+    pub heads: usize,
+    pub head_dim: usize,
+    pub kv_f16: bool,
+    pub precision: crate::gpu::Precision,
+}
+
+impl AttentionShape {
+    /// The cache key: `attention h24 d128 kv-f32 f16`.
+    pub fn key(&self) -> String {
+        format!(
+            "attention h{} d{} kv-{} {}",
+            self.heads,
+            self.head_dim,
+            if self.kv_f16 { "f16" } else { "f32" },
+            self.precision
+        )
+    }
+}
+
+impl AttentionStrategy {
+    /// A stable name (tuner cache, reports): `tiled`, `subgroup`, `coop8`, `coop16`, `auto`.
+    pub fn name(&self) -> String {
+        match self {
+            AttentionStrategy::Auto => "auto".into(),
+            AttentionStrategy::Tiled => "tiled".into(),
+            AttentionStrategy::Subgroup => "subgroup".into(),
+            AttentionStrategy::Coop(t) => format!("coop{}", t.side()),
+        }
+    }
+
+    /// The strategy of a [`AttentionStrategy::name`].
+    pub fn parse(name: &str) -> Option<AttentionStrategy> {
+        use crate::gemm::CoopTile;
+        Some(match name {
+            "auto" => AttentionStrategy::Auto,
+            "tiled" => AttentionStrategy::Tiled,
+            "subgroup" => AttentionStrategy::Subgroup,
+            "coop8" => AttentionStrategy::Coop(CoopTile::T8),
+            "coop16" => AttentionStrategy::Coop(CoopTile::T16),
+            _ => return None,
+        })
+    }
+}
+
+/// The kernels that can run attention of this class: the matrix-unit tiles
+/// dividing the head dim at f16 (that fit workgroup memory), the tiled and
+/// (with subgroups, head dim a multiple of 32) subgroup kernels at f32.
+pub fn candidates(gpu: &dyn Gpu, s: &AttentionShape) -> Vec<AttentionStrategy> {
+    match s.precision {
+        crate::gpu::Precision::F16 => {
+            let fits = coop_shared_bytes(s.head_dim) as u64
+                <= gpu.limits().max_compute_workgroup_storage_size as u64;
+            coop_tiles(gpu)
+                .into_iter()
+                .filter(|t| fits && s.head_dim % t.side() as usize == 0)
+                .map(AttentionStrategy::Coop)
+                .collect()
+        }
+        crate::gpu::Precision::F32 => {
+            let mut v = vec![AttentionStrategy::Tiled];
+            if s.head_dim % SUBGROUP_HEAD_DIM_MULTIPLE == 0 && crate::gpu::subgroup_available(gpu) {
+                v.push(AttentionStrategy::Subgroup);
+            }
+            v
+        }
+    }
+}
+
 /// Everything an attention launch needs. Input 4 is the injection input.
 #[derive(Debug, Clone)]
 pub struct AttentionArgs<'a> {
@@ -338,7 +411,19 @@ pub fn attention_gpu(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> Result<Dispatch> {
             .map_or_else(|| dummy.as_entire_binding(), |b| b.resource()),
     ));
     let strategy = match a.strategy {
-        AttentionStrategy::Auto => auto_strategy(gpu, d),
+        AttentionStrategy::Auto if crate::gpu::env_override("EWAM_ATTENTION").is_some() => {
+            auto_strategy(gpu, d)
+        }
+        AttentionStrategy::Auto => {
+            let shape = AttentionShape {
+                heads: a.heads,
+                head_dim: d,
+                kv_f16: a.kv_f16,
+                precision: gpu.precision(),
+            };
+            gpu.tuned_attention(&shape)
+                .unwrap_or_else(|| auto_strategy(gpu, d))
+        }
         s => s,
     };
     let key = match strategy {

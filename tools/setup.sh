@@ -6,7 +6,11 @@
 # 2. creates .venv-openpi/ with openpi's Python client (`openpi-client` from
 #    PyPI, pinned in tools/openpi-client-requirements.txt) for the serve
 #    end-to-end test. Without Python it warns and goes on (the test then skips),
-#    except under CI=true, where every failure is fatal.
+#    except under CI=true, where every failure is fatal;
+# 3. installs Debian's nginx package (only the binary is used: the fleet test,
+#    tests/fleet.rs, runs its own nginx process with a config in a temporary
+#    directory; the system service is not started) when `nginx` is missing.
+#    Same rule: a failure warns and goes on, except under CI=true.
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 in_ci() { [ "${CI:-}" = "true" ] || [ "${CI:-}" = "1" ]; }
@@ -78,7 +82,39 @@ setup_openpi_venv() {
     cp "$req" "$stamp"
 }
 
+have_nginx() { command -v nginx >/dev/null 2>&1 || [ -x /usr/sbin/nginx ]; }
+
+# Debian's nginx for the fleet test (tests/fleet.rs): installed with its
+# service kept stopped (a policy-rc.d that refuses every start, for the length
+# of the install, unless the machine already has one); the test starts its own
+# process on loopback ports.
+setup_nginx() {
+    have_nginx && return 0
+    command -v apt-get >/dev/null 2>&1 || return 1
+    local sudo=""
+    if [ "$(id -u)" != "0" ]; then
+        command -v sudo >/dev/null 2>&1 || return 1
+        sudo="sudo"
+    fi
+    local policy=/usr/sbin/policy-rc.d made=""
+    if [ ! -e "$policy" ]; then
+        printf '#!/bin/sh\nexit 101\n' | $sudo tee "$policy" >/dev/null && $sudo chmod 755 "$policy" && made=1
+    fi
+    echo "setup: installing nginx (Debian's package) for the fleet test; its service is not started" >&2
+    local rc=0
+    { $sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends nginx >/dev/null; } || rc=1
+    [ -n "$made" ] && $sudo rm -f "$policy"
+    [ "$rc" = 0 ] && have_nginx
+}
+
 setup_vulkan
+if ! setup_nginx; then
+    if in_ci; then
+        echo "setup: could not install nginx (CI=true: failing)" >&2
+        exit 1
+    fi
+    echo "setup: could not install nginx; the fleet test (tests/fleet.rs) will be skipped" >&2
+fi
 if ! setup_openpi_venv; then
     if in_ci; then
         echo "setup: could not create .venv-openpi (CI=true: failing)" >&2

@@ -449,6 +449,43 @@ impl Obs {
     pub fn to_inputs(&self, cfg: &Config) -> Inputs {
         Inputs::from_arrays(cfg, &self.to_arrays(cfg), self.seed.unwrap_or(0), "test").unwrap()
     }
+
+    /// The observation as the Python drivers' JSON (`tools/openpi_client_check.py`
+    /// `build`): each field `{"dtype", "shape", "hex"}` (an array),
+    /// `{"npgeneric", "value"}` (a NumPy scalar) or `{"int"}`.
+    pub fn to_json(&self, cfg: &Config) -> serde_json::Value {
+        let fields = self.fields(cfg);
+        let map = fields.iter().map(|(k, v)| (k.clone(), json_spec(v)));
+        serde_json::Value::Object(map.collect())
+    }
+}
+
+/// A msgpack field value as the Python drivers' JSON spec.
+pub fn json_spec(v: &Value) -> serde_json::Value {
+    let field = |key: &[u8]| get(v, key).unwrap_or_else(|| panic!("no field {key:?} in {v:?}"));
+    match v {
+        Value::Integer(i) => serde_json::json!({"int": i.as_i64().unwrap()}),
+        Value::Map(_) if get(v, b"__ndarray__").is_some() => {
+            let hex: String = field(b"data")
+                .as_slice()
+                .unwrap()
+                .iter()
+                .map(|b| format!("{b:02x}"))
+                .collect();
+            let shape: Vec<u64> = field(b"shape")
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|d| d.as_u64().unwrap())
+                .collect();
+            serde_json::json!({"dtype": field(b"dtype").as_str().unwrap(), "shape": shape, "hex": hex})
+        }
+        Value::Map(_) if get(v, b"__npgeneric__").is_some() => serde_json::json!({
+            "npgeneric": field(b"dtype").as_str().unwrap(),
+            "value": field(b"data").as_u64().unwrap(),
+        }),
+        other => panic!("no JSON spec for {other:?}"),
+    }
 }
 
 pub fn ndarray(dtype: &str, shape: &[usize], data: Vec<u8>) -> Value {

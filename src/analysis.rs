@@ -54,21 +54,7 @@ pub fn parse_stages(spec: &str, layers: usize) -> Result<Vec<Stage>> {
     let bad = |m: String| Error::arg("--stages", spec, m);
     spec.split(',')
         .map(|part| {
-            let (a, b) = part.split_once('-').unwrap_or((part, part));
-            let first: usize = a
-                .trim()
-                .parse()
-                .map_err(|_| bad(format!("`{a}` is not a block index")))?;
-            let last: usize = b
-                .trim()
-                .parse()
-                .map_err(|_| bad(format!("`{b}` is not a block index")))?;
-            if first > last || last >= layers {
-                return Err(bad(format!(
-                    "{first}-{last} is outside the model's blocks 0-{}",
-                    layers.saturating_sub(1)
-                )));
-            }
+            let (first, last) = crate::call::parse_block_range(part, layers).map_err(bad)?;
             Ok(Stage {
                 name: format!("blocks {first}-{last}"),
                 first,

@@ -40,6 +40,39 @@ pub fn parse_source_group(s: &str) -> Option<&'static [Source]> {
     })
 }
 
+/// Parse a block range `FIRST-LAST` or `BLOCK` (0-based, inclusive) of a
+/// model with `layers` blocks; the error says which part is wrong: not a
+/// number, reversed, or outside the blocks.
+pub fn parse_block_range(
+    range: &str,
+    layers: usize,
+) -> std::result::Result<(usize, usize), String> {
+    let num = |t: &str| {
+        t.trim()
+            .parse::<usize>()
+            .map_err(|_| format!("`{t}` is not a block index"))
+    };
+    let (first, last) = match range.split_once('-') {
+        Some((a, b)) => (num(a)?, num(b)?),
+        None => {
+            let b = num(range)?;
+            (b, b)
+        }
+    };
+    if first > last {
+        return Err(format!(
+            "block range {first}-{last} is reversed: the first block must not come after the last (did you mean {last}-{first}?)"
+        ));
+    }
+    if last >= layers {
+        return Err(format!(
+            "block range {first}-{last} is outside the model's blocks 0-{}",
+            layers.saturating_sub(1)
+        ));
+    }
+    Ok((first, last))
+}
+
 /// Hide `sources` (indexed by [`Source::index`]) from action queries in
 /// blocks `first_block..=last_block`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -68,29 +101,12 @@ impl Intervention {
                 sources[s.index()] = true;
             }
         }
-        let num = |t: &str| {
-            t.trim()
-                .parse::<usize>()
-                .map_err(|_| bad(format!("`{t}` is not a block index")))
-        };
-        let (first, last) = match range.split_once('-') {
-            Some((a, b)) => (num(a)?, num(b)?),
-            None => {
-                let b = num(range)?;
-                (b, b)
-            }
-        };
+        let (first, last) = parse_block_range(range, layers).map_err(bad)?;
         let i = Intervention {
             sources,
             first_block: first,
             last_block: last,
         };
-        i.validate(layers).map_err(|_| {
-            bad(format!(
-                "block range {first}-{last} is outside the model's blocks 0-{}",
-                layers.saturating_sub(1)
-            ))
-        })?;
         Ok(i)
     }
 
@@ -188,16 +204,11 @@ impl KvCapture {
                 "unknown source `{name}`; expected condition, future, action or vl"
             ))
         })?;
-        let i = Intervention::parse(&format!("action@{range}"), layers).map_err(|_| {
-            bad(format!(
-                "block range `{range}` is not within the model's blocks 0-{}",
-                layers.saturating_sub(1)
-            ))
-        })?;
+        let (first_block, last_block) = parse_block_range(range, layers).map_err(bad)?;
         Ok(KvCapture {
             source,
-            first_block: i.first_block,
-            last_block: i.last_block,
+            first_block,
+            last_block,
         })
     }
 

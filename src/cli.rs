@@ -53,6 +53,10 @@ pub enum Command {
         dtype: String,
         #[arg(long, value_name = "FILE")]
         out: PathBuf,
+        /// Replace an existing regular file at --out (never a device, FIFO,
+        /// socket, directory or symbolic link, nor an input file).
+        #[arg(long)]
+        force: bool,
     },
     /// Write a synthetic observation (random VL hidden states, condition
     /// latent and state, seeded noise) for a weights file's model, to try
@@ -71,6 +75,10 @@ pub enum Command {
         seed: u64,
         #[arg(long, value_name = "FILE")]
         out: PathBuf,
+        /// Replace an existing regular file at --out (never a device, FIFO,
+        /// socket, directory or symbolic link, nor an input file).
+        #[arg(long)]
+        force: bool,
     },
     /// Run one policy call: inputs file in, outputs file out.
     Infer(InferArgs),
@@ -103,6 +111,9 @@ pub enum Command {
         /// Write every figure as JSON.
         #[arg(long, value_name = "FILE")]
         json: Option<PathBuf>,
+        /// Replace an existing regular file at --json.
+        #[arg(long)]
+        force: bool,
         /// Where preset weights are cached (as for the demo).
         #[arg(long, value_name = "DIR")]
         cache: Option<PathBuf>,
@@ -183,9 +194,12 @@ pub struct CallFiles {
 pub struct ProbeArgs {
     #[command(flatten)]
     pub call: CallFiles,
-    /// Output folder (created; files in it are replaced).
+    /// Output folder (an existing one, or created in an existing folder).
     #[arg(long, value_name = "DIR", default_value = crate::probe::DEFAULT_OUT)]
     pub out: PathBuf,
+    /// Replace (or remove stale) regular files of an earlier probe in --out.
+    #[arg(long)]
+    pub force: bool,
     /// Extra stages besides the thirds, e.g. `0-9,10-19,20-29` (blocks
     /// 0-based, inclusive).
     #[arg(long, value_name = "RANGES")]
@@ -217,6 +231,10 @@ pub struct InferArgs {
     /// Outputs file; written only when the call succeeds.
     #[arg(long, value_name = "FILE")]
     pub out: PathBuf,
+    /// Replace an existing regular file at --out (never a device, FIFO,
+    /// socket, directory or symbolic link, nor an input file).
+    #[arg(long)]
+    pub force: bool,
     /// Run the plain CPU reference instead of the GPU.
     #[arg(long)]
     pub cpu: bool,
@@ -474,14 +492,23 @@ pub fn run(cli: Cli) -> Result<()> {
             seed,
             dtype,
             out,
-        } => init_weights(&preset, seed, &dtype, &out),
+            force,
+        } => init_weights(&preset, seed, &dtype, &out, force),
         Command::InitInputs {
             weights,
             batch,
             vl_tokens,
             seed,
             out,
+            force,
         } => {
+            check_out(
+                "init-inputs",
+                "--out",
+                &out,
+                force,
+                &[("--weights", &weights)],
+            )?;
             let cfg = WeightFile::open(&weights)?.config().clone();
             if batch == 0 || vl_tokens == 0 {
                 return Err(Error::arg(
@@ -536,6 +563,7 @@ pub fn run(cli: Cli) -> Result<()> {
             vl_tokens,
             recompute,
             json,
+            force,
             cache,
         } => {
             if steps.contains(&0) || batch.contains(&0) {
@@ -544,6 +572,11 @@ pub fn run(cli: Cli) -> Result<()> {
                     "--steps/--batch",
                     "every value must be >= 1",
                 ));
+            }
+            if let Some(j) = &json {
+                let inputs: Vec<(&str, &std::path::Path)> =
+                    weights.iter().map(|w| ("--weights", w.as_path())).collect();
+                check_out("bench", "--json", j, force, &inputs)?;
             }
             let path = preset_weights("bench", &preset, weights, dtype, cache)?;
             let file = WeightFile::open(&path)?;
@@ -568,10 +601,7 @@ pub fn run(cli: Cli) -> Result<()> {
             if let Some(j) = json {
                 let text = serde_json::to_string_pretty(&report)
                     .map_err(|e| Error::Internal(e.to_string()))?;
-                std::fs::write(&j, text).map_err(|source| Error::Io {
-                    path: j.clone(),
-                    source,
-                })?;
+                crate::stfile::write_atomic(&j, text.as_bytes())?;
                 eprintln!("wrote {}", j.display());
             }
             Ok(())
@@ -579,7 +609,31 @@ pub fn run(cli: Cli) -> Result<()> {
     }
 }
 
-fn init_weights(preset: &str, seed: u64, dtype: &str, out: &std::path::Path) -> Result<()> {
+/// Check that a writing command may write the file `out` (given by `flag`)
+/// before it computes anything: [`crate::outfile::check`].
+fn check_out(
+    command: &str,
+    flag: &str,
+    out: &std::path::Path,
+    force: bool,
+    inputs: &[(&str, &std::path::Path)],
+) -> Result<()> {
+    crate::outfile::check(&crate::outfile::Output {
+        command,
+        flag,
+        target: crate::outfile::Target::File(out),
+        force,
+        inputs,
+    })
+}
+
+fn init_weights(
+    preset: &str,
+    seed: u64,
+    dtype: &str,
+    out: &std::path::Path,
+    force: bool,
+) -> Result<()> {
     let cfg = Config::preset(preset).map_err(|_| {
         Error::arg(
             "init-weights",
@@ -597,6 +651,7 @@ fn init_weights(preset: &str, seed: u64, dtype: &str, out: &std::path::Path) -> 
             format!("`{dtype}`: expected f32, f16 or bf16"),
         )
     })?;
+    check_out("init-weights", "--out", out, force, &[])?;
     let bytes = crate::model::init_weights(&cfg, seed, dtype, out, true)?;
     eprintln!(
         "wrote {} ({preset}, seed {seed}, {dtype}, {:.1} MiB of tensors)",
@@ -608,6 +663,16 @@ fn init_weights(preset: &str, seed: u64, dtype: &str, out: &std::path::Path) -> 
 
 /// `ewam infer`: check everything, run, and only then write `--out`.
 fn infer(choice: &AdapterChoice, args: &InferArgs) -> Result<()> {
+    check_out(
+        "infer",
+        "--out",
+        &args.out,
+        args.force,
+        &[
+            ("--weights", &args.call.weights),
+            ("--inputs", &args.call.inputs),
+        ],
+    )?;
     let file = WeightFile::open(&args.call.weights)?;
     let cfg = file.config().clone();
     let call = args.call_options(&cfg)?;
@@ -665,6 +730,19 @@ fn probe(choice: &AdapterChoice, args: &ProbeArgs) -> Result<()> {
         &args.intervene,
     )?
     .with_kv(&cfg, capture, inject)?;
+    let names = spec.file_names();
+    let mut inputs: Vec<(&str, &std::path::Path)> = vec![
+        ("--weights", &args.call.weights),
+        ("--inputs", &args.call.inputs),
+    ];
+    inputs.extend(args.inject.iter().map(|p| ("--inject", p.as_path())));
+    crate::outfile::check(&crate::outfile::Output {
+        command: "probe",
+        flag: "--out",
+        target: crate::outfile::Target::Dir(&args.out, &names),
+        force: args.force,
+        inputs: &inputs,
+    })?;
     let inputs = Inputs::read(&args.call.inputs, &cfg, args.call.seed)?;
     let ctx = open(choice)?;
     let engine = crate::models::ewam::Engine::new(ctx, &file, true)?;
@@ -769,9 +847,13 @@ pub fn cached_weights(
         source,
     })?;
     let path = dir.join(format!("{preset}-seed{seed}-{dtype}.safetensors"));
-    if WeightFile::open(&path).is_ok() {
+    // Opened only when a regular file (a FIFO would block the open); one
+    // that does not load is rewritten, but never a link, device or anything
+    // else that is not a regular file.
+    if std::fs::metadata(&path).is_ok_and(|m| m.is_file()) && WeightFile::open(&path).is_ok() {
         return Ok(path);
     }
+    check_out("weights cache", "--cache", &path, true, &[])?;
     let cfg = Config::preset(preset)?;
     eprintln!(
         "demo: writing random `{preset}` weights to {} (once)",

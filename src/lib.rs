@@ -15,6 +15,7 @@
 //! - [`analysis`], [`probe`], [`plot`]: attention-routing analysis, `ewam probe`
 //!   and its pictures;
 //! - [`serve`]: `ewam serve`, the openpi-compatible WebSocket policy server;
+//! - [`outfile`]: which output paths a writing command may replace;
 //! - [`cli`]: the `ewam` command line.
 
 pub mod analysis;
@@ -27,6 +28,7 @@ pub mod graph;
 pub mod io;
 pub mod model;
 pub mod models;
+pub mod outfile;
 pub mod plot;
 pub mod probe;
 pub mod reference;

@@ -134,6 +134,21 @@ impl ProbeSpec {
         Ok(())
     }
 
+    /// The names of every file in the output folder a probe of this spec
+    /// writes or removes (the stale intervened/injected files go too), for
+    /// checking the folder before the calls run (`crate::outfile`).
+    pub fn file_names(&self) -> Vec<String> {
+        let mut names: Vec<String> = ["allocation.csv", "allocation.json", "routing.png"]
+            .into_iter()
+            .chain(INTERVENED_FILES)
+            .chain(INJECTED_FILES)
+            .chain(["handoff.png"])
+            .map(String::from)
+            .collect();
+        names.extend(self.capture.as_ref().map(capture_file));
+        names
+    }
+
     pub fn baseline_call(&self) -> CallOptions {
         CallOptions {
             steps: self.steps,

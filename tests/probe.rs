@@ -304,7 +304,7 @@ fn probe_files_equal_the_telemetry() {
     );
 
     // A probe without --intervene into the same folder leaves no stale
-    // intervened files.
+    // intervened files (replacing the earlier probe's needs --force).
     let st = probe(&[
         "--weights",
         s(&w),
@@ -314,6 +314,7 @@ fn probe_files_equal_the_telemetry() {
         "1",
         "--out",
         s(&out),
+        "--force",
     ]);
     assert!(
         st.status.success(),

@@ -84,5 +84,5 @@ say "ewam tune --weights $WEIGHTS --batch $BATCH ${PRECISION[*]}"
 # 5. The benchmark.
 say "ewam bench --weights $WEIGHTS --steps $STEPS --batch $BATCH --reps $REPS ${PRECISION[*]}"
 "$BIN" "${PRECISION[@]}" bench --weights "$WEIGHTS" --steps "$STEPS" --batch "$BATCH" --reps "$REPS" \
-    --json "$OUT/bench.json" 2>&1 | tee -a "$LOG"
+    --json "$OUT/bench.json" --force 2>&1 | tee -a "$LOG"
 say "done: $OUT/bench.json, $LOG"

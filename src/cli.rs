@@ -297,9 +297,23 @@ pub struct ServeArgs {
     /// Guided RTC weight clip beta (default 5).
     #[arg(long, value_name = "B")]
     pub rtc_beta: Option<f64>,
+    /// Close a connection whose message (or request head) stalls this long
+    /// without a byte (close code 1008).
+    #[arg(long, default_value_t = 30.0, value_name = "S")]
+    pub read_timeout_s: f64,
+    /// Close a connection without any frame (requests, pings) this long
+    /// (close code 1000).
+    #[arg(long, default_value_t = 300.0, value_name = "S")]
+    pub idle_timeout_s: f64,
+    /// Most WebSocket connections at once; an upgrade over the cap gets HTTP 503.
+    #[arg(long, default_value_t = crate::serve::DEFAULT_MAX_CONNECTIONS, value_name = "N")]
+    pub max_connections: usize,
     /// Print a line for every connection opened and closed.
     #[arg(long)]
     pub verbose: bool,
+    /// Scan the weights for NaN/Inf at load (as `ewam check-weights`).
+    #[arg(long)]
+    pub check_weights: bool,
 }
 
 impl InferArgs {
@@ -798,20 +812,30 @@ fn serve(choice: &AdapterChoice, args: &ServeArgs) -> Result<()> {
         max_text_len: args.max_text_len,
         max_message_bytes: args.max_message_bytes,
         rtc,
+        read_timeout: crate::serve::timeout_seconds("--read-timeout-s", args.read_timeout_s)?,
+        idle_timeout: crate::serve::timeout_seconds("--idle-timeout-s", args.idle_timeout_s)?,
+        max_connections: args.max_connections,
         verbose: args.verbose,
     };
+    // Bind first: a bad address or one in use fails before the model loads.
+    let mut server = crate::serve::Server::bind(&opts, true)?;
+    eprintln!(
+        "ewam serve: bound to {}; loading the model and warming up (GET /healthz answers 503 until ready)",
+        server.local_addr()
+    );
     let ctx = open(choice)?;
     let adapter = ctx.describe();
     let engine = crate::models::ewam::Engine::new(ctx, &file, true)?;
-    let server = crate::serve::Server::start(engine, &opts, true)?;
+    server.serve(engine)?;
     eprintln!(
-        "ewam serve: listening on ws://{} ({adapter}; {} steps, batches of 1..={} within {} ms, VL padded to {} tokens, messages up to {} bytes); GET /healthz answers 200",
+        "ewam serve: listening on ws://{} ({adapter}; {} steps, batches of 1..={} within {} ms, VL padded to {} tokens, messages up to {} bytes, at most {} connections); GET /healthz answers 200",
         server.local_addr(),
         opts.steps,
         opts.max_batch,
         args.batch_window_ms,
         opts.vl_tokens,
         opts.message_limit(&cfg),
+        opts.max_connections,
     );
     let summary = server.wait();
     eprintln!("ewam serve: stopped: {summary}");
@@ -951,10 +975,28 @@ pub fn infer_gpu(
     file: &WeightFile,
     inputs: &Inputs,
     call: &CallOptions,
+    options: crate::PlanOptions,
 ) -> Result<Outputs> {
     let ctx = open(choice)?;
     let engine = crate::models::ewam::Engine::new(ctx, file, true)?;
-    engine.run(inputs, call)
+    engine.run_with(inputs, call, options).map(|(o, _)| o)
+}
+
+/// `ewam check-weights`: every tensor holding NaN/Inf on stdout, rc 1 when any.
+fn check_weights(path: &std::path::Path) -> Result<()> {
+    let file = WeightFile::open(path)?;
+    let bad = crate::model::finite::scan(&file)?;
+    for t in &bad {
+        println!("{}", crate::model::finite::describe(t));
+    }
+    if bad.is_empty() {
+        println!(
+            "{}: all {} tensors finite",
+            path.display(),
+            file.tensors().len()
+        );
+    }
+    crate::model::finite::verdict(&file, &bad)
 }
 
 /// `ewam info`'s cooperative-matrix line: the configurations the device was

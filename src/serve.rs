@@ -11,7 +11,18 @@
 //! - a bad message gets a text frame naming the problem, then close code
 //!   1011 for that connection only (the openpi client raises it as an
 //!   exception);
-//! - `GET /healthz` on the same port answers 200 `OK`.
+//! - `GET /healthz` on the same port answers 503 `warming up` until the plans
+//!   are built and warmed up, then 200 `OK`.
+//!
+//! Start-up ([`Server::bind`], then [`Server::serve`]): the port is bound
+//! first, so that a bad address fails at once; while the model loads and the
+//! plans warm up, `/healthz` answers 503 and WebSocket upgrades wait.
+//!
+//! Limits (see [`http`] for the HTTP side): a request head of at most
+//! [`http::MAX_HEAD`] bytes (431 beyond), checked upgrades (400 / 426), at
+//! most `max_connections` WebSockets (503 beyond, before the upgrade), a
+//! message stalled for `read_timeout` closes with 1008, a connection without
+//! any frame for `idle_timeout` closes with 1000.
 //!
 //! Threads: a tokio runtime (one task per connection, one accept loop) and
 //! one GPU worker thread that owns the [`Engine`] and batches (see [`batch`]).
@@ -22,12 +33,13 @@
 //! worker.
 
 pub mod batch;
+pub mod http;
 pub mod observation;
 pub mod wire;
 
 use std::net::{SocketAddr, TcpListener as StdListener};
 use std::pin::Pin;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc;
 use std::sync::Arc;
 use std::task::{Context as TaskContext, Poll};
@@ -44,6 +56,7 @@ use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::WebSocketStream;
 
 use self::batch::{BatchConfig, Job, Reply, Stats};
+use self::http::{Head, Request, Response};
 use self::observation::Limits;
 use self::wire::{f32_ndarray, map, s};
 use crate::flow::Rtc;
@@ -59,14 +72,25 @@ pub const DEFAULT_VL_TOKENS: usize = 256;
 pub const DEFAULT_MAX_TEXT_LEN: usize = 512;
 /// msgpack framing and key overhead allowed on top of the largest observation.
 pub const MESSAGE_SLACK: usize = 64 * 1024;
+/// Default `--read-timeout-s`: a message (or request head) stalled this long closes.
+pub const DEFAULT_READ_TIMEOUT: Duration = Duration::from_secs(30);
+/// Default `--idle-timeout-s`: a connection without any frame this long closes.
+pub const DEFAULT_IDLE_TIMEOUT: Duration = Duration::from_secs(300);
+/// Default `--max-connections`.
+pub const DEFAULT_MAX_CONNECTIONS: usize = 64;
+/// Longest timeout accepted (one week).
+pub const MAX_TIMEOUT_S: f64 = 7.0 * 24.0 * 3600.0;
+/// Most connections accepted for `--max-connections` (about the descriptors
+/// a process may hold).
+pub const MAX_CONNECTIONS: usize = 1 << 20;
 
 /// How long shutdown waits for connections to finish their requests.
 const DRAIN_TIMEOUT: Duration = Duration::from_secs(60);
 /// How long a closing connection waits for the client's close frame.
 const CLOSE_TIMEOUT: Duration = Duration::from_secs(3);
-/// Time allowed for a client to send its HTTP request head.
+/// Most time allowed for a client to send its HTTP request head (less if
+/// the read timeout is shorter).
 const HEAD_TIMEOUT: Duration = Duration::from_secs(10);
-const MAX_HEAD: usize = 16 * 1024;
 
 /// Options of [`Server::start`] (the `ewam serve` flags).
 #[derive(Debug, Clone)]
@@ -83,6 +107,12 @@ pub struct ServeOptions {
     /// `None`: sized for the largest valid observation.
     pub max_message_bytes: Option<usize>,
     pub rtc: Option<Rtc>,
+    /// A message begun but not completed closes after this long without a byte.
+    pub read_timeout: Duration,
+    /// A connection closes after this long without a frame (requests, pings).
+    pub idle_timeout: Duration,
+    /// Most WebSocket connections at once; more get HTTP 503.
+    pub max_connections: usize,
     /// Print one line per connection opened and closed.
     pub verbose: bool,
 }
@@ -99,9 +129,24 @@ impl Default for ServeOptions {
             max_text_len: DEFAULT_MAX_TEXT_LEN,
             max_message_bytes: None,
             rtc: None,
+            read_timeout: DEFAULT_READ_TIMEOUT,
+            idle_timeout: DEFAULT_IDLE_TIMEOUT,
+            max_connections: DEFAULT_MAX_CONNECTIONS,
             verbose: false,
         }
     }
+}
+
+/// A timeout flag's value in seconds: finite, > 0, at most [`MAX_TIMEOUT_S`].
+pub fn timeout_seconds(flag: &str, value: f64) -> Result<Duration> {
+    if !(value.is_finite() && value > 0.0 && value <= MAX_TIMEOUT_S) {
+        return Err(Error::arg(
+            "serve",
+            flag,
+            format!("{value} must be > 0 and at most {MAX_TIMEOUT_S} s (one week)"),
+        ));
+    }
+    Ok(Duration::from_secs_f64(value))
 }
 
 impl ServeOptions {
@@ -120,7 +165,8 @@ impl ServeOptions {
         })
     }
 
-    fn validate(&self, cfg: &Config) -> Result<()> {
+    /// The checks that need no model (run before binding).
+    fn validate_server(&self) -> Result<()> {
         let bad = |arg: &str, m: String| Err(Error::arg("serve", arg, m));
         if self.steps == 0 {
             return bad("--steps", "must be >= 1".into());
@@ -131,8 +177,28 @@ impl ServeOptions {
         if self.vl_tokens == 0 {
             return bad("--vl-tokens", "must be >= 1".into());
         }
+        if !(1..=MAX_CONNECTIONS).contains(&self.max_connections) {
+            return bad(
+                "--max-connections",
+                format!(
+                    "{} must be between 1 and {MAX_CONNECTIONS}",
+                    self.max_connections
+                ),
+            );
+        }
+        for (flag, t) in [
+            ("--read-timeout-s", self.read_timeout),
+            ("--idle-timeout-s", self.idle_timeout),
+        ] {
+            timeout_seconds(flag, t.as_secs_f64())?;
+        }
+        Ok(())
+    }
+
+    fn validate(&self, cfg: &Config) -> Result<()> {
+        self.validate_server()?;
         if cfg.video.cross_attn && self.max_text_len == 0 {
-            return bad("--max-text-len", "must be >= 1".into());
+            return Err(Error::arg("serve", "--max-text-len", "must be >= 1"));
         }
         if let Some(r) = &self.rtc {
             r.validate(cfg.action.chunk)?;
@@ -149,13 +215,17 @@ pub struct Summary {
     pub calls: u64,
     pub cancelled: u64,
     pub rejected: u64,
+    /// Upgrades refused at `--max-connections`.
+    pub refused: u64,
+    /// Connections closed by the read or idle timeout.
+    pub timed_out: u64,
 }
 
 impl std::fmt::Display for Summary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "{} connections, {} requests in {} calls (mean batch {:.2}), {} rejected, {} dropped (client gone)",
+            "{} connections, {} requests in {} calls (mean batch {:.2}), {} rejected, {} dropped (client gone), {} refused (--max-connections), {} timed out",
             self.connections,
             self.requests,
             self.calls,
@@ -165,103 +235,127 @@ impl std::fmt::Display for Summary {
                 0.0
             },
             self.rejected,
-            self.cancelled
+            self.cancelled,
+            self.refused,
+            self.timed_out
         )
     }
 }
 
-/// State shared by the connection tasks.
+/// What the connections need once the model is ready.
 struct Shared {
     cfg: Config,
     limits: Limits,
     metadata: Vec<u8>,
     message_limit: usize,
     jobs: mpsc::Sender<Job>,
+}
+
+/// What the connections need from the moment the port is bound: the network
+/// limits, the counters, and the model state once it is ready.
+struct Gate {
+    read_timeout: Duration,
+    idle_timeout: Duration,
+    max_connections: usize,
     verbose: bool,
-    connections: std::sync::atomic::AtomicU64,
-    rejected: std::sync::atomic::AtomicU64,
+    /// WebSocket connections open (or waiting for the warm-up) now.
+    active: AtomicUsize,
+    connections: AtomicU64,
+    rejected: AtomicU64,
+    refused: AtomicU64,
+    timed_out: AtomicU64,
+    ready: watch::Receiver<Option<Arc<Shared>>>,
+}
+
+/// One of `--max-connections` slots, released on drop.
+struct Slot<'a>(&'a Gate);
+
+impl Drop for Slot<'_> {
+    fn drop(&mut self) {
+        self.0.active.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+impl Gate {
+    /// A connection slot, or `None` when all are taken.
+    fn admit(&self) -> Option<Slot<'_>> {
+        self.active
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| {
+                (n < self.max_connections).then_some(n + 1)
+            })
+            .ok()
+            .map(|_| Slot(self))
+    }
+
+    fn is_ready(&self) -> bool {
+        self.ready.borrow().is_some()
+    }
 }
 
 /// A running server.
 pub struct Server {
     addr: SocketAddr,
+    opts: ServeOptions,
     shutdown: watch::Sender<bool>,
-    thread: Option<std::thread::JoinHandle<Summary>>,
+    ready: watch::Sender<Option<Arc<Shared>>>,
+    gate: Arc<Gate>,
+    stats: Arc<Stats>,
+    thread: Option<std::thread::JoinHandle<()>>,
+    worker: Option<std::thread::JoinHandle<()>>,
+}
+
+/// Bind `host:port` (resolving the host), with a message naming the address.
+fn bind_listener(opts: &ServeOptions) -> Result<StdListener> {
+    let addr_text = format!("{}:{}", opts.host, opts.port);
+    let cannot = |e: std::io::Error| {
+        Error::arg(
+            "serve",
+            "--host/--port",
+            format!("cannot listen on {addr_text}: {e}"),
+        )
+    };
+    let listener = StdListener::bind(&addr_text).map_err(cannot)?;
+    listener.set_nonblocking(true).map_err(cannot)?;
+    Ok(listener)
 }
 
 impl Server {
-    /// Build the plans for batch sizes `1..=max_batch` (one warm-up call
-    /// each), bind, and serve on background threads. With `signals`, Ctrl-C
-    /// and SIGTERM start a clean shutdown.
+    /// Build the plans of `engine` for batch sizes `1..=max_batch` (one
+    /// warm-up call each), bind, and serve on background threads: [`bind`]
+    /// then [`serve`]. With `signals`, Ctrl-C and SIGTERM start a clean
+    /// shutdown.
+    ///
+    /// [`bind`]: Server::bind
+    /// [`serve`]: Server::serve
     pub fn start(engine: Engine, opts: &ServeOptions, signals: bool) -> Result<Server> {
-        let cfg = engine.config().clone();
-        opts.validate(&cfg)?;
-        let limits = opts.limits();
-        let max_steps = opts.steps.max(DEFAULT_MAX_STEPS);
-        if !cfg.video.cross_attn {
-            // Text-context rows are part of a plan's shape: with cross-attention
-            // they vary per request and those plans are built on first use.
-            let t = Instant::now();
-            for b in 1..=opts.max_batch {
-                let shape = PlanShape {
-                    batch: b,
-                    vl_tokens: opts.vl_tokens,
-                    text_len: 0,
-                    max_steps,
-                };
-                engine.plan(shape, PlanOptions::default())?;
-                let warm = Inputs::synthetic(&cfg, b, opts.vl_tokens, 0);
-                let call = crate::call::CallOptions {
-                    steps: opts.steps,
-                    ..Default::default()
-                };
-                engine.run(&warm, &call)?;
-            }
-            eprintln!(
-                "ewam serve: {} plans built and warmed up in {:.2} s",
-                opts.max_batch,
-                t.elapsed().as_secs_f64()
-            );
-        }
-        let addr_text = format!("{}:{}", opts.host, opts.port);
-        let listener = StdListener::bind(&addr_text).map_err(|e| {
-            Error::arg(
-                "serve",
-                "--host/--port",
-                format!("cannot listen on {addr_text}: {e}"),
-            )
-        })?;
-        listener
-            .set_nonblocking(true)
-            .map_err(|e| Error::Internal(format!("listener: {e}")))?;
+        opts.validate(engine.config())?;
+        let mut server = Server::bind(opts, signals)?;
+        server.serve(engine)?;
+        Ok(server)
+    }
+
+    /// Bind the port and start accepting: until [`serve`](Server::serve)
+    /// has warmed up the plans, `/healthz` answers 503 and WebSocket
+    /// upgrades wait. Fails at once (a named error) on a bad address or one
+    /// in use.
+    pub fn bind(opts: &ServeOptions, signals: bool) -> Result<Server> {
+        opts.validate_server()?;
+        let listener = bind_listener(opts)?;
         let addr = listener
             .local_addr()
             .map_err(|e| Error::Internal(format!("listener address: {e}")))?;
-        let message_limit = opts.message_limit(&cfg);
-        let metadata = wire::encode(&metadata(&engine, opts, message_limit));
-
-        let (tx, rx) = mpsc::channel::<Job>();
-        let stats = Arc::new(Stats::default());
-        let batch_cfg = BatchConfig {
-            max_batch: opts.max_batch,
-            window: opts.batch_window,
-            steps: opts.steps,
-            rtc: opts.rtc,
-        };
-        let worker_stats = stats.clone();
-        let worker = std::thread::Builder::new()
-            .name("ewam-gpu".into())
-            .spawn(move || batch::worker(engine, batch_cfg, rx, worker_stats))
-            .map_err(|e| Error::Internal(format!("GPU worker thread: {e}")))?;
-        let shared = Arc::new(Shared {
-            cfg,
-            limits,
-            metadata,
-            message_limit,
-            jobs: tx,
+        let (ready_tx, ready_rx) = watch::channel(None);
+        let gate = Arc::new(Gate {
+            read_timeout: opts.read_timeout,
+            idle_timeout: opts.idle_timeout,
+            max_connections: opts.max_connections,
             verbose: opts.verbose,
+            active: Default::default(),
             connections: Default::default(),
             rejected: Default::default(),
+            refused: Default::default(),
+            timed_out: Default::default(),
+            ready: ready_rx,
         });
         let (shutdown_tx, shutdown_rx) = watch::channel(false);
         let signal_tx = shutdown_tx.clone();
@@ -271,6 +365,7 @@ impl Server {
             .enable_all()
             .build()
             .map_err(|e| Error::Internal(format!("tokio runtime: {e}")))?;
+        let accept_gate = gate.clone();
         let thread = std::thread::Builder::new()
             .name("ewam-serve-main".into())
             .spawn(move || {
@@ -282,28 +377,95 @@ impl Server {
                             let _ = signal_tx.send(true);
                         });
                     }
-                    accept_loop(listener, shared.clone(), shutdown_rx).await;
-                    let (connections, rejected) = (
-                        shared.connections.load(Ordering::Relaxed),
-                        shared.rejected.load(Ordering::Relaxed),
-                    );
-                    drop(shared); // the last job sender: the worker finishes its queue and stops
-                    let _ = tokio::task::spawn_blocking(move || worker.join()).await;
-                    Summary {
-                        connections,
-                        requests: stats.requests.load(Ordering::Relaxed),
-                        calls: stats.calls.load(Ordering::Relaxed),
-                        cancelled: stats.cancelled.load(Ordering::Relaxed),
-                        rejected,
-                    }
+                    accept_loop(listener, accept_gate, shutdown_rx).await;
                 })
             })
             .map_err(|e| Error::Internal(format!("server thread: {e}")))?;
         Ok(Server {
             addr,
+            opts: opts.clone(),
             shutdown: shutdown_tx,
+            ready: ready_tx,
+            gate,
+            stats: Arc::new(Stats::default()),
             thread: Some(thread),
+            worker: None,
         })
+    }
+
+    /// Build the plans for batch sizes `1..=max_batch` at `vl_tokens` VL
+    /// rows, one warm-up call each, start the GPU worker and answer
+    /// requests (`/healthz` 200 from then on). A shutdown requested during
+    /// the warm-up stops it (and this returns `Ok`).
+    pub fn serve(&mut self, engine: Engine) -> Result<()> {
+        if self.worker.is_some() {
+            return Err(Error::Internal("Server::serve called twice".into()));
+        }
+        let opts = self.opts.clone();
+        let cfg = engine.config().clone();
+        opts.validate(&cfg)?;
+        if !self.warm_up(&engine, &opts)? {
+            return Ok(());
+        }
+        let message_limit = opts.message_limit(&cfg);
+        let metadata = wire::encode(&metadata(&engine, &opts, message_limit));
+        let (tx, rx) = mpsc::channel::<Job>();
+        let batch_cfg = BatchConfig {
+            max_batch: opts.max_batch,
+            window: opts.batch_window,
+            steps: opts.steps,
+            rtc: opts.rtc,
+        };
+        let worker_stats = self.stats.clone();
+        let worker = std::thread::Builder::new()
+            .name("ewam-gpu".into())
+            .spawn(move || batch::worker(engine, batch_cfg, rx, worker_stats))
+            .map_err(|e| Error::Internal(format!("GPU worker thread: {e}")))?;
+        self.worker = Some(worker);
+        self.ready.send_replace(Some(Arc::new(Shared {
+            cfg,
+            limits: opts.limits(),
+            metadata,
+            message_limit,
+            jobs: tx,
+        })));
+        Ok(())
+    }
+
+    /// Build and warm up every plan; `false` if a shutdown was requested
+    /// meanwhile.
+    fn warm_up(&self, engine: &Engine, opts: &ServeOptions) -> Result<bool> {
+        let cfg = engine.config();
+        if cfg.video.cross_attn {
+            // Text-context rows are part of a plan's shape: with cross-attention
+            // they vary per request and those plans are built on first use.
+            return Ok(true);
+        }
+        let t = Instant::now();
+        for b in 1..=opts.max_batch {
+            if *self.shutdown.borrow() {
+                return Ok(false);
+            }
+            let shape = PlanShape {
+                batch: b,
+                vl_tokens: opts.vl_tokens,
+                text_len: 0,
+                max_steps: opts.steps.max(DEFAULT_MAX_STEPS),
+            };
+            engine.plan(shape, PlanOptions::default())?;
+            let warm = Inputs::synthetic(cfg, b, opts.vl_tokens, 0);
+            let call = crate::call::CallOptions {
+                steps: opts.steps,
+                ..Default::default()
+            };
+            engine.run(&warm, &call)?;
+        }
+        eprintln!(
+            "ewam serve: {} plans built and warmed up in {:.2} s",
+            opts.max_batch,
+            t.elapsed().as_secs_f64()
+        );
+        Ok(true)
     }
 
     pub fn local_addr(&self) -> SocketAddr {
@@ -321,11 +483,26 @@ impl Server {
         self.join()
     }
 
+    /// Wait for the accept loop (which waits for every connection), then
+    /// drop the last job sender so the worker finishes its queue and stops.
     fn join(&mut self) -> Summary {
-        self.thread
-            .take()
-            .map(|t| t.join().unwrap_or_default())
-            .unwrap_or_default()
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        self.ready.send_replace(None);
+        if let Some(w) = self.worker.take() {
+            let _ = w.join();
+        }
+        let g = &self.gate;
+        Summary {
+            connections: g.connections.load(Ordering::Relaxed),
+            requests: self.stats.requests.load(Ordering::Relaxed),
+            calls: self.stats.calls.load(Ordering::Relaxed),
+            cancelled: self.stats.cancelled.load(Ordering::Relaxed),
+            rejected: g.rejected.load(Ordering::Relaxed),
+            refused: g.refused.load(Ordering::Relaxed),
+            timed_out: g.timed_out.load(Ordering::Relaxed),
+        }
     }
 }
 
@@ -421,11 +598,7 @@ fn metadata(engine: &Engine, opts: &ServeOptions, message_limit: usize) -> rmpv:
     ])
 }
 
-async fn accept_loop(
-    listener: StdListener,
-    shared: Arc<Shared>,
-    mut shutdown: watch::Receiver<bool>,
-) {
+async fn accept_loop(listener: StdListener, gate: Arc<Gate>, mut shutdown: watch::Receiver<bool>) {
     let listener = match tokio::net::TcpListener::from_std(listener) {
         Ok(l) => l,
         Err(e) => {
@@ -439,7 +612,7 @@ async fn accept_loop(
             r = listener.accept() => match r {
                 Ok((stream, peer)) => {
                     let _ = stream.set_nodelay(true);
-                    tasks.spawn(connection(stream, peer, shared.clone(), shutdown.clone()));
+                    tasks.spawn(connection(stream, peer, gate.clone(), shutdown.clone()));
                 }
                 Err(e) => {
                     // Out of descriptors and the like: back off, keep serving.
@@ -467,11 +640,44 @@ async fn accept_loop(
     }
 }
 
-/// A TCP stream whose first bytes (the HTTP head already read) are replayed.
+/// Bytes read from a connection and when the last ones came (for the read
+/// and idle timeouts).
+struct Activity {
+    start: Instant,
+    bytes: AtomicU64,
+    /// Microseconds from `start` to the last read that returned bytes.
+    last_us: AtomicU64,
+}
+
+impl Activity {
+    fn new() -> Activity {
+        Activity {
+            start: Instant::now(),
+            bytes: AtomicU64::new(0),
+            last_us: AtomicU64::new(0),
+        }
+    }
+
+    fn record(&self, n: usize) {
+        let us = self.start.elapsed().as_micros() as u64;
+        self.last_us.store(us, Ordering::Relaxed);
+        self.bytes.fetch_add(n as u64, Ordering::Relaxed);
+    }
+
+    /// (bytes read so far, time of the last read with bytes)
+    fn get(&self) -> (u64, Instant) {
+        let last = self.start + Duration::from_micros(self.last_us.load(Ordering::Relaxed));
+        (self.bytes.load(Ordering::Relaxed), last)
+    }
+}
+
+/// A TCP stream whose first bytes (the HTTP head already read) are replayed,
+/// and whose reads are recorded in an [`Activity`].
 struct Prefixed {
     head: Vec<u8>,
     pos: usize,
     inner: TcpStream,
+    activity: Arc<Activity>,
 }
 
 impl AsyncRead for Prefixed {
@@ -487,7 +693,13 @@ impl AsyncRead for Prefixed {
             self.pos += n;
             return Poll::Ready(Ok(()));
         }
-        Pin::new(&mut self.inner).poll_read(cx, buf)
+        let before = buf.filled().len();
+        let r = Pin::new(&mut self.inner).poll_read(cx, buf);
+        let n = buf.filled().len() - before;
+        if n > 0 {
+            self.activity.record(n);
+        }
+        r
     }
 }
 
@@ -510,81 +722,98 @@ impl AsyncWrite for Prefixed {
     }
 }
 
-/// Read the HTTP request head (through the blank line).
-async fn read_head(stream: &mut TcpStream) -> Option<Vec<u8>> {
-    let mut head = Vec::with_capacity(1024);
-    let mut buf = [0u8; 2048];
-    let read = async {
-        loop {
-            let n = stream.read(&mut buf).await.ok()?;
-            if n == 0 {
-                return None;
-            }
-            head.extend_from_slice(&buf[..n]);
-            if head.windows(4).any(|w| w == b"\r\n\r\n") {
-                return Some(());
-            }
-            if head.len() > MAX_HEAD {
-                return None;
-            }
-        }
-    };
-    tokio::time::timeout(HEAD_TIMEOUT, read).await.ok()??;
-    Some(head)
-}
-
-/// `/healthz` requests (any query string) get 200 without a WebSocket.
-fn is_healthz(head: &[u8]) -> Option<bool> {
-    let line = head.split(|&b| b == b'\r').next()?;
-    let line = std::str::from_utf8(line).ok()?;
-    let mut parts = line.split(' ');
-    let method = parts.next()?;
-    let path = parts.next()?;
-    let path = path.split('?').next()?;
-    (path == "/healthz").then_some(method == "HEAD")
-}
-
-/// Whether the request asks for a WebSocket (`Upgrade: websocket`); the
-/// handshake itself is checked by tungstenite.
-fn is_upgrade(head: &[u8]) -> bool {
-    let text = String::from_utf8_lossy(head).to_ascii_lowercase();
-    text.lines().any(|l| {
-        l.strip_prefix("upgrade:")
-            .is_some_and(|v| v.split(',').any(|p| p.trim() == "websocket"))
-    })
-}
-
 type Ws = WebSocketStream<Prefixed>;
+
+/// The answer to a request head that does not become a WebSocket: `None`
+/// for a valid upgrade.
+fn http_answer(head: &[u8], gate: &Gate) -> Option<(Response, bool)> {
+    let Some(req) = Request::parse(head) else {
+        return Some((
+            Response::new(400, "Bad Request", "malformed HTTP request head"),
+            false,
+        ));
+    };
+    if let Some(head_only) = req.healthz() {
+        let resp = if gate.is_ready() {
+            Response::plain(200, "OK", "OK\n")
+        } else {
+            Response::plain(503, "Service Unavailable", "warming up\n")
+                .with_header("Retry-After", "1")
+        };
+        return Some((resp, head_only));
+    }
+    if !req.is_upgrade() {
+        let body = "a WebSocket endpoint (openpi policy protocol); GET /healthz for health";
+        return Some((
+            Response::new(426, "Upgrade Required", body).with_header("Upgrade", "websocket"),
+            false,
+        ));
+    }
+    req.check_upgrade().err().map(|r| (r, false))
+}
 
 async fn connection(
     mut stream: TcpStream,
     peer: SocketAddr,
-    shared: Arc<Shared>,
+    gate: Arc<Gate>,
     mut shutdown: watch::Receiver<bool>,
 ) {
-    let Some(head) = read_head(&mut stream).await else {
+    let head = match http::read_head(&mut stream, HEAD_TIMEOUT.min(gate.read_timeout)).await {
+        Head::Complete(h) => h,
+        Head::TooLarge => {
+            let text = format!(
+                "request header fields too large: over {} bytes",
+                http::MAX_HEAD
+            );
+            let resp = Response::new(431, "Request Header Fields Too Large", text);
+            http::respond(&mut stream, &resp, false).await;
+            return;
+        }
+        Head::TimedOut => {
+            let text = "request head not complete in time (--read-timeout-s)";
+            let resp = Response::new(408, "Request Timeout", text);
+            http::respond(&mut stream, &resp, false).await;
+            return;
+        }
+        Head::Closed => return,
+    };
+    if let Some((resp, head_only)) = http_answer(&head, &gate) {
+        if gate.verbose && resp.status != 200 {
+            eprintln!(
+                "ewam serve: {peer}: HTTP {} {}",
+                resp.status,
+                resp.body.trim_end()
+            );
+        }
+        http::respond(&mut stream, &resp, head_only).await;
+        return;
+    }
+    let Some(_slot) = gate.admit() else {
+        gate.refused.fetch_add(1, Ordering::Relaxed);
+        let text = format!(
+            "connection limit reached: {} WebSocket connections open (--max-connections); retry later or use another replica",
+            gate.max_connections
+        );
+        if gate.verbose {
+            eprintln!("ewam serve: {peer}: refused: {text}");
+        }
+        let resp = Response::new(503, "Service Unavailable", text).with_header("Retry-After", "1");
+        http::respond(&mut stream, &resp, false).await;
         return;
     };
-    if let Some(head_only) = is_healthz(&head) {
-        let body = if head_only { "" } else { "OK\n" };
-        let resp = format!(
-            "HTTP/1.1 200 OK\r\nContent-Type: text/plain\r\nContent-Length: 3\r\nConnection: close\r\n\r\n{body}"
-        );
-        let _ = stream.write_all(resp.as_bytes()).await;
-        let _ = stream.shutdown().await;
+    // Upgrades wait for the warm-up (the client's handshake is answered
+    // once the plans are ready).
+    let mut ready = gate.ready.clone();
+    let shared = tokio::select! {
+        r = ready.wait_for(|s| s.is_some()) => r.ok().and_then(|s| s.clone()),
+        _ = shutdown.wait_for(|s| *s) => None,
+    };
+    let Some(shared) = shared else {
+        let resp = Response::new(503, "Service Unavailable", "server shutting down");
+        http::respond(&mut stream, &resp, false).await;
         return;
-    }
-    if !is_upgrade(&head) {
-        let body =
-            "ewam serve: a WebSocket endpoint (openpi policy protocol); GET /healthz for health\n";
-        let resp = format!(
-            "HTTP/1.1 426 Upgrade Required\r\nUpgrade: websocket\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-            body.len()
-        );
-        let _ = stream.write_all(resp.as_bytes()).await;
-        let _ = stream.shutdown().await;
-        return;
-    }
+    };
+    let activity = Arc::new(Activity::new());
     let config = WebSocketConfig::default()
         .max_message_size(Some(shared.message_limit))
         .max_frame_size(Some(shared.message_limit));
@@ -592,30 +821,77 @@ async fn connection(
         head,
         pos: 0,
         inner: stream,
+        activity: activity.clone(),
     };
-    let mut ws = match tokio_tungstenite::accept_async_with_config(prefixed, Some(config)).await {
-        Ok(ws) => ws,
-        Err(e) => {
-            if shared.verbose {
+    let handshake = tokio_tungstenite::accept_async_with_config(prefixed, Some(config));
+    let mut ws = match tokio::time::timeout(gate.read_timeout, handshake).await {
+        Ok(Ok(ws)) => ws,
+        Ok(Err(e)) => {
+            if gate.verbose {
                 eprintln!("ewam serve: {peer}: handshake failed: {e}");
             }
             return;
         }
+        Err(_) => return,
     };
-    shared.connections.fetch_add(1, Ordering::Relaxed);
-    if shared.verbose {
+    gate.connections.fetch_add(1, Ordering::Relaxed);
+    if gate.verbose {
         eprintln!("ewam serve: {peer}: connected");
     }
-    let why = serve_connection(&mut ws, &shared, &mut shutdown).await;
-    if shared.verbose {
+    let why = serve_connection(&mut ws, &gate, &shared, &activity, &mut shutdown).await;
+    if gate.verbose {
         eprintln!("ewam serve: {peer}: {why}");
+    }
+}
+
+/// What waiting for the next message gave.
+enum Next {
+    Message(Option<std::result::Result<Message, WsError>>),
+    /// A message was begun (bytes arrived after the last complete one) and
+    /// no byte came for the read timeout.
+    Stalled,
+    /// No byte at all for the idle timeout.
+    Idle,
+    Shutdown,
+}
+
+/// The next message, unless the read or idle timeout passes first. `mark`:
+/// the bytes read when the last message was complete; `since`: when that was.
+async fn next_message(
+    ws: &mut Ws,
+    gate: &Gate,
+    activity: &Activity,
+    (mark, since): (u64, Instant),
+    shutdown: &mut watch::Receiver<bool>,
+) -> Next {
+    // Wake at least this often to notice bytes that began a message.
+    let check = (gate.read_timeout / 4).min(Duration::from_secs(1));
+    loop {
+        let (bytes, last) = activity.get();
+        let begun = bytes > mark;
+        let deadline = if begun {
+            last.max(since) + gate.read_timeout
+        } else {
+            since + gate.idle_timeout
+        };
+        let now = Instant::now();
+        if now >= deadline {
+            return if begun { Next::Stalled } else { Next::Idle };
+        }
+        tokio::select! {
+            m = ws.next() => return Next::Message(m),
+            _ = tokio::time::sleep_until(deadline.min(now + check).into()) => {}
+            _ = shutdown.changed() => return Next::Shutdown,
+        }
     }
 }
 
 /// Serve one WebSocket until it closes; returns why it ended.
 async fn serve_connection(
     ws: &mut Ws,
+    gate: &Gate,
     shared: &Shared,
+    activity: &Activity,
     shutdown: &mut watch::Receiver<bool>,
 ) -> String {
     if ws
@@ -626,6 +902,8 @@ async fn serve_connection(
         return "gone before the metadata was sent".into();
     }
     let mut early: Option<std::result::Result<Message, WsError>> = None;
+    // (bytes read when the last message was complete, when the wait began)
+    let mut mark = (activity.get().0, Instant::now());
     loop {
         if *shutdown.borrow() {
             close(ws, CloseCode::Away, "server shutting down").await;
@@ -633,15 +911,34 @@ async fn serve_connection(
         }
         let msg = match early.take() {
             Some(m) => Some(m),
-            None => tokio::select! {
-                m = ws.next() => m,
-                _ = shutdown.changed() => continue,
+            None => match next_message(ws, gate, activity, mark, shutdown).await {
+                Next::Message(m) => m,
+                Next::Shutdown => continue,
+                Next::Stalled => {
+                    gate.timed_out.fetch_add(1, Ordering::Relaxed);
+                    let text = format!(
+                        "read timeout: a message stalled for {} s (--read-timeout-s)",
+                        gate.read_timeout.as_secs_f64()
+                    );
+                    close_now(ws, CloseCode::Policy, &text).await;
+                    return format!("closed: {text}");
+                }
+                Next::Idle => {
+                    gate.timed_out.fetch_add(1, Ordering::Relaxed);
+                    let text = format!(
+                        "idle timeout: no frame for {} s (--idle-timeout-s)",
+                        gate.idle_timeout.as_secs_f64()
+                    );
+                    close(ws, CloseCode::Normal, &text).await;
+                    return format!("closed: {text}");
+                }
             },
         };
+        mark = (activity.get().0, Instant::now());
         let bytes = match msg {
             None => return "disconnected".into(),
             Some(Err(WsError::Capacity(CapacityError::MessageTooLong { size, max_size }))) => {
-                shared.rejected.fetch_add(1, Ordering::Relaxed);
+                gate.rejected.fetch_add(1, Ordering::Relaxed);
                 let text = format!(
                     "oversized message: {size} bytes, over the server's limit of {max_size} bytes (--max-message-bytes)"
                 );
@@ -651,7 +948,7 @@ async fn serve_connection(
             Some(Err(e)) => return format!("connection error: {e}"),
             Some(Ok(Message::Binary(b))) => b,
             Some(Ok(Message::Text(_))) => {
-                shared.rejected.fetch_add(1, Ordering::Relaxed);
+                gate.rejected.fetch_add(1, Ordering::Relaxed);
                 let text =
                     "malformed message: expected a binary msgpack observation, got a text frame";
                 reject(ws, text).await;
@@ -666,7 +963,7 @@ async fn serve_connection(
         let request = match observation::parse(&shared.cfg, &shared.limits, &bytes) {
             Ok(r) => r,
             Err(e) => {
-                shared.rejected.fetch_add(1, Ordering::Relaxed);
+                gate.rejected.fetch_add(1, Ordering::Relaxed);
                 let text = e.to_string();
                 reject(ws, &text).await;
                 return format!("rejected: {text}");
@@ -706,6 +1003,7 @@ async fn serve_connection(
                 {
                     return "disconnected before the reply was sent".into();
                 }
+                mark.1 = Instant::now(); // idle from the reply on
             }
             Ok(Err(text)) => {
                 reject(ws, &text).await;
@@ -787,6 +1085,17 @@ async fn close(ws: &mut Ws, code: CloseCode, reason: &str) {
         return;
     }
     finish_close(ws).await;
+}
+
+/// Send a close frame and end the connection without waiting for the
+/// client's (a stalled client would not send one).
+async fn close_now(ws: &mut Ws, code: CloseCode, reason: &str) {
+    let frame = CloseFrame {
+        code,
+        reason: reason.into(),
+    };
+    let _ = ws.send(Message::Close(Some(frame))).await;
+    let _ = ws.get_mut().inner.shutdown().await;
 }
 
 /// Read until the closing handshake completes (or the timeout).

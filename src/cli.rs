@@ -311,9 +311,6 @@ pub struct ServeArgs {
     /// Print a line for every connection opened and closed.
     #[arg(long)]
     pub verbose: bool,
-    /// Scan the weights for NaN/Inf at load (as `ewam check-weights`).
-    #[arg(long)]
-    pub check_weights: bool,
 }
 
 impl InferArgs {
@@ -975,28 +972,10 @@ pub fn infer_gpu(
     file: &WeightFile,
     inputs: &Inputs,
     call: &CallOptions,
-    options: crate::PlanOptions,
 ) -> Result<Outputs> {
     let ctx = open(choice)?;
     let engine = crate::models::ewam::Engine::new(ctx, file, true)?;
-    engine.run_with(inputs, call, options).map(|(o, _)| o)
-}
-
-/// `ewam check-weights`: every tensor holding NaN/Inf on stdout, rc 1 when any.
-fn check_weights(path: &std::path::Path) -> Result<()> {
-    let file = WeightFile::open(path)?;
-    let bad = crate::model::finite::scan(&file)?;
-    for t in &bad {
-        println!("{}", crate::model::finite::describe(t));
-    }
-    if bad.is_empty() {
-        println!(
-            "{}: all {} tensors finite",
-            path.display(),
-            file.tensors().len()
-        );
-    }
-    crate::model::finite::verdict(&file, &bad)
+    engine.run(inputs, call)
 }
 
 /// `ewam info`'s cooperative-matrix line: the configurations the device was

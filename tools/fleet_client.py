@@ -37,7 +37,8 @@ import numpy as np
 from openpi_client import websocket_client_policy
 import websockets.exceptions
 
-from openpi_client_check import build, jsonable
+sys.dont_write_bytecode = True  # no tools/__pycache__ from the import below
+from openpi_client_check import build, jsonable  # noqa: E402
 
 TRIES = 3
 

@@ -212,7 +212,7 @@ pub fn run(engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
     };
     let mut source = String::new();
     for &batch in &opts.batches {
-        let inputs = Inputs::synthetic(&cfg, batch, opts.vl_tokens, 7);
+        let inputs = Inputs::try_synthetic(&cfg, "bench", batch, opts.vl_tokens, 7)?;
         for &steps in &opts.steps {
             for &recompute in &modes {
                 bar.set_message(format!(

@@ -268,6 +268,14 @@ impl CallOptions {
         if self.steps == 0 {
             return Err(Error::arg("call", "--steps", "must be >= 1"));
         }
+        let max = crate::model::bounds::MAX_STEPS;
+        if self.steps > max {
+            return Err(Error::arg(
+                "call",
+                "--steps",
+                format!("{} is over the bound {max}", self.steps),
+            ));
+        }
         for i in &self.interventions {
             i.validate(cfg.layers)?;
         }

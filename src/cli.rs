@@ -444,6 +444,12 @@ fn tune(
         ));
     }
     let file = WeightFile::open(weights)?;
+    let text_len = if file.config().video.cross_attn {
+        16
+    } else {
+        0
+    };
+    check_sizes(file.config(), "tune", batches, vl_tokens, text_len, &[1])?;
     let ctx = open(choice)?;
     println!(
         "adapter: {} (precision {})",
@@ -475,6 +481,27 @@ fn tune(
         tuner.entries().len()
     );
     Ok(())
+}
+
+/// Check a command's call-shape flags (`--batch`, `--vl-tokens`, `--steps`,
+/// each list at its largest) against [`crate::model::bounds`] before any
+/// weights are uploaded or buffers allocated.
+fn check_sizes(
+    cfg: &Config,
+    command: &str,
+    batches: &[usize],
+    vl_tokens: usize,
+    text_len: usize,
+    steps: &[usize],
+) -> Result<()> {
+    let most = |v: &[usize]| v.iter().copied().max().unwrap_or(1);
+    let shape = crate::model::bounds::Shape {
+        batch: ("--batch", most(batches)),
+        vl_tokens: ("--vl-tokens", vl_tokens),
+        text_len: ("text rows", text_len),
+        steps: ("--steps", most(steps).max(crate::DEFAULT_MAX_STEPS)),
+    };
+    crate::model::bounds::check_shape(cfg, command, &shape)
 }
 
 /// The context of a command: the chosen adapter, with the precision asked
@@ -528,7 +555,8 @@ pub fn run(cli: Cli) -> Result<()> {
                     "must be >= 1",
                 ));
             }
-            Inputs::synthetic(&cfg, batch, vl_tokens, seed).write(&out, &cfg)?;
+            Inputs::try_synthetic(&cfg, "init-inputs", batch, vl_tokens, seed)?
+                .write(&out, &cfg)?;
             eprintln!(
                 "wrote {} (batch {batch}, {vl_tokens} VL tokens, seed {seed})",
                 out.display()
@@ -591,6 +619,12 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             let path = preset_weights("bench", &preset, weights, dtype, cache)?;
             let file = WeightFile::open(&path)?;
+            let text_len = if file.config().video.cross_attn {
+                crate::io::SYNTHETIC_TEXT_LEN
+            } else {
+                0
+            };
+            check_sizes(file.config(), "bench", &batch, vl_tokens, text_len, &steps)?;
             let wdtype = file
                 .tensors()
                 .iter()
@@ -783,6 +817,13 @@ wrote {} files to {}:",
 fn serve(choice: &AdapterChoice, args: &ServeArgs) -> Result<()> {
     let file = WeightFile::open(&args.weights)?;
     let cfg = file.config().clone();
+    let shape = crate::model::bounds::Shape {
+        batch: ("--max-batch", args.max_batch),
+        vl_tokens: ("--vl-tokens", args.vl_tokens),
+        text_len: ("--max-text-len", args.max_text_len),
+        steps: ("--steps", args.steps.max(crate::DEFAULT_MAX_STEPS)),
+    };
+    crate::model::bounds::check_shape(&cfg, "serve", &shape)?;
     let rtc = rtc_options(
         "serve",
         args.rtc.as_deref(),

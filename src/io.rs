@@ -186,6 +186,9 @@ pub struct RtcInputs {
     pub delay: Vec<usize>,
 }
 
+/// Text-context rows of [`Inputs::synthetic`] on a cross-attention model.
+pub const SYNTHETIC_TEXT_LEN: usize = 5;
+
 /// The resolved inputs of one call (every optional array filled in).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Inputs {
@@ -626,6 +629,31 @@ impl Inputs {
         write_arrays(path, &self.to_arrays(cfg), &BTreeMap::new())
     }
 
+    /// [`Inputs::synthetic`] for sizes from user input (`context` and the
+    /// flags `--batch`, `--vl-tokens` name them): checked against
+    /// [`crate::model::bounds`] before anything is allocated.
+    pub fn try_synthetic(
+        cfg: &Config,
+        context: &str,
+        batch: usize,
+        vl_tokens: usize,
+        seed: u64,
+    ) -> Result<Inputs> {
+        let text_len = if cfg.video.cross_attn {
+            SYNTHETIC_TEXT_LEN
+        } else {
+            0
+        };
+        let shape = crate::model::bounds::Shape {
+            batch: ("--batch", batch),
+            vl_tokens: ("--vl-tokens", vl_tokens),
+            text_len: ("text rows", text_len),
+            steps: ("--steps", 1),
+        };
+        crate::model::bounds::check_shape(cfg, context, &shape)?;
+        Ok(Self::synthetic(cfg, batch, vl_tokens, seed))
+    }
+
     /// A synthetic observation (tests, demos, benchmarks): `batch` samples
     /// with `vl_tokens` padded VL tokens, of which sample i has
     /// `vl_tokens - (i % 3)` valid (at least 1), the first half image tokens;
@@ -642,7 +670,11 @@ impl Inputs {
                 vl_image_mask[s * n + t] = 1;
             }
         }
-        let text_len = if cfg.video.cross_attn { 5 } else { 0 };
+        let text_len = if cfg.video.cross_attn {
+            SYNTHETIC_TEXT_LEN
+        } else {
+            0
+        };
         Inputs {
             batch,
             vl_tokens: n,

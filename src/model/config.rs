@@ -442,6 +442,7 @@ impl Config {
             Ok(())
         }
 
+        super::bounds::check_fields(self)?;
         positive("layers", self.layers)?;
         positive("heads", self.heads)?;
         even("head_dim", self.head_dim)?;
@@ -534,7 +535,7 @@ impl Config {
                 ));
             }
         }
-        Ok(())
+        super::bounds::check_products(self)
     }
 
     /// `heads * head_dim`: the width of the shared attention space.

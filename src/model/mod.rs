@@ -1,11 +1,13 @@
 //! The model's host side: configuration, the tensor schema, weights files.
 //!
+//! - [`bounds`]: upper bounds of every config field and call-shape size;
 //! - [`config`]: SPEC section 2, parsed from the `ewam.config` metadata, presets;
 //! - [`schema`]: every tensor (name, shape) a config implies (SPEC section 5);
 //! - [`weights`]: the streaming reader, the host weights of the CPU reference
 //!   and the random-weights writer;
 //! - [`device`]: the weights uploaded to the GPU as stored.
 
+pub mod bounds;
 pub mod config;
 pub mod device;
 pub mod schema;

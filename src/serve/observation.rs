@@ -159,6 +159,16 @@ fn vl_fields(cfg: &Config, limits: &Limits, fields: &Fields) -> Result<VlFields,
         _ => 0,
     };
     let meaning = format!("source_layers, VL tokens n with 1 <= n <= {np}, vl.dim");
+    if n == 0 {
+        // The shape does not fix n: name it, not a stand-in value.
+        return Err(FieldError::field(
+            "vl/hidden",
+            format!(
+                "expected a float32 array of shape [{s_l}, n, {dvl}] ({meaning}), got {}",
+                hidden.describe()
+            ),
+        ));
+    }
     if n > np {
         return Err(FieldError::field(
             "vl/hidden",
@@ -167,7 +177,7 @@ fn vl_fields(cfg: &Config, limits: &Limits, fields: &Fields) -> Result<VlFields,
             ),
         ));
     }
-    let hidden = f32_array("vl/hidden", hidden, &[s_l, n.max(1), dvl], &meaning)?;
+    let hidden = f32_array("vl/hidden", hidden, &[s_l, n, dvl], &meaning)?;
 
     let length = match fields.get("vl/lengths") {
         None => n,

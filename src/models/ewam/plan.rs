@@ -138,7 +138,14 @@ fn check_shape(cfg: &Config, shape: &PlanShape) -> Result<()> {
             ),
         ));
     }
-    Ok(())
+    // Every buffer size below is a product of these: bound them first.
+    let bounded = crate::model::bounds::Shape {
+        batch: ("batch", shape.batch),
+        vl_tokens: ("vl_tokens", shape.vl_tokens),
+        text_len: ("text_len", shape.text_len),
+        steps: ("max_steps", shape.max_steps),
+    };
+    crate::model::bounds::check_shape(cfg, "plan", &bounded)
 }
 
 impl Plan {

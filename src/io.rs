@@ -116,37 +116,51 @@ pub fn read_arrays(path: &Path) -> Result<Arrays> {
     let mut out = Arrays::new();
     for e in header.entries.values() {
         let bytes = stfile::read_entry(&mut file, path, e)?;
-        let data = match e.dtype.as_str() {
-            "F32" => ArrayData::F32(
-                bytes
-                    .chunks_exact(4)
-                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                    .collect(),
-            ),
-            "I32" => ArrayData::I32(
-                bytes
-                    .chunks_exact(4)
-                    .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                    .collect(),
-            ),
-            "U8" => ArrayData::U8(bytes),
-            other => {
-                return Err(Error::Tensor {
-                    file: path.display().to_string(),
-                    name: e.name.clone(),
-                    message: format!("dtype {other}; input/output arrays are F32, I32 or U8"),
-                })
-            }
-        };
-        out.insert(
-            e.name.clone(),
-            Array {
-                shape: e.shape.clone(),
-                data,
-            },
-        );
+        out.insert(e.name.clone(), entry_array(path, e, bytes)?);
     }
     Ok(out)
+}
+
+/// [`read_arrays`] of a whole file held in memory (`path` only names it in
+/// errors): the same checks and messages, no file system access.
+pub fn arrays_from_bytes(path: &Path, bytes: &[u8]) -> Result<Arrays> {
+    let header = stfile::header_from_bytes(path, bytes)?;
+    let mut out = Arrays::new();
+    for e in header.entries.values() {
+        let data = bytes[e.start as usize..e.end as usize].to_vec();
+        out.insert(e.name.clone(), entry_array(path, e, data)?);
+    }
+    Ok(out)
+}
+
+/// The array of entry `e` from its stored `bytes`.
+fn entry_array(path: &Path, e: &stfile::Entry, bytes: Vec<u8>) -> Result<Array> {
+    let data = match e.dtype.as_str() {
+        "F32" => ArrayData::F32(
+            bytes
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+        ),
+        "I32" => ArrayData::I32(
+            bytes
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+        ),
+        "U8" => ArrayData::U8(bytes),
+        other => {
+            return Err(Error::Tensor {
+                file: path.display().to_string(),
+                name: e.name.clone(),
+                message: format!("dtype {other}; input/output arrays are F32, I32 or U8"),
+            })
+        }
+    };
+    Ok(Array {
+        shape: e.shape.clone(),
+        data,
+    })
 }
 
 /// Write arrays atomically (in name order).

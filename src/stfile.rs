@@ -80,21 +80,16 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
     }
 }
 
-/// Open `path` and read its header, checking that every tensor's byte range
-/// matches its dtype and shape, lies inside the file and overlaps no other.
-pub fn read_header(path: &Path) -> Result<(File, Header)> {
-    let mut file = File::open(path).map_err(io_err(path))?;
-    let file_len = file.metadata().map_err(io_err(path))?.len();
-    if file_len < 8 {
-        return Err(file_err(
-            path,
-            format!(
-                "not a safetensors file: {file_len} bytes, shorter than the 8-byte header length"
-            ),
-        ));
-    }
-    let mut len = [0u8; 8];
-    file.read_exact(&mut len).map_err(io_err(path))?;
+fn too_short(path: &Path, file_len: u64) -> Error {
+    file_err(
+        path,
+        format!("not a safetensors file: {file_len} bytes, shorter than the 8-byte header length"),
+    )
+}
+
+/// The header length `n` of the 8-byte prefix `len`, checked against the
+/// file's length and [`MAX_HEADER`].
+fn header_len(path: &Path, file_len: u64, len: [u8; 8]) -> Result<u64> {
     let n = u64::from_le_bytes(len);
     if n > MAX_HEADER || n > file_len - 8 {
         return Err(file_err(
@@ -105,9 +100,45 @@ pub fn read_header(path: &Path) -> Result<(File, Header)> {
             ),
         ));
     }
+    Ok(n)
+}
+
+/// Open `path` and read its header, checking that every tensor's byte range
+/// matches its dtype and shape, lies inside the file and overlaps no other.
+pub fn read_header(path: &Path) -> Result<(File, Header)> {
+    let mut file = File::open(path).map_err(io_err(path))?;
+    let file_len = file.metadata().map_err(io_err(path))?.len();
+    if file_len < 8 {
+        return Err(too_short(path, file_len));
+    }
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len).map_err(io_err(path))?;
+    let n = header_len(path, file_len, len)?;
     let mut text = vec![0u8; n as usize];
     file.read_exact(&mut text).map_err(io_err(path))?;
-    let root: Value = serde_json::from_slice(&text).map_err(|e| {
+    let header = parse_header(path, &text, file_len)?;
+    Ok((file, header))
+}
+
+/// [`read_header`] of a whole file held in memory (`path` only names it in
+/// errors): the same checks and messages, no file system access. The
+/// entries' `start..end` index `bytes`.
+pub fn header_from_bytes(path: &Path, bytes: &[u8]) -> Result<Header> {
+    let file_len = bytes.len() as u64;
+    if file_len < 8 {
+        return Err(too_short(path, file_len));
+    }
+    let mut len = [0u8; 8];
+    len.copy_from_slice(&bytes[..8]);
+    let n = header_len(path, file_len, len)?;
+    parse_header(path, &bytes[8..8 + n as usize], file_len)
+}
+
+/// Parse and check the JSON header `text` (the `n` bytes after the length)
+/// of a file of `file_len` bytes.
+fn parse_header(path: &Path, text: &[u8], file_len: u64) -> Result<Header> {
+    let n = text.len() as u64;
+    let root: Value = serde_json::from_slice(text).map_err(|e| {
         file_err(
             path,
             format!("not a safetensors file: header is not JSON: {e}"),
@@ -193,13 +224,12 @@ pub fn read_header(path: &Path) -> Result<(File, Header)> {
             ));
         }
     }
-    let header = Header {
+    Ok(Header {
         path: path.to_path_buf(),
         metadata,
         entries,
         file_len,
-    };
-    Ok((file, header))
+    })
 }
 
 /// Read one tensor's bytes (seek + read of just that range).

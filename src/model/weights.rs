@@ -91,6 +91,26 @@ impl WeightFile {
     pub fn open(path: impl AsRef<Path>) -> Result<WeightFile> {
         let path = path.as_ref();
         let (file, header) = stfile::read_header(path)?;
+        let (config, tensors) = Self::check_header(path, &header)?;
+        let index = tensors
+            .iter()
+            .enumerate()
+            .map(|(i, t)| (t.name.clone(), i))
+            .collect();
+        Ok(WeightFile {
+            path: path.to_path_buf(),
+            file: Mutex::new(file),
+            config,
+            tensors,
+            index,
+        })
+    }
+
+    /// The checks of [`WeightFile::open`] on a parsed header (`path` names
+    /// the file in errors): its `ewam.config`, validated, and every tensor
+    /// against the config's schema, in schema order. No file access (the
+    /// fuzz target `weights_header` drives it from bytes).
+    pub fn check_header(path: &Path, header: &stfile::Header) -> Result<(Config, Vec<TensorInfo>)> {
         let text = header.metadata.get(CONFIG_KEY).ok_or_else(|| Error::File {
             path: path.to_path_buf(),
             message: format!(
@@ -170,18 +190,7 @@ impl WeightFile {
                 });
             }
         }
-        let index = tensors
-            .iter()
-            .enumerate()
-            .map(|(i, t)| (t.name.clone(), i))
-            .collect();
-        Ok(WeightFile {
-            path: path.to_path_buf(),
-            file: Mutex::new(file),
-            config,
-            tensors,
-            index,
-        })
+        Ok((config, tensors))
     }
 
     pub fn path(&self) -> &Path {

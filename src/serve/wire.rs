@@ -130,7 +130,8 @@ impl Dtype {
             b'>' => true,
             _ => return None,
         };
-        let size: usize = s[2..].parse().ok()?;
+        // `get`, not indexing: byte 2 may fall inside a multi-byte character.
+        let size: usize = s.get(2..)?.parse().ok()?;
         let kind = match (b[1], size) {
             (b'f', 2) => Kind::F16,
             (b'f', 4) => Kind::F32,

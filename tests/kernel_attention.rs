@@ -6,157 +6,16 @@
 
 mod common;
 
+use common::attention::*;
+
 use ewam::kernels::attention::*;
 use ewam::kernels::rng::SplitMix64;
-use ewam::kernels::{Dtype, Error, Tensor};
+use ewam::kernels::{Dtype, Error};
 use ewam::tensor::quantize;
 use ewam::Context;
 
-/// Sizes of one random scenario.
-#[derive(Debug, Clone)]
-struct Sizes {
-    batch: usize,
-    heads: usize,
-    head_dim: usize,
-    cond: usize,
-    future: usize,
-    action: usize,
-    vl_max: usize,
-    vl: Vec<usize>,
-}
-
-/// Host copies of the inputs plus the stream layout.
-struct Scenario {
-    s: Sizes,
-    inputs: Vec<Vec<f32>>,
-    streams: Vec<Stream>,
-    out_len: usize,
-}
-
-const VIDEO: usize = 0;
-const ACTION: usize = 1;
-const COND_CACHE: usize = 2;
-const VL: usize = 3;
-
-impl Scenario {
-    /// Input 0: video q/k/v `[B, cond + future, 3 HD]`; input 1: action q/k/v;
-    /// input 2: a condition K/V cache `[B, cond, 2 HD]` (used when
-    /// `cond_cached`); input 3: VL q/k/v `[B, vl_max, 3 HD]`; input 4: injected
-    /// K/V mirroring the video rows, `[steps = 2, B * (cond + future), 2 HD]`.
-    /// Outputs share one buffer.
-    fn new(rng: &mut SplitMix64, s: Sizes, cond_cached: bool) -> Scenario {
-        let hd = s.heads * s.head_dim;
-        let b = s.batch;
-        let vrows = s.cond + s.future;
-        let inputs = vec![
-            common::rand(rng, b * vrows * 3 * hd),
-            common::rand(rng, b * s.action * 3 * hd),
-            common::rand(rng, b * s.cond * 2 * hd),
-            common::rand(rng, b * s.vl_max * 3 * hd),
-            common::rand(rng, 2 * b * vrows * 2 * hd),
-        ];
-        let mask: Vec<Vec<bool>> = (0..b)
-            .map(|_| {
-                // Text prefix, an image block, a text suffix (like Qwen3-VL).
-                let a = rng.below(s.vl_max + 1);
-                let c = a + rng.below(s.vl_max + 1 - a);
-                (0..s.vl_max).map(|i| i >= a && i < c).collect()
-            })
-            .collect();
-        let out_rows = b * (vrows + s.action + s.vl_max);
-        let stream = |name: &str,
-                      input: usize,
-                      row0: usize,
-                      sample_rows: usize,
-                      rows: Vec<usize>,
-                      src,
-                      o_row0| Stream {
-            name: name.into(),
-            input,
-            q_base: row0 * 3 * hd,
-            k_base: row0 * 3 * hd + hd,
-            v_base: row0 * 3 * hd + 2 * hd,
-            ld: 3 * hd,
-            sample_rows,
-            rows,
-            width: hd,
-            source: Some(src),
-            image_mask: None,
-            o_base: o_row0 * hd,
-            o_ld: hd,
-            inject_row0: 0,
-            q_place: None,
-        };
-        let mut cond = stream(
-            "condition",
-            VIDEO,
-            0,
-            vrows,
-            vec![s.cond; b],
-            Source::Condition,
-            0,
-        );
-        if cond_cached {
-            // Keys from the cache; queries (if any) still from input 0.
-            cond.input = COND_CACHE;
-            cond.k_base = 0;
-            cond.v_base = hd;
-            cond.ld = 2 * hd;
-            cond.sample_rows = s.cond;
-        }
-        let mut future = stream(
-            "future",
-            VIDEO,
-            s.cond,
-            vrows,
-            vec![s.future; b],
-            Source::Future,
-            s.cond,
-        );
-        future.o_base = s.cond * hd;
-        let action = stream(
-            "action",
-            ACTION,
-            0,
-            s.action,
-            vec![s.action; b],
-            Source::Action,
-            b * vrows,
-        );
-        let mut vl = stream(
-            "vl",
-            VL,
-            0,
-            s.vl_max,
-            s.vl.clone(),
-            Source::VlText,
-            b * (vrows + s.action),
-        );
-        vl.image_mask = Some(mask);
-        Scenario {
-            s,
-            inputs,
-            streams: vec![cond, future, action, vl],
-            out_len: out_rows * hd,
-        }
-    }
-
-    fn inject(&self) -> Inject {
-        Inject {
-            sources: Source::Future.bit(),
-            base: 0,
-            step_stride: self.s.batch
-                * (self.s.cond + self.s.future)
-                * 2
-                * self.s.heads
-                * self.s.head_dim,
-            ld: 2 * self.s.heads * self.s.head_dim,
-        }
-    }
-}
-
-/// Run one attention call on the GPU and the CPU and compare outputs and
-/// telemetry; returns the GPU telemetry per segment.
+/// One call with every SIMT kernel against `attention_cpu` (outputs to
+/// `TOLERANCE`); the GPU telemetry per segment.
 #[allow(clippy::too_many_arguments)]
 fn run_case(
     ctx: &Context,
@@ -165,76 +24,18 @@ fn run_case(
     hide_mask: u32,
     inject: Option<Inject>,
     step: usize,
-    gpu_slots: &[Vec<f32>],
+    gpu_inputs: &[Vec<f32>],
     label: &str,
 ) -> Vec<[f64; 5]> {
-    let (heads, d) = (sc.s.heads, sc.s.head_dim);
-    let hd = heads * d;
-    let input_len: [usize; 5] = std::array::from_fn(|i| sc.inputs[i].len());
-    let tl = TileList::build(segs, hd, &input_len).unwrap_or_else(|e| panic!("{label}: {e}"));
-    let tensors: Vec<Tensor> = gpu_slots
-        .iter()
-        .enumerate()
-        .map(|(i, v)| ctx.upload_f32(&format!("input{i}"), &[v.len()], v).unwrap())
-        .collect();
-    let sentinel = vec![-7.0f32; sc.out_len];
-    let mut want = sentinel.clone();
-    let host: [&[f32]; 5] = std::array::from_fn(|i| &sc.inputs[i][..]);
-    let tel_want = attention_cpu(host, segs, heads, d, hide_mask, inject, step, &mut want);
-    let qt = ctx
-        .upload_u32("qtiles", &[tl.qtiles.len().max(1)], &pad(&tl.qtiles))
-        .unwrap();
-    let kt = ctx
-        .upload_u32("ktiles", &[tl.ktiles.len().max(1)], &pad(&tl.ktiles))
-        .unwrap();
-    let tel_len = tl.tel_len(heads).max(1);
-    let stepb = ctx.upload_u32("step", &[1], &[step as u32]).unwrap();
-    let mut tel_got = Vec::new();
-    for strategy in strategies(ctx) {
-        let out = ctx.upload_f32("out", &[sc.out_len], &sentinel).unwrap();
-        let tel = ctx.zeros("tel", &[2 * tel_len], Dtype::F32).unwrap();
-        let args = AttentionArgs {
-            label,
-            heads,
-            head_dim: d,
-            inputs: std::array::from_fn(|i| Some(&tensors[i])),
-            out: &out,
-            qtiles: &qt,
-            ktiles: &kt,
-            n_qtiles: tl.n_qtiles,
-            telemetry: Some(TelemetryOut {
-                buffer: &tel,
-                base: 0,
-                step_stride: tel_len,
-            }),
-            step: Some(&stepb),
-            hide_mask,
-            inject,
-            kv_f16: false,
-            strategy,
-        };
-        let dispatch =
-            attention_gpu(ctx, &args).unwrap_or_else(|e| panic!("{label} {strategy:?}: {e}"));
-        ctx.run(label, &[dispatch]).unwrap();
-        let got = ctx.download(&out).unwrap();
-        let tel_all = ctx.download(&tel).unwrap();
-        tel_got = tl.reduce_telemetry(&tel_all[step * tel_len..], heads);
-        let r = TOLERANCE.compare(&got, &want);
-        assert!(r.ok, "{label} {strategy:?} {:?}: {r}", sc.s);
-        for (i, (g, w)) in tel_got.iter().zip(&tel_want).enumerate() {
-            for s in 0..5 {
-                let denom = (segs[i].rows * heads).max(1) as f64;
-                assert!(
-                    (g[s] - w[s]).abs() / denom < 1e-5,
-                    "{label} {strategy:?}: telemetry of {} source {s}: gpu {} cpu {}",
-                    segs[i].name,
-                    g[s],
-                    w[s]
-                );
-            }
-        }
-    }
-    tel_got
+    let k = Kernels {
+        strategies: strategies(ctx),
+        round_f16: false,
+        tol: TOLERANCE,
+    };
+    compare_call(
+        ctx, sc, segs, hide_mask, inject, step, gpu_inputs, label, &k,
+    )
+    .0
 }
 
 /// Every attention kernel this adapter can run, each tested explicitly.
@@ -248,36 +49,6 @@ fn strategies(ctx: &Context) -> Vec<AttentionStrategy> {
         );
     }
     v
-}
-
-fn pad(v: &[u32]) -> Vec<u32> {
-    if v.is_empty() {
-        vec![0]
-    } else {
-        v.to_vec()
-    }
-}
-
-fn random_sizes(rng: &mut SplitMix64, batch: usize, head_dim: usize) -> Sizes {
-    let vl_max = 1 + rng.below(40);
-    // Sample 0 gets an empty VL segment in odd batches, sample 1 a single token.
-    let vl = (0..batch)
-        .map(|b| match b {
-            0 if batch % 2 == 1 => 0,
-            1 => 1,
-            _ => 1 + rng.below(vl_max),
-        })
-        .collect();
-    Sizes {
-        batch,
-        heads: 1 + rng.below(3),
-        head_dim,
-        cond: 1 + rng.below(20),
-        future: 1 + rng.below(40),
-        action: [1, 15, 17, 21][rng.below(4)],
-        vl_max,
-        vl,
-    }
 }
 
 #[test]

@@ -120,6 +120,16 @@ pub enum Error {
         source: std::io::Error,
     },
 
+    /// A call whose results hold NaN or infinite values: the outputs and
+    /// samples at fault (and, when activations were checked, the first
+    /// step, block and stream that went non-finite) are in the message.
+    #[error("non-finite result: {message}")]
+    NonFinite {
+        outputs: Vec<String>,
+        samples: Vec<usize>,
+        message: String,
+    },
+
     /// A condition that breaks an engine invariant (a bug, not bad input).
     #[error("internal: {0}")]
     Internal(String),

@@ -5,7 +5,7 @@
 
 use crate::shaders::{self, Shader};
 use crate::{
-    attention, attention_naive, elementwise, embed, flow, gemm, norm, patch, reduce, rope,
+    attention, attention_naive, check, elementwise, embed, flow, gemm, norm, patch, reduce, rope,
 };
 
 /// One Rust parameter block and the WGSL struct it is bound as.
@@ -44,5 +44,6 @@ pub fn params_layouts() -> Vec<ParamsLayout> {
         entry(&shaders::PATCH, patch::PARAMS_SIZE),
         entry(&shaders::FLOW, flow::PARAMS_SIZE),
         entry(&shaders::REDUCE, reduce::PARAMS_SIZE),
+        entry(&shaders::CHECK, check::PARAMS_SIZE),
     ]
 }

@@ -9,6 +9,7 @@
 
 pub mod attention;
 pub mod attention_naive;
+pub mod check;
 pub mod elementwise;
 pub mod embed;
 pub mod error;

@@ -74,6 +74,7 @@ shader!(ELEMENTWISE, "elementwise", ["decode", "rows", "grid"]);
 shader!(PATCH, "patch", ["rows", "grid"]);
 shader!(FLOW, "flow", ["grid"]);
 shader!(REDUCE, "reduce", ["rows"]);
+shader!(CHECK, "check", []);
 
 /// Every shader the engine compiles; the validation test checks this list
 /// against the kernel files on disk and every prelude file against the
@@ -95,4 +96,5 @@ pub static ALL: &[&Shader] = &[
     &PATCH,
     &FLOW,
     &REDUCE,
+    &CHECK,
 ];

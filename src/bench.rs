@@ -223,8 +223,13 @@ pub fn run(engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
                     steps,
                     ..Default::default()
                 };
-                let shared =
-                    engine.plan(engine.shape_for(&inputs, &call), PlanOptions { recompute })?;
+                let shared = engine.plan(
+                    engine.shape_for(&inputs, &call),
+                    PlanOptions {
+                        recompute,
+                        ..Default::default()
+                    },
+                )?;
                 let mut plan = shared
                     .lock()
                     .map_err(|_| Error::Internal("plan lock poisoned".into()))?;

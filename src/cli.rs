@@ -82,6 +82,13 @@ pub enum Command {
     },
     /// Run one policy call: inputs file in, outputs file out.
     Infer(InferArgs),
+    /// Scan a weights file for NaN and infinite values, tensor by tensor;
+    /// lists every such tensor (count, first index) and exits 1 when any.
+    CheckWeights {
+        /// Weights file (safetensors with `ewam.config` metadata).
+        #[arg(value_name = "FILE")]
+        weights: PathBuf,
+    },
     /// Chunk latency, per-step split, kernel families, FLOPs, memory.
     Bench {
         /// small or paper (random weights, cached like the demo's).
@@ -117,6 +124,9 @@ pub enum Command {
         /// Where preset weights are cached (as for the demo).
         #[arg(long, value_name = "DIR")]
         cache: Option<PathBuf>,
+        /// Scan the weights for NaN/Inf at load (as `ewam check-weights`).
+        #[arg(long)]
+        check_weights: bool,
     },
     /// Measure the fastest correct kernel of every GEMM shape a model's plan
     /// uses on this adapter (each candidate self-checked against the CPU
@@ -255,6 +265,14 @@ pub struct InferArgs {
     /// Guided RTC weight clip beta (default 5).
     #[arg(long, value_name = "B")]
     pub rtc_beta: Option<f64>,
+    /// Scan the weights for NaN/Inf at load (as `ewam check-weights`).
+    #[arg(long)]
+    pub check_weights: bool,
+    /// Also check the residual streams after every block of every step, so
+    /// that a non-finite result names the first (step, block, stream) that
+    /// went non-finite (also `EWAM_CHECK_ACTIVATIONS=1`; GPU only).
+    #[arg(long)]
+    pub check_activations: bool,
 }
 
 /// Arguments of `ewam serve`.
@@ -311,6 +329,9 @@ pub struct ServeArgs {
     /// Print a line for every connection opened and closed.
     #[arg(long)]
     pub verbose: bool,
+    /// Scan the weights for NaN/Inf at load (as `ewam check-weights`).
+    #[arg(long)]
+    pub check_weights: bool,
 }
 
 impl InferArgs {
@@ -564,6 +585,7 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Infer(args) => infer(&choice, &args),
+        Command::CheckWeights { weights } => check_weights(&weights),
         Command::Probe(args) => probe(&choice, &args),
         Command::Serve(args) => serve(&choice, &args),
         Command::Demo { steps, cache, seed } => demo(&choice, steps, cache, seed),
@@ -604,6 +626,7 @@ pub fn run(cli: Cli) -> Result<()> {
             json,
             force,
             cache,
+            check_weights,
         } => {
             if steps.contains(&0) || batch.contains(&0) {
                 return Err(Error::arg(
@@ -619,6 +642,9 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             let path = preset_weights("bench", &preset, weights, dtype, cache)?;
             let file = WeightFile::open(&path)?;
+            if check_weights {
+                crate::model::finite::check(&file)?;
+            }
             let text_len = if file.config().video.cross_attn {
                 crate::io::SYNTHETIC_TEXT_LEN
             } else {
@@ -719,6 +745,9 @@ fn infer(choice: &AdapterChoice, args: &InferArgs) -> Result<()> {
         ],
     )?;
     let file = WeightFile::open(&args.call.weights)?;
+    if args.check_weights {
+        crate::model::finite::check(&file)?;
+    }
     let cfg = file.config().clone();
     let call = args.call_options(&cfg)?;
     let inputs = Inputs::read(&args.call.inputs, &cfg, args.call.seed)?;
@@ -736,7 +765,11 @@ fn infer(choice: &AdapterChoice, args: &InferArgs) -> Result<()> {
     let outputs = if args.cpu {
         infer_cpu(&file, &inputs, &call)?
     } else {
-        infer_gpu(choice, &file, &inputs, &call)?
+        let options = crate::PlanOptions {
+            check_activations: args.check_activations,
+            ..Default::default()
+        };
+        infer_gpu(choice, &file, &inputs, &call, options)?
     };
     outputs.write(&args.out, &cfg)?;
     eprintln!(
@@ -816,6 +849,9 @@ wrote {} files to {}:",
 /// `ewam serve`: load once, build plans, serve until interrupted.
 fn serve(choice: &AdapterChoice, args: &ServeArgs) -> Result<()> {
     let file = WeightFile::open(&args.weights)?;
+    if args.check_weights {
+        crate::model::finite::check(&file)?;
+    }
     let cfg = file.config().clone();
     let shape = crate::model::bounds::Shape {
         batch: ("--max-batch", args.max_batch),
@@ -1013,10 +1049,28 @@ pub fn infer_gpu(
     file: &WeightFile,
     inputs: &Inputs,
     call: &CallOptions,
+    options: crate::PlanOptions,
 ) -> Result<Outputs> {
     let ctx = open(choice)?;
     let engine = crate::models::ewam::Engine::new(ctx, file, true)?;
-    engine.run(inputs, call)
+    engine.run_with(inputs, call, options).map(|(o, _)| o)
+}
+
+/// `ewam check-weights`: every tensor holding NaN/Inf on stdout, rc 1 when any.
+fn check_weights(path: &std::path::Path) -> Result<()> {
+    let file = WeightFile::open(path)?;
+    let bad = crate::model::finite::scan(&file)?;
+    for t in &bad {
+        println!("{}", crate::model::finite::describe(t));
+    }
+    if bad.is_empty() {
+        println!(
+            "{}: all {} tensors finite",
+            path.display(),
+            file.tensors().len()
+        );
+    }
+    crate::model::finite::verdict(&file, &bad)
 }
 
 /// `ewam info`'s cooperative-matrix line: the configurations the device was

@@ -390,6 +390,11 @@ fn launches(shader: &str) -> Option<Vec<Launch>> {
             .map(|e| l(e, &[]))
             .collect(),
         "reduce" => vec![l("mean_rows", &[])],
+        // kernels/check.rs: no overrides.
+        "check" => ["count_nonfinite", "first_nonfinite"]
+            .into_iter()
+            .map(|e| l(e, &[]))
+            .collect(),
         // kernels/norm.rs: row threads, weight and bias dtypes.
         "norm" => {
             let mut v = Vec::new();
@@ -459,6 +464,7 @@ const LISTED: &[&str] = &[
     "attention_subgroup",
     "attention_naive",
     "reduce",
+    "check",
     "norm",
     "rope",
     "embed",

@@ -347,16 +347,26 @@ fn cached_call_equals_recomputing_every_step() {
         ..Default::default()
     };
     let (cached, _) = engine
-        .run_with(&inputs, &call, PlanOptions { recompute: false })
+        .run_with(&inputs, &call, PlanOptions::default())
         .unwrap();
     let (recomputed, _) = engine
-        .run_with(&inputs, &call, PlanOptions { recompute: true })
+        .run_with(
+            &inputs,
+            &call,
+            PlanOptions {
+                recompute: true,
+                ..Default::default()
+            },
+        )
         .unwrap();
     assert_eq!(cached, recomputed, "cached and recomputed calls differ");
     let plan = engine
         .plan(
             engine.shape_for(&inputs, &call),
-            PlanOptions { recompute: true },
+            PlanOptions {
+                recompute: true,
+                ..Default::default()
+            },
         )
         .unwrap();
     let plan = plan.lock().unwrap();

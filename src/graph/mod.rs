@@ -16,8 +16,8 @@ pub mod recorder;
 pub mod resolve;
 
 pub use ops::{
-    Attention, AttentionTensors, Axpby, CopyRows, Gate, Gemm, Kernel, MeanRows, Modulation, Norm,
-    Patch, QkNorm, RopeTable, Silu, Telemetry, Tiles, TimeEmbed,
+    Attention, AttentionTensors, Axpby, CheckFinite, CheckSlot, CopyRows, Gate, Gemm, Kernel,
+    MeanRows, Modulation, Norm, Patch, QkNorm, RopeTable, Silu, Telemetry, Tiles, TimeEmbed,
 };
 pub use recorder::{BufId, Class, Graph, OpId, Val};
 pub use resolve::{resolve, Env, Layout, Memory, Placed, Resolved};

@@ -8,6 +8,7 @@
 //! ```
 
 use ewam_kernels::attention::{attention_gpu, AttentionArgs, TelemetryOut};
+use ewam_kernels::check::{check_finite_gpu, CheckArgs, CheckMode};
 use ewam_kernels::elementwise::{
     axpby_gpu, copy_rows_gpu, silu_gpu, AxpbyArgs, CopyRowsArgs, SiluArgs,
 };
@@ -797,5 +798,65 @@ impl Kernel for MeanRows {
             cols: self.cols,
         };
         Ok(vec![mean_rows_gpu(ctx, &a)?])
+    }
+}
+
+/// How a [`CheckFinite`] writes its flag slots.
+#[derive(Debug, Clone)]
+pub enum CheckSlot {
+    /// Add the count of non-finite elements of each group.
+    Count,
+    /// Lower each group's slot to `step[0] * step_mul + code` when it holds any.
+    First { step: Val, step_mul: u32, code: u32 },
+}
+
+/// A read-only non-finite check of `groups` groups of `n` consecutive
+/// elements of `x` into `flags[0..groups]` ([`check_finite_gpu`]).
+#[derive(Debug, Clone)]
+pub struct CheckFinite {
+    pub label: String,
+    pub x: Val,
+    pub groups: usize,
+    pub n: usize,
+    pub flags: Val,
+    pub slot: CheckSlot,
+}
+
+impl Kernel for CheckFinite {
+    fn label(&self) -> &str {
+        &self.label
+    }
+    fn uses(&self) -> Vec<BufId> {
+        let step = match &self.slot {
+            CheckSlot::Count => None,
+            CheckSlot::First { step, .. } => Some(step),
+        };
+        ids([Some(&self.x), Some(&self.flags), step])
+    }
+    fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
+        let (x, flags) = (env.t(&self.x)?, env.t(&self.flags)?);
+        let step = match &self.slot {
+            CheckSlot::Count => None,
+            CheckSlot::First { step, .. } => Some(env.t(step)?),
+        };
+        let mode = match (&self.slot, &step) {
+            (CheckSlot::First { step_mul, code, .. }, Some(s)) => CheckMode::First {
+                step: s,
+                step_mul: *step_mul,
+                code: *code,
+            },
+            _ => CheckMode::Count,
+        };
+        let a = CheckArgs {
+            label: &self.label,
+            x: &x,
+            groups: self.groups,
+            n: self.n,
+            x_group_stride: self.n,
+            flags: &flags,
+            flags_offset: 0,
+            mode,
+        };
+        Ok(vec![check_finite_gpu(ctx, &a)?])
     }
 }

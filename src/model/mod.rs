@@ -5,11 +5,13 @@
 //! - [`schema`]: every tensor (name, shape) a config implies (SPEC section 5);
 //! - [`weights`]: the streaming reader, the host weights of the CPU reference
 //!   and the random-weights writer;
-//! - [`device`]: the weights uploaded to the GPU as stored.
+//! - [`device`]: the weights uploaded to the GPU as stored;
+//! - [`finite`]: the scan of a checkpoint for NaN and Inf (`ewam check-weights`).
 
 pub mod bounds;
 pub mod config;
 pub mod device;
+pub mod finite;
 pub mod schema;
 pub mod weights;
 

@@ -8,7 +8,10 @@
 //! - requests whose client has gone away are dropped before the call;
 //! - the gathered requests are split by [`GroupKey`] (text rows, RTC use),
 //!   arrival order kept, and each group runs as one call on the plan for its
-//!   batch size; sample i of the call gets reply i.
+//!   batch size; sample i of the call gets reply i;
+//! - a sample whose outputs hold NaN or Inf (the call's on-device check,
+//!   per sample) gets an error naming them instead of actions; the other
+//!   samples of its batch get theirs.
 //!
 //! Each sample's noise was resolved from its own seed at parse time and every
 //! per-sample quantity (VL length, image mask, RTC delay) travels with it, so
@@ -74,6 +77,8 @@ pub struct Stats {
     pub calls: AtomicU64,
     pub cancelled: AtomicU64,
     pub failed_calls: AtomicU64,
+    /// Requests answered with an error because their outputs were non-finite.
+    pub non_finite: AtomicU64,
 }
 
 /// Run until every sender of `rx` is gone.
@@ -126,7 +131,7 @@ fn run_group(engine: &Engine, cfg: &BatchConfig, key: GroupKey, jobs: Vec<Job>, 
         ..Default::default()
     };
     let result = Inputs::stack(&jobs.iter().map(|j| &j.inputs).collect::<Vec<_>>())
-        .and_then(|batch| engine.run_with(&batch, &call, PlanOptions::default()));
+        .and_then(|batch| engine.run_each(&batch, &call, PlanOptions::default()));
     let infer_ms = start.elapsed().as_secs_f64() * 1e3;
     stats.calls.fetch_add(1, Ordering::Relaxed);
     stats
@@ -134,9 +139,15 @@ fn run_group(engine: &Engine, cfg: &BatchConfig, key: GroupKey, jobs: Vec<Job>, 
         .fetch_add(jobs.len() as u64, Ordering::Relaxed);
     let n = jobs.len();
     match result {
-        Ok((out, t)) => {
+        Ok((out, t, checks)) => {
             let per = engine.config().chunk_len();
-            for (i, j) in jobs.into_iter().enumerate() {
+            for (i, (j, check)) in jobs.into_iter().zip(checks).enumerate() {
+                if let Err(e) = check {
+                    stats.non_finite.fetch_add(1, Ordering::Relaxed);
+                    eprintln!("ewam serve: sample {i} of a batch of {n}: {e}");
+                    let _ = j.reply.send(Err(format!("inference failed: {e}")));
+                    continue;
+                }
                 let reply = Reply {
                     action: out.action[i * per..(i + 1) * per].to_vec(),
                     phase: out.phase[i],

@@ -84,16 +84,32 @@ impl Engine {
             .map(|(o, _)| o)
     }
 
-    /// One policy call with plan options, returning host timings too.
+    /// One policy call with plan options, returning host timings too; a
+    /// non-finite output is an [`crate::Error::NonFinite`].
     pub fn run_with(
         &self,
         inputs: &Inputs,
         call: &CallOptions,
         options: PlanOptions,
     ) -> Result<(Outputs, CallTiming)> {
+        let (out, timing, checks) = self.run_each(inputs, call, options)?;
+        super::exec::merge_checks(checks)?;
+        Ok((out, timing))
+    }
+
+    /// One policy call whose non-finite samples do not fail the call: each
+    /// sample's check is `Ok` or an [`crate::Error::NonFinite`] naming its
+    /// outputs (the server answers the finite samples of a batch). Options
+    /// honour `EWAM_CHECK_ACTIVATIONS=1` ([`PlanOptions::with_env`]).
+    pub fn run_each(
+        &self,
+        inputs: &Inputs,
+        call: &CallOptions,
+        options: PlanOptions,
+    ) -> Result<(Outputs, CallTiming, Vec<Result<()>>)> {
         inputs.check(self.config())?;
-        let plan = self.plan(self.shape_for(inputs, call), options)?;
+        let plan = self.plan(self.shape_for(inputs, call), options.with_env())?;
         let mut plan = plan.lock().map_err(poisoned)?;
-        plan.run(&self.ctx, inputs, call)
+        plan.run_each(&self.ctx, inputs, call)
     }
 }

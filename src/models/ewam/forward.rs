@@ -28,8 +28,8 @@ use super::layout::{input, Geom, JointLayout, TileCaps};
 use super::plan::PlanShape;
 use super::weights::{EwamWeights, HeadWeights, TimeWeights};
 use crate::graph::{
-    Attention, Axpby, CopyRows, Gemm, Graph, MeanRows, Modulation, Norm, Patch, QkNorm, RopeTable,
-    Silu, Tiles, TimeEmbed, Val,
+    Attention, Axpby, CheckFinite, CheckSlot, CopyRows, Gemm, Graph, MeanRows, Modulation, Norm,
+    Patch, QkNorm, RopeTable, Silu, Tiles, TimeEmbed, Val,
 };
 use crate::model::{ActionRope, Config, VlRope};
 
@@ -86,6 +86,12 @@ pub struct Bufs {
     pub phase: Val,
     /// `[max_steps, layers, telemetry tiles, heads, 5]`
     pub telemetry: Val,
+    /// u32 `[4, B]`: non-finite counts of `action`, `video.future_latent`
+    /// and `phase` per sample (reset to 0 every call), then the first
+    /// non-finite residual stream per sample as `step * 2 layers + 2 block +
+    /// stream` ([`ewam_kernels::check::NONE`] when none; written only by
+    /// plans that check activations).
+    pub checks: Val,
     /// Residual streams: per-step video and action rows, the action
     /// template, the embedded condition, the isolated condition pass, VL.
     pub xv: Val,
@@ -149,6 +155,8 @@ pub struct Fwd {
     pub head_dim: usize,
     pub eps: f32,
     pub telemetry_per_step: usize,
+    /// Check the residual streams after every block of every step.
+    pub check_activations: bool,
 }
 
 fn tiles(g: &mut Graph, name: &str, caps: TileCaps) -> Tiles {
@@ -235,6 +243,7 @@ impl Bufs {
             cur_step: g.persistent("step.current", &[1], u32_),
             phase: g.persistent("phase", &[b], f32_),
             telemetry: g.persistent("telemetry", &[shape.max_steps * tel_per_step], f32_),
+            checks: g.persistent("check.flags", &[4 * b], u32_),
             xv: g.persistent("x.video", &[b * ge.tv, dv], f32_),
             xa: g.persistent("x.action", &[b * ge.ta, da], f32_),
             xa_template: g.persistent("x.action.template", &[b * ge.ta, da], f32_),
@@ -775,8 +784,65 @@ impl Fwd {
     pub fn blocks(&self, g: &mut Graph) -> Result<Vec<Attention>> {
         let (video, action) = (self.video_rows()?, self.action_rows()?);
         (0..self.cfg.layers)
-            .map(|l| block::block(g, self, &video, &action, l))
+            .map(|l| {
+                let joint = block::block(g, self, &video, &action, l)?;
+                if self.check_activations {
+                    self.check_streams(g, l)?;
+                }
+                Ok(joint)
+            })
             .collect()
+    }
+
+    /// Debug checks after block `l`: each sample's video and action residual
+    /// rows; a non-finite sample's slot keeps the smallest `step * 2 layers +
+    /// 2 l + stream` (video 0, action 1), so the first (step, block, stream).
+    fn check_streams(&self, g: &mut Graph, l: usize) -> Result<()> {
+        let (ge, b) = (self.geom(), &self.b);
+        let slots = b.checks.slice(3 * ge.b, &[ge.b])?;
+        let streams = [
+            (&b.xv, ge.tv * self.cfg.video.dim),
+            (&b.xa, ge.ta * self.cfg.action.dim),
+        ];
+        for (s, (x, n)) in streams.into_iter().enumerate() {
+            g.op(CheckFinite {
+                label: format!("check.blocks.{l}.{}", ["video", "action"][s]),
+                x: x.clone(),
+                groups: ge.b,
+                n,
+                flags: slots.clone(),
+                slot: CheckSlot::First {
+                    step: b.cur_step.clone(),
+                    step_mul: (2 * self.cfg.layers) as u32,
+                    code: (2 * l + s) as u32,
+                },
+            });
+        }
+        Ok(())
+    }
+
+    /// The call's output checks: per sample, the count of non-finite values
+    /// of the final chunk, future latent and (with a phase head) phase.
+    pub fn output_checks(&self, g: &mut Graph) -> Result<()> {
+        let (ge, b, cfg) = (self.geom(), &self.b, &self.cfg);
+        let mut outputs = vec![
+            ("action", &b.x_action, cfg.chunk_len()),
+            ("video.future_latent", &b.x_video, cfg.future_latent_len()),
+        ];
+        if self.w.action.phase_head.is_some() {
+            outputs.push(("phase", &b.phase, 1));
+        }
+        for (i, (name, x, n)) in outputs.into_iter().enumerate() {
+            g.op(CheckFinite {
+                label: format!("check.{name}"),
+                x: x.clone(),
+                groups: ge.b,
+                n,
+                flags: b.checks.slice(i * ge.b, &[ge.b])?,
+                slot: CheckSlot::Count,
+            });
+        }
+        Ok(())
     }
 
     /// A head: `v = Lin(LN(x)(1 + scale) + shift)` with `(shift, scale) =
@@ -898,6 +964,7 @@ impl Fwd {
         self.heads(g)?;
         g.section("tail");
         self.phase_head(g)?;
+        self.output_checks(g)?;
         Ok(joint)
     }
 }

@@ -43,6 +43,19 @@ pub struct PlanOptions {
     /// at every step instead of caching their K/V once per call (for the
     /// cache-equivalence test and the cache benchmark).
     pub recompute: bool,
+    /// Also check the residual streams after every block of every step for
+    /// non-finite values (extra launches in the step list; a call's error
+    /// then names the first step, block and stream that went non-finite).
+    pub check_activations: bool,
+}
+
+impl PlanOptions {
+    /// These options, with `check_activations` also set when the
+    /// environment has `EWAM_CHECK_ACTIVATIONS=1`.
+    pub fn with_env(mut self) -> PlanOptions {
+        self.check_activations |= std::env::var("EWAM_CHECK_ACTIVATIONS").is_ok_and(|v| v == "1");
+        self
+    }
 }
 
 /// The flow update's variant (its dispatch is built once per variant).
@@ -169,6 +182,7 @@ impl Plan {
             heads: cfg.heads,
             head_dim: cfg.head_dim,
             eps: cfg.eps as f32,
+            check_activations: options.check_activations,
             cfg,
             layout,
             w: weights,

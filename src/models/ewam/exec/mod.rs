@@ -6,12 +6,14 @@
 //! - `record`: once / steps / tail into one command buffer, one submission,
 //!   optionally with timestamps;
 //! - `profile`: the split of a call's time (timestamps or host submits);
-//! - `capture`: K/V capture copies and injected attention launches.
+//! - `capture`: K/V capture copies and injected attention launches;
+//! - `checks`: the non-finite checks' flag slots, reset and read per sample.
 //!
 //! A call rewrites the plan's buffers and parameter blocks, so it takes the
 //! plan `&mut`: two calls can never share one plan at once.
 
 mod capture;
+mod checks;
 mod profile;
 mod record;
 mod upload;
@@ -20,6 +22,7 @@ use std::time::Instant;
 
 use ewam_kernels::{Error, Result};
 
+pub use checks::merge as merge_checks;
 pub use profile::{CallProfile, Profile, TimingSource};
 
 use super::plan::Plan;
@@ -94,13 +97,28 @@ impl Plan {
         call.validate(&self.cfg)
     }
 
-    /// Run one call: inputs must be resolved (noise present).
+    /// Run one call: inputs must be resolved (noise present). Non-finite
+    /// outputs are an [`Error::NonFinite`] naming them and the samples.
     pub fn run(
         &mut self,
         ctx: &Context,
         inputs: &Inputs,
         call: &CallOptions,
     ) -> Result<(Outputs, CallTiming)> {
+        let (out, timing, checks) = self.run_each(ctx, inputs, call)?;
+        checks::merge(checks)?;
+        Ok((out, timing))
+    }
+
+    /// Run one call and return, beside the outputs, each sample's check:
+    /// `Ok`, or an [`Error::NonFinite`] naming its non-finite outputs (a
+    /// server answers the other samples).
+    pub fn run_each(
+        &mut self,
+        ctx: &Context,
+        inputs: &Inputs,
+        call: &CallOptions,
+    ) -> Result<(Outputs, CallTiming, Vec<Result<()>>)> {
         self.check_inputs(inputs, call)?;
         let t0 = Instant::now();
         self.upload(ctx, inputs, call)?;
@@ -111,6 +129,7 @@ impl Plan {
         let t2 = Instant::now();
         let mut out = self.read_outputs(ctx, call)?;
         out.captured = self.read_capture(ctx, call, &extras)?;
+        let checks = self.sample_checks(ctx)?;
         let t3 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         Ok((
@@ -120,6 +139,7 @@ impl Plan {
                 gpu_ms: ms(t1, t2),
                 readback_ms: ms(t2, t3),
             },
+            checks,
         ))
     }
 

@@ -20,7 +20,7 @@ impl Plan {
         self.upload_timesteps(ctx, call)?;
         self.upload_tiles(ctx, inp)?;
         self.upload_hide_masks(ctx, call);
-        Ok(())
+        self.reset_checks(ctx)
     }
 
     /// Inputs, RTC tables and the timestep row of every token.

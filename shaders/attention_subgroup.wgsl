@@ -92,23 +92,15 @@ fn attention_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_i
         }
 
         for (var e = kv_begin; e < kv_end; e++) {
-            let kb = e * KT;
-            var k_input = ktiles[kb];
-            var k_base = ktiles[kb + 1u];
-            var v_base = ktiles[kb + 2u];
-            var k_ld = ktiles[kb + 3u];
-            let nk = ktiles[kb + 4u];
-            let source = ktiles[kb + 5u];
-            let inj_row = ktiles[kb + 6u];
-            if (is_action && source < 5u && ((p.hide_mask >> source) & 1u) != 0u) { continue; }
-            var f16 = KV_F16;
-            if (is_action && source < 5u && ((p.inject_mask >> source) & 1u) != 0u) {
-                k_input = 4u;
-                k_ld = p.inject_ld;
-                k_base = p.inject_base + step[0] * p.inject_step_stride + inj_row * k_ld;
-                v_base = k_base + p.heads * D;
-                f16 = false;
-            }
+            let kt = key_tile(e, is_action);
+            if (kt.hidden) { continue; }
+            let k_input = kt.input;
+            let k_base = kt.k_base;
+            let v_base = kt.v_base;
+            let k_ld = kt.ld;
+            let nk = kt.rows;
+            let source = kt.source;
+            let f16 = kt.f16;
             for (var k0 = 0u; k0 < nk; k0 += R) {
                 let valid = k0 + lane < nk;
                 let my_key = min(k0 + lane, nk - 1u);

@@ -72,3 +72,34 @@ fn load4(input: u32, e: u32, f16: bool) -> vec4<f32> {
     }
     return vec4(unpack2x16float(w.z), unpack2x16float(w.w));
 }
+
+// Key tile e of the list as the kernels read it: the binding and placement
+// of its K and V rows, their count and source, with the action queries'
+// hide mask (`hidden`) and K/V injection (input 4, f32) applied. Reads only
+// uniform data, so a caller's decision on it is uniform across the workgroup.
+struct KeyTile {
+    input: u32,
+    k_base: u32,
+    v_base: u32,
+    ld: u32,
+    rows: u32,
+    source: u32,
+    hidden: bool,
+    f16: bool,
+}
+
+fn key_tile(e: u32, is_action: bool) -> KeyTile {
+    let kb = e * KT;
+    let source = ktiles[kb + 5u];
+    let inj_row = ktiles[kb + 6u];
+    var t = KeyTile(ktiles[kb], ktiles[kb + 1u], ktiles[kb + 2u], ktiles[kb + 3u], ktiles[kb + 4u], source, false, KV_F16);
+    t.hidden = is_action && source < 5u && ((p.hide_mask >> source) & 1u) != 0u;
+    if (is_action && source < 5u && ((p.inject_mask >> source) & 1u) != 0u) {
+        t.input = 4u;
+        t.ld = p.inject_ld;
+        t.k_base = p.inject_base + step[0] * p.inject_step_stride + inj_row * t.ld;
+        t.v_base = t.k_base + p.heads * D;
+        t.f16 = false;
+    }
+    return t;
+}

@@ -188,6 +188,37 @@ pub fn flop_model(plan: &Plan, inputs: &Inputs) -> Result<(f64, f64)> {
     Ok((once, step))
 }
 
+/// Per-kernel-family time of one step (ms) and how it was measured: from
+/// the per-dispatch timestamps of `dp`, or, without timestamps inside
+/// passes, each family's dispatches submitted alone and host-timed.
+fn family_split(
+    plan: &Plan,
+    ctx: &crate::Context,
+    dp: &CallProfile,
+) -> Result<(BTreeMap<String, f64>, String)> {
+    let mut family_ms: BTreeMap<String, f64> = Family::ALL
+        .iter()
+        .map(|f| (f.name().to_string(), 0.0))
+        .collect();
+    let source = if dp.dispatches.is_empty() {
+        // No timestamps inside passes: attributing the measured step time to
+        // families by their share of FLOPs is not a measurement, so time each
+        // family's dispatches alone.
+        for (name, ms) in plan.family_host_times(ctx)? {
+            family_ms.insert(name, ms);
+        }
+        "host timing around each family's dispatches, submitted alone".to_string()
+    } else {
+        for (_, fam, ms, is_step) in &dp.dispatches {
+            if *is_step {
+                *family_ms.entry(fam.name().to_string()).or_default() += ms;
+            }
+        }
+        "GPU timestamps around every dispatch of one step".to_string()
+    };
+    Ok((family_ms, source))
+}
+
 /// Run the benchmark on a loaded engine.
 pub fn run(engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
     let cfg = engine.config().clone();
@@ -251,26 +282,7 @@ pub fn run(engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
                 let (_, dp) =
                     plan.run_profiled(&engine.ctx, &inputs, &call, Profile::Dispatches)?;
                 bar.inc(1);
-                let mut family_ms: BTreeMap<String, f64> = Family::ALL
-                    .iter()
-                    .map(|f| (f.name().to_string(), 0.0))
-                    .collect();
-                let family_source = if dp.dispatches.is_empty() {
-                    // No timestamps inside passes: attribute the measured step
-                    // time to families by their share of dispatches' FLOPs is
-                    // not a measurement, so time each family's dispatches alone.
-                    for (name, ms) in plan.family_host_times(&engine.ctx)? {
-                        family_ms.insert(name, ms);
-                    }
-                    "host timing around each family's dispatches, submitted alone".to_string()
-                } else {
-                    for (_, fam, ms, is_step) in &dp.dispatches {
-                        if *is_step {
-                            *family_ms.entry(fam.name().to_string()).or_default() += ms;
-                        }
-                    }
-                    "GPU timestamps around every dispatch of one step".to_string()
-                };
+                let (family_ms, family_source) = family_split(&plan, &engine.ctx, &dp)?;
                 source = profs
                     .first()
                     .and_then(|p| p.source)

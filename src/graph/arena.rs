@@ -178,11 +178,6 @@ impl Arena {
     pub fn get(&self, t: Temp) -> &Tensor {
         &self.tensors[t.0]
     }
-
-    /// Every temporary, in declaration order.
-    pub fn tensors(&self) -> &[Tensor] {
-        &self.tensors
-    }
 }
 
 #[cfg(test)]

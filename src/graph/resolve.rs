@@ -7,7 +7,7 @@ use std::collections::HashMap;
 
 use ewam_kernels::{Dispatch, Error, Result, Tensor};
 
-use super::arena::{ArenaBuilder, Live};
+use super::arena::{ArenaBuilder, Live, Temp};
 use super::recorder::{Class, Graph, Init, Val};
 use crate::context::Context;
 
@@ -118,28 +118,25 @@ fn liveness(g: &Graph, order: &[(usize, usize)]) -> Vec<Live> {
 /// their own, temporaries in one arena placed by `live`.
 fn allocate(ctx: &Context, g: &Graph, live: &[Live], label: &str) -> Result<(Env, Memory)> {
     let mut arena = ArenaBuilder::new();
-    let mut temp_index = Vec::new();
+    // Each temporary's arena handle, and its live interval in declaration order.
+    let mut handles: Vec<Option<Temp>> = vec![None; g.bufs.len()];
+    let mut temp_live = Vec::new();
     for (i, b) in g.bufs.iter().enumerate() {
         if b.class == Class::Temporary {
-            arena.declare(&b.name, &b.shape, b.dtype);
-            temp_index.push(i);
+            handles[i] = Some(arena.declare(&b.name, &b.shape, b.dtype));
+            temp_live.push(live[i]);
         }
     }
-    let temp_live: Vec<Live> = temp_index.iter().map(|&i| live[i]).collect();
     let arena = arena.build(ctx, label, &temp_live)?;
     let mut memory = Memory {
         temporaries: arena.bytes,
         temporaries_unshared: arena.unshared_bytes,
         ..Default::default()
     };
-    let mut temps = arena.tensors().iter();
     let mut tensors = Vec::with_capacity(g.bufs.len());
-    for b in &g.bufs {
-        let t = match (&b.class, &b.init) {
-            (Class::Temporary, _) => temps
-                .next()
-                .cloned()
-                .ok_or_else(|| Error::Internal("arena lost a temporary".into()))?,
+    for (b, handle) in g.bufs.iter().zip(&handles) {
+        let t = match (handle, &b.init) {
+            (Some(h), _) => arena.get(*h).clone(),
             (_, Init::Tensor(t)) => t.clone(),
             (_, Init::Zeros) => ctx.zeros(&b.name, &b.shape, b.dtype)?,
             (_, Init::F32(v)) => ctx.upload_f32(&b.name, &b.shape, v)?,

@@ -4,45 +4,14 @@
 
 mod common;
 
+use common::gemm::{check, Case};
+
 use common::expect_err;
 
 use ewam::kernels::gemm::*;
 use ewam::kernels::gpu::subgroup_available;
-use ewam::kernels::rng::SplitMix64;
-use ewam::kernels::{Dtype, Gpu, RowMap, Tensor};
-use ewam::tensor::quantize;
+use ewam::kernels::{Dtype, Gpu, Tensor};
 use ewam::Context;
-
-/// One case: shapes, dtype and epilogue.
-#[derive(Clone, Copy, Debug)]
-struct Case {
-    m: usize,
-    n: usize,
-    k: usize,
-    dt: Dtype,
-    bias: bool,
-    act: Activation,
-    out: Output,
-    gate_weight: bool,
-    /// Read x rows and write y rows through grouped row maps.
-    grouped: bool,
-}
-
-impl Case {
-    fn plain(m: usize, n: usize, k: usize, dt: Dtype) -> Case {
-        Case {
-            m,
-            n,
-            k,
-            dt,
-            bias: false,
-            act: Activation::None,
-            out: Output::Store,
-            gate_weight: false,
-            grouped: false,
-        }
-    }
-}
 
 fn strategies(ctx: &Context) -> Vec<(String, Strategy)> {
     let mut v: Vec<(String, Strategy)> = TILES
@@ -64,109 +33,6 @@ fn strategies(ctx: &Context) -> Vec<(String, Strategy)> {
     }
     v.push(("auto".into(), Strategy::Auto));
     v
-}
-
-/// Run one case with one strategy (and optionally a forced W split) and
-/// compare against the CPU reference; returns the report line.
-fn check(
-    ctx: &Context,
-    seed: u64,
-    c: Case,
-    strategy: Strategy,
-    max_w_binding: Option<u64>,
-) -> String {
-    let mut rng = SplitMix64::new(seed);
-    let (m, n, k) = (c.m, c.n, c.k);
-    // Row maps: x rows 2..2+5 of every 8-row block (ld = k + 4), y rows 1..1+5 of
-    // every 7-row block (ld = n + 3).
-    let (xmap, ymap) = if c.grouped {
-        (
-            RowMap::grouped(k + 4, 5, 8, 2),
-            RowMap::grouped(n + 3, 5, 7, 1),
-        )
-    } else {
-        (RowMap::dense(k), RowMap::dense(n))
-    };
-    let x = common::rand(&mut rng, xmap.extent(m, k).max(1));
-    let w = quantize(&common::rand(&mut rng, n * k), c.dt);
-    let b = quantize(&common::rand(&mut rng, n), c.dt);
-    let y0 = common::rand(&mut rng, ymap.extent(m, n).max(1));
-    let slots_n = 3;
-    let table_ld = n + 2;
-    let table = common::rand(&mut rng, slots_n * table_ld + 1);
-    let slots: Vec<u32> = (0..m).map(|_| rng.below(slots_n) as u32).collect();
-    let gw = quantize(&common::rand(&mut rng, n + 3), c.dt);
-
-    let xt = ctx.upload_f32("x", &[x.len()], &x).unwrap();
-    let wt = ctx.upload("w", &[n, k], c.dt, &w).unwrap();
-    let bt = ctx.upload("b", &[n], c.dt, &b).unwrap();
-    let yt = ctx.upload_f32("y", &[y0.len()], &y0).unwrap();
-    let tt = ctx.upload_f32("table", &[table.len()], &table).unwrap();
-    let st = ctx
-        .upload_u32(
-            "slots",
-            &[m.max(1)],
-            &if m == 0 { vec![0] } else { slots.clone() },
-        )
-        .unwrap();
-    let gwt = ctx.upload("gw", &[gw.len()], c.dt, &gw).unwrap();
-
-    let gated = c.out == Output::Gated;
-    let gate = gated.then_some(Gate {
-        weight: c.gate_weight.then_some((&gwt, 3)),
-        table: &tt,
-        table_offset: 1,
-        table_ld,
-        slots: &st,
-    });
-    let mut a = GemmArgs::new("test", &xt, &wt, &yt, m);
-    a.x_rows = xmap;
-    a.y_rows = ymap;
-    a.bias = c.bias.then_some(&bt);
-    a.act = c.act;
-    a.out = c.out;
-    a.gate = gate;
-    a.strategy = strategy;
-    a.max_w_binding = max_w_binding;
-    let d = gemm_gpu(ctx, &a).unwrap_or_else(|e| panic!("{c:?} {strategy:?}: {e}"));
-    if let Some(cap) = max_w_binding {
-        let want_chunks = (n * k * c.dt.size()) as u64 > cap / 2;
-        assert!(!want_chunks || d.len() > 1, "expected a split W for {c:?}");
-    }
-    ctx.run("gemm test", &d).unwrap();
-    let got = ctx.download(&yt).unwrap();
-
-    let mut want = y0.clone();
-    let gate_cpu = gated.then_some(GateCpu {
-        weight: c.gate_weight.then_some((&gw[..], 3)),
-        table: &table,
-        table_offset: 1,
-        table_ld,
-        slots: &slots,
-    });
-    gemm_cpu(
-        &x,
-        xmap,
-        &w,
-        c.bias.then_some(&b[..]),
-        &mut want,
-        ymap,
-        m,
-        n,
-        k,
-        c.act,
-        c.out,
-        gate_cpu,
-    );
-    let r = TOLERANCE.compare(&got, &want);
-    assert!(
-        r.ok,
-        "gemm {c:?} with {strategy:?} (split {max_w_binding:?}): {r}"
-    );
-    format!(
-        "m={m} n={n} k={k} {}: worst abs {:.2e} at {}",
-        c.dt, r.worst_abs, r.worst_index
-    )
 }
 
 /// Shapes around each strategy's tile edges: 1, tile - 1, tile + 1 and a large

@@ -16,13 +16,13 @@
 
 mod common;
 
+use common::gemm::{check, Case};
+
 use common::expect_err;
 
 use ewam::kernels::gemm::*;
 use ewam::kernels::gpu::coop_tile;
-use ewam::kernels::rng::SplitMix64;
-use ewam::kernels::{Dtype, RowMap};
-use ewam::tensor::quantize;
+use ewam::kernels::Dtype;
 use ewam::Context;
 
 /// The context and its matrix-unit tile sides, or a skip.
@@ -46,110 +46,6 @@ fn coop() -> Option<(&'static Context, Vec<CoopTile>)> {
     Some((ctx, tiles))
 }
 
-/// One case.
-#[derive(Clone, Copy, Debug)]
-struct Case {
-    m: usize,
-    n: usize,
-    k: usize,
-    /// The checkpoint's dtype: f16, or bf16 converted to f16 at upload.
-    from: Dtype,
-    bias: bool,
-    act: Activation,
-    out: Output,
-    gate_weight: bool,
-    grouped: bool,
-}
-
-impl Case {
-    fn plain(m: usize, n: usize, k: usize, from: Dtype) -> Case {
-        Case {
-            m,
-            n,
-            k,
-            from,
-            bias: false,
-            act: Activation::None,
-            out: Output::Store,
-            gate_weight: false,
-            grouped: false,
-        }
-    }
-}
-
-/// Run one case on the matrix units and compare; returns the report line.
-fn check(ctx: &Context, seed: u64, c: Case, tile: CoopTile) -> String {
-    let mut rng = SplitMix64::new(seed);
-    let (m, n, k) = (c.m, c.n, c.k);
-    let (xmap, ymap) = if c.grouped {
-        (
-            RowMap::grouped(k + 4, 5, 8, 2),
-            RowMap::grouped(n + 3, 5, 7, 1),
-        )
-    } else {
-        (RowMap::dense(k), RowMap::dense(n))
-    };
-    let x = common::rand(&mut rng, xmap.extent(m, k).max(1));
-    // Weights as a checkpoint of dtype `from` holds them, then as f16 (the
-    // matrix units' operand type).
-    let w = quantize(
-        &quantize(&common::rand(&mut rng, n * k), c.from),
-        Dtype::F16,
-    );
-    let b = quantize(&common::rand(&mut rng, n), Dtype::F16);
-    let y0 = common::rand(&mut rng, ymap.extent(m, n).max(1));
-    let table_ld = n + 2;
-    let table = common::rand(&mut rng, 3 * table_ld + 1);
-    let slots: Vec<u32> = (0..m).map(|_| rng.below(3) as u32).collect();
-    let gw = quantize(&common::rand(&mut rng, n + 3), Dtype::F16);
-
-    let xt = ctx.upload_f32("x", &[x.len()], &x).unwrap();
-    let wt = ctx.upload("w", &[n, k], Dtype::F16, &w).unwrap();
-    let bt = ctx.upload("b", &[n], Dtype::F16, &b).unwrap();
-    let yt = ctx.upload_f32("y", &[y0.len()], &y0).unwrap();
-    let tt = ctx.upload_f32("table", &[table.len()], &table).unwrap();
-    let st = ctx.upload_u32("slots", &[m], &slots).unwrap();
-    let gwt = ctx.upload("gw", &[gw.len()], Dtype::F16, &gw).unwrap();
-    let gated = c.out == Output::Gated;
-    let mut a = GemmArgs::new("coop", &xt, &wt, &yt, m);
-    a.x_rows = xmap;
-    a.y_rows = ymap;
-    a.bias = c.bias.then_some(&bt);
-    a.act = c.act;
-    a.out = c.out;
-    a.gate = gated.then_some(Gate {
-        weight: c.gate_weight.then_some((&gwt, 3)),
-        table: &tt,
-        table_offset: 1,
-        table_ld,
-        slots: &st,
-    });
-    a.strategy = Strategy::Coop(tile);
-    let d = gemm_gpu(ctx, &a).unwrap_or_else(|e| panic!("{c:?} {tile:?}: {e}"));
-    ctx.run("gemm coop test", &d).unwrap();
-    let got = ctx.download(&yt).unwrap();
-
-    let mut want = y0.clone();
-    let gate_cpu = gated.then_some(GateCpu {
-        weight: c.gate_weight.then_some((&gw[..], 3)),
-        table: &table,
-        table_offset: 1,
-        table_ld,
-        slots: &slots,
-    });
-    let x16 = quantize(&x, Dtype::F16);
-    let bias = c.bias.then_some(&b[..]);
-    gemm_cpu(
-        &x16, xmap, &w, bias, &mut want, ymap, m, n, k, c.act, c.out, gate_cpu,
-    );
-    let r = TOLERANCE.compare(&got, &want);
-    assert!(r.ok, "coop gemm {c:?} with {tile:?}: {r}");
-    format!(
-        "m={m} n={n} k={k} from {}: worst abs {:.2e} at {}",
-        c.from, r.worst_abs, r.worst_index
-    )
-}
-
 #[test]
 fn coop_gemm_matches_cpu_on_edge_shapes() {
     let Some((ctx, tiles)) = coop() else { return };
@@ -165,7 +61,8 @@ fn coop_gemm_matches_cpu_on_edge_shapes() {
             for (j, &n) in ns.iter().enumerate() {
                 let from = [Dtype::F16, Dtype::BF16][(i + j) % 2];
                 seed += 1;
-                last = check(ctx, seed, Case::plain(m, n, ks[(i + j) % 4], from), tile);
+                let c = Case::plain(m, n, ks[(i + j) % 4], from);
+                last = check(ctx, seed, c, Strategy::Coop(tile), None);
             }
         }
         eprintln!("coop {tile:?}: all edge shapes pass (last: {last})");
@@ -192,7 +89,7 @@ fn coop_gemm_epilogues_and_row_maps() {
                     m: 21,
                     n: 70,
                     k: 40,
-                    from: [Dtype::F16, Dtype::BF16][(i + grouped as usize) % 2],
+                    dt: [Dtype::F16, Dtype::BF16][(i + grouped as usize) % 2],
                     bias,
                     act,
                     out,
@@ -200,7 +97,7 @@ fn coop_gemm_epilogues_and_row_maps() {
                     grouped,
                 };
                 seed += 1;
-                check(ctx, seed, c, tile);
+                check(ctx, seed, c, Strategy::Coop(tile), None);
             }
         }
         eprintln!("coop {tile:?}: every epilogue, dense and grouped rows, pass");

@@ -4,6 +4,7 @@
 //! - [`gpu`]: the shared GPU context, [`ctx`], that every GPU test starts
 //!   with;
 //! - [`attention`]: the attention kernel tests' scenarios and comparison;
+//! - [`gemm`]: the GEMM kernel tests' cases and comparison;
 //! - [`data`]: seeded data and error assertions of the kernel tests;
 //! - [`files`]: reference fixtures, scratch directories, safetensors edits;
 //! - [`serve`]: the `ewam serve` process, an openpi-protocol client, and
@@ -23,6 +24,7 @@ use std::io::Write;
 pub mod attention;
 pub mod data;
 pub mod files;
+pub mod gemm;
 pub mod gpu;
 pub mod serve;
 

@@ -490,37 +490,19 @@ impl Fwd {
                 linear(&format!("{p}self_attn.v"), &t.h_vl, &w.v, &kv.cols(vc)?, m).y_rows(kv_rows),
             );
             if !last {
-                g.op(QkNorm::new(
-                    &format!("{p}norm_q"),
-                    &t.q_vl,
-                    &w.norm_q,
-                    self.heads,
-                    self.head_dim,
-                )
-                .rows(m, RowMap::dense(hd))
-                .eps(self.eps)
-                .rope(rope.as_ref()));
+                let q_rows = RowMap::dense(hd);
+                g.op(self
+                    .qk_norm(&format!("{p}norm_q"), &t.q_vl, &w.norm_q, m, q_rows)
+                    .rope(rope.as_ref()));
             }
-            g.op(QkNorm::new(
-                &format!("{p}norm_k"),
-                kv,
-                &w.norm_k,
-                self.heads,
-                self.head_dim,
-            )
-            .rows(m, kv_rows)
-            .eps(self.eps)
-            .rope(rope.as_ref()));
+            g.op(self
+                .qk_norm(&format!("{p}norm_k"), kv, &w.norm_k, m, kv_rows)
+                .rope(rope.as_ref()));
             if !last {
-                g.op(Attention::new(
-                    &format!("{p}attn"),
-                    self.heads,
-                    self.head_dim,
-                    &t.o_vl,
-                    &b.tiles_vl,
-                )
-                .input(0, Some(&t.q_vl))
-                .input(input::VL, Some(kv)));
+                g.op(self
+                    .attention(&format!("{p}attn"), &t.o_vl, &b.tiles_vl)
+                    .input(0, Some(&t.q_vl))
+                    .input(input::VL, Some(kv)));
                 g.op(Gemm::new(&format!("{p}o"), &t.o_vl, &w.o, &b.zvl)
                     .rows(m)
                     .residual());
@@ -555,15 +537,7 @@ impl Fwd {
             g.op(
                 linear(&format!("{p}v"), &t.text_embedded, &w.v, &kv.cols(vc)?, m).y_rows(kv_rows),
             );
-            g.op(QkNorm::new(
-                &format!("{p}norm_k"),
-                kv,
-                &w.norm_k,
-                self.heads,
-                self.head_dim,
-            )
-            .rows(m, kv_rows)
-            .eps(self.eps));
+            g.op(self.qk_norm(&format!("{p}norm_k"), kv, &w.norm_k, m, kv_rows));
         }
         Ok(())
     }
@@ -600,47 +574,49 @@ impl Fwd {
         // Its own residual buffer, so that xc0 stays the embedded condition.
         g.op(CopyRows::new("x.condition", &b.xc0, xc, m, dv));
         let [kc, vc] = self.layout.cache_cols();
-        let mut s = StreamRows {
-            stream: "video",
-            x: xc.clone(),
-            h: t.h_video.clone(),
-            ffn: t.ffn_video.clone(),
-            m,
-            dim: dv,
-            ffn_dim: self.cfg.video.ffn_dim,
-            e0: b.time_video.e0.clone(),
-            timestep: b.timestep_zero.clone(),
-            qkv: QkvOut {
-                q: t.q_condition.clone(),
-                q_rows: RowMap::dense(hd),
-                k: b.vl_cache[0].clone(),
-                v: b.vl_cache[0].clone(),
-                kv_rows: self.layout.cache_rows(),
-            },
-            rope: Some(RopeTable {
-                table: b.rope_video.clone(),
-                pos_offset: 0,
-                tokens_per_sample: ge.tc,
-            }),
-            attn_out: t.attn_out.slice(0, &[m, hd])?,
-            cross: b.tiles_cross_cond.clone().map(|c| (c, ge.tc)),
+        let attn_out = t.attn_out.slice(0, &[m, hd])?;
+        // The condition rows of block l, its K/V going to that block's cache.
+        let rows = |kv: &Val| -> Result<StreamRows> {
+            Ok(StreamRows {
+                stream: "video",
+                x: xc.clone(),
+                h: t.h_video.clone(),
+                ffn: t.ffn_video.clone(),
+                m,
+                dim: dv,
+                ffn_dim: self.cfg.video.ffn_dim,
+                e0: b.time_video.e0.clone(),
+                timestep: b.timestep_zero.clone(),
+                qkv: QkvOut {
+                    q: t.q_condition.clone(),
+                    q_rows: RowMap::dense(hd),
+                    k: kv.cols(kc)?,
+                    v: kv.cols(vc)?,
+                    kv_rows: self.layout.cache_rows(),
+                },
+                rope: Some(RopeTable {
+                    table: b.rope_video.clone(),
+                    pos_offset: 0,
+                    tokens_per_sample: ge.tc,
+                }),
+                attn_out: attn_out.clone(),
+                cross: b.tiles_cross_cond.clone().map(|c| (c, ge.tc)),
+            })
         };
         for (l, (w, kv)) in self.w.video.blocks.iter().zip(&b.cond_cache).enumerate() {
-            s.qkv.k = kv.cols(kc)?;
-            s.qkv.v = kv.cols(vc)?;
+            let s = rows(kv)?;
             attention_in(g, self, &s, w, l)?;
             if l + 1 == self.cfg.layers {
                 break; // only the last block's K/V are read
             }
-            g.op(Attention::new(
-                &format!("video.blocks.{l}.attn(condition)"),
-                self.heads,
-                self.head_dim,
-                &s.attn_out,
-                tiles,
-            )
-            .input(0, Some(&t.q_condition))
-            .input(input::CONDITION, Some(kv)));
+            g.op(self
+                .attention(
+                    &format!("video.blocks.{l}.attn(condition)"),
+                    &s.attn_out,
+                    tiles,
+                )
+                .input(0, Some(&t.q_condition))
+                .input(input::CONDITION, Some(kv)));
             attention_out(g, self, &s, w, l)?;
         }
         Ok(())

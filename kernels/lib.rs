@@ -8,14 +8,17 @@
 //! check against its WGSL struct (`tests/params_layout.rs`).
 
 pub mod attention;
+pub mod attention_gqa;
 pub mod attention_naive;
 pub mod check;
 pub mod elementwise;
 pub mod embed;
 pub mod error;
 pub mod flow;
+pub mod gather;
 pub mod gemm;
 pub mod gpu;
+pub mod head_rope;
 pub mod layout;
 pub mod norm;
 pub mod patch;

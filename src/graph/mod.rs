@@ -12,6 +12,8 @@
 
 pub mod arena;
 pub mod ops;
+pub mod ops_rows;
+pub mod ops_vl;
 pub mod recorder;
 pub mod resolve;
 

@@ -1,3 +1,4 @@
 //! The models the engine runs on the graph layer, one module each.
 
 pub mod ewam;
+pub mod qwen3vl;

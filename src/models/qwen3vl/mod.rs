@@ -1,0 +1,8 @@
+//! Qwen3-VL (SPEC section 11): image(s) and an instruction in, the VL
+//! stream's hidden states out.
+
+pub mod config;
+pub mod image;
+pub mod prompt;
+pub mod reference;
+pub mod weights;

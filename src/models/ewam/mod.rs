@@ -12,5 +12,5 @@ pub mod plan;
 pub mod weights;
 
 pub use engine::{Engine, DEFAULT_MAX_STEPS};
-pub use exec::{CallProfile, CallTiming, Profile, TimingSource};
+pub use exec::{CallProfile, CallTiming, Front, Profile, TimingSource};
 pub use plan::{FlowVariant, Plan, PlanOptions, PlanShape};

@@ -14,6 +14,7 @@
 
 mod capture;
 mod checks;
+mod front;
 mod profile;
 mod record;
 mod upload;
@@ -23,6 +24,7 @@ use std::time::Instant;
 use ewam_kernels::{Error, Result};
 
 pub use checks::merge as merge_checks;
+pub use front::Front;
 pub use profile::{CallProfile, Profile, TimingSource};
 
 use super::plan::Plan;
@@ -119,13 +121,42 @@ impl Plan {
         inputs: &Inputs,
         call: &CallOptions,
     ) -> Result<(Outputs, CallTiming, Vec<Result<()>>)> {
+        self.run_each_front(ctx, inputs, call, None)
+    }
+
+    /// [`Plan::run`] with a front end recorded first in the same command
+    /// buffer: its hidden states are the call's `vl.hidden` (the inputs'
+    /// own `vl_hidden` is then not read and may be empty).
+    pub fn run_with_front(
+        &mut self,
+        ctx: &Context,
+        inputs: &Inputs,
+        call: &CallOptions,
+        front: &Front<'_>,
+    ) -> Result<(Outputs, CallTiming)> {
+        let (out, timing, checks) = self.run_each_front(ctx, inputs, call, Some(front))?;
+        checks::merge(checks)?;
+        Ok((out, timing))
+    }
+
+    /// [`Plan::run_each`], optionally with a front end.
+    pub fn run_each_front(
+        &mut self,
+        ctx: &Context,
+        inputs: &Inputs,
+        call: &CallOptions,
+        front: Option<&Front<'_>>,
+    ) -> Result<(Outputs, CallTiming, Vec<Result<()>>)> {
         self.check_inputs(inputs, call)?;
+        if let Some(f) = front {
+            self.check_front(f)?;
+        }
         let t0 = Instant::now();
-        self.upload(ctx, inputs, call)?;
+        self.upload(ctx, inputs, call, front.is_none())?;
         let flow = self.flow_dispatch(ctx, call.rtc.as_ref())?;
         let extras = self.extras(ctx, call)?;
         let t1 = Instant::now();
-        self.record_submit(ctx, call.steps, &flow, &extras, None)?;
+        self.record_submit(ctx, call.steps, &flow, &extras, front, None)?;
         let t2 = Instant::now();
         let mut out = self.read_outputs(ctx, call)?;
         out.captured = self.read_capture(ctx, call, &extras)?;

@@ -70,18 +70,25 @@ impl Plan {
         profile: Profile,
     ) -> Result<(Outputs, CallProfile)> {
         self.check_inputs(inputs, call)?;
-        self.upload(ctx, inputs, call)?;
+        self.upload(ctx, inputs, call, true)?;
         let flow = self.flow_dispatch(ctx, call.rtc.as_ref())?;
         let extras = self.extras(ctx, call)?;
         let features = ctx.features();
         let prof = if profile == Profile::Off {
-            self.record_submit(ctx, call.steps, &flow, &extras, None)?;
+            self.record_submit(ctx, call.steps, &flow, &extras, None, None)?;
             CallProfile::default()
         } else if features.contains(wgpu::Features::TIMESTAMP_QUERY) {
             let inside = profile == Profile::Dispatches
                 && features.contains(wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES);
             let mut p = CallProfile::default();
-            self.record_submit(ctx, call.steps, &flow, &extras, Some((&mut p, inside)))?;
+            self.record_submit(
+                ctx,
+                call.steps,
+                &flow,
+                &extras,
+                None,
+                Some((&mut p, inside)),
+            )?;
             p
         } else {
             if call.capture.is_some() || call.inject.is_some() {

@@ -6,6 +6,7 @@ use ewam_kernels::{Dispatch, Gpu, Result};
 
 use super::super::plan::Plan;
 use super::capture::Extras;
+use super::front::Front;
 use super::profile::{CallProfile, TimingSource};
 use crate::context::Context;
 
@@ -66,12 +67,15 @@ impl Plan {
     /// `inside`, around every dispatch of the once pass and step 0) and read
     /// them back. `extras` substitutes injected attention dispatches and adds
     /// the K/V capture copies (a step's pass is split after each captured block).
+    /// A `front` end's pass and copies come first.
+    #[allow(clippy::too_many_arguments)]
     pub(super) fn record_submit(
         &self,
         ctx: &Context,
         steps: usize,
         flow: &Dispatch,
         extras: &Extras,
+        front: Option<&Front<'_>>,
         timing: Option<(&mut CallProfile, bool)>,
     ) -> Result<()> {
         let step_list = self.step_list(flow, extras);
@@ -80,6 +84,9 @@ impl Plan {
             None => None,
         };
         let mut enc = ctx.encoder("policy call");
+        if let Some(f) = front {
+            self.record_front(&mut enc, f)?;
+        }
         {
             let tw = stamps.as_ref().map(|s| s.pass(0, true, true));
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {

@@ -14,8 +14,18 @@ use crate::graph::Tiles;
 use crate::io::Inputs;
 
 impl Plan {
-    /// Write the inputs and every per-call table.
-    pub(super) fn upload(&self, ctx: &Context, inp: &Inputs, call: &CallOptions) -> Result<()> {
+    /// Write the inputs (the VL hidden states only when `vl_hidden`: a
+    /// front end writes them otherwise) and every per-call table.
+    pub(super) fn upload(
+        &self,
+        ctx: &Context,
+        inp: &Inputs,
+        call: &CallOptions,
+        vl_hidden: bool,
+    ) -> Result<()> {
+        if vl_hidden {
+            self.upload_vl_hidden(ctx, inp)?;
+        }
         self.upload_inputs(ctx, inp, call)?;
         self.upload_timesteps(ctx, call)?;
         self.upload_tiles(ctx, inp)?;
@@ -24,12 +34,10 @@ impl Plan {
     }
 
     /// Inputs, RTC tables and the timestep row of every token.
-    fn upload_inputs(&self, ctx: &Context, inp: &Inputs, call: &CallOptions) -> Result<()> {
+    /// vl.hidden [B, S, N, D] -> [S, B, N, D].
+    fn upload_vl_hidden(&self, ctx: &Context, inp: &Inputs) -> Result<()> {
         let cfg = &self.cfg;
         let g = self.geom();
-        let b = &self.bufs;
-        let f32s = |v: &[f32]| bytemuck::cast_slice::<f32, u8>(v).to_vec();
-        // vl.hidden [B, S, N, D] -> [S, B, N, D].
         let (s_l, n, dvl) = (cfg.vl.source_layers, g.n, cfg.vl.dim);
         let per = n * dvl;
         let mut vl = vec![0.0f32; inp.vl_hidden.len()];
@@ -39,7 +47,14 @@ impl Plan {
                     .copy_from_slice(&inp.vl_hidden[(bi * s_l + l) * per..][..per]);
             }
         }
-        ctx.write_bytes(&self.t(&b.vl_hidden)?, &f32s(&vl))?;
+        ctx.write_bytes(&self.t(&self.bufs.vl_hidden)?, bytemuck::cast_slice(&vl))
+    }
+
+    fn upload_inputs(&self, ctx: &Context, inp: &Inputs, call: &CallOptions) -> Result<()> {
+        let cfg = &self.cfg;
+        let g = self.geom();
+        let b = &self.bufs;
+        let f32s = |v: &[f32]| bytemuck::cast_slice::<f32, u8>(v).to_vec();
         ctx.write_bytes(&self.t(&b.cond_latent)?, &f32s(&inp.cond_latent))?;
         ctx.write_bytes(&self.t(&b.state)?, &f32s(&inp.state))?;
         if let Some(t) = &b.text {

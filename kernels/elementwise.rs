@@ -1,7 +1,11 @@
-//! Elementwise kernels: SiLU, `a x1 + b x2` and row copies.
+//! Elementwise kernels: SiLU, SwiGLU, `a x1 + b x2` and row copies.
 //!
 //! - [`silu_gpu`]: `y[y_offset + i] = SiLU(x[x_offset + i])`, `SiLU(v) = v / (1 + e^-v)`
 //!   (the time-embedding MLPs), `i < n`.
+//! - [`swiglu_gpu`]: `y[r, c] = SiLU(x[r, c]) * x[r, n + c]` for `r < m`,
+//!   `c < n`: x `[m, 2n]` holds the gate (columns `0..n`) and up
+//!   (columns `n..2n`) projections of a gated MLP (Qwen3's text MLP
+//!   `down(SiLU(gate(h)) * up(h))`), y `[m, n]`.
 //! - [`axpby_gpu`]: `y[y_offset + i] = a x1[x1_offset + i] + b x2[x2_offset + i]`
 //!   (the VL stream input `(q[map[l]] + z_{l-1}) / 2`, with `y = z` in place).
 //! - [`copy_rows_gpu`]: `dst[dst_rows.phys(r), c] = src[src_rows.phys(r), c]`
@@ -30,6 +34,14 @@ use crate::tolerance::Tolerance;
 /// absolute floor (for SiLU's tiny negative tail and cancellations in axpby)
 /// is above both; a wrong element or offset is off by O(1).
 pub const TOLERANCE: Tolerance = Tolerance::new(1e-5, 1e-6);
+
+/// Tolerance of [`swiglu_gpu`] against [`swiglu_cpu`]: the SiLU of the gate
+/// (within [`TOLERANCE`]'s derivation: one `exp`, 3 + 2|x| ulp, and a
+/// division) times `up`, one more rounding (0.5 ulp) that scales the
+/// relative error by nothing and the absolute one by `|up|` (unit scale).
+/// The same 1e-5 relative / 1e-6 absolute bound holds; a wrong column
+/// (gate and up swapped, a row off) is off by O(1).
+pub const SWIGLU_TOLERANCE: Tolerance = Tolerance::new(1e-5, 1e-6);
 
 /// [`copy_rows_gpu`] is exact: f16 and bf16 widen to f32 without rounding.
 pub const COPY_TOLERANCE: Tolerance = Tolerance::new(0.0, 0.0);
@@ -67,6 +79,18 @@ pub struct SiluArgs<'a> {
     pub x_offset: usize,
     pub y: &'a Tensor,
     pub y_offset: usize,
+    pub n: usize,
+}
+
+/// `y[r, c] = SiLU(x[r, c]) * x[r, n + c]`: x dense `[m, 2n]` f32 (gate
+/// columns `0..n`, up columns `n..2n`), y dense `[m, n]` f32 in another
+/// buffer.
+#[derive(Debug, Clone, Copy)]
+pub struct SwigluArgs<'a> {
+    pub label: &'a str,
+    pub x: &'a Tensor,
+    pub y: &'a Tensor,
+    pub m: usize,
     pub n: usize,
 }
 
@@ -229,6 +253,52 @@ pub fn silu_gpu(gpu: &dyn Gpu, a: &SiluArgs<'_>) -> Result<Dispatch> {
         &params,
         0,
         vec![(1, xr), (2, yb.resource())],
+    )
+}
+
+/// Validate arguments and build the SwiGLU dispatch (one thread per output
+/// element; `Params::n` = m n outputs, `cols` = n).
+pub fn swiglu_gpu(gpu: &dyn Gpu, a: &SwigluArgs<'_>) -> Result<Dispatch> {
+    let kname = format!("swiglu `{}`", a.label);
+    let k_ = kname.as_str();
+    if a.n == 0 {
+        return Err(Error::arg(k_, "n", "row width must be > 0"));
+    }
+    let (total, x_len) = match a.m.checked_mul(a.n) {
+        Some(t) if t <= usize::MAX / 2 => (t, 2 * t),
+        _ => {
+            return Err(Error::arg(
+                k_,
+                "m * n",
+                format!("{} * {} overflows", a.m, a.n),
+            ))
+        }
+    };
+    check_flat(k_, "x", a.x, 0, x_len)?;
+    check_flat(k_, "y", a.y, 0, total)?;
+    gpu::check_no_alias(k_, &[("y", a.y)], &[("x", a.x)])?;
+    let xb = bind_storage(gpu, k_, "x", a.x)?;
+    let yb = bind_storage(gpu, k_, "y", a.y)?;
+    u32_of(k_, "x", xb.elem_offset as usize + x_len)?;
+    u32_of(k_, "y", yb.elem_offset as usize + total)?;
+    let params = Params {
+        n: total as u32,
+        cols: u32_of(k_, "n", a.n)?,
+        x1_off: xb.elem_offset,
+        y_off: yb.elem_offset,
+        ..Params::default()
+    };
+    let key = PipelineKey::new(&shaders::ELEMENTWISE, "swiglu");
+    build_launch(
+        gpu,
+        "swiglu",
+        a.label,
+        k_,
+        key,
+        total,
+        &params,
+        0,
+        vec![(1, xb.resource()), (2, yb.resource())],
     )
 }
 
@@ -407,6 +477,18 @@ pub fn copy_rows_gpu(gpu: &dyn Gpu, a: &CopyRowsArgs<'_>) -> Result<Dispatch> {
 pub fn silu_cpu(x: &[f32], y: &mut [f32]) {
     for (o, &v) in y.iter_mut().zip(x) {
         *o = crate::gemm::silu_cpu(v);
+    }
+}
+
+/// Plain CPU reference of [`swiglu_gpu`]: `y[r n + c] = SiLU(x[2 r n + c])
+/// * x[2 r n + n + c]` for `r < m`, `c < n`, in f64.
+pub fn swiglu_cpu(x: &[f32], y: &mut [f32], m: usize, n: usize) {
+    for r in 0..m {
+        let (gate, up) = x[2 * r * n..2 * (r + 1) * n].split_at(n);
+        for ((o, &g), &u) in y[r * n..(r + 1) * n].iter_mut().zip(gate).zip(up) {
+            let g = g as f64;
+            *o = (g / (1.0 + (-g).exp()) * u as f64) as f32;
+        }
     }
 }
 

@@ -4,7 +4,8 @@
 //! f16 or bf16 (PyTorch `[out, in]`), b `[N]`, y `[M, N]` f32 (rows through a
 //! [`RowMap`]). Accumulation is f32.
 //!
-//! Epilogue, in order: optional bias, optional activation (GELU-tanh or SiLU),
+//! Epilogue, in order: optional bias, optional activation (GELU-tanh, exact
+//! GELU with erf, or SiLU),
 //! then one of: store, residual add `y += v`, or gated residual
 //! `y += g * v` with `g[m, n] = gw[n] + gt[slot[m], n]` (a block's modulation
 //! gate row plus the token's time-embedding row; `gw` may be absent).
@@ -34,9 +35,33 @@ pub const TOLERANCE: Tolerance = Tolerance::new(2e-4, 2e-4);
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Activation {
     None,
+    /// GELU, tanh form `0.5 v (1 + tanh(sqrt(2 / pi) (v + 0.044715 v^3)))`
+    /// ([`gelu_cpu`]).
     Gelu,
+    /// Exact GELU `0.5 v (1 + erf(v / sqrt 2))` (PyTorch's default
+    /// `nn.GELU()`, Qwen3-VL's merger; [`gelu_erf_cpu`]). WGSL has no erf:
+    /// `gelu_erf` in `shaders/common/gemm_io.wgsl` uses a degree-5 odd
+    /// polynomial below |v| / sqrt 2 = 0.921875 and `exp` of a degree-8
+    /// polynomial fit of `log erfc` above (erfc taken as 0 from 4 on). In
+    /// f32 its erf is good to 1.2e-7 absolute and the GELU to 3.7e-7
+    /// absolute at |v| ~ 5 (under 1 ulp of the output), 9e-8 on the
+    /// negative tail; see [`GELU_ERF_TOLERANCE`].
+    GeluErf,
     Silu,
 }
+
+/// Tolerance of the exact-GELU epilogue alone against [`gelu_erf_cpu`]
+/// (a K = 1 GEMM with W = 1, where the accumulator is exactly x): the
+/// approximation errs by at most 7e-9 (erf, below 0.92) and 1.2e-8 relative
+/// (erfc, above) in exact arithmetic; f32 evaluation adds a few roundings of
+/// the polynomials (|Q| <= 16 on the erfc branch: ~1e-6 relative on erfc,
+/// which GELU scales by erfc <= 0.2), the `exp` (a few ulp relative on
+/// erfc) and the final product: under 1 ulp of the output (3.7e-7 at
+/// |v| = 5, 7.5e-8 relative) in the numpy emulation. 2.5e-7 relative and
+/// 1.5e-7 absolute (the near-zero and negative-tail outputs) leave room for
+/// a GPU `exp` of a few ulp, and still fail the tanh form by three orders
+/// of magnitude (|GELU_tanh - GELU_erf| reaches 4.7e-4 near |v| = 2.7).
+pub const GELU_ERF_TOLERANCE: Tolerance = Tolerance::new(2.5e-7, 1.5e-7);
 
 /// How the result is written.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -625,6 +650,7 @@ fn epilogue_bits(a: &GemmArgs<'_>, gate_weight: bool) -> u32 {
     match a.act {
         Activation::None => {}
         Activation::Gelu => epi |= 2,
+        Activation::GeluErf => epi |= 64,
         Activation::Silu => epi |= 4,
     }
     match a.out {
@@ -929,6 +955,7 @@ pub fn gemm_cpu(
             v = match act {
                 Activation::None => v,
                 Activation::Gelu => gelu_cpu(v),
+                Activation::GeluErf => gelu_erf_cpu(v),
                 Activation::Silu => silu_cpu(v),
             };
             y[yo + c] = match out {
@@ -962,6 +989,92 @@ pub fn gelu_cpu(v: f32) -> f32 {
     let x = v as f64;
     let c = (2.0 / std::f64::consts::PI).sqrt();
     (0.5 * x * (1.0 + (c * (x + 0.044715 * x * x * x)).tanh())) as f32
+}
+
+/// Exact GELU `0.5 x (1 + erf(x / sqrt 2))` in f64, written as
+/// `0.5 x erfc(-x / sqrt 2)` so that the negative tail keeps its relative
+/// accuracy.
+pub fn gelu_erf_cpu(v: f32) -> f32 {
+    let x = v as f64;
+    (0.5 * x * erfc(-x * std::f64::consts::FRAC_1_SQRT_2)) as f32
+}
+
+/// `e^(-x^2)` for `x >= 0` with `x^2` split as `h^2 + (x - h)(x + h)`, `h`
+/// = `x` truncated to 1/16 (exact in f64), so the rounding of `x * x` is
+/// not magnified by the exponent (W. J. Cody's device in CALERF).
+fn exp_neg_sq(x: f64) -> f64 {
+    let h = (x * 16.0).trunc() / 16.0;
+    (-h * h).exp() * (-(x - h) * (x + h)).exp()
+}
+
+/// Up to this `|x|` [`erf`] sums the series; above, it is `1 - erfc` by
+/// the continued fraction (`erfc(3) = 2.2e-5`).
+const ERF_SERIES_MAX: f64 = 3.0;
+
+/// From this `x` on [`erfc`] evaluates the continued fraction (converged to
+/// ~2e-16 relative at 200 levels); below, `1 - erf(x)` loses at most
+/// ~1e-15 relative (`erfc(1) = 0.157`).
+const ERFC_CF_MIN: f64 = 1.0;
+
+/// `erf(x) = 2 / sqrt(pi) e^(-x^2) sum_n 2^n x^(2n+1) / (1 3 5 ... (2n+1))`
+/// for `|x| <= 3`: every term positive (no cancellation), about 45 terms at
+/// 3; relative error ~1e-15 (checked against mpmath on a 1e-3 grid). Odd.
+fn erf_series(x: f64) -> f64 {
+    let a = x.abs();
+    let s2 = 2.0 * a * a;
+    let (mut term, mut sum) = (a, a);
+    let mut n = 0.0;
+    while term > 1e-17 * sum {
+        n += 1.0;
+        term *= s2 / (2.0 * n + 1.0);
+        sum += term;
+    }
+    (std::f64::consts::FRAC_2_SQRT_PI * exp_neg_sq(a) * sum).copysign(x)
+}
+
+/// `erfc(x)` for `x >= 1` by the continued fraction
+/// `erfc(x) = e^(-x^2) / sqrt(pi) / (x + (1/2) / (x + 1 / (x + (3/2) / (x + ...))))`
+/// evaluated bottom-up from 200 levels (converged to ~2e-16 relative from
+/// x = 1 on, checked against mpmath; the error is then [`exp_neg_sq`]'s).
+/// 0 from x = 40 on, where erfc underflows f64.
+fn erfc_cf(x: f64) -> f64 {
+    if x >= 40.0 {
+        return 0.0;
+    }
+    let mut f = x;
+    for k in (1..=200).rev() {
+        f = x + (k as f64 / 2.0) / f;
+    }
+    exp_neg_sq(x) / (std::f64::consts::PI.sqrt() * f)
+}
+
+/// The error function in f64 (std has none), accurate to ~1e-15
+/// relative: the series below |x| = 3, `1 - erfc` (continued fraction)
+/// above, where `erfc(3) = 2.2e-5`. `erf(±inf) = ±1`, NaN stays NaN.
+pub fn erf(x: f64) -> f64 {
+    if x.is_nan() {
+        return x;
+    }
+    if x.abs() <= ERF_SERIES_MAX {
+        erf_series(x)
+    } else {
+        (1.0 - erfc_cf(x.abs())).copysign(x)
+    }
+}
+
+/// The complementary error function `1 - erf(x)` in f64, accurate to
+/// ~1e-15 relative for every `x` (the continued fraction from 1 on, `1 -
+/// erf` between -1 and 1, `2 - erfc(-x)` below).
+pub fn erfc(x: f64) -> f64 {
+    if x.is_nan() {
+        x
+    } else if x >= ERFC_CF_MIN {
+        erfc_cf(x)
+    } else if x > -ERFC_CF_MIN {
+        1.0 - erf_series(x)
+    } else {
+        2.0 - erfc(-x)
+    }
 }
 
 /// SiLU `x / (1 + e^-x)`.

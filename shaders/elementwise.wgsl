@@ -1,6 +1,8 @@
 // Elementwise kernels, one thread per output element:
 //
 //   silu:      y[y_off + i] = v / (1 + exp(-v)),  v = x[x_off + i]
+//   swiglu:    y[y_off + i] = silu(g) * u,  i = r * cols + c,
+//              g = x[x_off + 2 r cols + c], u = x[x_off + 2 r cols + cols + c]
 //   axpby:     y[y_off + i] = a * x1[x1_off + i] + b * x2[x2_off + i]
 //   copy_rows: dst[row(dst, r) + c] = src[row(src, r) + c]  (r < m, c < cols)
 //
@@ -70,6 +72,22 @@ fn silu(
     if (i >= p.n) { return; }
     let v = load_x1(i);
     y[p.y_off + i] = v / (1.0 + exp(-v));
+}
+
+@compute @workgroup_size(WG, 1, 1)
+fn swiglu(
+    @builtin(local_invocation_id) lid: vec3<u32>,
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let i = invocation_index(wid, nwg, lid);
+    if (i >= p.n) { return; }
+    let r = i / p.cols;
+    let c = i % p.cols;
+    let base = p.x1_off + 2u * r * p.cols + c;
+    let g = x1[base];
+    let u = x1[base + p.cols];
+    y[p.y_off + i] = g / (1.0 + exp(-g)) * u;
 }
 
 @compute @workgroup_size(WG, 1, 1)

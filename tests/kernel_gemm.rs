@@ -10,7 +10,7 @@ use common::expect_err;
 
 use ewam::kernels::gemm::*;
 use ewam::kernels::gpu::subgroup_available;
-use ewam::kernels::{Dtype, Gpu, Tensor};
+use ewam::kernels::{Dtype, Gpu, RowMap, Tensor};
 use ewam::Context;
 
 fn strategies(ctx: &Context) -> Vec<(String, Strategy)> {
@@ -80,6 +80,7 @@ fn gemm_epilogues_and_row_maps() {
     let epilogues = [
         (true, Activation::None, Output::Store, false),
         (true, Activation::Gelu, Output::Store, false),
+        (true, Activation::GeluErf, Output::Store, false),
         (true, Activation::Silu, Output::Store, false),
         (false, Activation::None, Output::Residual, false),
         (true, Activation::None, Output::Gated, true),
@@ -111,6 +112,115 @@ fn gemm_epilogues_and_row_maps() {
             }
         }
         eprintln!("{name}: every epilogue, dense and grouped rows, pass");
+    }
+}
+
+/// The f64 erf and erfc of `gelu_erf_cpu` against mpmath values (30
+/// digits, rounded to f64): relative error under 1e-14 everywhere, the
+/// continued-fraction tail included, and the odd/limit cases exact.
+#[test]
+fn erf_matches_known_values() {
+    let cases = [
+        (0.5, 0.5204998778130465, 0.4795001221869535),
+        (1.0, 0.8427007929497149, 0.15729920705028513),
+        (2.0, 0.9953222650189527, 0.004677734981047266),
+        (-3.0, -0.9999779095030014, 1.9999779095030015),
+        (0.1, 0.1124629160182849, 0.887537083981715),
+        (-0.7, -0.6778011938374184, 1.6778011938374184),
+        (2.5, 0.999593047982555, 0.0004069520174449589),
+        (2.9999, 0.9999778955735178, 2.210442648216091e-05),
+        (3.0000001, 0.9999779095169267, 2.209048307328445e-05),
+        (3.5, 0.9999992569016276, 7.430983723414128e-07),
+        (5.0, 0.9999999999984626, 1.537459794428035e-12),
+        (6.0, 1.0, 2.1519736712498913e-17),
+        (10.0, 1.0, 2.088487583762545e-45),
+        (26.0, 1.0, 5.663192408856143e-296),
+    ];
+    let rel = |got: f64, want: f64| ((got - want) / want).abs();
+    let mut worst = (0.0f64, 0.0f64);
+    for (x, e, ec) in cases {
+        let (ge, gec) = (erf(x), erfc(x));
+        assert!(rel(ge, e) < 1e-14, "erf({x}) = {ge:e}, want {e:e}");
+        assert!(rel(gec, ec) < 1e-14, "erfc({x}) = {gec:e}, want {ec:e}");
+        assert_eq!(erf(-x), -erf(x), "erf is odd at {x}");
+        for (r, at) in [(rel(ge, e), x), (rel(gec, ec), x)] {
+            if r > worst.0 {
+                worst = (r, at);
+            }
+        }
+    }
+    assert_eq!(erf(0.0), 0.0);
+    assert_eq!(erf(f64::INFINITY), 1.0);
+    assert_eq!(erf(f64::NEG_INFINITY), -1.0);
+    assert_eq!(erfc(f64::INFINITY), 0.0);
+    assert_eq!(erfc(f64::NEG_INFINITY), 2.0);
+    assert!(erf(f64::NAN).is_nan() && erfc(f64::NAN).is_nan());
+    // GELU(x) = 0.5 x erfc(-x / sqrt 2) at 1 and -3 (mpmath).
+    assert_eq!(gelu_erf_cpu(1.0), 0.8413447460685429f64 as f32);
+    assert_eq!(gelu_erf_cpu(-3.0), (-1.5 * 0.0026997960632601913f64) as f32);
+    eprintln!(
+        "erf/erfc: worst relative error {:.1e} at x = {}",
+        worst.0, worst.1
+    );
+}
+
+/// The exact-GELU epilogue on its own: a GEMM whose accumulator is exactly
+/// x (K = 8, x rows [v, 0, ...], W rows e0 and -e0, so y = [GELU(v),
+/// GELU(-v)]) for v on a 1/256 grid over [-8, 8] (f16-exact, so the
+/// matrix units see the same v), on every strategy the adapter runs, held
+/// to `GELU_ERF_TOLERANCE`; the tanh form must fail that tolerance.
+#[test]
+fn gelu_erf_epilogue_is_accurate() {
+    let Some(ctx) = common::ctx() else { return };
+    let k = 8;
+    let vs: Vec<f32> = (-2048..=2048).map(|i| i as f32 / 256.0).collect();
+    let m = vs.len();
+    let mut x = vec![0.0f32; m * k];
+    for (r, &v) in vs.iter().enumerate() {
+        x[r * k] = v;
+    }
+    let mut w = vec![0.0f32; 2 * k];
+    w[0] = 1.0;
+    w[k] = -1.0;
+    let want: Vec<f32> = vs
+        .iter()
+        .flat_map(|&v| [gelu_erf_cpu(v), gelu_erf_cpu(-v)])
+        .collect();
+    let tanh: Vec<f32> = vs
+        .iter()
+        .flat_map(|&v| [gelu_cpu(v), gelu_cpu(-v)])
+        .collect();
+    let r = GELU_ERF_TOLERANCE.compare(&tanh, &want);
+    assert!(!r.ok, "the tanh GELU should fail the erf tolerance: {r}");
+    let mut all = strategies(ctx);
+    all.extend(
+        coop_tiles(ctx)
+            .into_iter()
+            .map(|t| (format!("coop{}", t.side()), Strategy::Coop(t))),
+    );
+    let xt = ctx.upload_f32("x", &[m, k], &x).unwrap();
+    let yt = ctx.zeros("y", &[m, 2], Dtype::F32).unwrap();
+    for (name, s) in all {
+        let dt = if s.matrix_units() {
+            Dtype::F16
+        } else {
+            Dtype::F32
+        };
+        let wt = ctx.upload("w", &[2, k], dt, &w).unwrap();
+        let mut a = GemmArgs::new("gelu_erf", &xt, &wt, &yt, m);
+        a.x_rows = RowMap::dense(k);
+        a.act = Activation::GeluErf;
+        a.strategy = s;
+        let d = gemm_gpu(ctx, &a).unwrap_or_else(|e| panic!("{name}: {e}"));
+        ctx.run("gelu_erf", &d).unwrap();
+        let got = ctx.download(&yt).unwrap();
+        let r = GELU_ERF_TOLERANCE.compare(&got, &want);
+        assert!(r.ok, "gelu_erf epilogue, {name}: {r}");
+        let at = vs[r.worst_index / 2] * if r.worst_index % 2 == 0 { 1.0 } else { -1.0 };
+        eprintln!(
+            "gelu_erf {name}: worst abs {:.2e} (rel {:.2e}) at v = {at} (index {})",
+            r.worst_abs, r.worst_rel, r.worst_index
+        );
     }
 }
 

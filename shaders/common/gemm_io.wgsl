@@ -5,8 +5,8 @@
 // maps of x and y, and the epilogue. Needs decode.wgsl and rows.wgsl.
 //
 // Epilogue bits (override EPI), applied in this order:
-//   1 bias, 2 GELU(tanh), 4 SiLU, 8 gated residual  y += g * v,
-//   16 residual  y += v.
+//   1 bias, 2 GELU(tanh), 64 GELU(erf, exact), 4 SiLU,
+//   8 gated residual  y += g * v, 16 residual  y += v.
 // The gate is g[m, n] = gw[n] (weight dtype GW_DT, bit 32 of EPI) + gt[slot[m], n]:
 // per-token modulation gates are a block's modulation row plus the token's
 // time-embedding row.
@@ -63,6 +63,56 @@ fn gelu(v: f32) -> f32 {
     return 0.5 * v * (1.0 + t);
 }
 
+// erf(x) = x P(x^2) for |x| < ERF_C: P of degree 5, a near-minimax fit
+// (Lawson-weighted least squares, numpy + mpmath) of erf(x) / x on
+// [0, ERF_C]; max abs error 7e-9 in exact arithmetic. Odd in x.
+const ERF_C: f32 = 0.921875;
+fn erf_poly(x: f32) -> f32 {
+    let s = x * x;
+    var r = -0.00058349664;
+    r = r * s + 0.0049563996;
+    r = r * s - 0.026734982;
+    r = r * s + 0.112806216;
+    r = r * s - 0.37612307;
+    r = r * s + 1.1283791;
+    return r * x;
+}
+
+// erfc(t) = exp(Q(t - 2)) for ERF_C <= t < ERF_T: Q of degree 8, a
+// near-minimax fit of log erfc(t) on [ERF_C, ERF_T]; max relative error
+// 1.2e-8 in exact arithmetic. From ERF_T on erfc(t) < 1.6e-8 is taken as 0
+// (erf rounds to 1 in f32 there). NaN propagates.
+const ERF_T: f32 = 4.0;
+fn erfc_exp(t: f32) -> f32 {
+    if (t >= ERF_T) { return 0.0; }
+    let u = t - 2.0;
+    var r = 1.6024844e-06;
+    r = r * u - 1.9714716e-05;
+    r = r * u + 0.00013522994;
+    r = r * u - 0.0007335685;
+    r = r * u + 0.0035711406;
+    r = r * u - 0.016464608;
+    r = r * u - 0.923751;
+    r = r * u - 4.418161;
+    r = r * u - 5.364941;
+    return exp(r);
+}
+
+// Exact GELU  0.5 v (1 + erf(v / sqrt 2))  (PyTorch's default `gelu`). With
+// t = |v| / sqrt 2 >= ERF_C it is v (1 - erfc(t) / 2) for v >= 0 and
+// 0.5 v erfc(t) for v < 0, so the negative tail keeps its relative
+// accuracy. Evaluated in f32 (numpy emulation against mpmath over
+// [-8, 8]): erf max abs error 1.2e-7, GELU max abs error 3.7e-7 at v ~ 5
+// (0.8 ulp of the output, 7e-8 relative), at most 9e-8 abs on the negative
+// tail; tests/kernel_gemm.rs holds the epilogue to gemm::GELU_ERF_TOLERANCE.
+fn gelu_erf(v: f32) -> f32 {
+    let t = abs(v) * 0.70710678;
+    if (t < ERF_C) { return 0.5 * v * (1.0 + erf_poly(v * 0.70710678)); }
+    let c = erfc_exp(t);
+    if (v >= 0.0) { return v * (1.0 - 0.5 * c); }
+    return 0.5 * v * c;
+}
+
 fn epilogue_store(m: u32, nl: u32, acc: f32) {
     let n = p.n_base + nl;
     var v = acc;
@@ -71,6 +121,7 @@ fn epilogue_store(m: u32, nl: u32, acc: f32) {
         v += decode(bias[word_of(e, B_DT)], e, B_DT);
     }
     if ((EPI & 2u) != 0u) { v = gelu(v); }
+    if ((EPI & 64u) != 0u) { v = gelu_erf(v); }
     if ((EPI & 4u) != 0u) { v = v / (1.0 + exp(-v)); }
     let dst = y_row(m) + n;
     if ((EPI & 8u) != 0u) {

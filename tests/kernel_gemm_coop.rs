@@ -76,6 +76,7 @@ fn coop_gemm_epilogues_and_row_maps() {
         (true, Activation::None, Output::Store, false),
         (true, Activation::Gelu, Output::Store, false),
         (true, Activation::Silu, Output::Store, false),
+        (true, Activation::GeluErf, Output::Store, false),
         (false, Activation::None, Output::Residual, false),
         (true, Activation::None, Output::Gated, true),
         (true, Activation::None, Output::Gated, false),

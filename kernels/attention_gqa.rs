@@ -51,8 +51,8 @@ pub const HEAD_DIM_MULTIPLE: usize = 4;
 /// accumulator are rescaled by `exp(m_old - m_new)` (one more rounding per
 /// key tile) and summed over up to `n` keys in tiles of 16. Outputs are
 /// convex combinations of V rows, so `|out| <= max |v| = 1` and the
-/// absolute error is ~1e-6 of that (measured worst on llvmpipe over the
-/// test sweep: see `tests/kernel_attention_gqa.rs`, ~1e-6). 1e-4 relative /
+/// absolute error is ~1e-6 of that or less (measured worst on llvmpipe over
+/// the sweep of `tests/kernel_attention_gqa.rs`: 1.3e-7). 1e-4 relative /
 /// 2e-5 absolute (as [`crate::attention::TOLERANCE`]) leaves a >10x margin;
 /// a wrong key, head, group or range boundary moves outputs by O(0.1).
 pub const TOLERANCE: Tolerance = Tolerance::new(1e-4, 2e-5);

@@ -36,8 +36,9 @@ use crate::tolerance::Tolerance;
 /// so a normalised value of magnitude up to `sqrt(d)` (all mass on one
 /// element; ~1.7 for uniform data) is good to ~1e-6 relative. The rotation
 /// adds two products and a sum, ~3 ulps of `|a| + |b|` (both sides read the
-/// same f32 table, so its own rounding cancels). Measured worst on llvmpipe:
-/// see `tests/kernel_head_rope.rs` (a few 1e-7 absolute). 1e-5 relative /
+/// same f32 table, so its own rounding cancels). Measured worst on llvmpipe
+/// over `tests/kernel_head_rope.rs` (rows scaled 0.03..7.5, head_dim 8..256):
+/// 9.5e-7 absolute on outputs up to ~10, 3.6e-7 at 16/8 heads x 128. 1e-5 relative /
 /// absolute leaves a 10x margin for adapters with 2.5-ulp division and
 /// sqrt; a wrong pair, head, half or row is off by O(1).
 pub const TOLERANCE: Tolerance = Tolerance::new(1e-5, 1e-5);

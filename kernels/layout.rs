@@ -5,7 +5,8 @@
 
 use crate::shaders::{self, Shader};
 use crate::{
-    attention, attention_naive, check, elementwise, embed, flow, gemm, norm, patch, reduce, rope,
+    attention, attention_gqa, attention_naive, check, elementwise, embed, flow, gather, gemm,
+    head_rope, norm, patch, reduce, rope,
 };
 
 /// One Rust parameter block and the WGSL struct it is bound as.
@@ -39,11 +40,14 @@ pub fn params_layouts() -> Vec<ParamsLayout> {
         entry(&shaders::ATTENTION_NAIVE, attention_naive::PARAMS_SIZE),
         entry(&shaders::NORM, norm::PARAMS_SIZE),
         entry(&shaders::ROPE, rope::PARAMS_SIZE),
+        entry(&shaders::HEAD_ROPE, head_rope::PARAMS_SIZE),
+        entry(&shaders::ATTENTION_GQA, attention_gqa::PARAMS_SIZE),
         entry(&shaders::EMBED, embed::PARAMS_SIZE),
         entry(&shaders::ELEMENTWISE, elementwise::PARAMS_SIZE),
         entry(&shaders::PATCH, patch::PARAMS_SIZE),
         entry(&shaders::FLOW, flow::PARAMS_SIZE),
         entry(&shaders::REDUCE, reduce::PARAMS_SIZE),
         entry(&shaders::CHECK, check::PARAMS_SIZE),
+        entry(&shaders::GATHER, gather::PARAMS_SIZE),
     ]
 }

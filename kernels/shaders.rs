@@ -69,12 +69,15 @@ shader!(
 );
 shader!(NORM, "norm", ["decode", "rows", "grid"]);
 shader!(ROPE, "rope", ["decode", "rows", "grid"]);
+shader!(HEAD_ROPE, "head_rope", ["decode", "rows", "grid"]);
+shader!(ATTENTION_GQA, "attention_gqa", ["rows"]);
 shader!(EMBED, "embed", ["grid"]);
 shader!(ELEMENTWISE, "elementwise", ["decode", "rows", "grid"]);
 shader!(PATCH, "patch", ["rows", "grid"]);
 shader!(FLOW, "flow", ["grid"]);
 shader!(REDUCE, "reduce", ["rows"]);
 shader!(CHECK, "check", []);
+shader!(GATHER, "gather", ["decode", "rows", "grid"]);
 
 /// Every shader the engine compiles; the validation test checks this list
 /// against the kernel files on disk and every prelude file against the
@@ -91,10 +94,13 @@ pub static ALL: &[&Shader] = &[
     &ATTENTION_COOP16,
     &NORM,
     &ROPE,
+    &HEAD_ROPE,
+    &ATTENTION_GQA,
     &EMBED,
     &ELEMENTWISE,
     &PATCH,
     &FLOW,
     &REDUCE,
     &CHECK,
+    &GATHER,
 ];

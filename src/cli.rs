@@ -51,10 +51,17 @@ pub enum Command {
         /// Storage dtype of every tensor: f32, f16 or bf16.
         #[arg(long, default_value = "f32")]
         dtype: String,
-        #[arg(long, value_name = "FILE")]
-        out: PathBuf,
-        /// Replace an existing regular file at --out (never a device, FIFO,
-        /// socket, directory or symbolic link, nor an input file).
+        /// The policy's weights file.
+        #[arg(long, value_name = "FILE", required_unless_present = "vl_out")]
+        out: Option<PathBuf>,
+        /// Also (or only) write a random Qwen3-VL checkpoint directory whose
+        /// width and layers fit the preset's VL stream (with a small
+        /// tokenizer), for `ewam vl` / `infer --vl`.
+        #[arg(long, value_name = "DIR")]
+        vl_out: Option<PathBuf>,
+        /// Replace existing regular files at --out (never a device, FIFO,
+        /// socket, directory or symbolic link, nor an input file) and the
+        /// checkpoint's files in --vl-out.
         #[arg(long)]
         force: bool,
     },
@@ -82,6 +89,10 @@ pub enum Command {
     },
     /// Run one policy call: inputs file in, outputs file out.
     Infer(InferArgs),
+    /// Run Qwen3-VL (SPEC section 11): image(s) and an instruction in; writes
+    /// `vl.hidden [1, L, N, D]`, `vl.image_mask [1, N]` and `vl.tokens [1, N]`,
+    /// the inputs a policy call reads (diff them against transformers).
+    Vl(VlArgs),
     /// Scan a weights file for NaN and infinite values, tensor by tensor;
     /// lists every such tensor (count, first index) and exits 1 when any.
     CheckWeights {
@@ -127,6 +138,40 @@ pub enum Command {
         /// Scan the weights for NaN/Inf at load (as `ewam check-weights`).
         #[arg(long)]
         check_weights: bool,
+        /// Also measure the preset's Qwen3-VL front end (its random checkpoint,
+        /// cached), reported apart from the policy (as `ewam bench-vl`).
+        #[arg(long, conflicts_with = "weights")]
+        vl: bool,
+    },
+    /// The Qwen3-VL front end alone: one call's time (min and median of
+    /// --reps after a warm-up), FLOPs, launches and memory, for a preset's
+    /// random checkpoint (cached like the demo's weights) or a checkpoint.
+    BenchVl {
+        /// tiny, small or paper (Qwen3-VL-2B), random weights.
+        #[arg(long, default_value = "small", conflicts_with = "vl")]
+        preset: String,
+        /// Benchmark this checkpoint directory instead of a preset.
+        #[arg(long, value_name = "DIR")]
+        vl: Option<PathBuf>,
+        /// Camera image height and width (the paper's canvas: 320 x 384).
+        #[arg(long, default_value_t = 320)]
+        height: usize,
+        #[arg(long, default_value_t = 384)]
+        width: usize,
+        #[arg(long, default_value_t = 3)]
+        reps: usize,
+        /// Weight dtype of the preset (default: bf16 for paper, f32 otherwise).
+        #[arg(long)]
+        dtype: Option<String>,
+        /// Where preset checkpoints are cached.
+        #[arg(long, value_name = "DIR")]
+        cache: Option<PathBuf>,
+        /// Write the figures as JSON.
+        #[arg(long, value_name = "FILE")]
+        json: Option<PathBuf>,
+        /// Replace an existing regular file at --json.
+        #[arg(long)]
+        force: bool,
     },
     /// Measure the fastest correct kernel of every GEMM shape a model's plan
     /// uses on this adapter (each candidate self-checked against the CPU
@@ -238,6 +283,10 @@ pub struct ProbeArgs {
 pub struct InferArgs {
     #[command(flatten)]
     pub call: CallFiles,
+    /// Compute the VL hidden states in the engine (Qwen3-VL), in the same
+    /// submission as the policy call; the inputs file then holds no `vl.*`.
+    #[command(flatten)]
+    pub front: VlFiles,
     /// Outputs file; written only when the call succeeds.
     #[arg(long, value_name = "FILE")]
     pub out: PathBuf,
@@ -273,6 +322,37 @@ pub struct InferArgs {
     /// went non-finite (also `EWAM_CHECK_ACTIVATIONS=1`; GPU only).
     #[arg(long)]
     pub check_activations: bool,
+}
+
+/// The front end of a call: a Qwen3-VL checkpoint, images and an instruction.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct VlFiles {
+    /// Qwen3-VL checkpoint directory (config.json, model.safetensors or
+    /// shards, tokenizer.json, preprocessor_config.json).
+    #[arg(long, value_name = "DIR")]
+    pub vl: Option<PathBuf>,
+    /// Camera image (PNG or JPEG), in prompt order; repeatable.
+    #[arg(long, value_name = "FILE")]
+    pub image: Vec<PathBuf>,
+    /// The instruction.
+    #[arg(long, value_name = "TEXT")]
+    pub prompt: Option<String>,
+}
+
+/// Arguments of `ewam vl`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct VlArgs {
+    #[command(flatten)]
+    pub front: VlFiles,
+    /// Outputs file (safetensors); written only when the call succeeds.
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    /// Replace an existing regular file at --out.
+    #[arg(long)]
+    pub force: bool,
+    /// Run the plain CPU reference instead of the GPU.
+    #[arg(long)]
+    pub cpu: bool,
 }
 
 /// Arguments of `ewam serve`.
@@ -551,8 +631,9 @@ pub fn run(cli: Cli) -> Result<()> {
             seed,
             dtype,
             out,
+            vl_out,
             force,
-        } => init_weights(&preset, seed, &dtype, &out, force),
+        } => init_weights(&preset, seed, &dtype, out.as_deref(), vl_out.as_deref(), force),
         Command::InitInputs {
             weights,
             batch,
@@ -585,6 +666,43 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Infer(args) => infer(&choice, &args),
+        Command::Vl(args) => crate::frontend::vl_command(&choice, &args),
+        Command::BenchVl {
+            preset,
+            vl,
+            height,
+            width,
+            reps,
+            dtype,
+            cache,
+            json,
+            force,
+        } => {
+            if let Some(j) = &json {
+                check_out("bench-vl", "--json", j, force, &[])?;
+            }
+            let dir = match vl {
+                Some(d) => d,
+                None => {
+                    let dtype = match dtype {
+                        Some(d) => Dtype::parse_weight(&d).map_err(|_| {
+                            Error::arg("bench-vl", "--dtype", format!("`{d}`: expected f32, f16 or bf16"))
+                        })?,
+                        None if preset == "paper" => Dtype::BF16,
+                        None => Dtype::F32,
+                    };
+                    crate::bench_vl::cached_checkpoint(&cache_dir(cache), &preset, 0, dtype)?
+                }
+            };
+            let ctx = open(&choice)?;
+            let b = crate::bench_vl::run(&ctx, &dir, [height, width], reps)?;
+            print!("{}", crate::bench_vl::render(&b));
+            if let Some(j) = &json {
+                let text = serde_json::to_string_pretty(&b).map_err(|e| Error::Internal(e.to_string()))?;
+                crate::stfile::write_atomic(j, text.as_bytes())?;
+            }
+            Ok(())
+        }
         Command::CheckWeights { weights } => check_weights(&weights),
         Command::Probe(args) => probe(&choice, &args),
         Command::Serve(args) => serve(&choice, &args),
@@ -627,6 +745,7 @@ pub fn run(cli: Cli) -> Result<()> {
             force,
             cache,
             check_weights,
+            vl,
         } => {
             if steps.contains(&0) || batch.contains(&0) {
                 return Err(Error::arg(
@@ -640,7 +759,7 @@ pub fn run(cli: Cli) -> Result<()> {
                     weights.iter().map(|w| ("--weights", w.as_path())).collect();
                 check_out("bench", "--json", j, force, &inputs)?;
             }
-            let path = preset_weights("bench", &preset, weights, dtype, cache)?;
+            let path = preset_weights("bench", &preset, weights, dtype, cache.clone())?;
             let file = WeightFile::open(&path)?;
             if check_weights {
                 crate::model::finite::check(&file)?;
@@ -669,6 +788,11 @@ pub fn run(cli: Cli) -> Result<()> {
             let mut report = crate::bench::run(&engine, &opts)?;
             report.weights_dtype = wdtype.name().to_string();
             print!("{}", crate::bench::render(&report));
+            if vl {
+                let dir = crate::bench_vl::cached_checkpoint(&cache_dir(cache), &preset, 0, wdtype)?;
+                let b = crate::bench_vl::run(&engine.ctx, &dir, [320, 384], reps)?;
+                print!("\n{}", crate::bench_vl::render(&b));
+            }
             if let Some(j) = json {
                 let text = serde_json::to_string_pretty(&report)
                     .map_err(|e| Error::Internal(e.to_string()))?;
@@ -702,7 +826,8 @@ fn init_weights(
     preset: &str,
     seed: u64,
     dtype: &str,
-    out: &std::path::Path,
+    out: Option<&std::path::Path>,
+    vl_out: Option<&std::path::Path>,
     force: bool,
 ) -> Result<()> {
     let cfg = Config::preset(preset).map_err(|_| {
@@ -722,13 +847,41 @@ fn init_weights(
             format!("`{dtype}`: expected f32, f16 or bf16"),
         )
     })?;
-    check_out("init-weights", "--out", out, force, &[])?;
-    let bytes = crate::model::init_weights(&cfg, seed, dtype, out, true)?;
-    eprintln!(
-        "wrote {} ({preset}, seed {seed}, {dtype}, {:.1} MiB of tensors)",
-        out.display(),
-        bytes as f64 / (1 << 20) as f64
-    );
+    if let Some(out) = out {
+        check_out("init-weights", "--out", out, force, &[])?;
+    }
+    let vl_cfg = crate::models::qwen3vl::config::Qwen3VlConfig::preset(preset)?;
+    if let Some(dir) = vl_out {
+        crate::frontend::check_vl_fits(&cfg, &vl_cfg, dir)?;
+        let names: Vec<String> = crate::models::qwen3vl::init::FILES
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        crate::outfile::check(&crate::outfile::Output {
+            command: "init-weights",
+            flag: "--vl-out",
+            target: crate::outfile::Target::Dir(dir, &names),
+            force,
+            inputs: &[],
+        })?;
+    }
+    let mib = |b: u64| b as f64 / (1 << 20) as f64;
+    if let Some(out) = out {
+        let bytes = crate::model::init_weights(&cfg, seed, dtype, out, true)?;
+        eprintln!(
+            "wrote {} ({preset}, seed {seed}, {dtype}, {:.1} MiB of tensors)",
+            out.display(),
+            mib(bytes)
+        );
+    }
+    if let Some(dir) = vl_out {
+        let bytes = crate::models::qwen3vl::init::write_checkpoint(&vl_cfg, seed, dtype, dir, true)?;
+        eprintln!(
+            "wrote {} (Qwen3-VL `{preset}`, seed {seed}, {dtype}, {:.1} MiB of tensors)",
+            dir.display(),
+            mib(bytes)
+        );
+    }
     Ok(())
 }
 
@@ -750,6 +903,14 @@ fn infer(choice: &AdapterChoice, args: &InferArgs) -> Result<()> {
     }
     let cfg = file.config().clone();
     let call = args.call_options(&cfg)?;
+    if args.front.vl.is_some() {
+        let o = crate::PlanOptions {
+            check_activations: args.check_activations,
+            ..Default::default()
+        };
+        return crate::frontend::infer_with_vl(choice, args, &file, &call, o);
+    }
+    crate::frontend::no_front_flags("infer", &args.front)?;
     let inputs = Inputs::read(&args.call.inputs, &cfg, args.call.seed)?;
     if call.rtc.is_some() && inputs.rtc.is_none() {
         return Err(Error::arg(

@@ -368,6 +368,15 @@ fn resolve_vl_hidden(
     Ok((b, n, vl_hidden))
 }
 
+/// The VL part of the inputs: from the file, or from the front end.
+struct VlPart {
+    batch: usize,
+    vl_tokens: usize,
+    vl_hidden: Vec<f32>,
+    vl_lengths: Vec<usize>,
+    vl_image_mask: Vec<u8>,
+}
+
 /// `vl.lengths` `[B]`, each in `1..=N` (all N when not given).
 fn resolve_vl_lengths(ck: &Checker, arrays: &Arrays, b: usize, n: usize) -> Result<Vec<usize>> {
     match arrays.get("vl.lengths") {
@@ -536,12 +545,70 @@ impl Inputs {
     pub fn from_arrays(cfg: &Config, arrays: &Arrays, seed: u64, file: &str) -> Result<Inputs> {
         let ck = Checker { file };
         ck.input_names(arrays)?;
+        let (b, n, vl_hidden) = resolve_vl_hidden(&ck, cfg, arrays)?;
+        let vl = VlPart {
+            vl_lengths: resolve_vl_lengths(&ck, arrays, b, n)?,
+            vl_image_mask: resolve_vl_image_mask(&ck, arrays, b, n)?,
+            batch: b,
+            vl_tokens: n,
+            vl_hidden,
+        };
+        Self::with_vl(&ck, cfg, arrays, seed, vl)
+    }
+
+    /// Like [`Inputs::from_arrays`] for a call whose VL hidden states come
+    /// from the engine's front end (Qwen3-VL): one image mask `[N]` per
+    /// sample, as the prompt made it; `arrays` must hold no `vl.*` array.
+    /// `vl_hidden` is left empty (the front end writes it on the device).
+    pub fn from_arrays_front(
+        cfg: &Config,
+        arrays: &Arrays,
+        seed: u64,
+        file: &str,
+        image_masks: &[Vec<u8>],
+    ) -> Result<Inputs> {
+        let ck = Checker { file };
+        ck.input_names(arrays)?;
+        if let Some(name) = arrays.keys().find(|k| k.starts_with("vl.")) {
+            return Err(ck.err(
+                name,
+                "given, but the VL hidden states come from the front end (--vl/--bundle): \
+                 leave vl.* out of the inputs"
+                    .to_string(),
+            ));
+        }
+        let n = image_masks.first().map_or(0, Vec::len);
+        if n == 0 || image_masks.iter().any(|m| m.len() != n) {
+            return Err(Error::arg(
+                "inputs",
+                "front end",
+                format!(
+                    "every sample needs the same VL token count >= 1, got {:?}",
+                    image_masks.iter().map(Vec::len).collect::<Vec<_>>()
+                ),
+            ));
+        }
+        let vl = VlPart {
+            batch: image_masks.len(),
+            vl_tokens: n,
+            vl_hidden: Vec::new(),
+            vl_lengths: vec![n; image_masks.len()],
+            vl_image_mask: image_masks.concat(),
+        };
+        Self::with_vl(&ck, cfg, arrays, seed, vl)
+    }
+
+    /// The non-VL inputs, resolved beside the VL part.
+    fn with_vl(ck: &Checker, cfg: &Config, arrays: &Arrays, seed: u64, vl: VlPart) -> Result<Inputs> {
         let v = &cfg.video;
         let a = &cfg.action;
-
-        let (b, n, vl_hidden) = resolve_vl_hidden(&ck, cfg, arrays)?;
-        let vl_lengths = resolve_vl_lengths(&ck, arrays, b, n)?;
-        let vl_image_mask = resolve_vl_image_mask(&ck, arrays, b, n)?;
+        let VlPart {
+            batch: b,
+            vl_tokens: n,
+            vl_hidden,
+            vl_lengths,
+            vl_image_mask,
+        } = vl;
 
         let (c, h, w) = (v.latent_channels, v.latent_height, v.latent_width);
         let cond_latent = ck
@@ -707,13 +774,16 @@ impl Inputs {
 
     /// Check that the arrays have the lengths model `cfg` implies (inputs
     /// resolved for one model and run on another are an error).
+    /// An empty `vl_hidden` is accepted: a front end writes it on the device
+    /// ([`Inputs::from_arrays_front`]).
     pub fn check(&self, cfg: &Config) -> Result<()> {
         let (b, n) = (self.batch, self.vl_tokens);
+        let hidden = b * cfg.vl.source_layers * n * cfg.vl.dim;
         let mut want = vec![
             (
                 "vl.hidden",
                 self.vl_hidden.len(),
-                b * cfg.vl.source_layers * n * cfg.vl.dim,
+                if self.vl_hidden.is_empty() { 0 } else { hidden },
             ),
             ("vl.lengths", self.vl_lengths.len(), b),
             ("vl.image_mask", self.vl_image_mask.len(), b * n),

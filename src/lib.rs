@@ -11,7 +11,10 @@
 //! - [`graph`]: the model-agnostic graph layer (symbolic buffers, typed
 //!   launches, liveness, resolution into dispatch lists);
 //! - [`models`]: the models on the graph layer: [`models::ewam`] (typed
-//!   weights, joint-attention layout, block, forward, plans, calls, [`Engine`]);
+//!   weights, joint-attention layout, block, forward, plans, calls, [`Engine`])
+//!   and [`models::qwen3vl`] (the VL front end, SPEC section 11);
+//! - [`frontend`]: the commands that run the front end (`ewam vl`,
+//!   `ewam infer --vl`);
 //! - [`analysis`], [`probe`], [`plot`]: attention-routing analysis, `ewam probe`
 //!   and its pictures;
 //! - [`serve`]: `ewam serve`, the openpi-compatible WebSocket policy server;
@@ -20,10 +23,12 @@
 
 pub mod analysis;
 pub mod bench;
+pub mod bench_vl;
 pub mod call;
 pub mod cli;
 pub mod context;
 pub mod flow;
+pub mod frontend;
 pub mod graph;
 pub mod io;
 pub mod model;

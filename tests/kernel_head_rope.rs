@@ -1,6 +1,6 @@
 //! Per-head q/k RMS norm + rotate-half RoPE on the adapter against the f64
-//! CPU reference: heads 1..16, head_dim 8, 16, 24 (an odd multiple of 8), 64
-//! and 128, odd row counts, norm only / rope only / both, f32/f16/bf16 norm
+//! CPU reference: heads 1..16, head_dim 8, 16, 24 (an odd multiple of 8), 64,
+//! 128 and 256 (the largest), odd row counts, norm only / rope only / both, f32/f16/bf16 norm
 //! weights, every thread layout, on the Q and K blocks of a fused qkv buffer
 //! (ld > width, a column offset, rows through dense and grouped maps with a
 //! first-row offset). The whole buffer is compared, so a write outside the
@@ -135,7 +135,7 @@ fn head_norm_rope_matches_cpu() {
         Some(THREAD_CHOICES[2]),
         Some(THREAD_CHOICES[3]),
     ];
-    for (i, &head_dim) in [8, 16, 24, 64, 128].iter().enumerate() {
+    for (i, &head_dim) in [8, 16, 24, 64, 128, 256].iter().enumerate() {
         for (j, &heads) in [1, 2, 3, 5, 8, 12, 16].iter().enumerate() {
             for (k, &mode) in [Mode::Norm, Mode::Rope, Mode::Both].iter().enumerate() {
                 let s = i + j + k;

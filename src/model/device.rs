@@ -37,7 +37,7 @@ const F16_MAX: f32 = 65504.0;
 /// `values` checked to fit f16 (the matrix units' operand type): a finite
 /// value beyond f16's range would become an infinity, so it is an error
 /// naming the tensor. Non-finite values pass as they are.
-fn to_f16_range(name: &str, values: Vec<f32>) -> Result<Vec<f32>> {
+pub(crate) fn to_f16_range(name: &str, values: Vec<f32>) -> Result<Vec<f32>> {
     if let Some((i, v)) = values
         .iter()
         .enumerate()
@@ -55,22 +55,24 @@ fn to_f16_range(name: &str, values: Vec<f32>) -> Result<Vec<f32>> {
     Ok(values)
 }
 
+/// A progress bar over `total` bytes on stderr (hidden unless `progress`).
+pub fn upload_bar(label: &str, total: u64, progress: bool) -> Result<ProgressBar> {
+    if !progress {
+        return Ok(ProgressBar::hidden());
+    }
+    let b = ProgressBar::new(total);
+    b.set_style(
+        ProgressStyle::with_template(&format!("{label} {{bar:40}} {{bytes}}/{{total_bytes}} {{eta}}"))
+            .map_err(|e| Error::Internal(e.to_string()))?,
+    );
+    Ok(b)
+}
+
 impl DeviceWeights {
     /// Upload every tensor of `file`; a progress bar on stderr when `progress`.
     pub fn upload(ctx: &Context, file: &WeightFile, progress: bool) -> Result<DeviceWeights> {
         let total = file.data_bytes();
-        let bar = if progress {
-            let b = ProgressBar::new(total);
-            b.set_style(
-                ProgressStyle::with_template(
-                    "uploading weights {bar:40} {bytes}/{total_bytes} {eta}",
-                )
-                .map_err(|e| Error::Internal(e.to_string()))?,
-            );
-            b
-        } else {
-            ProgressBar::hidden()
-        };
+        let bar = upload_bar("uploading weights", total, progress)?;
         let mut tensors = HashMap::new();
         let mut since_flush = 0u64;
         let mut bytes = 0u64;

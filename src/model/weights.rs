@@ -385,6 +385,26 @@ pub fn init_weights(
         ));
     }
     let specs = schema(config);
+    let mut meta = BTreeMap::new();
+    meta.insert(CONFIG_KEY.to_string(), config.to_json());
+    meta.insert(
+        "ewam.init".to_string(),
+        format!("{{\"seed\": {seed}, \"dtype\": \"{}\"}}", dtype.name()),
+    );
+    write_random(&specs, &meta, seed, dtype, out, progress)
+}
+
+/// Stream deterministic random tensors of `specs` (each from its own
+/// generator, [`tensor_seed`], scaled by its [`Init`]) into a safetensors
+/// file at `out` with `meta`; returns the tensor bytes.
+pub fn write_random(
+    specs: &[TensorSpec],
+    meta: &BTreeMap<String, String>,
+    seed: u64,
+    dtype: Dtype,
+    out: &Path,
+    progress: bool,
+) -> Result<u64> {
     let plan: Vec<Planned> = specs
         .iter()
         .map(|s| Planned {
@@ -393,12 +413,6 @@ pub fn init_weights(
             shape: s.shape.clone(),
         })
         .collect();
-    let mut meta = BTreeMap::new();
-    meta.insert(CONFIG_KEY.to_string(), config.to_json());
-    meta.insert(
-        "ewam.init".to_string(),
-        format!("{{\"seed\": {seed}, \"dtype\": \"{}\"}}", dtype.name()),
-    );
     let total: u64 = specs
         .iter()
         .map(|s| (s.numel() * dtype.size()) as u64)
@@ -416,9 +430,9 @@ pub fn init_weights(
         indicatif::ProgressBar::hidden()
     };
 
-    let mut w = StWriter::create(out, &meta, &plan)?;
+    let mut w = StWriter::create(out, meta, &plan)?;
     const CHUNK: usize = 1 << 20;
-    for s in &specs {
+    for s in specs {
         bar.set_message(s.name.clone());
         let n = s.numel();
         // One generator per tensor, consumed chunk by chunk.

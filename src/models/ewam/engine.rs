@@ -97,6 +97,21 @@ impl Engine {
         Ok((out, timing))
     }
 
+    /// One policy call whose VL hidden states come from a front end recorded
+    /// first in the same submission (`inputs.vl_hidden` is then empty).
+    pub fn run_front(
+        &self,
+        inputs: &Inputs,
+        call: &CallOptions,
+        options: PlanOptions,
+        front: &super::Front<'_>,
+    ) -> Result<(Outputs, CallTiming)> {
+        inputs.check(self.config())?;
+        let plan = self.plan(self.shape_for(inputs, call), options.with_env())?;
+        let mut plan = plan.lock().map_err(poisoned)?;
+        plan.run_with_front(&self.ctx, inputs, call, front)
+    }
+
     /// One policy call whose non-finite samples do not fail the call: each
     /// sample's check is `Ok` or an [`crate::Error::NonFinite`] naming its
     /// outputs (the server answers the finite samples of a batch). Options

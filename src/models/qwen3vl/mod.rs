@@ -2,7 +2,11 @@
 //! stream's hidden states out.
 
 pub mod config;
+pub mod engine;
+pub mod forward;
 pub mod image;
+pub mod init;
+pub mod positions;
 pub mod prompt;
 pub mod reference;
 pub mod weights;

@@ -36,7 +36,7 @@ impl Plan {
         for (bi, h) in front.hidden.iter().enumerate() {
             if h.shape != want || h.dtype != ewam_kernels::Dtype::F32 {
                 return Err(Error::shape(
-                    &format!("front end, sample {bi}"),
+                    format!("front end, sample {bi}"),
                     "vl.hidden",
                     format!("{want:?} f32 (source_layers, VL tokens, vl.dim)"),
                     &h.shape,

@@ -24,6 +24,13 @@ impl Plan {
         vl_hidden: bool,
     ) -> Result<()> {
         if vl_hidden {
+            if inp.vl_hidden.is_empty() {
+                return Err(Error::arg(
+                    "plan",
+                    "vl.hidden",
+                    "the inputs hold no VL hidden states and no front end computes them",
+                ));
+            }
             self.upload_vl_hidden(ctx, inp)?;
         }
         self.upload_inputs(ctx, inp, call)?;

@@ -1,0 +1,230 @@
+//! The commands that run the front end (SPEC section 11): `ewam vl` (images
+//! and an instruction to the VL hidden states) and `ewam infer --vl` (the
+//! same, then the policy call, in one submission).
+
+use std::path::Path;
+
+use ewam_kernels::{Error, Result};
+
+use crate::call::CallOptions;
+use crate::cli::{open, InferArgs, VlArgs, VlFiles};
+use crate::context::AdapterChoice;
+use crate::io::{read_arrays, write_arrays, Array, Arrays};
+use crate::model::config::Config;
+use crate::model::weights::WeightFile;
+use crate::models::ewam::{Engine, Front};
+use crate::models::qwen3vl::config::Qwen3VlConfig;
+use crate::models::qwen3vl::engine::{VlEngine, VlOutput};
+use crate::models::qwen3vl::image::Rgb8;
+use crate::PlanOptions;
+
+/// `--image`/`--prompt` without `--vl` would be silently ignored: an error.
+pub fn no_front_flags(command: &str, f: &VlFiles) -> Result<()> {
+    if f.vl.is_none() && (!f.image.is_empty() || f.prompt.is_some()) {
+        return Err(Error::arg(
+            command,
+            "--image/--prompt",
+            "given without --vl (the Qwen3-VL checkpoint that reads them)",
+        ));
+    }
+    Ok(())
+}
+
+/// The checkpoint, the decoded images and the instruction of `f`.
+fn front_parts<'a>(command: &str, f: &'a VlFiles) -> Result<(&'a Path, Vec<Rgb8>, &'a str)> {
+    let dir = f.vl.as_deref().ok_or_else(|| {
+        Error::arg(
+            command,
+            "--vl",
+            "required: the Qwen3-VL checkpoint directory",
+        )
+    })?;
+    let prompt = f
+        .prompt
+        .as_deref()
+        .ok_or_else(|| Error::arg(command, "--prompt", "required: the instruction"))?;
+    let images = f
+        .image
+        .iter()
+        .map(|p| Rgb8::from_file(p))
+        .collect::<Result<Vec<_>>>()?;
+    Ok((dir, images, prompt))
+}
+
+/// SPEC section 11's arrays of one call: `vl.hidden [1, L, N, D]`,
+/// `vl.image_mask [1, N]`, `vl.tokens [1, N]`.
+pub fn vl_arrays(cfg: &Qwen3VlConfig, out: &VlOutput) -> Arrays {
+    let (l, n, d) = (
+        cfg.text.num_hidden_layers,
+        out.tokens.len(),
+        cfg.text.hidden_size,
+    );
+    let mut a = Arrays::new();
+    a.insert(
+        "vl.hidden".into(),
+        Array::f32(&[1, l, n, d], out.hidden.clone()),
+    );
+    a.insert(
+        "vl.image_mask".into(),
+        Array::u8(&[1, n], out.image_mask.clone()),
+    );
+    a.insert(
+        "vl.tokens".into(),
+        Array::i32(&[1, n], out.tokens.iter().map(|&t| t as i32).collect()),
+    );
+    a
+}
+
+fn check_out(command: &str, out: &Path, force: bool, inputs: &[(&str, &Path)]) -> Result<()> {
+    crate::outfile::check(&crate::outfile::Output {
+        command,
+        flag: "--out",
+        target: crate::outfile::Target::File(out),
+        force,
+        inputs,
+    })
+}
+
+fn image_inputs(f: &VlFiles) -> Vec<(&'static str, &Path)> {
+    f.image.iter().map(|p| ("--image", p.as_path())).collect()
+}
+
+/// `ewam vl`.
+pub fn vl_command(choice: &AdapterChoice, args: &VlArgs) -> Result<()> {
+    check_out("vl", &args.out, args.force, &image_inputs(&args.front))?;
+    let (dir, images, prompt) = front_parts("vl", &args.front)?;
+    let start = std::time::Instant::now();
+    let (cfg, out) = if args.cpu {
+        run_cpu(dir, &images, prompt)?
+    } else {
+        let ctx = open(choice)?;
+        let engine = VlEngine::open(&ctx, dir, true)?;
+        let req = engine.prepare(&images, prompt)?;
+        (engine.cfg.clone(), engine.run(&ctx, &req)?)
+    };
+    write_arrays(&args.out, &vl_arrays(&cfg, &out), &Default::default())?;
+    eprintln!(
+        "wrote {} ({} tokens, {} image tokens, {} layers, {} in {:.2} s)",
+        args.out.display(),
+        out.tokens.len(),
+        out.image_mask.iter().filter(|&&m| m == 1).count(),
+        cfg.text.num_hidden_layers,
+        if args.cpu { "CPU reference" } else { "GPU" },
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// The CPU reference on a checkpoint directory: same preprocessing and
+/// prompt as the GPU path.
+pub fn run_cpu(dir: &Path, images: &[Rgb8], prompt: &str) -> Result<(Qwen3VlConfig, VlOutput)> {
+    use crate::models::qwen3vl::{image, prompt::Tokenizer, reference, weights};
+    let cfg = Qwen3VlConfig::load(&dir.join("config.json"))?;
+    let icfg = image::ImageProcessorConfig::from_file(dir.join("preprocessor_config.json"))?;
+    let tok = Tokenizer::from_file(dir.join("tokenizer.json"))?;
+    let ck = weights::Checkpoint::open_with(dir, cfg.clone())?;
+    let w = weights::load_host(&ck)?;
+    let (pixels, grids) = image::preprocess_all(images, &icfg)?;
+    let counts: Vec<usize> = grids
+        .iter()
+        .map(|&g| image::merged_tokens(g, cfg.vision.spatial_merge_size))
+        .collect();
+    let p = tok.prompt(prompt, &counts)?;
+    let out = reference::forward(&w, &cfg, &p.ids, &pixels, &grids)?;
+    let vl = VlOutput {
+        hidden: out.hidden.concat(),
+        tokens: p.ids.clone(),
+        image_mask: p.image_mask.iter().map(|&m| u8::from(m)).collect(),
+    };
+    Ok((cfg, vl))
+}
+
+/// A bundle's parts must agree: the VL width and layer count against the
+/// policy's `vl.dim` and `vl.source_layers`.
+pub fn check_vl_fits(policy: &Config, vl: &Qwen3VlConfig, vl_dir: &Path) -> Result<()> {
+    let t = &vl.text;
+    for (what, got, want) in [
+        ("text hidden_size", t.hidden_size, ("vl.dim", policy.vl.dim)),
+        (
+            "text num_hidden_layers",
+            t.num_hidden_layers,
+            ("vl.source_layers", policy.vl.source_layers),
+        ),
+    ] {
+        if got != want.1 {
+            return Err(Error::arg(
+                "front end",
+                "--vl",
+                format!(
+                    "{}: Qwen3-VL {what} = {got}, but the policy's {} = {}",
+                    vl_dir.display(),
+                    want.0,
+                    want.1
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// `ewam infer --vl DIR --image FILE --prompt TEXT`: Qwen3-VL and the policy
+/// call in one submission; the hidden states stay on the device.
+pub fn infer_with_vl(
+    choice: &AdapterChoice,
+    args: &InferArgs,
+    file: &WeightFile,
+    call: &CallOptions,
+    options: PlanOptions,
+) -> Result<()> {
+    let mut inputs_named: Vec<(&str, &Path)> = vec![
+        ("--weights", args.call.weights.as_path()),
+        ("--inputs", args.call.inputs.as_path()),
+    ];
+    inputs_named.extend(image_inputs(&args.front));
+    check_out("infer", &args.out, args.force, &inputs_named)?;
+    if args.cpu {
+        return Err(Error::arg(
+            "infer",
+            "--cpu",
+            "not with --vl: run `ewam vl --cpu` and then `ewam infer --cpu`",
+        ));
+    }
+    let (dir, images, prompt) = front_parts("infer", &args.front)?;
+    let cfg = file.config().clone();
+    let start = std::time::Instant::now();
+    let engine = Engine::new(open(choice)?, file, true)?;
+    let vl = VlEngine::open(&engine.ctx, dir, true)?;
+    check_vl_fits(&cfg, &vl.cfg, dir)?;
+    let req = vl.prepare(&images, prompt)?;
+    let mask: Vec<u8> = req.prompt.image_mask.iter().map(|&m| u8::from(m)).collect();
+    let arrays = read_arrays(&args.call.inputs)?;
+    let label = args.call.inputs.display().to_string();
+    let inputs =
+        crate::io::Inputs::from_arrays_front(&cfg, &arrays, args.call.seed, &label, &[mask])?;
+    if call.rtc.is_some() && inputs.rtc.is_none() {
+        return Err(Error::arg(
+            "infer",
+            "--rtc",
+            format!("{label} has no `rtc.prefix`/`rtc.delay`"),
+        ));
+    }
+    let plan = vl.plan(&engine.ctx, &req.shape)?;
+    let plan = plan
+        .lock()
+        .map_err(|_| Error::Internal("VL plan lock poisoned".into()))?;
+    plan.upload(&engine.ctx, &vl.cfg, &req)?;
+    let front = Front {
+        dispatches: plan.dispatches().iter().collect(),
+        hidden: vec![plan.hidden()?],
+    };
+    let (outputs, _) = engine.run_front(&inputs, call, options, &front)?;
+    outputs.write(&args.out, &cfg)?;
+    eprintln!(
+        "wrote {} (Qwen3-VL {} tokens + policy, {} steps, GPU, one submission, {:.2} s)",
+        args.out.display(),
+        req.prompt.ids.len(),
+        outputs.steps,
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}

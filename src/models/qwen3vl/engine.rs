@@ -1,0 +1,339 @@
+//! Qwen3-VL on the device: the checkpoint's weights uploaded once, one
+//! resolved recording ([`VlPlan`]) per [`VlShape`], and the per-call
+//! tables written on the host before each call.
+//!
+//! ```text
+//! images + instruction ──prepare──> VlRequest { prompt ids, pixel values, grids }
+//!                                    │ plan(shape).upload(tables)
+//!                                    v
+//!                     VlPlan dispatches ──> hidden [L, N, D] (device)
+//!                       run: submit + download       front: recorded before a policy call
+//! ```
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+
+use ewam_kernels::{Dispatch, Dtype, Error, Gpu, Precision, Result, Tensor};
+
+use super::config::Qwen3VlConfig;
+use super::forward::{record, VlBufs, VlShape};
+use super::image::{preprocess, ImageProcessorConfig, Rgb8};
+use super::positions;
+use super::prompt::{Prompt, Tokenizer};
+use super::weights::{self, Checkpoint};
+use crate::context::Context;
+use crate::graph::{resolve, Graph, Layout, Memory, Resolved, Val};
+use crate::model::device::{to_f16_range, upload_bar, FLUSH_BYTES};
+use crate::tensor::decode;
+
+/// Plans kept per engine (distinct prompt lengths and image grids); the
+/// oldest is dropped beyond this.
+pub const MAX_PLANS: usize = 8;
+
+/// One call's host-side inputs.
+#[derive(Debug, Clone)]
+pub struct VlRequest {
+    pub prompt: Prompt,
+    /// `[Np, 3 * T * P * P]` over all images, in prompt order.
+    pub pixel_values: Vec<f32>,
+    pub shape: VlShape,
+}
+
+/// A call's result, read back.
+#[derive(Debug, Clone)]
+pub struct VlOutput {
+    /// `[L, N, D]`.
+    pub hidden: Vec<f32>,
+    pub tokens: Vec<u32>,
+    pub image_mask: Vec<u8>,
+}
+
+/// A resolved recording for one shape.
+pub struct VlPlan {
+    pub shape: VlShape,
+    bufs: VlBufs,
+    resolved: Resolved,
+}
+
+/// The model on one device.
+pub struct VlEngine {
+    pub cfg: Qwen3VlConfig,
+    pub image: ImageProcessorConfig,
+    pub tokenizer: Tokenizer,
+    /// Device tensors by checkpoint name.
+    tensors: HashMap<String, Tensor>,
+    /// Device bytes of the weights.
+    pub weight_bytes: u64,
+    plans: Mutex<Vec<(VlShape, Arc<Mutex<VlPlan>>)>>,
+}
+
+impl std::fmt::Debug for VlEngine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VlEngine")
+            .field("layers", &self.cfg.text.num_hidden_layers)
+            .field("hidden", &self.cfg.text.hidden_size)
+            .field("weight_bytes", &self.weight_bytes)
+            .finish()
+    }
+}
+
+impl VlEngine {
+    /// Load a checkpoint directory (SPEC section 11's `vl/`) and upload its
+    /// weights to `ctx`'s device.
+    pub fn open(ctx: &Context, dir: &Path, progress: bool) -> Result<VlEngine> {
+        let cfg = Qwen3VlConfig::load(&dir.join("config.json"))?;
+        let image = ImageProcessorConfig::from_file(dir.join("preprocessor_config.json"))?;
+        let tokenizer = Tokenizer::from_file(dir.join("tokenizer.json"))?;
+        let ckpt = Checkpoint::open_with(dir, cfg.clone())?;
+        weights::check_schema(&cfg, &ckpt)?;
+        let (tensors, weight_bytes) = upload(ctx, &ckpt, progress)?;
+        Ok(VlEngine {
+            cfg,
+            image,
+            tokenizer,
+            tensors,
+            weight_bytes,
+            plans: Mutex::new(Vec::new()),
+        })
+    }
+
+    /// Tokenise the prompt and preprocess the images.
+    pub fn prepare(&self, images: &[Rgb8], instruction: &str) -> Result<VlRequest> {
+        let mut pixel_values = Vec::new();
+        let mut grids = Vec::new();
+        let mut image_tokens = Vec::new();
+        for img in images {
+            let p = preprocess(img, &self.image)?;
+            let [t, h, w] = p.grid_thw;
+            image_tokens.push(t * h * w / self.cfg.vision.merge_unit());
+            grids.push(p.grid_thw);
+            pixel_values.extend_from_slice(&p.pixel_values);
+        }
+        let prompt = self.tokenizer.prompt(instruction, &image_tokens)?;
+        let vocab = self.cfg.text.vocab_size;
+        if let Some(&id) = prompt.ids.iter().find(|&&id| id as usize >= vocab) {
+            return Err(Error::arg(
+                "vl prompt",
+                "token ids",
+                format!("token id {id} is outside the model's {vocab} embedding rows"),
+            ));
+        }
+        let shape = VlShape {
+            tokens: prompt.ids.len(),
+            grids,
+        };
+        Ok(VlRequest {
+            prompt,
+            pixel_values,
+            shape,
+        })
+    }
+
+    /// The plan of `shape`, built on first use.
+    pub fn plan(&self, ctx: &Context, shape: &VlShape) -> Result<Arc<Mutex<VlPlan>>> {
+        let mut plans = self
+            .plans
+            .lock()
+            .map_err(|_| Error::Internal("VL plan cache lock poisoned".into()))?;
+        if let Some((_, p)) = plans.iter().find(|(s, _)| s == shape) {
+            return Ok(p.clone());
+        }
+        let plan = Arc::new(Mutex::new(self.build_plan(ctx, shape)?));
+        if plans.len() >= MAX_PLANS {
+            plans.remove(0);
+        }
+        plans.push((shape.clone(), plan.clone()));
+        Ok(plan)
+    }
+
+    /// Record and resolve the forward for `shape`.
+    pub fn build_plan(&self, ctx: &Context, shape: &VlShape) -> Result<VlPlan> {
+        let mut g = Graph::new();
+        let tensors = &self.tensors;
+        // The patch embedding's Conv3d weight `[hidden, C, T, P, P]` is the
+        // GEMM weight `[hidden, C*T*P*P]`.
+        let mut get = |name: &str, shape: &[usize]| -> Result<Val> {
+            let t = tensors.get(name).ok_or_else(|| Error::Tensor {
+                file: "Qwen3-VL device weights".into(),
+                name: name.into(),
+                message: "not uploaded".into(),
+            })?;
+            let v = g.external(t);
+            match shape {
+                [out, rest @ ..] if rest.len() > 1 => v.reshape(&[*out, rest.iter().product()]),
+                _ => Ok(v),
+            }
+        };
+        let w = weights::build(&self.cfg, &mut get)?;
+        let bufs = record(&mut g, &self.cfg, &w, shape)?;
+        let layout = Layout {
+            lists: vec![("vl", vec!["main"])],
+        };
+        let resolved = resolve(ctx, &g, &layout, "qwen3-vl")?;
+        Ok(VlPlan {
+            shape: shape.clone(),
+            bufs,
+            resolved,
+        })
+    }
+
+    /// Run one call on its own submission and read the hidden states back.
+    pub fn run(&self, ctx: &Context, req: &VlRequest) -> Result<VlOutput> {
+        let plan = self.plan(ctx, &req.shape)?;
+        let plan = plan
+            .lock()
+            .map_err(|_| Error::Internal("VL plan lock poisoned".into()))?;
+        plan.upload(ctx, &self.cfg, req)?;
+        ctx.run("qwen3-vl", plan.dispatches())?;
+        Ok(VlOutput {
+            hidden: ctx.download(&plan.hidden()?)?,
+            tokens: req.prompt.ids.clone(),
+            image_mask: req.prompt.image_mask.iter().map(|&m| u8::from(m)).collect(),
+        })
+    }
+}
+
+/// Upload every tensor the model reads (checkpoint names; `lm_head` and
+/// other ignored tensors are skipped), in its stored dtype, or as f16 when
+/// the context computes in f16 (a value outside f16's range is an error
+/// naming the tensor, as for the policy's weights).
+fn upload(
+    ctx: &Context,
+    ck: &Checkpoint,
+    progress: bool,
+) -> Result<(HashMap<String, Tensor>, u64)> {
+    let wanted: std::collections::HashSet<String> = weights::schema(ck.config())
+        .into_iter()
+        .map(|(n, _)| n)
+        .collect();
+    let infos: Vec<_> = ck
+        .tensors()
+        .iter()
+        .filter(|t| wanted.contains(&t.name))
+        .collect();
+    let total: u64 = infos.iter().map(|t| t.end - t.start).sum();
+    let bar = upload_bar("uploading Qwen3-VL weights", total, progress)?;
+    let as_f16 = ctx.precision() == Precision::F16;
+    let (mut out, mut bytes, mut since_flush) = (HashMap::new(), 0u64, 0u64);
+    for info in infos {
+        let data = ck.read_bytes(&info.name)?;
+        let t = if as_f16 && info.dtype != Dtype::F16 {
+            let values = to_f16_range(&info.name, decode(&data, info.dtype, info.numel()))?;
+            ctx.upload(&info.name, &info.shape, Dtype::F16, &values)?
+        } else {
+            ctx.upload_bytes(&info.name, &info.shape, info.dtype, &data)?
+        };
+        since_flush += data.len() as u64;
+        bytes += t.byte_size();
+        bar.inc(data.len() as u64);
+        if since_flush >= FLUSH_BYTES {
+            ctx.flush("upload Qwen3-VL weights")?;
+            since_flush = 0;
+        }
+        out.insert(info.name.clone(), t);
+    }
+    ctx.flush("upload Qwen3-VL weights")?;
+    bar.finish_and_clear();
+    Ok((out, bytes))
+}
+
+impl VlPlan {
+    /// Write the call's inputs and tables.
+    pub fn upload(&self, ctx: &Context, cfg: &Qwen3VlConfig, req: &VlRequest) -> Result<()> {
+        if req.shape != self.shape {
+            return Err(Error::Internal("VL request for another plan".into()));
+        }
+        let env = &self.resolved.env;
+        let b = &self.bufs;
+        let f32s = |v: &[f32]| bytemuck::cast_slice::<f32, u8>(v).to_vec();
+        let u32s = |v: &[u32]| bytemuck::cast_slice::<u32, u8>(v).to_vec();
+        let grids = &req.shape.grids;
+        let np = req.shape.patches();
+        if req.pixel_values.len() != np * cfg.vision.patch_dim() {
+            return Err(Error::shape(
+                "vl request",
+                "pixel_values",
+                format!("[{np}, {}]", cfg.vision.patch_dim()),
+                &[req.pixel_values.len()],
+            ));
+        }
+        ctx.write_bytes(&env.t(&b.pixels)?, &f32s(&req.pixel_values))?;
+        let v = &cfg.vision;
+        let taps = positions::pos_embed_taps(grids, v.grid_side(), v.spatial_merge_size);
+        let idx: Vec<u32> = taps.iter().flat_map(|t| t.index).collect();
+        let w: Vec<f32> = taps.iter().flat_map(|t| t.weight).collect();
+        ctx.write_bytes(&env.t(&b.pos_idx)?, &u32s(&idx))?;
+        ctx.write_bytes(&env.t(&b.pos_w)?, &f32s(&w))?;
+        let rc = positions::patch_positions(grids, v.spatial_merge_size);
+        let vrope = positions::cos_sin(&positions::vision_rope_angles(
+            &rc,
+            v.head_dim(),
+            v.rope_theta,
+        ));
+        ctx.write_bytes(&env.t(&b.vision_rope)?, &f32s(&vrope))?;
+        let segments = positions::vision_segments(grids);
+        ctx.write_bytes(&env.t(&b.vision_ranges)?, &u32s(&segment_ranges(&segments)))?;
+        let ids = &req.prompt.ids;
+        ctx.write_bytes(&env.t(&b.ids)?, &u32s(ids))?;
+        let pos = positions::rope_index(ids, grids, cfg)?;
+        let t = &cfg.text;
+        let trope = positions::cos_sin(&positions::mrope_angles(
+            &pos,
+            t.head_dim,
+            t.rope_theta,
+            t.mrope_section,
+        ));
+        ctx.write_bytes(&env.t(&b.text_rope)?, &f32s(&trope))?;
+        ctx.write_bytes(&env.t(&b.text_ranges)?, &u32s(&causal_ranges(ids.len())))?;
+        let rows: Vec<u32> = (0..ids.len() as u32)
+            .filter(|&r| req.prompt.image_mask[r as usize])
+            .collect();
+        let ni = np / cfg.vision.merge_unit();
+        if rows.len() != ni {
+            return Err(Error::arg(
+                "vl request",
+                "prompt",
+                format!(
+                    "{} <|image_pad|> tokens for {ni} merged image tokens",
+                    rows.len()
+                ),
+            ));
+        }
+        if !rows.is_empty() {
+            ctx.write_bytes(&env.t(&b.image_rows)?, &u32s(&rows))?;
+        }
+        Ok(())
+    }
+
+    /// Every launch, in order.
+    pub fn dispatches(&self) -> &[Dispatch] {
+        &self.resolved.lists[0]
+    }
+
+    /// The hidden states `[L, N, D]` the dispatches write.
+    pub fn hidden(&self) -> Result<Tensor> {
+        self.resolved.env.t(&self.bufs.hidden)
+    }
+
+    /// Device bytes by class.
+    pub fn memory(&self) -> Memory {
+        self.resolved.memory
+    }
+}
+
+/// `(lo, hi)` key range of every vision row: its own segment (image frame).
+pub fn segment_ranges(segments: &[std::ops::Range<usize>]) -> Vec<u32> {
+    let mut out = Vec::new();
+    for s in segments {
+        for _ in s.clone() {
+            out.extend([s.start as u32, s.end as u32]);
+        }
+    }
+    out
+}
+
+/// `(0, r + 1)` for every row `r`: causal attention.
+pub fn causal_ranges(n: usize) -> Vec<u32> {
+    (0..n as u32).flat_map(|r| [0, r + 1]).collect()
+}

@@ -1,0 +1,338 @@
+//! The front-end commands end to end on a random `tiny` bundle from
+//! `ewam init-weights --vl-out`: `ewam infer --vl` (Qwen3-VL and the policy
+//! in one submission) gives the actions of `ewam vl` followed by
+//! `ewam infer` on those hidden states (to 1e-6); `ewam vl --cpu` agrees
+//! with the GPU (rel-L2 1e-4); flag and bundle mistakes are named errors.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use ewam::io::{read_arrays, write_arrays, Arrays};
+
+fn ewam(args: &[&str]) -> (bool, String) {
+    let out = common::command(env!("CARGO_BIN_EXE_ewam"))
+        .args(args)
+        .output()
+        .expect("run ewam");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (out.status.success(), text)
+}
+
+fn ok(args: &[&str]) -> String {
+    let (success, text) = ewam(args);
+    assert!(success, "ewam {args:?} failed:\n{text}");
+    text
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+/// A smooth synthetic RGB picture, `h x w`, as PNG.
+fn write_png(path: &Path, w: u32, h: u32) {
+    let mut data = Vec::with_capacity((w * h * 3) as usize);
+    for y in 0..h {
+        for x in 0..w {
+            data.push((x * 255 / w.max(1)) as u8);
+            data.push((y * 255 / h.max(1)) as u8);
+            data.push(((x + y) * 97 % 256) as u8);
+        }
+    }
+    let f = std::fs::File::create(path).unwrap();
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(f), w, h);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.write_header().unwrap().write_image_data(&data).unwrap();
+}
+
+struct Bundle {
+    dir: PathBuf,
+    weights: PathBuf,
+    vl: PathBuf,
+    image: PathBuf,
+    /// Inputs without `vl.*`.
+    inputs: PathBuf,
+}
+
+fn bundle(test: &str) -> Bundle {
+    let dir = common::files::scratch(test);
+    let (weights, vl) = (dir.join("policy.safetensors"), dir.join("vl"));
+    ok(&[
+        "init-weights",
+        "--preset",
+        "tiny",
+        "--seed",
+        "3",
+        "--out",
+        p(&weights),
+        "--vl-out",
+        p(&vl),
+    ]);
+    let full = dir.join("full.safetensors");
+    ok(&[
+        "init-inputs",
+        "--weights",
+        p(&weights),
+        "--out",
+        p(&full),
+        "--vl-tokens",
+        "8",
+    ]);
+    let mut arrays = read_arrays(&full).unwrap();
+    arrays.retain(|k, _| !k.starts_with("vl."));
+    let inputs = dir.join("inputs.safetensors");
+    write_arrays(&inputs, &arrays, &Default::default()).unwrap();
+    let image = dir.join("camera.png");
+    write_png(&image, 96, 64);
+    Bundle {
+        dir,
+        weights,
+        vl,
+        image,
+        inputs,
+    }
+}
+
+const PROMPT: &str = "pick up the red block";
+
+fn f32s(a: &Arrays, name: &str) -> Vec<f32> {
+    a[name]
+        .as_f32()
+        .unwrap_or_else(|| panic!("{name} is not f32"))
+        .to_vec()
+}
+
+fn max_abs(a: &[f32], b: &[f32]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs() as f64)
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn infer_with_vl_equals_vl_then_infer() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let b = bundle("infer_with_vl");
+    let vl_out = b.dir.join("vl.safetensors");
+    ok(&[
+        "vl",
+        "--vl",
+        p(&b.vl),
+        "--image",
+        p(&b.image),
+        "--prompt",
+        PROMPT,
+        "--out",
+        p(&vl_out),
+    ]);
+    // The inputs plus vl.hidden and vl.image_mask from `ewam vl`.
+    let vl = read_arrays(&vl_out).unwrap();
+    let mut with_vl = read_arrays(&b.inputs).unwrap();
+    for k in ["vl.hidden", "vl.image_mask"] {
+        with_vl.insert(k.into(), vl[k].clone());
+    }
+    let inputs2 = b.dir.join("inputs-with-vl.safetensors");
+    write_arrays(&inputs2, &with_vl, &Default::default()).unwrap();
+    let (o1, o2) = (b.dir.join("o1.safetensors"), b.dir.join("o2.safetensors"));
+    ok(&[
+        "infer",
+        "--weights",
+        p(&b.weights),
+        "--inputs",
+        p(&inputs2),
+        "--out",
+        p(&o1),
+    ]);
+    ok(&[
+        "infer",
+        "--weights",
+        p(&b.weights),
+        "--inputs",
+        p(&b.inputs),
+        "--vl",
+        p(&b.vl),
+        "--image",
+        p(&b.image),
+        "--prompt",
+        PROMPT,
+        "--out",
+        p(&o2),
+    ]);
+    let (a1, a2) = (read_arrays(&o1).unwrap(), read_arrays(&o2).unwrap());
+    for name in ["action", "video.future_latent"] {
+        let e = max_abs(&f32s(&a1, name), &f32s(&a2, name));
+        eprintln!("{name}: max |infer --vl - (vl + infer)| = {e:.3e}");
+        assert!(e <= 1e-6, "{name}: {e:e} > 1e-6");
+    }
+}
+
+#[test]
+fn vl_gpu_matches_cpu_reference() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let b = bundle("vl_gpu_cpu");
+    let (g, c) = (b.dir.join("gpu.safetensors"), b.dir.join("cpu.safetensors"));
+    let base = [
+        "vl",
+        "--vl",
+        p(&b.vl),
+        "--image",
+        p(&b.image),
+        "--prompt",
+        PROMPT,
+    ];
+    ok(&[&base[..], &["--out", p(&g)]].concat());
+    ok(&[&base[..], &["--out", p(&c), "--cpu"]].concat());
+    let (ag, ac) = (read_arrays(&g).unwrap(), read_arrays(&c).unwrap());
+    assert_eq!(ag["vl.tokens"].data, ac["vl.tokens"].data, "token ids");
+    assert_eq!(
+        ag["vl.image_mask"].data, ac["vl.image_mask"].data,
+        "image mask"
+    );
+    let (hg, hc) = (f32s(&ag, "vl.hidden"), f32s(&ac, "vl.hidden"));
+    let num: f64 = hg
+        .iter()
+        .zip(&hc)
+        .map(|(x, y)| ((x - y) as f64).powi(2))
+        .sum();
+    let den: f64 = hc.iter().map(|y| (*y as f64).powi(2)).sum();
+    let rel = (num / den).sqrt();
+    eprintln!("vl.hidden GPU vs CPU reference: rel-L2 {rel:.3e}");
+    assert!(rel <= 1e-4, "rel-L2 {rel:e}");
+}
+
+#[test]
+fn front_end_mistakes_are_named() {
+    let b = bundle("front_mistakes");
+    let out = b.dir.join("o.safetensors");
+    // --image without --vl.
+    let (success, text) = ewam(&[
+        "infer",
+        "--weights",
+        p(&b.weights),
+        "--inputs",
+        p(&b.inputs),
+        "--image",
+        p(&b.image),
+        "--out",
+        p(&out),
+    ]);
+    assert!(!success && text.contains("--vl"), "{text}");
+    // vl.* in the inputs together with --vl.
+    let full = b.dir.join("full.safetensors");
+    let (success, text) = ewam(&[
+        "infer",
+        "--weights",
+        p(&b.weights),
+        "--inputs",
+        p(&full),
+        "--vl",
+        p(&b.vl),
+        "--image",
+        p(&b.image),
+        "--prompt",
+        PROMPT,
+        "--out",
+        p(&out),
+    ]);
+    assert!(
+        !success && text.contains("vl.hidden") && text.contains("front end"),
+        "{text}"
+    );
+    // A policy whose VL stream does not fit the checkpoint: names both sides.
+    let small = b.dir.join("small.safetensors");
+    ok(&[
+        "init-weights",
+        "--preset",
+        "small",
+        "--seed",
+        "1",
+        "--out",
+        p(&small),
+    ]);
+    let (success, text) = ewam(&[
+        "infer",
+        "--weights",
+        p(&small),
+        "--inputs",
+        p(&b.inputs),
+        "--vl",
+        p(&b.vl),
+        "--image",
+        p(&b.image),
+        "--prompt",
+        PROMPT,
+        "--out",
+        p(&out),
+    ]);
+    assert!(
+        !success && text.contains("vl.dim") && text.contains("hidden_size"),
+        "{text}"
+    );
+    // A missing image file is named.
+    let (success, text) = ewam(&[
+        "vl",
+        "--vl",
+        p(&b.vl),
+        "--image",
+        p(&b.dir.join("nope.png")),
+        "--prompt",
+        PROMPT,
+        "--out",
+        p(&out),
+    ]);
+    assert!(!success && text.contains("nope.png"), "{text}");
+    assert!(!out.exists(), "no output after a failed command");
+}
+
+/// `ewam vl` on fixture `b` (two images, sharded checkpoint) against
+/// transformers: token ids exactly, every hidden layer within rel-L2 1e-4.
+#[test]
+fn vl_command_matches_transformers_fixture() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let fx = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/qwen3vl/b");
+    let prompt = std::fs::read_to_string(fx.join("prompt.txt")).unwrap();
+    let out = common::files::scratch("vl_command_fixture").join("vl.safetensors");
+    ok(&[
+        "vl",
+        "--vl",
+        p(&fx),
+        "--image",
+        p(&fx.join("image0.png")),
+        "--image",
+        p(&fx.join("image1.png")),
+        "--prompt",
+        prompt.trim_end_matches('\n'),
+        "--out",
+        p(&out),
+    ]);
+    let got = read_arrays(&out).unwrap();
+    let want = read_arrays(&fx.join("expected.safetensors")).unwrap();
+    assert_eq!(got["vl.tokens"].data, want["vl.tokens"].data, "token ids");
+    assert_eq!(
+        got["vl.image_mask"].data, want["vl.image_mask"].data,
+        "image mask"
+    );
+    let (g, w) = (f32s(&got, "vl.hidden"), f32s(&want, "vl.hidden"));
+    let shape = &want["vl.hidden"].shape;
+    let per = shape[2] * shape[3];
+    for l in 0..shape[1] {
+        let (a, b) = (&g[l * per..(l + 1) * per], &w[l * per..(l + 1) * per]);
+        let num: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+        let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+        let rel = (num / den).sqrt();
+        eprintln!("ewam vl, fixture b, layer {l}: rel-L2 {rel:.3e}");
+        assert!(rel <= 1e-4, "layer {l}: rel-L2 {rel:e}");
+    }
+}

@@ -14,6 +14,16 @@
 //! - `GET /healthz` on the same port answers 503 `warming up` until the plans
 //!   are built and warmed up, then 200 `OK`.
 //!
+//! Pixels (SPEC section 11, "Serving with pixels"): started with `--vl DIR`
+//! (a Qwen3-VL checkpoint whose width and layers fit the policy), the
+//! server also accepts `observation/image`, `observation/wrist_image` and
+//! `prompt` in place of `vl/hidden` (see [`pixels`]); Qwen3-VL runs on the
+//! same device in the policy call's command buffer (see [`front`]), with a
+//! cache of the hidden states of repeated observations (`--vl-cache N`).
+//! The metadata then carries `front_end`: `{model: "qwen3-vl", image_keys,
+//! prompt: true, image_dtype: "uint8", max_image_pixels, max_prompt_bytes,
+//! vl_cache}`; without `--vl` it is nil.
+//!
 //! Start-up ([`Server::bind`], then [`Server::serve`]): the port is bound
 //! first, so that a bad address fails at once; while the model loads and the
 //! plans warm up, `/healthz` answers 503 and WebSocket upgrades wait.
@@ -33,11 +43,14 @@
 //! worker.
 
 pub mod batch;
+pub mod front;
 pub mod http;
 pub mod observation;
+pub mod pixels;
 pub mod wire;
 
 use std::net::{SocketAddr, TcpListener as StdListener};
+use std::path::PathBuf;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc;
@@ -63,6 +76,7 @@ use crate::flow::Rtc;
 use crate::io::Inputs;
 use crate::model::Config;
 use crate::models::ewam::{Engine, PlanOptions, PlanShape, DEFAULT_MAX_STEPS};
+use crate::models::qwen3vl::engine::VlEngine;
 use crate::{Error, Result};
 
 /// Default VL rows every observation is padded to: the paper's longest
@@ -115,6 +129,12 @@ pub struct ServeOptions {
     pub max_connections: usize,
     /// Print one line per connection opened and closed.
     pub verbose: bool,
+    /// A Qwen3-VL checkpoint directory: accept pixel observations.
+    pub vl: Option<PathBuf>,
+    /// Most cached VL results (0: no cache).
+    pub vl_cache: usize,
+    /// Most bytes the VL cache holds (device hidden states plus host keys).
+    pub vl_cache_bytes: u64,
 }
 
 impl Default for ServeOptions {
@@ -133,6 +153,9 @@ impl Default for ServeOptions {
             idle_timeout: DEFAULT_IDLE_TIMEOUT,
             max_connections: DEFAULT_MAX_CONNECTIONS,
             verbose: false,
+            vl: None,
+            vl_cache: front::DEFAULT_VL_CACHE,
+            vl_cache_bytes: front::DEFAULT_VL_CACHE_BYTES,
         }
     }
 }
@@ -158,10 +181,17 @@ impl ServeOptions {
         }
     }
 
-    /// The message size limit in force for model `cfg`.
+    /// The message size limit in force for model `cfg` (by default the
+    /// largest valid observation, with both images at their largest when
+    /// the server has a front end, plus [`MESSAGE_SLACK`]).
     pub fn message_limit(&self, cfg: &Config) -> usize {
         self.max_message_bytes.unwrap_or_else(|| {
-            observation::largest_observation_bytes(cfg, &self.limits()) + MESSAGE_SLACK
+            let front = if self.vl.is_some() {
+                pixels::MAX_FRONT_BYTES
+            } else {
+                0
+            };
+            observation::largest_observation_bytes(cfg, &self.limits()) + front + MESSAGE_SLACK
         })
     }
 
@@ -219,6 +249,11 @@ pub struct Summary {
     pub refused: u64,
     /// Connections closed by the read or idle timeout.
     pub timed_out: u64,
+    /// Pixel observations whose VL hidden states were computed.
+    pub vl_computed: u64,
+    /// Pixel observations whose VL hidden states were reused (cache, or an
+    /// identical observation of the same batch).
+    pub vl_cached: u64,
 }
 
 impl std::fmt::Display for Summary {
@@ -238,7 +273,15 @@ impl std::fmt::Display for Summary {
             self.cancelled,
             self.refused,
             self.timed_out
-        )
+        )?;
+        if self.vl_computed + self.vl_cached > 0 {
+            write!(
+                f,
+                "; VL hidden states: {} computed, {} reused",
+                self.vl_computed, self.vl_cached
+            )?;
+        }
+        Ok(())
     }
 }
 
@@ -246,6 +289,8 @@ impl std::fmt::Display for Summary {
 struct Shared {
     cfg: Config,
     limits: Limits,
+    /// The front end (`--vl`): the connections prepare pixel observations.
+    vl: Option<Arc<VlEngine>>,
     metadata: Vec<u8>,
     message_limit: usize,
     jobs: mpsc::Sender<Job>,
@@ -404,11 +449,19 @@ impl Server {
         let opts = self.opts.clone();
         let cfg = engine.config().clone();
         opts.validate(&cfg)?;
+        let vl = match &opts.vl {
+            None => None,
+            Some(dir) => Some(Arc::new(open_front(&engine, dir)?)),
+        };
         if !self.warm_up(&engine, &opts)? {
             return Ok(());
         }
         let message_limit = opts.message_limit(&cfg);
         let metadata = wire::encode(&metadata(&engine, &opts, message_limit));
+        let front = vl.as_ref().map(|vl| {
+            let cache = front::HiddenCache::new(opts.vl_cache, opts.vl_cache_bytes);
+            front::FrontEnd::new(vl.clone(), opts.max_batch, cache)
+        });
         let (tx, rx) = mpsc::channel::<Job>();
         let batch_cfg = BatchConfig {
             max_batch: opts.max_batch,
@@ -419,12 +472,13 @@ impl Server {
         let worker_stats = self.stats.clone();
         let worker = std::thread::Builder::new()
             .name("ewam-gpu".into())
-            .spawn(move || batch::worker(engine, batch_cfg, rx, worker_stats))
+            .spawn(move || batch::worker(engine, front, batch_cfg, rx, worker_stats))
             .map_err(|e| Error::Internal(format!("GPU worker thread: {e}")))?;
         self.worker = Some(worker);
         self.ready.send_replace(Some(Arc::new(Shared {
             cfg,
             limits: opts.limits(),
+            vl,
             metadata,
             message_limit,
             jobs: tx,
@@ -432,8 +486,9 @@ impl Server {
         Ok(())
     }
 
-    /// Build and warm up every plan; `false` if a shutdown was requested
-    /// meanwhile.
+    /// Build and warm up every plan of the precomputed VL rows (plans of
+    /// pixel observations, whose VL rows are their prompts' N, are built on
+    /// first use); `false` if a shutdown was requested meanwhile.
     fn warm_up(&self, engine: &Engine, opts: &ServeOptions) -> Result<bool> {
         let cfg = engine.config();
         if cfg.video.cross_attn {
@@ -502,6 +557,8 @@ impl Server {
             rejected: g.rejected.load(Ordering::Relaxed),
             refused: g.refused.load(Ordering::Relaxed),
             timed_out: g.timed_out.load(Ordering::Relaxed),
+            vl_computed: self.stats.vl_computed.load(Ordering::Relaxed),
+            vl_cached: self.stats.vl_cached.load(Ordering::Relaxed),
         }
     }
 }
@@ -537,6 +594,44 @@ async fn wait_for_signal() {
     }
 }
 
+/// Open the Qwen3-VL checkpoint `dir` on the policy's device and check that
+/// it fits the policy (width and layers).
+fn open_front(engine: &Engine, dir: &std::path::Path) -> Result<VlEngine> {
+    let t = Instant::now();
+    let vl = VlEngine::open(&engine.ctx, dir, false)?;
+    crate::frontend::check_vl_fits(engine.config(), &vl.cfg, dir)?;
+    eprintln!(
+        "ewam serve: Qwen3-VL front end {} loaded ({:.1} MiB of weights, {:.2} s)",
+        dir.display(),
+        vl.weight_bytes as f64 / (1 << 20) as f64,
+        t.elapsed().as_secs_f64()
+    );
+    Ok(vl)
+}
+
+/// The metadata's `front_end` entry: what a pixel observation carries.
+fn front_metadata(opts: &ServeOptions) -> rmpv::Value {
+    if opts.vl.is_none() {
+        return rmpv::Value::Nil;
+    }
+    let u = |x: usize| rmpv::Value::from(x as u64);
+    map(vec![
+        ("model", s("qwen3-vl")),
+        (
+            "image_keys",
+            rmpv::Value::Array(pixels::IMAGE_KEYS.iter().map(|k| s(k)).collect()),
+        ),
+        ("prompt", rmpv::Value::Boolean(true)),
+        ("image_dtype", s("uint8")),
+        (
+            "max_image_pixels",
+            u(crate::models::qwen3vl::image::MAX_IMAGE_PIXELS),
+        ),
+        ("max_prompt_bytes", u(pixels::MAX_PROMPT_BYTES)),
+        ("vl_cache", u(opts.vl_cache)),
+    ])
+}
+
 /// The metadata map sent on connect.
 fn metadata(engine: &Engine, opts: &ServeOptions, message_limit: usize) -> rmpv::Value {
     let cfg = engine.config();
@@ -544,7 +639,7 @@ fn metadata(engine: &Engine, opts: &ServeOptions, message_limit: usize) -> rmpv:
     let config_json: serde_json::Value =
         serde_json::from_str(&cfg.to_json()).unwrap_or(serde_json::Value::Null);
     let obs = rmpv::Value::Map(
-        observation::key_shapes(cfg, &limits)
+        observation::key_shapes(cfg, &limits, opts.vl.is_some())
             .into_iter()
             .map(|(k, shape, required)| {
                 (
@@ -594,6 +689,7 @@ fn metadata(engine: &Engine, opts: &ServeOptions, message_limit: usize) -> rmpv:
         ("max_message_bytes", u(message_limit)),
         ("default_seed", u(0)),
         ("rtc", rtc),
+        ("front_end", front_metadata(opts)),
         ("observation", obs),
     ])
 }
@@ -960,7 +1056,16 @@ async fn serve_connection(
             }
             Some(Ok(_)) => continue, // ping/pong: tungstenite answers pings itself
         };
-        let request = match observation::parse(&shared.cfg, &shared.limits, &bytes) {
+        // Pixel observations are preprocessed here (tokenising, resizing,
+        // patches): `block_in_place` hands this runtime thread's other
+        // tasks to another thread meanwhile.
+        let request = match &shared.vl {
+            None => observation::parse(&shared.cfg, &shared.limits, &bytes),
+            Some(vl) => tokio::task::block_in_place(|| {
+                observation::parse_with(&shared.cfg, &shared.limits, Some(vl), &bytes)
+            }),
+        };
+        let request = match request {
             Ok(r) => r,
             Err(e) => {
                 gate.rejected.fetch_add(1, Ordering::Relaxed);
@@ -974,6 +1079,7 @@ async fn serve_connection(
         let job = Job {
             inputs: request.inputs,
             key: request.key,
+            front: request.front,
             arrived: Instant::now(),
             reply: tx,
         };

@@ -1,6 +1,6 @@
 """Drive `ewam serve` with openpi's own client (`openpi-client` from PyPI).
 
-Used by tests/serve.rs (run with .venv-openpi/bin/python, made by
+Used by tests/serve.rs and tests/serve_vl.rs (run with .venv-openpi/bin/python, made by
 tools/setup.sh):
 
     python tools/openpi_client_check.py HOST PORT CASES.json
@@ -10,6 +10,8 @@ where obs maps observation keys to
     {"dtype": "<f4", "shape": [..], "hex": "..."}   a NumPy array
     {"npgeneric": "<i8", "value": 3}                a NumPy scalar
     {"int": 3}                                      a plain Python int
+    {"str": "pick up the block"}                    a Python str (`prompt`)
+Images (`observation/image`, uint8 [H, W, 3]) are arrays like any other.
 Every array is rebuilt with NumPy and packed by the client itself
 (openpi_client.msgpack_numpy), so this checks the wire format from the
 Python side. Prints one JSON object on stdout:
@@ -34,6 +36,8 @@ def build(obs):
             out[key] = arr.reshape(spec["shape"]).copy()
         elif "npgeneric" in spec:
             out[key] = np.dtype(spec["npgeneric"]).type(spec["value"])
+        elif "str" in spec:
+            out[key] = str(spec["str"])
         else:
             out[key] = int(spec["int"])
     return out

@@ -6,9 +6,19 @@
 //!   one *arrived* (a request that waited behind a running batch does not
 //!   wait again); with a window of 0 it takes exactly what is already queued;
 //! - requests whose client has gone away are dropped before the call;
-//! - the gathered requests are split by [`GroupKey`] (text rows, RTC use),
-//!   arrival order kept, and each group runs as one call on the plan for its
-//!   batch size; sample i of the call gets reply i;
+//! - the gathered requests are split by [`GroupKey`] (VL rows and source,
+//!   text rows, RTC use), arrival order kept, and each group runs as one call
+//!   on the plan for its batch size; sample i of the call gets reply i;
+//! - pixel observations (a server with `--vl`) batch with those whose prompt
+//!   has the same N tokens (the policy's VL inputs are stacked, N rows per
+//!   sample); their Qwen3-VL dispatches run first in the call's command
+//!   buffer (see [`super::front`]). The first call of a new N (or batch size
+//!   at that N) builds its policy plan, as the first of a new shape of VL
+//!   plan does; the engine keeps every policy plan it builds, so a server
+//!   seeing many prompt lengths holds one per (N, batch size) seen
+//!   (`--vl-tokens` bounds N). Grouping by N, rather than padding every
+//!   pixel sample to `--vl-tokens`, keeps each reply exactly what
+//!   `ewam infer --vl` computes for the same pixels;
 //! - a sample whose outputs hold NaN or Inf (the call's on-device check,
 //!   per sample) gets an error naming them instead of actions; the other
 //!   samples of its batch get theirs.
@@ -25,7 +35,9 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::oneshot;
 
+use super::front::{CallResult, FrontEnd};
 use super::observation::GroupKey;
+use super::pixels::FrontRequest;
 use crate::call::CallOptions;
 use crate::flow::Rtc;
 use crate::io::Inputs;
@@ -57,6 +69,8 @@ pub struct Reply {
 pub struct Job {
     pub inputs: Inputs,
     pub key: GroupKey,
+    /// The front end's work of a pixel observation.
+    pub front: Option<FrontRequest>,
     pub arrived: Instant,
     pub reply: oneshot::Sender<Result<Reply, String>>,
 }
@@ -79,10 +93,22 @@ pub struct Stats {
     pub failed_calls: AtomicU64,
     /// Requests answered with an error because their outputs were non-finite.
     pub non_finite: AtomicU64,
+    /// Pixel observations whose VL hidden states were computed.
+    pub vl_computed: AtomicU64,
+    /// Pixel observations whose VL hidden states came from the cache (or
+    /// from an identical observation of the same batch).
+    pub vl_cached: AtomicU64,
 }
 
-/// Run until every sender of `rx` is gone.
-pub fn worker(engine: Engine, cfg: BatchConfig, rx: Receiver<Job>, stats: Arc<Stats>) {
+/// Run until every sender of `rx` is gone; `front`: the VL front end of a
+/// server started with `--vl`.
+pub fn worker(
+    engine: Engine,
+    mut front: Option<FrontEnd>,
+    cfg: BatchConfig,
+    rx: Receiver<Job>,
+    stats: Arc<Stats>,
+) {
     while let Ok(first) = rx.recv() {
         let deadline = first.arrived + cfg.window;
         let mut pending = vec![first];
@@ -118,20 +144,67 @@ pub fn worker(engine: Engine, cfg: BatchConfig, rx: Receiver<Job>, stats: Arc<St
             }
         }
         for (key, jobs) in groups {
-            run_group(&engine, &cfg, key, jobs, &stats);
+            run_group(&engine, front.as_mut(), &cfg, key, jobs, &stats);
         }
     }
 }
 
-fn run_group(engine: &Engine, cfg: &BatchConfig, key: GroupKey, jobs: Vec<Job>, stats: &Stats) {
+fn run_group(
+    engine: &Engine,
+    front: Option<&mut FrontEnd>,
+    cfg: &BatchConfig,
+    key: GroupKey,
+    jobs: Vec<Job>,
+    stats: &Stats,
+) {
     let start = Instant::now();
     let call = CallOptions {
         steps: cfg.steps,
         rtc: if key.rtc { cfg.rtc } else { None },
         ..Default::default()
     };
-    let result = Inputs::stack(&jobs.iter().map(|j| &j.inputs).collect::<Vec<_>>())
-        .and_then(|batch| engine.run_each(&batch, &call, PlanOptions::default()));
+    let batch = Inputs::stack(&jobs.iter().map(|j| &j.inputs).collect::<Vec<_>>());
+    let result = batch.and_then(|batch| match (key.front, front) {
+        (false, _) => engine.run_each(&batch, &call, PlanOptions::default()),
+        (true, front) => run_front(engine, front, &batch, &call, &jobs, stats),
+    });
+    answer(engine, jobs, result, start, stats);
+}
+
+/// A group of pixel observations: Qwen3-VL and the policy in one call.
+fn run_front(
+    engine: &Engine,
+    front: Option<&mut FrontEnd>,
+    batch: &Inputs,
+    call: &CallOptions,
+    jobs: &[Job],
+    stats: &Stats,
+) -> crate::Result<CallResult> {
+    let front = front.ok_or_else(|| {
+        crate::Error::Internal("a pixel observation reached a worker without --vl".into())
+    })?;
+    let reqs = jobs
+        .iter()
+        .map(|j| j.front.as_ref())
+        .collect::<Option<Vec<_>>>()
+        .ok_or_else(|| crate::Error::Internal("a front-end group without pixels".into()))?;
+    let (result, counts) = front.run(engine, batch, call, &reqs)?;
+    stats
+        .vl_computed
+        .fetch_add(counts.computed as u64, Ordering::Relaxed);
+    let shared = reqs.len() - counts.computed;
+    stats.vl_cached.fetch_add(shared as u64, Ordering::Relaxed);
+    Ok(result)
+}
+
+/// Send each job its reply (or the call's error).
+fn answer(
+    engine: &Engine,
+    jobs: Vec<Job>,
+    result: crate::Result<CallResult>,
+    start: Instant,
+    stats: &Stats,
+) {
     let infer_ms = start.elapsed().as_secs_f64() * 1e3;
     stats.calls.fetch_add(1, Ordering::Relaxed);
     stats

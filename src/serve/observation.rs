@@ -8,7 +8,7 @@
 //! vl/lengths         []                          integer          optional: n; in 1..=n
 //! vl/image_mask      [n]                         uint8|bool|int   optional: all text; values 0/1
 //! video/cond_latent  [C, cond_frames, H, W]      float            required
-//! action/state       [state_dim]                 float            optional: zeros
+//! action/state       [state_dim]                 float            optional: zeros (openpi's name observation/state also accepted)
 //! video/noise        [C, future_frames, H, W]    float            optional: from `seed`
 //! action/noise       [chunk, action_dim]         float            optional: from `seed`
 //! text/context       [Lt, text_dim]              float            required iff video.cross_attn
@@ -17,14 +17,28 @@
 //! seed               []                          integer          optional: 0; in 0..2^64
 //! ```
 //!
+//! With a VL front end (`ewam serve --vl DIR`) the VL keys may instead be
+//! pixels and an instruction (see [`super::pixels`]):
+//!
+//! ```text
+//! observation/image        [H, W, 3]  uint8  the camera image
+//! observation/wrist_image  [H, W, 3]  uint8  optional: a second image for Qwen3-VL
+//! prompt                   str               the instruction
+//! ```
+//!
+//! One message carries either `vl/*` or the pixel keys, never both; without
+//! `--vl` the pixel keys are an error saying so.
+//!
 //! Integer scalars may be plain msgpack integers, NumPy scalars or 0-d
 //! arrays. Noise not given is drawn from `seed` with SPEC's generator exactly
 //! as for a call on this observation alone (batch 1), so batching never
 //! changes it.
 
+use super::pixels::{self, FrontRequest, IMAGE_KEYS, PROMPT_KEY};
 use super::wire::{decode_observation, f32_array, int_scalar, mask_array, Field, FieldError};
 use crate::io::{Array, Arrays, Inputs};
 use crate::model::Config;
+use crate::models::qwen3vl::engine::VlEngine;
 use crate::Error;
 
 /// Observation keys and the SPEC input name each carries (`seed` has none).
@@ -34,13 +48,20 @@ pub const KEYS: &[(&str, &str)] = &[
     ("vl/image_mask", "vl.image_mask"),
     ("video/cond_latent", "video.cond_latent"),
     ("action/state", "action.state"),
+    ("observation/state", "action.state"),
     ("video/noise", "video.noise"),
     ("action/noise", "action.noise"),
     ("text/context", "text.context"),
     ("rtc/prefix", "rtc.prefix"),
     ("rtc/delay", "rtc.delay"),
     ("seed", ""),
+    ("observation/image", ""),
+    ("observation/wrist_image", ""),
+    ("prompt", ""),
 ];
+
+/// The keys of the precomputed VL stream (SPEC section 10).
+const VL_KEYS: [&str; 3] = ["vl/hidden", "vl/lengths", "vl/image_mask"];
 
 /// What the server accepts beyond the model's own shapes.
 #[derive(Debug, Clone, Copy)]
@@ -53,27 +74,59 @@ pub struct Limits {
     pub rtc: bool,
 }
 
-/// Requests that may share one forward pass: same text rows, same RTC use.
+/// Requests that may share one forward pass: same VL rows and source, same
+/// text rows, same RTC use. Precomputed `vl/hidden` is padded to the plan's
+/// `--vl-tokens`, so all such requests share `vl_tokens`; a front-end
+/// request has the N rows of its prompt (the policy's inputs are stacked),
+/// so front-end requests batch with those of the same N only.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct GroupKey {
     pub text_len: usize,
     pub rtc: bool,
+    pub vl_tokens: usize,
+    /// The VL hidden states come from the front end (pixels and a prompt).
+    pub front: bool,
 }
 
 /// One parsed request.
 #[derive(Debug, Clone)]
 pub struct Request {
-    /// Batch 1, `vl_tokens` = the plan's, noise resolved.
+    /// Batch 1, noise resolved; `vl_tokens` = the plan's (precomputed VL,
+    /// padded) or the prompt's N (front end: `vl_hidden` empty).
     pub inputs: Inputs,
     pub key: GroupKey,
+    /// The front end's work (pixel observations only).
+    pub front: Option<FrontRequest>,
 }
 
-/// Parse and check one observation message.
+/// Parse and check one observation message (a server without a front end).
 pub fn parse(cfg: &Config, limits: &Limits, bytes: &[u8]) -> Result<Request, FieldError> {
+    parse_with(cfg, limits, None, bytes)
+}
+
+/// Parse and check one observation message; pixel observations need `vl`,
+/// the server's front end.
+pub fn parse_with(
+    cfg: &Config,
+    limits: &Limits,
+    engine: Option<&VlEngine>,
+    bytes: &[u8],
+) -> Result<Request, FieldError> {
     let fields = decode_observation(bytes)?;
     let fields = Fields(&fields);
     fields.check_keys()?;
-    let vl = vl_fields(cfg, limits, &fields)?;
+    let front = front_fields(limits, engine, &fields)?;
+    let vl = match front {
+        Some(_) => None,
+        None if engine.is_some() && fields.get("vl/hidden").is_none() => {
+            return Err(FieldError::field(
+                IMAGE_KEYS[0],
+                "missing: send the camera image and a prompt (this server computes the VL \
+                 stream, --vl), or the precomputed vl/hidden",
+            ))
+        }
+        None => Some(vl_fields(cfg, limits, &fields)?),
+    };
     let streams = stream_fields(cfg, &fields)?;
     let text = text_field(cfg, limits, &fields)?;
     let rtc = rtc_fields(cfg, limits, &fields)?;
@@ -85,13 +138,50 @@ pub fn parse(cfg: &Config, limits: &Limits, bytes: &[u8]) -> Result<Request, Fie
     let key = GroupKey {
         text_len: text.as_ref().map_or(0, |t| t.0),
         rtc: rtc.is_some(),
+        vl_tokens: front
+            .as_ref()
+            .map_or(limits.vl_tokens, FrontRequest::tokens),
+        front: front.is_some(),
     };
     let arrays = batch_arrays(cfg, limits.vl_tokens, vl, streams, text, rtc);
-    let inputs = Inputs::from_arrays(cfg, &arrays, seed, "observation").map_err(|e| match e {
+    let inputs = match &front {
+        None => Inputs::from_arrays(cfg, &arrays, seed, "observation"),
+        Some(f) => Inputs::from_arrays_front(cfg, &arrays, seed, "observation", &[f.image_mask()]),
+    }
+    .map_err(|e| match e {
         Error::Tensor { name, message, .. } => FieldError::field(&name.replace('.', "/"), message),
         other => FieldError::message(other.to_string()),
     })?;
-    Ok(Request { inputs, key })
+    Ok(Request { inputs, key, front })
+}
+
+/// The front-end request of a pixel observation (`None` for one with the
+/// precomputed VL stream): the pixel keys need the front end and exclude
+/// the `vl/*` keys.
+fn front_fields(
+    limits: &Limits,
+    vl: Option<&VlEngine>,
+    fields: &Fields,
+) -> Result<Option<FrontRequest>, FieldError> {
+    let pixel_keys = IMAGE_KEYS.iter().chain([&PROMPT_KEY]);
+    let Some(given) = pixel_keys.copied().find(|k| fields.get(k).is_some()) else {
+        return Ok(None);
+    };
+    if let Some(v) = VL_KEYS.iter().find(|k| fields.get(k).is_some()) {
+        return Err(FieldError::field(
+            given,
+            format!(
+                "given together with `{v}`: send either the precomputed VL stream (vl/hidden, \
+                 vl/lengths, vl/image_mask) or pixels and an instruction (observation/image, \
+                 observation/wrist_image, prompt), not both"
+            ),
+        ));
+    }
+    let Some(vl) = vl else {
+        return Err(pixels::no_front(given));
+    };
+    let get = |k: &str| fields.get(k);
+    pixels::front_request(vl, limits.vl_tokens, &get).map(Some)
 }
 
 /// The decoded fields of one message, looked up by key.
@@ -223,7 +313,17 @@ fn stream_fields(cfg: &Config, fields: &Fields) -> Result<StreamFields, FieldErr
         &[c, v.cond_frames, h, w],
         "C, cond_frames, H, W",
     )?;
-    let state = fields.optional_f32("action/state", &[a.state_dim], "state_dim")?;
+    let state_key = match (fields.get("action/state"), fields.get("observation/state")) {
+        (Some(_), Some(_)) => {
+            return Err(FieldError::field(
+                "observation/state",
+                "given with `action/state` (the same input under its openpi name): send one",
+            ))
+        }
+        (None, Some(_)) => "observation/state",
+        _ => "action/state",
+    };
+    let state = fields.optional_f32(state_key, &[a.state_dim], "state_dim")?;
     let video_noise = fields.optional_f32(
         "video/noise",
         &[c, v.future_frames, h, w],
@@ -330,32 +430,25 @@ fn rtc_fields(
 }
 
 /// The batch-1 input arrays of the checked fields, VL rows padded to the
-/// plan length `np`.
+/// plan length `np` (no `vl.*` arrays for a front-end request, `vl` = `None`).
 fn batch_arrays(
     cfg: &Config,
     np: usize,
-    vl: VlFields,
+    vl: Option<VlFields>,
     streams: StreamFields,
     text: Option<(usize, Vec<f32>)>,
     rtc: Option<(Vec<f32>, i32)>,
 ) -> Arrays {
     let v = &cfg.video;
     let a = &cfg.action;
-    let (s_l, dvl, n) = (cfg.vl.source_layers, cfg.vl.dim, vl.n);
     let (c, h, w) = (v.latent_channels, v.latent_height, v.latent_width);
-    let mut padded = vec![0.0f32; s_l * np * dvl];
-    for l in 0..s_l {
-        padded[l * np * dvl..][..n * dvl].copy_from_slice(&vl.hidden[l * n * dvl..][..n * dvl]);
-    }
-    let mut padded_mask = vec![0u8; np];
-    padded_mask[..n].copy_from_slice(&vl.mask);
-    let mut arrays = Arrays::new();
+    let mut arrays = match vl {
+        Some(vl) => padded_vl(cfg, np, vl),
+        None => Arrays::new(),
+    };
     let mut put = |name: &str, arr: Array| {
         arrays.insert(name.to_string(), arr);
     };
-    put("vl.hidden", Array::f32(&[1, s_l, np, dvl], padded));
-    put("vl.lengths", Array::i32(&[1], vec![vl.length as i32]));
-    put("vl.image_mask", Array::u8(&[1, np], padded_mask));
     put(
         "video.cond_latent",
         Array::f32(&[1, c, v.cond_frames, h, w], streams.cond),
@@ -376,6 +469,24 @@ fn batch_arrays(
         put("rtc.prefix", Array::f32(&[1, a.chunk, a.action_dim], p));
         put("rtc.delay", Array::i32(&[1], vec![d]));
     }
+    arrays
+}
+
+/// `vl.hidden`, `vl.lengths` and `vl.image_mask` of one sample, its rows
+/// padded to the plan length `np`.
+fn padded_vl(cfg: &Config, np: usize, vl: VlFields) -> Arrays {
+    let (s_l, dvl, n) = (cfg.vl.source_layers, cfg.vl.dim, vl.n);
+    let mut padded = vec![0.0f32; s_l * np * dvl];
+    for l in 0..s_l {
+        padded[l * np * dvl..][..n * dvl].copy_from_slice(&vl.hidden[l * n * dvl..][..n * dvl]);
+    }
+    let mut padded_mask = vec![0u8; np];
+    padded_mask[..n].copy_from_slice(&vl.mask);
+    let mut arrays = Arrays::new();
+    arrays.insert("vl.hidden".into(), Array::f32(&[1, s_l, np, dvl], padded));
+    let lengths = Array::i32(&[1], vec![vl.length as i32]);
+    arrays.insert("vl.lengths".into(), lengths);
+    arrays.insert("vl.image_mask".into(), Array::u8(&[1, np], padded_mask));
     arrays
 }
 
@@ -401,8 +512,14 @@ pub fn largest_observation_bytes(cfg: &Config, limits: &Limits) -> usize {
 }
 
 /// The observation keys with their shapes (-1: variable) and whether each is
-/// required, for the metadata.
-pub fn key_shapes(cfg: &Config, limits: &Limits) -> Vec<(&'static str, Vec<i64>, bool)> {
+/// required, for the metadata. With a front end (`front`), `vl/hidden` is
+/// optional (pixels and a prompt may replace it) and the pixel keys are
+/// listed (`prompt` with shape `[]`: a string).
+pub fn key_shapes(
+    cfg: &Config,
+    limits: &Limits,
+    front: bool,
+) -> Vec<(&'static str, Vec<i64>, bool)> {
     let v = &cfg.video;
     let a = &cfg.action;
     let u = |x: usize| x as i64;
@@ -411,7 +528,7 @@ pub fn key_shapes(cfg: &Config, limits: &Limits) -> Vec<(&'static str, Vec<i64>,
         (
             "vl/hidden",
             vec![u(cfg.vl.source_layers), -1, u(cfg.vl.dim)],
-            true,
+            !front,
         ),
         ("vl/lengths", vec![], false),
         ("vl/image_mask", vec![-1], false),
@@ -428,5 +545,10 @@ pub fn key_shapes(cfg: &Config, limits: &Limits) -> Vec<(&'static str, Vec<i64>,
         out.push(("rtc/delay", vec![], false));
     }
     out.push(("seed", vec![], false));
+    if front {
+        out.push((IMAGE_KEYS[0], vec![-1, -1, 3], false));
+        out.push((IMAGE_KEYS[1], vec![-1, -1, 3], false));
+        out.push((PROMPT_KEY, vec![], false));
+    }
     out
 }

@@ -9,6 +9,7 @@
 //! ```
 //!
 //! and a NumPy scalar is `{ b"__npgeneric__": true, b"data": <int|float|bool>, b"dtype": "<i8" }`.
+//! A plain msgpack string (Python's `str`, e.g. `prompt`) is a [`Field::Text`].
 //! The dtype string is NumPy's `dtype.str`: a byte order (`<`, `>`, `|`,
 //! `=`), a kind (`f`, `i`, `u`, `b`, ...) and the item size in bytes.
 //!
@@ -175,6 +176,8 @@ pub enum Field<'a> {
     Array(Array<'a>),
     /// A scalar, with the NumPy dtype when it came as `__npgeneric__`.
     Scalar(Scalar, Option<Dtype>),
+    /// A msgpack string (valid UTF-8), as Python packs a `str` (`prompt`).
+    Text(&'a str),
 }
 
 impl Field<'_> {
@@ -185,6 +188,7 @@ impl Field<'_> {
             Field::Scalar(Scalar::Int(v), _) => format!("the integer {v}"),
             Field::Scalar(Scalar::Float(v), _) => format!("the number {v}"),
             Field::Scalar(Scalar::Bool(v), _) => format!("the boolean {v}"),
+            Field::Text(t) => format!("a string of {} bytes", t.len()),
         }
     }
 }
@@ -252,6 +256,12 @@ fn decode_field<'a>(name: &str, v: ValueRef<'a>) -> Result<Field<'a>, FieldError
     let bad = |m: String| FieldError::field(name, m);
     if let Some(s) = scalar_of(&v) {
         return Ok(Field::Scalar(s, None));
+    }
+    if let ValueRef::String(text) = v {
+        return text
+            .into_str()
+            .map(Field::Text)
+            .ok_or_else(|| bad("a string that is not valid UTF-8".into()));
     }
     let ValueRef::Map(entries) = v else {
         return Err(bad(
@@ -473,6 +483,17 @@ pub fn int_scalar(
         ));
     }
     Ok(v)
+}
+
+/// A string field (`prompt`): the text as sent.
+pub fn text<'a>(name: &str, field: &Field<'a>, meaning: &str) -> Result<&'a str, FieldError> {
+    match field {
+        Field::Text(t) => Ok(t),
+        other => Err(FieldError::field(
+            name,
+            format!("expected a string ({meaning}), got {}", other.describe()),
+        )),
+    }
 }
 
 /// A 0/1 mask array (uint8, bool, int32 or int64) of the given shape.

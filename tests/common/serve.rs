@@ -519,3 +519,20 @@ pub fn encode(fields: &[(String, Value)]) -> Vec<u8> {
     rmpv::encode::write_value(&mut out, &m).unwrap();
     out
 }
+
+/// A uint8 array in msgpack-numpy encoding (`|u1`), e.g. an image `[H, W, 3]`.
+pub fn u8_nd(shape: &[usize], data: Vec<u8>) -> Value {
+    ndarray("|u1", shape, data)
+}
+
+/// A NumPy int64 scalar as msgpack-numpy packs `np.int64(v)`.
+pub fn np_int64(v: u64) -> Value {
+    Value::Map(vec![
+        (
+            Value::Binary(b"__npgeneric__".to_vec()),
+            Value::Boolean(true),
+        ),
+        (Value::Binary(b"data".to_vec()), Value::from(v)),
+        (Value::Binary(b"dtype".to_vec()), Value::from("<i8")),
+    ])
+}

@@ -1,0 +1,207 @@
+//! Observations with pixels and an instruction (SPEC section 11, "Serving
+//! with pixels"), for a server started with `--vl DIR`:
+//!
+//! ```text
+//! observation/image        uint8 [H, W, 3]   the camera image (RGB, rows top to bottom)
+//! observation/wrist_image  uint8 [H, W, 3]   optional: a second image, after the first in the prompt
+//! prompt                   str               the instruction
+//! ```
+//!
+//! instead of `vl/hidden` (with `vl/lengths`, `vl/image_mask`); the other
+//! keys are the usual ones. The images and the instruction become a
+//! [`VlRequest`] exactly as `ewam infer --vl DIR --image ... --prompt ...`
+//! prepares them ([`VlEngine::prepare`]): the same token ids, image mask and
+//! pixel values, so the same hidden states and actions.
+//!
+//! Checks, each a named error of its field: an image must be a uint8 array
+//! `[H, W, 3]`, not empty, its data as long as its shape needs, at most
+//! [`MAX_IMAGE_PIXELS`] pixels and of an aspect ratio Qwen3-VL accepts;
+//! `prompt` must be a string of at most [`MAX_PROMPT_BYTES`] bytes; the
+//! prompt's N tokens (text and image tokens) must fit the server's
+//! `--vl-tokens`.
+
+use std::hash::{Hash, Hasher};
+use std::sync::Arc;
+
+use super::wire::{text, Field, FieldError, Kind};
+use crate::models::qwen3vl::engine::{VlEngine, VlRequest};
+use crate::models::qwen3vl::image::{smart_resize, Rgb8, MAX_IMAGE_PIXELS};
+use crate::Error;
+
+/// The image keys, in prompt order.
+pub const IMAGE_KEYS: [&str; 2] = ["observation/image", "observation/wrist_image"];
+/// The instruction's key.
+pub const PROMPT_KEY: &str = "prompt";
+/// Longest instruction accepted, in UTF-8 bytes (64 KiB).
+pub const MAX_PROMPT_BYTES: usize = 64 * 1024;
+/// Bytes the largest pixel observation adds to a message: both images at
+/// [`MAX_IMAGE_PIXELS`] and the longest prompt.
+pub const MAX_FRONT_BYTES: usize = IMAGE_KEYS.len() * MAX_IMAGE_PIXELS * 3 + MAX_PROMPT_BYTES;
+
+/// What the VL result of a request depends on, compared byte for byte: the
+/// instruction and every image (size and pixels), in prompt order.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CacheKey {
+    pub prompt: String,
+    pub images: Vec<Rgb8>,
+}
+
+impl Hash for CacheKey {
+    fn hash<H: Hasher>(&self, state: &mut H) {
+        self.prompt.hash(state);
+        for img in &self.images {
+            (img.width, img.height).hash(state);
+            img.data.hash(state);
+        }
+    }
+}
+
+impl CacheKey {
+    /// Host bytes the key holds (counted against the cache's byte bound).
+    pub fn bytes(&self) -> usize {
+        self.prompt.len() + self.images.iter().map(|i| i.data.len()).sum::<usize>()
+    }
+}
+
+/// One observation's front-end work.
+#[derive(Debug, Clone)]
+pub struct FrontRequest {
+    /// Prompt ids, image mask, pixel values and shape, as `prepare` makes them.
+    pub request: VlRequest,
+    pub key: Arc<CacheKey>,
+}
+
+impl FrontRequest {
+    /// N: the prompt's tokens (the sample's VL rows).
+    pub fn tokens(&self) -> usize {
+        self.request.prompt.ids.len()
+    }
+
+    /// `vl.image_mask [N]` (1 = image token).
+    pub fn image_mask(&self) -> Vec<u8> {
+        let m = &self.request.prompt.image_mask;
+        m.iter().map(|&b| u8::from(b)).collect()
+    }
+}
+
+/// The error for pixel keys sent to a server without `--vl`.
+pub fn no_front(key: &str) -> FieldError {
+    FieldError::field(
+        key,
+        "this server has no VL front end: start it with --vl DIR (a Qwen3-VL checkpoint) to send \
+         observation/image and prompt, or send the precomputed vl/hidden",
+    )
+}
+
+/// An image field: a uint8 `[H, W, 3]` array (checked by [`Rgb8::from_hwc`];
+/// its message names the problem: rank, channels, emptiness, size).
+pub fn image(name: &str, field: &Field<'_>) -> Result<Rgb8, FieldError> {
+    let want = "a uint8 array of shape [H, W, 3] (an RGB image)";
+    let Field::Array(a) = field else {
+        return Err(FieldError::field(
+            name,
+            format!("expected {want}, got {}", field.describe()),
+        ));
+    };
+    if a.dtype.kind != Kind::U8 {
+        return Err(FieldError::field(
+            name,
+            format!(
+                "dtype {} ({}), expected {want} (send `.astype(np.uint8)` of 0..255 values)",
+                a.dtype_str,
+                a.dtype.kind.name()
+            ),
+        ));
+    }
+    Rgb8::from_hwc(&a.shape, a.data.to_vec()).map_err(|e| FieldError::field(name, describe(e)))
+}
+
+/// The front-end request of one observation's pixel fields: the images (in
+/// [`IMAGE_KEYS`] order) and the prompt, prepared by `vl`; at most `max_tokens`
+/// VL tokens.
+pub fn front_request<'f, 'a: 'f>(
+    vl: &VlEngine,
+    max_tokens: usize,
+    get: &dyn Fn(&str) -> Option<&'f Field<'a>>,
+) -> Result<FrontRequest, FieldError> {
+    let Some(first) = get(IMAGE_KEYS[0]) else {
+        let given = if get(IMAGE_KEYS[1]).is_some() {
+            IMAGE_KEYS[1]
+        } else {
+            PROMPT_KEY
+        };
+        return Err(FieldError::field(
+            IMAGE_KEYS[0],
+            format!("missing ({given} is given: the front end reads the camera image and the instruction)"),
+        ));
+    };
+    let mut images = vec![image(IMAGE_KEYS[0], first)?];
+    if let Some(f) = get(IMAGE_KEYS[1]) {
+        images.push(image(IMAGE_KEYS[1], f)?);
+    }
+    let prompt = get(PROMPT_KEY).ok_or_else(|| {
+        FieldError::field(
+            PROMPT_KEY,
+            "missing (the instruction, a string, is required with observation/image)",
+        )
+    })?;
+    let prompt = text(PROMPT_KEY, prompt, "the instruction")?;
+    if prompt.len() > MAX_PROMPT_BYTES {
+        return Err(FieldError::field(
+            PROMPT_KEY,
+            format!(
+                "{} bytes, over the limit of {MAX_PROMPT_BYTES} bytes",
+                prompt.len()
+            ),
+        ));
+    }
+    // The size checks that preprocessing makes, under the image's own name.
+    let ic = &vl.image;
+    for (key, img) in IMAGE_KEYS.iter().zip(&images) {
+        if ic.do_resize {
+            smart_resize(
+                img.height,
+                img.width,
+                ic.factor(),
+                ic.min_pixels,
+                ic.max_pixels,
+            )
+            .map_err(|e| FieldError::field(key, describe(e)))?;
+        }
+    }
+    let request = vl.prepare(&images, prompt).map_err(|e| {
+        let key = match &e {
+            Error::Argument { context, .. } if context.contains("prompt") => PROMPT_KEY,
+            _ => IMAGE_KEYS[0],
+        };
+        FieldError::field(key, describe(e))
+    })?;
+    let n = request.prompt.ids.len();
+    if n > max_tokens {
+        let image_tokens = request.prompt.image_mask.iter().filter(|&&m| m).count();
+        return Err(FieldError::field(
+            PROMPT_KEY,
+            format!(
+                "with the image(s), {n} VL tokens ({} text + {image_tokens} image tokens), more \
+                 than the {max_tokens} this server accepts (start it with a larger --vl-tokens)",
+                n - image_tokens
+            ),
+        ));
+    }
+    let key = Arc::new(CacheKey {
+        prompt: prompt.to_string(),
+        images,
+    });
+    Ok(FrontRequest { request, key })
+}
+
+/// An engine error as a field message: an argument error's argument and
+/// message, else the whole error.
+fn describe(e: Error) -> String {
+    match e {
+        Error::Argument {
+            argument, message, ..
+        } => format!("{argument} {message}"),
+        other => other.to_string(),
+    }
+}

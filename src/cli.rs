@@ -412,6 +412,14 @@ pub struct ServeArgs {
     /// Scan the weights for NaN/Inf at load (as `ewam check-weights`).
     #[arg(long)]
     pub check_weights: bool,
+    /// Qwen3-VL checkpoint directory: also accept observations with
+    /// `observation/image` (uint8 [H, W, 3]), optional
+    /// `observation/wrist_image` and `prompt` instead of `vl/hidden`.
+    #[arg(long, value_name = "DIR")]
+    pub vl: Option<PathBuf>,
+    /// Most cached VL results of repeated prompt + image(s) (0: no cache).
+    #[arg(long, default_value_t = crate::serve::front::DEFAULT_VL_CACHE, value_name = "N")]
+    pub vl_cache: usize,
 }
 
 impl InferArgs {
@@ -1051,6 +1059,9 @@ fn serve(choice: &AdapterChoice, args: &ServeArgs) -> Result<()> {
         idle_timeout: crate::serve::timeout_seconds("--idle-timeout-s", args.idle_timeout_s)?,
         max_connections: args.max_connections,
         verbose: args.verbose,
+        vl: args.vl.clone(),
+        vl_cache: args.vl_cache,
+        vl_cache_bytes: crate::serve::front::DEFAULT_VL_CACHE_BYTES,
     };
     // Bind first: a bad address or one in use fails before the model loads.
     let mut server = crate::serve::Server::bind(&opts, true)?;
@@ -1063,12 +1074,16 @@ fn serve(choice: &AdapterChoice, args: &ServeArgs) -> Result<()> {
     let engine = crate::models::ewam::Engine::new(ctx, &file, true)?;
     server.serve(engine)?;
     eprintln!(
-        "ewam serve: listening on ws://{} ({adapter}; {} steps, batches of 1..={} within {} ms, VL padded to {} tokens, messages up to {} bytes, at most {} connections); GET /healthz answers 200",
+        "ewam serve: listening on ws://{} ({adapter}; {} steps, batches of 1..={} within {} ms, VL padded to {} tokens{}, messages up to {} bytes, at most {} connections); GET /healthz answers 200",
         server.local_addr(),
         opts.steps,
         opts.max_batch,
         args.batch_window_ms,
         opts.vl_tokens,
+        match &opts.vl {
+            Some(_) => format!(", pixels through Qwen3-VL, VL cache {}", opts.vl_cache),
+            None => String::new(),
+        },
         opts.message_limit(&cfg),
         opts.max_connections,
     );

@@ -641,7 +641,14 @@ pub fn run(cli: Cli) -> Result<()> {
             out,
             vl_out,
             force,
-        } => init_weights(&preset, seed, &dtype, out.as_deref(), vl_out.as_deref(), force),
+        } => init_weights(
+            &preset,
+            seed,
+            &dtype,
+            out.as_deref(),
+            vl_out.as_deref(),
+            force,
+        ),
         Command::InitInputs {
             weights,
             batch,
@@ -694,7 +701,11 @@ pub fn run(cli: Cli) -> Result<()> {
                 None => {
                     let dtype = match dtype {
                         Some(d) => Dtype::parse_weight(&d).map_err(|_| {
-                            Error::arg("bench-vl", "--dtype", format!("`{d}`: expected f32, f16 or bf16"))
+                            Error::arg(
+                                "bench-vl",
+                                "--dtype",
+                                format!("`{d}`: expected f32, f16 or bf16"),
+                            )
                         })?,
                         None if preset == "paper" => Dtype::BF16,
                         None => Dtype::F32,
@@ -706,7 +717,8 @@ pub fn run(cli: Cli) -> Result<()> {
             let b = crate::bench_vl::run(&ctx, &dir, [height, width], reps)?;
             print!("{}", crate::bench_vl::render(&b));
             if let Some(j) = &json {
-                let text = serde_json::to_string_pretty(&b).map_err(|e| Error::Internal(e.to_string()))?;
+                let text =
+                    serde_json::to_string_pretty(&b).map_err(|e| Error::Internal(e.to_string()))?;
                 crate::stfile::write_atomic(j, text.as_bytes())?;
             }
             Ok(())
@@ -797,7 +809,8 @@ pub fn run(cli: Cli) -> Result<()> {
             report.weights_dtype = wdtype.name().to_string();
             print!("{}", crate::bench::render(&report));
             if vl {
-                let dir = crate::bench_vl::cached_checkpoint(&cache_dir(cache), &preset, 0, wdtype)?;
+                let dir =
+                    crate::bench_vl::cached_checkpoint(&cache_dir(cache), &preset, 0, wdtype)?;
                 let b = crate::bench_vl::run(&engine.ctx, &dir, [320, 384], reps)?;
                 print!("\n{}", crate::bench_vl::render(&b));
             }
@@ -883,7 +896,8 @@ fn init_weights(
         );
     }
     if let Some(dir) = vl_out {
-        let bytes = crate::models::qwen3vl::init::write_checkpoint(&vl_cfg, seed, dtype, dir, true)?;
+        let bytes =
+            crate::models::qwen3vl::init::write_checkpoint(&vl_cfg, seed, dtype, dir, true)?;
         eprintln!(
             "wrote {} (Qwen3-VL `{preset}`, seed {seed}, {dtype}, {:.1} MiB of tensors)",
             dir.display(),

@@ -599,7 +599,13 @@ impl Inputs {
     }
 
     /// The non-VL inputs, resolved beside the VL part.
-    fn with_vl(ck: &Checker, cfg: &Config, arrays: &Arrays, seed: u64, vl: VlPart) -> Result<Inputs> {
+    fn with_vl(
+        ck: &Checker,
+        cfg: &Config,
+        arrays: &Arrays,
+        seed: u64,
+        vl: VlPart,
+    ) -> Result<Inputs> {
         let v = &cfg.video;
         let a = &cfg.action;
         let VlPart {

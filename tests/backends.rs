@@ -31,7 +31,7 @@ use ewam::context::{naga_capabilities, COOPERATIVE_FEATURE, OPTIONAL_FEATURES};
 use ewam::kernels::gemm::{SUBGROUP_WG, TILES};
 use ewam::kernels::gpu::{ROW_THREADS_GPU, ROW_THREADS_SOFTWARE};
 use ewam::kernels::shaders::{Shader, ALL};
-use ewam::kernels::{elementwise, embed, flow, patch};
+use ewam::kernels::{elementwise, embed, flow, gather, head_rope, patch};
 use naga::back::{hlsl, msl, spv};
 use naga::valid::{Capabilities as Caps, ModuleInfo, ValidationFlags, Validator};
 
@@ -438,8 +438,46 @@ fn launches(shader: &str) -> Option<Vec<Launch>> {
                     v.push(l("copy_rows", &[("SRC_IN_Y", x), ("SRC_DT", dt), wg]));
                 }
             }
+            v.push(l("swiglu", &[wg]));
             v
         }
+        // kernels/gather.rs: every table dtype, weighted or not; scatter.
+        "gather" => {
+            let wg = ("WG", gather::WG.into());
+            let mut v = vec![l("scatter", &[wg])];
+            for dt in DTYPES {
+                for weighted in [0.0, 1.0] {
+                    v.push(l("gather", &[wg, ("T_DT", dt), ("WEIGHTED", weighted)]));
+                }
+            }
+            v
+        }
+        // kernels/head_rope.rs: both thread layouts, norm/rope alone and together.
+        "head_rope" => {
+            let mut v = Vec::new();
+            for (wg, tph) in [(head_rope::WG_GPU, 32), (head_rope::WG_SOFTWARE, 8)] {
+                for (norm, rope) in [(1.0, 1.0), (1.0, 0.0), (0.0, 1.0)] {
+                    for dt in DTYPES {
+                        v.push(l(
+                            "head_norm_rope",
+                            &[
+                                ("WG", wg.into()),
+                                ("TPH", (tph as u32).min(wg).into()),
+                                ("W_DT", dt),
+                                ("NORM", norm),
+                                ("ROPE", rope),
+                            ],
+                        ));
+                    }
+                }
+            }
+            v
+        }
+        // kernels/attention_gqa.rs: the head dims of Qwen3-VL and the tests.
+        "attention_gqa" => [8.0, 16.0, 64.0, 128.0]
+            .into_iter()
+            .map(|d| l("attention_gqa", &[("D", d)]))
+            .collect(),
         "patch" => ["patchify", "unpatchify"]
             .into_iter()
             .map(|e| l(e, &[("WG", patch::WG.into())]))

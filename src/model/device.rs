@@ -62,8 +62,10 @@ pub fn upload_bar(label: &str, total: u64, progress: bool) -> Result<ProgressBar
     }
     let b = ProgressBar::new(total);
     b.set_style(
-        ProgressStyle::with_template(&format!("{label} {{bar:40}} {{bytes}}/{{total_bytes}} {{eta}}"))
-            .map_err(|e| Error::Internal(e.to_string()))?,
+        ProgressStyle::with_template(&format!(
+            "{label} {{bar:40}} {{bytes}}/{{total_bytes}} {{eta}}"
+        ))
+        .map_err(|e| Error::Internal(e.to_string()))?,
     );
     Ok(b)
 }

@@ -46,7 +46,7 @@ fn front_parts<'a>(command: &str, f: &'a VlFiles) -> Result<(&'a Path, Vec<Rgb8>
     let images = f
         .image
         .iter()
-        .map(|p| Rgb8::from_file(p))
+        .map(Rgb8::from_file)
         .collect::<Result<Vec<_>>>()?;
     Ok((dir, images, prompt))
 }

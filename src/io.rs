@@ -631,9 +631,9 @@ impl Inputs {
                 .f32("action.state", arr, &[b, a.state_dim], "B, state_dim")?
                 .to_vec(),
         };
-        let (video_noise, action_noise) = resolve_noise(&ck, cfg, arrays, b, seed)?;
-        let (text_len, text_context) = resolve_text(&ck, cfg, arrays, b)?;
-        let rtc = resolve_rtc(&ck, cfg, arrays, b)?;
+        let (video_noise, action_noise) = resolve_noise(ck, cfg, arrays, b, seed)?;
+        let (text_len, text_context) = resolve_text(ck, cfg, arrays, b)?;
+        let rtc = resolve_rtc(ck, cfg, arrays, b)?;
 
         Ok(Inputs {
             batch: b,

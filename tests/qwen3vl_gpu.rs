@@ -87,16 +87,6 @@ fn gpu_hidden_states_match_transformers() {
         let (shape, want) = f32s(&st, "vl.hidden");
         let (l, n, d) = (shape[1], shape[2], shape[3]);
         assert_eq!(out.hidden.len(), l * n * d, "{name}: hidden size");
-        if std::env::var_os("EWAM_VL_DEBUG").is_some() {
-            for tok in 0..n {
-                let r = tok * d..(tok + 1) * d;
-                let (e, _, _) = rel_l2(&out.hidden[r.clone()], &want[r]);
-                eprintln!(
-                    "{name} layer 0 token {tok} (id {}): rel-L2 {e:.2e}",
-                    tokens[tok]
-                );
-            }
-        }
         for layer in 0..l {
             let r = layer * n * d..(layer + 1) * n * d;
             let (e, wi, worst) = rel_l2(&out.hidden[r.clone()], &want[r]);

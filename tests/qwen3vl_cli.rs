@@ -180,8 +180,7 @@ fn vl_gpu_matches_cpu_reference() {
         return;
     }
     let b = bundle("vl_gpu_cpu");
-    let (g, c) = (b.dir.join("gpu.safetensors"), b.dir.join("cpu.safetensors"));
-    let base = [
+    let with_image = [
         "vl",
         "--vl",
         p(&b.vl),
@@ -190,9 +189,19 @@ fn vl_gpu_matches_cpu_reference() {
         "--prompt",
         PROMPT,
     ];
-    ok(&[&base[..], &["--out", p(&g)]].concat());
-    ok(&[&base[..], &["--out", p(&c), "--cpu"]].concat());
-    let (ag, ac) = (read_arrays(&g).unwrap(), read_arrays(&c).unwrap());
+    // A text-only prompt runs no vision tower.
+    let text_only = ["vl", "--vl", p(&b.vl), "--prompt", PROMPT];
+    for (case, base) in [("image", &with_image[..]), ("text", &text_only[..])] {
+        let g = b.dir.join(format!("gpu-{case}.safetensors"));
+        let c = b.dir.join(format!("cpu-{case}.safetensors"));
+        ok(&[base, &["--out", p(&g)]].concat());
+        ok(&[base, &["--out", p(&c), "--cpu"]].concat());
+        compare_gpu_cpu(case, &g, &c);
+    }
+}
+
+fn compare_gpu_cpu(case: &str, g: &Path, c: &Path) {
+    let (ag, ac) = (read_arrays(g).unwrap(), read_arrays(c).unwrap());
     assert_eq!(ag["vl.tokens"].data, ac["vl.tokens"].data, "token ids");
     assert_eq!(
         ag["vl.image_mask"].data, ac["vl.image_mask"].data,
@@ -206,7 +215,7 @@ fn vl_gpu_matches_cpu_reference() {
         .sum();
     let den: f64 = hc.iter().map(|y| (*y as f64).powi(2)).sum();
     let rel = (num / den).sqrt();
-    eprintln!("vl.hidden GPU vs CPU reference: rel-L2 {rel:.3e}");
+    eprintln!("{case}: vl.hidden GPU vs CPU reference: rel-L2 {rel:.3e}");
     assert!(rel <= 1e-4, "rel-L2 {rel:e}");
 }
 

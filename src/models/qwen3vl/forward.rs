@@ -87,13 +87,21 @@ pub fn record(
         np: shape.patches(),
         n: shape.tokens,
     };
-    let (image, deepstack) = f.vision(&bufs)?;
-    f.text(&bufs, &image, &deepstack)?;
+    // A text-only prompt runs no vision tower.
+    let (image, deepstack) = if f.np > 0 {
+        let (i, d) = f.vision(&bufs)?;
+        (Some(i), d)
+    } else {
+        (None, Vec::new())
+    };
+    f.text(&bufs, image.as_ref(), &deepstack)?;
     Ok(bufs)
 }
 
 fn declare(g: &mut Graph, cfg: &Qwen3VlConfig, shape: &VlShape) -> VlBufs {
-    let (np, n) = (shape.patches(), shape.tokens);
+    // A text-only prompt's zero-patch buffers still get one row (no launch
+    // reads them).
+    let (np, n) = (shape.patches().max(1), shape.tokens);
     let (v, t) = (&cfg.vision, &cfg.text);
     let ni = np / (v.spatial_merge_size * v.spatial_merge_size);
     VlBufs {
@@ -243,10 +251,10 @@ impl Fwd<'_> {
     /// The language model: embeddings with the image features scattered in,
     /// the layers (DeepStack features added after the first ones), the
     /// hidden states written as SPEC section 11 says.
-    fn text(&mut self, b: &VlBufs, image: &Val, deepstack: &[Val]) -> Result<()> {
+    fn text(&mut self, b: &VlBufs, image: Option<&Val>, deepstack: &[Val]) -> Result<()> {
         let t = &self.cfg.text;
         let (n, d) = (self.n, t.hidden_size);
-        let ni = image.dim_from_end(1);
+        let ni = image.map_or(0, |i| i.dim_from_end(1));
         let w = self.w;
         let x = self
             .g
@@ -256,7 +264,7 @@ impl Fwd<'_> {
                 .rows(n)
                 .taps(1),
         );
-        if ni > 0 {
+        if let Some(image) = image.filter(|_| ni > 0) {
             self.g
                 .op(Scatter::new("vl.image_features", image, &b.image_rows, &x).rows(ni));
         }

@@ -66,6 +66,33 @@ fn rel_l2(got: &[f32], want: &[f32]) -> (f64, usize, f64) {
 #[test]
 fn gpu_hidden_states_match_transformers() {
     let Some(ctx) = common::ctx() else { return };
+    check_fixtures(ctx, REL_L2);
+}
+
+/// The f16 precision (matrix units: f16 operands, f32 accumulation, weights
+/// held as f16) within the policy's f16 tolerance
+/// ([`ewam::call::F16_REL_L2`]; measured on Mesa 26's lavapipe at 7e-4 to
+/// 9e-4 per layer); needs cooperative matrices.
+#[test]
+fn f16_precision_on_the_matrix_units_stays_within_its_tolerance() {
+    let Some(ctx) = common::ctx() else { return };
+    if ewam::kernels::gpu::coop_tile(ctx).is_none() {
+        common::skip_unless_required(
+            "EWAM_REQUIRE_COOP",
+            &format!(
+                "no matrix units on {} (run under tools/mesa-next-run)",
+                ctx.describe()
+            ),
+        );
+        return;
+    }
+    let f16 = ewam::Context::new()
+        .and_then(|c| c.with_precision(ewam::kernels::Precision::F16))
+        .unwrap();
+    check_fixtures(&f16, ewam::call::F16_REL_L2);
+}
+
+fn check_fixtures(ctx: &ewam::Context, tol: f64) {
     for dir in fixtures() {
         let name = dir.file_name().unwrap().to_string_lossy().to_string();
         let engine = VlEngine::open(ctx, &dir, false).unwrap();
@@ -96,8 +123,8 @@ fn gpu_hidden_states_match_transformers() {
                 wi % d
             );
             assert!(
-                e <= REL_L2,
-                "{name} layer {layer}: rel-L2 {e:.3e} > {REL_L2:e}"
+                e <= tol,
+                "{name} layer {layer}: rel-L2 {e:.3e} > {tol:e}"
             );
         }
     }

@@ -146,33 +146,7 @@ pub enum Command {
     /// The Qwen3-VL front end alone: one call's time (min and median of
     /// --reps after a warm-up), FLOPs, launches and memory, for a preset's
     /// random checkpoint (cached like the demo's weights) or a checkpoint.
-    BenchVl {
-        /// tiny, small or paper (Qwen3-VL-2B), random weights.
-        #[arg(long, default_value = "small", conflicts_with = "vl")]
-        preset: String,
-        /// Benchmark this checkpoint directory instead of a preset.
-        #[arg(long, value_name = "DIR")]
-        vl: Option<PathBuf>,
-        /// Camera image height and width (the paper's canvas: 320 x 384).
-        #[arg(long, default_value_t = 320)]
-        height: usize,
-        #[arg(long, default_value_t = 384)]
-        width: usize,
-        #[arg(long, default_value_t = 3)]
-        reps: usize,
-        /// Weight dtype of the preset (default: bf16 for paper, f32 otherwise).
-        #[arg(long)]
-        dtype: Option<String>,
-        /// Where preset checkpoints are cached.
-        #[arg(long, value_name = "DIR")]
-        cache: Option<PathBuf>,
-        /// Write the figures as JSON.
-        #[arg(long, value_name = "FILE")]
-        json: Option<PathBuf>,
-        /// Replace an existing regular file at --json.
-        #[arg(long)]
-        force: bool,
-    },
+    BenchVl(BenchVlArgs),
     /// Measure the fastest correct kernel of every GEMM shape a model's plan
     /// uses on this adapter (each candidate self-checked against the CPU
     /// reference first) and print the tuner's table; winners are cached on
@@ -355,6 +329,36 @@ pub struct VlArgs {
     pub cpu: bool,
 }
 
+/// Arguments of `ewam bench-vl`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct BenchVlArgs {
+    /// tiny, small or paper (Qwen3-VL-2B), random weights.
+    #[arg(long, default_value = "small", conflicts_with = "vl")]
+    pub preset: String,
+    /// Benchmark this checkpoint directory instead of a preset.
+    #[arg(long, value_name = "DIR")]
+    pub vl: Option<PathBuf>,
+    /// Camera image height and width (the paper's canvas: 320 x 384).
+    #[arg(long, default_value_t = 320)]
+    pub height: usize,
+    #[arg(long, default_value_t = 384)]
+    pub width: usize,
+    #[arg(long, default_value_t = 3)]
+    pub reps: usize,
+    /// Weight dtype of the preset (default: bf16 for paper, f32 otherwise).
+    #[arg(long)]
+    pub dtype: Option<String>,
+    /// Where preset checkpoints are cached.
+    #[arg(long, value_name = "DIR")]
+    pub cache: Option<PathBuf>,
+    /// Write the figures as JSON.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    /// Replace an existing regular file at --json.
+    #[arg(long)]
+    pub force: bool,
+}
+
 /// Arguments of `ewam serve`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct ServeArgs {
@@ -509,6 +513,38 @@ pub fn main() -> i32 {
 }
 
 /// The weights file of a preset (random, cached in `cache`) or `weights`.
+/// A preset's weight dtype: `--dtype`, else bf16 for `paper`, f32 otherwise.
+fn preset_dtype(cmd: &str, preset: &str, dtype: Option<&str>) -> Result<Dtype> {
+    match dtype {
+        Some(d) => Dtype::parse_weight(d)
+            .map_err(|_| Error::arg(cmd, "--dtype", format!("`{d}`: expected f32, f16 or bf16"))),
+        None if preset == "paper" => Ok(Dtype::BF16),
+        None => Ok(Dtype::F32),
+    }
+}
+
+/// `ewam bench-vl`.
+fn bench_vl(choice: &AdapterChoice, a: &BenchVlArgs) -> Result<()> {
+    if let Some(j) = &a.json {
+        check_out("bench-vl", "--json", j, a.force, &[])?;
+    }
+    let dir = match &a.vl {
+        Some(d) => d.clone(),
+        None => {
+            let dtype = preset_dtype("bench-vl", &a.preset, a.dtype.as_deref())?;
+            crate::bench_vl::cached_checkpoint(&cache_dir(a.cache.clone()), &a.preset, 0, dtype)?
+        }
+    };
+    let ctx = open(choice)?;
+    let b = crate::bench_vl::run(&ctx, &dir, [a.height, a.width], a.reps)?;
+    print!("{}", crate::bench_vl::render(&b));
+    if let Some(j) = &a.json {
+        let text = serde_json::to_string_pretty(&b).map_err(|e| Error::Internal(e.to_string()))?;
+        crate::stfile::write_atomic(j, text.as_bytes())?;
+    }
+    Ok(())
+}
+
 fn preset_weights(
     cmd: &str,
     preset: &str,
@@ -516,12 +552,7 @@ fn preset_weights(
     dtype: Option<String>,
     cache: Option<PathBuf>,
 ) -> Result<PathBuf> {
-    let dtype = match dtype {
-        Some(d) => Dtype::parse_weight(&d)
-            .map_err(|_| Error::arg(cmd, "--dtype", format!("`{d}`: expected f32, f16 or bf16")))?,
-        None if preset == "paper" => Dtype::BF16,
-        None => Dtype::F32,
-    };
+    let dtype = preset_dtype(cmd, preset, dtype.as_deref())?;
     match weights {
         Some(w) => Ok(w),
         None => {
@@ -656,73 +687,10 @@ pub fn run(cli: Cli) -> Result<()> {
             seed,
             out,
             force,
-        } => {
-            check_out(
-                "init-inputs",
-                "--out",
-                &out,
-                force,
-                &[("--weights", &weights)],
-            )?;
-            let cfg = WeightFile::open(&weights)?.config().clone();
-            if batch == 0 || vl_tokens == 0 {
-                return Err(Error::arg(
-                    "init-inputs",
-                    "--batch/--vl-tokens",
-                    "must be >= 1",
-                ));
-            }
-            Inputs::try_synthetic(&cfg, "init-inputs", batch, vl_tokens, seed)?
-                .write(&out, &cfg)?;
-            eprintln!(
-                "wrote {} (batch {batch}, {vl_tokens} VL tokens, seed {seed})",
-                out.display()
-            );
-            Ok(())
-        }
+        } => init_inputs(&weights, batch, vl_tokens, seed, &out, force),
         Command::Infer(args) => infer(&choice, &args),
         Command::Vl(args) => crate::frontend::vl_command(&choice, &args),
-        Command::BenchVl {
-            preset,
-            vl,
-            height,
-            width,
-            reps,
-            dtype,
-            cache,
-            json,
-            force,
-        } => {
-            if let Some(j) = &json {
-                check_out("bench-vl", "--json", j, force, &[])?;
-            }
-            let dir = match vl {
-                Some(d) => d,
-                None => {
-                    let dtype = match dtype {
-                        Some(d) => Dtype::parse_weight(&d).map_err(|_| {
-                            Error::arg(
-                                "bench-vl",
-                                "--dtype",
-                                format!("`{d}`: expected f32, f16 or bf16"),
-                            )
-                        })?,
-                        None if preset == "paper" => Dtype::BF16,
-                        None => Dtype::F32,
-                    };
-                    crate::bench_vl::cached_checkpoint(&cache_dir(cache), &preset, 0, dtype)?
-                }
-            };
-            let ctx = open(&choice)?;
-            let b = crate::bench_vl::run(&ctx, &dir, [height, width], reps)?;
-            print!("{}", crate::bench_vl::render(&b));
-            if let Some(j) = &json {
-                let text =
-                    serde_json::to_string_pretty(&b).map_err(|e| Error::Internal(e.to_string()))?;
-                crate::stfile::write_atomic(j, text.as_bytes())?;
-            }
-            Ok(())
-        }
+        Command::BenchVl(args) => bench_vl(&choice, &args),
         Command::CheckWeights { weights } => check_weights(&weights),
         Command::Probe(args) => probe(&choice, &args),
         Command::Serve(args) => serve(&choice, &args),
@@ -841,6 +809,38 @@ fn check_out(
         force,
         inputs,
     })
+}
+
+/// `ewam init-inputs`.
+fn init_inputs(
+    weights: &std::path::Path,
+    batch: usize,
+    vl_tokens: usize,
+    seed: u64,
+    out: &std::path::Path,
+    force: bool,
+) -> Result<()> {
+    check_out(
+        "init-inputs",
+        "--out",
+        out,
+        force,
+        &[("--weights", weights)],
+    )?;
+    let cfg = WeightFile::open(weights)?.config().clone();
+    if batch == 0 || vl_tokens == 0 {
+        return Err(Error::arg(
+            "init-inputs",
+            "--batch/--vl-tokens",
+            "must be >= 1",
+        ));
+    }
+    Inputs::try_synthetic(&cfg, "init-inputs", batch, vl_tokens, seed)?.write(out, &cfg)?;
+    eprintln!(
+        "wrote {} (batch {batch}, {vl_tokens} VL tokens, seed {seed})",
+        out.display()
+    );
+    Ok(())
 }
 
 fn init_weights(

@@ -122,10 +122,7 @@ fn check_fixtures(ctx: &ewam::Context, tol: f64) {
                 wi / d,
                 wi % d
             );
-            assert!(
-                e <= tol,
-                "{name} layer {layer}: rel-L2 {e:.3e} > {tol:e}"
-            );
+            assert!(e <= tol, "{name} layer {layer}: rel-L2 {e:.3e} > {tol:e}");
         }
     }
 }

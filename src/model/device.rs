@@ -37,7 +37,7 @@ const F16_MAX: f32 = 65504.0;
 /// `values` checked to fit f16 (the matrix units' operand type): a finite
 /// value beyond f16's range would become an infinity, so it is an error
 /// naming the tensor. Non-finite values pass as they are.
-pub(crate) fn to_f16_range(name: &str, values: Vec<f32>) -> Result<Vec<f32>> {
+fn to_f16_range(name: &str, values: Vec<f32>) -> Result<Vec<f32>> {
     if let Some((i, v)) = values
         .iter()
         .enumerate()
@@ -70,36 +70,76 @@ pub fn upload_bar(label: &str, total: u64, progress: bool) -> Result<ProgressBar
     Ok(b)
 }
 
+/// One tensor of a checkpoint to upload.
+#[derive(Debug, Clone, Copy)]
+pub struct Stored<'a> {
+    pub name: &'a str,
+    pub shape: &'a [usize],
+    /// As stored in the file.
+    pub dtype: Dtype,
+    /// Bytes in the file.
+    pub bytes: u64,
+}
+
+/// Upload `tensors` one at a time (`read` fetches each one's stored bytes),
+/// each in its stored dtype, or as f16 under the f16 precision, flushing
+/// the queue every [`FLUSH_BYTES`]; a progress bar labelled `label` when
+/// `progress`. Returns the device tensors by name and their device bytes.
+pub fn upload_all(
+    ctx: &Context,
+    label: &str,
+    tensors: &[Stored<'_>],
+    mut read: impl FnMut(&str) -> Result<Vec<u8>>,
+    progress: bool,
+) -> Result<(HashMap<String, Tensor>, u64)> {
+    let total = tensors.iter().map(|t| t.bytes).sum();
+    let bar = upload_bar(label, total, progress)?;
+    let as_f16 = ctx.precision() == Precision::F16;
+    let (mut out, mut bytes, mut since_flush) = (HashMap::new(), 0u64, 0u64);
+    for info in tensors {
+        let data = read(info.name)?;
+        let t = if as_f16 && info.dtype != Dtype::F16 {
+            let n = info.shape.iter().product();
+            let values = to_f16_range(info.name, decode(&data, info.dtype, n))?;
+            ctx.upload(info.name, info.shape, Dtype::F16, &values)?
+        } else {
+            ctx.upload_bytes(info.name, info.shape, info.dtype, &data)?
+        };
+        since_flush += data.len() as u64;
+        bytes += t.byte_size();
+        bar.inc(data.len() as u64);
+        drop(data);
+        if since_flush >= FLUSH_BYTES {
+            ctx.flush(label)?;
+            since_flush = 0;
+        }
+        out.insert(info.name.to_string(), t);
+    }
+    ctx.flush(label)?;
+    bar.finish_and_clear();
+    Ok((out, bytes))
+}
+
 impl DeviceWeights {
     /// Upload every tensor of `file`; a progress bar on stderr when `progress`.
     pub fn upload(ctx: &Context, file: &WeightFile, progress: bool) -> Result<DeviceWeights> {
-        let total = file.data_bytes();
-        let bar = upload_bar("uploading weights", total, progress)?;
-        let mut tensors = HashMap::new();
-        let mut since_flush = 0u64;
-        let mut bytes = 0u64;
-        let as_f16 = ctx.precision() == Precision::F16;
-        for info in file.tensors() {
-            let data = file.read_bytes(&info.name)?;
-            let t = if as_f16 && info.dtype != Dtype::F16 {
-                let n = info.shape.iter().product();
-                let values = to_f16_range(&info.name, decode(&data, info.dtype, n))?;
-                ctx.upload(&info.name, &info.shape, Dtype::F16, &values)?
-            } else {
-                ctx.upload_bytes(&info.name, &info.shape, info.dtype, &data)?
-            };
-            since_flush += data.len() as u64;
-            bytes += t.byte_size();
-            bar.inc(data.len() as u64);
-            drop(data);
-            if since_flush >= FLUSH_BYTES {
-                ctx.flush("upload weights")?;
-                since_flush = 0;
-            }
-            tensors.insert(info.name.clone(), t);
-        }
-        ctx.flush("upload weights")?;
-        bar.finish_and_clear();
+        let stored: Vec<Stored<'_>> = file
+            .tensors()
+            .iter()
+            .map(|t| Stored {
+                name: &t.name,
+                shape: &t.shape,
+                dtype: t.dtype,
+                bytes: (t.numel() * t.dtype.size()) as u64,
+            })
+            .collect();
+        let (tensors, bytes) = upload_all(
+            ctx,
+            "uploading weights",
+            &stored,
+            |n| file.read_bytes(n),
+            progress,
+        )?;
         Ok(DeviceWeights {
             config: file.config().clone(),
             tensors,

@@ -14,7 +14,7 @@ use std::collections::HashMap;
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 
-use ewam_kernels::{Dispatch, Dtype, Error, Gpu, Precision, Result, Tensor};
+use ewam_kernels::{Dispatch, Error, Result, Tensor};
 
 use super::config::Qwen3VlConfig;
 use super::forward::{record, VlBufs, VlShape};
@@ -24,8 +24,7 @@ use super::prompt::{Prompt, Tokenizer};
 use super::weights::{self, Checkpoint};
 use crate::context::Context;
 use crate::graph::{resolve, Graph, Layout, Memory, Resolved, Val};
-use crate::model::device::{to_f16_range, upload_bar, FLUSH_BYTES};
-use crate::tensor::decode;
+use crate::model::device::{upload_all, Stored};
 
 /// Plans kept per engine (distinct prompt lengths and image grids); the
 /// oldest is dropped beyond this.
@@ -195,9 +194,8 @@ impl VlEngine {
 }
 
 /// Upload every tensor the model reads (checkpoint names; `lm_head` and
-/// other ignored tensors are skipped), in its stored dtype, or as f16 when
-/// the context computes in f16 (a value outside f16's range is an error
-/// naming the tensor, as for the policy's weights).
+/// other ignored tensors are skipped), as the policy's weights are
+/// ([`upload_all`]: stored dtype, or f16 under the f16 precision).
 fn upload(
     ctx: &Context,
     ck: &Checkpoint,
@@ -207,35 +205,19 @@ fn upload(
         .into_iter()
         .map(|(n, _)| n)
         .collect();
-    let infos: Vec<_> = ck
+    let stored: Vec<Stored<'_>> = ck
         .tensors()
         .iter()
         .filter(|t| wanted.contains(&t.name))
+        .map(|t| Stored {
+            name: &t.name,
+            shape: &t.shape,
+            dtype: t.dtype,
+            bytes: t.end - t.start,
+        })
         .collect();
-    let total: u64 = infos.iter().map(|t| t.end - t.start).sum();
-    let bar = upload_bar("uploading Qwen3-VL weights", total, progress)?;
-    let as_f16 = ctx.precision() == Precision::F16;
-    let (mut out, mut bytes, mut since_flush) = (HashMap::new(), 0u64, 0u64);
-    for info in infos {
-        let data = ck.read_bytes(&info.name)?;
-        let t = if as_f16 && info.dtype != Dtype::F16 {
-            let values = to_f16_range(&info.name, decode(&data, info.dtype, info.numel()))?;
-            ctx.upload(&info.name, &info.shape, Dtype::F16, &values)?
-        } else {
-            ctx.upload_bytes(&info.name, &info.shape, info.dtype, &data)?
-        };
-        since_flush += data.len() as u64;
-        bytes += t.byte_size();
-        bar.inc(data.len() as u64);
-        if since_flush >= FLUSH_BYTES {
-            ctx.flush("upload Qwen3-VL weights")?;
-            since_flush = 0;
-        }
-        out.insert(info.name.clone(), t);
-    }
-    ctx.flush("upload Qwen3-VL weights")?;
-    bar.finish_and_clear();
-    Ok((out, bytes))
+    let read = |name: &str| ck.read_bytes(name);
+    upload_all(ctx, "uploading Qwen3-VL weights", &stored, read, progress)
 }
 
 impl VlPlan {

@@ -2,3 +2,4 @@
 
 pub mod ewam;
 pub mod qwen3vl;
+pub mod wan_vae;

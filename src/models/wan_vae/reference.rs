@@ -1,0 +1,1 @@
+//! CPU reference of the Wan2.2 VAE encoder.

@@ -5,13 +5,14 @@
 //! with the real temporal taps and caches: 9 frames) within rel-L2 1e-4, and
 //! the 12-channel output before unpatchify (`dec1.out`). No GPU, no torch.
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use ewam::io::{read_arrays, Arrays};
 use ewam::kernels::tolerance::rel_l2;
-use ewam::models::wan_vae::decoder_ref::{denormalise, Clip, Decoder, DecoderDims};
-use serde_json::Value;
+use ewam::models::wan_vae::decoder_ref::{
+    decode_normalised, denormalise, unpatchify, Clip, Decoder,
+};
+use ewam::models::wan_vae::weights::{load_host_decoder, VaeDir};
 
 /// The fixture checkpoints (tools/wan_vae_fixtures.py `FIXTURES`).
 const CASES: &[&str] = &["a", "b"];
@@ -23,43 +24,6 @@ fn case_dir(case: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures/wan_vae")
         .join(case)
-}
-
-fn usize_field(cfg: &Value, k: &str) -> usize {
-    cfg[k].as_u64().unwrap_or_else(|| panic!("config `{k}`")) as usize
-}
-
-fn f32_list(cfg: &Value, k: &str) -> Vec<f32> {
-    cfg[k]
-        .as_array()
-        .unwrap_or_else(|| panic!("config `{k}`"))
-        .iter()
-        .map(|v| v.as_f64().unwrap() as f32)
-        .collect()
-}
-
-/// The decoder's fields of a diffusers `config.json`.
-fn dims(cfg: &Value) -> DecoderDims {
-    let dim = cfg["decoder_base_dim"]
-        .as_u64()
-        .unwrap_or_else(|| cfg["base_dim"].as_u64().unwrap()) as usize;
-    DecoderDims {
-        z_dim: usize_field(cfg, "z_dim"),
-        dim,
-        dim_mult: f32_list(cfg, "dim_mult")
-            .iter()
-            .map(|&m| m as usize)
-            .collect(),
-        num_res_blocks: usize_field(cfg, "num_res_blocks"),
-        temperal_downsample: cfg["temperal_downsample"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_bool().unwrap())
-            .collect(),
-        out_channels: usize_field(cfg, "out_channels"),
-        patch_size: usize_field(cfg, "patch_size"),
-    }
 }
 
 /// `[1, C, T, H, W]` f32 array as a clip.
@@ -91,54 +55,27 @@ fn check(case: &str, what: &str, got: &Clip, want: &Clip) -> f64 {
 
 fn run_case(case: &str) {
     let dir = case_dir(case);
-    let cfg: Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
-    let dims = dims(&cfg);
-    let (mean, std) = (
-        f32_list(&cfg, "latents_mean"),
-        f32_list(&cfg, "latents_std"),
-    );
-    let weights = read_arrays(&dir.join("diffusion_pytorch_model.safetensors")).unwrap();
+    let vae = VaeDir::open(&dir).unwrap_or_else(|e| panic!("{case}: {e}"));
+    let cfg = vae.config().clone();
+    let w = load_host_decoder(&vae).unwrap();
+    let dec = Decoder::new(&cfg, &w).unwrap();
     let want = read_arrays(&dir.join("expected.safetensors")).unwrap();
+    let (mean, std) = (&cfg.latents_mean, &cfg.latents_std);
 
-    let mut seen = BTreeMap::new();
-    let mut get = |name: &str, shape: &[usize]| -> ewam::Result<&[f32]> {
-        let a = weights
-            .get(name)
-            .unwrap_or_else(|| panic!("{case}: no `{name}`"));
-        assert_eq!(a.shape, shape, "{case}: shape of `{name}`");
-        seen.insert(name.to_string(), ());
-        Ok(a.as_f32().unwrap())
-    };
-    let dec = Decoder::from_named(&dims, &mut get).unwrap();
-    let unused: Vec<_> = weights
-        .keys()
-        .filter(|k| {
-            (k.starts_with("decoder.") || k.starts_with("post_quant")) && !seen.contains_key(*k)
-        })
-        .collect();
-    assert!(
-        unused.is_empty(),
-        "{case}: decoder tensors never read: {unused:?}"
-    );
-
-    let z1 = denormalise(&clip(&want, "cond_latent"), &mean, &std).unwrap();
-    check(
-        case,
-        "dec1.out",
-        &dec.decode_patches(&z1).unwrap(),
-        &clip(&want, "dec1.out"),
-    );
+    // One latent frame: the encoder's normalised latent.
+    let z1 = denormalise(&clip(&want, "cond_latent"), mean, std).unwrap();
+    let patches = dec.decode_patches(&z1).unwrap();
+    check(case, "dec1.out", &patches, &clip(&want, "dec1.out"));
     check(
         case,
         "decoded_1",
-        &dec.decode(&z1, dims.patch_size).unwrap(),
+        &dec.decode(&z1).unwrap(),
         &clip(&want, "decoded_1"),
     );
 
-    let z3 = denormalise(&clip(&want, "latent_3"), &mean, &std).unwrap();
-    assert_eq!(dims.out_frames(3), 9);
-    let got = dec.decode(&z3, dims.patch_size).unwrap();
+    // Three latent frames: 1 + 4 + 4 output frames, real temporal taps.
+    assert_eq!(dec.out_frames(3), 9);
+    let got = decode_normalised(&cfg, &w, &clip(&want, "latent_3")).unwrap();
     check(case, "decoded_3", &got, &clip(&want, "decoded_3"));
 }
 
@@ -147,4 +84,41 @@ fn decoder_matches_diffusers() {
     for case in CASES {
         run_case(case);
     }
+}
+
+/// `unpatchify` inverts diffusers' `patchify` exactly (channel = c*4 + pw*2 + ph).
+#[test]
+fn unpatchify_inverts_diffusers_patchify() {
+    for case in CASES {
+        let want = read_arrays(&case_dir(case).join("expected.safetensors")).unwrap();
+        let img = unpatchify(&clip(&want, "enc.patchify"), 2).unwrap();
+        assert_eq!(img, clip(&want, "image"), "{case}");
+    }
+}
+
+/// Bad latents are errors naming what is wrong.
+#[test]
+fn bad_latents_are_named_errors() {
+    let dir = case_dir("b");
+    let vae = VaeDir::open(&dir).unwrap();
+    let cfg = vae.config().clone();
+    let w = load_host_decoder(&vae).unwrap();
+    let z = cfg.z_dim;
+    let wrong_c = Clip {
+        frames: vec![vec![0.0; (z + 1) * 15]],
+        ..Clip::new(z + 1, 3, 5)
+    };
+    let e = decode_normalised(&cfg, &w, &wrong_c)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("latent") && e.contains("z_dim"), "{e}");
+    let empty = Clip::new(z, 3, 5);
+    let e = decode_normalised(&cfg, &w, &empty).unwrap_err().to_string();
+    assert!(e.contains("at least one frame"), "{e}");
+    let e = Clip::from_cthw(&[0.0; 7], [z, 1, 3, 5])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("latent"), "{e}");
+    let e = unpatchify(&Clip::new(5, 2, 2), 2).unwrap_err().to_string();
+    assert!(e.contains("channels"), "{e}");
 }

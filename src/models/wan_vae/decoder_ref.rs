@@ -16,7 +16,7 @@
 //!   up block i (in -> out):  s = x
 //!          res x (num_res_blocks + 1)           (1x1x1 shortcut when in != out)
 //!          if up: upsample3d (temporal, i < 2 for Wan2.2) or upsample2d
-//!                 x += DupUp3D(s)               (first chunk: last ft-1.. frames kept)
+//!                 x += DupUp3D(s)               (first chunk: its first ft - 1 frames dropped)
 //!   head:  silu(rms(x)) -> conv_out (causal 3x3x3, to 4 * 3 channels)
 //! frames = concat over chunks; unpatchify 2x2; clamp to [-1, 1]
 //! res(x)   = conv2(silu(rms2(conv1(silu(rms1(x)))))) + shortcut(x)
@@ -47,6 +47,8 @@
 //! One latent frame decodes to 1 frame, every further one to
 //! `prod(temporal factors)` frames (4 for Wan2.2): `1 + 4 (n - 1)`.
 
+use super::config::WanVaeConfig;
+use super::weights::{Conv, DecoderWeights, HostTensor, ResBlock, UpBlock};
 use crate::{Error, Result};
 
 /// `F.normalize`'s epsilon.
@@ -116,7 +118,7 @@ impl Clip {
 /// A view of one convolution: weight `[O, I, kt, k, k]` (a Conv2d is `kt = 1`),
 /// bias `[O]`, spatial zero padding `k / 2`, stride 1.
 #[derive(Debug, Clone, Copy)]
-pub struct Conv<'a> {
+pub struct ConvView<'a> {
     pub weight: &'a [f32],
     pub bias: &'a [f32],
     pub out: usize,
@@ -125,7 +127,7 @@ pub struct Conv<'a> {
     pub k: usize,
 }
 
-impl Conv<'_> {
+impl ConvView<'_> {
     /// Check the view's sizes against its shape.
     pub fn check(&self, name: &str) -> Result<()> {
         let n = self.out * self.inp * self.kt * self.k * self.k;
@@ -293,7 +295,7 @@ fn add(a: &mut Clip, b: &Clip) -> Result<()> {
 /// One single-head spatial self-attention per frame (`WanAttentionBlock`):
 /// `x + proj(softmax(q k^T / sqrt(C)) v)`, `q, k, v = to_qkv(rms(x))` (1x1,
 /// rows `0..C`, `C..2C`, `2C..3C`).
-pub fn attention(x: &Clip, gamma: &[f32], qkv: Conv, proj: Conv) -> Result<Clip> {
+pub fn attention(x: &Clip, gamma: &[f32], qkv: ConvView, proj: ConvView) -> Result<Clip> {
     let (c, hw) = (x.c, x.h * x.w);
     let q3 = qkv.frames(&rms_norm(x, gamma)?)?;
     let scale = 1.0 / (c as f64).sqrt();
@@ -470,7 +472,7 @@ fn history(cached: &[Vec<f32>], kt: usize) -> Vec<Option<&[f32]>> {
 }
 
 /// A cached causal convolution (`conv_in`, `conv1`, `conv2`, `conv_out`).
-fn cached_conv(conv: Conv, x: &Clip, cache: &mut FeatCache) -> Result<Clip> {
+fn cached_conv(conv: ConvView, x: &Clip, cache: &mut FeatCache) -> Result<Clip> {
     let slot = cache.slot();
     let cached: &[Vec<f32>] = match slot {
         Slot::Frames(f) => f,
@@ -488,17 +490,17 @@ fn cached_conv(conv: Conv, x: &Clip, cache: &mut FeatCache) -> Result<Clip> {
 
 /// The weights of one `WanResidualBlock`.
 #[derive(Debug, Clone, Copy)]
-pub struct ResBlock<'a> {
+pub struct ResView<'a> {
     pub norm1: &'a [f32],
-    pub conv1: Conv<'a>,
+    pub conv1: ConvView<'a>,
     pub norm2: &'a [f32],
-    pub conv2: Conv<'a>,
+    pub conv2: ConvView<'a>,
     /// 1x1x1 when the channel count changes.
-    pub shortcut: Option<Conv<'a>>,
+    pub shortcut: Option<ConvView<'a>>,
 }
 
 /// `conv2(silu(rms2(conv1(silu(rms1(x)))))) + shortcut(x)`.
-pub fn res_block(b: &ResBlock, x: &Clip, cache: &mut FeatCache) -> Result<Clip> {
+pub fn res_block(b: &ResView, x: &Clip, cache: &mut FeatCache) -> Result<Clip> {
     let h = match &b.shortcut {
         Some(s) => s.frames(x)?,
         None => x.clone(),
@@ -511,17 +513,17 @@ pub fn res_block(b: &ResBlock, x: &Clip, cache: &mut FeatCache) -> Result<Clip> 
 
 /// `WanResample` in `upsample2d` (`time_conv: None`) or `upsample3d` mode.
 #[derive(Debug, Clone, Copy)]
-pub struct Upsampler<'a> {
+pub struct UpsampleView<'a> {
     /// Conv2d 3x3 after the nearest 2x, `[C, C, 1, 3, 3]`.
-    pub conv: Conv<'a>,
+    pub conv: ConvView<'a>,
     /// `(3, 1, 1)` causal, `C -> 2C`.
-    pub time_conv: Option<Conv<'a>>,
+    pub time_conv: Option<ConvView<'a>>,
 }
 
 /// The temporal doubling of `upsample3d` (module docs): nothing on the
 /// first chunk, then `time_conv` with the `Rep`/frames cache and the
 /// interleave of its two channel halves.
-fn time_upsample(tc: Conv, x: &Clip, cache: &mut FeatCache) -> Result<Clip> {
+fn time_upsample(tc: ConvView, x: &Clip, cache: &mut FeatCache) -> Result<Clip> {
     let slot = cache.slot();
     let y = match slot {
         Slot::Empty => {
@@ -552,7 +554,7 @@ fn time_upsample(tc: Conv, x: &Clip, cache: &mut FeatCache) -> Result<Clip> {
 }
 
 /// `WanResample.forward` for the two upsampling modes.
-pub fn upsample(u: &Upsampler, x: &Clip, cache: &mut FeatCache) -> Result<Clip> {
+pub fn upsample(u: &UpsampleView, x: &Clip, cache: &mut FeatCache) -> Result<Clip> {
     let x = match u.time_conv {
         Some(tc) => time_upsample(tc, x, cache)?,
         None => x.clone(),
@@ -562,15 +564,15 @@ pub fn upsample(u: &Upsampler, x: &Clip, cache: &mut FeatCache) -> Result<Clip> 
 
 /// One `WanResidualUpBlock`.
 #[derive(Debug, Clone)]
-pub struct UpBlock<'a> {
-    pub resnets: Vec<ResBlock<'a>>,
-    pub upsampler: Option<Upsampler<'a>>,
+pub struct UpView<'a> {
+    pub resnets: Vec<ResView<'a>>,
+    pub upsampler: Option<UpsampleView<'a>>,
     /// Output channels (DupUp3D's `out`).
     pub out: usize,
 }
 
 /// `x = res...(x); x = up(x); x += DupUp3D(input)` (no shortcut without up).
-pub fn up_block(b: &UpBlock, x: &Clip, cache: &mut FeatCache, first_chunk: bool) -> Result<Clip> {
+pub fn up_block(b: &UpView, x: &Clip, cache: &mut FeatCache, first_chunk: bool) -> Result<Clip> {
     let mut y = x.clone();
     for r in &b.resnets {
         y = res_block(r, &y, cache)?;
@@ -582,182 +584,144 @@ pub fn up_block(b: &UpBlock, x: &Clip, cache: &mut FeatCache, first_chunk: bool)
     }
     Ok(y)
 }
-
 // ---------------------------------------------------------------------------
 // The decoder
 // ---------------------------------------------------------------------------
 
-/// The decoder's shape (the `AutoencoderKLWan` config fields it reads).
-#[derive(Debug, Clone, PartialEq)]
-pub struct DecoderDims {
-    pub z_dim: usize,
-    /// `decoder_base_dim` (or `base_dim` when that is null).
-    pub dim: usize,
-    pub dim_mult: Vec<usize>,
-    pub num_res_blocks: usize,
-    /// The encoder's `temperal_downsample`; the decoder uses it reversed.
-    pub temperal_downsample: Vec<bool>,
-    /// 12 = 3 colours x 2 x 2 patch positions.
-    pub out_channels: usize,
-    pub patch_size: usize,
-}
-
-impl DecoderDims {
-    /// `dims = dim * [m_last] ++ reversed(dim_mult)`: the widths at the
-    /// decoder's input and after each up block.
-    pub fn dims(&self) -> Vec<usize> {
-        let last = self.dim_mult.last().copied().unwrap_or(1);
-        std::iter::once(last)
-            .chain(self.dim_mult.iter().rev().copied())
-            .map(|m| m * self.dim)
-            .collect()
-    }
-
-    /// Up block i: `(in, out, upsampled, temporally upsampled)`.
-    pub fn up_blocks(&self) -> Vec<(usize, usize, bool, bool)> {
-        let (dims, n) = (self.dims(), self.dim_mult.len());
-        (0..n)
-            .map(|i| {
-                let up = i + 1 != n;
-                let temporal = up && self.temperal_downsample.iter().rev().nth(i) == Some(&true);
-                (dims[i], dims[i + 1], up, temporal)
-            })
-            .collect()
-    }
-
-    /// Output frames of `latent_frames` latent frames: `1 + ft (n - 1)`.
-    pub fn out_frames(&self, latent_frames: usize) -> usize {
-        let ft: usize = self
-            .up_blocks()
-            .iter()
-            .map(|b| if b.3 { 2 } else { 1 })
-            .product();
-        if latent_frames == 0 {
-            0
-        } else {
-            1 + ft * (latent_frames - 1)
-        }
+fn shape_err(name: &str, expected: &str, actual: &[usize]) -> Error {
+    Error::Shape {
+        kernel: "wan_vae decoder".into(),
+        argument: name.into(),
+        expected: expected.into(),
+        actual: actual.to_vec(),
     }
 }
 
-/// Every decoder weight (and `post_quant_conv`) as views.
-#[derive(Debug, Clone)]
-pub struct Decoder<'a> {
-    pub post_quant_conv: Conv<'a>,
-    pub conv_in: Conv<'a>,
-    pub mid_res: [ResBlock<'a>; 2],
-    pub attn_norm: &'a [f32],
-    pub attn_qkv: Conv<'a>,
-    pub attn_proj: Conv<'a>,
-    pub up_blocks: Vec<UpBlock<'a>>,
-    pub norm_out: &'a [f32],
-    pub conv_out: Conv<'a>,
-}
-
-/// `get(name, shape)`: a checkpoint tensor's values (diffusers names and shapes).
-pub type Get<'g, 'a> = dyn FnMut(&str, &[usize]) -> Result<&'a [f32]> + 'g;
-
-fn conv<'a>(get: &mut Get<'_, 'a>, name: &str, shape: &[usize]) -> Result<Conv<'a>> {
-    let (out, inp) = (shape[0], shape[1]);
-    let kt = if shape.len() == 5 { shape[2] } else { 1 };
-    let c = Conv {
-        weight: get(&format!("{name}.weight"), shape)?,
-        bias: get(&format!("{name}.bias"), &[out])?,
-        out,
-        inp,
-        kt,
-        k: shape[shape.len() - 1],
+/// A view of a stored conv: `[O, I, kt, k, k]` or (2D) `[O, I, k, k]`.
+fn conv_view<'a>(c: &'a Conv<HostTensor>, name: &str) -> Result<ConvView<'a>> {
+    let s = &c.weight.shape;
+    let (kt, kh, kw) = match s.len() {
+        5 => (s[2], s[3], s[4]),
+        4 => (1, s[2], s[3]),
+        _ => return Err(shape_err(name, "[O, I, kt, k, k] or [O, I, k, k]", s)),
     };
-    c.check(name)?;
-    Ok(c)
+    if kh != kw || kt == 0 || kt > 3 {
+        return Err(shape_err(
+            name,
+            "square spatial taps, 1..=3 temporal taps",
+            s,
+        ));
+    }
+    let v = ConvView {
+        weight: &c.weight.data,
+        bias: &c.bias.data,
+        out: s[0],
+        inp: s[1],
+        kt,
+        k: kh,
+    };
+    v.check(name)?;
+    Ok(v)
 }
 
-fn res<'a>(get: &mut Get<'_, 'a>, p: &str, inp: usize, out: usize) -> Result<ResBlock<'a>> {
-    Ok(ResBlock {
-        norm1: get(&format!("{p}.norm1.gamma"), &[inp, 1, 1, 1])?,
-        conv1: conv(get, &format!("{p}.conv1"), &[out, inp, 3, 3, 3])?,
-        norm2: get(&format!("{p}.norm2.gamma"), &[out, 1, 1, 1])?,
-        conv2: conv(get, &format!("{p}.conv2"), &[out, out, 3, 3, 3])?,
-        shortcut: if inp != out {
-            Some(conv(
-                get,
-                &format!("{p}.conv_shortcut"),
-                &[out, inp, 1, 1, 1],
-            )?)
-        } else {
-            None
+fn res_view<'a>(b: &'a ResBlock<HostTensor>, name: &str) -> Result<ResView<'a>> {
+    Ok(ResView {
+        norm1: &b.norm1.data,
+        conv1: conv_view(&b.conv1, &format!("{name}.conv1"))?,
+        norm2: &b.norm2.data,
+        conv2: conv_view(&b.conv2, &format!("{name}.conv2"))?,
+        shortcut: match &b.shortcut {
+            Some(s) => Some(conv_view(s, &format!("{name}.conv_shortcut"))?),
+            None => None,
         },
     })
 }
 
-fn up<'a>(get: &mut Get<'_, 'a>, dims: &DecoderDims, i: usize) -> Result<UpBlock<'a>> {
-    let (inp, out, up, temporal) = dims.up_blocks()[i];
-    let p = format!("decoder.up_blocks.{i}");
-    let resnets = (0..=dims.num_res_blocks)
-        .map(|j| {
-            res(
-                get,
-                &format!("{p}.resnets.{j}"),
-                if j == 0 { inp } else { out },
-                out,
-            )
-        })
-        .collect::<Result<_>>()?;
-    let upsampler = if up {
-        let conv2 = conv(get, &format!("{p}.upsampler.resample.1"), &[out, out, 3, 3])?;
-        let time_conv = if temporal {
-            Some(conv(
-                get,
-                &format!("{p}.upsampler.time_conv"),
-                &[2 * out, out, 3, 1, 1],
-            )?)
-        } else {
-            None
-        };
-        Some(Upsampler {
-            conv: conv2,
-            time_conv,
-        })
-    } else {
-        None
+fn up_view<'a>(b: &'a UpBlock<HostTensor>, name: &str) -> Result<UpView<'a>> {
+    let resnets = b
+        .resnets
+        .iter()
+        .enumerate()
+        .map(|(j, r)| res_view(r, &format!("{name}.resnets.{j}")))
+        .collect::<Result<Vec<_>>>()?;
+    let out = resnets
+        .last()
+        .map(|r| r.conv2.out)
+        .ok_or_else(|| shape_err(&format!("{name}.resnets"), "at least one block", &[0]))?;
+    let upsampler = match &b.upsampler {
+        Some(u) => Some(UpsampleView {
+            conv: conv_view(&u.conv, &format!("{name}.upsampler.resample.1"))?,
+            time_conv: match &u.time_conv {
+                Some(t) => Some(conv_view(t, &format!("{name}.upsampler.time_conv"))?),
+                None => None,
+            },
+        }),
+        None => None,
     };
-    Ok(UpBlock {
+    Ok(UpView {
         resnets,
         upsampler,
         out,
     })
 }
 
+/// The decoder (and `post_quant_conv`) as views of [`DecoderWeights`].
+#[derive(Debug, Clone)]
+pub struct Decoder<'a> {
+    pub post_quant_conv: ConvView<'a>,
+    pub conv_in: ConvView<'a>,
+    pub mid_res: [ResView<'a>; 2],
+    pub attn_norm: &'a [f32],
+    pub attn_qkv: ConvView<'a>,
+    pub attn_proj: ConvView<'a>,
+    pub up_blocks: Vec<UpView<'a>>,
+    pub norm_out: &'a [f32],
+    pub conv_out: ConvView<'a>,
+    /// The unpatchify side.
+    pub patch: usize,
+}
+
 impl<'a> Decoder<'a> {
-    /// Views of every tensor, asked of `get` by diffusers name and shape.
-    pub fn from_named(dims: &DecoderDims, get: &mut Get<'_, 'a>) -> Result<Self> {
-        let (z, d) = (dims.z_dim, dims.dims());
-        let (c0, c_last) = (d[0], d[d.len() - 1]);
+    /// Views of the typed weights ([`super::weights::build_decoder`]).
+    pub fn new(cfg: &WanVaeConfig, w: &'a DecoderWeights<HostTensor>) -> Result<Self> {
         let m = "decoder.mid_block";
+        let a = &w.mid.attn;
         Ok(Decoder {
-            post_quant_conv: conv(get, "post_quant_conv", &[z, z, 1, 1, 1])?,
-            conv_in: conv(get, "decoder.conv_in", &[c0, z, 3, 3, 3])?,
+            post_quant_conv: conv_view(&w.post_quant_conv, "post_quant_conv")?,
+            conv_in: conv_view(&w.conv_in, "decoder.conv_in")?,
             mid_res: [
-                res(get, &format!("{m}.resnets.0"), c0, c0)?,
-                res(get, &format!("{m}.resnets.1"), c0, c0)?,
+                res_view(&w.mid.res0, &format!("{m}.resnets.0"))?,
+                res_view(&w.mid.res1, &format!("{m}.resnets.1"))?,
             ],
-            attn_norm: get(&format!("{m}.attentions.0.norm.gamma"), &[c0, 1, 1])?,
-            attn_qkv: conv(
-                get,
-                &format!("{m}.attentions.0.to_qkv"),
-                &[3 * c0, c0, 1, 1],
-            )?,
-            attn_proj: conv(get, &format!("{m}.attentions.0.proj"), &[c0, c0, 1, 1])?,
-            up_blocks: (0..dims.dim_mult.len())
-                .map(|i| up(get, dims, i))
+            attn_norm: &a.norm.data,
+            attn_qkv: conv_view(&a.to_qkv, &format!("{m}.attentions.0.to_qkv"))?,
+            attn_proj: conv_view(&a.proj, &format!("{m}.attentions.0.proj"))?,
+            up_blocks: w
+                .up_blocks
+                .iter()
+                .enumerate()
+                .map(|(i, b)| up_view(b, &format!("decoder.up_blocks.{i}")))
                 .collect::<Result<_>>()?,
-            norm_out: get("decoder.norm_out.gamma", &[c_last, 1, 1, 1])?,
-            conv_out: conv(
-                get,
-                "decoder.conv_out",
-                &[dims.out_channels, c_last, 3, 3, 3],
-            )?,
+            norm_out: &w.norm_out.data,
+            conv_out: conv_view(&w.conv_out, "decoder.conv_out")?,
+            patch: cfg.patch_size.max(1),
         })
+    }
+
+    /// Output frames of `n` latent frames: `1 + ft (n - 1)`, `ft` the
+    /// product of the temporal factors (4 for Wan2.2).
+    pub fn out_frames(&self, n: usize) -> usize {
+        let ft: usize = self
+            .up_blocks
+            .iter()
+            .filter(|b| b.upsampler.is_some_and(|u| u.time_conv.is_some()))
+            .map(|_| 2)
+            .product();
+        if n == 0 {
+            0
+        } else {
+            1 + ft * (n - 1)
+        }
     }
 
     /// `WanDecoder3d.forward` on one chunk.
@@ -773,10 +737,17 @@ impl<'a> Decoder<'a> {
         cached_conv(self.conv_out, &norm_silu(&x, self.norm_out)?, cache)
     }
 
-    /// `_decode(z)` without the unpatchify and clamp: `post_quant_conv`,
-    /// then one chunk per latent frame (the first with `first_chunk`) through
-    /// one cache; `[out_channels]`-channel frames, `1 + 4 (n - 1)` of them.
+    /// `_decode(z)` before the unpatchify and clamp: `post_quant_conv`, then
+    /// one chunk per latent frame (the first with `first_chunk`) through one
+    /// cache; `out_channels`-channel frames, [`Decoder::out_frames`] of them.
     pub fn decode_patches(&self, z: &Clip) -> Result<Clip> {
+        if z.t() == 0 {
+            return Err(shape_err(
+                "latent",
+                "at least one frame",
+                &[z.c, 0, z.h, z.w],
+            ));
+        }
         let x = self.post_quant_conv.frames(z)?;
         let mut cache = FeatCache::new();
         let mut out = Clip::new(self.conv_out.out, 0, 0);
@@ -792,9 +763,10 @@ impl<'a> Decoder<'a> {
         Ok(out)
     }
 
-    /// `decode(z).sample` for one sample: frames `[3, H, W]` in [-1, 1].
-    pub fn decode(&self, z: &Clip, patch: usize) -> Result<Clip> {
-        let mut img = unpatchify(&self.decode_patches(z)?, patch)?;
+    /// `decode(z).sample` of one sample: unpatchified `[3, H, W]` frames
+    /// clamped to [-1, 1].
+    pub fn decode(&self, z: &Clip) -> Result<Clip> {
+        let mut img = unpatchify(&self.decode_patches(z)?, self.patch)?;
         for v in img.frames.iter_mut().flatten() {
             *v = v.clamp(-1.0, 1.0);
         }
@@ -802,25 +774,44 @@ impl<'a> Decoder<'a> {
     }
 }
 
-/// `z = latent * std + mean` per channel (the normalised latent of SPEC
-/// section 11 back to the VAE's space).
-pub fn denormalise(latent: &Clip, mean: &[f32], std: &[f32]) -> Result<Clip> {
+/// `z = latent * std + mean` per channel, in f32 (the normalised latent of
+/// SPEC section 11 back in the VAE's space).
+pub fn denormalise(latent: &Clip, mean: &[f64], std: &[f64]) -> Result<Clip> {
     if mean.len() != latent.c || std.len() != latent.c {
-        return Err(Error::Shape {
-            kernel: "wan_vae decoder".into(),
-            argument: "latents_mean / latents_std".into(),
-            expected: format!("[{}] each", latent.c),
-            actual: vec![mean.len(), std.len()],
-        });
+        return Err(shape_err(
+            "latents_mean / latents_std",
+            &format!("[{}] each", latent.c),
+            &[mean.len(), std.len()],
+        ));
     }
     let hw = latent.h * latent.w;
     let mut z = latent.clone();
     for f in z.frames.iter_mut() {
         for c in 0..latent.c {
+            let (s, m) = (std[c] as f32, mean[c] as f32);
             for v in &mut f[c * hw..(c + 1) * hw] {
-                *v = *v * std[c] + mean[c];
+                *v = *v * s + m;
             }
         }
     }
     Ok(z)
+}
+
+/// Decode a normalised latent `[z_dim, T, h, w]` (`video.cond_latent` /
+/// `video.future_latent` of one sample) to frames `[3, 1 + 4 (T - 1), H, W]`
+/// in [-1, 1]: `Decoder::decode(latent * std + mean)`.
+pub fn decode_normalised(
+    cfg: &WanVaeConfig,
+    w: &DecoderWeights<HostTensor>,
+    latent: &Clip,
+) -> Result<Clip> {
+    if latent.c != cfg.z_dim {
+        return Err(shape_err(
+            "latent",
+            &format!("{} channels (z_dim)", cfg.z_dim),
+            &[latent.c, latent.t(), latent.h, latent.w],
+        ));
+    }
+    let z = denormalise(latent, &cfg.latents_mean, &cfg.latents_std)?;
+    Decoder::new(cfg, w)?.decode(&z)
 }

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use ewam::io::{read_arrays, Arrays};
 use ewam::kernels::tolerance::rel_l2;
 use ewam::models::wan_vae::decoder_ref::{
-    decode_normalised, denormalise, unpatchify, Clip, Decoder,
+    decode_normalised, denormalise, dup_up, unpatchify, Clip, Decoder,
 };
 use ewam::models::wan_vae::weights::{load_host_decoder, VaeDir};
 
@@ -121,4 +121,29 @@ fn bad_latents_are_named_errors() {
     assert!(e.contains("latent"), "{e}");
     let e = unpatchify(&Clip::new(5, 2, 2), 2).unwrap_err().to_string();
     assert!(e.contains("channels"), "{e}");
+}
+
+/// DupUp3D where the widths differ (the fixtures' temporal blocks keep their
+/// width, where the frame choice of `first_chunk` is invisible): in 4, out 2,
+/// ft 2, one 1x1 frame `x`: `r = 4`, output frame a, channel o = `x[2o + a]`
+/// on a 2x2 block (checked against diffusers' `DupUp3D` for in/out 4/2, 2/4,
+/// 6/3, 8/8, 3/6 when this was written).
+#[test]
+fn dup_up_channel_order_and_first_chunk() {
+    let x = Clip {
+        frames: vec![vec![10.0, 11.0, 12.0, 13.0]],
+        ..Clip::new(4, 1, 1)
+    };
+    let y = dup_up(&x, 2, 2, false).unwrap();
+    let block = |a: f32, b: f32| [[a; 4], [b; 4]].concat();
+    assert_eq!(y.frames, vec![block(10.0, 12.0), block(11.0, 13.0)]);
+    let y = dup_up(&x, 2, 2, true).unwrap();
+    assert_eq!((y.t(), y.h, y.w), (1, 2, 2));
+    assert_eq!(y.frames, vec![block(11.0, 13.0)]);
+    let five = Clip {
+        frames: vec![vec![0.0; 5]],
+        ..Clip::new(5, 1, 1)
+    };
+    let e = dup_up(&five, 2, 1, false).unwrap_err().to_string();
+    assert!(e.contains("not a multiple of 5"), "{e}");
 }

@@ -9,6 +9,7 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use ewam::io::{read_arrays, write_arrays, Arrays};
+use ewam::kernels::tolerance::rel_l2;
 
 fn ewam(args: &[&str]) -> (bool, String) {
     let out = common::command(env!("CARGO_BIN_EXE_ewam"))
@@ -57,6 +58,44 @@ struct Bundle {
     image: PathBuf,
     /// Inputs without `vl.*`.
     inputs: PathBuf,
+}
+
+impl Bundle {
+    /// `ewam vl --vl DIR --image IMAGE --prompt P --out O` on this bundle's
+    /// Qwen3-VL directory.
+    fn vl(&self, image: &Path, out: &Path) -> (bool, String) {
+        ewam(&[
+            "vl",
+            "--vl",
+            p(&self.vl),
+            "--image",
+            p(image),
+            "--prompt",
+            PROMPT,
+            "--out",
+            p(out),
+        ])
+    }
+
+    /// `ewam infer --weights W --inputs I --vl DIR --image IMG --prompt P
+    /// --out O` on this bundle's Qwen3-VL directory and image.
+    fn infer_vl(&self, weights: &Path, inputs: &Path, out: &Path) -> (bool, String) {
+        ewam(&[
+            "infer",
+            "--weights",
+            p(weights),
+            "--inputs",
+            p(inputs),
+            "--vl",
+            p(&self.vl),
+            "--image",
+            p(&self.image),
+            "--prompt",
+            PROMPT,
+            "--out",
+            p(out),
+        ])
+    }
 }
 
 fn bundle(test: &str) -> Bundle {
@@ -122,17 +161,8 @@ fn infer_with_vl_equals_vl_then_infer() {
     }
     let b = bundle("infer_with_vl");
     let vl_out = b.dir.join("vl.safetensors");
-    ok(&[
-        "vl",
-        "--vl",
-        p(&b.vl),
-        "--image",
-        p(&b.image),
-        "--prompt",
-        PROMPT,
-        "--out",
-        p(&vl_out),
-    ]);
+    let (success, text) = b.vl(&b.image, &vl_out);
+    assert!(success, "ewam vl failed:\n{text}");
     // The inputs plus vl.hidden and vl.image_mask from `ewam vl`.
     let vl = read_arrays(&vl_out).unwrap();
     let mut with_vl = read_arrays(&b.inputs).unwrap();
@@ -151,21 +181,8 @@ fn infer_with_vl_equals_vl_then_infer() {
         "--out",
         p(&o1),
     ]);
-    ok(&[
-        "infer",
-        "--weights",
-        p(&b.weights),
-        "--inputs",
-        p(&b.inputs),
-        "--vl",
-        p(&b.vl),
-        "--image",
-        p(&b.image),
-        "--prompt",
-        PROMPT,
-        "--out",
-        p(&o2),
-    ]);
+    let (success, text) = b.infer_vl(&b.weights, &b.inputs, &o2);
+    assert!(success, "ewam infer --vl failed:\n{text}");
     let (a1, a2) = (read_arrays(&o1).unwrap(), read_arrays(&o2).unwrap());
     for name in ["action", "video.future_latent"] {
         let e = max_abs(&f32s(&a1, name), &f32s(&a2, name));
@@ -208,13 +225,7 @@ fn compare_gpu_cpu(case: &str, g: &Path, c: &Path) {
         "image mask"
     );
     let (hg, hc) = (f32s(&ag, "vl.hidden"), f32s(&ac, "vl.hidden"));
-    let num: f64 = hg
-        .iter()
-        .zip(&hc)
-        .map(|(x, y)| ((x - y) as f64).powi(2))
-        .sum();
-    let den: f64 = hc.iter().map(|y| (*y as f64).powi(2)).sum();
-    let rel = (num / den).sqrt();
+    let rel = rel_l2(&hg, &hc);
     eprintln!("{case}: vl.hidden GPU vs CPU reference: rel-L2 {rel:.3e}");
     assert!(rel <= 1e-4, "rel-L2 {rel:e}");
 }
@@ -238,21 +249,7 @@ fn front_end_mistakes_are_named() {
     assert!(!success && text.contains("--vl"), "{text}");
     // vl.* in the inputs together with --vl.
     let full = b.dir.join("full.safetensors");
-    let (success, text) = ewam(&[
-        "infer",
-        "--weights",
-        p(&b.weights),
-        "--inputs",
-        p(&full),
-        "--vl",
-        p(&b.vl),
-        "--image",
-        p(&b.image),
-        "--prompt",
-        PROMPT,
-        "--out",
-        p(&out),
-    ]);
+    let (success, text) = b.infer_vl(&b.weights, &full, &out);
     assert!(
         !success && text.contains("vl.hidden") && text.contains("front end"),
         "{text}"
@@ -268,37 +265,13 @@ fn front_end_mistakes_are_named() {
         "--out",
         p(&small),
     ]);
-    let (success, text) = ewam(&[
-        "infer",
-        "--weights",
-        p(&small),
-        "--inputs",
-        p(&b.inputs),
-        "--vl",
-        p(&b.vl),
-        "--image",
-        p(&b.image),
-        "--prompt",
-        PROMPT,
-        "--out",
-        p(&out),
-    ]);
+    let (success, text) = b.infer_vl(&small, &b.inputs, &out);
     assert!(
         !success && text.contains("vl.dim") && text.contains("hidden_size"),
         "{text}"
     );
     // A missing image file is named.
-    let (success, text) = ewam(&[
-        "vl",
-        "--vl",
-        p(&b.vl),
-        "--image",
-        p(&b.dir.join("nope.png")),
-        "--prompt",
-        PROMPT,
-        "--out",
-        p(&out),
-    ]);
+    let (success, text) = b.vl(&b.dir.join("nope.png"), &out);
     assert!(!success && text.contains("nope.png"), "{text}");
     assert!(!out.exists(), "no output after a failed command");
 }
@@ -310,7 +283,7 @@ fn vl_command_matches_transformers_fixture() {
     if common::ctx().is_none() {
         return;
     }
-    let fx = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/qwen3vl/b");
+    let fx = common::qwen3vl::fixture_dir("b");
     let prompt = std::fs::read_to_string(fx.join("prompt.txt")).unwrap();
     let out = common::files::scratch("vl_command_fixture").join("vl.safetensors");
     ok(&[
@@ -338,9 +311,7 @@ fn vl_command_matches_transformers_fixture() {
     let per = shape[2] * shape[3];
     for l in 0..shape[1] {
         let (a, b) = (&g[l * per..(l + 1) * per], &w[l * per..(l + 1) * per]);
-        let num: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
-        let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
-        let rel = (num / den).sqrt();
+        let rel = rel_l2(a, b);
         eprintln!("ewam vl, fixture b, layer {l}: rel-L2 {rel:.3e}");
         assert!(rel <= 1e-4, "layer {l}: rel-L2 {rel:e}");
     }

@@ -6,9 +6,9 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
-
+use common::data::max_abs_worst;
 use common::expect_err;
+use common::qwen3vl::{f32s, fixtures, i32s, images};
 use ewam::kernels::rng::SplitMix64;
 use ewam::models::qwen3vl::image::{
     merged_tokens, preprocess, preprocess_all, smart_resize, ImageProcessorConfig, Rgb8,
@@ -20,53 +20,6 @@ use safetensors::{Dtype, SafeTensors};
 /// Largest |ours - expected| allowed on `pixel_values`.
 const PIXEL_TOL: f32 = 1e-6;
 
-/// Every fixture directory under `tests/fixtures/qwen3vl`.
-fn fixtures() -> Vec<PathBuf> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/qwen3vl");
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(&root)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.join("expected.safetensors").is_file())
-        .collect();
-    dirs.sort();
-    assert!(
-        dirs.len() >= 2,
-        "expected at least two fixtures in {root:?}"
-    );
-    dirs
-}
-
-/// The images of a fixture: `image0.png`, `image1.png`, ...
-fn images(dir: &Path) -> Vec<Rgb8> {
-    (0..)
-        .map(|i| dir.join(format!("image{i}.png")))
-        .take_while(|p| p.is_file())
-        .map(|p| Rgb8::from_file(&p).unwrap())
-        .collect()
-}
-
-fn bytes_i32(st: &SafeTensors, name: &str) -> (Vec<usize>, Vec<i32>) {
-    let t = st.tensor(name).unwrap();
-    assert_eq!(t.dtype(), Dtype::I32, "{name}");
-    let v = t
-        .data()
-        .chunks_exact(4)
-        .map(|b| i32::from_le_bytes(b.try_into().unwrap()))
-        .collect();
-    (t.shape().to_vec(), v)
-}
-
-fn bytes_f32(st: &SafeTensors, name: &str) -> (Vec<usize>, Vec<f32>) {
-    let t = st.tensor(name).unwrap();
-    assert_eq!(t.dtype(), Dtype::F32, "{name}");
-    let v = t
-        .data()
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
-        .collect();
-    (t.shape().to_vec(), v)
-}
-
 #[test]
 fn prompt_ids_and_mask_match_transformers() {
     for dir in fixtures() {
@@ -75,14 +28,14 @@ fn prompt_ids_and_mask_match_transformers() {
         let tok = Tokenizer::from_file(dir.join("tokenizer.json")).unwrap();
         let cfg = ImageProcessorConfig::from_file(dir.join("preprocessor_config.json")).unwrap();
         let instruction = std::fs::read_to_string(dir.join("prompt.txt")).unwrap();
-        let (_, grids) = bytes_i32(&st, "image_grid_thw");
+        let (_, grids) = i32s(&st, "image_grid_thw");
         let counts: Vec<usize> = grids
             .chunks_exact(3)
             .map(|g| merged_tokens([g[0], g[1], g[2]].map(|x| x as usize), cfg.merge_size))
             .collect();
         let p = tok.prompt(&instruction, &counts).unwrap();
 
-        let (shape, want) = bytes_i32(&st, "vl.tokens");
+        let (shape, want) = i32s(&st, "vl.tokens");
         assert_eq!(shape, [1, p.ids.len()], "{dir:?}: vl.tokens shape");
         let ours: Vec<i32> = p.ids.iter().map(|&t| t as i32).collect();
         assert_eq!(ours, want, "{dir:?}: token ids");
@@ -118,23 +71,15 @@ fn pixel_values_match_transformers() {
         let cfg = ImageProcessorConfig::from_file(dir.join("preprocessor_config.json")).unwrap();
         let (pv, grids) = preprocess_all(&images(&dir), &cfg).unwrap();
 
-        let (gshape, want_grids) = bytes_i32(&st, "image_grid_thw");
+        let (gshape, want_grids) = i32s(&st, "image_grid_thw");
         assert_eq!(gshape, [grids.len(), 3], "{dir:?}: image_grid_thw shape");
         let ours: Vec<i32> = grids.iter().flatten().map(|&x| x as i32).collect();
         assert_eq!(ours, want_grids, "{dir:?}: image_grid_thw");
 
-        let (shape, want) = bytes_f32(&st, "pixel_values");
+        let (shape, want) = f32s(&st, "pixel_values");
         assert_eq!(shape[1], cfg.patch_dim(), "{dir:?}: patch dim");
         assert_eq!(pv.len(), want.len(), "{dir:?}: pixel_values length");
-        let (worst, err) = pv
-            .iter()
-            .zip(&want)
-            .map(|(a, b)| (a - b).abs())
-            .enumerate()
-            .fold(
-                (0, 0.0f32),
-                |acc, (i, e)| if e > acc.1 { (i, e) } else { acc },
-            );
+        let (worst, err) = max_abs_worst(&pv, &want);
         let (row, col) = (worst / shape[1], worst % shape[1]);
         eprintln!(
             "{}: pixel_values {shape:?}: max abs err {err:e} at [{row}, {col}] (ours {}, transformers {})",

@@ -7,7 +7,7 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use ewam::io::{read_arrays, Array, ArrayData, Arrays};
 use ewam::kernels::tolerance::rel_l2;
@@ -19,18 +19,13 @@ use serde_json::{json, Value};
 
 use common::expect_err;
 use common::files::{join, scratch, split};
+use common::qwen3vl::fixture_dir;
 
 /// The fixture checkpoints (tests/fixtures/qwen3vl/README.md).
 const CASES: &[&str] = &["a", "b"];
 
 /// The SPEC tolerance of the f32 path against transformers.
 const TOL: f64 = 1e-4;
-
-fn case_dir(case: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/qwen3vl")
-        .join(case)
-}
 
 fn i32s(a: &Arrays, name: &str) -> (Vec<usize>, Vec<i32>) {
     let x = &a[name];
@@ -56,7 +51,7 @@ fn check(case: &str, what: &str, got: &[f32], want: &[f32]) -> f64 {
 }
 
 fn run_case(case: &str) {
-    let dir = case_dir(case);
+    let dir = fixture_dir(case);
     let ck = Checkpoint::open(&dir).unwrap_or_else(|e| panic!("{case}: {e}"));
     let cfg = ck.config().clone();
     let w = load_host(&ck).unwrap();
@@ -156,7 +151,7 @@ fn edited_a(
     test: &str,
     edit: impl FnOnce(&mut serde_json::Map<String, Value>, &mut Vec<u8>),
 ) -> PathBuf {
-    let src = case_dir("a");
+    let src = fixture_dir("a");
     let dir = scratch(test);
     std::fs::copy(src.join("config.json"), dir.join("config.json")).unwrap();
     let bytes = std::fs::read(src.join("model.safetensors")).unwrap();
@@ -232,7 +227,7 @@ fn strict_schema_names_missing_misshapen_mistyped_and_extra_tensors() {
 
 #[test]
 fn sharded_checkpoint_and_its_index_are_checked() {
-    let src = case_dir("b");
+    let src = fixture_dir("b");
     let ck = Checkpoint::open(&src).unwrap();
     assert_eq!(ck.shards().len(), 4, "fixture b has four shards");
     // bf16 and f16 widen exactly: every stored value reads back.
@@ -276,7 +271,7 @@ fn sharded_checkpoint_and_its_index_are_checked() {
 
 /// `a`'s config.json with the JSON edited.
 fn config_with(edit: impl FnOnce(&mut Value)) -> ewam::Result<Qwen3VlConfig> {
-    let text = std::fs::read_to_string(case_dir("a").join("config.json")).unwrap();
+    let text = std::fs::read_to_string(fixture_dir("a").join("config.json")).unwrap();
     let mut v: Value = serde_json::from_str(&text).unwrap();
     edit(&mut v);
     Qwen3VlConfig::from_json_validated(&v.to_string())

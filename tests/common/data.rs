@@ -20,3 +20,13 @@ pub fn expect_err<T>(r: Result<T, ewam::Error>, needle: &[&str]) {
         }
     }
 }
+
+/// `(index, |got - want|)` of the largest absolute difference (the first
+/// one on ties; `(0, 0.0)` when empty).
+pub fn max_abs_worst(got: &[f32], want: &[f32]) -> (usize, f32) {
+    got.iter()
+        .zip(want)
+        .map(|(a, b)| (a - b).abs())
+        .enumerate()
+        .fold((0, 0.0f32), |m, (i, e)| if e > m.1 { (i, e) } else { m })
+}

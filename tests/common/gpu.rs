@@ -18,3 +18,21 @@ pub fn ctx() -> Option<&'static Context> {
         }
     }
 }
+
+/// The shared context when it has matrix units (`coop_tile` is set), else
+/// `None` after a skip that `EWAM_REQUIRE_COOP=1` turns into a failure (see
+/// [`super::skip_unless_required`]).
+pub fn coop_ctx() -> Option<&'static Context> {
+    let ctx = ctx()?;
+    if ewam::kernels::gpu::coop_tile(ctx).is_none() {
+        super::skip_unless_required(
+            "EWAM_REQUIRE_COOP",
+            &format!(
+                "no matrix units on {} (run under tools/mesa-next-run)",
+                ctx.describe()
+            ),
+        );
+        return None;
+    }
+    Some(ctx)
+}

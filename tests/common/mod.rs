@@ -7,6 +7,8 @@
 //! - [`gemm`]: the GEMM kernel tests' cases and comparison;
 //! - [`data`]: seeded data and error assertions of the kernel tests;
 //! - [`files`]: reference fixtures, scratch directories, safetensors edits;
+//! - [`qwen3vl`]: the Qwen3-VL fixtures, their tensors, rel-L2 with the
+//!   worst element;
 //! - [`serve`]: the `ewam serve` process, an openpi-protocol client, and
 //!   observations with their expected replies.
 //!
@@ -26,6 +28,7 @@ pub mod data;
 pub mod files;
 pub mod gemm;
 pub mod gpu;
+pub mod qwen3vl;
 pub mod serve;
 
 // The kernel tests' short names (`common::ctx()`); unused in other binaries.

@@ -10,19 +10,21 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::sync::{Mutex, OnceLock};
 use std::time::Duration;
 
 use ewam::call::{CallOptions, Outputs};
-use ewam::io::{read_arrays, write_arrays};
 use ewam::model::{Config, WeightFile};
 use ewam::Engine;
 use rmpv::Value;
 use tokio_tungstenite::tungstenite::Message;
 
 use common::files::{self, tiny_weights};
-use common::serve::{encode, f32_nd, ndarray, Client, Obs, Rejected, Reply, ServerProcess};
+use common::serve::{
+    action_phase, bits, concurrently, encode, f32_nd, hex_f32s, infer_command, json_spec, meta,
+    ndarray, openpi_client_check, openpi_python, run_infer, runtime, Client, Obs, Rejected, Reply,
+    ServerProcess,
+};
 
 const VL: usize = 16;
 
@@ -74,34 +76,6 @@ fn cross_engine() -> &'static Mutex<Engine> {
     })
 }
 
-/// Concurrent clients, each sending its list of messages in order.
-fn concurrently(addr: std::net::SocketAddr, msgs: Vec<Vec<Vec<u8>>>) -> Vec<Vec<Reply>> {
-    runtime().block_on(async {
-        let tasks: Vec<_> = msgs
-            .into_iter()
-            .map(|list| {
-                tokio::spawn(async move {
-                    let mut c = Client::connect(addr).await;
-                    let mut out = Vec::new();
-                    for m in list {
-                        out.push(c.infer(m).await.expect("reply"));
-                    }
-                    out
-                })
-            })
-            .collect();
-        let mut all = Vec::new();
-        for t in tasks {
-            all.push(t.await.unwrap());
-        }
-        all
-    })
-}
-
-fn bits(v: &[f32]) -> Vec<u32> {
-    v.iter().map(|x| x.to_bits()).collect()
-}
-
 fn assert_exact(what: &str, reply: &Reply, out: &Outputs) {
     assert_eq!(reply.shape, vec![16, 16], "{what}: actions shape");
     assert_eq!(
@@ -116,51 +90,19 @@ fn assert_exact(what: &str, reply: &Reply, out: &Outputs) {
     );
 }
 
-fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap()
-}
-
 /// `ewam infer --steps S --seed SEED` on the observation's arrays.
 fn ewam_infer(obs: &Obs, steps: usize, dir: &Path, name: &str) -> (Vec<f32>, f32) {
-    let cfg = cfg();
-    let inputs = dir.join(format!("{name}-inputs.safetensors"));
-    let out = dir.join(format!("{name}-out.safetensors"));
-    write_arrays(&inputs, &obs.to_arrays(&cfg), &Default::default()).unwrap();
-    let st = Command::new(exe())
-        .args(["infer", "--steps", &steps.to_string(), "--seed"])
-        .arg(obs.seed.unwrap_or(0).to_string())
-        .arg("--weights")
-        .arg(tiny_weights())
-        .arg("--inputs")
-        .arg(&inputs)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-    let a = read_arrays(&out).unwrap();
-    (
-        a["action"].as_f32().unwrap().to_vec(),
-        a["phase"].as_f32().unwrap()[0],
-    )
-}
-
-fn meta<'a>(m: &'a Value, key: &str) -> &'a Value {
-    let Value::Map(e) = m else {
-        panic!("metadata is not a map")
-    };
-    e.iter()
-        .find(|(k, _)| k.as_str() == Some(key))
-        .map(|(_, v)| v)
-        .unwrap_or_else(|| panic!("metadata has no `{key}`"))
+    let arrays = obs.to_arrays(&cfg());
+    let seed = obs.seed.unwrap_or(0);
+    action_phase(&run_infer(infer_command(
+        exe(),
+        &tiny_weights(),
+        &arrays,
+        steps,
+        seed,
+        dir,
+        name,
+    )))
 }
 
 /// Healthz (and 426 for plain HTTP), metadata, and a sweep of observations (VL lengths, optional
@@ -705,19 +647,9 @@ fn openpi_client_end_to_end() {
     if common::ctx().is_none() {
         return;
     }
-    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-openpi/bin/python");
-    let usable = python.exists()
-        && Command::new(&python)
-            .args(["-c", "import openpi_client.websocket_client_policy"])
-            .status()
-            .is_ok_and(|s| s.success());
-    if !usable {
-        common::skip(&format!(
-            "{} cannot import openpi_client (run tools/setup.sh)",
-            python.display()
-        ));
+    let Some(python) = openpi_python() else {
         return;
-    }
+    };
     let steps = 3;
     let mut server = ServerProcess::start(
         exe(),
@@ -751,36 +683,13 @@ fn openpi_client_end_to_end() {
         "bad": [{"obs": to_json(&bad), "expect": "`video/cond_latent`: holds a non-finite value"}],
     });
     let dir = files::scratch("serve-openpi");
-    let path = dir.join("cases.json");
-    std::fs::write(&path, serde_json::to_vec(&cases).unwrap()).unwrap();
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/openpi_client_check.py");
-    let out = Command::new(&python)
-        .arg(&script)
-        .arg(server.addr.ip().to_string())
-        .arg(server.addr.port().to_string())
-        .arg(&path)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "openpi client script failed:\n{}\nserver:\n{}",
-        String::from_utf8_lossy(&out.stderr),
-        server.log()
-    );
-    let res: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let res = openpi_client_check(&python, &server, &cases, &dir);
     assert_eq!(res["metadata"]["action_shape"], serde_json::json!([16, 16]));
     assert_eq!(res["metadata"]["server"], "ewam-wgpu");
     let check = |what: &str, r: &serde_json::Value, o: &Obs| {
         assert_eq!(r["shape"], serde_json::json!([16, 16]), "{what}");
         assert_eq!(r["dtype"], "<f4", "{what}");
-        let hex = r["actions_hex"].as_str().unwrap();
-        let bytes: Vec<u8> = (0..hex.len() / 2)
-            .map(|i| u8::from_str_radix(&hex[2 * i..2 * i + 2], 16).unwrap())
-            .collect();
-        let actions: Vec<f32> = bytes
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-            .collect();
+        let actions = hex_f32s(r["actions_hex"].as_str().unwrap());
         let want = alone(o, steps);
         assert_eq!(
             bits(&actions),
@@ -820,43 +729,4 @@ fn openpi_client_end_to_end() {
     check("first connection after the error", &after[1], &good[3]);
     let (status, log) = server.terminate();
     assert!(status.success(), "{log}");
-}
-
-/// A msgpack field value as the Python script's JSON spec.
-fn json_spec(v: &Value) -> serde_json::Value {
-    let get = |m: &Value, key: &[u8]| -> Option<Value> {
-        let Value::Map(e) = m else { return None };
-        e.iter()
-            .find(|(k, _)| matches!(k, Value::Binary(b) if b == key))
-            .map(|(_, v)| v.clone())
-    };
-    match v {
-        Value::Integer(i) => serde_json::json!({"int": i.as_i64().unwrap()}),
-        Value::Map(_) if get(v, b"__ndarray__").is_some() => {
-            let data = get(v, b"data").unwrap();
-            let hex: String = data
-                .as_slice()
-                .unwrap()
-                .iter()
-                .map(|b| format!("{b:02x}"))
-                .collect();
-            let shape: Vec<u64> = get(v, b"shape")
-                .unwrap()
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|d| d.as_u64().unwrap())
-                .collect();
-            serde_json::json!({
-                "dtype": get(v, b"dtype").unwrap().as_str().unwrap(),
-                "shape": shape,
-                "hex": hex,
-            })
-        }
-        Value::Map(_) if get(v, b"__npgeneric__").is_some() => serde_json::json!({
-            "npgeneric": get(v, b"dtype").unwrap().as_str().unwrap(),
-            "value": get(v, b"data").unwrap().as_u64().unwrap(),
-        }),
-        other => panic!("no JSON spec for {other:?}"),
-    }
 }

@@ -16,14 +16,18 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
-use ewam::io::{read_arrays, write_arrays, Array, Arrays};
+use ewam::io::{Array, Arrays};
 use ewam::kernels::rng::SplitMix64;
 use ewam::model::{Config, WeightFile};
 use rmpv::Value;
 use tokio_tungstenite::tungstenite::Message;
 
 use common::files;
-use common::serve::{encode, f32_nd, np_int64, u8_nd, Client, Obs, Rejected, Reply, ServerProcess};
+use common::serve::{
+    action_phase, bits, concurrently, encode, f32_nd, hex_f32s, infer_command, meta, np_int64,
+    openpi_client_check, openpi_python, run_infer, runtime, u8_nd, Client, Obs, Rejected, Reply,
+    ServerProcess,
+};
 
 type Fields = Vec<(String, Value)>;
 
@@ -60,24 +64,12 @@ fn cfg() -> Config {
     WeightFile::open(&bundle().0).unwrap().config().clone()
 }
 
-fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap()
-}
-
 /// `ewam serve --weights W --vl DIR ARGS`.
 fn vl_server(args: &[&str]) -> ServerProcess {
     let (w, vl) = bundle();
     let mut all = vec!["--vl", vl.to_str().unwrap()];
     all.extend_from_slice(args);
     ServerProcess::start(exe(), w, &all)
-}
-
-fn bits(v: &[f32]) -> Vec<u32> {
-    v.iter().map(|x| x.to_bits()).collect()
 }
 
 /// An image `[H, W, 3]`: rows top to bottom, RGB interleaved.
@@ -183,48 +175,21 @@ impl PixelObs {
         arrays.insert("video.cond_latent".into(), cond);
         let state = Array::f32(&[1, cfg.action.state_dim], self.state.clone());
         arrays.insert("action.state".into(), state);
-        let inputs = dir.join(format!("{name}-inputs.safetensors"));
-        write_arrays(&inputs, &arrays, &Default::default()).unwrap();
-        let out = dir.join(format!("{name}-out.safetensors"));
-        let mut cmd = Command::new(exe());
-        cmd.args(["infer", "--steps", &steps.to_string()])
-            .args(["--seed", &self.seed.to_string(), "--weights"])
-            .arg(w)
-            .arg("--inputs")
-            .arg(&inputs)
-            .arg("--vl")
-            .arg(vl)
-            .args(["--prompt", &self.prompt, "--out"])
-            .arg(&out);
+        let (mut cmd, out) = infer_command(exe(), w, &arrays, steps, self.seed, dir, name);
+        cmd.arg("--vl").arg(vl).args(["--prompt", &self.prompt]);
         for (i, img) in self.images.iter().enumerate() {
             let png = dir.join(format!("{name}-image{i}.png"));
             img.save_png(&png);
             cmd.arg("--image").arg(&png);
         }
-        let st = cmd.output().unwrap();
-        assert!(
-            st.status.success(),
-            "{}",
-            String::from_utf8_lossy(&st.stderr)
-        );
-        let a = read_arrays(&out).unwrap();
-        (
-            a["action"].as_f32().unwrap().to_vec(),
-            a["phase"].as_f32().unwrap()[0],
-        )
+        action_phase(&run_infer((cmd, out)))
     }
 }
 
 /// The reply's actions and phase against `ewam infer`'s, within 1e-6.
 fn assert_close(what: &str, reply: &Reply, (action, phase): &(Vec<f32>, f32)) {
     assert_eq!(reply.actions.len(), action.len(), "{what}: actions length");
-    let (worst, err) = reply
-        .actions
-        .iter()
-        .zip(action)
-        .map(|(a, b)| (a - b).abs())
-        .enumerate()
-        .fold((0, 0.0f32), |m, (i, e)| if e > m.1 { (i, e) } else { m });
+    let (worst, err) = common::data::max_abs_worst(&reply.actions, action);
     let phase_err = (reply.phase - phase).abs();
     eprintln!("{what}: worst action error {err:e} at index {worst}, phase error {phase_err:e}");
     assert!(
@@ -234,41 +199,13 @@ fn assert_close(what: &str, reply: &Reply, (action, phase): &(Vec<f32>, f32)) {
     assert!(phase_err <= 1e-6, "{what}: phase differs by {phase_err}");
 }
 
-fn meta<'a>(m: &'a Value, key: &str) -> &'a Value {
-    let Value::Map(e) = m else {
-        panic!("not a map: {m:?}")
-    };
-    e.iter()
-        .find(|(k, _)| k.as_str() == Some(key))
-        .map(|(_, v)| v)
-        .unwrap_or_else(|| panic!("no `{key}` in {m:?}"))
-}
-
 /// `ewam infer` (no front end) on a precomputed observation's arrays.
 fn infer_precomputed(obs: &Obs, cfg: &Config, steps: usize, dir: &Path) -> Vec<f32> {
-    let inputs = dir.join("pre-inputs.safetensors");
-    let out = dir.join("pre-out.safetensors");
-    write_arrays(&inputs, &obs.to_arrays(cfg), &Default::default()).unwrap();
-    let st = Command::new(exe())
-        .args(["infer", "--steps", &steps.to_string(), "--seed"])
-        .arg(obs.seed.unwrap_or(0).to_string())
-        .arg("--weights")
-        .arg(&bundle().0)
-        .arg("--inputs")
-        .arg(&inputs)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-    read_arrays(&out).unwrap()["action"]
-        .as_f32()
-        .unwrap()
-        .to_vec()
+    let arrays = obs.to_arrays(cfg);
+    let seed = obs.seed.unwrap_or(0);
+    let (w, _) = bundle();
+    let out = run_infer(infer_command(exe(), w, &arrays, steps, seed, dir, "pre"));
+    action_phase(&out).0
 }
 
 /// Metadata; image + prompt (one and two images, one resized, both state keys) against
@@ -436,29 +373,11 @@ fn concurrent_pixel_clients_batch_and_get_their_own_answers() {
                 .collect()
         })
         .collect();
-    let rt = runtime();
-    let addr = server.addr;
-    let replies: Vec<Vec<Reply>> = rt.block_on(async {
-        let tasks: Vec<_> = obs
-            .iter()
-            .map(|list| {
-                let msgs: Vec<Vec<u8>> = list.iter().map(|o| o.msg(&cfg)).collect();
-                tokio::spawn(async move {
-                    let mut c = Client::connect(addr).await;
-                    let mut out = Vec::new();
-                    for m in msgs {
-                        out.push(c.infer(m).await.expect("reply"));
-                    }
-                    out
-                })
-            })
-            .collect();
-        let mut all = Vec::new();
-        for t in tasks {
-            all.push(t.await.unwrap());
-        }
-        all
-    });
+    let msgs = obs
+        .iter()
+        .map(|list| list.iter().map(|o| o.msg(&cfg)).collect())
+        .collect();
+    let replies = concurrently(server.addr, msgs);
     let (status, log) = server.terminate();
     assert!(status.success(), "{log}");
     eprintln!("{}", log.lines().last().unwrap_or(""));
@@ -472,6 +391,7 @@ fn concurrent_pixel_clients_batch_and_get_their_own_answers() {
         "no call carried more than one client: {sizes:?}"
     );
     // Each observation alone.
+    let rt = runtime();
     let mut alone = vl_server(&[&common_args[..], &["--batch-window-ms", "0"]].concat());
     rt.block_on(async {
         let mut c = Client::connect(alone.addr).await;
@@ -670,19 +590,9 @@ fn openpi_client_sends_images_and_a_prompt() {
     if common::ctx().is_none() {
         return;
     }
-    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-openpi/bin/python");
-    let usable = python.exists()
-        && Command::new(&python)
-            .args(["-c", "import openpi_client.websocket_client_policy"])
-            .status()
-            .is_ok_and(|s| s.success());
-    if !usable {
-        common::skip(&format!(
-            "{} cannot import openpi_client (run tools/setup.sh)",
-            python.display()
-        ));
+    let Some(python) = openpi_python() else {
         return;
-    }
+    };
     let cfg = cfg();
     let steps = 2;
     let args = ["--steps", "2", "--max-batch", "1", "--vl-tokens", "64"];
@@ -708,35 +618,11 @@ fn openpi_client_sends_images_and_a_prompt() {
         "bad": [{"obs": to_json(bad), "expect": "`observation/image`: dtype <f4 (float32)"}],
     });
     let dir = files::scratch("serve-vl-openpi");
-    let path = dir.join("cases.json");
-    std::fs::write(&path, serde_json::to_vec(&cases).unwrap()).unwrap();
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/openpi_client_check.py");
-    let out = Command::new(&python)
-        .arg(&script)
-        .arg(server.addr.ip().to_string())
-        .arg(server.addr.port().to_string())
-        .arg(&path)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "openpi client script failed:\n{}\nserver:\n{}",
-        String::from_utf8_lossy(&out.stderr),
-        server.log()
-    );
-    let res: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let res = openpi_client_check(&python, &server, &cases, &dir);
     let fe = &res["metadata"]["front_end"];
     assert_eq!(fe["prompt"], serde_json::json!(true), "{fe}");
     let reply = |r: &serde_json::Value| -> Reply {
-        let hex = r["actions_hex"].as_str().unwrap();
-        let actions = (0..hex.len() / 8)
-            .map(|i| {
-                let b: Vec<u8> = (0..4)
-                    .map(|j| u8::from_str_radix(&hex[8 * i + 2 * j..][..2], 16).unwrap())
-                    .collect();
-                f32::from_le_bytes(b.try_into().unwrap())
-            })
-            .collect();
+        let actions = hex_f32s(r["actions_hex"].as_str().unwrap());
         Reply {
             actions,
             shape: vec![],

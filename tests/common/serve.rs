@@ -5,7 +5,7 @@
 
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -535,4 +535,160 @@ pub fn np_int64(v: u64) -> Value {
         (Value::Binary(b"data".to_vec()), Value::from(v)),
         (Value::Binary(b"dtype".to_vec()), Value::from("<i8")),
     ])
+}
+
+/// The tokio runtime of the serve tests' clients (two workers).
+pub fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+/// The bit patterns of `v`, for exact comparisons that name the index.
+pub fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+/// The metadata entry `key` (a string key of the map `m`).
+pub fn meta<'a>(m: &'a Value, key: &str) -> &'a Value {
+    let Value::Map(e) = m else {
+        panic!("metadata is not a map: {m:?}")
+    };
+    e.iter()
+        .find(|(k, _)| k.as_str() == Some(key))
+        .map(|(_, v)| v)
+        .unwrap_or_else(|| panic!("metadata has no `{key}`: {m:?}"))
+}
+
+/// `EXE infer --steps STEPS --seed SEED --weights W --inputs I --out O`,
+/// with `arrays` written to `I = DIR/NAME-inputs.safetensors` and
+/// `O = DIR/NAME-out.safetensors`; the command (to add flags to) and `O`.
+pub fn infer_command(
+    exe: &str,
+    weights: &Path,
+    arrays: &Arrays,
+    steps: usize,
+    seed: u64,
+    dir: &Path,
+    name: &str,
+) -> (Command, PathBuf) {
+    let inputs = dir.join(format!("{name}-inputs.safetensors"));
+    let out = dir.join(format!("{name}-out.safetensors"));
+    ewam::io::write_arrays(&inputs, arrays, &Default::default()).unwrap();
+    let mut cmd = Command::new(exe);
+    cmd.args(["infer", "--steps", &steps.to_string()])
+        .args(["--seed", &seed.to_string()])
+        .arg("--weights")
+        .arg(weights)
+        .arg("--inputs")
+        .arg(&inputs)
+        .arg("--out")
+        .arg(&out);
+    (cmd, out)
+}
+
+/// Run an [`infer_command`] (asserting success, its stderr the message)
+/// and read its outputs.
+pub fn run_infer((mut cmd, out): (Command, PathBuf)) -> Arrays {
+    let st = cmd.output().unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    ewam::io::read_arrays(&out).unwrap()
+}
+
+/// `(action, phase[0])` of `ewam infer`'s outputs.
+pub fn action_phase(a: &Arrays) -> (Vec<f32>, f32) {
+    (
+        a["action"].as_f32().unwrap().to_vec(),
+        a["phase"].as_f32().unwrap()[0],
+    )
+}
+
+/// The Python of `.venv-openpi` when it imports `openpi_client`, else
+/// `None` after a skip (see [`super::skip`]) saying to run
+/// `tools/setup.sh`.
+pub fn openpi_python() -> Option<PathBuf> {
+    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-openpi/bin/python");
+    let usable = python.exists()
+        && Command::new(&python)
+            .args(["-c", "import openpi_client.websocket_client_policy"])
+            .status()
+            .is_ok_and(|s| s.success());
+    if !usable {
+        super::skip(&format!(
+            "{} cannot import openpi_client (run tools/setup.sh)",
+            python.display()
+        ));
+        return None;
+    }
+    Some(python)
+}
+
+/// Run `tools/openpi_client_check.py` with `python` against `server` on
+/// the cases `{"good": [obs..], "bad": [{"obs", "expect"}..]}` (written to
+/// `DIR/cases.json`); its JSON answer (metadata and one reply per case).
+pub fn openpi_client_check(
+    python: &Path,
+    server: &ServerProcess,
+    cases: &serde_json::Value,
+    dir: &Path,
+) -> serde_json::Value {
+    let path = dir.join("cases.json");
+    std::fs::write(&path, serde_json::to_vec(cases).unwrap()).unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/openpi_client_check.py");
+    let out = Command::new(python)
+        .arg(&script)
+        .arg(server.addr.ip().to_string())
+        .arg(server.addr.port().to_string())
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "openpi client script failed:\n{}\nserver:\n{}",
+        String::from_utf8_lossy(&out.stderr),
+        server.log()
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// The little-endian f32 values of a hex string (the script's
+/// `actions_hex`).
+pub fn hex_f32s(hex: &str) -> Vec<f32> {
+    let bytes: Vec<u8> = (0..hex.len() / 2)
+        .map(|i| u8::from_str_radix(&hex[2 * i..2 * i + 2], 16).unwrap())
+        .collect();
+    bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect()
+}
+
+/// Concurrent clients, each sending its list of messages in order.
+pub fn concurrently(addr: SocketAddr, msgs: Vec<Vec<Vec<u8>>>) -> Vec<Vec<Reply>> {
+    runtime().block_on(async {
+        let tasks: Vec<_> = msgs
+            .into_iter()
+            .map(|list| {
+                tokio::spawn(async move {
+                    let mut c = Client::connect(addr).await;
+                    let mut out = Vec::new();
+                    for m in list {
+                        out.push(c.infer(m).await.expect("reply"));
+                    }
+                    out
+                })
+            })
+            .collect();
+        let mut all = Vec::new();
+        for t in tasks {
+            all.push(t.await.unwrap());
+        }
+        all
+    })
 }

@@ -61,40 +61,23 @@ struct Bundle {
 }
 
 impl Bundle {
-    /// `ewam vl --vl DIR --image IMAGE --prompt P --out O` on this bundle's
-    /// Qwen3-VL directory.
+    /// `--vl DIR --image IMAGE --prompt P` on this bundle's Qwen3-VL
+    /// directory.
+    fn front<'a>(&'a self, image: &'a Path) -> [&'a str; 6] {
+        ["--vl", p(&self.vl), "--image", p(image), "--prompt", PROMPT]
+    }
+
+    /// `ewam vl --vl DIR --image IMAGE --prompt P --out O`.
     fn vl(&self, image: &Path, out: &Path) -> (bool, String) {
-        ewam(&[
-            "vl",
-            "--vl",
-            p(&self.vl),
-            "--image",
-            p(image),
-            "--prompt",
-            PROMPT,
-            "--out",
-            p(out),
-        ])
+        ewam(&[&["vl"][..], &self.front(image), &["--out", p(out)]].concat())
     }
 
     /// `ewam infer --weights W --inputs I --vl DIR --image IMG --prompt P
-    /// --out O` on this bundle's Qwen3-VL directory and image.
+    /// --out O` with this bundle's image.
     fn infer_vl(&self, weights: &Path, inputs: &Path, out: &Path) -> (bool, String) {
-        ewam(&[
-            "infer",
-            "--weights",
-            p(weights),
-            "--inputs",
-            p(inputs),
-            "--vl",
-            p(&self.vl),
-            "--image",
-            p(&self.image),
-            "--prompt",
-            PROMPT,
-            "--out",
-            p(out),
-        ])
+        let files = ["infer", "--weights", p(weights), "--inputs", p(inputs)];
+        let out = ["--out", p(out)];
+        ewam(&[&files[..], &self.front(&self.image), &out].concat())
     }
 }
 
@@ -197,15 +180,7 @@ fn vl_gpu_matches_cpu_reference() {
         return;
     }
     let b = bundle("vl_gpu_cpu");
-    let with_image = [
-        "vl",
-        "--vl",
-        p(&b.vl),
-        "--image",
-        p(&b.image),
-        "--prompt",
-        PROMPT,
-    ];
+    let with_image = [&["vl"][..], &b.front(&b.image)].concat();
     // A text-only prompt runs no vision tower.
     let text_only = ["vl", "--vl", p(&b.vl), "--prompt", PROMPT];
     for (case, base) in [("image", &with_image[..]), ("text", &text_only[..])] {

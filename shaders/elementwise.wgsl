@@ -53,6 +53,11 @@ struct Params {
 @group(0) @binding(3) var<storage, read> x2: array<f32>;
 @group(0) @binding(4) var<storage, read> src: array<u32>;
 
+// SiLU(v) = v * sigmoid(v) = v / (1 + exp(-v)), of silu and swiglu.
+fn silu_of(v: f32) -> f32 {
+    return v / (1.0 + exp(-v));
+}
+
 fn load_x1(i: u32) -> f32 {
     if (X_IN_Y) { return y[p.x1_off + i]; }
     return x1[p.x1_off + i];
@@ -71,7 +76,7 @@ fn silu(
     let i = invocation_index(wid, nwg, lid);
     if (i >= p.n) { return; }
     let v = load_x1(i);
-    y[p.y_off + i] = v / (1.0 + exp(-v));
+    y[p.y_off + i] = silu_of(v);
 }
 
 @compute @workgroup_size(WG, 1, 1)
@@ -87,7 +92,7 @@ fn swiglu(
     let base = p.x1_off + 2u * r * p.cols + c;
     let g = x1[base];
     let u = x1[base + p.cols];
-    y[p.y_off + i] = g / (1.0 + exp(-g)) * u;
+    y[p.y_off + i] = silu_of(g) * u;
 }
 
 @compute @workgroup_size(WG, 1, 1)

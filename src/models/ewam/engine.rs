@@ -18,11 +18,25 @@ pub const DEFAULT_MAX_STEPS: usize = 16;
 /// plan's buffers), so calls on one shape run one at a time.
 pub type SharedPlan = Arc<Mutex<Plan>>;
 
+/// Plans an engine keeps: beyond this, the least recently used plan that no
+/// caller holds is dropped (a server that sees many VL lengths would
+/// otherwise keep one plan per length and batch size forever).
+pub const MAX_PLANS: usize = 32;
+
+type PlanKey = (PlanShape, PlanOptions);
+
+/// The plan cache: each plan with the tick of its last use.
+#[derive(Default)]
+struct Plans {
+    map: HashMap<PlanKey, (SharedPlan, u64)>,
+    tick: u64,
+}
+
 /// A loaded model ready to serve calls on one device.
 pub struct Engine {
     pub ctx: Context,
     pub weights: DeviceWeights,
-    plans: Mutex<HashMap<(PlanShape, PlanOptions), SharedPlan>>,
+    plans: Mutex<Plans>,
 }
 
 impl std::fmt::Debug for Engine {
@@ -44,7 +58,7 @@ impl Engine {
         Ok(Engine {
             ctx,
             weights,
-            plans: Mutex::new(HashMap::new()),
+            plans: Mutex::new(Plans::default()),
         })
     }
 
@@ -58,14 +72,35 @@ impl Engine {
     }
 
     /// The plan for this shape (built on first use).
+    /// At most [`MAX_PLANS`] are kept (least recently used, unheld, dropped).
     pub fn plan(&self, shape: PlanShape, options: PlanOptions) -> Result<SharedPlan> {
         let mut plans = self.plans.lock().map_err(poisoned)?;
-        if let Some(p) = plans.get(&(shape, options)) {
+        plans.tick += 1;
+        let tick = plans.tick;
+        if let Some((p, used)) = plans.map.get_mut(&(shape, options)) {
+            *used = tick;
             return Ok(p.clone());
         }
         let p = Arc::new(Mutex::new(self.build_plan(shape, options)?));
-        plans.insert((shape, options), p.clone());
+        plans.map.insert((shape, options), (p.clone(), tick));
+        while plans.map.len() > MAX_PLANS {
+            let oldest = plans
+                .map
+                .iter()
+                .filter(|(_, (p, _))| Arc::strong_count(p) == 1)
+                .min_by_key(|(_, (_, used))| *used)
+                .map(|(k, _)| *k);
+            match oldest {
+                Some(k) => plans.map.remove(&k),
+                None => break,
+            };
+        }
         Ok(p)
+    }
+
+    /// Plans currently cached.
+    pub fn plan_count(&self) -> usize {
+        self.plans.lock().map_or(0, |p| p.map.len())
     }
 
     /// The plan shape a call on `inputs` needs.

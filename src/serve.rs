@@ -600,8 +600,16 @@ fn open_front(engine: &Engine, dir: &std::path::Path) -> Result<VlEngine> {
     let t = Instant::now();
     let vl = VlEngine::open(&engine.ctx, dir, false)?;
     crate::frontend::check_vl_fits(engine.config(), &vl.cfg, dir)?;
+    // One call on a small synthetic image compiles the front end's
+    // pipelines, so a first pixel request pays only its own plan's build.
+    let f = vl.image.factor();
+    let req = vl.prepare(
+        &[crate::bench_vl::synthetic_image(2 * f, 2 * f)?],
+        "warm up",
+    )?;
+    vl.run(&engine.ctx, &req)?;
     eprintln!(
-        "ewam serve: Qwen3-VL front end {} loaded ({:.1} MiB of weights, {:.2} s)",
+        "ewam serve: Qwen3-VL front end {} loaded and warmed up ({:.1} MiB of weights, {:.2} s)",
         dir.display(),
         vl.weight_bytes as f64 / (1 << 20) as f64,
         t.elapsed().as_secs_f64()

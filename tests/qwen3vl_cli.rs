@@ -291,3 +291,33 @@ fn vl_command_matches_transformers_fixture() {
         assert!(rel <= 1e-4, "layer {l}: rel-L2 {rel:e}");
     }
 }
+
+/// `ewam bench-vl` on a checkpoint: its JSON holds the call's figures
+/// (the values are measurements; only their presence and sanity are checked).
+#[test]
+fn bench_vl_reports_the_front_end() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let b = bundle("bench_vl");
+    let json = b.dir.join("bench.json");
+    let text = ok(&[
+        "bench-vl",
+        "--vl",
+        p(&b.vl),
+        "--height",
+        "64",
+        "--width",
+        "96",
+        "--reps",
+        "1",
+        "--json",
+        p(&json),
+    ]);
+    assert!(text.contains("GFLOP"), "{text}");
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(v["patches"], 24, "64 x 96 at patch 16: 4 x 6 patches");
+    assert_eq!(v["image_tokens"], 6);
+    assert!(v["flops"].as_f64().unwrap() > 0.0 && v["dispatches"].as_u64().unwrap() > 0);
+    assert!(v["median_ms"].as_f64().unwrap() >= v["min_ms"].as_f64().unwrap());
+}

@@ -5,8 +5,8 @@
 
 use crate::shaders::{self, Shader};
 use crate::{
-    attention, attention_gqa, attention_naive, check, elementwise, embed, flow, gather, gemm,
-    head_rope, norm, patch, reduce, rope,
+    attention, attention_gqa, attention_naive, channel_norm, check, conv2d, elementwise, embed,
+    flow, gather, gemm, head_rope, norm, patch, reduce, rope,
 };
 
 /// One Rust parameter block and the WGSL struct it is bound as.
@@ -49,5 +49,8 @@ pub fn params_layouts() -> Vec<ParamsLayout> {
         entry(&shaders::REDUCE, reduce::PARAMS_SIZE),
         entry(&shaders::CHECK, check::PARAMS_SIZE),
         entry(&shaders::GATHER, gather::PARAMS_SIZE),
+        entry(&shaders::CONV2D, conv2d::PARAMS_SIZE),
+        entry(&shaders::CONV2D_SUBGROUP, conv2d::PARAMS_SIZE),
+        entry(&shaders::CHANNEL_NORM, channel_norm::PARAMS_SIZE),
     ]
 }

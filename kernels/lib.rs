@@ -10,7 +10,9 @@
 pub mod attention;
 pub mod attention_gqa;
 pub mod attention_naive;
+pub mod channel_norm;
 pub mod check;
+pub mod conv2d;
 pub mod elementwise;
 pub mod embed;
 pub mod error;

@@ -78,6 +78,9 @@ shader!(FLOW, "flow", ["grid"]);
 shader!(REDUCE, "reduce", ["rows"]);
 shader!(CHECK, "check", []);
 shader!(GATHER, "gather", ["decode", "rows", "grid"]);
+shader!(CONV2D, "conv2d", ["decode", "conv_io"]);
+shader!(CONV2D_SUBGROUP, "conv2d_subgroup", ["decode", "conv_io"]);
+shader!(CHANNEL_NORM, "channel_norm", ["decode", "grid"]);
 
 /// Every shader the engine compiles; the validation test checks this list
 /// against the kernel files on disk and every prelude file against the
@@ -103,4 +106,7 @@ pub static ALL: &[&Shader] = &[
     &REDUCE,
     &CHECK,
     &GATHER,
+    &CONV2D,
+    &CONV2D_SUBGROUP,
+    &CHANNEL_NORM,
 ];

@@ -12,6 +12,7 @@
 
 pub mod arena;
 pub mod ops;
+pub mod ops_conv;
 pub mod ops_rows;
 pub mod ops_vl;
 pub mod recorder;
@@ -21,6 +22,7 @@ pub use ops::{
     Attention, AttentionTensors, Axpby, CheckFinite, CheckSlot, CopyRows, Gate, Gemm, Kernel,
     MeanRows, Modulation, Norm, Patch, QkNorm, RopeTable, Silu, Telemetry, Tiles, TimeEmbed,
 };
+pub use ops_conv::{ChannelNorm, Conv2d};
 pub use ops_rows::{Gather, Scatter, Swiglu};
 pub use recorder::{BufId, Class, Graph, OpId, Val};
 pub use resolve::{resolve, Env, Layout, Memory, Placed, Resolved};

@@ -28,6 +28,7 @@ pub mod reduce;
 pub mod rng;
 pub mod rope;
 pub mod shaders;
+pub mod shuffle;
 pub mod tensor;
 pub mod tolerance;
 

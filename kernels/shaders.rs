@@ -81,6 +81,7 @@ shader!(GATHER, "gather", ["decode", "rows", "grid"]);
 shader!(CONV2D, "conv2d", ["decode", "conv_io"]);
 shader!(CONV2D_SUBGROUP, "conv2d_subgroup", ["decode", "conv_io"]);
 shader!(CHANNEL_NORM, "channel_norm", ["decode", "grid"]);
+shader!(SHUFFLE, "shuffle", ["grid"]);
 
 /// Every shader the engine compiles; the validation test checks this list
 /// against the kernel files on disk and every prelude file against the
@@ -109,4 +110,5 @@ pub static ALL: &[&Shader] = &[
     &CONV2D,
     &CONV2D_SUBGROUP,
     &CHANNEL_NORM,
+    &SHUFFLE,
 ];

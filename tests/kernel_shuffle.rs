@@ -1,0 +1,145 @@
+//! Nearest 2x upsampling and the pixel shuffles (AvgDown3D / DupUp3D on
+//! single frames and chunks, patchify / unpatchify) on the adapter against
+//! `shuffle_cpu`; x and y at offsets inside larger buffers (the whole y
+//! buffer compared); round trips; bad launches rejected by name.
+
+mod common;
+
+use common::expect_err;
+
+use ewam::kernels::rng::SplitMix64;
+use ewam::kernels::shuffle::*;
+use ewam::Context;
+
+/// Run `op` on a random `[f, c, h, w]`; returns the output and a report line.
+fn check(ctx: &Context, seed: u64, op: Shuffle, dims: [usize; 4]) -> (Vec<f32>, String) {
+    let mut rng = SplitMix64::new(seed);
+    let [f, c, h, w] = dims;
+    let n = f * c * h * w;
+    let out = op.out_dims(f, c, h, w).unwrap();
+    let m: usize = out.iter().product();
+    let (xo, yo) = (3, 5);
+    let x = common::rand(&mut rng, xo + n + 2);
+    let y0 = common::rand(&mut rng, yo + m + 3);
+    let xb = ctx.upload_f32("x.buf", &[x.len()], &x).unwrap();
+    let ybuf = ctx.upload_f32("y.buf", &[y0.len()], &y0).unwrap();
+    let xt = xb.slice(xo, &dims, "x").unwrap();
+    let yt = ybuf.slice(yo, &out, "y").unwrap();
+    let a = ShuffleArgs {
+        label: "test",
+        x: &xt,
+        y: &yt,
+        frames: f,
+        channels: c,
+        h,
+        w,
+        op,
+    };
+    let d = shuffle_gpu(ctx, &a).unwrap_or_else(|e| panic!("{op:?} {dims:?}: {e}"));
+    ctx.run("shuffle", &[d]).unwrap();
+    let got = ctx.download(&ybuf).unwrap();
+    let mut want = y0.clone();
+    want[yo..yo + m].copy_from_slice(&shuffle_cpu(op, &x[xo..xo + n], dims).unwrap());
+    let r = TOLERANCE.compare(&got, &want);
+    assert!(r.ok, "{op:?} {dims:?}: {r}");
+    let line = format!(
+        "{op:?} {dims:?} -> {out:?}: worst abs {:.2e} at y index {}",
+        r.worst_abs,
+        r.worst_index.saturating_sub(yo)
+    );
+    (got[yo..yo + m].to_vec(), line)
+}
+
+#[test]
+fn shuffles_match_cpu() {
+    let Some(ctx) = common::ctx() else { return };
+    let cases: Vec<(Shuffle, [usize; 4])> = vec![
+        (Shuffle::Upsample2x, [1, 1, 1, 1]),
+        (Shuffle::Upsample2x, [2, 5, 7, 9]),
+        (Shuffle::patchify(), [1, 3, 10, 14]),
+        (Shuffle::patchify(), [2, 3, 6, 4]),
+        (Shuffle::unpatchify(), [1, 12, 5, 7]),
+        // AvgDown3D 16 -> 32 (ft 1 and 2), 32 -> 64 (ft 2), 64 -> 64 (ft 1)
+        (Shuffle::avg_down(16, 32, 1), [1, 16, 6, 10]),
+        (Shuffle::avg_down(16, 32, 2), [1, 16, 6, 10]),
+        (Shuffle::avg_down(32, 64, 2), [2, 32, 4, 2]),
+        (Shuffle::avg_down(64, 64, 1), [1, 64, 2, 6]),
+        // DupUp3D as in the decoder: 64 -> 64 (ft 2), 64 -> 32 (ft 1), first
+        // chunk and later chunks of 1 and 2 frames
+        (Shuffle::dup_up(64, 64, 2, true), [1, 64, 3, 5]),
+        (Shuffle::dup_up(64, 64, 2, false), [2, 64, 3, 2]),
+        (Shuffle::dup_up(64, 32, 1, false), [1, 64, 4, 3]),
+        (Shuffle::dup_up(48, 24, 1, true), [3, 48, 2, 2]),
+    ];
+    for (i, (op, dims)) in cases.into_iter().enumerate() {
+        let (_, line) = check(ctx, 10 + i as u64, op, dims);
+        eprintln!("shuffle {line}");
+    }
+}
+
+/// For one frame with ft = 2 every other group of AvgDown3D's output is
+/// the padded zero frame's: with G = 4 (160 -> 320 at this scale: 8 -> 16)
+/// output channel o = 2 c + it averages tap it of input channel c, and the
+/// zero frame is tap 0 (padded in front): even channels are exactly 0.
+#[test]
+fn avg_down_single_frame_zero_channels() {
+    let Some(ctx) = common::ctx() else { return };
+    let (y, line) = check(ctx, 40, Shuffle::avg_down(8, 16, 2), [1, 8, 4, 6]);
+    let plane = 2 * 3;
+    for o in 0..16 {
+        let zero = y[o * plane..(o + 1) * plane].iter().all(|&v| v == 0.0);
+        assert_eq!(zero, o % 2 == 0, "output channel {o}");
+    }
+    eprintln!("zero channels {line}");
+}
+
+/// unpatchify inverts patchify, and the CPU references agree (exactly).
+#[test]
+fn patchify_round_trip() {
+    let mut rng = SplitMix64::new(50);
+    let dims = [2, 3, 8, 6];
+    let x = common::rand(&mut rng, dims.iter().product());
+    let p = shuffle_cpu(Shuffle::patchify(), &x, dims).unwrap();
+    let back = shuffle_cpu(Shuffle::unpatchify(), &p, [2, 12, 4, 3]).unwrap();
+    assert_eq!(back, x);
+    // patchify's channel c*4 + pw*2 + ph: channel 1 is (ph 1, pw 0).
+    assert_eq!(p[12], x[6]);
+}
+
+#[test]
+fn shuffle_rejects_bad_arguments_by_name() {
+    let Some(ctx) = common::ctx() else { return };
+    let x = ctx
+        .zeros("x", &[1, 6, 5, 4], ewam::kernels::Dtype::F32)
+        .unwrap();
+    let y = ctx
+        .zeros("y", &[1, 6, 10, 8], ewam::kernels::Dtype::F32)
+        .unwrap();
+    let mut a = ShuffleArgs {
+        label: "bad",
+        x: &x,
+        y: &y,
+        frames: 1,
+        channels: 6,
+        h: 5,
+        w: 4,
+        op: Shuffle::Upsample2x,
+    };
+    shuffle_gpu(ctx, &a).unwrap();
+    a.op = Shuffle::patchify();
+    expect_err(
+        shuffle_gpu(ctx, &a),
+        &["shuffle `bad`", "`op`", "divisible by 2"],
+    );
+    a.op = Shuffle::avg_down(6, 7, 1);
+    a.h = 4;
+    expect_err(shuffle_gpu(ctx, &a), &["`op`", "group"]);
+    a.op = Shuffle::dup_up(6, 5, 2, false);
+    expect_err(shuffle_gpu(ctx, &a), &["`op`", "repeats"]);
+    a.op = Shuffle::Upsample2x;
+    a.frames = 2;
+    expect_err(shuffle_gpu(ctx, &a), &["`x`", "at least 192"]);
+    a.frames = 1;
+    a.y = &x;
+    expect_err(shuffle_gpu(ctx, &a), &["`y`"]);
+}

@@ -1,12 +1,16 @@
 //! Nearest 2x upsampling and the pixel shuffles (AvgDown3D / DupUp3D on
 //! single frames and chunks, patchify / unpatchify) on the adapter against
 //! `shuffle_cpu`; x and y at offsets inside larger buffers (the whole y
-//! buffer compared); round trips; bad launches rejected by name.
+//! buffer compared); round trips; bad launches rejected by name; the graph
+//! op (patchify -> AvgDown3D -> DupUp3D first chunk -> unpatchify ->
+//! upsample) recorded, resolved and run.
 
 mod common;
 
 use common::expect_err;
 
+use ewam::graph::ops_conv::Resample;
+use ewam::graph::{resolve, Graph, Layout};
 use ewam::kernels::rng::SplitMix64;
 use ewam::kernels::shuffle::*;
 use ewam::Context;
@@ -142,4 +146,41 @@ fn shuffle_rejects_bad_arguments_by_name() {
     a.frames = 1;
     a.y = &x;
     expect_err(shuffle_gpu(ctx, &a), &["`y`"]);
+}
+
+#[test]
+fn graph_op_resample() {
+    let Some(ctx) = common::ctx() else { return };
+    let mut rng = SplitMix64::new(70);
+    let dims = [1, 3, 8, 12];
+    let x = common::rand(&mut rng, dims.iter().product());
+    let chain = [
+        Shuffle::patchify(),
+        Shuffle::avg_down(12, 24, 2),
+        Shuffle::dup_up(24, 12, 2, true),
+        Shuffle::unpatchify(),
+        Shuffle::Upsample2x,
+    ];
+    let mut g = Graph::new();
+    let mut v = g.constant_f32("x", &dims, x.clone());
+    let mut want = x;
+    let mut d = dims;
+    for (i, op) in chain.into_iter().enumerate() {
+        let [f, c, h, w] = d;
+        let out = op.out_dims(f, c, h, w).unwrap();
+        let y = g.persistent(&format!("y{i}"), &out, ewam::kernels::Dtype::F32);
+        g.op(Resample::new(&format!("r{i}"), &v, &y, op));
+        want = shuffle_cpu(op, &want, d).unwrap();
+        v = y;
+        d = out;
+    }
+    let layout = Layout {
+        lists: vec![("main", vec!["main"])],
+    };
+    let r = resolve(ctx, &g, &layout, "test").unwrap();
+    ctx.run("graph", &r.lists[0]).unwrap();
+    let got = ctx.download(&r.env.t(&v).unwrap()).unwrap();
+    let rep = TOLERANCE.compare(&got, &want);
+    assert!(rep.ok, "graph resample chain: {rep}");
+    eprintln!("graph resample chain -> {d:?}: {rep}");
 }

@@ -22,7 +22,7 @@ pub use ops::{
     Attention, AttentionTensors, Axpby, CheckFinite, CheckSlot, CopyRows, Gate, Gemm, Kernel,
     MeanRows, Modulation, Norm, Patch, QkNorm, RopeTable, Silu, Telemetry, Tiles, TimeEmbed,
 };
-pub use ops_conv::{ChannelNorm, Conv2d};
+pub use ops_conv::{ChannelNorm, Conv2d, Resample};
 pub use ops_rows::{Gather, Scatter, Swiglu};
 pub use recorder::{BufId, Class, Graph, OpId, Val};
 pub use resolve::{resolve, Env, Layout, Memory, Placed, Resolved};

@@ -2,7 +2,9 @@
 //! 1, 3x3 stride 2 after the asymmetric `ZeroPad2d(0, 1, 0, 1)`, 1x1; a
 //! causal 3-D weight used through one temporal tap; optional fused
 //! residual) and [`ChannelNorm`] (RMS norm over the channels of NCHW
-//! frames, optionally fused with SiLU). Builder style, like
+//! frames, optionally fused with SiLU) and [`Resample`] (nearest 2x
+//! upsample, AvgDown3D / DupUp3D shuffles, patchify / unpatchify). Builder
+//! style, like
 //! [`super::ops_rows`]:
 //!
 //! ```ignore
@@ -13,10 +15,12 @@
 //!
 //! Frames and spatial sizes default from x's shape, `[F, C, H, W]` or
 //! `[C, H, W]` (one frame); `.frames(f).hw(h, w)` (conv) or
-//! `.dims(f, c, p)` (norm) set them for other shapes.
+//! `.dims(f, c, p)` (norm) set them for other shapes; a resample always
+//! takes them from x's shape.
 
 use ewam_kernels::channel_norm::{channel_norm_gpu, ChannelNormArgs};
 use ewam_kernels::conv2d::{conv2d_gpu, Conv2dArgs, Geometry};
+use ewam_kernels::shuffle::{shuffle_gpu, Shuffle, ShuffleArgs};
 use ewam_kernels::{Dispatch, Result};
 
 use super::ops::Kernel;
@@ -200,5 +204,50 @@ impl Kernel for ChannelNorm {
             silu: self.silu,
         };
         Ok(vec![channel_norm_gpu(ctx, &a)?])
+    }
+}
+
+/// `y = op(x)` ([`shuffle_gpu`]): x f32 `[F, C, H, W]` or `[C, H, W]`, y f32
+/// of [`Shuffle::out_dims`] (checked by the launcher).
+#[derive(Debug, Clone)]
+pub struct Resample {
+    label: String,
+    x: Val,
+    y: Val,
+    op: Shuffle,
+}
+
+impl Resample {
+    pub fn new(label: &str, x: &Val, y: &Val, op: Shuffle) -> Resample {
+        Resample {
+            label: label.into(),
+            x: x.clone(),
+            y: y.clone(),
+            op,
+        }
+    }
+}
+
+impl Kernel for Resample {
+    fn label(&self) -> &str {
+        &self.label
+    }
+    fn uses(&self) -> Vec<BufId> {
+        vec![self.x.id, self.y.id]
+    }
+    fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
+        let (x, y) = (env.t(&self.x)?, env.t(&self.y)?);
+        let (frames, channels, h, w) = nchw(&self.x);
+        let a = ShuffleArgs {
+            label: &self.label,
+            x: &x,
+            y: &y,
+            frames,
+            channels,
+            h,
+            w,
+            op: self.op,
+        };
+        Ok(vec![shuffle_gpu(ctx, &a)?])
     }
 }

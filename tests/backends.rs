@@ -31,7 +31,9 @@ use ewam::context::{naga_capabilities, COOPERATIVE_FEATURE, OPTIONAL_FEATURES};
 use ewam::kernels::gemm::{SUBGROUP_WG, TILES};
 use ewam::kernels::gpu::{ROW_THREADS_GPU, ROW_THREADS_SOFTWARE};
 use ewam::kernels::shaders::{Shader, ALL};
-use ewam::kernels::{elementwise, embed, flow, gather, head_rope, patch};
+use ewam::kernels::{
+    channel_norm, conv2d, elementwise, embed, flow, gather, head_rope, patch, shuffle,
+};
 use naga::back::{hlsl, msl, spv};
 use naga::valid::{Capabilities as Caps, ModuleInfo, ValidationFlags, Validator};
 
@@ -486,6 +488,56 @@ fn launches(shader: &str) -> Option<Vec<Launch>> {
         "flow" => [0.0, 1.0, 2.0]
             .into_iter()
             .map(|mode| l("flow_step", &[("WG", flow::WG.into()), ("MODE", mode)]))
+            .collect(),
+        // kernels/conv2d.rs: the three geometries (KH, KW, S) in every weight
+        // dtype with bias and the fused residual add, both kernels.
+        "conv2d" | "conv2d_subgroup" => {
+            let sub = shader == "conv2d_subgroup";
+            let entry = if sub { "conv2d_subgroup" } else { "conv2d" };
+            let mut v = Vec::new();
+            for (kh, kw, st) in [(3.0, 3.0, 1.0), (3.0, 3.0, 2.0), (1.0, 1.0, 1.0)] {
+                for w in DTYPES {
+                    for (bias, add) in [(0.0, 0.0), (1.0, 1.0)] {
+                        let mut o = vec![
+                            ("KH", kh),
+                            ("KW", kw),
+                            ("S", st),
+                            ("W_DT", w),
+                            ("B_DT", w),
+                            ("HAS_BIAS", bias),
+                            ("ADD", add),
+                        ];
+                        if sub {
+                            o.push(("WG", conv2d::SUBGROUP_WG.into()));
+                        }
+                        v.push(l(entry, &o));
+                    }
+                }
+            }
+            v
+        }
+        // kernels/channel_norm.rs: gamma/bias dtypes, bias and SiLU on/off.
+        "channel_norm" => {
+            let mut v = Vec::new();
+            for g in DTYPES {
+                for (bias, silu) in [(0.0, 0.0), (1.0, 1.0), (0.0, 1.0)] {
+                    v.push(l(
+                        "channel_norm",
+                        &[
+                            ("WG", channel_norm::WG.into()),
+                            ("G_DT", g),
+                            ("B_DT", g),
+                            ("HAS_BIAS", bias),
+                            ("SILU", silu),
+                        ],
+                    ));
+                }
+            }
+            v
+        }
+        "shuffle" => ["upsample2x", "space_to_channel", "channel_to_space"]
+            .into_iter()
+            .map(|e| l(e, &[("WG", shuffle::WG.into())]))
             .collect(),
         _ => return None,
     };

@@ -122,19 +122,18 @@ fn declare(g: &mut Graph, cfg: &Qwen3VlConfig, shape: &VlShape) -> VlBufs {
     }
 }
 
-impl Fwd<'_> {
-    fn linear(&mut self, label: &str, x: &Val, l: &Linear<Val>, y: &Val, m: usize) -> Gemm {
-        let _ = self;
-        Gemm::new(label, x, &l.weight, y)
-            .rows(m)
-            .bias(l.bias.as_ref())
-    }
+/// `y = x W^T + b` over `m` rows (set the output mode with the builder).
+fn linear(label: &str, x: &Val, l: &Linear<Val>, y: &Val, m: usize) -> Gemm {
+    Gemm::new(label, x, &l.weight, y)
+        .rows(m)
+        .bias(l.bias.as_ref())
+}
 
+impl Fwd<'_> {
+    /// The vision tower's affine LayerNorm over `m` rows.
     fn layer_norm(&mut self, label: &str, x: &Val, n: &LayerNorm<Val>, y: &Val, m: usize) {
-        let eps = VISION_EPS;
-        self.g.op(Norm::affine(label, x, y, &n.weight, &n.bias)
-            .rows(m)
-            .eps(eps));
+        let op = Norm::affine(label, x, y, &n.weight, &n.bias);
+        self.g.op(op.rows(m).eps(VISION_EPS));
     }
 
     /// The vision tower: `(merged image features [Ni, D], DeepStack
@@ -144,14 +143,13 @@ impl Fwd<'_> {
         let (np, hv) = (self.np, v.hidden_size);
         let w = self.w;
         let x = self.g.persistent("vl.visual.x", &[np, hv], Dtype::F32);
-        let op = self.linear(
+        self.g.op(linear(
             "vl.visual.patch_embed",
             &b.pixels,
             &w.vision.patch_embed,
             &x,
             np,
-        );
-        self.g.op(op);
+        ));
         self.g.op(
             Gather::new("vl.visual.pos_embed", &w.vision.pos_embed, &b.pos_idx, &x)
                 .rows(np)
@@ -178,8 +176,8 @@ impl Fwd<'_> {
         let h = self.g.temp(&format!("{p}.norm1"), &[np, hv], Dtype::F32);
         self.layer_norm(&format!("{p}.norm1"), x, &w.norm1, &h, np);
         let qkv = self.g.temp(&format!("{p}.qkv"), &[np, 3 * hv], Dtype::F32);
-        let op = self.linear(&format!("{p}.attn.qkv"), &h, &w.qkv, &qkv, np);
-        self.g.op(op);
+        self.g
+            .op(linear(&format!("{p}.attn.qkv"), &h, &w.qkv, &qkv, np));
         for (part, col) in [("q", 0), ("k", hv)] {
             self.g.op(
                 HeadNormRope::new(&format!("{p}.attn.rope_{part}"), &qkv.cols(col)?)
@@ -198,23 +196,17 @@ impl Fwd<'_> {
                 .cols(0, hv, 2 * hv)
                 .ld(3 * hv)
                 .ranges(&b.vision_ranges));
-        let op = self
-            .linear(&format!("{p}.attn.proj"), &att, &w.proj, x, np)
-            .residual();
-        self.g.op(op);
+        self.g
+            .op(linear(&format!("{p}.attn.proj"), &att, &w.proj, x, np).residual());
         let h2 = self.g.temp(&format!("{p}.norm2"), &[np, hv], Dtype::F32);
         self.layer_norm(&format!("{p}.norm2"), x, &w.norm2, &h2, np);
         let f = self
             .g
             .temp(&format!("{p}.mlp"), &[np, v.intermediate_size], Dtype::F32);
-        let op = self
-            .linear(&format!("{p}.mlp.linear_fc1"), &h2, &w.fc1, &f, np)
-            .act(Activation::Gelu);
-        self.g.op(op);
-        let op = self
-            .linear(&format!("{p}.mlp.linear_fc2"), &f, &w.fc2, x, np)
-            .residual();
-        self.g.op(op);
+        self.g
+            .op(linear(&format!("{p}.mlp.linear_fc1"), &h2, &w.fc1, &f, np).act(Activation::Gelu));
+        self.g
+            .op(linear(&format!("{p}.mlp.linear_fc2"), &f, &w.fc2, x, np).residual());
         Ok(())
     }
 
@@ -234,17 +226,15 @@ impl Fwd<'_> {
         }
         let hs = h.reshape(&[ni, wide])?;
         let f = self.g.temp(&format!("{p}.fc1"), &[ni, wide], Dtype::F32);
-        let op = self
-            .linear(&format!("{p}.linear_fc1"), &hs, &w.fc1, &f, ni)
-            .act(Activation::GeluErf);
-        self.g.op(op);
+        self.g
+            .op(linear(&format!("{p}.linear_fc1"), &hs, &w.fc1, &f, ni).act(Activation::GeluErf));
         let out = self.g.temp(
             &format!("{p}.out"),
             &[ni, self.cfg.text.hidden_size],
             Dtype::F32,
         );
-        let op = self.linear(&format!("{p}.linear_fc2"), &f, &w.fc2, &out, ni);
-        self.g.op(op);
+        self.g
+            .op(linear(&format!("{p}.linear_fc2"), &f, &w.fc2, &out, ni));
         Ok(out)
     }
 
@@ -317,16 +307,14 @@ impl Fwd<'_> {
             ("k_proj", &w.k_proj, qw),
             ("v_proj", &w.v_proj, qw + kw),
         ] {
-            let op = self
-                .linear(
-                    &format!("{p}.self_attn.{name}"),
-                    &h,
-                    lin,
-                    &qkv.cols(col)?,
-                    n,
-                )
-                .y_rows(RowMap::dense(ld));
-            self.g.op(op);
+            self.g.op(linear(
+                &format!("{p}.self_attn.{name}"),
+                &h,
+                lin,
+                &qkv.cols(col)?,
+                n,
+            )
+            .y_rows(RowMap::dense(ld)));
         }
         for (name, norm, col, heads) in [
             ("q_norm", &w.q_norm, 0, t.num_attention_heads),
@@ -352,10 +340,8 @@ impl Fwd<'_> {
                 .cols(0, qw, qw + kw)
                 .ld(ld)
                 .ranges(&b.text_ranges));
-        let op = self
-            .linear(&format!("{p}.self_attn.o_proj"), &att, &w.o_proj, x, n)
-            .residual();
-        self.g.op(op);
+        self.g
+            .op(linear(&format!("{p}.self_attn.o_proj"), &att, &w.o_proj, x, n).residual());
         let h2 = self.g.temp(
             &format!("{p}.post_attention_layernorm"),
             &[n, d],
@@ -374,18 +360,16 @@ impl Fwd<'_> {
             .g
             .temp(&format!("{p}.mlp.gate_up"), &[n, 2 * i], Dtype::F32);
         for (name, lin, col) in [("gate_proj", &w.gate_proj, 0), ("up_proj", &w.up_proj, i)] {
-            let op = self
-                .linear(&format!("{p}.mlp.{name}"), &h2, lin, &gu.cols(col)?, n)
-                .y_rows(RowMap::dense(2 * i));
-            self.g.op(op);
+            self.g.op(
+                linear(&format!("{p}.mlp.{name}"), &h2, lin, &gu.cols(col)?, n)
+                    .y_rows(RowMap::dense(2 * i)),
+            );
         }
         let a = self.g.temp(&format!("{p}.mlp.act"), &[n, i], Dtype::F32);
         self.g
             .op(Swiglu::new(&format!("{p}.mlp.act"), &gu, &a).rows(n));
-        let op = self
-            .linear(&format!("{p}.mlp.down_proj"), &a, &w.down_proj, x, n)
-            .residual();
-        self.g.op(op);
+        self.g
+            .op(linear(&format!("{p}.mlp.down_proj"), &a, &w.down_proj, x, n).residual());
         Ok(())
     }
 }

@@ -5,8 +5,8 @@
 
 use crate::shaders::{self, Shader};
 use crate::{
-    attention, attention_gqa, attention_naive, channel_norm, check, conv2d, elementwise, embed,
-    flow, gather, gemm, head_rope, norm, patch, reduce, rope, shuffle,
+    attention, attention_gqa, attention_naive, attention_wide, channel_norm, check, conv2d,
+    elementwise, embed, flow, gather, gemm, head_rope, norm, patch, reduce, rope, shuffle,
 };
 
 /// One Rust parameter block and the WGSL struct it is bound as.
@@ -53,5 +53,6 @@ pub fn params_layouts() -> Vec<ParamsLayout> {
         entry(&shaders::CONV2D_SUBGROUP, conv2d::PARAMS_SIZE),
         entry(&shaders::CHANNEL_NORM, channel_norm::PARAMS_SIZE),
         entry(&shaders::SHUFFLE, shuffle::PARAMS_SIZE),
+        entry(&shaders::ATTENTION_WIDE, attention_wide::PARAMS_SIZE),
     ]
 }

@@ -10,6 +10,7 @@
 pub mod attention;
 pub mod attention_gqa;
 pub mod attention_naive;
+pub mod attention_wide;
 pub mod channel_norm;
 pub mod check;
 pub mod conv2d;

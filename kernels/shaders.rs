@@ -82,6 +82,7 @@ shader!(CONV2D, "conv2d", ["decode", "conv_io"]);
 shader!(CONV2D_SUBGROUP, "conv2d_subgroup", ["decode", "conv_io"]);
 shader!(CHANNEL_NORM, "channel_norm", ["decode", "grid"]);
 shader!(SHUFFLE, "shuffle", ["grid"]);
+shader!(ATTENTION_WIDE, "attention_wide", ["grid"]);
 
 /// Every shader the engine compiles; the validation test checks this list
 /// against the kernel files on disk and every prelude file against the
@@ -111,4 +112,5 @@ pub static ALL: &[&Shader] = &[
     &CONV2D_SUBGROUP,
     &CHANNEL_NORM,
     &SHUFFLE,
+    &ATTENTION_WIDE,
 ];

@@ -32,7 +32,8 @@ use ewam::kernels::gemm::{SUBGROUP_WG, TILES};
 use ewam::kernels::gpu::{ROW_THREADS_GPU, ROW_THREADS_SOFTWARE};
 use ewam::kernels::shaders::{Shader, ALL};
 use ewam::kernels::{
-    channel_norm, conv2d, elementwise, embed, flow, gather, head_rope, patch, shuffle,
+    attention_wide, channel_norm, conv2d, elementwise, embed, flow, gather, head_rope, patch,
+    shuffle,
 };
 use naga::back::{hlsl, msl, spv};
 use naga::valid::{Capabilities as Caps, ModuleInfo, ValidationFlags, Validator};
@@ -535,6 +536,7 @@ fn launches(shader: &str) -> Option<Vec<Launch>> {
             }
             v
         }
+        "attention_wide" => vec![l("attention_wide", &[("WG", attention_wide::WG.into())])],
         "shuffle" => ["upsample2x", "space_to_channel", "channel_to_space"]
             .into_iter()
             .map(|e| l(e, &[("WG", shuffle::WG.into())]))

@@ -14,6 +14,7 @@ pub mod arena;
 pub mod ops;
 pub mod ops_conv;
 pub mod ops_rows;
+pub mod ops_vae;
 pub mod ops_vl;
 pub mod recorder;
 pub mod resolve;
@@ -24,5 +25,6 @@ pub use ops::{
 };
 pub use ops_conv::{ChannelNorm, Conv2d, Resample};
 pub use ops_rows::{Gather, Scatter, Swiglu};
+pub use ops_vae::WideAttention;
 pub use recorder::{BufId, Class, Graph, OpId, Val};
 pub use resolve::{resolve, Env, Layout, Memory, Placed, Resolved};

@@ -3,5 +3,7 @@
 
 pub mod config;
 pub mod decoder_ref;
+pub mod engine;
+pub mod forward;
 pub mod reference;
 pub mod weights;

@@ -1,0 +1,168 @@
+//! The Wan2.2 VAE encoder on the device: a diffusers directory's encoder
+//! weights uploaded once (f32), one recording per image size
+//! ([`super::forward::record`]), run as two dispatch lists around the
+//! mid-block attention's host placeholder.
+//!
+//! ```text
+//! image [3, H, W] ─write─> pre list ─> attn_in ─download─> host attention ─upload─> attn_out
+//!                                                   post list ─> quant, cond ─download─> mu, cond_latent
+//! ```
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use ewam_kernels::{Error, Result, Tensor};
+
+use super::config::WanVaeConfig;
+use super::forward::{record, EncBufs, POST, PRE};
+use super::reference::{self, Feature};
+use super::weights::{build_encoder, load_host_encoder, Attention, HostTensor, VaeDir};
+use crate::context::Context;
+use crate::graph::{resolve, Graph, Layout, Resolved, Val};
+
+/// An encoding's results, read back.
+#[derive(Debug, Clone)]
+pub struct Encoded {
+    /// `[z, h, w]`: the latent distribution's mode.
+    pub mu: Feature,
+    /// `(mu - latents_mean) / latents_std`, `[z, h, w]`.
+    pub cond_latent: Feature,
+}
+
+/// A resolved recording for one image size.
+pub struct EncPlan {
+    pub hw: (usize, usize),
+    bufs: EncBufs,
+    resolved: Resolved,
+}
+
+impl std::fmt::Debug for EncPlan {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EncPlan")
+            .field("hw", &self.hw)
+            .field(
+                "dispatches",
+                &self.resolved.lists.iter().map(Vec::len).sum::<usize>(),
+            )
+            .finish()
+    }
+}
+
+/// The encoder on one device.
+pub struct VaeEncoder {
+    pub cfg: WanVaeConfig,
+    tensors: HashMap<String, Tensor>,
+    /// The mid-block attention's weights for the host placeholder.
+    attn: Attention<HostTensor>,
+}
+
+impl std::fmt::Debug for VaeEncoder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VaeEncoder")
+            .field("base_dim", &self.cfg.base_dim)
+            .field("z_dim", &self.cfg.z_dim)
+            .field("tensors", &self.tensors.len())
+            .finish()
+    }
+}
+
+impl VaeEncoder {
+    /// Load a diffusers `AutoencoderKLWan` directory (strict schema) and
+    /// upload the encoder's tensors as f32.
+    pub fn open(ctx: &Context, dir: &Path) -> Result<VaeEncoder> {
+        let vae = VaeDir::open(dir)?;
+        let cfg = vae.config().clone();
+        let host = load_host_encoder(&vae)?;
+        let mut tensors = HashMap::new();
+        let mut up = |name: &str, _: &[usize]| -> Result<()> {
+            let t = vae.read_f32(name)?;
+            let shape = vae.info(name)?.shape.clone();
+            tensors.insert(name.to_string(), ctx.upload_f32(name, &shape, &t)?);
+            Ok(())
+        };
+        build_encoder(&cfg, &mut up)?;
+        Ok(VaeEncoder {
+            cfg,
+            tensors,
+            attn: host.mid.attn,
+        })
+    }
+
+    /// Record and resolve the encoder for `height x width` images.
+    pub fn build_plan(&self, ctx: &Context, height: usize, width: usize) -> Result<EncPlan> {
+        let mut g = Graph::new();
+        let tensors = &self.tensors;
+        let mut get = |name: &str, _: &[usize]| -> Result<Val> {
+            let t = tensors.get(name).ok_or_else(|| Error::Tensor {
+                file: "Wan VAE device weights".into(),
+                name: name.into(),
+                message: "not uploaded".into(),
+            })?;
+            Ok(g.external(t))
+        };
+        let w = build_encoder(&self.cfg, &mut get)?;
+        let bufs = record(&mut g, &self.cfg, &w, height, width)?;
+        let layout = Layout {
+            lists: vec![(PRE, vec![PRE]), (POST, vec![POST])],
+        };
+        let resolved = resolve(ctx, &g, &layout, "wan-vae-encoder")?;
+        Ok(EncPlan {
+            hw: (height, width),
+            bufs,
+            resolved,
+        })
+    }
+
+    /// Encode one image `[3, H, W]` (values in [-1, 1]).
+    pub fn encode(&self, ctx: &Context, image: &Feature) -> Result<Encoded> {
+        let plan = self.build_plan(ctx, image.h, image.w)?;
+        self.run(ctx, &plan, image)
+    }
+
+    /// Run `plan` on `image`.
+    pub fn run(&self, ctx: &Context, plan: &EncPlan, image: &Feature) -> Result<Encoded> {
+        if (image.h, image.w) != plan.hw {
+            return Err(Error::shape(
+                "wan vae encode",
+                "image",
+                format!("[3, {}, {}] (the plan's size)", plan.hw.0, plan.hw.1),
+                &[image.c, image.h, image.w],
+            ));
+        }
+        let env = &plan.resolved.env;
+        let b = &plan.bufs;
+        let f32s = |v: &[f32]| bytemuck::cast_slice::<f32, u8>(v).to_vec();
+        ctx.write_bytes(&env.t(&b.image)?, &f32s(&image.data))?;
+        ctx.run("wan-vae-encoder.pre", &plan.resolved.lists[0])?;
+        let a = feature(&b.attn_in, ctx.download(&env.t(&b.attn_in)?)?)?;
+        let o = placeholder_host_attention(&a, &self.attn)?;
+        ctx.write_bytes(&env.t(&b.attn_out)?, &f32s(&o.data))?;
+        ctx.run("wan-vae-encoder.post", &plan.resolved.lists[1])?;
+        let z = self.cfg.z_dim;
+        let quant = feature(&b.quant, ctx.download(&env.t(&b.quant)?)?)?;
+        let cond_latent = feature(&b.cond, ctx.download(&env.t(&b.cond)?)?)?;
+        Ok(Encoded {
+            mu: quant.channels(z),
+            cond_latent,
+        })
+    }
+}
+
+/// The placeholder of the mid-block attention: the CPU reference's
+/// [`reference::attention`] on the downloaded input.
+pub fn placeholder_host_attention(x: &Feature, a: &Attention<HostTensor>) -> Result<Feature> {
+    reference::attention(x, a)
+}
+
+/// A downloaded `[1, C, h, w]` buffer as a feature.
+fn feature(v: &Val, data: Vec<f32>) -> Result<Feature> {
+    match *v.shape.as_slice() {
+        [1, c, h, w] => Feature::new(c, h, w, data),
+        _ => Err(Error::shape(
+            "wan vae encode",
+            "output",
+            "[1, C, h, w]",
+            &v.shape,
+        )),
+    }
+}

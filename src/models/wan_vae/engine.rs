@@ -1,11 +1,9 @@
 //! The Wan2.2 VAE encoder on the device: a diffusers directory's encoder
 //! weights uploaded once (f32), one recording per image size
-//! ([`super::forward::record`]), run as two dispatch lists around the
-//! mid-block attention's host placeholder.
+//! ([`super::forward::record`]), run as one dispatch list.
 //!
 //! ```text
-//! image [3, H, W] ─write─> pre list ─> attn_in ─download─> host attention ─upload─> attn_out
-//!                                                   post list ─> quant, cond ─download─> mu, cond_latent
+//! image [3, H, W] ─write─> encoder dispatches ─> quant, cond ─download─> mu, cond_latent
 //! ```
 
 use std::collections::HashMap;
@@ -14,9 +12,9 @@ use std::path::Path;
 use ewam_kernels::{Error, Result, Tensor};
 
 use super::config::WanVaeConfig;
-use super::forward::{record, EncBufs, POST, PRE};
-use super::reference::{self, Feature};
-use super::weights::{build_encoder, load_host_encoder, Attention, HostTensor, VaeDir};
+use super::forward::{record, EncBufs, MAIN};
+use super::reference::Feature;
+use super::weights::{build_encoder, VaeDir};
 use crate::context::Context;
 use crate::graph::{resolve, Graph, Layout, Resolved, Val};
 
@@ -52,8 +50,6 @@ impl std::fmt::Debug for EncPlan {
 pub struct VaeEncoder {
     pub cfg: WanVaeConfig,
     tensors: HashMap<String, Tensor>,
-    /// The mid-block attention's weights for the host placeholder.
-    attn: Attention<HostTensor>,
 }
 
 impl std::fmt::Debug for VaeEncoder {
@@ -72,7 +68,6 @@ impl VaeEncoder {
     pub fn open(ctx: &Context, dir: &Path) -> Result<VaeEncoder> {
         let vae = VaeDir::open(dir)?;
         let cfg = vae.config().clone();
-        let host = load_host_encoder(&vae)?;
         let mut tensors = HashMap::new();
         let mut up = |name: &str, _: &[usize]| -> Result<()> {
             let t = vae.read_f32(name)?;
@@ -81,11 +76,7 @@ impl VaeEncoder {
             Ok(())
         };
         build_encoder(&cfg, &mut up)?;
-        Ok(VaeEncoder {
-            cfg,
-            tensors,
-            attn: host.mid.attn,
-        })
+        Ok(VaeEncoder { cfg, tensors })
     }
 
     /// Record and resolve the encoder for `height x width` images.
@@ -103,7 +94,7 @@ impl VaeEncoder {
         let w = build_encoder(&self.cfg, &mut get)?;
         let bufs = record(&mut g, &self.cfg, &w, height, width)?;
         let layout = Layout {
-            lists: vec![(PRE, vec![PRE]), (POST, vec![POST])],
+            lists: vec![(MAIN, vec![MAIN])],
         };
         let resolved = resolve(ctx, &g, &layout, "wan-vae-encoder")?;
         Ok(EncPlan {
@@ -117,6 +108,11 @@ impl VaeEncoder {
     pub fn encode(&self, ctx: &Context, image: &Feature) -> Result<Encoded> {
         let plan = self.build_plan(ctx, image.h, image.w)?;
         self.run(ctx, &plan, image)
+    }
+
+    /// Every launch of `plan`, in order.
+    pub fn dispatches<'a>(&self, plan: &'a EncPlan) -> &'a [ewam_kernels::Dispatch] {
+        &plan.resolved.lists[0]
     }
 
     /// Run `plan` on `image`.
@@ -133,11 +129,7 @@ impl VaeEncoder {
         let b = &plan.bufs;
         let f32s = |v: &[f32]| bytemuck::cast_slice::<f32, u8>(v).to_vec();
         ctx.write_bytes(&env.t(&b.image)?, &f32s(&image.data))?;
-        ctx.run("wan-vae-encoder.pre", &plan.resolved.lists[0])?;
-        let a = feature(&b.attn_in, ctx.download(&env.t(&b.attn_in)?)?)?;
-        let o = placeholder_host_attention(&a, &self.attn)?;
-        ctx.write_bytes(&env.t(&b.attn_out)?, &f32s(&o.data))?;
-        ctx.run("wan-vae-encoder.post", &plan.resolved.lists[1])?;
+        ctx.run("wan-vae-encoder", self.dispatches(plan))?;
         let z = self.cfg.z_dim;
         let quant = feature(&b.quant, ctx.download(&env.t(&b.quant)?)?)?;
         let cond_latent = feature(&b.cond, ctx.download(&env.t(&b.cond)?)?)?;
@@ -146,12 +138,6 @@ impl VaeEncoder {
             cond_latent,
         })
     }
-}
-
-/// The placeholder of the mid-block attention: the CPU reference's
-/// [`reference::attention`] on the downloaded input.
-pub fn placeholder_host_attention(x: &Feature, a: &Attention<HostTensor>) -> Result<Feature> {
-    reference::attention(x, a)
 }
 
 /// A downloaded `[1, C, h, w]` buffer as a feature.

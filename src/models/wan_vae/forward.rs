@@ -2,10 +2,9 @@
 //! and names of [`super::reference`] (its module docs give the math):
 //!
 //! ```text
-//! image [1, 3, H, W] ──patchify──> conv_in ──down_blocks──> mid.res0 ──> attn_in
-//!   (section "pre")                                                   │ mid attention
-//! attn_out ──> mid.res1 ──> norm_out + SiLU ──> conv_out ──> quant_conv ──> quant [1, 2z, h, w]
-//!   (section "post")                                       └─pointwise─> cond [1, z, h, w]
+//! image [1, 3, H, W] ──patchify──> conv_in ──down_blocks──> mid.res0 ──> mid.attention
+//!   ──> mid.res1 ──> norm_out + SiLU ──> conv_out ──> quant_conv ──> quant [1, 2z, h, w]
+//!                                                        └─pointwise─> cond [1, z, h, w]
 //! ```
 //!
 //! Activations are frame-major NCHW f32 with one frame; every causal 3-D
@@ -18,34 +17,29 @@
 //! with weight `diag(1 / std)` over its first `z` channels and bias
 //! `-mean / std`.
 //!
-//! The mid-block attention (single head, head_dim = C) is, for now, the
-//! host step [`placeholder_mid_attention`]: the recording is split in two
-//! sections around it, `attn_in` and `attn_out` being persistent buffers.
+//! The mid-block attention (single head, head_dim = C) is the channel norm,
+//! the pointwise `to_qkv` conv, [`WideAttention`] over the pixels and the
+//! pointwise `proj` conv accumulated onto a copy of its input.
 
 use ewam_kernels::conv2d::Geometry;
 use ewam_kernels::shuffle::Shuffle;
 use ewam_kernels::{Dtype, Error, Result};
 
 use super::config::WanVaeConfig;
-use super::weights::{Conv, DownBlock, EncoderWeights, ResBlock};
+use super::weights::{Attention, Conv, DownBlock, EncoderWeights, ResBlock};
 use crate::graph::ops::Axpby;
 use crate::graph::ops_conv::{ChannelNorm, Conv2d, Resample};
+use crate::graph::ops_vae::WideAttention;
 use crate::graph::{Graph, Val};
 
-/// The section before the mid-block attention.
-pub const PRE: &str = "pre";
-/// The section after it.
-pub const POST: &str = "post";
+/// The one section of the recording.
+pub const MAIN: &str = "main";
 
 /// The buffers a caller writes or reads.
 #[derive(Debug, Clone)]
 pub struct EncBufs {
     /// Input `[1, 3, H, W]` in [-1, 1] (persistent).
     pub image: Val,
-    /// The mid-block attention's input `[1, C, h, w]` (persistent).
-    pub attn_in: Val,
-    /// Its output (persistent; written by the attention step).
-    pub attn_out: Val,
     /// `quant_conv`'s output `[1, 2z, h, w]`; `mu` its first `z` channels.
     pub quant: Val,
     /// `cond_latent` `[1, z, h, w]`.
@@ -178,16 +172,29 @@ pub fn down_block(
     Ok(s)
 }
 
-/// The mid-block attention's placeholder: records nothing. The caller runs
-/// the [`PRE`] list, computes `attn_out = attn(attn_in)` on the host
-/// ([`super::reference::attention`]) and runs the [`POST`] list. To be
-/// replaced by the graph's wide attention op.
-pub fn placeholder_mid_attention(g: &mut Graph, c: usize, h: usize, w: usize) -> Val {
-    g.persistent(
-        "vae.encoder.mid_block.attentions.0",
-        &[1, c, h, w],
-        Dtype::F32,
-    )
+/// `WanAttentionBlock` into `out`: `out = x + proj(attn(to_qkv(norm(x))))`,
+/// one head of width C over the `h * w` pixels ([`WideAttention`]).
+pub fn mid_attention(g: &mut Graph, p: &str, x: &Val, a: &Attention<Val>, out: &Val) -> Result<()> {
+    let (c, h, w) = chw(x);
+    let n = temp(g, &format!("{p}.norm"), c, h, w);
+    g.op(ChannelNorm::new(&format!("{p}.norm"), x, &a.norm, &n));
+    let qkv = conv(
+        g,
+        &format!("{p}.to_qkv"),
+        &n,
+        &a.to_qkv,
+        Geometry::Pointwise,
+    )?;
+    let o = temp(g, &format!("{p}.attn"), c, h, w);
+    g.op(WideAttention::new(p, &qkv, &o));
+    copy(g, &format!("{p}.shortcut"), x, out);
+    let l = format!("{p}.proj");
+    g.op(
+        Conv2d::new(&l, &o, &a.proj.weight, out, Geometry::Pointwise)
+            .bias(&a.proj.bias)
+            .residual(),
+    );
+    Ok(())
 }
 
 /// The `cond = (mu - mean) / std` map as a pointwise conv of `quant`:
@@ -226,7 +233,7 @@ pub fn record(
     let (lh, lw) = cfg.latent_hw(height, width)?;
     let p = cfg.patch_size;
     let channels = cfg.in_channels / (p * p);
-    g.section(PRE);
+    g.section(MAIN);
     let image = g.persistent("vae.image", &[1, channels, height, width], Dtype::F32);
     let x0 = temp(g, "vae.patchify", cfg.in_channels, height / p, width / p);
     g.op(Resample::new(
@@ -254,15 +261,12 @@ pub fn record(
             &h.shape,
         ));
     }
-    let attn_in = g.persistent(
-        "vae.encoder.mid_block.resnets.0",
-        &[1, c, lh, lw],
-        Dtype::F32,
-    );
     let m = &wt.mid;
-    res_block(g, "vae.encoder.mid_block.resnets.0", &h, &m.res0, &attn_in)?;
-    let attn_out = placeholder_mid_attention(g, c, lh, lw);
-    g.section(POST);
+    let r0 = temp(g, "vae.encoder.mid_block.resnets.0", c, lh, lw);
+    res_block(g, "vae.encoder.mid_block.resnets.0", &h, &m.res0, &r0)?;
+    let p = "vae.encoder.mid_block.attentions.0";
+    let attn_out = temp(g, p, c, lh, lw);
+    mid_attention(g, p, &r0, &m.attn, &attn_out)?;
     let mid = temp(g, "vae.encoder.mid_block.resnets.1", c, lh, lw);
     res_block(
         g,
@@ -287,11 +291,5 @@ pub fn record(
         Geometry::Pointwise,
     )?;
     let cond = normalize(g, cfg, &quant)?;
-    Ok(EncBufs {
-        image,
-        attn_in,
-        attn_out,
-        quant,
-        cond,
-    })
+    Ok(EncBufs { image, quant, cond })
 }

@@ -1,7 +1,8 @@
 //! The Wan2.2 VAE encoder on the graph layer (src/models/wan_vae/forward.rs,
 //! engine.rs) against diffusers (tests/fixtures/wan_vae, README there):
 //! `mu` and the normalised `cond_latent` of each fixture's image within
-//! rel-L2 1e-4 (SPEC's f32 tolerance), and the GPU against the CPU
+//! rel-L2 1e-4 (SPEC's f32 tolerance), every traced intermediate
+//! (`enc.patchify` .. `enc.out`) likewise, and the GPU against the CPU
 //! reference. Skipped without an adapter.
 
 mod common;
@@ -57,9 +58,18 @@ fn gpu_encoder_matches_diffusers_on_every_fixture() {
         let want = read_arrays(&dir.join("expected.safetensors")).unwrap();
         let png = Rgb8::from_file(dir.join("image.png")).unwrap();
         let image = reference::image_from_rgb8(&enc.cfg, &png).unwrap();
-        let got = enc
-            .encode(ctx, &image)
+        let (got, trace) = enc
+            .encode_trace(ctx, &image)
             .unwrap_or_else(|e| panic!("{case}: {e}"));
+        assert_eq!(trace.len(), 4 + enc.cfg.dim_mult.len(), "{case}: trace");
+        for (name, f) in &trace {
+            check(case, name, f, &want);
+        }
+        let plain = enc.encode(ctx, &image).unwrap();
+        assert_eq!(
+            plain.cond_latent, got.cond_latent,
+            "{case}: encode == encode_trace"
+        );
         worst = worst.max(check(case, "mu", &got.mu, &want));
         worst = worst.max(check(case, "cond_latent", &got.cond_latent, &want));
 

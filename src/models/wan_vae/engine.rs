@@ -81,6 +81,17 @@ impl VaeEncoder {
 
     /// Record and resolve the encoder for `height x width` images.
     pub fn build_plan(&self, ctx: &Context, height: usize, width: usize) -> Result<EncPlan> {
+        self.build_plan_with(ctx, height, width, false)
+    }
+
+    /// [`Self::build_plan`], keeping the intermediates when `trace`.
+    pub fn build_plan_with(
+        &self,
+        ctx: &Context,
+        height: usize,
+        width: usize,
+        trace: bool,
+    ) -> Result<EncPlan> {
         let mut g = Graph::new();
         let tensors = &self.tensors;
         let mut get = |name: &str, _: &[usize]| -> Result<Val> {
@@ -92,7 +103,7 @@ impl VaeEncoder {
             Ok(g.external(t))
         };
         let w = build_encoder(&self.cfg, &mut get)?;
-        let bufs = record(&mut g, &self.cfg, &w, height, width)?;
+        let bufs = record(&mut g, &self.cfg, &w, height, width, trace)?;
         let layout = Layout {
             lists: vec![(MAIN, vec![MAIN])],
         };
@@ -108,6 +119,24 @@ impl VaeEncoder {
     pub fn encode(&self, ctx: &Context, image: &Feature) -> Result<Encoded> {
         let plan = self.build_plan(ctx, image.h, image.w)?;
         self.run(ctx, &plan, image)
+    }
+
+    /// Encode one image keeping every intermediate (named like the
+    /// fixtures' keys: `enc.patchify`, `enc.conv_in`, `enc.down.{i}`,
+    /// `enc.mid`, `enc.out`).
+    pub fn encode_trace(
+        &self,
+        ctx: &Context,
+        image: &Feature,
+    ) -> Result<(Encoded, Vec<(String, Feature)>)> {
+        let plan = self.build_plan_with(ctx, image.h, image.w, true)?;
+        let out = self.run(ctx, &plan, image)?;
+        let env = &plan.resolved.env;
+        let mut trace = Vec::with_capacity(plan.bufs.trace.len());
+        for (name, v) in &plan.bufs.trace {
+            trace.push((name.clone(), feature(v, ctx.download(&env.t(v)?)?)?));
+        }
+        Ok((out, trace))
     }
 
     /// Every launch of `plan`, in order.

@@ -44,6 +44,27 @@ pub struct EncBufs {
     pub quant: Val,
     /// `cond_latent` `[1, z, h, w]`.
     pub cond: Val,
+    /// With `trace`: persistent copies of the intermediates, named like the
+    /// fixtures' `expected.safetensors` keys (`enc.patchify`, `enc.conv_in`,
+    /// `enc.down.{i}`, `enc.mid`, `enc.out`).
+    pub trace: Vec<(String, Val)>,
+}
+
+/// The intermediates kept by a traced recording.
+struct Trace {
+    on: bool,
+    kept: Vec<(String, Val)>,
+}
+
+impl Trace {
+    /// Copy `v` into a persistent buffer named `name` (when on).
+    fn keep(&mut self, g: &mut Graph, name: &str, v: &Val) {
+        if self.on {
+            let y = g.persistent(name, &v.shape, Dtype::F32);
+            copy(g, name, v, &y);
+            self.kept.push((name.into(), y));
+        }
+    }
 }
 
 /// `[1, c, h, w]` temporary.
@@ -222,14 +243,20 @@ fn normalize(g: &mut Graph, cfg: &WanVaeConfig, quant: &Val) -> Result<Val> {
     conv(g, "vae.normalize", quant, &c, Geometry::Pointwise)
 }
 
-/// Record the single-frame encoder for an `height x width` image.
+/// Record the single-frame encoder for an `height x width` image; with
+/// `trace`, also persistent copies of the intermediates ([`EncBufs::trace`]).
 pub fn record(
     g: &mut Graph,
     cfg: &WanVaeConfig,
     wt: &EncoderWeights<Val>,
     height: usize,
     width: usize,
+    trace: bool,
 ) -> Result<EncBufs> {
+    let mut tr = Trace {
+        on: trace,
+        kept: Vec::new(),
+    };
     let (lh, lw) = cfg.latent_hw(height, width)?;
     let p = cfg.patch_size;
     let channels = cfg.in_channels / (p * p);
@@ -242,6 +269,7 @@ pub fn record(
         &x0,
         Shuffle::patchify(),
     ));
+    tr.keep(g, "enc.patchify", &x0);
     let mut h = conv(
         g,
         "vae.encoder.conv_in",
@@ -249,8 +277,10 @@ pub fn record(
         &wt.conv_in,
         Geometry::Same3x3,
     )?;
+    tr.keep(g, "enc.conv_in", &h);
     for (i, b) in wt.down_blocks.iter().enumerate() {
         h = down_block(g, cfg, i, &h, b)?;
+        tr.keep(g, &format!("enc.down.{i}"), &h);
     }
     let (c, hh, ww) = chw(&h);
     if (hh, ww) != (lh, lw) {
@@ -275,6 +305,7 @@ pub fn record(
         &m.res1,
         &mid,
     )?;
+    tr.keep(g, "enc.mid", &mid);
     let n = norm_silu(g, "vae.encoder.norm_out", &mid, &wt.norm_out);
     let out = conv(
         g,
@@ -283,6 +314,7 @@ pub fn record(
         &wt.conv_out,
         Geometry::Same3x3,
     )?;
+    tr.keep(g, "enc.out", &out);
     let quant = conv(
         g,
         "vae.quant_conv",
@@ -291,5 +323,10 @@ pub fn record(
         Geometry::Pointwise,
     )?;
     let cond = normalize(g, cfg, &quant)?;
-    Ok(EncBufs { image, quant, cond })
+    Ok(EncBufs {
+        image,
+        quant,
+        cond,
+        trace: tr.kept,
+    })
 }

@@ -5,7 +5,7 @@
 //! with the real temporal taps and caches: 9 frames) within rel-L2 1e-4, and
 //! the 12-channel output before unpatchify (`dec1.out`). No GPU, no torch.
 
-use std::path::{Path, PathBuf};
+mod common;
 
 use ewam::io::{read_arrays, Arrays};
 use ewam::kernels::tolerance::rel_l2;
@@ -14,17 +14,7 @@ use ewam::models::wan_vae::decoder_ref::{
 };
 use ewam::models::wan_vae::weights::{load_host_decoder, VaeDir};
 
-/// The fixture checkpoints (tools/wan_vae_fixtures.py `FIXTURES`).
-const CASES: &[&str] = &["a", "b"];
-
-/// The tolerance of the f32 path against diffusers.
-const TOL: f64 = 1e-4;
-
-fn case_dir(case: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/wan_vae")
-        .join(case)
-}
+use common::wan_vae::{case_dir, CASES, TOL};
 
 /// `[1, C, T, H, W]` f32 array as a clip.
 fn clip(a: &Arrays, name: &str) -> Clip {

@@ -7,8 +7,6 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
-
 use ewam::io::{read_arrays, Arrays};
 use ewam::kernels::tolerance::rel_l2;
 use ewam::models::qwen3vl::image::Rgb8;
@@ -16,17 +14,7 @@ use ewam::models::wan_vae::engine::VaeEncoder;
 use ewam::models::wan_vae::reference::{self, Feature};
 use ewam::models::wan_vae::weights::{load_host_encoder, VaeDir};
 
-/// The fixture VAEs (tests/fixtures/wan_vae/README.md).
-const CASES: &[&str] = &["a", "b"];
-
-/// The SPEC tolerance of the f32 path against diffusers.
-const TOL: f64 = 1e-4;
-
-fn case_dir(case: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/wan_vae")
-        .join(case)
-}
+use common::wan_vae::{case_dir, CASES, TOL};
 
 /// Compare a feature against a `[1, C, 1, h, w]` expected tensor; print and
 /// return the error.

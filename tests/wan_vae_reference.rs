@@ -7,7 +7,7 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use ewam::io::{read_arrays, Arrays};
 use ewam::kernels::tolerance::rel_l2;
@@ -22,17 +22,7 @@ use serde_json::{json, Value};
 use common::expect_err;
 use common::files::{join, scratch, split};
 
-/// The fixture VAEs (tests/fixtures/wan_vae/README.md).
-const CASES: &[&str] = &["a", "b"];
-
-/// The SPEC tolerance of the f32 path against diffusers.
-const TOL: f64 = 1e-4;
-
-fn case_dir(case: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/wan_vae")
-        .join(case)
-}
+use common::wan_vae::{case_dir, CASES, TOL};
 
 /// `name` of `expected.safetensors` as f32 with its shape.
 fn f32s<'a>(a: &'a Arrays, name: &str) -> (&'a [usize], &'a [f32]) {

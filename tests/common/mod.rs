@@ -9,6 +9,7 @@
 //! - [`files`]: reference fixtures, scratch directories, safetensors edits;
 //! - [`qwen3vl`]: the Qwen3-VL fixtures, their tensors, rel-L2 with the
 //!   worst element;
+//! - [`wan_vae`]: the Wan2.2 VAE fixtures' names, directories and tolerance;
 //! - [`serve`]: the `ewam serve` process, an openpi-protocol client, and
 //!   observations with their expected replies.
 //!
@@ -30,6 +31,7 @@ pub mod gemm;
 pub mod gpu;
 pub mod qwen3vl;
 pub mod serve;
+pub mod wan_vae;
 
 // The kernel tests' short names (`common::ctx()`); unused in other binaries.
 #[allow(unused_imports)]

@@ -93,6 +93,10 @@ pub enum Command {
     /// `vl.hidden [1, L, N, D]`, `vl.image_mask [1, N]` and `vl.tokens [1, N]`,
     /// the inputs a policy call reads (diff them against transformers).
     Vl(VlArgs),
+    /// The Wan2.2 VAE (SPEC section 11): `encode` a camera image into the
+    /// normalised condition latent `video.cond_latent [1, z_dim, 1, H/16, W/16]`.
+    #[command(subcommand)]
+    Vae(VaeCommand),
     /// Scan a weights file for NaN and infinite values, tensor by tensor;
     /// lists every such tensor (count, first index) and exits 1 when any.
     CheckWeights {
@@ -355,6 +359,42 @@ pub struct BenchVlArgs {
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
     /// Replace an existing regular file at --json.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// `ewam vae ...`.
+#[derive(Subcommand, Debug, Clone)]
+pub enum VaeCommand {
+    /// Encode one image (resized to the canvas when its size differs) as one
+    /// causal first frame; writes `video.cond_latent`.
+    Encode(VaeEncodeArgs),
+}
+
+/// Arguments of `ewam vae encode`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct VaeEncodeArgs {
+    /// A diffusers `AutoencoderKLWan` directory (config.json,
+    /// diffusion_pytorch_model.safetensors).
+    #[arg(long, value_name = "DIR")]
+    pub vae: PathBuf,
+    /// Camera image (PNG or JPEG).
+    #[arg(long, value_name = "FILE")]
+    pub image: PathBuf,
+    /// Canvas height and width (multiples of 16); default: the canvas of
+    /// --weights, else the image's own size.
+    #[arg(long, requires = "width", conflicts_with = "weights")]
+    pub height: Option<usize>,
+    #[arg(long, requires = "height", conflicts_with = "weights")]
+    pub width: Option<usize>,
+    /// A policy whose canvas (16 x latent_height, 16 x latent_width) and
+    /// latent channels the latent is for.
+    #[arg(long, value_name = "FILE")]
+    pub weights: Option<PathBuf>,
+    /// Outputs file (safetensors).
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    /// Replace an existing regular file at --out.
     #[arg(long)]
     pub force: bool,
 }
@@ -690,6 +730,7 @@ pub fn run(cli: Cli) -> Result<()> {
         } => init_inputs(&weights, batch, vl_tokens, seed, &out, force),
         Command::Infer(args) => infer(&choice, &args),
         Command::Vl(args) => crate::frontend::vl_command(&choice, &args),
+        Command::Vae(VaeCommand::Encode(args)) => crate::frontend::vae_encode(&choice, &args),
         Command::BenchVl(args) => bench_vl(&choice, &args),
         Command::CheckWeights { weights } => check_weights(&weights),
         Command::Probe(args) => probe(&choice, &args),

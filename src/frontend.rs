@@ -7,7 +7,7 @@ use std::path::Path;
 use ewam_kernels::{Error, Result};
 
 use crate::call::CallOptions;
-use crate::cli::{open, InferArgs, VlArgs, VlFiles};
+use crate::cli::{open, InferArgs, VaeEncodeArgs, VlArgs, VlFiles};
 use crate::context::AdapterChoice;
 use crate::io::{read_arrays, write_arrays, Array, Arrays};
 use crate::model::config::Config;
@@ -226,5 +226,67 @@ pub fn infer_with_vl(
         outputs.steps,
         start.elapsed().as_secs_f64()
     );
+    Ok(())
+}
+
+/// `ewam vae encode`: the image, resized to the canvas when its size
+/// differs (Catmull-Rom), in [-1, 1], through the VAE encoder on the GPU as
+/// one causal first frame; writes `video.cond_latent [1, z, 1, H/16, W/16]`.
+pub fn vae_encode(choice: &AdapterChoice, a: &VaeEncodeArgs) -> Result<()> {
+    use crate::models::wan_vae::{config::WanVaeConfig, engine::VaeEncoder, reference};
+    let mut inputs: Vec<(&str, &Path)> = vec![("--image", a.image.as_path())];
+    if let Some(w) = &a.weights {
+        inputs.push(("--weights", w.as_path()));
+    }
+    check_out("vae encode", &a.out, a.force, &inputs)?;
+    let img = Rgb8::from_file(&a.image)?;
+    let ctx = open(choice)?;
+    let enc = VaeEncoder::open(&ctx, &a.vae)?;
+    let (h, w) = match (&a.weights, a.height.zip(a.width)) {
+        (Some(wf), _) => {
+            let cfg = WeightFile::open(wf)?.config().clone();
+            check_vae_fits(&cfg, &enc.cfg, &a.vae)?;
+            (16 * cfg.video.latent_height, 16 * cfg.video.latent_width)
+        }
+        (None, Some(hw)) => hw,
+        (None, None) => (img.height, img.width),
+    };
+    let img = crate::models::qwen3vl::image::resize_to(&img, h, w)?;
+    let x = reference::image_from_rgb8(&enc.cfg, &img)?;
+    let start = std::time::Instant::now();
+    let out = enc.encode(&ctx, &x)?;
+    let (z, (lh, lw)) = (enc.cfg.z_dim, WanVaeConfig::latent_hw(&enc.cfg, h, w)?);
+    let mut arrays = Arrays::new();
+    arrays.insert(
+        "video.cond_latent".into(),
+        Array::f32(&[1, z, 1, lh, lw], out.cond_latent.data.clone()),
+    );
+    write_arrays(&a.out, &arrays, &Default::default())?;
+    eprintln!(
+        "wrote {} (video.cond_latent [1, {z}, 1, {lh}, {lw}] of a {h} x {w} canvas, GPU in {:.2} s)",
+        a.out.display(),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// The VAE's latent channels must be the policy's `video.latent_channels`.
+pub fn check_vae_fits(
+    policy: &Config,
+    vae: &crate::models::wan_vae::config::WanVaeConfig,
+    dir: &Path,
+) -> Result<()> {
+    if vae.z_dim != policy.video.latent_channels {
+        return Err(Error::arg(
+            "front end",
+            "--vae",
+            format!(
+                "{}: the VAE's z_dim = {}, but the policy's video.latent_channels = {}",
+                dir.display(),
+                vae.z_dim,
+                policy.video.latent_channels
+            ),
+        ));
+    }
     Ok(())
 }

@@ -429,7 +429,16 @@ pub fn resized(img: &Rgb8, cfg: &ImageProcessorConfig) -> Result<Rgb8> {
     if (h, w) == (img.height, img.width) {
         return Ok(img.clone());
     }
+    resize_to(img, h, w)
+}
+
+/// `img` resized to `h x w` with the Catmull-Rom (bicubic) filter (the
+/// engine's one resize filter: Qwen3-VL's and the VAE canvas's).
+pub fn resize_to(img: &Rgb8, h: usize, w: usize) -> Result<Rgb8> {
     check_pixels(w, h)?;
+    if (h, w) == (img.height, img.width) {
+        return Ok(img.clone());
+    }
     let buf = image::RgbImage::from_raw(img.width as u32, img.height as u32, img.data.clone())
         .ok_or_else(|| Error::Internal("Rgb8 data does not match its size".into()))?;
     let out = image::imageops::resize(

@@ -17,6 +17,7 @@ use super::reference::Feature;
 use super::weights::{build_encoder, VaeDir};
 use crate::context::Context;
 use crate::graph::{resolve, Graph, Layout, Resolved, Val};
+use crate::model::device::{upload_all, Stored};
 
 /// An encoding's results, read back.
 #[derive(Debug, Clone)]
@@ -64,18 +65,32 @@ impl std::fmt::Debug for VaeEncoder {
 
 impl VaeEncoder {
     /// Load a diffusers `AutoencoderKLWan` directory (strict schema) and
-    /// upload the encoder's tensors as f32.
+    /// upload the encoder's tensors as the policy's weights are
+    /// ([`upload_all`]: in their stored dtype, or as f16 under the f16
+    /// precision).
     pub fn open(ctx: &Context, dir: &Path) -> Result<VaeEncoder> {
         let vae = VaeDir::open(dir)?;
         let cfg = vae.config().clone();
-        let mut tensors = HashMap::new();
-        let mut up = |name: &str, _: &[usize]| -> Result<()> {
-            let t = vae.read_f32(name)?;
-            let shape = vae.info(name)?.shape.clone();
-            tensors.insert(name.to_string(), ctx.upload_f32(name, &shape, &t)?);
+        let mut names = Vec::new();
+        build_encoder(&cfg, &mut |name: &str, _: &[usize]| -> Result<()> {
+            names.push(name.to_string());
             Ok(())
-        };
-        build_encoder(&cfg, &mut up)?;
+        })?;
+        let infos = names
+            .iter()
+            .map(|n| vae.info(n))
+            .collect::<Result<Vec<_>>>()?;
+        let stored: Vec<Stored<'_>> = infos
+            .iter()
+            .map(|t| Stored {
+                name: &t.name,
+                shape: &t.shape,
+                dtype: t.dtype,
+                bytes: t.end - t.start,
+            })
+            .collect();
+        let read = |name: &str| vae.read_bytes(name);
+        let (tensors, _) = upload_all(ctx, "uploading VAE encoder weights", &stored, read, false)?;
         Ok(VaeEncoder { cfg, tensors })
     }
 

@@ -52,13 +52,18 @@ pub enum Command {
         #[arg(long, default_value = "f32")]
         dtype: String,
         /// The policy's weights file.
-        #[arg(long, value_name = "FILE", required_unless_present = "vl_out")]
+        #[arg(long, value_name = "FILE", required_unless_present_any = ["vl_out", "vae_out"])]
         out: Option<PathBuf>,
         /// Also (or only) write a random Qwen3-VL checkpoint directory whose
         /// width and layers fit the preset's VL stream (with a small
         /// tokenizer), for `ewam vl` / `infer --vl`.
         #[arg(long, value_name = "DIR")]
         vl_out: Option<PathBuf>,
+        /// Also (or only) write a random Wan2.2 VAE directory (diffusers
+        /// `AutoencoderKLWan`) whose `z_dim` is the preset's latent channels,
+        /// for `ewam vae encode`.
+        #[arg(long, value_name = "DIR")]
+        vae_out: Option<PathBuf>,
         /// Replace existing regular files at --out (never a device, FIFO,
         /// socket, directory or symbolic link, nor an input file) and the
         /// checkpoint's files in --vl-out.
@@ -711,13 +716,17 @@ pub fn run(cli: Cli) -> Result<()> {
             dtype,
             out,
             vl_out,
+            vae_out,
             force,
         } => init_weights(
             &preset,
             seed,
             &dtype,
-            out.as_deref(),
-            vl_out.as_deref(),
+            InitOuts {
+                policy: out.as_deref(),
+                vl: vl_out.as_deref(),
+                vae: vae_out.as_deref(),
+            },
             force,
         ),
         Command::InitInputs {
@@ -884,14 +893,33 @@ fn init_inputs(
     Ok(())
 }
 
+/// What `ewam init-weights` writes.
+struct InitOuts<'a> {
+    policy: Option<&'a std::path::Path>,
+    vl: Option<&'a std::path::Path>,
+    vae: Option<&'a std::path::Path>,
+}
+
+/// Check that `init-weights` may write the files `names` in `dir` (`flag`).
+fn check_dir_out(flag: &str, dir: &std::path::Path, names: &[&str], force: bool) -> Result<()> {
+    let names: Vec<String> = names.iter().map(|s| s.to_string()).collect();
+    crate::outfile::check(&crate::outfile::Output {
+        command: "init-weights",
+        flag,
+        target: crate::outfile::Target::Dir(dir, &names),
+        force,
+        inputs: &[],
+    })
+}
+
 fn init_weights(
     preset: &str,
     seed: u64,
     dtype: &str,
-    out: Option<&std::path::Path>,
-    vl_out: Option<&std::path::Path>,
+    outs: InitOuts<'_>,
     force: bool,
 ) -> Result<()> {
+    let (out, vl_out) = (outs.policy, outs.vl);
     let cfg = Config::preset(preset).map_err(|_| {
         Error::arg(
             "init-weights",
@@ -915,17 +943,17 @@ fn init_weights(
     let vl_cfg = crate::models::qwen3vl::config::Qwen3VlConfig::preset(preset)?;
     if let Some(dir) = vl_out {
         crate::frontend::check_vl_fits(&cfg, &vl_cfg, dir)?;
-        let names: Vec<String> = crate::models::qwen3vl::init::FILES
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-        crate::outfile::check(&crate::outfile::Output {
-            command: "init-weights",
-            flag: "--vl-out",
-            target: crate::outfile::Target::Dir(dir, &names),
+        check_dir_out("--vl-out", dir, &crate::models::qwen3vl::init::FILES, force)?;
+    }
+    let vae_cfg = crate::models::wan_vae::config::WanVaeConfig::preset(preset)?;
+    if let Some(dir) = outs.vae {
+        crate::frontend::check_vae_fits(&cfg, &vae_cfg, dir)?;
+        check_dir_out(
+            "--vae-out",
+            dir,
+            &crate::models::wan_vae::init::FILES,
             force,
-            inputs: &[],
-        })?;
+        )?;
     }
     let mib = |b: u64| b as f64 / (1 << 20) as f64;
     if let Some(out) = out {
@@ -941,6 +969,14 @@ fn init_weights(
             crate::models::qwen3vl::init::write_checkpoint(&vl_cfg, seed, dtype, dir, true)?;
         eprintln!(
             "wrote {} (Qwen3-VL `{preset}`, seed {seed}, {dtype}, {:.1} MiB of tensors)",
+            dir.display(),
+            mib(bytes)
+        );
+    }
+    if let Some(dir) = outs.vae {
+        let bytes = crate::models::wan_vae::init::write_vae(&vae_cfg, seed, dtype, dir, true)?;
+        eprintln!(
+            "wrote {} (Wan2.2 VAE `{preset}`, seed {seed}, {dtype}, {:.1} MiB of tensors)",
             dir.display(),
             mib(bytes)
         );

@@ -93,6 +93,40 @@ fn vae_encode_on_a_policy_canvas() {
     assert!(ok, "{text}");
     let got = read_arrays(&out).unwrap();
     assert_eq!(got["video.cond_latent"].shape, vec![1, 4, 1, 4, 6]);
+    // A random VAE of the preset (init-weights --vae-out) loads strictly
+    // and encodes to a finite latent of the same shape.
+    let vae = dir.join("vae");
+    let (ok, text) = ewam(&[
+        "init-weights",
+        "--preset",
+        "tiny",
+        "--seed",
+        "2",
+        "--vae-out",
+        p(&vae),
+    ]);
+    assert!(ok, "{text}");
+    let out2 = dir.join("random.safetensors");
+    let (ok, text) = ewam(&[
+        "vae",
+        "encode",
+        "--vae",
+        p(&vae),
+        "--image",
+        p(&b.join("image.png")),
+        "--weights",
+        p(&w),
+        "--out",
+        p(&out2),
+    ]);
+    assert!(ok, "{text}");
+    let lat = read_arrays(&out2).unwrap();
+    let lat = &lat["video.cond_latent"];
+    assert_eq!(lat.shape, vec![1, 4, 1, 4, 6]);
+    assert!(
+        lat.as_f32().unwrap().iter().all(|v| v.is_finite()),
+        "non-finite latent"
+    );
     // Fixture a (z_dim 8) does not: the error names both sides.
     let a = case_dir("a");
     let (ok, text) = ewam(&[

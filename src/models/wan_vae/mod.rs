@@ -5,5 +5,6 @@ pub mod config;
 pub mod decoder_ref;
 pub mod engine;
 pub mod forward;
+pub mod init;
 pub mod reference;
 pub mod weights;

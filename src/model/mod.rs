@@ -3,6 +3,7 @@
 //! - [`bounds`]: upper bounds of every config field and call-shape size;
 //! - [`config`]: SPEC section 2, parsed from the `ewam.config` metadata, presets;
 //! - [`schema`]: every tensor (name, shape) a config implies (SPEC section 5);
+//! - [`strict`]: the strict schema check all checkpoint loaders share;
 //! - [`weights`]: the streaming reader, the host weights of the CPU reference
 //!   and the random-weights writer;
 //! - [`device`]: the weights uploaded to the GPU as stored;
@@ -13,6 +14,7 @@ pub mod config;
 pub mod device;
 pub mod finite;
 pub mod schema;
+pub mod strict;
 pub mod weights;
 
 pub use config::{

@@ -31,6 +31,7 @@ use ewam_kernels::Dtype;
 
 use super::config::Config;
 use super::schema::{schema, Init, TensorSpec};
+use super::strict::{check_entry, check_extras, problems_error, Problems};
 use crate::stfile::{self, Planned, StWriter};
 use crate::tensor::{decode, encode};
 use crate::{Error, Result};
@@ -45,15 +46,6 @@ pub fn st_dtype(d: Dtype) -> &'static str {
         Dtype::F16 => "F16",
         Dtype::BF16 => "BF16",
         Dtype::U32 => "U32",
-    }
-}
-
-fn weight_dtype(s: &str) -> Option<Dtype> {
-    match s {
-        "F32" => Some(Dtype::F32),
-        "F16" => Some(Dtype::F16),
-        "BF16" => Some(Dtype::BF16),
-        _ => None,
     }
 }
 
@@ -126,30 +118,13 @@ impl WeightFile {
         })?;
         let expected = schema(&config);
 
-        let mut problems: Vec<(String, String)> = Vec::new();
+        let mut problems = Problems::new();
         let mut tensors = Vec::with_capacity(expected.len());
         for spec in &expected {
-            let Some(e) = header.entries.get(&spec.name) else {
-                problems.push((
-                    spec.name.clone(),
-                    format!("missing (expected shape {:?})", spec.shape),
-                ));
-                continue;
-            };
-            let dtype = weight_dtype(&e.dtype);
-            if dtype.is_none() {
-                problems.push((
-                    spec.name.clone(),
-                    format!("dtype {} is not a weight dtype (F32, F16 or BF16)", e.dtype),
-                ));
-            }
-            if e.shape != spec.shape {
-                problems.push((
-                    spec.name.clone(),
-                    format!("shape {:?}, expected {:?}", e.shape, spec.shape),
-                ));
-            }
-            if let (Some(dtype), true) = (dtype, e.shape == spec.shape) {
+            let e = header.entries.get(&spec.name);
+            if let (Some(dtype), Some(e)) =
+                (check_entry(&spec.name, &spec.shape, e, &mut problems), e)
+            {
                 tensors.push(TensorInfo {
                     name: spec.name.clone(),
                     shape: e.shape.clone(),
@@ -159,37 +134,14 @@ impl WeightFile {
                 });
             }
         }
-        let known: std::collections::HashSet<&str> =
-            expected.iter().map(|s| s.name.as_str()).collect();
-        for name in header.entries.keys() {
-            if !known.contains(name.as_str()) {
-                problems.push((name.clone(), "extra: not a tensor of this config".into()));
-            }
-        }
-        match problems.len() {
-            0 => {}
-            1 => {
-                let (name, message) = problems.remove(0);
-                return Err(Error::Tensor {
-                    file: path.display().to_string(),
-                    name,
-                    message,
-                });
-            }
-            n => {
-                let list: Vec<String> = problems
-                    .iter()
-                    .map(|(t, m)| format!("  `{t}`: {m}"))
-                    .collect();
-                return Err(Error::File {
-                    path: path.to_path_buf(),
-                    message: format!(
-                        "{n} tensors do not match the config's schema:\n{}",
-                        list.join("\n")
-                    ),
-                });
-            }
-        }
+        let stored = header.entries.keys().map(String::as_str);
+        check_extras(
+            expected.iter().map(|s| s.name.as_str()),
+            stored,
+            &[],
+            &mut problems,
+        );
+        problems_error(path, "the config's schema", problems)?;
         Ok((config, tensors))
     }
 

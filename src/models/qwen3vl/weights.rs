@@ -51,10 +51,14 @@ use ewam_kernels::Dtype;
 use serde_json::Value;
 
 use super::config::{Qwen3VlConfig, VisionConfig};
+use crate::model::strict::{check_entry, check_extras, problems_error, Problems};
 use crate::model::weights::st_dtype;
 use crate::stfile::{self, Entry, Header};
 use crate::tensor::decode;
 use crate::{Error, Result};
+
+/// What the multi-problem error says the tensors do not match.
+const SCHEMA: &str = "the Qwen3-VL config's schema";
 
 /// Checkpoint tensors that are allowed and ignored (the tied/untied LM head).
 pub const IGNORED: &[&str] = &["lm_head.weight"];
@@ -326,16 +330,6 @@ pub fn schema(cfg: &Qwen3VlConfig) -> Vec<(String, Vec<usize>)> {
     out
 }
 
-/// Safetensors dtypes a weight may be stored in.
-fn weight_dtype(s: &str) -> Option<Dtype> {
-    match s {
-        "F32" => Some(Dtype::F32),
-        "F16" => Some(Dtype::F16),
-        "BF16" => Some(Dtype::BF16),
-        _ => None,
-    }
-}
-
 /// One checked tensor of a checkpoint.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TensorInfo {
@@ -470,9 +464,6 @@ impl Checkpoint {
     }
 }
 
-/// Problems of a checkpoint: `(tensor, message)`.
-type Problems = Vec<(String, String)>;
-
 /// The tensors of all shards by name (`(shard, entry)`), with the problems of
 /// the sharding itself: a tensor in two shards, a `weight_map` entry naming a
 /// shard that lacks the tensor.
@@ -510,34 +501,6 @@ fn merge_shards<'h>(
     all
 }
 
-/// One error for all `problems` (an [`Error::Tensor`] when there is one).
-fn problems_error(path: &Path, mut problems: Problems) -> Result<()> {
-    match problems.len() {
-        0 => Ok(()),
-        1 => {
-            let (name, message) = problems.remove(0);
-            Err(Error::Tensor {
-                file: path.display().to_string(),
-                name,
-                message,
-            })
-        }
-        n => {
-            let list: Vec<String> = problems
-                .iter()
-                .map(|(t, m)| format!("  `{t}`: {m}"))
-                .collect();
-            Err(file_err(
-                path,
-                format!(
-                    "{n} tensors do not match the Qwen3-VL config's schema:\n{}",
-                    list.join("\n")
-                ),
-            ))
-        }
-    }
-}
-
 impl Checkpoint {
     /// The checks of [`Checkpoint::open`] on parsed shard headers (`dir`
     /// names the checkpoint in errors): every [`schema`] tensor present once,
@@ -554,24 +517,9 @@ impl Checkpoint {
         let expected = schema(cfg);
         let mut tensors = Vec::with_capacity(expected.len());
         for (name, shape) in &expected {
-            let Some(&(shard, e)) = all.get(name.as_str()) else {
-                problems.push((name.clone(), format!("missing (expected shape {shape:?})")));
-                continue;
-            };
-            let dtype = weight_dtype(&e.dtype);
-            if dtype.is_none() {
-                problems.push((
-                    name.clone(),
-                    format!("dtype {} is not a weight dtype (F32, F16 or BF16)", e.dtype),
-                ));
-            }
-            if &e.shape != shape {
-                problems.push((
-                    name.clone(),
-                    format!("shape {:?}, expected {shape:?}", e.shape),
-                ));
-            }
-            if let (Some(dtype), true) = (dtype, &e.shape == shape) {
+            let stored = all.get(name.as_str()).copied();
+            let dtype = check_entry(name, shape, stored.map(|(_, e)| e), &mut problems);
+            if let (Some(dtype), Some((shard, e))) = (dtype, stored) {
                 tensors.push(TensorInfo {
                     name: name.clone(),
                     shape: shape.clone(),
@@ -582,17 +530,9 @@ impl Checkpoint {
                 });
             }
         }
-        let known: std::collections::HashSet<&str> =
-            expected.iter().map(|(n, _)| n.as_str()).collect();
-        for name in all.keys() {
-            if !known.contains(name) && !IGNORED.contains(name) {
-                problems.push((
-                    name.to_string(),
-                    "extra: not a tensor of this config".into(),
-                ));
-            }
-        }
-        problems_error(dir, problems)?;
+        let names = expected.iter().map(|(n, _)| n.as_str());
+        check_extras(names, all.keys().copied(), IGNORED, &mut problems);
+        problems_error(dir, SCHEMA, problems)?;
         Ok(tensors)
     }
 
@@ -614,14 +554,10 @@ impl Checkpoint {
                 Some(_) => {}
             }
         }
-        let known: std::collections::HashSet<&str> =
-            expected.iter().map(|(n, _)| n.as_str()).collect();
-        for t in &self.tensors {
-            if !known.contains(t.name.as_str()) {
-                problems.push((t.name.clone(), "extra: not a tensor of this config".into()));
-            }
-        }
-        problems_error(&self.dir, problems)
+        let names = expected.iter().map(|(n, _)| n.as_str());
+        let stored = self.tensors.iter().map(|t| t.name.as_str());
+        check_extras(names, stored, &[], &mut problems);
+        problems_error(&self.dir, SCHEMA, problems)
     }
 
     pub fn dir(&self) -> &Path {

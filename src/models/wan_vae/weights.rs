@@ -41,7 +41,7 @@
 //! error naming each tensor. Only the single-file layout is read (a sharded
 //! `diffusion_pytorch_model.safetensors.index.json` is an error saying so).
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -49,6 +49,7 @@ use std::sync::Mutex;
 use ewam_kernels::Dtype;
 
 use super::config::WanVaeConfig;
+use crate::model::strict::{check_entry, check_extras, problems_error, Problems};
 use crate::model::weights::st_dtype;
 use crate::stfile::{self, Entry, Header};
 use crate::tensor::decode;
@@ -361,15 +362,6 @@ pub fn param_counts(cfg: &WanVaeConfig) -> (usize, usize) {
     (enc, n)
 }
 
-fn weight_dtype(s: &str) -> Option<Dtype> {
-    match s {
-        "F32" => Some(Dtype::F32),
-        "F16" => Some(Dtype::F16),
-        "BF16" => Some(Dtype::BF16),
-        _ => None,
-    }
-}
-
 /// One checked tensor of the weights file.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TensorInfo {
@@ -407,60 +399,16 @@ fn file_err(path: &Path, message: impl Into<String>) -> Error {
     }
 }
 
-/// One error for all `(tensor, message)` problems.
-fn problems_error(path: &Path, mut problems: Vec<(String, String)>) -> Result<()> {
-    match problems.len() {
-        0 => Ok(()),
-        1 => {
-            let (name, message) = problems.remove(0);
-            Err(Error::Tensor {
-                file: path.display().to_string(),
-                name,
-                message,
-            })
-        }
-        n => {
-            let list: Vec<String> = problems
-                .iter()
-                .map(|(t, m)| format!("  `{t}`: {m}"))
-                .collect();
-            Err(file_err(
-                path,
-                format!(
-                    "{n} tensors do not match the Wan VAE config's schema:\n{}",
-                    list.join("\n")
-                ),
-            ))
-        }
-    }
-}
-
 /// Check a parsed header against `cfg`'s [`schema`] (`path` names the file
 /// in errors): every schema tensor present with its shape and a float dtype,
 /// nothing else. No file access.
 pub fn check_header(path: &Path, cfg: &WanVaeConfig, header: &Header) -> Result<Vec<TensorInfo>> {
     let expected = schema(cfg);
-    let mut problems = Vec::new();
+    let mut problems = Problems::new();
     let mut tensors = Vec::with_capacity(expected.len());
     for (name, shape) in &expected {
-        let Some(e) = header.entries.get(name) else {
-            problems.push((name.clone(), format!("missing (expected shape {shape:?})")));
-            continue;
-        };
-        let dtype = weight_dtype(&e.dtype);
-        if dtype.is_none() {
-            problems.push((
-                name.clone(),
-                format!("dtype {} is not a weight dtype (F32, F16 or BF16)", e.dtype),
-            ));
-        }
-        if &e.shape != shape {
-            problems.push((
-                name.clone(),
-                format!("shape {:?}, expected {shape:?}", e.shape),
-            ));
-        }
-        if let (Some(dtype), true) = (dtype, &e.shape == shape) {
+        let e = header.entries.get(name);
+        if let (Some(dtype), Some(e)) = (check_entry(name, shape, e, &mut problems), e) {
             tensors.push(TensorInfo {
                 name: name.clone(),
                 shape: shape.clone(),
@@ -470,13 +418,10 @@ pub fn check_header(path: &Path, cfg: &WanVaeConfig, header: &Header) -> Result<
             });
         }
     }
-    let known: HashSet<&str> = expected.iter().map(|(n, _)| n.as_str()).collect();
-    for name in header.entries.keys() {
-        if !known.contains(name.as_str()) {
-            problems.push((name.clone(), "extra: not a tensor of this config".into()));
-        }
-    }
-    problems_error(path, problems)?;
+    let names = expected.iter().map(|(n, _)| n.as_str());
+    let stored = header.entries.keys().map(String::as_str);
+    check_extras(names, stored, &[], &mut problems);
+    problems_error(path, "the Wan VAE config's schema", problems)?;
     Ok(tensors)
 }
 

@@ -52,7 +52,7 @@ pub enum Command {
         #[arg(long, default_value = "f32")]
         dtype: String,
         /// The policy's weights file.
-        #[arg(long, value_name = "FILE", required_unless_present_any = ["vl_out", "vae_out"])]
+        #[arg(long, value_name = "FILE", required_unless_present_any = ["vl_out", "vae_out", "bundle_out"])]
         out: Option<PathBuf>,
         /// Also (or only) write a random Qwen3-VL checkpoint directory whose
         /// width and layers fit the preset's VL stream (with a small
@@ -64,6 +64,11 @@ pub enum Command {
         /// for `ewam vae encode`.
         #[arg(long, value_name = "DIR")]
         vae_out: Option<PathBuf>,
+        /// Write a random bundle instead (SPEC section 11: ewam.safetensors,
+        /// vl/, vae/ in DIR, parts that fit each other), for `infer --bundle`,
+        /// `serve --bundle` and the demo.
+        #[arg(long, value_name = "DIR", conflicts_with_all = ["out", "vl_out", "vae_out"])]
+        bundle_out: Option<PathBuf>,
         /// Replace existing regular files at --out (never a device, FIFO,
         /// socket, directory or symbolic link, nor an input file) and the
         /// checkpoint's files in --vl-out.
@@ -714,9 +719,18 @@ pub fn run(cli: Cli) -> Result<()> {
             preset,
             seed,
             dtype,
+            bundle_out: Some(dir),
+            force,
+            ..
+        } => init_bundle(&preset, seed, &dtype, &dir, force),
+        Command::InitWeights {
+            preset,
+            seed,
+            dtype,
             out,
             vl_out,
             vae_out,
+            bundle_out: None,
             force,
         } => init_weights(
             &preset,
@@ -910,6 +924,47 @@ fn check_dir_out(flag: &str, dir: &std::path::Path, names: &[&str], force: bool)
         force,
         inputs: &[],
     })
+}
+
+/// `init-weights --bundle-out DIR`.
+fn init_bundle(
+    preset: &str,
+    seed: u64,
+    dtype: &str,
+    dir: &std::path::Path,
+    force: bool,
+) -> Result<()> {
+    let dtype = Dtype::parse_weight(dtype).map_err(|_| {
+        Error::arg(
+            "init-weights",
+            "--dtype",
+            format!("`{dtype}`: expected f32, f16 or bf16"),
+        )
+    })?;
+    if !crate::model::config::PRESETS.contains(&preset) {
+        return Err(Error::arg(
+            "init-weights",
+            "--preset",
+            format!(
+                "`{preset}`: expected one of {}",
+                crate::model::config::PRESETS.join(", ")
+            ),
+        ));
+    }
+    let names = crate::bundle::files();
+    let names: Vec<&str> = names.iter().map(String::as_str).collect();
+    check_dir_out("--bundle-out", dir, &names, force)?;
+    let [p, v, a] = crate::bundle::write_random(preset, seed, dtype, dir)?;
+    let mib = |b: u64| b as f64 / (1 << 20) as f64;
+    eprintln!(
+        "wrote bundle {} (`{preset}`, seed {seed}, {dtype}: policy {:.1} MiB, Qwen3-VL {:.1} MiB, \
+         Wan2.2 VAE {:.1} MiB of tensors)",
+        dir.display(),
+        mib(p),
+        mib(v),
+        mib(a)
+    );
+    Ok(())
 }
 
 fn init_weights(

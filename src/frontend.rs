@@ -199,8 +199,14 @@ pub fn infer_with_vl(
     let mask: Vec<u8> = req.prompt.image_mask.iter().map(|&m| u8::from(m)).collect();
     let arrays = read_arrays(&args.call.inputs)?;
     let label = args.call.inputs.display().to_string();
-    let inputs =
-        crate::io::Inputs::from_arrays_front(&cfg, &arrays, args.call.seed, &label, &[mask])?;
+    let inputs = crate::io::Inputs::from_arrays_front(
+        &cfg,
+        &arrays,
+        args.call.seed,
+        &label,
+        &[mask],
+        false,
+    )?;
     if call.rtc.is_some() && inputs.rtc.is_none() {
         return Err(Error::arg(
             "infer",
@@ -216,6 +222,7 @@ pub fn infer_with_vl(
     let front = Front {
         dispatches: plan.dispatches().iter().collect(),
         hidden: vec![plan.hidden()?],
+        cond: Vec::new(),
     };
     let (outputs, _) = engine.run_front(&inputs, call, options, &front)?;
     outputs.write(&args.out, &cfg)?;

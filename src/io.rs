@@ -244,6 +244,18 @@ pub const INPUT_NAMES: &[&str] = &[
     "rtc.delay",
 ];
 
+/// `video.cond_latent`'s shape `[B, C, cond_frames, H, W]`.
+fn cond_shape(cfg: &Config, b: usize) -> [usize; 5] {
+    let v = &cfg.video;
+    [
+        b,
+        v.latent_channels,
+        v.cond_frames,
+        v.latent_height,
+        v.latent_width,
+    ]
+}
+
 /// Seeded noise for a batch: `(video.noise [B, C, F, H, W], action.noise
 /// [B, chunk, action_dim])` from one continuous normal stream (decision 17).
 pub fn seeded_noise(cfg: &Config, batch: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
@@ -560,15 +572,27 @@ impl Inputs {
     /// from the engine's front end (Qwen3-VL): one image mask `[N]` per
     /// sample, as the prompt made it; `arrays` must hold no `vl.*` array.
     /// `vl_hidden` is left empty (the front end writes it on the device).
+    /// With `cond_on_device` (a bundle, whose VAE encodes the camera image)
+    /// `video.cond_latent` must be absent too; it is zeros here and the
+    /// front end's copy replaces it on the device.
     pub fn from_arrays_front(
         cfg: &Config,
         arrays: &Arrays,
         seed: u64,
         file: &str,
         image_masks: &[Vec<u8>],
+        cond_on_device: bool,
     ) -> Result<Inputs> {
         let ck = Checker { file };
         ck.input_names(arrays)?;
+        if cond_on_device && arrays.contains_key("video.cond_latent") {
+            return Err(ck.err(
+                "video.cond_latent",
+                "given, but the condition latent comes from the bundle's VAE encoding the \
+                 camera image: leave it out of the inputs"
+                    .to_string(),
+            ));
+        }
         if let Some(name) = arrays.keys().find(|k| k.starts_with("vl.")) {
             return Err(ck.err(
                 name,
@@ -595,6 +619,19 @@ impl Inputs {
             vl_lengths: vec![n; image_masks.len()],
             vl_image_mask: image_masks.concat(),
         };
+        if cond_on_device {
+            // Zeros in the inputs; the front end's copy replaces them on the
+            // device before the policy reads them.
+            let mut a = arrays.clone();
+            a.insert(
+                "video.cond_latent".into(),
+                Array::f32(
+                    &cond_shape(cfg, vl.batch),
+                    vec![0.0; vl.batch * cfg.cond_latent_len()],
+                ),
+            );
+            return Self::with_vl(&ck, cfg, &a, seed, vl);
+        }
         Self::with_vl(&ck, cfg, arrays, seed, vl)
     }
 

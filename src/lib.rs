@@ -24,6 +24,7 @@
 pub mod analysis;
 pub mod bench;
 pub mod bench_vl;
+pub mod bundle;
 pub mod call;
 pub mod cli;
 pub mod context;

@@ -287,7 +287,11 @@ fn front_of<'a>(
         };
         hidden.push(t);
     }
-    Ok(Front { dispatches, hidden })
+    Ok(Front {
+        dispatches,
+        hidden,
+        cond: Vec::new(),
+    })
 }
 
 /// The policy call with `front` recorded first; one verdict per sample.

@@ -146,7 +146,9 @@ pub fn parse_with(
     let arrays = batch_arrays(cfg, limits.vl_tokens, vl, streams, text, rtc);
     let inputs = match &front {
         None => Inputs::from_arrays(cfg, &arrays, seed, "observation"),
-        Some(f) => Inputs::from_arrays_front(cfg, &arrays, seed, "observation", &[f.image_mask()]),
+        Some(f) => {
+            Inputs::from_arrays_front(cfg, &arrays, seed, "observation", &[f.image_mask()], false)
+        }
     }
     .map_err(|e| match e {
         Error::Tensor { name, message, .. } => FieldError::field(&name.replace('.', "/"), message),

@@ -8,6 +8,7 @@
 
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::{Arc, Mutex};
 
 use ewam_kernels::{Error, Result, Tensor};
 
@@ -47,10 +48,45 @@ impl std::fmt::Debug for EncPlan {
     }
 }
 
+/// Plans kept per image size (least recently built dropped first).
+pub const MAX_PLANS: usize = 4;
+
+/// A plan shared between callers (a server's workers lock it per call).
+pub type SharedEncPlan = Arc<Mutex<EncPlan>>;
+
 /// The encoder on one device.
 pub struct VaeEncoder {
     pub cfg: WanVaeConfig,
     tensors: HashMap<String, Tensor>,
+    plans: Mutex<Vec<((usize, usize), SharedEncPlan)>>,
+}
+
+impl EncPlan {
+    /// Every launch, in order (for a caller's own command buffer: the
+    /// bundle's one submission).
+    pub fn dispatches(&self) -> &[ewam_kernels::Dispatch] {
+        &self.resolved.lists[0]
+    }
+
+    /// Write the image `[3, H, W]` (values in [-1, 1]) into the plan's
+    /// input buffer.
+    pub fn upload(&self, ctx: &Context, image: &Feature) -> Result<()> {
+        if (image.c, image.h, image.w) != (3, self.hw.0, self.hw.1) {
+            return Err(Error::shape(
+                "wan vae encode",
+                "image",
+                format!("[3, {}, {}] (the plan's size)", self.hw.0, self.hw.1),
+                &[image.c, image.h, image.w],
+            ));
+        }
+        let t = self.resolved.env.t(&self.bufs.image)?;
+        ctx.write_bytes(&t, bytemuck::cast_slice(&image.data))
+    }
+
+    /// The device tensor the dispatches leave `cond_latent [1, z, h, w]` in.
+    pub fn cond(&self) -> Result<Tensor> {
+        Ok(self.resolved.env.t(&self.bufs.cond)?.clone())
+    }
 }
 
 impl std::fmt::Debug for VaeEncoder {
@@ -91,7 +127,29 @@ impl VaeEncoder {
             .collect();
         let read = |name: &str| vae.read_bytes(name);
         let (tensors, _) = upload_all(ctx, "uploading VAE encoder weights", &stored, read, false)?;
-        Ok(VaeEncoder { cfg, tensors })
+        Ok(VaeEncoder {
+            cfg,
+            tensors,
+            plans: Mutex::new(Vec::new()),
+        })
+    }
+
+    /// The cached plan for `height x width` images, built on first use (at
+    /// most [`MAX_PLANS`] kept).
+    pub fn plan(&self, ctx: &Context, height: usize, width: usize) -> Result<SharedEncPlan> {
+        let mut plans = self
+            .plans
+            .lock()
+            .map_err(|_| Error::Internal("VAE plan cache lock poisoned".into()))?;
+        if let Some((_, p)) = plans.iter().find(|(hw, _)| *hw == (height, width)) {
+            return Ok(p.clone());
+        }
+        let plan = Arc::new(Mutex::new(self.build_plan(ctx, height, width)?));
+        if plans.len() >= MAX_PLANS {
+            plans.remove(0);
+        }
+        plans.push(((height, width), plan.clone()));
+        Ok(plan)
     }
 
     /// Record and resolve the encoder for `height x width` images.
@@ -130,9 +188,13 @@ impl VaeEncoder {
         })
     }
 
-    /// Encode one image `[3, H, W]` (values in [-1, 1]).
+    /// Encode one image `[3, H, W]` (values in [-1, 1]) on the cached plan
+    /// of its size.
     pub fn encode(&self, ctx: &Context, image: &Feature) -> Result<Encoded> {
-        let plan = self.build_plan(ctx, image.h, image.w)?;
+        let plan = self.plan(ctx, image.h, image.w)?;
+        let plan = plan
+            .lock()
+            .map_err(|_| Error::Internal("VAE plan lock poisoned".into()))?;
         self.run(ctx, &plan, image)
     }
 
@@ -154,26 +216,12 @@ impl VaeEncoder {
         Ok((out, trace))
     }
 
-    /// Every launch of `plan`, in order.
-    pub fn dispatches<'a>(&self, plan: &'a EncPlan) -> &'a [ewam_kernels::Dispatch] {
-        &plan.resolved.lists[0]
-    }
-
     /// Run `plan` on `image`.
     pub fn run(&self, ctx: &Context, plan: &EncPlan, image: &Feature) -> Result<Encoded> {
-        if (image.h, image.w) != plan.hw {
-            return Err(Error::shape(
-                "wan vae encode",
-                "image",
-                format!("[3, {}, {}] (the plan's size)", plan.hw.0, plan.hw.1),
-                &[image.c, image.h, image.w],
-            ));
-        }
+        plan.upload(ctx, image)?;
         let env = &plan.resolved.env;
         let b = &plan.bufs;
-        let f32s = |v: &[f32]| bytemuck::cast_slice::<f32, u8>(v).to_vec();
-        ctx.write_bytes(&env.t(&b.image)?, &f32s(&image.data))?;
-        ctx.run("wan-vae-encoder", self.dispatches(plan))?;
+        ctx.run("wan-vae-encoder", plan.dispatches())?;
         let z = self.cfg.z_dim;
         let quant = feature(&b.quant, ctx.download(&env.t(&b.quant)?)?)?;
         let cond_latent = feature(&b.cond, ctx.download(&env.t(&b.cond)?)?)?;

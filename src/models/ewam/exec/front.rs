@@ -1,7 +1,8 @@
-//! A front end's work in the policy call's command buffer: a model that
-//! computes the VL hidden states on the device (Qwen3-VL, SPEC section 11)
-//! runs first, and its output is copied into the plan's `vl.hidden`, so the
-//! hidden states never leave the device.
+//! A front end's work in the policy call's command buffer: the models that
+//! compute the VL hidden states (Qwen3-VL) and, with a bundle, the condition
+//! latent (the Wan2.2 VAE encoder) on the device (SPEC section 11) run
+//! first, and their outputs are copied into the plan's `vl.hidden` and
+//! `video.cond_latent`, so neither leaves the device.
 
 use ewam_kernels::{Dispatch, Error, Result, Tensor};
 
@@ -15,6 +16,10 @@ pub struct Front<'a> {
     /// Per sample: its hidden states `[source_layers, N, vl.dim]` f32,
     /// written by `dispatches`.
     pub hidden: Vec<Tensor>,
+    /// Per sample its condition latent `[1, latent_channels, h, w]` f32
+    /// (one frame), written by `dispatches`; empty: the inputs' own
+    /// `video.cond_latent` is used.
+    pub cond: Vec<Tensor>,
 }
 
 impl Plan {
@@ -43,11 +48,40 @@ impl Plan {
                 ));
             }
         }
+        if front.cond.is_empty() {
+            return Ok(());
+        }
+        let v = &self.cfg.video;
+        let want = [1, v.latent_channels, v.latent_height, v.latent_width];
+        if front.cond.len() != g.b || v.cond_frames != 1 {
+            return Err(Error::arg(
+                "plan",
+                "front end",
+                format!(
+                    "{} condition latents (one frame each) for a batch of {} with \
+                     video.cond_frames = {}",
+                    front.cond.len(),
+                    g.b,
+                    v.cond_frames
+                ),
+            ));
+        }
+        for (bi, c) in front.cond.iter().enumerate() {
+            if c.shape != want || c.dtype != ewam_kernels::Dtype::F32 {
+                return Err(Error::shape(
+                    format!("front end, sample {bi}"),
+                    "video.cond_latent",
+                    format!("{want:?} f32 (the VAE's latent of the canvas)"),
+                    &c.shape,
+                ));
+            }
+        }
         Ok(())
     }
 
     /// The front end's pass, then its hidden states copied layer by layer
-    /// into the plan's layer-major `vl.hidden [source_layers, B, N, D]`.
+    /// into the plan's layer-major `vl.hidden [source_layers, B, N, D]` and
+    /// its condition latents into `video.cond_latent [B, C, 1, h, w]`.
     pub(super) fn record_front(
         &self,
         enc: &mut wgpu::CommandEncoder,
@@ -75,6 +109,17 @@ impl Plan {
                     per,
                 );
             }
+        }
+        let dst = self.t(&self.bufs.cond_latent)?;
+        let per = (self.cfg.cond_latent_len() * 4) as u64;
+        for (bi, src) in front.cond.iter().enumerate() {
+            enc.copy_buffer_to_buffer(
+                &src.buffer,
+                src.offset,
+                &dst.buffer,
+                dst.offset + bi as u64 * per,
+                per,
+            );
         }
         Ok(())
     }

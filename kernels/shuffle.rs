@@ -19,6 +19,9 @@
 //!   ((o ft + it) 4 + sub) / R, h, w]`, dropping the first `t0` output frames
 //!   (`t0 = ft - 1` on diffusers' first chunk, else 0): `T ft - t0` output
 //!   frames. With `ft = 1`, `R = 1` and [`Order::WMajor`] it is `unpatchify`.
+//!
+//! Any of them may clamp its outputs to `[lo, hi]` ([`ShuffleArgs::clamp`]:
+//! the decoder's last unpatchify writes frames in [-1, 1]).
 
 use crate::error::{Error, Result};
 use crate::gpu::{self, bind_storage, check_no_alias, Dispatch, Family, Gpu, Launch, PipelineKey};
@@ -166,7 +169,9 @@ struct Params {
     wmajor: u32,
     x_off: u32,
     y_off: u32,
-    _pad: [u32; 3],
+    clamp: u32,
+    lo: f32,
+    hi: f32,
 }
 
 /// `size_of` of [`Params`], for the layout check against the WGSL struct
@@ -186,6 +191,9 @@ pub struct ShuffleArgs<'a> {
     pub h: usize,
     pub w: usize,
     pub op: Shuffle,
+    /// Clamp every output to `[lo, hi]` (the decoder's unpatchify into
+    /// [-1, 1]); `None`: the values as moved.
+    pub clamp: Option<(f32, f32)>,
 }
 
 /// Validate arguments and build the dispatch.
@@ -202,6 +210,14 @@ pub fn shuffle_gpu(gpu: &dyn Gpu, a: &ShuffleArgs<'_>) -> Result<Dispatch> {
     a.x.expect_len(k_, "x", nin)?;
     a.y.expect_len(k_, "y", total)?;
     check_no_alias(k_, &[("y", a.y)], &[("x", a.x)])?;
+    let (lo, hi) = a.clamp.unwrap_or((f32::NEG_INFINITY, f32::INFINITY));
+    if a.clamp.is_some() && !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+        return Err(Error::arg(
+            k_,
+            "clamp",
+            format!("[{lo}, {hi}] is not a finite range with lo <= hi"),
+        ));
+    }
     let xb = bind_storage(gpu, k_, "x", a.x)?;
     let yb = bind_storage(gpu, k_, "y", a.y)?;
     u32_of(k_, "x", xb.elem_offset as usize + nin)?;
@@ -230,7 +246,9 @@ pub fn shuffle_gpu(gpu: &dyn Gpu, a: &ShuffleArgs<'_>) -> Result<Dispatch> {
         wmajor: (order == Order::WMajor) as u32,
         x_off: xb.elem_offset,
         y_off: yb.elem_offset,
-        _pad: [0; 3],
+        clamp: a.clamp.is_some() as u32,
+        lo: if a.clamp.is_some() { lo } else { 0.0 },
+        hi: if a.clamp.is_some() { hi } else { 0.0 },
     };
     let label = format!("shuffle:{}", a.label);
     let groups = gpu::grid(gpu, k_, "y", total.div_ceil(WG as usize))?;
@@ -317,6 +335,23 @@ pub fn shuffle_cpu(
                     }
                 }
             }
+        }
+    }
+    Ok(y)
+}
+
+/// [`shuffle_cpu`] with the outputs clamped to `[lo, hi]` when `clamp` is
+/// given (the reference of [`ShuffleArgs::clamp`]).
+pub fn shuffle_clamp_cpu(
+    op: Shuffle,
+    clamp: Option<(f32, f32)>,
+    x: &[f32],
+    dims: [usize; 4],
+) -> std::result::Result<Vec<f32>, String> {
+    let mut y = shuffle_cpu(op, x, dims)?;
+    if let Some((lo, hi)) = clamp {
+        for v in &mut y {
+            *v = v.clamp(lo, hi);
         }
     }
     Ok(y)

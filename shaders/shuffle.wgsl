@@ -19,6 +19,9 @@
 // T FT - t0 output frames (t0 = FT - 1 on the first chunk, else 0); R = 1,
 // FT = 1 is unpatchify.
 //
+// With CLAMP != 0 every output is clamped to [lo, hi] (the decoder's
+// unpatchify writes its frames in [-1, 1]).
+//
 // Prelude (kernels/shaders.rs): common/grid.wgsl.
 
 override WG: u32 = 64u;       // shuffle::WG
@@ -37,9 +40,9 @@ struct Params {
     wmajor: u32,  // 1: sub = 2 pw + ph
     x_off: u32,
     y_off: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
+    clamp: u32,   // 1: clamp outputs to [lo, hi]
+    lo: f32,
+    hi: f32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -59,6 +62,11 @@ fn x_at(f: u32, c: u32, h: u32, w: u32) -> f32 {
     return x[p.x_off + ((f * p.cin + c) * p.hin + h) * p.win + w];
 }
 
+// Store output element i, clamped when asked.
+fn store(i: u32, v: f32) {
+    y[p.y_off + i] = select(v, clamp(v, p.lo, p.hi), p.clamp != 0u);
+}
+
 fn sub_of(ph: u32, pw: u32) -> u32 {
     return select(2u * ph + pw, 2u * pw + ph, p.wmajor != 0u);
 }
@@ -72,7 +80,7 @@ fn upsample2x(
     let i = invocation_index(wid, nwg, lid);
     if (i >= p.total) { return; }
     let o = out_index(i);
-    y[p.y_off + i] = x_at(o.x, o.y, o.z / 2u, o.w / 2u);
+    store(i, x_at(o.x, o.y, o.z / 2u, o.w / 2u));
 }
 
 @compute @workgroup_size(WG, 1, 1)
@@ -95,7 +103,7 @@ fn space_to_channel(
         let pw = select(sub % 2u, sub / 2u, p.wmajor != 0u);
         acc += x_at(o.x, c, 2u * o.z + ph, 2u * o.w + pw);
     }
-    y[p.y_off + i] = acc / f32(p.group);
+    store(i, acc / f32(p.group));
 }
 
 @compute @workgroup_size(WG, 1, 1)
@@ -111,5 +119,5 @@ fn channel_to_space(
     let t = tt / p.ft;
     let it = tt % p.ft;
     let j = (o.y * p.ft + it) * 4u + sub_of(o.z % 2u, o.w % 2u);
-    y[p.y_off + i] = x_at(t, j / p.group, o.z / 2u, o.w / 2u);
+    store(i, x_at(t, j / p.group, o.z / 2u, o.w / 2u));
 }

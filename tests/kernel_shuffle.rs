@@ -3,7 +3,8 @@
 //! `shuffle_cpu`; x and y at offsets inside larger buffers (the whole y
 //! buffer compared); round trips; bad launches rejected by name; the graph
 //! op (patchify -> AvgDown3D -> DupUp3D first chunk -> unpatchify ->
-//! upsample) recorded, resolved and run.
+//! upsample) recorded, resolved and run; the clamped variants (the
+//! decoder's last unpatchify into [-1, 1]) on data beyond the range.
 
 mod common;
 
@@ -17,13 +18,28 @@ use ewam::Context;
 
 /// Run `op` on a random `[f, c, h, w]`; returns the output and a report line.
 fn check(ctx: &Context, seed: u64, op: Shuffle, dims: [usize; 4]) -> (Vec<f32>, String) {
+    check_clamped(ctx, seed, op, None, dims, 1.0)
+}
+
+/// [`check`] with the outputs clamped, on data scaled by `scale`.
+fn check_clamped(
+    ctx: &Context,
+    seed: u64,
+    op: Shuffle,
+    clamp: Option<(f32, f32)>,
+    dims: [usize; 4],
+    scale: f32,
+) -> (Vec<f32>, String) {
     let mut rng = SplitMix64::new(seed);
     let [f, c, h, w] = dims;
     let n = f * c * h * w;
     let out = op.out_dims(f, c, h, w).unwrap();
     let m: usize = out.iter().product();
     let (xo, yo) = (3, 5);
-    let x = common::rand(&mut rng, xo + n + 2);
+    let x: Vec<f32> = common::rand(&mut rng, xo + n + 2)
+        .into_iter()
+        .map(|v| v * scale)
+        .collect();
     let y0 = common::rand(&mut rng, yo + m + 3);
     let xb = ctx.upload_f32("x.buf", &[x.len()], &x).unwrap();
     let ybuf = ctx.upload_f32("y.buf", &[y0.len()], &y0).unwrap();
@@ -38,16 +54,18 @@ fn check(ctx: &Context, seed: u64, op: Shuffle, dims: [usize; 4]) -> (Vec<f32>, 
         h,
         w,
         op,
+        clamp,
     };
     let d = shuffle_gpu(ctx, &a).unwrap_or_else(|e| panic!("{op:?} {dims:?}: {e}"));
     ctx.run("shuffle", &[d]).unwrap();
     let got = ctx.download(&ybuf).unwrap();
     let mut want = y0.clone();
-    want[yo..yo + m].copy_from_slice(&shuffle_cpu(op, &x[xo..xo + n], dims).unwrap());
+    let y = shuffle_clamp_cpu(op, clamp, &x[xo..xo + n], dims).unwrap();
+    want[yo..yo + m].copy_from_slice(&y);
     let r = TOLERANCE.compare(&got, &want);
-    assert!(r.ok, "{op:?} {dims:?}: {r}");
+    assert!(r.ok, "{op:?} {clamp:?} {dims:?}: {r}");
     let line = format!(
-        "{op:?} {dims:?} -> {out:?}: worst abs {:.2e} at y index {}",
+        "{op:?} clamp {clamp:?} {dims:?} -> {out:?}: worst abs {:.2e} at y index {}",
         r.worst_abs,
         r.worst_index.saturating_sub(yo)
     );
@@ -79,6 +97,37 @@ fn shuffles_match_cpu() {
         let (_, line) = check(ctx, 10 + i as u64, op, dims);
         eprintln!("shuffle {line}");
     }
+}
+
+/// Clamped outputs (any op, the decoder's unpatchify above all) on data in
+/// [-3, 3]: exactly the reference's clamp; values outside the buffer view
+/// untouched (the whole y buffer is compared).
+#[test]
+fn clamped_shuffles_match_cpu() {
+    let Some(ctx) = common::ctx() else { return };
+    let unit = Some((-1.0, 1.0));
+    let cases: Vec<(Shuffle, Option<(f32, f32)>, [usize; 4])> = vec![
+        (Shuffle::unpatchify(), unit, [1, 12, 5, 7]),
+        (Shuffle::unpatchify(), unit, [4, 12, 3, 5]),
+        (Shuffle::unpatchify(), Some((-0.5, 0.25)), [2, 8, 7, 3]),
+        (Shuffle::Upsample2x, unit, [2, 3, 5, 9]),
+        (Shuffle::patchify(), Some((0.0, 2.0)), [1, 3, 6, 10]),
+        (Shuffle::dup_up(8, 8, 2, true), unit, [1, 8, 3, 5]),
+        (
+            Shuffle::dup_up(8, 4, 2, false),
+            Some((-2.0, -2.0)),
+            [2, 8, 3, 2],
+        ),
+    ];
+    let mut clamped = 0;
+    for (i, (op, clamp, dims)) in cases.into_iter().enumerate() {
+        let (y, line) = check_clamped(ctx, 70 + i as u64, op, clamp, dims, 3.0);
+        let (lo, hi) = clamp.unwrap();
+        assert!(y.iter().all(|v| (lo..=hi).contains(v)), "{line}");
+        clamped += y.iter().filter(|&&v| v == lo || v == hi).count();
+        eprintln!("shuffle {line}");
+    }
+    assert!(clamped > 100, "the data reach beyond the ranges: {clamped}");
 }
 
 /// For one frame with ft = 2 every other group of AvgDown3D's output is
@@ -128,8 +177,17 @@ fn shuffle_rejects_bad_arguments_by_name() {
         h: 5,
         w: 4,
         op: Shuffle::Upsample2x,
+        clamp: None,
     };
     shuffle_gpu(ctx, &a).unwrap();
+    a.clamp = Some((1.0, -1.0));
+    expect_err(
+        shuffle_gpu(ctx, &a),
+        &["shuffle `bad`", "`clamp`", "lo <= hi"],
+    );
+    a.clamp = Some((f32::NAN, 1.0));
+    expect_err(shuffle_gpu(ctx, &a), &["`clamp`"]);
+    a.clamp = None;
     a.op = Shuffle::patchify();
     expect_err(
         shuffle_gpu(ctx, &a),

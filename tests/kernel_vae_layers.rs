@@ -127,6 +127,7 @@ fn shuffles_match_diffusers() {
             h,
             w,
             op,
+            clamp: None,
         };
         let d = shuffle_gpu(ctx, &args).unwrap();
         ctx.run(name, &[d]).unwrap();

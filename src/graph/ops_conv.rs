@@ -208,13 +208,15 @@ impl Kernel for ChannelNorm {
 }
 
 /// `y = op(x)` ([`shuffle_gpu`]): x f32 `[F, C, H, W]` or `[C, H, W]`, y f32
-/// of [`Shuffle::out_dims`] (checked by the launcher).
+/// of [`Shuffle::out_dims`] (checked by the launcher), optionally clamped
+/// ([`Resample::clamp`]).
 #[derive(Debug, Clone)]
 pub struct Resample {
     label: String,
     x: Val,
     y: Val,
     op: Shuffle,
+    clamp: Option<(f32, f32)>,
 }
 
 impl Resample {
@@ -224,7 +226,13 @@ impl Resample {
             x: x.clone(),
             y: y.clone(),
             op,
+            clamp: None,
         }
+    }
+    /// Clamp the outputs to `[lo, hi]`.
+    pub fn clamp(mut self, lo: f32, hi: f32) -> Self {
+        self.clamp = Some((lo, hi));
+        self
     }
 }
 
@@ -247,6 +255,7 @@ impl Kernel for Resample {
             h,
             w,
             op: self.op,
+            clamp: self.clamp,
         };
         Ok(vec![shuffle_gpu(ctx, &a)?])
     }

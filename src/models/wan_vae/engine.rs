@@ -1,9 +1,21 @@
-//! The Wan2.2 VAE encoder on the device: a diffusers directory's encoder
-//! weights uploaded once (f32), one recording per image size
-//! ([`super::forward::record`]), run as one dispatch list.
+//! The Wan2.2 VAE on the device: a diffusers directory's encoder or decoder
+//! weights uploaded once ([`upload_all`]: stored dtype, or f16 under the f16
+//! precision).
+//!
+//! [`VaeEncoder`]: one recording per image size ([`super::forward::record`]),
+//! run as one dispatch list.
 //!
 //! ```text
 //! image [3, H, W] ─write─> encoder dispatches ─> quant, cond ─download─> mu, cond_latent
+//! ```
+//!
+//! [`VaeDecoder`]: one plan per latent size `(h, w)`, cached
+//! ([`super::dec_forward::record`]: a first-chunk and a later-chunk list
+//! sharing the causal caches), run chunk by chunk:
+//!
+//! ```text
+//! latent [z, T, h, w] (normalised) ─host: z * std + mean─> frame 0 ─write─> clear caches, FIRST list
+//!   ─download─> 1 frame;  frame i > 0 ─write─> LATER list ─download─> ft frames   => [3, 1 + ft (T - 1), H, W]
 //! ```
 
 use std::collections::HashMap;
@@ -12,10 +24,13 @@ use std::sync::{Arc, Mutex};
 
 use ewam_kernels::{Error, Result, Tensor};
 
+
 use super::config::WanVaeConfig;
+use super::dec_forward::{self, DecBufs, FIRST, LATER};
+use super::decoder_ref::{denormalise, Clip};
 use super::forward::{record, EncBufs, MAIN};
 use super::reference::Feature;
-use super::weights::{build_encoder, VaeDir};
+use super::weights::{build_decoder, build_encoder, VaeDir};
 use crate::context::Context;
 use crate::graph::{resolve, Graph, Layout, Resolved, Val};
 use crate::model::device::{upload_all, Stored};
@@ -112,21 +127,7 @@ impl VaeEncoder {
             names.push(name.to_string());
             Ok(())
         })?;
-        let infos = names
-            .iter()
-            .map(|n| vae.info(n))
-            .collect::<Result<Vec<_>>>()?;
-        let stored: Vec<Stored<'_>> = infos
-            .iter()
-            .map(|t| Stored {
-                name: &t.name,
-                shape: &t.shape,
-                dtype: t.dtype,
-                bytes: t.end - t.start,
-            })
-            .collect();
-        let read = |name: &str| vae.read_bytes(name);
-        let (tensors, _) = upload_all(ctx, "uploading VAE encoder weights", &stored, read, false)?;
+        let tensors = upload(ctx, &vae, &names, "uploading VAE encoder weights")?;
         Ok(VaeEncoder {
             cfg,
             tensors,
@@ -166,16 +167,7 @@ impl VaeEncoder {
         trace: bool,
     ) -> Result<EncPlan> {
         let mut g = Graph::new();
-        let tensors = &self.tensors;
-        let mut get = |name: &str, _: &[usize]| -> Result<Val> {
-            let t = tensors.get(name).ok_or_else(|| Error::Tensor {
-                file: "Wan VAE device weights".into(),
-                name: name.into(),
-                message: "not uploaded".into(),
-            })?;
-            Ok(g.external(t))
-        };
-        let w = build_encoder(&self.cfg, &mut get)?;
+        let w = build_encoder(&self.cfg, &mut device_get(&self.tensors, &mut g))?;
         let bufs = record(&mut g, &self.cfg, &w, height, width, trace)?;
         let layout = Layout {
             lists: vec![(MAIN, vec![MAIN])],
@@ -243,4 +235,290 @@ fn feature(v: &Val, data: Vec<f32>) -> Result<Feature> {
             &v.shape,
         )),
     }
+}
+
+/// Upload the tensors `names` of `vae` ([`upload_all`]).
+fn upload(
+    ctx: &Context,
+    vae: &VaeDir,
+    names: &[String],
+    what: &str,
+) -> Result<HashMap<String, Tensor>> {
+    let infos = names
+        .iter()
+        .map(|n| vae.info(n))
+        .collect::<Result<Vec<_>>>()?;
+    let stored: Vec<Stored<'_>> = infos
+        .iter()
+        .map(|t| Stored {
+            name: &t.name,
+            shape: &t.shape,
+            dtype: t.dtype,
+            bytes: t.end - t.start,
+        })
+        .collect();
+    let read = |name: &str| vae.read_bytes(name);
+    let (tensors, _) = upload_all(ctx, what, &stored, read, false)?;
+    Ok(tensors)
+}
+
+/// A `get` for [`build_encoder`] / [`build_decoder`] that declares each
+/// uploaded tensor as an external of `g`.
+fn device_get<'a>(
+    tensors: &'a HashMap<String, Tensor>,
+    g: &'a mut Graph,
+) -> impl FnMut(&str, &[usize]) -> Result<Val> + 'a {
+    move |name, _| {
+        let t = tensors.get(name).ok_or_else(|| Error::Tensor {
+            file: "Wan VAE device weights".into(),
+            name: name.into(),
+            message: "not uploaded".into(),
+        })?;
+        Ok(g.external(t))
+    }
+}
+
+/// A resolved decoder recording for one latent size.
+pub struct DecPlan {
+    /// Latent `(h, w)`.
+    pub hw: (usize, usize),
+    bufs: DecBufs,
+    resolved: Resolved,
+}
+
+impl std::fmt::Debug for DecPlan {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DecPlan")
+            .field("hw", &self.hw)
+            .field("first", &self.resolved.lists[0].len())
+            .field("later", &self.resolved.lists[1].len())
+            .field("caches", &self.bufs.caches.len())
+            .finish()
+    }
+}
+
+impl DecPlan {
+    /// Device bytes of the plan by class (caches, temporaries, persistent).
+    pub fn memory(&self) -> crate::graph::Memory {
+        self.resolved.memory
+    }
+    /// Dispatches of the first-chunk and the later-chunk lists.
+    pub fn dispatch_counts(&self) -> (usize, usize) {
+        (self.resolved.lists[0].len(), self.resolved.lists[1].len())
+    }
+}
+
+/// Most decoder plans (latent sizes) kept at once.
+pub const MAX_DEC_PLANS: usize = 4;
+
+/// The decoder (and `post_quant_conv`) on one device.
+pub struct VaeDecoder {
+    pub cfg: WanVaeConfig,
+    tensors: HashMap<String, Tensor>,
+    /// Plans by latent `(h, w)`, most recently used last.
+    plans: Mutex<Vec<((usize, usize), Arc<Mutex<DecPlan>>)>>,
+}
+
+impl std::fmt::Debug for VaeDecoder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VaeDecoder")
+            .field("decoder_base_dim", &self.cfg.decoder_base_dim)
+            .field("z_dim", &self.cfg.z_dim)
+            .field("tensors", &self.tensors.len())
+            .finish()
+    }
+}
+
+fn dec_err(argument: &str, expected: String, actual: &[usize]) -> Error {
+    Error::shape("wan vae decode", argument, expected, actual)
+}
+
+impl VaeDecoder {
+    /// Load a diffusers `AutoencoderKLWan` directory (strict schema) and
+    /// upload `post_quant_conv` and the decoder's tensors ([`upload_all`]).
+    pub fn open(ctx: &Context, dir: &Path) -> Result<VaeDecoder> {
+        let vae = VaeDir::open(dir)?;
+        let cfg = vae.config().clone();
+        let mut names = Vec::new();
+        build_decoder(&cfg, &mut |name: &str, _: &[usize]| -> Result<()> {
+            names.push(name.to_string());
+            Ok(())
+        })?;
+        let tensors = upload(ctx, &vae, &names, "uploading VAE decoder weights")?;
+        Ok(VaeDecoder {
+            cfg,
+            tensors,
+            plans: Mutex::new(Vec::new()),
+        })
+    }
+
+    /// Output frames of `t` latent frames: `1 + ft (t - 1)` (0 for 0).
+    pub fn out_frames(&self, t: usize) -> usize {
+        out_frames(&self.cfg, t)
+    }
+
+    /// Record and resolve the decoder for `lh x lw` latent frames; with
+    /// `trace`, chunk 0's intermediates are kept (`decode_trace`).
+    pub fn build_plan_with(
+        &self,
+        ctx: &Context,
+        lh: usize,
+        lw: usize,
+        trace: bool,
+    ) -> Result<DecPlan> {
+        let mut g = Graph::new();
+        let w = build_decoder(&self.cfg, &mut device_get(&self.tensors, &mut g))?;
+        let bufs = dec_forward::record(&mut g, &self.cfg, &w, lh, lw, trace)?;
+        let layout = Layout {
+            lists: vec![(FIRST, vec![FIRST]), (LATER, vec![LATER])],
+        };
+        let resolved = resolve(ctx, &g, &layout, "wan-vae-decoder")?;
+        Ok(DecPlan {
+            hw: (lh, lw),
+            bufs,
+            resolved,
+        })
+    }
+
+    /// The cached plan for `lh x lw` latents (built on first use; at most
+    /// [`MAX_DEC_PLANS`] kept, the least recently used dropped).
+    pub fn plan(&self, ctx: &Context, lh: usize, lw: usize) -> Result<Arc<Mutex<DecPlan>>> {
+        let mut plans = self
+            .plans
+            .lock()
+            .map_err(|_| Error::Internal("VAE decoder plan cache poisoned".into()))?;
+        let plan = match plans.iter().position(|(hw, _)| *hw == (lh, lw)) {
+            Some(i) => plans.remove(i).1,
+            None => Arc::new(Mutex::new(self.build_plan_with(ctx, lh, lw, false)?)),
+        };
+        plans.push(((lh, lw), plan.clone()));
+        if plans.len() > MAX_DEC_PLANS {
+            plans.remove(0);
+        }
+        Ok(plan)
+    }
+
+    /// Decode a normalised latent `[z, T, h, w]` (`shape`; one sample of
+    /// `video.cond_latent` / `video.future_latent`) to frames `[3, 1 + ft (T
+    /// - 1), 16 h, 16 w]` in [-1, 1]: `z * std + mean` on the host, then one
+    /// chunk per latent frame through the cached plan.
+    pub fn decode(&self, ctx: &Context, latent: &[f32], shape: [usize; 4]) -> Result<Clip> {
+        let z = self.denormalised(latent, shape)?;
+        let plan = self.plan(ctx, shape[2], shape[3])?;
+        let plan = plan
+            .lock()
+            .map_err(|_| Error::Internal("VAE decoder plan lock poisoned".into()))?;
+        self.run(ctx, &plan, &z)
+    }
+
+    /// [`Self::decode`] on a fresh traced plan, also returning chunk 0's
+    /// intermediates named like the fixtures' keys (`dec1.post_quant`,
+    /// `dec1.conv_in`, `dec1.mid`, `dec1.up.{i}`, `dec1.out`), one frame each.
+    pub fn decode_trace(
+        &self,
+        ctx: &Context,
+        latent: &[f32],
+        shape: [usize; 4],
+    ) -> Result<(Clip, Vec<(String, Clip)>)> {
+        let z = self.denormalised(latent, shape)?;
+        let plan = self.build_plan_with(ctx, shape[2], shape[3], true)?;
+        let out = self.run(ctx, &plan, &z)?;
+        let env = &plan.resolved.env;
+        let mut trace = Vec::with_capacity(plan.bufs.trace.len());
+        for (name, v) in &plan.bufs.trace {
+            trace.push((name.clone(), clip_of(v, ctx.download(&env.t(v)?)?)?));
+        }
+        Ok((out, trace))
+    }
+
+    /// The checked latent as a clip, `z * std + mean`.
+    fn denormalised(&self, latent: &[f32], shape: [usize; 4]) -> Result<Clip> {
+        let [c, t, h, w] = shape;
+        if c != self.cfg.z_dim {
+            let want = format!("[{}, T, h, w] (z_dim channels)", self.cfg.z_dim);
+            return Err(dec_err("latent", want, &shape));
+        }
+        if t == 0 || h == 0 || w == 0 {
+            let want = "at least one frame of at least 1 x 1".to_string();
+            return Err(dec_err("latent", want, &shape));
+        }
+        let n = c
+            .checked_mul(t)
+            .and_then(|v| v.checked_mul(h))
+            .and_then(|v| v.checked_mul(w));
+        if n != Some(latent.len()) {
+            let want = format!("{c} * {t} * {h} * {w} values for {shape:?}");
+            return Err(dec_err("latent", want, &[latent.len()]));
+        }
+        let clip = Clip::from_cthw(latent, shape)?;
+        denormalise(&clip, &self.cfg.latents_mean, &self.cfg.latents_std)
+    }
+
+    /// Run `plan` on the denormalised latent `z`: the caches cleared and the
+    /// first list on frame 0, the later list on each further frame.
+    fn run(&self, ctx: &Context, plan: &DecPlan, z: &Clip) -> Result<Clip> {
+        if (z.h, z.w) != plan.hw {
+            let want = format!("[z, T, {}, {}] (the plan's size)", plan.hw.0, plan.hw.1);
+            return Err(dec_err("latent", want, &[z.c, z.t(), z.h, z.w]));
+        }
+        let env = &plan.resolved.env;
+        let b = &plan.bufs;
+        let input = env.t(&b.latent)?;
+        let [_, c, h, w] = dims4(&b.first)?;
+        let mut out = Clip::new(c, h, w);
+        for (i, frame) in z.frames.iter().enumerate() {
+            let label = format!("wan-vae-decoder chunk {i}");
+            ctx.write_bytes(&input, bytemuck::cast_slice::<f32, u8>(frame.as_slice()))?;
+            let mut enc = ctx.encoder(&label);
+            if i == 0 {
+                for cache in &b.caches {
+                    let t = env.t(cache)?;
+                    enc.clear_buffer(&t.buffer, t.offset, Some(t.byte_size()));
+                }
+            }
+            {
+                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some(&label),
+                    timestamp_writes: None,
+                });
+                for d in &plan.resolved.lists[usize::from(i > 0)] {
+                    d.record(&mut pass);
+                }
+            }
+            ctx.submit_wait(&label, enc)?;
+            let v = if i == 0 { &b.first } else { &b.later };
+            let data = ctx.download(&env.t(v)?)?;
+            out.frames
+                .extend(data.chunks_exact(c * h * w).map(<[f32]>::to_vec));
+        }
+        Ok(out)
+    }
+}
+
+/// Output frames of `t` latent frames: `1 + ft (t - 1)`, `ft` the product
+/// of the temporal up factors (4 for Wan2.2); 0 for 0.
+pub fn out_frames(cfg: &WanVaeConfig, t: usize) -> usize {
+    let levels = cfg.dim_mult.len().saturating_sub(1);
+    let ft: usize = (0..levels).map(|i| cfg.up_factor_t(i)).product();
+    if t == 0 {
+        0
+    } else {
+        1 + ft * (t - 1)
+    }
+}
+
+/// `[T, C, H, W]` of a frame-major buffer.
+fn dims4(v: &Val) -> Result<[usize; 4]> {
+    match *v.shape.as_slice() {
+        [t, c, h, w] => Ok([t, c, h, w]),
+        _ => Err(dec_err("output", "[T, C, H, W]".into(), &v.shape)),
+    }
+}
+
+/// A downloaded `[T, C, H, W]` buffer as a clip.
+fn clip_of(v: &Val, data: Vec<f32>) -> Result<Clip> {
+    let [_, c, h, w] = dims4(v)?;
+    let mut clip = Clip::new(c, h, w);
+    clip.frames = data.chunks_exact(c * h * w).map(<[f32]>::to_vec).collect();
+    Ok(clip)
 }

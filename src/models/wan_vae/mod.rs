@@ -2,6 +2,7 @@
 //! weights and the plain CPU references of the encoder and the decoder.
 
 pub mod config;
+pub mod dec_forward;
 pub mod decoder_ref;
 pub mod engine;
 pub mod forward;

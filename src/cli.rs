@@ -379,6 +379,39 @@ pub enum VaeCommand {
     /// Encode one image (resized to the canvas when its size differs) as one
     /// causal first frame; writes `video.cond_latent`.
     Encode(VaeEncodeArgs),
+    /// Decode a latent (`video.future_latent`, else `video.cond_latent`, of
+    /// one sample) to frames: writes `frame_000.png`, ... into --out.
+    Decode(VaeDecodeArgs),
+}
+
+/// Arguments of `ewam vae decode`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct VaeDecodeArgs {
+    /// A diffusers `AutoencoderKLWan` directory (config.json,
+    /// diffusion_pytorch_model.safetensors).
+    #[arg(long, value_name = "DIR")]
+    pub vae: PathBuf,
+    /// A safetensors arrays file holding a normalised latent `[B, z, T, h,
+    /// w]` (f32): an `ewam infer` output or an `ewam vae encode` one.
+    #[arg(long, value_name = "FILE")]
+    pub latent: PathBuf,
+    /// Which array to decode; default `video.future_latent` if present,
+    /// else `video.cond_latent`.
+    #[arg(long, value_name = "NAME")]
+    pub key: Option<String>,
+    /// Which sample of the batch to decode.
+    #[arg(long, default_value_t = 0)]
+    pub sample: usize,
+    /// Directory for the frames (created if missing; its parent must exist).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Also write the frames unquantised: f32 `video.frames [1, 3, F, H,
+    /// W]` in [-1, 1] (safetensors).
+    #[arg(long, value_name = "FILE")]
+    pub arrays: Option<PathBuf>,
+    /// Replace existing regular files `frame_NNN.png` in --out (and --arrays).
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// Arguments of `ewam vae encode`.
@@ -754,6 +787,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Infer(args) => infer(&choice, &args),
         Command::Vl(args) => crate::frontend::vl_command(&choice, &args),
         Command::Vae(VaeCommand::Encode(args)) => crate::frontend::vae_encode(&choice, &args),
+        Command::Vae(VaeCommand::Decode(args)) => crate::frontend::vae_decode(&choice, &args),
         Command::BenchVl(args) => bench_vl(&choice, &args),
         Command::CheckWeights { weights } => check_weights(&weights),
         Command::Probe(args) => probe(&choice, &args),

@@ -2,12 +2,12 @@
 //! and an instruction to the VL hidden states) and `ewam infer --vl` (the
 //! same, then the policy call, in one submission).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use ewam_kernels::{Error, Result};
 
 use crate::call::CallOptions;
-use crate::cli::{open, InferArgs, VaeEncodeArgs, VlArgs, VlFiles};
+use crate::cli::{open, InferArgs, VaeDecodeArgs, VaeEncodeArgs, VlArgs, VlFiles};
 use crate::context::AdapterChoice;
 use crate::io::{read_arrays, write_arrays, Array, Arrays};
 use crate::model::config::Config;
@@ -275,6 +275,161 @@ pub fn vae_encode(choice: &AdapterChoice, a: &VaeEncodeArgs) -> Result<()> {
         start.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// The latent keys `ewam vae decode` reads by default, in order of preference.
+pub const DECODE_KEYS: [&str; 2] = ["video.future_latent", "video.cond_latent"];
+
+/// `ewam vae decode`: one sample of a normalised latent `[B, z, T, h, w]`
+/// (`--key`, else `video.future_latent`, else `video.cond_latent`) through
+/// the VAE decoder on the GPU (diffusers' causal chunking), written as
+/// `frame_000.png` ... (`1 + 4 (T - 1)` frames for Wan2.2) into `--out`,
+/// and with `--arrays` the f32 frames `video.frames [1, 3, F, H, W]`.
+pub fn vae_decode(choice: &AdapterChoice, a: &VaeDecodeArgs) -> Result<()> {
+    use crate::models::wan_vae::{config::WanVaeConfig, engine};
+    let command = "vae decode";
+    let arrays = read_arrays(&a.latent)?;
+    let label = a.latent.display().to_string();
+    let key = match &a.key {
+        Some(k) => k.as_str(),
+        None => DECODE_KEYS
+            .into_iter()
+            .find(|k| arrays.contains_key(*k))
+            .ok_or_else(|| {
+                let have: Vec<&str> = arrays.keys().map(String::as_str).collect();
+                Error::arg(
+                    command,
+                    "--latent",
+                    format!("{label} has neither {DECODE_KEYS:?} (it has {have:?}); pass --key"),
+                )
+            })?,
+    };
+    let arr = arrays
+        .get(key)
+        .ok_or_else(|| Error::arg(command, "--key", format!("{label} has no `{key}`")))?;
+    let data = arr.as_f32().ok_or_else(|| {
+        Error::arg(
+            command,
+            "--latent",
+            format!("{label}: `{key}` is {}, not F32", arr.data.dtype()),
+        )
+    })?;
+    let &[b, z, t, h, w] = arr.shape.as_slice() else {
+        return Err(Error::shape(command, key, "[B, z, T, h, w]", &arr.shape));
+    };
+    if a.sample >= b {
+        return Err(Error::arg(
+            command,
+            "--sample",
+            format!(
+                "{} is not below the batch of {b} in `{key}` {:?}",
+                a.sample, arr.shape
+            ),
+        ));
+    }
+    let cfg = WanVaeConfig::load(&a.vae.join("config.json"))?;
+    let names = frame_names(engine::out_frames(&cfg, t));
+    crate::outfile::check(&crate::outfile::Output {
+        command,
+        flag: "--out",
+        target: crate::outfile::Target::Dir(&a.out, &names),
+        force: a.force,
+        inputs: &[("--latent", a.latent.as_path())],
+    })?;
+    if let Some(path) = &a.arrays {
+        crate::outfile::check(&crate::outfile::Output {
+            command,
+            flag: "--arrays",
+            target: crate::outfile::Target::File(path),
+            force: a.force,
+            inputs: &[("--latent", a.latent.as_path())],
+        })?;
+    }
+    let ctx = open(choice)?;
+    let dec = engine::VaeDecoder::open(&ctx, &a.vae)?;
+    let n = z * t * h * w;
+    let sample = &data[a.sample * n..(a.sample + 1) * n];
+    let start = std::time::Instant::now();
+    let frames = dec.decode(&ctx, sample, [z, t, h, w])?;
+    let secs = start.elapsed().as_secs_f64();
+    let mut written = write_frame_pngs(&a.out, &frames)?;
+    if let Some(path) = &a.arrays {
+        let shape = [1, frames.c, frames.t(), frames.h, frames.w];
+        let mut arrays = Arrays::new();
+        arrays.insert("video.frames".into(), Array::f32(&shape, frames.to_cthw()));
+        write_arrays(path, &arrays, &Default::default())?;
+        written.push(path.clone());
+    }
+    for p in &written {
+        println!("{}", p.display());
+    }
+    eprintln!(
+        "wrote {} frames of {} x {} into {} (`{key}` [{b}, {z}, {t}, {h}, {w}], sample {}; GPU decode {secs:.2} s)",
+        frames.t(),
+        frames.w,
+        frames.h,
+        a.out.display(),
+        a.sample,
+    );
+    Ok(())
+}
+
+/// The file names of `n` decoded frames: `frame_000.png`, `frame_001.png`, ...
+pub fn frame_names(n: usize) -> Vec<String> {
+    (0..n).map(|i| format!("frame_{i:03}.png")).collect()
+}
+
+/// A value in [-1, 1] as an 8-bit level: `round((v / 2 + 0.5).clamp(0, 1)
+/// * 255)`, ties to even (diffusers' `postprocess` + `numpy_to_pil`).
+pub fn to_u8(v: f32) -> u8 {
+    ((v / 2.0 + 0.5).clamp(0.0, 1.0) * 255.0).round_ties_even() as u8
+}
+
+/// Write 3-channel frames (`[3, H, W]` each, values in [-1, 1]) as RGB8 PNG
+/// files [`frame_names`] into `dir` (created if missing), each atomically;
+/// returns the paths in frame order. Whether existing files may be replaced
+/// is the caller's check ([`crate::outfile`]).
+pub fn write_frame_pngs(
+    dir: &Path,
+    frames: &crate::models::wan_vae::decoder_ref::Clip,
+) -> Result<Vec<PathBuf>> {
+    use image::ImageEncoder;
+    if frames.c != 3 {
+        return Err(Error::shape(
+            "write frames",
+            "frames",
+            "[3, H, W] frames",
+            &[frames.c, frames.h, frames.w],
+        ));
+    }
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| Error::Io { path, source }
+    };
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let hw = frames.h * frames.w;
+    let mut written = Vec::with_capacity(frames.t());
+    for (f, name) in frames.frames.iter().zip(frame_names(frames.t())) {
+        let rgb: Vec<u8> = (0..hw)
+            .flat_map(|p| (0..3).map(move |c| to_u8(f[c * hw + p])))
+            .collect();
+        let mut png = Vec::new();
+        image::codecs::png::PngEncoder::new(&mut png)
+            .write_image(
+                &rgb,
+                frames.w as u32,
+                frames.h as u32,
+                image::ExtendedColorType::Rgb8,
+            )
+            .map_err(|e| Error::File {
+                path: dir.join(&name),
+                message: format!("PNG encoding: {e}"),
+            })?;
+        let path = dir.join(name);
+        crate::stfile::write_atomic(&path, &png)?;
+        written.push(path);
+    }
+    Ok(written)
 }
 
 /// The VAE's latent channels must be the policy's `video.latent_channels`.

@@ -1,7 +1,10 @@
-//! `ewam vae encode` end to end on the diffusers fixtures
-//! (`tests/fixtures/wan_vae`): `video.cond_latent` against diffusers'
-//! `(encode(x).latent_dist.mode() - mean) / std` within rel-L2 1e-4; the
-//! canvas of a policy (`--weights`) and its latent channels.
+//! `ewam vae encode` and `ewam vae decode` end to end on the diffusers
+//! fixtures (`tests/fixtures/wan_vae`): `video.cond_latent` against
+//! diffusers' `(encode(x).latent_dist.mode() - mean) / std` within rel-L2
+//! 1e-4; the canvas of a policy (`--weights`) and its latent channels; the
+//! decoded frames (one and three latent frames) as f32 (`--arrays`) within
+//! rel-L2 1e-4 of diffusers' `decode` and as PNGs within one level; no
+//! overwrite without `--force`; bad latent files named.
 
 mod common;
 
@@ -161,4 +164,209 @@ fn vae_encode_on_a_policy_canvas() {
         p(&dir.join("c.safetensors")),
     ]);
     assert!(!ok && text.contains("16"), "{text}");
+}
+
+/// The fixture's frames `[1, 3, T, H, W]` of `key` as 8-bit levels, frame
+/// by frame `[H, W, 3]` (the mapping of `ewam vae decode`).
+fn levels(want: &ewam::io::Arrays, key: &str) -> Vec<Vec<u8>> {
+    let x = &want[key];
+    let &[_, c, t, h, w] = x.shape.as_slice() else {
+        panic!("{key} rank")
+    };
+    let d = x.as_f32().unwrap();
+    (0..t)
+        .map(|f| {
+            (0..h * w)
+                .flat_map(|p| (0..c).map(move |ch| (ch, p)))
+                .map(|(ch, p)| ewam::frontend::to_u8(d[(ch * t + f) * h * w + p]))
+                .collect()
+        })
+        .collect()
+}
+
+/// Read the PNGs `frame_000.png`.. of `dir`; compare with `want` within one
+/// level; returns the largest difference.
+fn check_pngs(case: &str, dir: &Path, want: &[Vec<u8>], hw: (u32, u32)) -> u8 {
+    let mut worst = 0u8;
+    for (i, w) in want.iter().enumerate() {
+        let path = dir.join(format!("frame_{i:03}.png"));
+        let img = image::open(&path)
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+            .to_rgb8();
+        assert_eq!((img.height(), img.width()), hw, "{case}: size of {path:?}");
+        let got = img.into_raw();
+        let d = got
+            .iter()
+            .zip(w)
+            .map(|(a, b)| a.abs_diff(*b))
+            .max()
+            .unwrap();
+        assert!(
+            d <= 1,
+            "{case}: {path:?} differs from diffusers by {d} levels"
+        );
+        worst = worst.max(d);
+    }
+    assert!(
+        !dir.join(format!("frame_{:03}.png", want.len())).exists(),
+        "{case}: no extra frame"
+    );
+    worst
+}
+
+#[test]
+fn vae_decode_matches_diffusers() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let dir = common::files::scratch("vae_decode");
+    for case in CASES {
+        let fx = case_dir(case);
+        let want = read_arrays(&fx.join("expected.safetensors")).unwrap();
+        // An infer-like outputs file: the condition latent and 3 future frames.
+        let mut arrays = ewam::io::Arrays::new();
+        arrays.insert("video.cond_latent".into(), want["cond_latent"].clone());
+        arrays.insert("video.future_latent".into(), want["latent_3"].clone());
+        let lat = dir.join(format!("{case}.safetensors"));
+        ewam::io::write_arrays(&lat, &arrays, &Default::default()).unwrap();
+        let hw = {
+            let s = &want["decoded_3"].shape;
+            (s[3] as u32, s[4] as u32)
+        };
+        // Default key: video.future_latent, 9 frames; the f32 frames too.
+        let out = dir.join(format!("{case}-future"));
+        let arr = dir.join(format!("{case}-frames.safetensors"));
+        let args = [
+            "vae",
+            "decode",
+            "--vae",
+            p(&fx),
+            "--latent",
+            p(&lat),
+            "--out",
+            p(&out),
+            "--arrays",
+            p(&arr),
+        ];
+        let (ok, text) = ewam(&args);
+        assert!(ok, "{text}");
+        assert!(
+            text.contains("9 frames") && text.contains("frame_008.png"),
+            "{text}"
+        );
+        let d3 = check_pngs(case, &out, &levels(&want, "decoded_3"), hw);
+        let got = read_arrays(&arr).unwrap();
+        let (g, w) = (&got["video.frames"], &want["decoded_3"]);
+        assert_eq!(g.shape, w.shape, "{case}: frames shape");
+        let e3 = rel_l2(g.as_f32().unwrap(), w.as_f32().unwrap());
+        assert!(e3 <= TOL, "{case}: decoded_3 rel-L2 {e3:e}");
+        // --key video.cond_latent: one frame.
+        let out1 = dir.join(format!("{case}-cond"));
+        let arr1 = dir.join(format!("{case}-frame.safetensors"));
+        let (ok, text) = ewam(&[
+            "vae",
+            "decode",
+            "--vae",
+            p(&fx),
+            "--latent",
+            p(&lat),
+            "--key",
+            "video.cond_latent",
+            "--out",
+            p(&out1),
+            "--arrays",
+            p(&arr1),
+        ]);
+        assert!(ok, "{text}");
+        let d1 = check_pngs(case, &out1, &levels(&want, "decoded_1"), hw);
+        let got = read_arrays(&arr1).unwrap();
+        let e1 = rel_l2(
+            got["video.frames"].as_f32().unwrap(),
+            want["decoded_1"].as_f32().unwrap(),
+        );
+        assert!(e1 <= TOL, "{case}: decoded_1 rel-L2 {e1:e}");
+        eprintln!(
+            "fixture {case}: video.frames rel-L2 {e3:.3e} (decoded_3, 9 frames) and {e1:.3e} \
+             (decoded_1) against diffusers; PNG levels within {d3} and {d1}"
+        );
+        // The frames exist: refused without --force, replaced with it.
+        let (ok, text) = ewam(&args);
+        assert!(
+            !ok && text.contains("--force") && text.contains("frame_000.png"),
+            "{text}"
+        );
+        // Only the arrays file in the way: refused too, nothing decoded.
+        let fresh = dir.join(format!("{case}-fresh"));
+        let mut only_arr = args.to_vec();
+        only_arr[7] = p(&fresh);
+        let (ok, text) = ewam(&only_arr);
+        assert!(
+            !ok && text.contains("--arrays") && !fresh.exists(),
+            "{text}"
+        );
+        let mut forced = args.to_vec();
+        forced.push("--force");
+        let (ok, text) = ewam(&forced);
+        assert!(ok, "{text}");
+        check_pngs(case, &out, &levels(&want, "decoded_3"), hw);
+    }
+}
+
+#[test]
+fn vae_decode_rejects_bad_latent_files() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let dir = common::files::scratch("vae_decode_bad");
+    let fx = case_dir("b");
+    let want = read_arrays(&fx.join("expected.safetensors")).unwrap();
+    let write = |name: &str, key: &str, a: &ewam::io::Array| {
+        let mut arrays = ewam::io::Arrays::new();
+        arrays.insert(key.into(), a.clone());
+        let path = dir.join(name);
+        ewam::io::write_arrays(&path, &arrays, &Default::default()).unwrap();
+        path
+    };
+    let decode = |lat: &Path, extra: &[&str]| {
+        let out = dir.join("frames");
+        let mut args = vec![
+            "vae",
+            "decode",
+            "--vae",
+            p(&fx),
+            "--latent",
+            p(lat),
+            "--out",
+            p(&out),
+        ];
+        args.extend_from_slice(extra);
+        ewam(&args)
+    };
+    // No latent key.
+    let other = write("other.safetensors", "something", &want["cond_latent"]);
+    let (ok, text) = decode(&other, &[]);
+    assert!(
+        !ok && text.contains("video.future_latent") && text.contains("--key"),
+        "{text}"
+    );
+    let (ok, text) = decode(&other, &["--key", "nothing"]);
+    assert!(!ok && text.contains("nothing"), "{text}");
+    // Wrong channel count (fixture a's 8-channel latent for b's z_dim 4).
+    let a = read_arrays(&case_dir("a").join("expected.safetensors")).unwrap();
+    let wrong = write("wrong.safetensors", "video.cond_latent", &a["cond_latent"]);
+    let (ok, text) = decode(&wrong, &[]);
+    assert!(!ok && text.contains("z_dim"), "{text}");
+    // A sample beyond the batch.
+    let one = write("one.safetensors", "video.cond_latent", &want["cond_latent"]);
+    let (ok, text) = decode(&one, &["--sample", "1"]);
+    assert!(
+        !ok && text.contains("--sample") && text.contains("batch of 1"),
+        "{text}"
+    );
+    // A rank-4 array.
+    let mut flat = want["cond_latent"].clone();
+    flat.shape = flat.shape[1..].to_vec();
+    let flat = write("flat.safetensors", "video.cond_latent", &flat);
+    let (ok, text) = decode(&flat, &[]);
+    assert!(!ok && text.contains("[B, z, T, h, w]"), "{text}");
 }

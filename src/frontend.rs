@@ -350,6 +350,9 @@ pub fn vae_decode(choice: &AdapterChoice, a: &VaeDecodeArgs) -> Result<()> {
     let n = z * t * h * w;
     let sample = &data[a.sample * n..(a.sample + 1) * n];
     let start = std::time::Instant::now();
+    dec.plan(&ctx, h, w)?;
+    let plan_secs = start.elapsed().as_secs_f64();
+    let start = std::time::Instant::now();
     let frames = dec.decode(&ctx, sample, [z, t, h, w])?;
     let secs = start.elapsed().as_secs_f64();
     let mut written = write_frame_pngs(&a.out, &frames)?;
@@ -364,8 +367,9 @@ pub fn vae_decode(choice: &AdapterChoice, a: &VaeDecodeArgs) -> Result<()> {
         println!("{}", p.display());
     }
     eprintln!(
-        "wrote {} frames of {} x {} into {} (`{key}` [{b}, {z}, {t}, {h}, {w}], sample {}; GPU decode {secs:.2} s)",
+        "wrote {} frame{} of {} x {} into {} (`{key}` [{b}, {z}, {t}, {h}, {w}], sample {}; GPU plan {plan_secs:.2} s, decode {secs:.2} s)",
         frames.t(),
+        if frames.t() == 1 { "" } else { "s" },
         frames.w,
         frames.h,
         a.out.display(),

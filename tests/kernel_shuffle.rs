@@ -106,7 +106,8 @@ fn shuffles_match_cpu() {
 fn clamped_shuffles_match_cpu() {
     let Some(ctx) = common::ctx() else { return };
     let unit = Some((-1.0, 1.0));
-    let cases: Vec<(Shuffle, Option<(f32, f32)>, [usize; 4])> = vec![
+    type Case = (Shuffle, Option<(f32, f32)>, [usize; 4]);
+    let cases: Vec<Case> = vec![
         (Shuffle::unpatchify(), unit, [1, 12, 5, 7]),
         (Shuffle::unpatchify(), unit, [4, 12, 3, 5]),
         (Shuffle::unpatchify(), Some((-0.5, 0.25)), [2, 8, 7, 3]),

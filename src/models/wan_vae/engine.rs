@@ -308,6 +308,10 @@ impl DecPlan {
     }
 }
 
+/// A cached plan; its mutex is held for a whole decode (the caches are
+/// state).
+pub type SharedPlan = Arc<Mutex<DecPlan>>;
+
 /// Most decoder plans (latent sizes) kept at once.
 pub const MAX_DEC_PLANS: usize = 4;
 
@@ -316,7 +320,7 @@ pub struct VaeDecoder {
     pub cfg: WanVaeConfig,
     tensors: HashMap<String, Tensor>,
     /// Plans by latent `(h, w)`, most recently used last.
-    plans: Mutex<Vec<((usize, usize), Arc<Mutex<DecPlan>>)>>,
+    plans: Mutex<Vec<((usize, usize), SharedPlan)>>,
 }
 
 impl std::fmt::Debug for VaeDecoder {
@@ -382,7 +386,7 @@ impl VaeDecoder {
 
     /// The cached plan for `lh x lw` latents (built on first use; at most
     /// [`MAX_DEC_PLANS`] kept, the least recently used dropped).
-    pub fn plan(&self, ctx: &Context, lh: usize, lw: usize) -> Result<Arc<Mutex<DecPlan>>> {
+    pub fn plan(&self, ctx: &Context, lh: usize, lw: usize) -> Result<SharedPlan> {
         let mut plans = self
             .plans
             .lock()
@@ -399,9 +403,9 @@ impl VaeDecoder {
     }
 
     /// Decode a normalised latent `[z, T, h, w]` (`shape`; one sample of
-    /// `video.cond_latent` / `video.future_latent`) to frames `[3, 1 + ft (T
-    /// - 1), 16 h, 16 w]` in [-1, 1]: `z * std + mean` on the host, then one
-    /// chunk per latent frame through the cached plan.
+    /// `video.cond_latent` / `video.future_latent`) to frames
+    /// `[3, 1 + ft (T - 1), 16 h, 16 w]` in [-1, 1]: `z * std + mean` on the
+    /// host, then one chunk per latent frame through the cached plan.
     pub fn decode(&self, ctx: &Context, latent: &[f32], shape: [usize; 4]) -> Result<Clip> {
         let z = self.denormalised(latent, shape)?;
         let plan = self.plan(ctx, shape[2], shape[3])?;

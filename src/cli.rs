@@ -97,7 +97,9 @@ pub enum Command {
         #[arg(long)]
         force: bool,
     },
-    /// Run one policy call: inputs file in, outputs file out.
+    /// Run one policy call: an inputs file (or, with --bundle, camera
+    /// images, an instruction and an optional state file) in, outputs file
+    /// out.
     Infer(InferArgs),
     /// Run Qwen3-VL (SPEC section 11): image(s) and an instruction in; writes
     /// `vl.hidden [1, L, N, D]`, `vl.image_mask [1, N]` and `vl.tokens [1, N]`,
@@ -266,13 +268,61 @@ pub struct ProbeArgs {
     pub inject: Option<PathBuf>,
 }
 
+/// What `ewam infer` runs: a weights file on an inputs file, or a bundle
+/// on camera images, an instruction and an optional state file; and the
+/// call's length and seed.
+#[derive(clap::Args, Debug, Clone)]
+pub struct InferFiles {
+    /// Weights file (safetensors with `ewam.config` metadata); required
+    /// unless --bundle.
+    #[arg(long, value_name = "FILE", required_unless_present = "bundle")]
+    pub weights: Option<PathBuf>,
+    /// Inputs file (SPEC section 6 arrays); required unless --bundle.
+    #[arg(long, value_name = "FILE", required_unless_present = "bundle")]
+    pub inputs: Option<PathBuf>,
+    /// A bundle directory (SPEC section 11: ewam.safetensors, vl/, vae/):
+    /// the first --image, resized to the policy's canvas, through the VAE
+    /// encoder into the condition latent; every --image and --prompt
+    /// through Qwen3-VL; then the policy, all in one submission.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["weights", "inputs", "vl"])]
+    pub bundle: Option<PathBuf>,
+    /// With --bundle: an arrays file with `action.state [1, state_dim]` and
+    /// optionally `video.noise`, `action.noise`, `rtc.prefix`/`rtc.delay`
+    /// (never `vl.*` or `video.cond_latent`: the bundle computes them).
+    /// Default: zero state, noise from --seed.
+    #[arg(long, value_name = "FILE", requires = "bundle")]
+    pub state: Option<PathBuf>,
+    /// Flow steps.
+    #[arg(long, default_value_t = 5)]
+    pub steps: usize,
+    /// Seed of the noise the inputs do not carry.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl InferFiles {
+    /// `--weights` and `--inputs` (clap requires them without --bundle).
+    pub fn files(&self) -> Result<(&std::path::Path, &std::path::Path)> {
+        fn need<'a>(v: &'a Option<PathBuf>, flag: &str, what: &str) -> Result<&'a std::path::Path> {
+            v.as_deref().ok_or_else(|| {
+                Error::arg("infer", flag, format!("required unless --bundle: {what}"))
+            })
+        }
+        Ok((
+            need(&self.weights, "--weights", "the weights file")?,
+            need(&self.inputs, "--inputs", "the inputs file")?,
+        ))
+    }
+}
+
 /// Arguments of `ewam infer`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct InferArgs {
     #[command(flatten)]
-    pub call: CallFiles,
+    pub call: InferFiles,
     /// Compute the VL hidden states in the engine (Qwen3-VL), in the same
-    /// submission as the policy call; the inputs file then holds no `vl.*`.
+    /// submission as the policy call; the inputs file then holds no `vl.*`
+    /// (--vl), or the bundle's Qwen3-VL reads --image and --prompt.
     #[command(flatten)]
     pub front: VlFiles,
     /// Outputs file; written only when the call succeeds.
@@ -319,7 +369,8 @@ pub struct VlFiles {
     /// shards, tokenizer.json, preprocessor_config.json).
     #[arg(long, value_name = "DIR")]
     pub vl: Option<PathBuf>,
-    /// Camera image (PNG or JPEG), in prompt order; repeatable.
+    /// Camera image (PNG or JPEG), in prompt order; repeatable (with
+    /// `infer --bundle`, the first is also the VAE's condition frame).
     #[arg(long, value_name = "FILE")]
     pub image: Vec<PathBuf>,
     /// The instruction.
@@ -1075,17 +1126,27 @@ fn init_weights(
 
 /// `ewam infer`: check everything, run, and only then write `--out`.
 fn infer(choice: &AdapterChoice, args: &InferArgs) -> Result<()> {
+    if let Some(dir) = &args.call.bundle {
+        return crate::frontend::infer_bundle(choice, args, dir);
+    }
+    if args.call.state.is_some() {
+        // clap's `requires` does not fire while --weights (which conflicts
+        // with --bundle) is given.
+        return Err(Error::arg(
+            "infer",
+            "--state",
+            "only with --bundle (without it, the state is in the --inputs file)",
+        ));
+    }
+    let (weights, inputs_path) = args.call.files()?;
     check_out(
         "infer",
         "--out",
         &args.out,
         args.force,
-        &[
-            ("--weights", &args.call.weights),
-            ("--inputs", &args.call.inputs),
-        ],
+        &[("--weights", weights), ("--inputs", inputs_path)],
     )?;
-    let file = WeightFile::open(&args.call.weights)?;
+    let file = WeightFile::open(weights)?;
     if args.check_weights {
         crate::model::finite::check(&file)?;
     }
@@ -1099,15 +1160,12 @@ fn infer(choice: &AdapterChoice, args: &InferArgs) -> Result<()> {
         return crate::frontend::infer_with_vl(choice, args, &file, &call, o);
     }
     crate::frontend::no_front_flags("infer", &args.front)?;
-    let inputs = Inputs::read(&args.call.inputs, &cfg, args.call.seed)?;
+    let inputs = Inputs::read(inputs_path, &cfg, args.call.seed)?;
     if call.rtc.is_some() && inputs.rtc.is_none() {
         return Err(Error::arg(
             "infer",
             "--rtc",
-            format!(
-                "{} has no `rtc.prefix`/`rtc.delay`",
-                args.call.inputs.display()
-            ),
+            format!("{} has no `rtc.prefix`/`rtc.delay`", inputs_path.display()),
         ));
     }
     let start = std::time::Instant::now();

@@ -176,10 +176,9 @@ pub fn infer_with_vl(
     call: &CallOptions,
     options: PlanOptions,
 ) -> Result<()> {
-    let mut inputs_named: Vec<(&str, &Path)> = vec![
-        ("--weights", args.call.weights.as_path()),
-        ("--inputs", args.call.inputs.as_path()),
-    ];
+    let (weights, inputs_path) = args.call.files()?;
+    let mut inputs_named: Vec<(&str, &Path)> =
+        vec![("--weights", weights), ("--inputs", inputs_path)];
     inputs_named.extend(image_inputs(&args.front));
     check_out("infer", &args.out, args.force, &inputs_named)?;
     if args.cpu {
@@ -197,8 +196,8 @@ pub fn infer_with_vl(
     check_vl_fits(&cfg, &vl.cfg, dir)?;
     let req = vl.prepare(&images, prompt)?;
     let mask: Vec<u8> = req.prompt.image_mask.iter().map(|&m| u8::from(m)).collect();
-    let arrays = read_arrays(&args.call.inputs)?;
-    let label = args.call.inputs.display().to_string();
+    let arrays = read_arrays(inputs_path)?;
+    let label = inputs_path.display().to_string();
     let inputs = crate::io::Inputs::from_arrays_front(
         &cfg,
         &arrays,
@@ -227,10 +226,93 @@ pub fn infer_with_vl(
     let (outputs, _) = engine.run_front(&inputs, call, options, &front)?;
     outputs.write(&args.out, &cfg)?;
     eprintln!(
-        "wrote {} (Qwen3-VL {} tokens + policy, {} steps, GPU, one submission, {:.2} s)",
+        "wrote {} (Qwen3-VL {} tokens + policy, {} steps, \
+         GPU, one submission, {:.2} s)",
         args.out.display(),
         req.prompt.ids.len(),
         outputs.steps,
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// `ewam infer --bundle DIR --image FILE [--image FILE] --prompt TEXT
+/// [--state FILE]`: the bundle's VAE encoder (first image), Qwen3-VL (all
+/// images and the prompt) and the policy in one submission
+/// ([`crate::pipeline::BundleEngine`]).
+pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Result<()> {
+    use crate::pipeline::{BundleEngine, BundleOptions, Observation};
+    let policy_path = dir.join(crate::bundle::POLICY_FILE);
+    let mut inputs_named: Vec<(&str, &Path)> = vec![("--bundle", policy_path.as_path())];
+    inputs_named.extend(image_inputs(&args.front));
+    if let Some(st) = &args.call.state {
+        inputs_named.push(("--state", st.as_path()));
+    }
+    check_out("infer", &args.out, args.force, &inputs_named)?;
+    if args.cpu {
+        return Err(Error::arg(
+            "infer",
+            "--cpu",
+            "not with --bundle: the bundle's front end runs on the GPU",
+        ));
+    }
+    if args.front.image.is_empty() {
+        return Err(Error::arg(
+            "infer",
+            "--image",
+            "required with --bundle: the camera image (the first one is also the VAE's \
+             condition frame)",
+        ));
+    }
+    let prompt = args.front.prompt.as_deref().ok_or_else(|| {
+        Error::arg(
+            "infer",
+            "--prompt",
+            "required with --bundle: the instruction",
+        )
+    })?;
+    let bundle = crate::bundle::Bundle::open(dir)?;
+    if args.check_weights {
+        crate::model::finite::check(&bundle.policy)?;
+    }
+    let call = args.call_options(bundle.config())?;
+    let (arrays, label) = match &args.call.state {
+        Some(st) => (read_arrays(st)?, st.display().to_string()),
+        None => (Arrays::new(), "the default state (zeros)".to_string()),
+    };
+    crate::pipeline::check_arrays(bundle.config(), &arrays, &label)?;
+    let images = args
+        .front
+        .image
+        .iter()
+        .map(Rgb8::from_file)
+        .collect::<Result<Vec<_>>>()?;
+    let start = std::time::Instant::now();
+    let engine = BundleEngine::new(open(choice)?, bundle, true)?;
+    let obs = Observation {
+        images: &images,
+        prompt,
+        arrays: &arrays,
+        label: &label,
+        seed: args.call.seed,
+    };
+    let options = BundleOptions {
+        plan: PlanOptions {
+            check_activations: args.check_activations,
+            ..Default::default()
+        },
+        profile: false,
+    };
+    let (outputs, timing) = engine.call(&obs, &call, options)?;
+    outputs.write(&args.out, engine.config())?;
+    let (h, w) = engine.canvas();
+    eprintln!(
+        "wrote {} (bundle: VAE {h} x {w} canvas + Qwen3-VL {} image(s) + policy, {} steps, \
+         GPU, one submission of {:.1} ms; {:.2} s with loading)",
+        args.out.display(),
+        images.len(),
+        outputs.steps,
+        timing.call.gpu_ms,
         start.elapsed().as_secs_f64()
     );
     Ok(())

@@ -14,7 +14,10 @@
 //!   weights, joint-attention layout, block, forward, plans, calls, [`Engine`])
 //!   and [`models::qwen3vl`] (the VL front end, SPEC section 11);
 //! - [`frontend`]: the commands that run the front end (`ewam vl`,
-//!   `ewam infer --vl`);
+//!   `ewam infer --vl`, `ewam infer --bundle`, `ewam vae encode`);
+//! - [`bundle`]: a bundle directory's parts and their agreement;
+//!   [`pipeline`]: [`pipeline::BundleEngine`], a bundle's VAE encoder,
+//!   Qwen3-VL and policy in one submission per call;
 //! - [`analysis`], [`probe`], [`plot`]: attention-routing analysis, `ewam probe`
 //!   and its pictures;
 //! - [`serve`]: `ewam serve`, the openpi-compatible WebSocket policy server;
@@ -35,6 +38,7 @@ pub mod io;
 pub mod model;
 pub mod models;
 pub mod outfile;
+pub mod pipeline;
 pub mod plot;
 pub mod probe;
 pub mod reference;

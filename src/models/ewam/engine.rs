@@ -147,6 +147,25 @@ impl Engine {
         plan.run_with_front(&self.ctx, inputs, call, front)
     }
 
+    /// [`Engine::run_front`] measured by parts ([`Plan::run_profiled_front`]:
+    /// GPU timestamps when the adapter has them, else separate host-timed
+    /// submissions); outputs are not checked for non-finite values.
+    ///
+    /// [`Plan::run_profiled_front`]: super::Plan::run_profiled_front
+    pub fn run_front_profiled(
+        &self,
+        inputs: &Inputs,
+        call: &CallOptions,
+        options: PlanOptions,
+        front: &super::Front<'_>,
+        profile: super::Profile,
+    ) -> Result<(Outputs, super::CallProfile)> {
+        inputs.check(self.config())?;
+        let plan = self.plan(self.shape_for(inputs, call), options.with_env())?;
+        let mut plan = plan.lock().map_err(poisoned)?;
+        plan.run_profiled_front(&self.ctx, inputs, call, profile, Some(front))
+    }
+
     /// One policy call whose non-finite samples do not fail the call: each
     /// sample's check is `Ok` or an [`crate::Error::NonFinite`] naming its
     /// outputs (the server answers the finite samples of a batch). Options

@@ -6,6 +6,7 @@ use std::time::Instant;
 use ewam_kernels::{Dispatch, Error, Gpu, Result};
 
 use super::super::plan::Plan;
+use super::Front;
 use crate::call::{CallOptions, Outputs};
 use crate::context::Context;
 use crate::io::Inputs;
@@ -69,13 +70,32 @@ impl Plan {
         call: &CallOptions,
         profile: Profile,
     ) -> Result<(Outputs, CallProfile)> {
+        self.run_profiled_front(ctx, inputs, call, profile, None)
+    }
+
+    /// [`Plan::run_profiled`] with a front end recorded first (its
+    /// dispatches and its copies into `vl.hidden` / `video.cond_latent`),
+    /// outside the timed parts. A bundle's profile passes a front with no
+    /// dispatches: it ran them in its own timed submissions, and only the
+    /// copies remain.
+    pub fn run_profiled_front(
+        &mut self,
+        ctx: &Context,
+        inputs: &Inputs,
+        call: &CallOptions,
+        profile: Profile,
+        front: Option<&Front<'_>>,
+    ) -> Result<(Outputs, CallProfile)> {
         self.check_inputs(inputs, call)?;
-        self.upload(ctx, inputs, call, true)?;
+        if let Some(f) = front {
+            self.check_front(f)?;
+        }
+        self.upload(ctx, inputs, call, front.is_none())?;
         let flow = self.flow_dispatch(ctx, call.rtc.as_ref())?;
         let extras = self.extras(ctx, call)?;
         let features = ctx.features();
         let prof = if profile == Profile::Off {
-            self.record_submit(ctx, call.steps, &flow, &extras, None, None)?;
+            self.record_submit(ctx, call.steps, &flow, &extras, front, None)?;
             CallProfile::default()
         } else if features.contains(wgpu::Features::TIMESTAMP_QUERY) {
             let inside = profile == Profile::Dispatches
@@ -86,7 +106,7 @@ impl Plan {
                 call.steps,
                 &flow,
                 &extras,
-                None,
+                front,
                 Some((&mut p, inside)),
             )?;
             p
@@ -98,19 +118,31 @@ impl Plan {
                     "host-timed profiling runs plain calls only",
                 ));
             }
-            self.host_profile(ctx, call.steps, &flow)?
+            self.host_profile(ctx, call.steps, &flow, front)?
         };
         let mut out = self.read_outputs(ctx, call)?;
         out.captured = self.read_capture(ctx, call, &extras)?;
         Ok((out, prof))
     }
 
-    /// Profile by separate submissions timed on the host.
-    fn host_profile(&self, ctx: &Context, steps: usize, flow: &Dispatch) -> Result<CallProfile> {
+    /// Profile by separate submissions timed on the host (a front end's
+    /// submission first, untimed).
+    fn host_profile(
+        &self,
+        ctx: &Context,
+        steps: usize,
+        flow: &Dispatch,
+        front: Option<&Front<'_>>,
+    ) -> Result<CallProfile> {
         let mut p = CallProfile {
             source: Some(TimingSource::HostSubmits),
             ..Default::default()
         };
+        if let Some(f) = front {
+            let mut enc = ctx.encoder("front end");
+            self.record_front(&mut enc, f)?;
+            ctx.submit_wait("front end", enc)?;
+        }
         let t = Instant::now();
         ctx.run("once", &self.once)?;
         p.once_ms = t.elapsed().as_secs_f64() * 1e3;

@@ -1,0 +1,336 @@
+//! A bundle's whole call (SPEC section 11) as one reusable engine: camera
+//! image(s), an instruction and the robot state in, actions out.
+//!
+//! ```text
+//! images[0] ─resize to canvas─> [-1, 1] ─> VAE encoder ──> cond [1, z, h, w] ─┐ copied into
+//! images + prompt ─prepare─> Qwen3-VL ───────────────────> hidden [L, N, D] ──┤ the plan's inputs
+//! state / noise / rtc arrays ─────────────────────────────────────────────────┴─> policy call
+//! ```
+//!
+//! [`BundleEngine::open`] loads the three parts once onto one [`Context`]
+//! (the policy [`Engine`], [`VlEngine`], [`VaeEncoder`]); each
+//! [`BundleEngine::call`] records the VAE encoder's dispatches, then
+//! Qwen3-VL's, then the policy call into ONE command buffer and submits it
+//! once: neither the condition latent nor the hidden states leave the
+//! device. Plans are cached per shape by each engine (the VAE's per canvas,
+//! the VL's per token/patch count, the policy's per plan shape) and locked
+//! for the call, VAE, then VL, then policy, so concurrent callers on one
+//! `BundleEngine` serialise per plan and never deadlock.
+//!
+//! A call is one sample (batch 1): the VL and VAE plans hold one sample's
+//! buffers.
+
+use std::time::Instant;
+
+use ewam_kernels::{Dispatch, Error, Gpu, Result};
+
+use crate::bundle::Bundle;
+use crate::call::{CallOptions, Outputs};
+use crate::context::Context;
+use crate::io::{Arrays, Inputs};
+use crate::model::config::Config;
+use crate::models::ewam::{CallProfile, CallTiming, Engine, Front, Profile, TimingSource};
+use crate::models::qwen3vl::engine::VlEngine;
+use crate::models::qwen3vl::image::{resize_to, Rgb8};
+use crate::models::wan_vae::engine::VaeEncoder;
+use crate::models::wan_vae::reference::image_from_rgb8;
+use crate::PlanOptions;
+
+/// The three parts of a bundle on one device.
+pub struct BundleEngine {
+    pub bundle: Bundle,
+    /// The policy (its [`Context`] is the one all parts share: `engine.ctx`).
+    pub engine: Engine,
+    pub vl: VlEngine,
+    pub vae: VaeEncoder,
+}
+
+impl std::fmt::Debug for BundleEngine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("BundleEngine")
+            .field("dir", &self.bundle.dir)
+            .field("canvas", &self.bundle.canvas())
+            .finish()
+    }
+}
+
+/// One observation of a bundle call.
+#[derive(Debug, Clone, Copy)]
+pub struct Observation<'a> {
+    /// Camera images in prompt order (at least one): all go to Qwen3-VL,
+    /// the first is also the VAE's condition frame.
+    pub images: &'a [Rgb8],
+    /// The instruction.
+    pub prompt: &'a str,
+    /// The non-front inputs: `action.state [1, state_dim]` (default zeros),
+    /// optionally `video.noise`, `action.noise` (default: from `seed`),
+    /// `rtc.prefix`/`rtc.delay`, `text.context` (cross-attention models);
+    /// never `vl.*` nor `video.cond_latent` (the front end computes them).
+    pub arrays: &'a Arrays,
+    /// Names `arrays` in errors (the `--state` file, or a server's request).
+    pub label: &'a str,
+    /// Seed of the noise `arrays` does not carry.
+    pub seed: u64,
+}
+
+/// How to run a call.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct BundleOptions {
+    pub plan: PlanOptions,
+    /// Measure the parts ([`BundleProfile`]) instead of running the one
+    /// submission: the VAE encoder and Qwen3-VL as separate timed
+    /// submissions, then the policy call through the profiled path. Same
+    /// outputs; slower (three waits instead of one), and the policy's
+    /// non-finite checks are not run.
+    pub profile: bool,
+}
+
+/// Where a call's time went (milliseconds, host clock unless noted).
+#[derive(Debug, Clone, Default)]
+pub struct BundleTiming {
+    /// Host preparation before anything is submitted: resizing the first
+    /// image to the canvas and scaling it to [-1, 1], Qwen3-VL's image
+    /// preprocessing and tokenising (`VlEngine::prepare`), finding (on a
+    /// new shape: building) the VAE and VL plans, and writing their inputs.
+    pub prepare_ms: f64,
+    /// The policy call's host split: `upload_ms` (the policy's inputs and
+    /// tables), `gpu_ms` (submit to completion of the ONE submission:
+    /// VAE encoder + Qwen3-VL + the policy's once pass and every flow step;
+    /// `readback_ms` (outputs read back and checked). In profile mode
+    /// `gpu_ms` is the host time of the whole profiled policy call (upload,
+    /// its submission(s), readback) and the other two are 0.
+    pub call: CallTiming,
+    /// The per-part split; only in profile mode ([`BundleOptions::profile`]).
+    pub profile: Option<BundleProfile>,
+}
+// Not in any figure: building the policy's plan on a call's first shape
+// (inside `Engine::run_front`, before its timing starts); the VAE and VL
+// plan builds are in `prepare_ms`.
+
+impl BundleTiming {
+    /// Prepare + upload + submission + readback: the call's host latency.
+    pub fn total_ms(&self) -> f64 {
+        self.prepare_ms + self.call.upload_ms + self.call.gpu_ms + self.call.readback_ms
+    }
+}
+
+/// A profiled call's parts.
+#[derive(Debug, Clone, Default)]
+pub struct BundleProfile {
+    /// How `vae_ms` and `vl_ms` were measured: GPU timestamps around each
+    /// part's one compute pass when the adapter has timestamp queries, else
+    /// the host clock around its own submission (submit and wait included).
+    pub front_source: Option<TimingSource>,
+    /// The VAE encoder on the canvas (one causal frame).
+    pub vae_ms: f64,
+    /// Qwen3-VL: vision tower, mergers, the language model's layers.
+    pub vl_ms: f64,
+    /// The policy: `once_ms` (once per call: time embeddings, the VL,
+    /// text and condition K/V), `step_ms[j]` (flow step j), `tail_ms` (the
+    /// phase head), with its own `source`.
+    pub policy: CallProfile,
+}
+
+impl BundleProfile {
+    /// VAE + VL + the policy's parts.
+    pub fn total_ms(&self) -> f64 {
+        self.vae_ms + self.vl_ms + self.policy.total_ms()
+    }
+}
+
+fn poisoned(what: &str) -> Error {
+    Error::Internal(format!("{what} plan lock poisoned"))
+}
+
+impl BundleEngine {
+    /// Load an opened bundle's parts onto `ctx` (`progress`: print upload
+    /// progress).
+    pub fn new(ctx: Context, bundle: Bundle, progress: bool) -> Result<BundleEngine> {
+        let engine = Engine::new(ctx, &bundle.policy, progress)?;
+        let vl = VlEngine::open(&engine.ctx, &bundle.vl_dir, progress)?;
+        let vae = VaeEncoder::open(&engine.ctx, &bundle.vae_dir)?;
+        Ok(BundleEngine {
+            bundle,
+            engine,
+            vl,
+            vae,
+        })
+    }
+
+    /// [`Bundle::open`] then [`BundleEngine::new`].
+    pub fn open(ctx: Context, dir: &std::path::Path, progress: bool) -> Result<BundleEngine> {
+        BundleEngine::new(ctx, Bundle::open(dir)?, progress)
+    }
+
+    /// The shared device context.
+    pub fn ctx(&self) -> &Context {
+        &self.engine.ctx
+    }
+
+    /// The policy's configuration.
+    pub fn config(&self) -> &Config {
+        self.bundle.config()
+    }
+
+    /// The VAE canvas `(height, width)` the first image is resized to.
+    pub fn canvas(&self) -> (usize, usize) {
+        self.bundle.canvas()
+    }
+
+    /// One call (batch 1): see the module documentation.
+    pub fn call(
+        &self,
+        obs: &Observation<'_>,
+        call: &CallOptions,
+        options: BundleOptions,
+    ) -> Result<(Outputs, BundleTiming)> {
+        let ctx = self.ctx();
+        let cfg = self.config();
+        let t0 = Instant::now();
+        let first = obs.images.first().ok_or_else(|| {
+            Error::arg(
+                "bundle call",
+                "--image",
+                "required: at least one camera image (the first is the VAE's condition frame)",
+            )
+        })?;
+        let (h, w) = self.canvas();
+        let x = image_from_rgb8(&self.vae.cfg, &resize_to(first, h, w)?)?;
+        let req = self.vl.prepare(obs.images, obs.prompt)?;
+        let mask: Vec<u8> = req.prompt.image_mask.iter().map(|&m| u8::from(m)).collect();
+        let inputs =
+            Inputs::from_arrays_front(cfg, obs.arrays, obs.seed, obs.label, &[mask], true)?;
+        if call.rtc.is_some() && inputs.rtc.is_none() {
+            return Err(Error::arg(
+                "bundle call",
+                "--rtc",
+                format!("{} has no `rtc.prefix`/`rtc.delay`", obs.label),
+            ));
+        }
+        let vae_plan = self.vae.plan(ctx, h, w)?;
+        let vae_plan = vae_plan.lock().map_err(|_| poisoned("VAE"))?;
+        vae_plan.upload(ctx, &x)?;
+        let vl_plan = self.vl.plan(ctx, &req.shape)?;
+        let vl_plan = vl_plan.lock().map_err(|_| poisoned("VL"))?;
+        vl_plan.upload(ctx, &self.vl.cfg, &req)?;
+        let hidden = vec![vl_plan.hidden()?];
+        let cond = vec![vae_plan.cond()?];
+        let prepare_ms = t0.elapsed().as_secs_f64() * 1e3;
+        if !options.profile {
+            let front = Front {
+                dispatches: vae_plan
+                    .dispatches()
+                    .iter()
+                    .chain(vl_plan.dispatches())
+                    .collect(),
+                hidden,
+                cond,
+            };
+            let (out, timing) = self.engine.run_front(&inputs, call, options.plan, &front)?;
+            return Ok((
+                out,
+                BundleTiming {
+                    prepare_ms,
+                    call: timing,
+                    profile: None,
+                },
+            ));
+        }
+        let (vae_ms, source) = timed_pass(ctx, "wan-vae-encoder", vae_plan.dispatches())?;
+        let (vl_ms, _) = timed_pass(ctx, "qwen3-vl", vl_plan.dispatches())?;
+        // The front's results are on the device: the policy's submission
+        // only copies them into its inputs.
+        let front = Front {
+            dispatches: Vec::new(),
+            hidden,
+            cond,
+        };
+        let t = Instant::now();
+        let (out, policy) =
+            self.engine
+                .run_front_profiled(&inputs, call, options.plan, &front, Profile::Passes)?;
+        let policy_ms = t.elapsed().as_secs_f64() * 1e3;
+        Ok((
+            out,
+            BundleTiming {
+                prepare_ms,
+                call: CallTiming {
+                    gpu_ms: policy_ms,
+                    ..Default::default()
+                },
+                profile: Some(BundleProfile {
+                    front_source: Some(source),
+                    vae_ms,
+                    vl_ms,
+                    policy,
+                }),
+            },
+        ))
+    }
+}
+
+/// Check the non-front arrays of an observation for a policy `cfg` before
+/// anything is loaded (names, shapes, no `vl.*`, no `video.cond_latent`):
+/// [`BundleEngine::call`] checks them again against its prompt's length.
+pub fn check_arrays(cfg: &Config, arrays: &Arrays, label: &str) -> Result<()> {
+    Inputs::from_arrays_front(cfg, arrays, 0, label, &[vec![0]], true).map(|_| ())
+}
+
+/// Run `dispatches` as one compute pass in their own submission and time
+/// it: GPU timestamps at the pass's beginning and end when the device has
+/// timestamp queries, else the host clock around submit and wait.
+pub fn timed_pass(
+    ctx: &Context,
+    label: &str,
+    dispatches: &[Dispatch],
+) -> Result<(f64, TimingSource)> {
+    if !ctx.features().contains(wgpu::Features::TIMESTAMP_QUERY) {
+        let t = Instant::now();
+        ctx.run(label, dispatches)?;
+        return Ok((t.elapsed().as_secs_f64() * 1e3, TimingSource::HostSubmits));
+    }
+    let device = ctx.device();
+    let set = ewam_kernels::gpu::scoped(device, "timestamp queries", || {
+        device.create_query_set(&wgpu::QuerySetDescriptor {
+            label: Some("front timestamps"),
+            ty: wgpu::QueryType::Timestamp,
+            count: 2,
+        })
+    })?;
+    let resolve_buf = ewam_kernels::gpu::scoped(device, "timestamp buffer", || {
+        device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("front timestamp resolve"),
+            size: 256,
+            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        })
+    })?;
+    let out = ctx.empty("front timestamps", &[4], ewam_kernels::Dtype::U32)?;
+    let mut enc = ctx.encoder(label);
+    {
+        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some(label),
+            timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
+                query_set: &set,
+                beginning_of_pass_write_index: Some(0),
+                end_of_pass_write_index: Some(1),
+            }),
+        });
+        for d in dispatches {
+            d.record(&mut pass);
+        }
+    }
+    enc.resolve_query_set(&set, 0..2, &resolve_buf, 0);
+    enc.copy_buffer_to_buffer(&resolve_buf, 0, &out.buffer, out.offset, 16);
+    ctx.submit_wait(label, enc)?;
+    let raw = ctx.download_u32(&out)?;
+    let (a, b) = (
+        raw[0] as u64 | (raw[1] as u64) << 32,
+        raw[2] as u64 | (raw[3] as u64) << 32,
+    );
+    let period = ctx.queue().get_timestamp_period() as f64 * 1e-6; // ms per tick
+    Ok((
+        b.saturating_sub(a) as f64 * period,
+        TimingSource::Timestamps,
+    ))
+}

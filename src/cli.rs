@@ -158,6 +158,11 @@ pub enum Command {
         /// cached), reported apart from the policy (as `ewam bench-vl`).
         #[arg(long, conflicts_with = "weights")]
         vl: bool,
+        /// Benchmark a bundle (SPEC section 11): its policy as above, then
+        /// the front end's parts apart (VAE encode, Qwen3-VL, the whole
+        /// one-submission call, a profiled split, the future decode).
+        #[arg(long, value_name = "DIR", conflicts_with_all = ["weights", "vl"])]
+        bundle: Option<PathBuf>,
     },
     /// The Qwen3-VL front end alone: one call's time (min and median of
     /// --reps after a warm-up), FLOPs, launches and memory, for a preset's
@@ -199,18 +204,28 @@ pub enum Command {
     /// Serve the policy over openpi's WebSocket protocol, batching
     /// concurrent clients into one forward pass (until Ctrl-C / SIGTERM).
     Serve(ServeArgs),
-    /// The demo: random `small` weights (cached on disk) and a synthetic
-    /// observation through a 5-step call; prints the action chunk, the latency
-    /// split and the attention allocation of the action queries by stage.
+    /// The demo, pixels to actions: a random `small` bundle (policy,
+    /// Qwen3-VL, Wan2.2 VAE; cached on disk), a synthetic camera image and
+    /// an instruction through a 5-step call; prints the action chunk, the
+    /// latency split (VAE, Qwen3-VL, once per call, per step) and the
+    /// attention allocation of the action queries by stage, and writes the
+    /// camera image and the decoded predicted future frames as PNGs.
     Demo {
         /// Flow steps.
         #[arg(long, default_value_t = 5)]
         steps: usize,
-        /// Where the random weights are cached (default: $EWAM_CACHE,
+        /// Where the random bundle is cached (default: $EWAM_CACHE,
         /// $XDG_CACHE_HOME/ewam or ~/.cache/ewam).
         #[arg(long, value_name = "DIR")]
         cache: Option<PathBuf>,
-        /// Seed of the weights and of the observation.
+        /// Where the PNGs go (default: the cache's `demo/`, whose earlier
+        /// demo pictures are replaced).
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+        /// Replace existing PNGs of the same names in --out.
+        #[arg(long)]
+        force: bool,
+        /// Seed of the weights and of the noise.
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -843,7 +858,22 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::CheckWeights { weights } => check_weights(&weights),
         Command::Probe(args) => probe(&choice, &args),
         Command::Serve(args) => serve(&choice, &args),
-        Command::Demo { steps, cache, seed } => demo(&choice, steps, cache, seed),
+        Command::Demo {
+            steps,
+            cache,
+            out,
+            force,
+            seed,
+        } => crate::demo::run(
+            &choice,
+            &crate::demo::DemoArgs {
+                steps,
+                cache: cache_dir(cache),
+                seed,
+                out,
+                force,
+            },
+        ),
         Command::Tune {
             preset,
             weights,
@@ -883,6 +913,7 @@ pub fn run(cli: Cli) -> Result<()> {
             cache,
             check_weights,
             vl,
+            bundle,
         } => {
             if steps.contains(&0) || batch.contains(&0) {
                 return Err(Error::arg(
@@ -896,7 +927,18 @@ pub fn run(cli: Cli) -> Result<()> {
                     weights.iter().map(|w| ("--weights", w.as_path())).collect();
                 check_out("bench", "--json", j, force, &inputs)?;
             }
-            let path = preset_weights("bench", &preset, weights, dtype, cache.clone())?;
+            let be = match &bundle {
+                Some(d) => Some(crate::pipeline::BundleEngine::open(
+                    open(&choice)?,
+                    d,
+                    true,
+                )?),
+                None => None,
+            };
+            let path = match &bundle {
+                Some(d) => d.join(crate::bundle::POLICY_FILE),
+                None => preset_weights("bench", &preset, weights, dtype, cache.clone())?,
+            };
             let file = WeightFile::open(&path)?;
             if check_weights {
                 crate::model::finite::check(&file)?;
@@ -913,7 +955,14 @@ pub fn run(cli: Cli) -> Result<()> {
                 .map(|t| t.dtype)
                 .max_by_key(|d| d.size())
                 .unwrap_or(Dtype::F32);
-            let engine = crate::models::ewam::Engine::new(open(&choice)?, &file, true)?;
+            let own;
+            let engine = match &be {
+                Some(be) => &be.engine,
+                None => {
+                    own = crate::models::ewam::Engine::new(open(&choice)?, &file, true)?;
+                    &own
+                }
+            };
             let opts = crate::bench::BenchOptions {
                 steps,
                 batches: batch,
@@ -922,7 +971,8 @@ pub fn run(cli: Cli) -> Result<()> {
                 recompute,
                 progress: true,
             };
-            let mut report = crate::bench::run(&engine, &opts)?;
+            let first_steps = opts.steps[0];
+            let mut report = crate::bench::run(engine, &opts)?;
             report.weights_dtype = wdtype.name().to_string();
             print!("{}", crate::bench::render(&report));
             if vl {
@@ -931,9 +981,22 @@ pub fn run(cli: Cli) -> Result<()> {
                 let b = crate::bench_vl::run(&engine.ctx, &dir, [320, 384], reps)?;
                 print!("\n{}", crate::bench_vl::render(&b));
             }
+            let front = match &be {
+                Some(be) => {
+                    let b = crate::bench_bundle::run(be, first_steps, reps)?;
+                    print!("\n{}", crate::bench_bundle::render(&b));
+                    Some(b)
+                }
+                None => None,
+            };
             if let Some(j) = json {
-                let text = serde_json::to_string_pretty(&report)
-                    .map_err(|e| Error::Internal(e.to_string()))?;
+                let text = match &front {
+                    None => serde_json::to_string_pretty(&report),
+                    Some(f) => serde_json::to_string_pretty(
+                        &serde_json::json!({ "policy": &report, "front_end": f }),
+                    ),
+                }
+                .map_err(|e| Error::Internal(e.to_string()))?;
                 crate::stfile::write_atomic(&j, text.as_bytes())?;
                 eprintln!("wrote {}", j.display());
             }
@@ -1373,82 +1436,6 @@ pub fn cached_weights(
     );
     crate::model::init_weights(&cfg, seed, dtype, &path, true)?;
     Ok(path)
-}
-
-/// `ewam demo`.
-fn demo(choice: &AdapterChoice, steps: usize, cache: Option<PathBuf>, seed: u64) -> Result<()> {
-    use crate::models::ewam::Profile;
-    let path = cached_weights(&cache_dir(cache), "small", seed, Dtype::F32)?;
-    let file = WeightFile::open(&path)?;
-    let cfg = file.config().clone();
-    let ctx = open(choice)?;
-    let adapter = ctx.describe();
-    let engine = crate::models::ewam::Engine::new(ctx, &file, true)?;
-    // A synthetic observation at the paper's VL size: 192 tokens.
-    let inputs = Inputs::synthetic(&cfg, 1, 192, seed);
-    let call = CallOptions {
-        steps,
-        telemetry: true,
-        ..Default::default()
-    };
-    call.validate(&cfg)?;
-    let plan = engine.plan(engine.shape_for(&inputs, &call), Default::default())?;
-    let mut plan = plan
-        .lock()
-        .map_err(|_| Error::Internal("plan lock poisoned".into()))?;
-    // Warm-up: compiles every pipeline once.
-    plan.run(&engine.ctx, &inputs, &call)?;
-    let (out, prof) = plan.run_profiled(&engine.ctx, &inputs, &call, Profile::Passes)?;
-    println!("ewam demo: `small` preset ({} blocks, video {}, action {}, VL {}), random weights, seed {seed}", cfg.layers, cfg.video.dim, cfg.action.dim, cfg.vl.dim);
-    println!("adapter: {adapter}");
-    println!(
-        "tokens: condition {}, future {}, action {}, VL {} ({} image)",
-        cfg.cond_tokens(),
-        cfg.future_tokens(),
-        cfg.action_tokens(),
-        inputs.vl_lengths[0],
-        inputs.image_mask_of(0).iter().filter(|&&m| m == 1).count()
-    );
-    let ad = cfg.action.action_dim;
-    println!("\naction chunk [{}, {ad}], first 4 rows:", cfg.action.chunk);
-    for r in 0..4.min(cfg.action.chunk) {
-        let row: Vec<String> = out.action[r * ad..(r + 1) * ad]
-            .iter()
-            .take(8)
-            .map(|v| format!("{v:+.3}"))
-            .collect();
-        println!("  {r:>2}: {} ...", row.join(" "));
-    }
-    println!("phase: {:+.4}", out.phase[0]);
-    let per_step = prof.step_ms.iter().sum::<f64>() / prof.step_ms.len().max(1) as f64;
-    println!("\nlatency ({}):", prof.source.map_or("-", |s| s.describe()));
-    println!(
-        "  once per call (VL stream, condition frame, time embeddings): {:>9.1} ms",
-        prof.once_ms
-    );
-    println!(
-        "  per flow step (future video + action rows, heads, update):  {:>9.1} ms  x {steps}",
-        per_step
-    );
-    println!(
-        "  phase head:                                                 {:>9.1} ms",
-        prof.tail_ms
-    );
-    println!(
-        "  total chunk:                                                {:>9.1} ms",
-        prof.total_ms()
-    );
-    if let Some(a) = &out.allocation {
-        let blocks = crate::analysis::per_block(a, 0, steps, cfg.layers);
-        println!(
-            "\nattention allocation of the action queries by stage (% of their attention, mean over steps and blocks):"
-        );
-        print!(
-            "{}",
-            crate::analysis::stage_table(&blocks, &crate::analysis::thirds(cfg.layers))
-        );
-    }
-    Ok(())
 }
 
 /// One call on the CPU reference (weights dequantised to f32 in memory).

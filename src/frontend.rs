@@ -471,6 +471,30 @@ pub fn to_u8(v: f32) -> u8 {
     ((v / 2.0 + 0.5).clamp(0.0, 1.0) * 255.0).round_ties_even() as u8
 }
 
+/// Write `[height, width, 3]` RGB8 bytes as a PNG file at `path`, atomically.
+fn write_png(path: &Path, width: usize, height: usize, rgb: &[u8]) -> Result<()> {
+    use image::ImageEncoder;
+    let mut png = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut png)
+        .write_image(
+            rgb,
+            width as u32,
+            height as u32,
+            image::ExtendedColorType::Rgb8,
+        )
+        .map_err(|e| Error::File {
+            path: path.to_path_buf(),
+            message: format!("PNG encoding: {e}"),
+        })?;
+    crate::stfile::write_atomic(path, &png)
+}
+
+/// Write an image as a PNG file at `path`, atomically (whether an existing
+/// file may be replaced is the caller's check).
+pub fn write_rgb_png(path: &Path, image: &Rgb8) -> Result<()> {
+    write_png(path, image.width, image.height, &image.data)
+}
+
 /// Write 3-channel frames (`[3, H, W]` each, values in [-1, 1]) as RGB8 PNG
 /// files [`frame_names`] into `dir` (created if missing), each atomically;
 /// returns the paths in frame order. Whether existing files may be replaced
@@ -479,7 +503,6 @@ pub fn write_frame_pngs(
     dir: &Path,
     frames: &crate::models::wan_vae::decoder_ref::Clip,
 ) -> Result<Vec<PathBuf>> {
-    use image::ImageEncoder;
     if frames.c != 3 {
         return Err(Error::shape(
             "write frames",
@@ -499,20 +522,8 @@ pub fn write_frame_pngs(
         let rgb: Vec<u8> = (0..hw)
             .flat_map(|p| (0..3).map(move |c| to_u8(f[c * hw + p])))
             .collect();
-        let mut png = Vec::new();
-        image::codecs::png::PngEncoder::new(&mut png)
-            .write_image(
-                &rgb,
-                frames.w as u32,
-                frames.h as u32,
-                image::ExtendedColorType::Rgb8,
-            )
-            .map_err(|e| Error::File {
-                path: dir.join(&name),
-                message: format!("PNG encoding: {e}"),
-            })?;
         let path = dir.join(name);
-        crate::stfile::write_atomic(&path, &png)?;
+        write_png(&path, frames.w, frames.h, &rgb)?;
         written.push(path);
     }
     Ok(written)

@@ -26,11 +26,13 @@
 
 pub mod analysis;
 pub mod bench;
+pub mod bench_bundle;
 pub mod bench_vl;
 pub mod bundle;
 pub mod call;
 pub mod cli;
 pub mod context;
+pub mod demo;
 pub mod flow;
 pub mod frontend;
 pub mod graph;

@@ -1,0 +1,268 @@
+//! `ewam demo`: the main job on an embedded default. A random `small`
+//! bundle (policy, Qwen3-VL, Wan2.2 VAE; written once into the cache), a
+//! synthetic camera image and an instruction go through the whole engine:
+//!
+//! ```text
+//! camera image ─> VAE encoder ─> condition latent ─┐
+//! image + instruction ─> Qwen3-VL ─> hidden states ─┴─> policy (flow steps) ─> action chunk
+//!                                              predicted future latent ─> VAE decoder ─> PNGs
+//! ```
+//!
+//! It prints the action chunk, the latency split (VAE encode, Qwen3-VL, the
+//! policy's once-per-call part and each flow step), the end-to-end latency
+//! of the one-submission call, the attention allocation of the action
+//! queries by stage, and writes the camera image and the decoded predicted
+//! future frames as PNG files it names.
+//!
+//! The weights are random, so the actions and pictures carry no meaning:
+//! the demo shows the data path, its cost on this adapter and what a
+//! trained bundle would give back.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use ewam_kernels::Dtype;
+
+use crate::bundle::Bundle;
+use crate::call::{CallOptions, Outputs};
+use crate::io::Arrays;
+use crate::models::qwen3vl::image::Rgb8;
+use crate::models::wan_vae::engine::VaeDecoder;
+use crate::pipeline::{BundleEngine, BundleOptions, BundleProfile, Observation};
+use crate::{Error, Result};
+
+/// The demo's instruction.
+pub const INSTRUCTION: &str = "pick up the red block and put it in the blue bowl";
+
+/// What `ewam demo` is asked for.
+#[derive(Debug, Clone)]
+pub struct DemoArgs {
+    pub steps: usize,
+    /// The cache holding the random bundle (written on first use).
+    pub cache: PathBuf,
+    pub seed: u64,
+    /// Where the PNGs go; `None`: `<cache>/demo`, whose earlier demo
+    /// pictures are replaced.
+    pub out: Option<PathBuf>,
+    /// Replace existing files of the same names in an explicit `out`.
+    pub force: bool,
+}
+
+/// The random bundle of `preset` in `cache`, written on first use (into a
+/// temporary directory renamed into place, so an interrupted write never
+/// leaves a half bundle behind).
+pub fn cached_bundle(cache: &Path, preset: &str, seed: u64) -> Result<PathBuf> {
+    let dir = cache.join(format!("bundle-{preset}-seed{seed}-f32"));
+    if Bundle::open(&dir).is_ok() {
+        return Ok(dir);
+    }
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| Error::Io { path, source }
+    };
+    if std::fs::symlink_metadata(&dir).is_ok() {
+        return Err(Error::arg(
+            "demo",
+            "--cache",
+            format!(
+                "{} exists but is not a loadable bundle; remove it to have the demo write a fresh one",
+                dir.display()
+            ),
+        ));
+    }
+    std::fs::create_dir_all(cache).map_err(io(cache))?;
+    let partial = cache.join(format!(
+        ".bundle-{preset}-seed{seed}-f32.partial-{}",
+        std::process::id()
+    ));
+    eprintln!(
+        "demo: writing a random `{preset}` bundle to {} (once)",
+        dir.display()
+    );
+    crate::bundle::write_random(preset, seed, Dtype::F32, &partial)?;
+    std::fs::rename(&partial, &dir).map_err(io(&dir))?;
+    Ok(dir)
+}
+
+/// A synthetic camera image `height x width`: a table top seen from above
+/// (wood-coloured gradient), a red block, a blue bowl and a gripper shadow.
+pub fn camera_image(height: usize, width: usize) -> Result<Rgb8> {
+    let (h, w) = (height as f32, width as f32);
+    let mut data = Vec::with_capacity(height * width * 3);
+    for y in 0..height {
+        for x in 0..width {
+            let (fx, fy) = (x as f32 / w, y as f32 / h);
+            // table: warm gradient with faint grain
+            let grain = ((x * 31 + y * 17) % 13) as f32 / 13.0 * 12.0;
+            let mut rgb = [
+                150.0 + 60.0 * fy + grain,
+                110.0 + 40.0 * fy + grain,
+                70.0 + 20.0 * fx,
+            ];
+            // blue bowl: a ring around (0.7, 0.6)
+            let r = ((fx - 0.7).powi(2) + (fy - 0.6).powi(2) * (h * h) / (w * w)).sqrt();
+            if r < 0.16 {
+                rgb = if r > 0.12 {
+                    [40.0, 70.0, 200.0]
+                } else {
+                    [80.0, 120.0, 230.0]
+                };
+            }
+            // red block: a square at (0.3, 0.4)
+            if (fx - 0.3).abs() < 0.07 && (fy - 0.4).abs() < 0.07 * w / h {
+                rgb = [210.0 - 40.0 * fy, 30.0, 35.0];
+            }
+            // gripper shadow: a dark bar from the top
+            if (fx - 0.45).abs() < 0.03 && fy < 0.25 {
+                rgb = rgb.map(|c| c * 0.45);
+            }
+            data.extend(rgb.map(|c| c.clamp(0.0, 255.0) as u8));
+        }
+    }
+    Rgb8::new(width, height, data)
+}
+
+/// `ewam demo`.
+pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
+    let dir = cached_bundle(&a.cache, "small", a.seed)?;
+    let ctx = crate::cli::open(choice)?;
+    let adapter = ctx.describe();
+    let be = BundleEngine::open(ctx, &dir, true)?;
+    let cfg = be.config().clone();
+    let (out_dir, replace) = match &a.out {
+        Some(d) => (d.clone(), a.force),
+        None => (a.cache.join("demo"), true),
+    };
+    let n_future = crate::models::wan_vae::engine::out_frames(&be.vae.cfg, cfg.video.future_frames);
+    let mut names = vec!["camera.png".to_string()];
+    names.extend(crate::frontend::frame_names(n_future));
+    crate::outfile::check(&crate::outfile::Output {
+        command: "demo",
+        flag: "--out",
+        target: crate::outfile::Target::Dir(&out_dir, &names),
+        force: replace,
+        inputs: &[],
+    })?;
+
+    let (h, w) = be.canvas();
+    let image = camera_image(h, w)?;
+    let arrays = Arrays::new();
+    let images = [image];
+    let obs = Observation {
+        images: &images,
+        prompt: INSTRUCTION,
+        arrays: &arrays,
+        label: "demo observation",
+        seed: a.seed,
+    };
+    let call = CallOptions {
+        steps: a.steps,
+        telemetry: true,
+        ..Default::default()
+    };
+    call.validate(&cfg)?;
+    // Warm-up: builds the plans and compiles every pipeline once.
+    be.call(&obs, &call, BundleOptions::default())?;
+    let (out, timing) = be.call(&obs, &call, BundleOptions::default())?;
+    let (_, profiled) = be.call(
+        &obs,
+        &call,
+        BundleOptions {
+            profile: true,
+            ..Default::default()
+        },
+    )?;
+    let prof = profiled
+        .profile
+        .ok_or_else(|| Error::Internal("a profiled bundle call returned no profile".into()))?;
+
+    println!(
+        "ewam demo: a random `small` bundle ({} policy blocks, Qwen3-VL {} layers x {}, Wan2.2 VAE z {}), seed {}",
+        cfg.layers, be.vl.cfg.text.num_hidden_layers, be.vl.cfg.text.hidden_size, be.vae.cfg.z_dim, a.seed
+    );
+    println!("bundle: {}", dir.display());
+    println!("adapter: {adapter}");
+    println!("camera image {w} x {h}, instruction: \"{INSTRUCTION}\"");
+    print_actions(&cfg, &out);
+    print_latency(&prof, timing.total_ms(), a.steps);
+
+    let t0 = Instant::now();
+    let dec = VaeDecoder::open(be.ctx(), &be.bundle.vae_dir)?;
+    let v = &cfg.video;
+    let shape = [
+        v.latent_channels,
+        v.future_frames,
+        v.latent_height,
+        v.latent_width,
+    ];
+    let per = shape.iter().product::<usize>();
+    let frames = dec.decode(be.ctx(), &out.future_latent[..per], shape)?;
+    let decode_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let written = crate::frontend::write_frame_pngs(&out_dir, &frames)?;
+    let camera = out_dir.join("camera.png");
+    crate::frontend::write_rgb_png(&camera, &images[0])?;
+    println!(
+        "\npredicted future: {} latent frames -> {} frames {} x {} (VAE decoder, {:.1} ms incl. loading)",
+        v.future_frames,
+        frames.t(),
+        frames.w,
+        frames.h,
+        decode_ms
+    );
+    println!("  camera image:     {}", camera.display());
+    for p in &written {
+        println!("  predicted frame:  {}", p.display());
+    }
+    if let Some(alloc) = &out.allocation {
+        let blocks = crate::analysis::per_block(alloc, 0, a.steps, cfg.layers);
+        println!(
+            "\nattention allocation of the action queries by stage (% of their attention, mean over steps and blocks):"
+        );
+        print!(
+            "{}",
+            crate::analysis::stage_table(&blocks, &crate::analysis::thirds(cfg.layers))
+        );
+    }
+    Ok(())
+}
+
+fn print_actions(cfg: &crate::model::config::Config, out: &Outputs) {
+    let ad = cfg.action.action_dim;
+    println!("\naction chunk [{}, {ad}], first 4 rows:", cfg.action.chunk);
+    for r in 0..4.min(cfg.action.chunk) {
+        let row: Vec<String> = out.action[r * ad..(r + 1) * ad]
+            .iter()
+            .take(8)
+            .map(|v| format!("{v:+.3}"))
+            .collect();
+        println!("  {r:>2}: {} ...", row.join(" "));
+    }
+    println!("phase: {:+.4}", out.phase[0]);
+}
+
+fn print_latency(p: &BundleProfile, one_submission_ms: f64, steps: usize) {
+    let pol = &p.policy;
+    let per_step = pol.step_ms.iter().sum::<f64>() / pol.step_ms.len().max(1) as f64;
+    println!(
+        "\nlatency (front end: {}; policy: {}):",
+        p.front_source.map_or("-", |s| s.describe()),
+        pol.source.map_or("-", |s| s.describe())
+    );
+    let line = |what: &str, ms: f64| println!("  {what:<62} {ms:>9.1} ms");
+    line("VAE encode (camera image -> condition latent)", p.vae_ms);
+    line("Qwen3-VL (image + instruction -> hidden states)", p.vl_ms);
+    line(
+        "policy, once per call (VL stream, condition, time embeddings)",
+        pol.once_ms,
+    );
+    println!(
+        "  {:<62} {per_step:>9.1} ms  x {steps}",
+        "policy, per flow step (future video + action rows, update)"
+    );
+    line("policy, phase head", pol.tail_ms);
+    line("sum of the parts", p.total_ms());
+    line(
+        "end to end, one submission (host: prepare to actions)",
+        one_submission_ms,
+    );
+}

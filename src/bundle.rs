@@ -101,10 +101,17 @@ impl Bundle {
     /// The camera canvas `(height, width)` the VAE encodes: 16 latent
     /// pixels per side of the policy's condition latent.
     pub fn canvas(&self) -> (usize, usize) {
-        let v = &self.config().video;
-        let s = self.vae.scale_factor_spatial;
-        (s * v.latent_height, s * v.latent_width)
+        canvas(self.config(), &self.vae)
     }
+}
+
+/// The camera canvas `(height, width)` that `vae` encodes into the
+/// policy's condition latent: `scale_factor_spatial` pixels per latent
+/// pixel of each side.
+pub fn canvas(policy: &Config, vae: &WanVaeConfig) -> (usize, usize) {
+    let v = &policy.video;
+    let s = vae.scale_factor_spatial;
+    (s * v.latent_height, s * v.latent_width)
 }
 
 /// The checks of [`Bundle::open`] on configurations already read.

@@ -512,8 +512,15 @@ pub struct VaeEncodeArgs {
 #[derive(clap::Args, Debug, Clone)]
 pub struct ServeArgs {
     /// Weights file (safetensors with `ewam.config` metadata).
-    #[arg(long, value_name = "FILE")]
-    pub weights: PathBuf,
+    #[arg(long, value_name = "FILE", required_unless_present = "bundle")]
+    pub weights: Option<PathBuf>,
+    /// A bundle directory (SPEC section 11: ewam.safetensors, vl/, vae/):
+    /// the policy, Qwen3-VL and the Wan2.2 VAE encoder; pixel observations
+    /// (`observation/image`, `prompt`, `observation/state`) need no
+    /// precomputed `video/cond_latent`: the VAE encodes the camera image,
+    /// resized to the bundle's canvas, on the device.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["weights", "vl"])]
+    pub bundle: Option<PathBuf>,
     /// Address to listen on.
     #[arg(long, default_value = "127.0.0.1")]
     pub host: String,
@@ -1318,7 +1325,20 @@ wrote {} files to {}:",
 
 /// `ewam serve`: load once, build plans, serve until interrupted.
 fn serve(choice: &AdapterChoice, args: &ServeArgs) -> Result<()> {
-    let file = WeightFile::open(&args.weights)?;
+    let (file, vl, vae) = match (&args.bundle, &args.weights) {
+        (Some(dir), _) => {
+            let b = crate::bundle::Bundle::open(dir)?;
+            (b.policy, Some(b.vl_dir), Some(b.vae_dir))
+        }
+        (None, Some(w)) => (WeightFile::open(w)?, args.vl.clone(), None),
+        (None, None) => {
+            return Err(Error::arg(
+                "serve",
+                "--weights",
+                "required (or --bundle DIR)",
+            ))
+        }
+    };
     if args.check_weights {
         crate::model::finite::check(&file)?;
     }
@@ -1360,9 +1380,10 @@ fn serve(choice: &AdapterChoice, args: &ServeArgs) -> Result<()> {
         idle_timeout: crate::serve::timeout_seconds("--idle-timeout-s", args.idle_timeout_s)?,
         max_connections: args.max_connections,
         verbose: args.verbose,
-        vl: args.vl.clone(),
+        vl,
         vl_cache: args.vl_cache,
         vl_cache_bytes: crate::serve::front::DEFAULT_VL_CACHE_BYTES,
+        vae,
     };
     // Bind first: a bad address or one in use fails before the model loads.
     let mut server = crate::serve::Server::bind(&opts, true)?;
@@ -1381,9 +1402,13 @@ fn serve(choice: &AdapterChoice, args: &ServeArgs) -> Result<()> {
         opts.max_batch,
         args.batch_window_ms,
         opts.vl_tokens,
-        match &opts.vl {
-            Some(_) => format!(", pixels through Qwen3-VL, VL cache {}", opts.vl_cache),
-            None => String::new(),
+        match (&opts.vl, &opts.vae) {
+            (Some(_), None) => format!(", pixels through Qwen3-VL, VL cache {}", opts.vl_cache),
+            (Some(_), Some(_)) => format!(
+                ", pixels through Qwen3-VL and the Wan2.2 VAE (bundle), front-end cache {}",
+                opts.vl_cache
+            ),
+            _ => String::new(),
         },
         opts.message_limit(&cfg),
         opts.max_connections,

@@ -20,9 +20,21 @@
 //! `prompt` in place of `vl/hidden` (see [`pixels`]); Qwen3-VL runs on the
 //! same device in the policy call's command buffer (see [`front`]), with a
 //! cache of the hidden states of repeated observations (`--vl-cache N`).
-//! The metadata then carries `front_end`: `{model: "qwen3-vl", image_keys,
-//! prompt: true, image_dtype: "uint8", max_image_pixels, max_prompt_bytes,
-//! vl_cache}`; without `--vl` it is nil.
+//! The metadata then carries `front_end`: `{model: "qwen3-vl", models:
+//! ["qwen3-vl"], image_keys, vl_image_keys, prompt: true, prompt_required:
+//! true, image_dtype: "uint8", max_image_pixels, max_prompt_bytes, vl_cache,
+//! state_keys, state_dim, cond_latent: nil}`; without `--vl` it is nil.
+//!
+//! Bundle (`--bundle DIR`, SPEC section 11; the CLI opens it with
+//! [`crate::bundle::Bundle::open`] and sets [`ServeOptions::vl`] and
+//! [`ServeOptions::vae`]): as `--vl`, plus the Wan2.2 VAE encoder, which
+//! turns `observation/image` (resized to the canvas) into
+//! `video.cond_latent` on the device, its dispatches first in the same
+//! front-end pass (see [`front`]). `front_end.models` is then `["qwen3-vl",
+//! "wan2.2-vae"]` and `front_end.cond_latent` is `{model: "wan2.2-vae",
+//! image_key: "observation/image", canvas: [H, W], resize: "catmull-rom",
+//! range: [-1, 1], latent_shape: [C, 1, h, w], precomputed_accepted: true}`;
+//! `observation.video/cond_latent.required` is false.
 //!
 //! Start-up ([`Server::bind`], then [`Server::serve`]): the port is bound
 //! first, so that a bad address fails at once; while the model loads and the
@@ -77,6 +89,8 @@ use crate::io::Inputs;
 use crate::model::Config;
 use crate::models::ewam::{Engine, PlanOptions, PlanShape, DEFAULT_MAX_STEPS};
 use crate::models::qwen3vl::engine::VlEngine;
+use crate::models::wan_vae::config::WanVaeConfig;
+use crate::models::wan_vae::engine::VaeEncoder;
 use crate::{Error, Result};
 
 /// Default VL rows every observation is padded to: the paper's longest
@@ -135,6 +149,9 @@ pub struct ServeOptions {
     pub vl_cache: usize,
     /// Most bytes the VL cache holds (device hidden states plus host keys).
     pub vl_cache_bytes: u64,
+    /// A Wan2.2 VAE directory (a bundle's `vae/`, with [`Self::vl`]): the
+    /// condition latent of pixel observations comes from the camera image.
+    pub vae: Option<PathBuf>,
 }
 
 impl Default for ServeOptions {
@@ -156,6 +173,7 @@ impl Default for ServeOptions {
             vl: None,
             vl_cache: front::DEFAULT_VL_CACHE,
             vl_cache_bytes: front::DEFAULT_VL_CACHE_BYTES,
+            vae: None,
         }
     }
 }
@@ -207,6 +225,12 @@ impl ServeOptions {
         if self.vl_tokens == 0 {
             return bad("--vl-tokens", "must be >= 1".into());
         }
+        if self.vae.is_some() && self.vl.is_none() {
+            return bad(
+                "--bundle",
+                "a VAE front end needs the Qwen3-VL one too (ServeOptions::vae without vl)".into(),
+            );
+        }
         if !(1..=MAX_CONNECTIONS).contains(&self.max_connections) {
             return bad(
                 "--max-connections",
@@ -254,6 +278,8 @@ pub struct Summary {
     /// Pixel observations whose VL hidden states were reused (cache, or an
     /// identical observation of the same batch).
     pub vl_cached: u64,
+    /// Condition latents the bundle's VAE encoded.
+    pub vae_encoded: u64,
 }
 
 impl std::fmt::Display for Summary {
@@ -281,6 +307,13 @@ impl std::fmt::Display for Summary {
                 self.vl_computed, self.vl_cached
             )?;
         }
+        if self.vae_encoded > 0 {
+            write!(
+                f,
+                "; condition latents: {} encoded by the VAE",
+                self.vae_encoded
+            )?;
+        }
         Ok(())
     }
 }
@@ -291,6 +324,9 @@ struct Shared {
     limits: Limits,
     /// The front end (`--vl`): the connections prepare pixel observations.
     vl: Option<Arc<VlEngine>>,
+    /// The bundle's VAE configuration and canvas (`--bundle`): the
+    /// connections resize the camera image for it.
+    vae: Option<(WanVaeConfig, (usize, usize))>,
     metadata: Vec<u8>,
     message_limit: usize,
     jobs: mpsc::Sender<Job>,
@@ -453,14 +489,20 @@ impl Server {
             None => None,
             Some(dir) => Some(Arc::new(open_front(&engine, dir)?)),
         };
+        let vae = match (&opts.vae, &vl) {
+            (Some(dir), Some(vl)) => Some(open_vae(&engine, vl, dir, opts.max_batch)?),
+            _ => None,
+        };
         if !self.warm_up(&engine, &opts)? {
             return Ok(());
         }
         let message_limit = opts.message_limit(&cfg);
-        let metadata = wire::encode(&metadata(&engine, &opts, message_limit));
+        let canvas = vae.as_ref().map(|p| p.canvas);
+        let metadata = wire::encode(&metadata(&engine, &opts, message_limit, canvas));
+        let vae_host = vae.as_ref().map(|p| (p.enc.cfg.clone(), p.canvas));
         let front = vl.as_ref().map(|vl| {
             let cache = front::HiddenCache::new(opts.vl_cache, opts.vl_cache_bytes);
-            front::FrontEnd::new(vl.clone(), opts.max_batch, cache)
+            front::FrontEnd::new(vl.clone(), vae, opts.max_batch, cache)
         });
         let (tx, rx) = mpsc::channel::<Job>();
         let batch_cfg = BatchConfig {
@@ -479,6 +521,7 @@ impl Server {
             cfg,
             limits: opts.limits(),
             vl,
+            vae: vae_host,
             metadata,
             message_limit,
             jobs: tx,
@@ -559,6 +602,7 @@ impl Server {
             timed_out: g.timed_out.load(Ordering::Relaxed),
             vl_computed: self.stats.vl_computed.load(Ordering::Relaxed),
             vl_cached: self.stats.vl_cached.load(Ordering::Relaxed),
+            vae_encoded: self.stats.vae_encoded.load(Ordering::Relaxed),
         }
     }
 }
@@ -617,19 +661,79 @@ fn open_front(engine: &Engine, dir: &std::path::Path) -> Result<VlEngine> {
     Ok(vl)
 }
 
-/// The metadata's `front_end` entry: what a pixel observation carries.
-fn front_metadata(opts: &ServeOptions) -> rmpv::Value {
+/// Open the Wan2.2 VAE directory `dir` (a bundle's `vae/`) on the policy's
+/// device, check that the parts agree (as [`crate::bundle::Bundle::open`]
+/// does), and build and run its first plan of the canvas once (the warm-up
+/// before `/healthz` answers 200).
+fn open_vae(
+    engine: &Engine,
+    vl: &VlEngine,
+    dir: &std::path::Path,
+    max_batch: usize,
+) -> Result<front::VaePool> {
+    let t = Instant::now();
+    let cfg = engine.config();
+    let enc = VaeEncoder::open(&engine.ctx, dir)?;
+    let parent = dir.parent().unwrap_or(dir);
+    crate::bundle::check_parts(parent, cfg, &vl.cfg, &enc.cfg)?;
+    let canvas = crate::bundle::canvas(cfg, &enc.cfg);
+    let pool = front::VaePool::new(&engine.ctx, Arc::new(enc), canvas, max_batch)?;
+    eprintln!(
+        "ewam serve: Wan2.2 VAE encoder {} loaded and warmed up (canvas {} x {}, {:.2} s)",
+        dir.display(),
+        canvas.0,
+        canvas.1,
+        t.elapsed().as_secs_f64()
+    );
+    Ok(pool)
+}
+
+/// The metadata's `front_end` entry: what a pixel observation carries
+/// (`canvas`: the bundle's VAE canvas, `--bundle` only).
+fn front_metadata(
+    cfg: &Config,
+    opts: &ServeOptions,
+    canvas: Option<(usize, usize)>,
+) -> rmpv::Value {
     if opts.vl.is_none() {
         return rmpv::Value::Nil;
     }
     let u = |x: usize| rmpv::Value::from(x as u64);
+    let strs = |v: &[&str]| rmpv::Value::Array(v.iter().map(|k| s(k)).collect());
+    let v = &cfg.video;
+    let (models, cond) = match canvas {
+        None => (strs(&["qwen3-vl"]), rmpv::Value::Nil),
+        Some((h, w)) => (
+            strs(&["qwen3-vl", "wan2.2-vae"]),
+            map(vec![
+                ("model", s("wan2.2-vae")),
+                ("image_key", s(pixels::IMAGE_KEYS[0])),
+                ("canvas", rmpv::Value::Array(vec![u(h), u(w)])),
+                ("resize", s("catmull-rom")),
+                (
+                    "range",
+                    rmpv::Value::Array(vec![rmpv::Value::F64(-1.0), rmpv::Value::F64(1.0)]),
+                ),
+                (
+                    "latent_shape",
+                    rmpv::Value::Array(vec![
+                        u(v.latent_channels),
+                        u(v.cond_frames),
+                        u(v.latent_height),
+                        u(v.latent_width),
+                    ]),
+                ),
+                ("precomputed_accepted", rmpv::Value::Boolean(true)),
+            ]),
+        ),
+    };
     map(vec![
         ("model", s("qwen3-vl")),
-        (
-            "image_keys",
-            rmpv::Value::Array(pixels::IMAGE_KEYS.iter().map(|k| s(k)).collect()),
-        ),
+        ("models", models),
+        ("image_keys", strs(&pixels::IMAGE_KEYS)),
+        ("vl_image_keys", strs(&pixels::IMAGE_KEYS)),
         ("prompt", rmpv::Value::Boolean(true)),
+        ("prompt_required", rmpv::Value::Boolean(true)),
         ("image_dtype", s("uint8")),
         (
             "max_image_pixels",
@@ -637,17 +741,25 @@ fn front_metadata(opts: &ServeOptions) -> rmpv::Value {
         ),
         ("max_prompt_bytes", u(pixels::MAX_PROMPT_BYTES)),
         ("vl_cache", u(opts.vl_cache)),
+        ("state_keys", strs(&["observation/state", "action/state"])),
+        ("state_dim", u(cfg.action.state_dim)),
+        ("cond_latent", cond),
     ])
 }
 
 /// The metadata map sent on connect.
-fn metadata(engine: &Engine, opts: &ServeOptions, message_limit: usize) -> rmpv::Value {
+fn metadata(
+    engine: &Engine,
+    opts: &ServeOptions,
+    message_limit: usize,
+    canvas: Option<(usize, usize)>,
+) -> rmpv::Value {
     let cfg = engine.config();
     let limits = opts.limits();
     let config_json: serde_json::Value =
         serde_json::from_str(&cfg.to_json()).unwrap_or(serde_json::Value::Null);
     let obs = rmpv::Value::Map(
-        observation::key_shapes(cfg, &limits, opts.vl.is_some())
+        observation::key_shapes(cfg, &limits, opts.vl.is_some(), canvas.is_some())
             .into_iter()
             .map(|(k, shape, required)| {
                 (
@@ -697,7 +809,7 @@ fn metadata(engine: &Engine, opts: &ServeOptions, message_limit: usize) -> rmpv:
         ("max_message_bytes", u(message_limit)),
         ("default_seed", u(0)),
         ("rtc", rtc),
-        ("front_end", front_metadata(opts)),
+        ("front_end", front_metadata(cfg, opts, canvas)),
         ("observation", obs),
     ])
 }
@@ -1070,7 +1182,11 @@ async fn serve_connection(
         let request = match &shared.vl {
             None => observation::parse(&shared.cfg, &shared.limits, &bytes),
             Some(vl) => tokio::task::block_in_place(|| {
-                observation::parse_with(&shared.cfg, &shared.limits, Some(vl), &bytes)
+                let px = pixels::Pixels {
+                    vl,
+                    vae: shared.vae.as_ref().map(|(c, hw)| (c, *hw)),
+                };
+                observation::parse_with(&shared.cfg, &shared.limits, Some(&px), &bytes)
             }),
         };
         let request = match request {

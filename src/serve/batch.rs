@@ -12,7 +12,9 @@
 //! - pixel observations (a server with `--vl`) batch with those whose prompt
 //!   has the same N tokens (the policy's VL inputs are stacked, N rows per
 //!   sample); their Qwen3-VL dispatches run first in the call's command
-//!   buffer (see [`super::front`]). The first call of a new N (or batch size
+//!   buffer (see [`super::front`]), after the bundle's VAE encoder's when
+//!   the server has one (`--bundle`; observations with a precomputed
+//!   `video/cond_latent` batch apart from those the VAE encodes). The first call of a new N (or batch size
 //!   at that N) builds its policy plan, as the first of a new shape of VL
 //!   plan does; the engine keeps every policy plan it builds, so a server
 //!   seeing many prompt lengths holds one per (N, batch size) seen
@@ -98,6 +100,8 @@ pub struct Stats {
     /// Pixel observations whose VL hidden states came from the cache (or
     /// from an identical observation of the same batch).
     pub vl_cached: AtomicU64,
+    /// Condition latents the bundle's VAE encoded (`--bundle`).
+    pub vae_encoded: AtomicU64,
 }
 
 /// Run until every sender of `rx` is gone; `front`: the VL front end of a
@@ -194,6 +198,9 @@ fn run_front(
         .fetch_add(counts.computed as u64, Ordering::Relaxed);
     let shared = reqs.len() - counts.computed;
     stats.vl_cached.fetch_add(shared as u64, Ordering::Relaxed);
+    stats
+        .vae_encoded
+        .fetch_add(counts.encoded as u64, Ordering::Relaxed);
     Ok(result)
 }
 

@@ -1,7 +1,16 @@
-//! The GPU worker's VL front end (`ewam serve --vl DIR`): Qwen3-VL's
-//! dispatches for a batch of pixel observations, recorded in front of the
-//! policy call in the same command buffer ([`Front`]), and a cache of hidden
-//! states for repeated observations.
+//! The GPU worker's front end (`ewam serve --vl DIR`, `--bundle DIR`):
+//! Qwen3-VL's dispatches for a batch of pixel observations (and, with a
+//! bundle, the Wan2.2 VAE encoder's before them), recorded in front of the
+//! policy call in the same command buffer ([`Front`]), and a cache of their
+//! results for repeated observations.
+//!
+//! **VAE** (`--bundle`): every encoding is of the bundle's canvas, so the
+//! VAE's plans differ only by slot: [`VaePool`] holds up to `max_batch`
+//! [`EncPlan`]s, slot `k` encoding the `k`-th sample of a call that needs
+//! one; slot 0 is built and run once at start-up (the warm-up compiles its
+//! pipelines), the others on first use. The VAE's dispatches come first in
+//! the front end's pass, then Qwen3-VL's; [`Front::cond`] carries each
+//! sample's condition latent into the plan's `video.cond_latent`.
 //!
 //! **Plans.** A [`VlPlan`] is specialised to a [`VlShape`] (prompt tokens,
 //! image grids) and owns its tables and activations, so two samples of one
@@ -11,16 +20,22 @@
 //! and the least recently used are dropped beyond `max(POOL_PLANS, max_batch)`.
 //!
 //! **Cache.** The VL result depends only on the instruction and the image
-//! bytes ([`CacheKey`], compared byte for byte, never by a hash alone). A
-//! sample whose key is cached contributes no dispatches, only its cached
-//! `[L, N, D]` tensor to [`Front::hidden`]; two samples of one batch with the
-//! same key share one computation. After the call every computed sample
+//! bytes ([`CacheKey`], compared byte for byte, never by a hash alone), the
+//! condition latent only on the camera image's bytes (part of the same key):
+//! an entry holds the hidden states and, when the VAE computed it, the
+//! condition latent (a sample that needs the latent and finds an entry
+//! without one is a miss; its result replaces the entry). A sample whose
+//! key is cached contributes no dispatches, only its cached `[L, N, D]`
+//! tensor to [`Front::hidden`] (and `[1, z, h, w]` to [`Front::cond`]); two
+//! samples of one batch with the same key share one computation. After the call every computed sample
 //! whose outputs were finite is copied on the device (`copy_buffer_to_buffer`,
 //! its own submission right after the call, before anything rewrites the
 //! plan) into a buffer of its own. The cache holds at most `entries` results
 //! and `bytes` bytes (device hidden states plus the host copies of the keys);
 //! the least recently used go first; `entries = 0` disables it. A cached
 //! answer is the computed one bit for bit: the policy reads the same values.
+//! A call's VAE plan slots are rewritten by the next call, so cached latents
+//! are copies, like the hidden states.
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -34,6 +49,8 @@ use crate::io::Inputs;
 use crate::models::ewam::{CallTiming, Engine, Front, PlanOptions};
 use crate::models::qwen3vl::engine::{VlEngine, VlPlan};
 use crate::models::qwen3vl::forward::VlShape;
+use crate::models::wan_vae::engine::{EncPlan, VaeEncoder};
+use crate::models::wan_vae::reference::Feature;
 
 /// Default `--vl-cache` (entries).
 pub const DEFAULT_VL_CACHE: usize = 8;
@@ -52,6 +69,8 @@ struct Pooled {
 
 struct Cached {
     hidden: Tensor,
+    /// The VAE's condition latent (observations it encoded).
+    cond: Option<Tensor>,
     bytes: u64,
     used: u64,
 }
@@ -74,38 +93,64 @@ impl HiddenCache {
         }
     }
 
-    /// The cached hidden states of `key`, marked used at `tick`.
-    fn get(&mut self, key: &CacheKey, tick: u64) -> Option<Tensor> {
+    /// The cached hidden states of `key` (and its condition latent, which
+    /// must be there when `need_cond`), marked used at `tick`.
+    fn get(
+        &mut self,
+        key: &CacheKey,
+        need_cond: bool,
+        tick: u64,
+    ) -> Option<(Tensor, Option<Tensor>)> {
         let e = self.entries.get_mut(key)?;
+        if need_cond && e.cond.is_none() {
+            return None;
+        }
         e.used = tick;
-        Some(e.hidden.clone())
+        Some((e.hidden.clone(), e.cond.clone()))
     }
 
-    /// Copy `src` (`[L, N, D]` f32) into a new buffer kept under `key`,
-    /// dropping the least recently used entries to stay within the bounds.
+    /// Copy `src` (`[L, N, D]` f32) and `cond` (`[1, z, h, w]` f32) into new
+    /// buffers kept under `key`, dropping the least recently used entries to
+    /// stay within the bounds. An entry without a condition latent is
+    /// replaced by one with it.
     fn insert(
         &mut self,
         ctx: &Context,
         key: &Arc<CacheKey>,
         src: &Tensor,
+        cond: Option<&Tensor>,
         tick: u64,
     ) -> Result<()> {
-        let bytes = src.byte_size() + key.bytes() as u64;
-        if self.max_entries == 0 || bytes > self.max_bytes || self.entries.contains_key(key) {
+        let bytes = src.byte_size() + cond.map_or(0, Tensor::byte_size) + key.bytes() as u64;
+        if self.max_entries == 0 || bytes > self.max_bytes {
             return Ok(());
+        }
+        if let Some(e) = self.entries.get(key) {
+            if e.cond.is_some() || cond.is_none() {
+                return Ok(());
+            }
+            let old = e.bytes;
+            self.entries.remove(key);
+            self.bytes -= old;
         }
         while !self.entries.is_empty()
             && (self.entries.len() >= self.max_entries || self.bytes + bytes > self.max_bytes)
         {
             self.evict_oldest();
         }
-        let hidden = ctx.empty("vl cache", &src.shape, Dtype::F32)?;
-        let mut enc = ctx.encoder("vl cache copy");
-        enc.copy_buffer_to_buffer(&src.buffer, src.offset, &hidden.buffer, 0, src.byte_size());
-        ctx.submit_wait("vl cache copy", enc)?;
+        let mut enc = ctx.encoder("front-end cache copy");
+        let mut copy = |label: &str, t: &Tensor| -> Result<Tensor> {
+            let dst = ctx.empty(label, &t.shape, Dtype::F32)?;
+            enc.copy_buffer_to_buffer(&t.buffer, t.offset, &dst.buffer, 0, t.byte_size());
+            Ok(dst)
+        };
+        let hidden = copy("vl cache", src)?;
+        let cond = cond.map(|c| copy("cond latent cache", c)).transpose()?;
+        ctx.submit_wait("front-end cache copy", enc)?;
         self.bytes += bytes;
         let entry = Cached {
             hidden,
+            cond,
             bytes,
             used: tick,
         };
@@ -136,38 +181,101 @@ impl HiddenCache {
     }
 }
 
-/// Where one sample of a batch gets its hidden states.
+/// Where one sample of a batch gets its hidden states (and condition latent).
 #[derive(Clone)]
 enum Source {
-    Cached(Tensor),
-    /// Computed by the pool's plan `(shape, slot)`.
-    Plan(VlShape, usize),
+    Cached(Tensor, Option<Tensor>),
+    /// Computed by the pool's plan `(shape, slot)`, and by the VAE pool's
+    /// plan `vae` when the sample needs its condition latent.
+    Plan(VlShape, usize, Option<usize>),
     /// The same key as an earlier sample of the batch: its result.
     Same(usize),
 }
 
-/// Per call: VL samples computed and taken from the cache.
+/// Per call: VL samples computed and taken from the cache, and condition
+/// latents the VAE encoded.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct FrontCounts {
     pub computed: usize,
     pub cached: usize,
+    pub encoded: usize,
 }
 
-/// The worker's front end: the model, its plan pool and the cache.
+/// A bundle's VAE encoder with its plans, all of the canvas size: slot `k`
+/// encodes the `k`-th sample of a call that needs a condition latent.
+pub struct VaePool {
+    pub enc: Arc<VaeEncoder>,
+    /// `(height, width)` of every encoded image.
+    pub canvas: (usize, usize),
+    plans: Vec<EncPlan>,
+    max_plans: usize,
+}
+
+impl VaePool {
+    /// The pool of `enc` for `canvas`, with slot 0 built and run once on a
+    /// mid-grey canvas (compiling its pipelines before the server is ready);
+    /// at most `max_batch` plans.
+    pub fn new(
+        ctx: &Context,
+        enc: Arc<VaeEncoder>,
+        canvas: (usize, usize),
+        max_batch: usize,
+    ) -> Result<VaePool> {
+        let plan = enc.build_plan(ctx, canvas.0, canvas.1)?;
+        let grey = Feature::zeros(3, canvas.0, canvas.1);
+        enc.run(ctx, &plan, &grey)?;
+        Ok(VaePool {
+            enc,
+            canvas,
+            plans: vec![plan],
+            max_plans: max_batch.max(1),
+        })
+    }
+
+    /// Plans built (at most `max_batch`).
+    pub fn plans(&self) -> usize {
+        self.plans.len()
+    }
+
+    /// Build the plans up to slot `k`.
+    fn ensure(&mut self, ctx: &Context, k: usize) -> Result<()> {
+        if k >= self.max_plans {
+            return Err(Error::Internal(format!(
+                "VAE slot {k} of a pool of {} (more samples than --max-batch)",
+                self.max_plans
+            )));
+        }
+        while self.plans.len() <= k {
+            let (h, w) = self.canvas;
+            self.plans.push(self.enc.build_plan(ctx, h, w)?);
+        }
+        Ok(())
+    }
+}
+
+/// The worker's front end: the models, their plan pools and the cache.
 pub struct FrontEnd {
     pub vl: Arc<VlEngine>,
     pool: HashMap<(VlShape, usize), Pooled>,
     max_pool: usize,
+    /// A bundle's VAE (`--bundle`), else `None`.
+    pub vae: Option<VaePool>,
     pub cache: HiddenCache,
     tick: u64,
 }
 
 impl FrontEnd {
-    pub fn new(vl: Arc<VlEngine>, max_batch: usize, cache: HiddenCache) -> FrontEnd {
+    pub fn new(
+        vl: Arc<VlEngine>,
+        vae: Option<VaePool>,
+        max_batch: usize,
+        cache: HiddenCache,
+    ) -> FrontEnd {
         FrontEnd {
             vl,
             pool: HashMap::new(),
             max_pool: POOL_PLANS.max(max_batch),
+            vae,
             cache,
             tick: 0,
         }
@@ -186,13 +294,13 @@ impl FrontEnd {
         let ctx = &engine.ctx;
         let sources = self.assign(ctx, reqs)?;
         let (result, fresh) = {
-            let front = front_of(&self.pool, &self.vl, ctx, reqs, &sources)?;
+            let front = front_of(&self.pool, self.vae.as_ref(), &self.vl, ctx, reqs, &sources)?;
             let result = run_policy(engine, inputs, call, &front)?;
-            let fresh: Vec<(usize, Tensor)> = sources
+            let fresh: Vec<(usize, Tensor, Option<Tensor>)> = sources
                 .iter()
                 .enumerate()
                 .filter(|(i, s)| matches!(s, Source::Plan(..)) && result.2[*i].is_ok())
-                .map(|(i, _)| (i, front.hidden[i].clone()))
+                .map(|(i, _)| (i, front.hidden[i].clone(), front.cond.get(i).cloned()))
                 .collect();
             (result, fresh)
         };
@@ -203,13 +311,20 @@ impl FrontEnd {
                 .count(),
             cached: sources
                 .iter()
-                .filter(|s| matches!(s, Source::Cached(_)))
+                .filter(|s| matches!(s, Source::Cached(..)))
+                .count(),
+            encoded: sources
+                .iter()
+                .filter(|s| matches!(s, Source::Plan(_, _, Some(_))))
                 .count(),
         };
-        for (i, t) in fresh {
+        for (i, t, c) in fresh {
             // A failed copy costs only the cache entry.
-            if let Err(e) = self.cache.insert(ctx, &reqs[i].key, &t, self.tick) {
-                eprintln!("ewam serve: caching VL hidden states: {e}");
+            if let Err(e) = self
+                .cache
+                .insert(ctx, &reqs[i].key, &t, c.as_ref(), self.tick)
+            {
+                eprintln!("ewam serve: caching front-end results: {e}");
             }
         }
         self.trim_pool();
@@ -218,17 +333,37 @@ impl FrontEnd {
 
     /// Each sample's source; the plans the computed ones need are built.
     fn assign(&mut self, ctx: &Context, reqs: &[&FrontRequest]) -> Result<Vec<Source>> {
+        let encode = reqs.iter().any(|r| r.cond.is_some());
+        if reqs.iter().any(|r| r.cond.is_some() != encode) {
+            return Err(Error::Internal(
+                "a call mixing observations with and without a precomputed condition latent".into(),
+            ));
+        }
         let mut sources = Vec::with_capacity(reqs.len());
         let mut slots: HashMap<&VlShape, usize> = HashMap::new();
+        let mut vae_slots = 0;
         for (i, r) in reqs.iter().enumerate() {
             if let Some(j) = reqs[..i].iter().position(|p| p.key == r.key) {
                 sources.push(Source::Same(j));
                 continue;
             }
-            if let Some(t) = self.cache.get(&r.key, self.tick) {
-                sources.push(Source::Cached(t));
+            if let Some((h, c)) = self.cache.get(&r.key, encode, self.tick) {
+                sources.push(Source::Cached(h, c.filter(|_| encode)));
                 continue;
             }
+            let vae = match (&r.cond, self.vae.as_mut()) {
+                (None, _) => None,
+                (Some(_), None) => {
+                    return Err(Error::Internal(
+                        "a condition latent to encode on a server without a VAE".into(),
+                    ))
+                }
+                (Some(_), Some(pool)) => {
+                    pool.ensure(ctx, vae_slots)?;
+                    vae_slots += 1;
+                    Some(vae_slots - 1)
+                }
+            };
             let shape = &r.request.shape;
             let slot = slots.entry(shape).or_insert(0);
             let k = (shape.clone(), *slot);
@@ -241,7 +376,7 @@ impl FrontEnd {
                     self.pool.insert(k.clone(), Pooled { plan, used });
                 }
             }
-            sources.push(Source::Plan(k.0, k.1));
+            sources.push(Source::Plan(k.0, k.1, vae));
         }
         Ok(sources)
     }
@@ -260,37 +395,64 @@ impl FrontEnd {
     }
 }
 
-/// Upload the computed samples' tables and collect the front end of the
-/// call: their dispatches, and every sample's hidden states.
+/// Upload the computed samples' tables (and images) and collect the front
+/// end of the call: their dispatches (the VAE's first, then Qwen3-VL's), and
+/// every sample's hidden states (and condition latent, when the VAE makes
+/// them: `cond` is empty otherwise).
 fn front_of<'a>(
     pool: &'a HashMap<(VlShape, usize), Pooled>,
+    vae: Option<&'a VaePool>,
     vl: &VlEngine,
     ctx: &Context,
     reqs: &[&FrontRequest],
     sources: &[Source],
 ) -> Result<Front<'a>> {
+    let mut vae_dispatches = Vec::new();
     let mut dispatches = Vec::new();
     let mut hidden: Vec<Tensor> = Vec::with_capacity(sources.len());
+    let mut cond: Vec<Tensor> = Vec::new();
     for (r, s) in reqs.iter().zip(sources) {
-        let t = match s {
-            Source::Cached(t) => t.clone(),
-            Source::Same(j) => hidden[*j].clone(),
-            Source::Plan(shape, slot) => {
+        let (t, c) = match s {
+            Source::Cached(t, c) => (t.clone(), c.clone()),
+            Source::Same(j) => (hidden[*j].clone(), cond.get(*j).cloned()),
+            Source::Plan(shape, slot, vae_slot) => {
                 let p = &pool
                     .get(&(shape.clone(), *slot))
                     .ok_or_else(|| Error::Internal("VL plan missing from the pool".into()))?
                     .plan;
                 p.upload(ctx, &vl.cfg, &r.request)?;
                 dispatches.extend(p.dispatches());
-                p.hidden()?
+                let c = match (vae_slot, vae, &r.cond) {
+                    (Some(k), Some(v), Some(input)) => {
+                        let e = v.plans.get(*k).ok_or_else(|| {
+                            Error::Internal("VAE plan missing from the pool".into())
+                        })?;
+                        e.upload(ctx, &input.image)?;
+                        vae_dispatches.extend(e.dispatches());
+                        Some(e.cond()?)
+                    }
+                    _ => None,
+                };
+                (p.hidden()?, c)
             }
         };
         hidden.push(t);
+        if let Some(c) = c {
+            cond.push(c);
+        }
     }
+    if !cond.is_empty() && cond.len() != hidden.len() {
+        return Err(Error::Internal(format!(
+            "{} condition latents for {} samples",
+            cond.len(),
+            hidden.len()
+        )));
+    }
+    vae_dispatches.extend(dispatches);
     Ok(Front {
-        dispatches,
+        dispatches: vae_dispatches,
         hidden,
-        cond: Vec::new(),
+        cond,
     })
 }
 

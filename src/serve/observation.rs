@@ -29,16 +29,22 @@
 //! One message carries either `vl/*` or the pixel keys, never both; without
 //! `--vl` the pixel keys are an error saying so.
 //!
+//! With a bundle (`ewam serve --bundle DIR`) a pixel observation's
+//! `video/cond_latent` is optional: without it the bundle's VAE encodes
+//! `observation/image` on the device; with it (precomputed, SPEC section 11:
+//! "the precomputed keys of section 10 still work") the given latent is used
+//! and the VAE skipped for that observation. The two kinds batch apart
+//! ([`GroupKey::cond_on_device`]).
+//!
 //! Integer scalars may be plain msgpack integers, NumPy scalars or 0-d
 //! arrays. Noise not given is drawn from `seed` with SPEC's generator exactly
 //! as for a call on this observation alone (batch 1), so batching never
 //! changes it.
 
-use super::pixels::{self, FrontRequest, IMAGE_KEYS, PROMPT_KEY};
+use super::pixels::{self, FrontRequest, Pixels, IMAGE_KEYS, PROMPT_KEY};
 use super::wire::{decode_observation, f32_array, int_scalar, mask_array, Field, FieldError};
 use crate::io::{Array, Arrays, Inputs};
 use crate::model::Config;
-use crate::models::qwen3vl::engine::VlEngine;
 use crate::Error;
 
 /// Observation keys and the SPEC input name each carries (`seed` has none).
@@ -86,6 +92,8 @@ pub struct GroupKey {
     pub vl_tokens: usize,
     /// The VL hidden states come from the front end (pixels and a prompt).
     pub front: bool,
+    /// The condition latent comes from the bundle's VAE (on the device).
+    pub cond_on_device: bool,
 }
 
 /// One parsed request.
@@ -104,12 +112,12 @@ pub fn parse(cfg: &Config, limits: &Limits, bytes: &[u8]) -> Result<Request, Fie
     parse_with(cfg, limits, None, bytes)
 }
 
-/// Parse and check one observation message; pixel observations need `vl`,
-/// the server's front end.
+/// Parse and check one observation message; pixel observations need
+/// `engine`, the server's front end.
 pub fn parse_with(
     cfg: &Config,
     limits: &Limits,
-    engine: Option<&VlEngine>,
+    engine: Option<&Pixels<'_>>,
     bytes: &[u8],
 ) -> Result<Request, FieldError> {
     let fields = decode_observation(bytes)?;
@@ -127,7 +135,8 @@ pub fn parse_with(
         }
         None => Some(vl_fields(cfg, limits, &fields)?),
     };
-    let streams = stream_fields(cfg, &fields)?;
+    let cond_on_device = front.as_ref().is_some_and(|f| f.cond.is_some());
+    let streams = stream_fields(cfg, &fields, cond_on_device)?;
     let text = text_field(cfg, limits, &fields)?;
     let rtc = rtc_fields(cfg, limits, &fields)?;
     let seed = match fields.get("seed") {
@@ -142,12 +151,14 @@ pub fn parse_with(
             .as_ref()
             .map_or(limits.vl_tokens, FrontRequest::tokens),
         front: front.is_some(),
+        cond_on_device,
     };
     let arrays = batch_arrays(cfg, limits.vl_tokens, vl, streams, text, rtc);
     let inputs = match &front {
         None => Inputs::from_arrays(cfg, &arrays, seed, "observation"),
         Some(f) => {
-            Inputs::from_arrays_front(cfg, &arrays, seed, "observation", &[f.image_mask()], false)
+            let masks = [f.image_mask()];
+            Inputs::from_arrays_front(cfg, &arrays, seed, "observation", &masks, cond_on_device)
         }
     }
     .map_err(|e| match e {
@@ -162,7 +173,7 @@ pub fn parse_with(
 /// the `vl/*` keys.
 fn front_fields(
     limits: &Limits,
-    vl: Option<&VlEngine>,
+    px: Option<&Pixels<'_>>,
     fields: &Fields,
 ) -> Result<Option<FrontRequest>, FieldError> {
     let pixel_keys = IMAGE_KEYS.iter().chain([&PROMPT_KEY]);
@@ -179,11 +190,14 @@ fn front_fields(
             ),
         ));
     }
-    let Some(vl) = vl else {
+    let Some(px) = px else {
         return Err(pixels::no_front(given));
     };
     let get = |k: &str| fields.get(k);
-    pixels::front_request(vl, limits.vl_tokens, &get).map(Some)
+    // A bundle's VAE encodes the camera image unless the observation
+    // carries its precomputed condition latent.
+    let encode = px.vae.is_some() && fields.get("video/cond_latent").is_none();
+    pixels::front_request(px, limits.vl_tokens, encode, &get).map(Some)
 }
 
 /// The decoded fields of one message, looked up by key.
@@ -294,8 +308,8 @@ fn vl_fields(cfg: &Config, limits: &Limits, fields: &Fields) -> Result<VlFields,
 
 /// The video and action streams' own fields of one observation.
 struct StreamFields {
-    /// `[C, cond_frames, H, W]`
-    cond: Vec<f32>,
+    /// `[C, cond_frames, H, W]` (`None`: the bundle's VAE computes it)
+    cond: Option<Vec<f32>>,
     /// `[state_dim]`
     state: Option<Vec<f32>>,
     /// `[C, future_frames, H, W]`
@@ -304,17 +318,26 @@ struct StreamFields {
     action_noise: Option<Vec<f32>>,
 }
 
-/// Check `video/cond_latent`, `action/state`, `video/noise` and `action/noise`.
-fn stream_fields(cfg: &Config, fields: &Fields) -> Result<StreamFields, FieldError> {
+/// Check `video/cond_latent` (absent when `cond_on_device`), `action/state`,
+/// `video/noise` and `action/noise`.
+fn stream_fields(
+    cfg: &Config,
+    fields: &Fields,
+    cond_on_device: bool,
+) -> Result<StreamFields, FieldError> {
     let v = &cfg.video;
     let a = &cfg.action;
     let (c, h, w) = (v.latent_channels, v.latent_height, v.latent_width);
-    let cond = f32_array(
-        "video/cond_latent",
-        fields.required("video/cond_latent")?,
-        &[c, v.cond_frames, h, w],
-        "C, cond_frames, H, W",
-    )?;
+    let cond = if cond_on_device {
+        None
+    } else {
+        Some(f32_array(
+            "video/cond_latent",
+            fields.required("video/cond_latent")?,
+            &[c, v.cond_frames, h, w],
+            "C, cond_frames, H, W",
+        )?)
+    };
     let state_key = match (fields.get("action/state"), fields.get("observation/state")) {
         (Some(_), Some(_)) => {
             return Err(FieldError::field(
@@ -451,10 +474,12 @@ fn batch_arrays(
     let mut put = |name: &str, arr: Array| {
         arrays.insert(name.to_string(), arr);
     };
-    put(
-        "video.cond_latent",
-        Array::f32(&[1, c, v.cond_frames, h, w], streams.cond),
-    );
+    if let Some(x) = streams.cond {
+        put(
+            "video.cond_latent",
+            Array::f32(&[1, c, v.cond_frames, h, w], x),
+        );
+    }
     if let Some(x) = streams.state {
         put("action.state", Array::f32(&[1, a.state_dim], x));
     }
@@ -516,11 +541,13 @@ pub fn largest_observation_bytes(cfg: &Config, limits: &Limits) -> usize {
 /// The observation keys with their shapes (-1: variable) and whether each is
 /// required, for the metadata. With a front end (`front`), `vl/hidden` is
 /// optional (pixels and a prompt may replace it) and the pixel keys are
-/// listed (`prompt` with shape `[]`: a string).
+/// listed (`prompt` with shape `[]`: a string); with a bundle's VAE
+/// (`vae`), `video/cond_latent` is optional too.
 pub fn key_shapes(
     cfg: &Config,
     limits: &Limits,
     front: bool,
+    vae: bool,
 ) -> Vec<(&'static str, Vec<i64>, bool)> {
     let v = &cfg.video;
     let a = &cfg.action;
@@ -534,7 +561,7 @@ pub fn key_shapes(
         ),
         ("vl/lengths", vec![], false),
         ("vl/image_mask", vec![-1], false),
-        ("video/cond_latent", vec![c, u(v.cond_frames), h, w], true),
+        ("video/cond_latent", vec![c, u(v.cond_frames), h, w], !vae),
         ("action/state", vec![u(a.state_dim)], false),
         ("video/noise", vec![c, u(v.future_frames), h, w], false),
         ("action/noise", vec![u(a.chunk), u(a.action_dim)], false),

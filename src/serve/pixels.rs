@@ -13,6 +13,15 @@
 //! prepares them ([`VlEngine::prepare`]): the same token ids, image mask and
 //! pixel values, so the same hidden states and actions.
 //!
+//! With a bundle (`ewam serve --bundle DIR`) the camera image also becomes
+//! the condition latent: `observation/image` is resized to the bundle's
+//! canvas (Catmull-Rom, [`resize_to`]; an image already at the canvas size
+//! is used as is), mapped to [-1, 1] ([`image_from_rgb8`]) and encoded by the
+//! Wan2.2 VAE on the device, exactly as `ewam vae encode --vae DIR/vae
+//! --weights DIR/ewam.safetensors --image ...` does; `observation/wrist_image`
+//! goes to Qwen3-VL only (SPEC section 11). This host-side part (resize,
+//! [-1, 1]) runs at parse time, on the connection's thread.
+//!
 //! Checks, each a named error of its field: an image must be a uint8 array
 //! `[H, W, 3]`, not empty, its data as long as its shape needs, at most
 //! [`MAX_IMAGE_PIXELS`] pixels and of an aspect ratio Qwen3-VL accepts;
@@ -25,7 +34,9 @@ use std::sync::Arc;
 
 use super::wire::{text, Field, FieldError, Kind};
 use crate::models::qwen3vl::engine::{VlEngine, VlRequest};
-use crate::models::qwen3vl::image::{smart_resize, Rgb8, MAX_IMAGE_PIXELS};
+use crate::models::qwen3vl::image::{resize_to, smart_resize, Rgb8, MAX_IMAGE_PIXELS};
+use crate::models::wan_vae::config::WanVaeConfig;
+use crate::models::wan_vae::reference::{image_from_rgb8, Feature};
 use crate::Error;
 
 /// The image keys, in prompt order.
@@ -63,12 +74,32 @@ impl CacheKey {
     }
 }
 
+/// What the server's front end computes from pixels: the VL hidden states
+/// (Qwen3-VL, `--vl` or `--bundle`) and, with a bundle, the condition latent
+/// (the Wan2.2 VAE encoder's input is prepared here; see [`CondInput`]).
+pub struct Pixels<'a> {
+    pub vl: &'a VlEngine,
+    /// The VAE's configuration and the canvas `(height, width)` it encodes
+    /// (`--bundle` only).
+    pub vae: Option<(&'a WanVaeConfig, (usize, usize))>,
+}
+
+/// The VAE encoder's input of one observation: `observation/image` at the
+/// canvas size, in [-1, 1], `[3, H, W]`.
+#[derive(Debug, Clone)]
+pub struct CondInput {
+    pub image: Feature,
+}
+
 /// One observation's front-end work.
 #[derive(Debug, Clone)]
 pub struct FrontRequest {
     /// Prompt ids, image mask, pixel values and shape, as `prepare` makes them.
     pub request: VlRequest,
     pub key: Arc<CacheKey>,
+    /// The VAE's input (a bundle's server, when the observation carries no
+    /// precomputed `video/cond_latent`).
+    pub cond: Option<CondInput>,
 }
 
 impl FrontRequest {
@@ -117,13 +148,16 @@ pub fn image(name: &str, field: &Field<'_>) -> Result<Rgb8, FieldError> {
 }
 
 /// The front-end request of one observation's pixel fields: the images (in
-/// [`IMAGE_KEYS`] order) and the prompt, prepared by `vl`; at most `max_tokens`
-/// VL tokens.
+/// [`IMAGE_KEYS`] order) and the prompt, prepared by `px.vl`; at most
+/// `max_tokens` VL tokens. With `encode` (a bundle's server, no precomputed
+/// `video/cond_latent`) the camera image is also prepared for the VAE.
 pub fn front_request<'f, 'a: 'f>(
-    vl: &VlEngine,
+    px: &Pixels<'_>,
     max_tokens: usize,
+    encode: bool,
     get: &dyn Fn(&str) -> Option<&'f Field<'a>>,
 ) -> Result<FrontRequest, FieldError> {
+    let vl = px.vl;
     let Some(first) = get(IMAGE_KEYS[0]) else {
         let given = if get(IMAGE_KEYS[1]).is_some() {
             IMAGE_KEYS[1]
@@ -188,11 +222,34 @@ pub fn front_request<'f, 'a: 'f>(
             ),
         ));
     }
+    let cond = match (encode, px.vae) {
+        (true, Some((cfg, (h, w)))) => Some(cond_input(cfg, (h, w), &images[0])?),
+        _ => None,
+    };
     let key = Arc::new(CacheKey {
         prompt: prompt.to_string(),
         images,
     });
-    Ok(FrontRequest { request, key })
+    Ok(FrontRequest { request, key, cond })
+}
+
+/// The camera image as the VAE's input: resized to `canvas` (Catmull-Rom,
+/// unless it is that size already) and mapped to [-1, 1], as `ewam vae
+/// encode` prepares it.
+pub fn cond_input(
+    cfg: &WanVaeConfig,
+    (h, w): (usize, usize),
+    img: &Rgb8,
+) -> Result<CondInput, FieldError> {
+    let err = |e: Error| {
+        FieldError::field(
+            IMAGE_KEYS[0],
+            format!("resizing to the VAE canvas {h} x {w}: {}", describe(e)),
+        )
+    };
+    let resized = resize_to(img, h, w).map_err(err)?;
+    let image = image_from_rgb8(cfg, &resized).map_err(err)?;
+    Ok(CondInput { image })
 }
 
 /// An engine error as a field message: an argument error's argument and

@@ -5,7 +5,8 @@ tools/setup.sh):
 
     python tools/openpi_client_check.py HOST PORT CASES.json
 
-CASES.json: {"good": [obs, ...], "bad": [{"obs": obs, "expect": "substring"}, ...]}
+CASES.json: {"good": [obs, ...], "bad": [{"obs": obs, "expect": "substring"}, ...],
+             "concurrent": [[obs, ...], [obs, ...], ...]}   ("concurrent" optional)
 where obs maps observation keys to
     {"dtype": "<f4", "shape": [..], "hex": "..."}   a NumPy array
     {"npgeneric": "<i8", "value": 3}                a NumPy scalar
@@ -16,11 +17,15 @@ Every array is rebuilt with NumPy and packed by the client itself
 (openpi_client.msgpack_numpy), so this checks the wire format from the
 Python side. Prints one JSON object on stdout:
     {"metadata": {...}, "good": [{"actions_hex", "shape", "dtype", "phase", "server_timing"}],
-     "bad": [{"error": str, "close_code": int}], "after_bad": [...same as good...]}
+     "bad": [{"error": str, "close_code": int}], "after_bad": [...same as good...],
+     "concurrent": [[...same as good...], ...]}
+"concurrent" lists run at the same time, one client (and thread) per list, each
+sending its observations in order (so the server can batch them).
 """
 
 import json
 import sys
+import threading
 
 import numpy as np
 from openpi_client import websocket_client_policy
@@ -101,6 +106,31 @@ def main():
 
     # The first connection was not disturbed.
     out["after_bad"].append(result(client.infer(build(cases["good"][-1]))))
+
+    lists = cases.get("concurrent", [])
+    answers = [None] * len(lists)
+    errors = []
+    # Connect every client first, so their requests meet at the server.
+    clients = [
+        websocket_client_policy.WebsocketClientPolicy(host=host, port=port) for _ in lists
+    ]
+    start = threading.Barrier(len(lists)) if lists else None
+
+    def drive(i):
+        try:
+            start.wait()
+            answers[i] = [result(clients[i].infer(build(o))) for o in lists[i]]
+        except Exception as e:  # reported after the join
+            errors.append(f"concurrent client {i}: {e!r}")
+
+    threads = [threading.Thread(target=drive, args=(i,)) for i in range(len(lists))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise AssertionError("; ".join(errors))
+    out["concurrent"] = answers
     json.dump(out, sys.stdout)
 
 

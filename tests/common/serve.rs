@@ -27,12 +27,23 @@ pub struct ServerProcess {
 }
 
 impl ServerProcess {
-    /// Start `ewam serve --port 0 ARGS` and wait until it listens.
+    /// Start `ewam serve --weights WEIGHTS --port 0 ARGS` and wait until it listens.
     pub fn start(exe: &str, weights: &Path, args: &[&str]) -> ServerProcess {
+        Self::start_from(exe, ("--weights", weights), args)
+    }
+
+    /// Start `ewam serve --bundle DIR --port 0 ARGS` and wait until it listens.
+    pub fn start_bundle(exe: &str, bundle: &Path, args: &[&str]) -> ServerProcess {
+        Self::start_from(exe, ("--bundle", bundle), args)
+    }
+
+    /// Start `ewam serve FLAG PATH --port 0 ARGS` (the model's source: a
+    /// weights file or a bundle) and wait until it listens.
+    fn start_from(exe: &str, (flag, path): (&str, &Path), args: &[&str]) -> ServerProcess {
         let mut child = Command::new(exe)
             .arg("serve")
-            .arg("--weights")
-            .arg(weights)
+            .arg(flag)
+            .arg(path)
             .args(["--host", "127.0.0.1", "--port", "0"])
             .args(args)
             .stdin(Stdio::null())

@@ -69,7 +69,7 @@ fn policy() -> PathBuf {
 }
 
 fn cfg() -> Config {
-    WeightFile::open(&policy()).unwrap().config().clone()
+    WeightFile::open(policy()).unwrap().config().clone()
 }
 
 /// The tiny bundle's canvas `(height, width)`: 16 pixels per latent pixel.

@@ -24,7 +24,6 @@ use std::sync::{Arc, Mutex};
 
 use ewam_kernels::{Error, Result, Tensor};
 
-
 use super::config::WanVaeConfig;
 use super::dec_forward::{self, DecBufs, FIRST, LATER};
 use super::decoder_ref::{denormalise, Clip};

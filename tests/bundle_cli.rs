@@ -440,3 +440,33 @@ fn pipeline_profile_mode_gives_the_same_outputs() {
         .unwrap_err();
     assert!(e.to_string().contains("--image"), "{e}");
 }
+
+/// clap's own consistency checks of the command line (`--bundle`'s
+/// conflicts and `required_unless_present` name real arguments; clap runs
+/// them only where debug assertions are on, so a plain `cargo test` build),
+/// and how a bundle call and its conflicts parse.
+#[test]
+fn bundle_flags_parse() {
+    use clap::{CommandFactory, Parser};
+    ewam::cli::Cli::command().debug_assert();
+    let argv = [
+        "ewam", "infer", "--bundle", "B", "--image", "i.png", "--prompt", "p", "--out", "o",
+    ];
+    let cli = ewam::cli::Cli::try_parse_from(argv).unwrap();
+    let ewam::cli::Command::Infer(a) = cli.command else {
+        panic!("not infer");
+    };
+    assert!(a.call.weights.is_none() && a.call.inputs.is_none());
+    assert_eq!(a.call.bundle.as_deref(), Some(Path::new("B")));
+    // --inputs is no more optional without --bundle than before.
+    let e = ewam::cli::Cli::try_parse_from(["ewam", "infer", "--weights", "w", "--out", "o"])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("--inputs"), "{e}");
+    let e = ewam::cli::Cli::try_parse_from([
+        "ewam", "infer", "--bundle", "B", "--inputs", "i", "--out", "o",
+    ])
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("--bundle") && e.contains("--inputs"), "{e}");
+}

@@ -344,9 +344,15 @@ pub struct InferArgs {
     #[arg(long, value_name = "FILE")]
     pub out: PathBuf,
     /// Replace an existing regular file at --out (never a device, FIFO,
-    /// socket, directory or symbolic link, nor an input file).
+    /// socket, directory or symbolic link, nor an input file), and existing
+    /// frames in --future-png.
     #[arg(long)]
     pub force: bool,
+    /// With --bundle: also decode the predicted future latent with the
+    /// bundle's VAE decoder and write its frames as `frame_NNN.png` into DIR
+    /// (created if missing).
+    #[arg(long, value_name = "DIR")]
+    pub future_png: Option<PathBuf>,
     /// Run the plain CPU reference instead of the GPU.
     #[arg(long)]
     pub cpu: bool,
@@ -1206,6 +1212,14 @@ fn infer(choice: &AdapterChoice, args: &InferArgs) -> Result<()> {
             "infer",
             "--state",
             "only with --bundle (without it, the state is in the --inputs file)",
+        ));
+    }
+    if args.future_png.is_some() {
+        return Err(Error::arg(
+            "infer",
+            "--future-png",
+            "only with --bundle (its VAE decodes the predicted future; without a bundle, \
+             run `ewam vae decode` on the outputs file)",
         ));
     }
     let (weights, inputs_path) = args.call.files()?;

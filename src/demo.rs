@@ -125,15 +125,13 @@ pub fn camera_image(height: usize, width: usize) -> Result<Rgb8> {
 /// `ewam demo`.
 pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
     let dir = cached_bundle(&a.cache, "small", a.seed)?;
-    let ctx = crate::cli::open(choice)?;
-    let adapter = ctx.describe();
-    let be = BundleEngine::open(ctx, &dir, true)?;
-    let cfg = be.config().clone();
+    let bundle = Bundle::open(&dir)?;
+    let cfg = bundle.config().clone();
     let (out_dir, replace) = match &a.out {
         Some(d) => (d.clone(), a.force),
         None => (a.cache.join("demo"), true),
     };
-    let n_future = crate::models::wan_vae::engine::out_frames(&be.vae.cfg, cfg.video.future_frames);
+    let n_future = crate::models::wan_vae::engine::out_frames(&bundle.vae, cfg.video.future_frames);
     let mut names = vec!["camera.png".to_string()];
     names.extend(crate::frontend::frame_names(n_future));
     crate::outfile::check(&crate::outfile::Output {
@@ -143,6 +141,9 @@ pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
         force: replace,
         inputs: &[],
     })?;
+    let ctx = crate::cli::open(choice)?;
+    let adapter = ctx.describe();
+    let be = BundleEngine::new(ctx, bundle, true)?;
 
     let (h, w) = be.canvas();
     let image = camera_image(h, w)?;

@@ -256,6 +256,21 @@ pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Res
             "not with --bundle: the bundle's front end runs on the GPU",
         ));
     }
+    let bundle = crate::bundle::Bundle::open(dir)?;
+    if let Some(png_dir) = &args.future_png {
+        let n = crate::models::wan_vae::engine::out_frames(
+            &bundle.vae,
+            bundle.config().video.future_frames,
+        );
+        let names = frame_names(n);
+        crate::outfile::check(&crate::outfile::Output {
+            command: "infer",
+            flag: "--future-png",
+            target: crate::outfile::Target::Dir(png_dir, &names),
+            force: args.force,
+            inputs: &[],
+        })?;
+    }
     if args.front.image.is_empty() {
         return Err(Error::arg(
             "infer",
@@ -271,7 +286,6 @@ pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Res
             "required with --bundle: the instruction",
         )
     })?;
-    let bundle = crate::bundle::Bundle::open(dir)?;
     if args.check_weights {
         crate::model::finite::check(&bundle.policy)?;
     }
@@ -305,6 +319,9 @@ pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Res
     };
     let (outputs, timing) = engine.call(&obs, &call, options)?;
     outputs.write(&args.out, engine.config())?;
+    if let Some(png_dir) = &args.future_png {
+        write_future_pngs(&engine, &outputs, png_dir)?;
+    }
     let (h, w) = engine.canvas();
     eprintln!(
         "wrote {} (bundle: VAE {h} x {w} canvas + Qwen3-VL {} image(s) + policy, {} steps, \
@@ -313,6 +330,45 @@ pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Res
         images.len(),
         outputs.steps,
         timing.call.gpu_ms,
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// Decode sample 0's predicted future latent with the bundle's VAE decoder
+/// and write its frames into `dir` (the caller checked the names).
+fn write_future_pngs(
+    engine: &crate::pipeline::BundleEngine,
+    outputs: &crate::call::Outputs,
+    dir: &Path,
+) -> Result<()> {
+    use crate::models::wan_vae::engine::VaeDecoder;
+    let start = std::time::Instant::now();
+    let v = &engine.config().video;
+    let shape = [
+        v.latent_channels,
+        v.future_frames,
+        v.latent_height,
+        v.latent_width,
+    ];
+    let n: usize = shape.iter().product();
+    let latent = outputs.future_latent.get(..n).ok_or_else(|| {
+        Error::shape(
+            "infer --future-png",
+            "video.future_latent",
+            format!("{shape:?} per sample"),
+            &[outputs.future_latent.len()],
+        )
+    })?;
+    let dec = VaeDecoder::open(engine.ctx(), &engine.bundle.vae_dir)?;
+    let frames = dec.decode(engine.ctx(), latent, shape)?;
+    let written = write_frame_pngs(dir, &frames)?;
+    eprintln!(
+        "wrote {} predicted future frames {} x {} into {} (VAE decoder on the GPU, {:.2} s)",
+        written.len(),
+        frames.w,
+        frames.h,
+        dir.display(),
         start.elapsed().as_secs_f64()
     );
     Ok(())

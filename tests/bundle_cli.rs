@@ -470,3 +470,79 @@ fn bundle_flags_parse() {
     .to_string();
     assert!(e.contains("--bundle") && e.contains("--inputs"), "{e}");
 }
+
+/// `infer --bundle --future-png DIR` writes the frames `ewam vae decode`
+/// makes of the outputs file's `video.future_latent`, byte for byte, and
+/// refuses to replace them without `--force`.
+#[test]
+fn future_png_equals_vae_decode() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let c = case("bundle_future_png");
+    let (out, pngs, decoded) = (
+        c.dir.join("out.safetensors"),
+        c.dir.join("future"),
+        c.dir.join("decoded"),
+    );
+    let call = [
+        "infer",
+        "--bundle",
+        p(&c.bundle),
+        "--image",
+        p(&c.camera),
+        "--prompt",
+        PROMPT,
+        "--out",
+        p(&out),
+        "--future-png",
+        p(&pngs),
+    ];
+    let text = ok(&call);
+    assert!(text.contains("predicted future frames"), "{text}");
+    ok(&[
+        "vae",
+        "decode",
+        "--vae",
+        p(&c.bundle.join("vae")),
+        "--latent",
+        p(&out),
+        "--out",
+        p(&decoded),
+    ]);
+    // tiny: 2 future latent frames -> 1 + 4 frames of the 64 x 96 canvas
+    for i in 0..5 {
+        let name = format!("frame_{i:03}.png");
+        let (a, b) = (pngs.join(&name), decoded.join(&name));
+        let img = image::open(&a).unwrap_or_else(|e| panic!("{}: {e}", a.display()));
+        assert_eq!((img.width(), img.height()), (96, 64), "{name}");
+        assert_eq!(
+            std::fs::read(&a).unwrap(),
+            std::fs::read(&b).unwrap(),
+            "{name}: infer --future-png vs vae decode"
+        );
+    }
+    assert!(!pngs.join("frame_005.png").exists());
+    let out2 = c.dir.join("out2.safetensors");
+    let again = [
+        &call[..7],
+        &["--out", p(&out2)],
+        &call[9..],
+    ]
+    .concat();
+    fails(&again, &["--future-png", "frame_000.png", "--force"]);
+    fails(
+        &[
+            "infer",
+            "--weights",
+            p(&c.bundle.join("ewam.safetensors")),
+            "--inputs",
+            p(&c.state),
+            "--out",
+            p(&c.dir.join("x.safetensors")),
+            "--future-png",
+            p(&c.dir.join("x")),
+        ],
+        &["--future-png", "only with --bundle"],
+    );
+}

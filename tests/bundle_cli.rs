@@ -524,12 +524,7 @@ fn future_png_equals_vae_decode() {
     }
     assert!(!pngs.join("frame_005.png").exists());
     let out2 = c.dir.join("out2.safetensors");
-    let again = [
-        &call[..7],
-        &["--out", p(&out2)],
-        &call[9..],
-    ]
-    .concat();
+    let again = [&call[..7], &["--out", p(&out2)], &call[9..]].concat();
     fails(&again, &["--future-png", "frame_000.png", "--force"]);
     fails(
         &[
@@ -544,5 +539,50 @@ fn future_png_equals_vae_decode() {
             p(&c.dir.join("x")),
         ],
         &["--future-png", "only with --bundle"],
+    );
+}
+
+/// `ewam bench --bundle DIR` prints the policy's report and then the front
+/// end's parts, each with measured figures, and writes both into --json.
+#[test]
+fn bench_bundle_reports_the_front_end_parts() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let c = case("bench_bundle");
+    let json = c.dir.join("bench.json");
+    let text = ok(&[
+        "bench",
+        "--bundle",
+        p(&c.bundle),
+        "--reps",
+        "1",
+        "--json",
+        p(&json),
+    ]);
+    for needle in [
+        "chunk ms",
+        "bundle front end",
+        "camera canvas 64 x 96",
+        "VAE encode (one frame)",
+        "Qwen3-VL",
+        "whole call, one submission",
+        "one profiled call",
+        "predicted future decode (VAE decoder, once): 5 frames",
+    ] {
+        assert!(text.contains(needle), "no `{needle}` in:\n{text}");
+    }
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let f = &v["front_end"];
+    for part in ["vae_encode", "qwen3vl", "one_submission"] {
+        let ms = f[part]["median_ms"].as_f64().unwrap();
+        assert!(ms > 0.0 && ms.is_finite(), "{part}: {ms}");
+    }
+    assert!(f["vae_encode"]["flops"].as_f64().unwrap() > 0.0);
+    assert_eq!(f["profiled"]["step_ms"].as_array().unwrap().len(), 5);
+    assert!(v["policy"].is_object());
+    fails(
+        &["bench", "--bundle", p(&c.bundle), "--weights", p(&c.state)],
+        &["--bundle"],
     );
 }

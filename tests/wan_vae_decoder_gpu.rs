@@ -124,3 +124,31 @@ fn gpu_decoder_rejects_bad_latents_by_name() {
     assert!(e.contains("latent") && e.contains("values"), "{e}");
     assert!(VaeDecoder::open(ctx, &case_dir("missing")).is_err());
 }
+
+/// The f16 precision (weights held as f16, f16 operands on the matrix units
+/// where the adapter has them, f32 accumulation): `decoded_1` and
+/// `decoded_3` (the multi-frame path) of every fixture within the policy's
+/// f16 tolerance ([`ewam::call::F16_REL_L2`]) of diffusers' float32; needs
+/// cooperative matrices (CI runs it on Mesa 26's lavapipe).
+#[test]
+fn f16_precision_stays_within_its_tolerance() {
+    if common::gpu::coop_ctx().is_none() {
+        return;
+    }
+    let ctx = ewam::Context::new()
+        .and_then(|c| c.with_precision(ewam::kernels::Precision::F16))
+        .unwrap();
+    let tol = ewam::call::F16_REL_L2;
+    for case in CASES {
+        let dir = case_dir(case);
+        let dec = VaeDecoder::open(&ctx, &dir).unwrap_or_else(|e| panic!("{case}: {e}"));
+        let want = read_arrays(&dir.join("expected.safetensors")).unwrap();
+        for (input, what) in [("cond_latent", "decoded_1"), ("latent_3", "decoded_3")] {
+            let (z, s) = latent(&want, input);
+            let got = dec.decode(&ctx, &z, s).unwrap();
+            let e = rel_l2(&got.to_cthw(), want[what].as_f32().unwrap());
+            println!("{case}  f16 {what} rel L2 vs diffusers {e:.2e} (tolerance {tol:e})");
+            assert!(e < tol, "{case}: f16 {what} rel L2 {e:.3e} over {tol:e}");
+        }
+    }
+}

@@ -84,3 +84,32 @@ fn gpu_encoder_rejects_bad_sizes() {
     assert!(err.to_string().contains("image"), "{err}");
     assert!(VaeEncoder::open(ctx, &case_dir("missing")).is_err());
 }
+
+/// The f16 precision (weights held as f16, f16 operands on the matrix units
+/// where the adapter has them, f32 accumulation): `mu` and `cond_latent`
+/// of every fixture within the policy's f16 tolerance
+/// ([`ewam::call::F16_REL_L2`]) of diffusers' float32; needs cooperative
+/// matrices (CI runs it on Mesa 26's lavapipe).
+#[test]
+fn f16_precision_stays_within_its_tolerance() {
+    if common::gpu::coop_ctx().is_none() {
+        return;
+    }
+    let ctx = ewam::Context::new()
+        .and_then(|c| c.with_precision(ewam::kernels::Precision::F16))
+        .unwrap();
+    let tol = ewam::call::F16_REL_L2;
+    for case in CASES {
+        let dir = case_dir(case);
+        let enc = VaeEncoder::open(&ctx, &dir).unwrap_or_else(|e| panic!("{case}: {e}"));
+        let want = read_arrays(&dir.join("expected.safetensors")).unwrap();
+        let png = Rgb8::from_file(dir.join("image.png")).unwrap();
+        let image = reference::image_from_rgb8(&enc.cfg, &png).unwrap();
+        let got = enc.encode(&ctx, &image).unwrap();
+        for (what, f) in [("mu", &got.mu), ("cond_latent", &got.cond_latent)] {
+            let e = rel_l2(&f.data, want[what].as_f32().unwrap());
+            println!("{case}  f16 {what:12} rel L2 vs diffusers {e:.2e} (tolerance {tol:e})");
+            assert!(e < tol, "{case}: f16 {what} rel L2 {e:.3e} over {tol:e}");
+        }
+    }
+}

@@ -7,8 +7,9 @@
 //! of each part, min and median (host clock, submit to completion):
 //! - the VAE encoder alone (one causal frame -> the condition latent);
 //! - Qwen3-VL alone (the image and the demo's instruction -> hidden states);
-//! - the whole call as ONE submission (VAE + Qwen3-VL + the policy's 5 flow
-//!   steps), from host preparation to actions read back;
+//! - the whole call as ONE submission (VAE + Qwen3-VL + the policy's flow
+//!   steps, the first `--steps` value), from host preparation to actions
+//!   read back;
 //! - one profiled call's split (VAE, Qwen3-VL, policy once per call, per
 //!   step, phase head; GPU timestamps where the adapter has them);
 //! - once, the VAE decoder on the call's predicted future latent (what
@@ -167,7 +168,16 @@ pub fn run(be: &BundleEngine, steps: usize, reps: usize) -> Result<BundleBench> 
     ];
     let dec = VaeDecoder::open(ctx, &be.bundle.vae_dir)?;
     let t0 = Instant::now();
-    let frames = dec.decode(ctx, &out.future_latent[..shape.iter().product()], shape)?;
+    let n: usize = shape.iter().product();
+    let latent = out.future_latent.get(..n).ok_or_else(|| {
+        Error::shape(
+            "bench --bundle",
+            "video.future_latent",
+            format!("{shape:?}"),
+            &[out.future_latent.len()],
+        )
+    })?;
+    let frames = dec.decode(ctx, latent, shape)?;
     let future_decode = (frames.t(), t0.elapsed().as_secs_f64() * 1e3);
 
     Ok(BundleBench {

@@ -163,6 +163,31 @@ pub fn check_parts(
     Ok(())
 }
 
+/// The regular files directly in `dir` (none when it cannot be read): the
+/// inputs a command must never overwrite when it reads a checkpoint
+/// directory.
+pub fn dir_files(dir: &Path) -> Vec<PathBuf> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Vec::new();
+    };
+    let mut files: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.is_file())
+        .collect();
+    files.sort();
+    files
+}
+
+/// Every file a bundle command reads: `ewam.safetensors` and the files of
+/// `vl/` and `vae/` (protected from being overwritten by its outputs).
+pub fn input_files(dir: &Path) -> Vec<PathBuf> {
+    let mut files = vec![dir.join(POLICY_FILE)];
+    files.extend(dir_files(&dir.join(VL_DIR)));
+    files.extend(dir_files(&dir.join(VAE_DIR)));
+    files
+}
+
 /// The files `ewam init-weights --bundle-out` writes, relative to the
 /// bundle directory.
 pub fn files() -> Vec<String> {

@@ -117,53 +117,7 @@ pub enum Command {
         weights: PathBuf,
     },
     /// Chunk latency, per-step split, kernel families, FLOPs, memory.
-    Bench {
-        /// small or paper (random weights, cached like the demo's).
-        #[arg(long, default_value = "small", conflicts_with = "weights")]
-        preset: String,
-        /// Benchmark this weights file instead of a preset.
-        #[arg(long, value_name = "FILE")]
-        weights: Option<PathBuf>,
-        /// Flow steps, comma-separated.
-        #[arg(long, default_value = "5", value_delimiter = ',')]
-        steps: Vec<usize>,
-        /// Batch sizes, comma-separated.
-        #[arg(long, default_value = "1", value_delimiter = ',')]
-        batch: Vec<usize>,
-        /// Weight dtype of the preset (default: bf16 for paper, f32 otherwise).
-        #[arg(long)]
-        dtype: Option<String>,
-        /// Measured repetitions after the warm-up (min and median reported).
-        #[arg(long, default_value_t = 3)]
-        reps: usize,
-        /// VL tokens per sample of the synthetic observation.
-        #[arg(long, default_value_t = 192)]
-        vl_tokens: usize,
-        /// Also measure recomputing the cached rows every step.
-        #[arg(long)]
-        recompute: bool,
-        /// Write every figure as JSON.
-        #[arg(long, value_name = "FILE")]
-        json: Option<PathBuf>,
-        /// Replace an existing regular file at --json.
-        #[arg(long)]
-        force: bool,
-        /// Where preset weights are cached (as for the demo).
-        #[arg(long, value_name = "DIR")]
-        cache: Option<PathBuf>,
-        /// Scan the weights for NaN/Inf at load (as `ewam check-weights`).
-        #[arg(long)]
-        check_weights: bool,
-        /// Also measure the preset's Qwen3-VL front end (its random checkpoint,
-        /// cached), reported apart from the policy (as `ewam bench-vl`).
-        #[arg(long, conflicts_with = "weights")]
-        vl: bool,
-        /// Benchmark a bundle (SPEC section 11): its policy as above, then
-        /// the front end's parts apart (VAE encode, Qwen3-VL, the whole
-        /// one-submission call, a profiled split, the future decode).
-        #[arg(long, value_name = "DIR", conflicts_with_all = ["weights", "vl"])]
-        bundle: Option<PathBuf>,
-    },
+    Bench(BenchArgs),
     /// The Qwen3-VL front end alone: one call's time (min and median of
     /// --reps after a warm-up), FLOPs, launches and memory, for a preset's
     /// random checkpoint (cached like the demo's weights) or a checkpoint.
@@ -218,11 +172,12 @@ pub enum Command {
         /// $XDG_CACHE_HOME/ewam or ~/.cache/ewam).
         #[arg(long, value_name = "DIR")]
         cache: Option<PathBuf>,
-        /// Where the PNGs go (default: the cache's `demo/`, whose earlier
-        /// demo pictures are replaced).
+        /// Where the PNGs go (default: the cache's `demo/`); the demo's own
+        /// earlier pictures there are replaced.
         #[arg(long, value_name = "DIR")]
         out: Option<PathBuf>,
-        /// Replace existing PNGs of the same names in --out.
+        /// Replace existing files of the PNGs' names that an earlier demo did
+        /// not write (in --out, or in the cache's `demo/`).
         #[arg(long)]
         force: bool,
         /// Seed of the weights and of the noise.
@@ -415,6 +370,56 @@ pub struct VlArgs {
     pub cpu: bool,
 }
 
+/// Arguments of `ewam bench`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct BenchArgs {
+    /// small or paper (random weights, cached like the demo's).
+    #[arg(long, default_value = "small", conflicts_with = "weights")]
+    pub preset: String,
+    /// Benchmark this weights file instead of a preset.
+    #[arg(long, value_name = "FILE")]
+    pub weights: Option<PathBuf>,
+    /// Flow steps, comma-separated.
+    #[arg(long, default_value = "5", value_delimiter = ',')]
+    pub steps: Vec<usize>,
+    /// Batch sizes, comma-separated.
+    #[arg(long, default_value = "1", value_delimiter = ',')]
+    pub batch: Vec<usize>,
+    /// Weight dtype of the preset (default: bf16 for paper, f32 otherwise).
+    #[arg(long)]
+    pub dtype: Option<String>,
+    /// Measured repetitions after the warm-up (min and median reported).
+    #[arg(long, default_value_t = 3)]
+    pub reps: usize,
+    /// VL tokens per sample of the synthetic observation.
+    #[arg(long, default_value_t = 192)]
+    pub vl_tokens: usize,
+    /// Also measure recomputing the cached rows every step.
+    #[arg(long)]
+    pub recompute: bool,
+    /// Write every figure as JSON.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    /// Replace an existing regular file at --json.
+    #[arg(long)]
+    pub force: bool,
+    /// Where preset weights are cached (as for the demo).
+    #[arg(long, value_name = "DIR")]
+    pub cache: Option<PathBuf>,
+    /// Scan the weights for NaN/Inf at load (as `ewam check-weights`).
+    #[arg(long)]
+    pub check_weights: bool,
+    /// Also measure the preset's Qwen3-VL front end (its random checkpoint,
+    /// cached), reported apart from the policy (as `ewam bench-vl`).
+    #[arg(long, conflicts_with = "weights")]
+    pub vl: bool,
+    /// Benchmark a bundle (SPEC section 11): its policy as above, then
+    /// the front end's parts apart (VAE encode, Qwen3-VL, the whole
+    /// one-submission call, a profiled split, the future decode).
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["weights", "vl", "preset", "dtype", "cache"])]
+    pub bundle: Option<PathBuf>,
+}
+
 /// Arguments of `ewam bench-vl`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct BenchVlArgs {
@@ -525,7 +530,7 @@ pub struct ServeArgs {
     /// (`observation/image`, `prompt`, `observation/state`) need no
     /// precomputed `video/cond_latent`: the VAE encodes the camera image,
     /// resized to the bundle's canvas, on the device.
-    #[arg(long, value_name = "DIR", conflicts_with_all = ["weights", "vl"])]
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["weights", "vl", "preset", "dtype", "cache"])]
     pub bundle: Option<PathBuf>,
     /// Address to listen on.
     #[arg(long, default_value = "127.0.0.1")]
@@ -912,110 +917,118 @@ pub fn run(cli: Cli) -> Result<()> {
                 vl_tokens,
             )
         }
-        Command::Bench {
-            preset,
-            weights,
-            steps,
-            batch,
-            dtype,
-            reps,
-            vl_tokens,
-            recompute,
-            json,
-            force,
-            cache,
-            check_weights,
-            vl,
-            bundle,
-        } => {
-            if steps.contains(&0) || batch.contains(&0) {
-                return Err(Error::arg(
-                    "bench",
-                    "--steps/--batch",
-                    "every value must be >= 1",
-                ));
-            }
-            if let Some(j) = &json {
-                let inputs: Vec<(&str, &std::path::Path)> =
-                    weights.iter().map(|w| ("--weights", w.as_path())).collect();
-                check_out("bench", "--json", j, force, &inputs)?;
-            }
-            let be = match &bundle {
-                Some(d) => Some(crate::pipeline::BundleEngine::open(
-                    open(&choice)?,
-                    d,
-                    true,
-                )?),
-                None => None,
-            };
-            let path = match &bundle {
-                Some(d) => d.join(crate::bundle::POLICY_FILE),
-                None => preset_weights("bench", &preset, weights, dtype, cache.clone())?,
-            };
-            let file = WeightFile::open(&path)?;
-            if check_weights {
-                crate::model::finite::check(&file)?;
-            }
-            let text_len = if file.config().video.cross_attn {
-                crate::io::SYNTHETIC_TEXT_LEN
-            } else {
-                0
-            };
-            check_sizes(file.config(), "bench", &batch, vl_tokens, text_len, &steps)?;
-            let wdtype = file
-                .tensors()
-                .iter()
-                .map(|t| t.dtype)
-                .max_by_key(|d| d.size())
-                .unwrap_or(Dtype::F32);
-            let own;
-            let engine = match &be {
-                Some(be) => &be.engine,
-                None => {
-                    own = crate::models::ewam::Engine::new(open(&choice)?, &file, true)?;
-                    &own
-                }
-            };
-            let opts = crate::bench::BenchOptions {
-                steps,
-                batches: batch,
-                reps,
-                vl_tokens,
-                recompute,
-                progress: true,
-            };
-            let first_steps = opts.steps[0];
-            let mut report = crate::bench::run(engine, &opts)?;
-            report.weights_dtype = wdtype.name().to_string();
-            print!("{}", crate::bench::render(&report));
-            if vl {
-                let dir =
-                    crate::bench_vl::cached_checkpoint(&cache_dir(cache), &preset, 0, wdtype)?;
-                let b = crate::bench_vl::run(&engine.ctx, &dir, [320, 384], reps)?;
-                print!("\n{}", crate::bench_vl::render(&b));
-            }
-            let front = match &be {
-                Some(be) => {
-                    let b = crate::bench_bundle::run(be, first_steps, reps)?;
-                    print!("\n{}", crate::bench_bundle::render(&b));
-                    Some(b)
-                }
-                None => None,
-            };
-            if let Some(j) = json {
-                let text = match &front {
-                    None => serde_json::to_string_pretty(&report),
-                    Some(f) => serde_json::to_string_pretty(
-                        &serde_json::json!({ "policy": &report, "front_end": f }),
-                    ),
-                }
-                .map_err(|e| Error::Internal(e.to_string()))?;
-                crate::stfile::write_atomic(&j, text.as_bytes())?;
-                eprintln!("wrote {}", j.display());
-            }
-            Ok(())
-        }
+        Command::Bench(a) => bench(&choice, a),
     }
+}
+
+/// `ewam bench` (with `--bundle`, the front end's parts after the policy's report).
+fn bench(choice: &AdapterChoice, a: BenchArgs) -> Result<()> {
+    let BenchArgs {
+        preset,
+        weights,
+        steps,
+        batch,
+        dtype,
+        reps,
+        vl_tokens,
+        recompute,
+        json,
+        force,
+        cache,
+        check_weights,
+        vl,
+        bundle,
+    } = a;
+    if steps.contains(&0) || batch.contains(&0) {
+        return Err(Error::arg(
+            "bench",
+            "--steps/--batch",
+            "every value must be >= 1",
+        ));
+    }
+    if let Some(j) = &json {
+        let bundle_files = bundle
+            .as_deref()
+            .map(crate::bundle::input_files)
+            .unwrap_or_default();
+        let mut inputs: Vec<(&str, &std::path::Path)> =
+            weights.iter().map(|w| ("--weights", w.as_path())).collect();
+        inputs.extend(bundle_files.iter().map(|f| ("--bundle", f.as_path())));
+        check_out("bench", "--json", j, force, &inputs)?;
+    }
+    let be = match &bundle {
+        Some(d) => Some(crate::pipeline::BundleEngine::open(
+            open(&choice)?,
+            d,
+            true,
+        )?),
+        None => None,
+    };
+    let path = match &bundle {
+        Some(d) => d.join(crate::bundle::POLICY_FILE),
+        None => preset_weights("bench", &preset, weights, dtype, cache.clone())?,
+    };
+    let file = WeightFile::open(&path)?;
+    if check_weights {
+        crate::model::finite::check(&file)?;
+    }
+    let text_len = if file.config().video.cross_attn {
+        crate::io::SYNTHETIC_TEXT_LEN
+    } else {
+        0
+    };
+    check_sizes(file.config(), "bench", &batch, vl_tokens, text_len, &steps)?;
+    let wdtype = file
+        .tensors()
+        .iter()
+        .map(|t| t.dtype)
+        .max_by_key(|d| d.size())
+        .unwrap_or(Dtype::F32);
+    let own;
+    let engine = match &be {
+        Some(be) => &be.engine,
+        None => {
+            own = crate::models::ewam::Engine::new(open(&choice)?, &file, true)?;
+            &own
+        }
+    };
+    let opts = crate::bench::BenchOptions {
+        steps,
+        batches: batch,
+        reps,
+        vl_tokens,
+        recompute,
+        progress: true,
+    };
+    let first_steps = opts.steps[0];
+    let mut report = crate::bench::run(engine, &opts)?;
+    report.weights_dtype = wdtype.name().to_string();
+    print!("{}", crate::bench::render(&report));
+    if vl {
+        let dir = crate::bench_vl::cached_checkpoint(&cache_dir(cache), &preset, 0, wdtype)?;
+        let b = crate::bench_vl::run(&engine.ctx, &dir, [320, 384], reps)?;
+        print!("\n{}", crate::bench_vl::render(&b));
+    }
+    let front = match &be {
+        Some(be) => {
+            let b = crate::bench_bundle::run(be, first_steps, reps)?;
+            print!("\n{}", crate::bench_bundle::render(&b));
+            Some(b)
+        }
+        None => None,
+    };
+    if let Some(j) = json {
+        let text = match &front {
+            None => serde_json::to_string_pretty(&report),
+            Some(f) => serde_json::to_string_pretty(
+                &serde_json::json!({ "policy": &report, "front_end": f }),
+            ),
+        }
+        .map_err(|e| Error::Internal(e.to_string()))?;
+        crate::stfile::write_atomic(&j, text.as_bytes())?;
+        eprintln!("wrote {}", j.display());
+    }
+    Ok(())
 }
 
 /// Check that a writing command may write the file `out` (given by `flag`)

@@ -34,6 +34,9 @@ use crate::{Error, Result};
 /// The demo's instruction.
 pub const INSTRUCTION: &str = "pick up the red block and put it in the blue bowl";
 
+/// The file that marks a directory's pictures as the demo's own.
+pub const MARKER: &str = ".ewam-demo";
+
 /// What `ewam demo` is asked for.
 #[derive(Debug, Clone)]
 pub struct DemoArgs {
@@ -41,10 +44,10 @@ pub struct DemoArgs {
     /// The cache holding the random bundle (written on first use).
     pub cache: PathBuf,
     pub seed: u64,
-    /// Where the PNGs go; `None`: `<cache>/demo`, whose earlier demo
-    /// pictures are replaced.
+    /// Where the PNGs go; `None`: `<cache>/demo`. The demo's own earlier
+    /// pictures (a directory holding [`MARKER`]) are replaced.
     pub out: Option<PathBuf>,
-    /// Replace existing files of the same names in an explicit `out`.
+    /// Replace existing files of the PNGs' names the demo did not write.
     pub force: bool,
 }
 
@@ -79,8 +82,18 @@ pub fn cached_bundle(cache: &Path, preset: &str, seed: u64) -> Result<PathBuf> {
         "demo: writing a random `{preset}` bundle to {} (once)",
         dir.display()
     );
-    crate::bundle::write_random(preset, seed, Dtype::F32, &partial)?;
-    std::fs::rename(&partial, &dir).map_err(io(&dir))?;
+    let cleanup = |e: Error| {
+        let _ = std::fs::remove_dir_all(&partial);
+        e
+    };
+    crate::bundle::write_random(preset, seed, Dtype::F32, &partial).map_err(cleanup)?;
+    if let Err(e) = std::fs::rename(&partial, &dir) {
+        let _ = std::fs::remove_dir_all(&partial);
+        // Another demo may have finished the same bundle first.
+        if Bundle::open(&dir).is_err() {
+            return Err(io(&dir)(e));
+        }
+    }
     Ok(dir)
 }
 
@@ -127,10 +140,10 @@ pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
     let dir = cached_bundle(&a.cache, "small", a.seed)?;
     let bundle = Bundle::open(&dir)?;
     let cfg = bundle.config().clone();
-    let (out_dir, replace) = match &a.out {
-        Some(d) => (d.clone(), a.force),
-        None => (a.cache.join("demo"), true),
-    };
+    let out_dir = a.out.clone().unwrap_or_else(|| a.cache.join("demo"));
+    // The demo replaces its own earlier pictures (the directory holds its
+    // marker), anything else only with --force.
+    let replace = a.force || out_dir.join(MARKER).is_file();
     let n_future = crate::models::wan_vae::engine::out_frames(&bundle.vae, cfg.video.future_frames);
     let mut names = vec!["camera.png".to_string()];
     names.extend(crate::frontend::frame_names(n_future));
@@ -197,11 +210,23 @@ pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
         v.latent_width,
     ];
     let per = shape.iter().product::<usize>();
-    let frames = dec.decode(be.ctx(), &out.future_latent[..per], shape)?;
+    let latent = out.future_latent.get(..per).ok_or_else(|| {
+        Error::shape(
+            "demo",
+            "video.future_latent",
+            format!("{shape:?}"),
+            &[out.future_latent.len()],
+        )
+    })?;
+    let frames = dec.decode(be.ctx(), latent, shape)?;
     let decode_ms = t0.elapsed().as_secs_f64() * 1e3;
     let written = crate::frontend::write_frame_pngs(&out_dir, &frames)?;
     let camera = out_dir.join("camera.png");
     crate::frontend::write_rgb_png(&camera, &images[0])?;
+    crate::stfile::write_atomic(
+        &out_dir.join(MARKER),
+        b"pictures written by `ewam demo`, which replaces them on its next run\n",
+    )?;
     println!(
         "\npredicted future: {} latent frames -> {} frames {} x {} (VAE decoder, {:.1} ms incl. loading)",
         v.future_frames,

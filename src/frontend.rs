@@ -85,13 +85,29 @@ fn check_out(command: &str, out: &Path, force: bool, inputs: &[(&str, &Path)]) -
     })
 }
 
-fn image_inputs(f: &VlFiles) -> Vec<(&'static str, &Path)> {
-    f.image.iter().map(|p| ("--image", p.as_path())).collect()
+/// The files a front end reads (the images and the `--vl` checkpoint's
+/// files), which its outputs must never overwrite.
+fn front_inputs(f: &VlFiles) -> Vec<(&'static str, PathBuf)> {
+    let mut v: Vec<(&'static str, PathBuf)> =
+        f.image.iter().map(|p| ("--image", p.clone())).collect();
+    if let Some(dir) = &f.vl {
+        v.extend(
+            crate::bundle::dir_files(dir)
+                .into_iter()
+                .map(|p| ("--vl", p)),
+        );
+    }
+    v
+}
+
+fn borrowed<'a>(v: &'a [(&'static str, PathBuf)]) -> Vec<(&'static str, &'a Path)> {
+    v.iter().map(|(k, p)| (*k, p.as_path())).collect()
 }
 
 /// `ewam vl`.
 pub fn vl_command(choice: &AdapterChoice, args: &VlArgs) -> Result<()> {
-    check_out("vl", &args.out, args.force, &image_inputs(&args.front))?;
+    let front = front_inputs(&args.front);
+    check_out("vl", &args.out, args.force, &borrowed(&front))?;
     let (dir, images, prompt) = front_parts("vl", &args.front)?;
     let start = std::time::Instant::now();
     let (cfg, out) = if args.cpu {
@@ -179,7 +195,8 @@ pub fn infer_with_vl(
     let (weights, inputs_path) = args.call.files()?;
     let mut inputs_named: Vec<(&str, &Path)> =
         vec![("--weights", weights), ("--inputs", inputs_path)];
-    inputs_named.extend(image_inputs(&args.front));
+    let front = front_inputs(&args.front);
+    inputs_named.extend(borrowed(&front));
     check_out("infer", &args.out, args.force, &inputs_named)?;
     if args.cpu {
         return Err(Error::arg(
@@ -242,9 +259,13 @@ pub fn infer_with_vl(
 /// ([`crate::pipeline::BundleEngine`]).
 pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Result<()> {
     use crate::pipeline::{BundleEngine, BundleOptions, Observation};
-    let policy_path = dir.join(crate::bundle::POLICY_FILE);
-    let mut inputs_named: Vec<(&str, &Path)> = vec![("--bundle", policy_path.as_path())];
-    inputs_named.extend(image_inputs(&args.front));
+    let bundle_files = crate::bundle::input_files(dir);
+    let mut inputs_named: Vec<(&str, &Path)> = bundle_files
+        .iter()
+        .map(|f| ("--bundle", f.as_path()))
+        .collect();
+    let front = front_inputs(&args.front);
+    inputs_named.extend(borrowed(&front));
     if let Some(st) = &args.call.state {
         inputs_named.push(("--state", st.as_path()));
     }
@@ -268,7 +289,7 @@ pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Res
             flag: "--future-png",
             target: crate::outfile::Target::Dir(png_dir, &names),
             force: args.force,
-            inputs: &[],
+            inputs: &inputs_named,
         })?;
     }
     if args.front.image.is_empty() {
@@ -379,10 +400,12 @@ fn write_future_pngs(
 /// one causal first frame; writes `video.cond_latent [1, z, 1, H/16, W/16]`.
 pub fn vae_encode(choice: &AdapterChoice, a: &VaeEncodeArgs) -> Result<()> {
     use crate::models::wan_vae::{config::WanVaeConfig, engine::VaeEncoder, reference};
+    let vae_files = crate::bundle::dir_files(&a.vae);
     let mut inputs: Vec<(&str, &Path)> = vec![("--image", a.image.as_path())];
     if let Some(w) = &a.weights {
         inputs.push(("--weights", w.as_path()));
     }
+    inputs.extend(vae_files.iter().map(|f| ("--vae", f.as_path())));
     check_out("vae encode", &a.out, a.force, &inputs)?;
     let img = Rgb8::from_file(&a.image)?;
     let ctx = open(choice)?;
@@ -466,13 +489,28 @@ pub fn vae_decode(choice: &AdapterChoice, a: &VaeDecodeArgs) -> Result<()> {
         ));
     }
     let cfg = WanVaeConfig::load(&a.vae.join("config.json"))?;
+    // The latent's shape before any device work (a wrong file fails fast).
+    if z != cfg.z_dim || t == 0 || h == 0 || w == 0 {
+        return Err(Error::shape(
+            command,
+            key,
+            format!(
+                "[B, {} (the VAE's z_dim), T >= 1, h >= 1, w >= 1]",
+                cfg.z_dim
+            ),
+            &arr.shape,
+        ));
+    }
     let names = frame_names(engine::out_frames(&cfg, t));
+    let vae_files = crate::bundle::dir_files(&a.vae);
+    let mut inputs: Vec<(&str, &Path)> = vec![("--latent", a.latent.as_path())];
+    inputs.extend(vae_files.iter().map(|f| ("--vae", f.as_path())));
     crate::outfile::check(&crate::outfile::Output {
         command,
         flag: "--out",
         target: crate::outfile::Target::Dir(&a.out, &names),
         force: a.force,
-        inputs: &[("--latent", a.latent.as_path())],
+        inputs: &inputs,
     })?;
     if let Some(path) = &a.arrays {
         crate::outfile::check(&crate::outfile::Output {
@@ -480,7 +518,7 @@ pub fn vae_decode(choice: &AdapterChoice, a: &VaeDecodeArgs) -> Result<()> {
             flag: "--arrays",
             target: crate::outfile::Target::File(path),
             force: a.force,
-            inputs: &[("--latent", a.latent.as_path())],
+            inputs: &inputs,
         })?;
     }
     let ctx = open(choice)?;

@@ -585,4 +585,97 @@ fn bench_bundle_reports_the_front_end_parts() {
         &["bench", "--bundle", p(&c.bundle), "--weights", p(&c.state)],
         &["--bundle"],
     );
+    fails(
+        &["bench", "--bundle", p(&c.bundle), "--preset", "tiny"],
+        &["--preset"],
+    );
+    // The bundle's own files are inputs: never replaced, even with --force.
+    let policy = c.bundle.join("ewam.safetensors");
+    let before = std::fs::read(&policy).unwrap();
+    fails(
+        &[
+            "bench",
+            "--bundle",
+            p(&c.bundle),
+            "--json",
+            p(&policy),
+            "--force",
+        ],
+        &["--json", "ewam.safetensors"],
+    );
+    assert_eq!(std::fs::read(&policy).unwrap(), before);
+}
+
+/// Outputs that would land on a file the command reads are refused before
+/// anything runs, `--force` or not: the bundle's VAE weights as `--out`, the
+/// camera image among `--future-png`'s frames, a VAE file as `vae decode`'s
+/// `--arrays`.
+#[test]
+fn outputs_never_replace_inputs() {
+    let c = case("bundle_inputs_protected");
+    let vae_weights = c.bundle.join("vae/diffusion_pytorch_model.safetensors");
+    let before = std::fs::read(&vae_weights).unwrap();
+    let base = [
+        "infer",
+        "--bundle",
+        p(&c.bundle),
+        "--prompt",
+        PROMPT,
+        "--force",
+    ];
+    fails(
+        &[
+            &base[..],
+            &["--image", p(&c.camera), "--out", p(&vae_weights)],
+        ]
+        .concat(),
+        &["--out", "diffusion_pytorch_model.safetensors"],
+    );
+    assert_eq!(std::fs::read(&vae_weights).unwrap(), before);
+    let frames = c.dir.join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    let camera = frames.join("frame_000.png");
+    std::fs::copy(&c.camera, &camera).unwrap();
+    let out = c.dir.join("o.safetensors");
+    fails(
+        &[
+            &base[..],
+            &[
+                "--image",
+                p(&camera),
+                "--out",
+                p(&out),
+                "--future-png",
+                p(&frames),
+            ],
+        ]
+        .concat(),
+        &["--future-png", "frame_000.png"],
+    );
+    assert!(!out.exists());
+    // tiny: z 4, latent 4 x 6
+    let latent = c.dir.join("latent.safetensors");
+    let mut a = Arrays::new();
+    a.insert(
+        "video.cond_latent".into(),
+        Array::f32(&[1, 4, 1, 4, 6], vec![0.0; 96]),
+    );
+    write_arrays(&latent, &a, &Default::default()).unwrap();
+    fails(
+        &[
+            "vae",
+            "decode",
+            "--vae",
+            p(&c.bundle.join("vae")),
+            "--latent",
+            p(&latent),
+            "--out",
+            p(&c.dir.join("d")),
+            "--arrays",
+            p(&vae_weights),
+            "--force",
+        ],
+        &["--arrays", "diffusion_pytorch_model.safetensors"],
+    );
+    assert_eq!(std::fs::read(&vae_weights).unwrap(), before);
 }

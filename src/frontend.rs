@@ -1,6 +1,9 @@
 //! The commands that run the front end (SPEC section 11): `ewam vl` (images
-//! and an instruction to the VL hidden states) and `ewam infer --vl` (the
-//! same, then the policy call, in one submission).
+//! and an instruction to the VL hidden states), `ewam infer --vl` (the
+//! same, then the policy call, in one submission), `ewam infer --bundle`
+//! (the VAE encoder, Qwen3-VL and the policy in one submission, optionally
+//! the predicted future decoded to PNGs), `ewam vae encode` and `ewam vae
+//! decode`, and the PNG writers they share.
 
 use std::path::{Path, PathBuf};
 

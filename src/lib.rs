@@ -12,12 +12,17 @@
 //!   launches, liveness, resolution into dispatch lists);
 //! - [`models`]: the models on the graph layer: [`models::ewam`] (typed
 //!   weights, joint-attention layout, block, forward, plans, calls, [`Engine`])
-//!   and [`models::qwen3vl`] (the VL front end, SPEC section 11);
+//!   [`models::qwen3vl`] (the VL front end, SPEC section 11) and
+//!   [`models::wan_vae`] (the Wan2.2 VAE encoder and decoder);
 //! - [`frontend`]: the commands that run the front end (`ewam vl`,
-//!   `ewam infer --vl`, `ewam infer --bundle`, `ewam vae encode`);
+//!   `ewam infer --vl`, `ewam infer --bundle [--future-png]`, `ewam vae
+//!   encode`, `ewam vae decode`) and the PNG writers;
 //! - [`bundle`]: a bundle directory's parts and their agreement;
 //!   [`pipeline`]: [`pipeline::BundleEngine`], a bundle's VAE encoder,
 //!   Qwen3-VL and policy in one submission per call;
+//! - [`demo`]: `ewam demo`, pixels to actions on a random `small` bundle;
+//!   [`bench`], [`bench_vl`], [`bench_bundle`]: `ewam bench` (and `--vl`,
+//!   `--bundle`) and `ewam bench-vl`;
 //! - [`analysis`], [`probe`], [`plot`]: attention-routing analysis, `ewam probe`
 //!   and its pictures;
 //! - [`serve`]: `ewam serve`, the openpi-compatible WebSocket policy server;

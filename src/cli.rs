@@ -957,11 +957,7 @@ fn bench(choice: &AdapterChoice, a: BenchArgs) -> Result<()> {
         check_out("bench", "--json", j, force, &inputs)?;
     }
     let be = match &bundle {
-        Some(d) => Some(crate::pipeline::BundleEngine::open(
-            open(&choice)?,
-            d,
-            true,
-        )?),
+        Some(d) => Some(crate::pipeline::BundleEngine::open(open(choice)?, d, true)?),
         None => None,
     };
     let path = match &bundle {
@@ -988,7 +984,7 @@ fn bench(choice: &AdapterChoice, a: BenchArgs) -> Result<()> {
     let engine = match &be {
         Some(be) => &be.engine,
         None => {
-            own = crate::models::ewam::Engine::new(open(&choice)?, &file, true)?;
+            own = crate::models::ewam::Engine::new(open(choice)?, &file, true)?;
             &own
         }
     };

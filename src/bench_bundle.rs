@@ -22,7 +22,6 @@ use ewam_kernels::{Error, Result};
 use crate::call::CallOptions;
 use crate::io::Arrays;
 use crate::models::qwen3vl::image::resize_to;
-use crate::models::wan_vae::engine::VaeDecoder;
 use crate::models::wan_vae::reference::image_from_rgb8;
 use crate::pipeline::{BundleEngine, BundleOptions, BundleProfile, Observation};
 
@@ -144,40 +143,13 @@ pub fn run(be: &BundleEngine, steps: usize, reps: usize) -> Result<BundleBench> 
         last = Some(be.call(&obs, &call, BundleOptions::default())?.0);
         Ok(())
     })?;
-    let (_, t) = be.call(
-        &obs,
-        &call,
-        BundleOptions {
-            profile: true,
-            ..Default::default()
-        },
-    )?;
-    let profiled = t
-        .profile
-        .as_ref()
-        .map(ProfiledSplit::from)
-        .ok_or_else(|| Error::Internal("a profiled bundle call returned no profile".into()))?;
+    let (_, prof) = be.profile(&obs, &call)?;
+    let profiled = ProfiledSplit::from(&prof);
 
     let out = last.ok_or_else(|| Error::Internal("no measured bundle call".into()))?;
-    let v = &be.config().video;
-    let shape = [
-        v.latent_channels,
-        v.future_frames,
-        v.latent_height,
-        v.latent_width,
-    ];
-    let dec = VaeDecoder::open(ctx, &be.bundle.vae_dir)?;
+    be.decoder()?; // loaded before the clock starts
     let t0 = Instant::now();
-    let n: usize = shape.iter().product();
-    let latent = out.future_latent.get(..n).ok_or_else(|| {
-        Error::shape(
-            "bench --bundle",
-            "video.future_latent",
-            format!("{shape:?}"),
-            &[out.future_latent.len()],
-        )
-    })?;
-    let frames = dec.decode(ctx, latent, shape)?;
+    let frames = be.decode_future(&out)?;
     let future_decode = (frames.t(), t0.elapsed().as_secs_f64() * 1e3);
 
     Ok(BundleBench {

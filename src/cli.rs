@@ -1097,6 +1097,17 @@ fn check_dir_out(flag: &str, dir: &std::path::Path, names: &[&str], force: bool)
 }
 
 /// `init-weights --bundle-out DIR`.
+/// `init-weights --dtype`.
+fn init_dtype(dtype: &str) -> Result<Dtype> {
+    Dtype::parse_weight(dtype).map_err(|_| {
+        Error::arg(
+            "init-weights",
+            "--dtype",
+            format!("`{dtype}`: expected f32, f16 or bf16"),
+        )
+    })
+}
+
 fn init_bundle(
     preset: &str,
     seed: u64,
@@ -1104,13 +1115,7 @@ fn init_bundle(
     dir: &std::path::Path,
     force: bool,
 ) -> Result<()> {
-    let dtype = Dtype::parse_weight(dtype).map_err(|_| {
-        Error::arg(
-            "init-weights",
-            "--dtype",
-            format!("`{dtype}`: expected f32, f16 or bf16"),
-        )
-    })?;
+    let dtype = init_dtype(dtype)?;
     if !crate::model::config::PRESETS.contains(&preset) {
         return Err(Error::arg(
             "init-weights",
@@ -1155,13 +1160,7 @@ fn init_weights(
             ),
         )
     })?;
-    let dtype = Dtype::parse_weight(dtype).map_err(|_| {
-        Error::arg(
-            "init-weights",
-            "--dtype",
-            format!("`{dtype}`: expected f32, f16 or bf16"),
-        )
-    })?;
+    let dtype = init_dtype(dtype)?;
     if let Some(out) = out {
         check_out("init-weights", "--out", out, force, &[])?;
     }

@@ -27,7 +27,6 @@ use crate::bundle::Bundle;
 use crate::call::{CallOptions, Outputs};
 use crate::io::Arrays;
 use crate::models::qwen3vl::image::Rgb8;
-use crate::models::wan_vae::engine::VaeDecoder;
 use crate::pipeline::{BundleEngine, BundleOptions, BundleProfile, Observation};
 use crate::{Error, Result};
 
@@ -178,17 +177,7 @@ pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
     // Warm-up: builds the plans and compiles every pipeline once.
     be.call(&obs, &call, BundleOptions::default())?;
     let (out, timing) = be.call(&obs, &call, BundleOptions::default())?;
-    let (_, profiled) = be.call(
-        &obs,
-        &call,
-        BundleOptions {
-            profile: true,
-            ..Default::default()
-        },
-    )?;
-    let prof = profiled
-        .profile
-        .ok_or_else(|| Error::Internal("a profiled bundle call returned no profile".into()))?;
+    let (_, prof) = be.profile(&obs, &call)?;
 
     println!(
         "ewam demo: a random `small` bundle ({} policy blocks, Qwen3-VL {} layers x {}, Wan2.2 VAE z {}), seed {}",
@@ -201,24 +190,7 @@ pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
     print_latency(&prof, timing.total_ms(), a.steps);
 
     let t0 = Instant::now();
-    let dec = VaeDecoder::open(be.ctx(), &be.bundle.vae_dir)?;
-    let v = &cfg.video;
-    let shape = [
-        v.latent_channels,
-        v.future_frames,
-        v.latent_height,
-        v.latent_width,
-    ];
-    let per = shape.iter().product::<usize>();
-    let latent = out.future_latent.get(..per).ok_or_else(|| {
-        Error::shape(
-            "demo",
-            "video.future_latent",
-            format!("{shape:?}"),
-            &[out.future_latent.len()],
-        )
-    })?;
-    let frames = dec.decode(be.ctx(), latent, shape)?;
+    let frames = be.decode_future(&out)?;
     let decode_ms = t0.elapsed().as_secs_f64() * 1e3;
     let written = crate::frontend::write_frame_pngs(&out_dir, &frames)?;
     let camera = out_dir.join("camera.png");
@@ -229,7 +201,7 @@ pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
     )?;
     println!(
         "\npredicted future: {} latent frames -> {} frames {} x {} (VAE decoder, {:.1} ms incl. loading)",
-        v.future_frames,
+        cfg.video.future_frames,
         frames.t(),
         frames.w,
         frames.h,

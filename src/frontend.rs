@@ -366,26 +366,8 @@ fn write_future_pngs(
     outputs: &crate::call::Outputs,
     dir: &Path,
 ) -> Result<()> {
-    use crate::models::wan_vae::engine::VaeDecoder;
     let start = std::time::Instant::now();
-    let v = &engine.config().video;
-    let shape = [
-        v.latent_channels,
-        v.future_frames,
-        v.latent_height,
-        v.latent_width,
-    ];
-    let n: usize = shape.iter().product();
-    let latent = outputs.future_latent.get(..n).ok_or_else(|| {
-        Error::shape(
-            "infer --future-png",
-            "video.future_latent",
-            format!("{shape:?} per sample"),
-            &[outputs.future_latent.len()],
-        )
-    })?;
-    let dec = VaeDecoder::open(engine.ctx(), &engine.bundle.vae_dir)?;
-    let frames = dec.decode(engine.ctx(), latent, shape)?;
+    let frames = engine.decode_future(outputs)?;
     let written = write_frame_pngs(dir, &frames)?;
     eprintln!(
         "wrote {} predicted future frames {} x {} into {} (VAE decoder on the GPU, {:.2} s)",

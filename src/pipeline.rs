@@ -20,6 +20,7 @@
 //! A call is one sample (batch 1): the VL and VAE plans hold one sample's
 //! buffers.
 
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use ewam_kernels::{Dispatch, Error, Gpu, Result};
@@ -32,7 +33,8 @@ use crate::model::config::Config;
 use crate::models::ewam::{CallProfile, CallTiming, Engine, Front, Profile, TimingSource};
 use crate::models::qwen3vl::engine::VlEngine;
 use crate::models::qwen3vl::image::{resize_to, Rgb8};
-use crate::models::wan_vae::engine::VaeEncoder;
+use crate::models::wan_vae::decoder_ref::Clip;
+use crate::models::wan_vae::engine::{VaeDecoder, VaeEncoder};
 use crate::models::wan_vae::reference::image_from_rgb8;
 use crate::PlanOptions;
 
@@ -43,6 +45,9 @@ pub struct BundleEngine {
     pub engine: Engine,
     pub vl: VlEngine,
     pub vae: VaeEncoder,
+    /// The VAE decoder, loaded on first use ([`BundleEngine::decoder`]):
+    /// four times the encoder's weights, needed only for pictures.
+    decoder: Mutex<Option<Arc<VaeDecoder>>>,
 }
 
 impl std::fmt::Debug for BundleEngine {
@@ -154,6 +159,7 @@ impl BundleEngine {
             engine,
             vl,
             vae,
+            decoder: Mutex::new(None),
         })
     }
 
@@ -175,6 +181,61 @@ impl BundleEngine {
     /// The VAE canvas `(height, width)` the first image is resized to.
     pub fn canvas(&self) -> (usize, usize) {
         self.bundle.canvas()
+    }
+
+    /// One call in profile mode ([`BundleOptions::profile`]): the outputs
+    /// and the split by part.
+    pub fn profile(
+        &self,
+        obs: &Observation<'_>,
+        call: &CallOptions,
+    ) -> Result<(Outputs, BundleProfile)> {
+        let options = BundleOptions {
+            profile: true,
+            ..Default::default()
+        };
+        let (out, t) = self.call(obs, call, options)?;
+        let p = t
+            .profile
+            .ok_or_else(|| Error::Internal("a profiled bundle call returned no profile".into()))?;
+        Ok((out, p))
+    }
+
+    /// The bundle's VAE decoder on the shared device, loaded once.
+    pub fn decoder(&self) -> Result<Arc<VaeDecoder>> {
+        let mut slot = self
+            .decoder
+            .lock()
+            .map_err(|_| Error::Internal("VAE decoder slot lock poisoned".into()))?;
+        if let Some(d) = slot.as_ref() {
+            return Ok(d.clone());
+        }
+        let d = Arc::new(VaeDecoder::open(self.ctx(), &self.bundle.vae_dir)?);
+        *slot = Some(d.clone());
+        Ok(d)
+    }
+
+    /// Sample 0's predicted future latent of `outputs` decoded to frames
+    /// `[3, H, W]` in [-1, 1] (`1 + 4 (future_frames - 1)` of them for
+    /// Wan2.2).
+    pub fn decode_future(&self, outputs: &Outputs) -> Result<Clip> {
+        let v = &self.config().video;
+        let shape = [
+            v.latent_channels,
+            v.future_frames,
+            v.latent_height,
+            v.latent_width,
+        ];
+        let n: usize = shape.iter().product();
+        let latent = outputs.future_latent.get(..n).ok_or_else(|| {
+            Error::shape(
+                "bundle future decode",
+                "video.future_latent",
+                format!("{shape:?} per sample"),
+                &[outputs.future_latent.len()],
+            )
+        })?;
+        self.decoder()?.decode(self.ctx(), latent, shape)
     }
 
     /// One call (batch 1): see the module documentation.

@@ -634,6 +634,21 @@ pub struct Axpby {
     pub n: usize,
 }
 
+impl Axpby {
+    /// `y = x` (as `1 x + 0 x`) over all of `x`.
+    pub fn copy(label: &str, x: &Val, y: &Val) -> Axpby {
+        Axpby {
+            label: label.into(),
+            a: 1.0,
+            x1: x.clone(),
+            b: 0.0,
+            x2: x.clone(),
+            y: y.clone(),
+            n: x.numel(),
+        }
+    }
+}
+
 impl Kernel for Axpby {
     fn label(&self) -> &str {
         &self.label

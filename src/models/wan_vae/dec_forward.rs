@@ -85,17 +85,9 @@ fn temp(g: &mut Graph, name: &str, d: [usize; 4]) -> Val {
     g.temp(name, &d, Dtype::F32)
 }
 
-/// `y = x` (as `1 x + 0 x`).
+/// `y = x` ([`Axpby::copy`]).
 fn copy(g: &mut Graph, label: &str, x: &Val, y: &Val) {
-    g.op(Axpby {
-        label: label.into(),
-        a: 1.0,
-        x1: x.clone(),
-        b: 0.0,
-        x2: x.clone(),
-        y: y.clone(),
-        n: x.numel(),
-    });
+    g.op(Axpby::copy(label, x, y));
 }
 
 /// The causal caches (diffusers' `feat_cache`): one `[2, C, H, W]` buffer

@@ -92,17 +92,9 @@ fn conv(g: &mut Graph, label: &str, x: &Val, c: &Conv<Val>, geom: Geometry) -> R
     Ok(y)
 }
 
-/// `y = x` (as `1 x + 0 x`).
+/// `y = x` ([`Axpby::copy`]).
 fn copy(g: &mut Graph, label: &str, x: &Val, y: &Val) {
-    g.op(Axpby {
-        label: label.into(),
-        a: 1.0,
-        x1: x.clone(),
-        b: 0.0,
-        x2: x.clone(),
-        y: y.clone(),
-        n: x.numel(),
-    });
+    g.op(Axpby::copy(label, x, y));
 }
 
 /// `y = silu(norm(x))` into a new temporary.

@@ -62,9 +62,12 @@ fn x_at(f: u32, c: u32, h: u32, w: u32) -> f32 {
     return x[p.x_off + ((f * p.cin + c) * p.hin + h) * p.win + w];
 }
 
-// Store output element i, clamped when asked.
+// Store output element i, clamped when asked. A NaN stays NaN (as
+// torch.clamp and the CPU reference keep it), detected on the bits: WGSL
+// lets a compiler assume floats are never NaN, so `v != v` cannot be relied on.
 fn store(i: u32, v: f32) {
-    y[p.y_off + i] = select(v, clamp(v, p.lo, p.hi), p.clamp != 0u);
+    let nan = (bitcast<u32>(v) & 0x7fffffffu) > 0x7f800000u;
+    y[p.y_off + i] = select(v, clamp(v, p.lo, p.hi), p.clamp != 0u && !nan);
 }
 
 fn sub_of(ph: u32, pw: u32) -> u32 {

@@ -243,3 +243,42 @@ fn graph_op_resample() {
     assert!(rep.ok, "graph resample chain: {rep}");
     eprintln!("graph resample chain -> {d:?}: {rep}");
 }
+
+/// A clamped shuffle keeps NaN as NaN (torch.clamp, `f32::clamp`), so a
+/// non-finite decode is not hidden as in-range pixels; infinities clamp.
+#[test]
+fn clamp_keeps_nan_and_clamps_infinities() {
+    let Some(ctx) = common::ctx() else { return };
+    let op = Shuffle::unpatchify();
+    let dims = [1, 12, 1, 2];
+    let mut x: Vec<f32> = (0..24).map(|i| i as f32 * 0.25 - 3.0).collect();
+    x[0] = f32::NAN;
+    x[5] = f32::INFINITY;
+    x[7] = f32::NEG_INFINITY;
+    let out = op.out_dims(1, 12, 1, 2).unwrap();
+    let xb = ctx.upload_f32("x", &dims, &x).unwrap();
+    let yb = ctx.upload_f32("y", &out, &vec![0.0; 24]).unwrap();
+    let a = ShuffleArgs {
+        label: "test",
+        x: &xb,
+        y: &yb,
+        frames: 1,
+        channels: 12,
+        h: 1,
+        w: 2,
+        op,
+        clamp: Some((-1.0, 1.0)),
+    };
+    ctx.run("shuffle", &[shuffle_gpu(ctx, &a).unwrap()])
+        .unwrap();
+    let got = ctx.download(&yb).unwrap();
+    let want = shuffle_clamp_cpu(op, Some((-1.0, 1.0)), &x, dims).unwrap();
+    assert_eq!(want.iter().filter(|v| v.is_nan()).count(), 1);
+    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+        assert!(
+            g.to_bits() == w.to_bits() || (g.is_nan() && w.is_nan()),
+            "y[{i}]: GPU {g} vs CPU {w}"
+        );
+    }
+    assert!(got.iter().any(|v| *v == 1.0) && got.iter().any(|v| *v == -1.0));
+}

@@ -123,6 +123,11 @@ fn gpu_decoder_rejects_bad_latents_by_name() {
         .to_string();
     assert!(e.contains("latent") && e.contains("values"), "{e}");
     assert!(VaeDecoder::open(ctx, &case_dir("missing")).is_err());
+    // A NaN in the latent is an error naming the frames, not black pixels.
+    let mut bad = vec![0.25; z * 15];
+    bad[7] = f32::NAN;
+    let e = dec.decode(ctx, &bad, [z, 1, 3, 5]).unwrap_err().to_string();
+    assert!(e.contains("non-finite") && e.contains("frame 0"), "{e}");
 }
 
 /// The f16 precision (weights held as f16, f16 operands on the matrix units

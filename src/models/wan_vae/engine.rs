@@ -494,6 +494,22 @@ impl VaeDecoder {
             out.frames
                 .extend(data.chunks_exact(c * h * w).map(<[f32]>::to_vec));
         }
+        // A NaN survives the final clamp: never hand it out as pixels.
+        if let Some((f, i)) = out
+            .frames
+            .iter()
+            .enumerate()
+            .find_map(|(f, d)| d.iter().position(|v| !v.is_finite()).map(|i| (f, i)))
+        {
+            return Err(Error::NonFinite {
+                outputs: vec!["video.frames".into()],
+                samples: vec![0],
+                message: format!(
+                    "the VAE decoder's frame {f} holds a non-finite value at element {i} \
+                     (a non-finite latent or weight)"
+                ),
+            });
+        }
         Ok(out)
     }
 }

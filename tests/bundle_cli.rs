@@ -9,40 +9,9 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
+use common::cli::{fails, ok, p};
 use ewam::io::{read_arrays, write_arrays, Array, Arrays};
 use ewam::kernels::tolerance::rel_l2;
-
-fn ewam(args: &[&str]) -> (bool, String) {
-    let out = common::command(env!("CARGO_BIN_EXE_ewam"))
-        .args(args)
-        .output()
-        .expect("run ewam");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    (out.status.success(), text)
-}
-
-fn ok(args: &[&str]) -> String {
-    let (success, text) = ewam(args);
-    assert!(success, "ewam {args:?} failed:\n{text}");
-    text
-}
-
-/// `ewam args` must fail with every one of `needles` in its message.
-fn fails(args: &[&str], needles: &[&str]) {
-    let (success, text) = ewam(args);
-    assert!(!success, "ewam {args:?} succeeded:\n{text}");
-    for n in needles {
-        assert!(text.contains(n), "ewam {args:?}: no `{n}` in:\n{text}");
-    }
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().unwrap()
-}
 
 /// A smooth synthetic RGB picture, `h x w`, as PNG.
 fn write_png(path: &Path, w: u32, h: u32, shift: u32) {
@@ -215,8 +184,25 @@ fn bundle_call_equals_separate_commands() {
     separate_equals_bundle(&c, "two-images", &[&c.camera, &c.wrist], &extra);
 }
 
-fn strs(v: &[String]) -> Vec<&str> {
-    v.iter().map(String::as_str).collect()
+/// `infer --bundle BUNDLE --image IMAGE --prompt PROMPT --out OUT EXTRA`.
+fn bundle_call<'a>(
+    bundle: &'a Path,
+    image: &'a Path,
+    out: &'a Path,
+    extra: &[&'a str],
+) -> Vec<&'a str> {
+    let call = [
+        "infer",
+        "--bundle",
+        p(bundle),
+        "--image",
+        p(image),
+        "--prompt",
+        PROMPT,
+        "--out",
+        p(out),
+    ];
+    [&call[..], extra].concat()
 }
 
 /// Copy a bundle's files (not its tensors' meaning: they are read as is).
@@ -248,24 +234,6 @@ fn edit_json(path: &Path, key: &[&str], value: serde_json::Value) {
 fn bundle_mistakes_are_named() {
     let c = case("bundle_mistakes");
     let out = c.dir.join("o.safetensors");
-    let run = |bundle: &Path, extra: &[&str]| -> Vec<String> {
-        let mut a: Vec<String> = [
-            "infer",
-            "--bundle",
-            p(bundle),
-            "--image",
-            p(&c.camera),
-            "--prompt",
-            PROMPT,
-            "--out",
-            p(&out),
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-        a.extend(extra.iter().map(|s| s.to_string()));
-        a
-    };
     // The Qwen3-VL width disagrees with the policy's vl.dim: both named.
     let bad_vl = c.dir.join("bad-vl");
     copy_dir(&c.bundle, &bad_vl);
@@ -274,7 +242,7 @@ fn bundle_mistakes_are_named() {
     // (The vision merger's width follows, or the config alone is invalid.)
     edit_json(&cfg, &["vision_config", "out_hidden_size"], 48.into());
     fails(
-        &strs(&run(&bad_vl, &[])),
+        &bundle_call(&bad_vl, &c.camera, &out, &[]),
         &[
             "vl/config.json",
             "hidden_size = 48",
@@ -291,24 +259,27 @@ fn bundle_mistakes_are_named() {
         edit_json(&vae_cfg, &[k], vec![1.0; 8].into());
     }
     fails(
-        &strs(&run(&bad_vae, &[])),
+        &bundle_call(&bad_vae, &c.camera, &out, &[]),
         &["vae/config.json z_dim = 8", "video.latent_channels = 4"],
     );
     // A missing part.
     let no_vae = c.dir.join("no-vae");
     copy_dir(&c.bundle, &no_vae);
     std::fs::remove_dir_all(no_vae.join("vae")).unwrap();
-    fails(&strs(&run(&no_vae, &[])), &["--bundle", "vae/config.json"]);
+    fails(
+        &bundle_call(&no_vae, &c.camera, &out, &[]),
+        &["--bundle", "vae/config.json"],
+    );
     // --bundle with --weights.
     let w = c.bundle.join("ewam.safetensors");
     fails(
-        &strs(&run(&c.bundle, &["--weights", p(&w)])),
+        &bundle_call(&c.bundle, &c.camera, &out, &["--weights", p(&w)]),
         &["--bundle", "--weights"],
     );
     // --bundle with --vl.
     let vl = c.bundle.join("vl");
     fails(
-        &strs(&run(&c.bundle, &["--vl", p(&vl)])),
+        &bundle_call(&c.bundle, &c.camera, &out, &["--vl", p(&vl)]),
         &["--bundle", "--vl"],
     );
     // The condition latent in the --state file: it comes from the VAE.
@@ -320,7 +291,7 @@ fn bundle_mistakes_are_named() {
     let with_cond = c.dir.join("state-with-cond.safetensors");
     write_arrays(&with_cond, &a, &Default::default()).unwrap();
     fails(
-        &strs(&run(&c.bundle, &["--state", p(&with_cond)])),
+        &bundle_call(&c.bundle, &c.camera, &out, &["--state", p(&with_cond)]),
         &["state-with-cond.safetensors", "video.cond_latent", "VAE"],
     );
     // A state of the wrong width names the file and the tensor.
@@ -329,7 +300,7 @@ fn bundle_mistakes_are_named() {
     let narrow = c.dir.join("state-narrow.safetensors");
     write_arrays(&narrow, &a, &Default::default()).unwrap();
     fails(
-        &strs(&run(&c.bundle, &["--state", p(&narrow)])),
+        &bundle_call(&c.bundle, &c.camera, &out, &["--state", p(&narrow)]),
         &["state-narrow.safetensors", "action.state"],
     );
     // --state without --bundle.
@@ -375,7 +346,10 @@ fn bundle_mistakes_are_named() {
     assert!(!out.exists(), "no output after a failed command");
     // An existing --out is not replaced without --force.
     std::fs::write(&out, b"keep").unwrap();
-    fails(&strs(&run(&c.bundle, &[])), &["--out", "--force"]);
+    fails(
+        &bundle_call(&c.bundle, &c.camera, &out, &[]),
+        &["--out", "--force"],
+    );
     assert_eq!(std::fs::read(&out).unwrap(), b"keep");
 }
 
@@ -485,19 +459,7 @@ fn future_png_equals_vae_decode() {
         c.dir.join("future"),
         c.dir.join("decoded"),
     );
-    let call = [
-        "infer",
-        "--bundle",
-        p(&c.bundle),
-        "--image",
-        p(&c.camera),
-        "--prompt",
-        PROMPT,
-        "--out",
-        p(&out),
-        "--future-png",
-        p(&pngs),
-    ];
+    let call = bundle_call(&c.bundle, &c.camera, &out, &["--future-png", p(&pngs)]);
     let text = ok(&call);
     assert!(text.contains("predicted future frames"), "{text}");
     ok(&[

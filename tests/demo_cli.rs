@@ -9,18 +9,9 @@ mod common;
 
 use std::path::PathBuf;
 
+/// `ewam demo ARGS`: whether it succeeded, and its stdout and stderr.
 fn demo(args: &[&str]) -> (bool, String) {
-    let out = common::command(env!("CARGO_BIN_EXE_ewam"))
-        .arg("demo")
-        .args(args)
-        .output()
-        .expect("run ewam demo");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    (out.status.success(), text)
+    common::cli::ewam(&[&["demo"][..], args].concat())
 }
 
 /// The PNG paths the demo printed (lines ending in `.png`).

@@ -8,31 +8,9 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
+use common::cli::{ewam, ok, p};
 use ewam::io::{read_arrays, write_arrays, Arrays};
 use ewam::kernels::tolerance::rel_l2;
-
-fn ewam(args: &[&str]) -> (bool, String) {
-    let out = common::command(env!("CARGO_BIN_EXE_ewam"))
-        .args(args)
-        .output()
-        .expect("run ewam");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    (out.status.success(), text)
-}
-
-fn ok(args: &[&str]) -> String {
-    let (success, text) = ewam(args);
-    assert!(success, "ewam {args:?} failed:\n{text}");
-    text
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().unwrap()
-}
 
 /// A smooth synthetic RGB picture, `h x w`, as PNG.
 fn write_png(path: &Path, w: u32, h: u32) {

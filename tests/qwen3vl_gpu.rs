@@ -24,12 +24,9 @@ fn gpu_hidden_states_match_transformers() {
 /// 9e-4 per layer); needs cooperative matrices.
 #[test]
 fn f16_precision_on_the_matrix_units_stays_within_its_tolerance() {
-    if common::gpu::coop_ctx().is_none() {
+    let Some(f16) = common::gpu::f16_ctx() else {
         return;
-    }
-    let f16 = ewam::Context::new()
-        .and_then(|c| c.with_precision(ewam::kernels::Precision::F16))
-        .unwrap();
+    };
     check_fixtures(&f16, ewam::call::F16_REL_L2);
 }
 

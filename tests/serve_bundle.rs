@@ -24,15 +24,14 @@ use std::sync::OnceLock;
 use ewam::kernels::rng::SplitMix64;
 use ewam::model::{Config, WeightFile};
 use rmpv::Value;
-use tokio_tungstenite::tungstenite::Message;
 
+use common::cli::run_ok;
 use common::files;
 use common::serve::{
-    bits, encode, f32_nd, hex_f32s, meta, np_int64, openpi_client_check, openpi_python, runtime,
-    u8_nd, Client, Obs, Rejected, Reply, ServerProcess,
+    bad_image_cases, bits, encode, encode_with, expect_named_errors, f32_nd, fields_json, meta,
+    np_int64, openpi_client_check, openpi_python, pixel_fields, runtime, script_reply, Client,
+    Fields, Image, Obs, Reply, ServerProcess,
 };
-
-type Fields = Vec<(String, Value)>;
 
 const PROMPT: &str = "pick up the red block";
 const OTHER_PROMPT: &str = "put the cup on the plate, then wave";
@@ -48,17 +47,12 @@ fn bundle() -> &'static PathBuf {
     static B: OnceLock<PathBuf> = OnceLock::new();
     B.get_or_init(|| {
         let dir = files::scratch("serve-bundle").join("bundle");
-        let out = Command::new(exe())
-            .args(["init-weights", "--preset", "tiny", "--seed", "1"])
-            .arg("--bundle-out")
-            .arg(&dir)
-            .arg("--force")
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
+        run_ok(
+            Command::new(exe())
+                .args(["init-weights", "--preset", "tiny", "--seed", "1"])
+                .arg("--bundle-out")
+                .arg(&dir)
+                .arg("--force"),
         );
         dir
     })
@@ -90,38 +84,8 @@ fn vl_server(extra: &[&str]) -> ServerProcess {
     ServerProcess::start(exe(), &policy(), &all)
 }
 
-/// An image `[H, W, 3]`: rows top to bottom, RGB interleaved.
-#[derive(Debug, Clone)]
-struct Image {
-    height: usize,
-    width: usize,
-    data: Vec<u8>,
-}
-
-impl Image {
-    fn random(height: usize, width: usize, seed: u64) -> Image {
-        let mut rng = SplitMix64::new(seed ^ 0x0bad_cafe);
-        let data = (0..height * width * 3)
-            .map(|_| (rng.next_u64() >> 56) as u8)
-            .collect();
-        Image {
-            height,
-            width,
-            data,
-        }
-    }
-
-    fn value(&self) -> Value {
-        u8_nd(&[self.height, self.width, 3], self.data.clone())
-    }
-
-    fn save_png(&self, path: &Path) {
-        let img =
-            image::RgbImage::from_raw(self.width as u32, self.height as u32, self.data.clone())
-                .unwrap();
-        img.save(path).unwrap();
-    }
-}
+/// This binary's salt of the images' seeds ([`Image::list`]).
+const IMAGE_SALT: u64 = 0x0bad_cafe;
 
 /// A robot's observation: camera image (+ wrist image), instruction, state.
 #[derive(Debug, Clone)]
@@ -136,11 +100,7 @@ impl RobotObs {
     fn random(cfg: &Config, sizes: &[(usize, usize)], prompt: &str, seed: u64) -> RobotObs {
         let mut rng = SplitMix64::new(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15));
         RobotObs {
-            images: sizes
-                .iter()
-                .enumerate()
-                .map(|(i, &(h, w))| Image::random(h, w, seed * 10 + i as u64))
-                .collect(),
+            images: Image::list(sizes, seed, IMAGE_SALT),
             prompt: prompt.into(),
             state: rng.normals(cfg.action.state_dim),
             seed,
@@ -149,14 +109,7 @@ impl RobotObs {
 
     /// What a robot sends to a bundle's server: no precomputed array.
     fn fields(&self, cfg: &Config) -> Fields {
-        let mut out: Fields = vec![];
-        for (key, img) in ["observation/image", "observation/wrist_image"]
-            .iter()
-            .zip(&self.images)
-        {
-            out.push((key.to_string(), img.value()));
-        }
-        out.push(("prompt".into(), Value::from(self.prompt.as_str())));
+        let mut out = pixel_fields(&self.images, &self.prompt);
         out.push((
             "observation/state".into(),
             f32_nd(&[cfg.action.state_dim], &self.state),
@@ -194,22 +147,17 @@ impl RobotObs {
         let png = dir.join(format!("{name}.png"));
         self.images[0].save_png(&png);
         let out = dir.join(format!("{name}-cond.safetensors"));
-        let st = Command::new(exe())
-            .args(["vae", "encode", "--vae"])
-            .arg(bundle().join("vae"))
-            .arg("--weights")
-            .arg(policy())
-            .arg("--image")
-            .arg(&png)
-            .arg("--out")
-            .arg(&out)
-            .arg("--force")
-            .output()
-            .unwrap();
-        assert!(
-            st.status.success(),
-            "{}",
-            String::from_utf8_lossy(&st.stderr)
+        run_ok(
+            Command::new(exe())
+                .args(["vae", "encode", "--vae"])
+                .arg(bundle().join("vae"))
+                .arg("--weights")
+                .arg(policy())
+                .arg("--image")
+                .arg(&png)
+                .arg("--out")
+                .arg(&out)
+                .arg("--force"),
         );
         let a = ewam::io::read_arrays(&out).unwrap();
         let c = a["video.cond_latent"].as_f32().unwrap().to_vec();
@@ -364,24 +312,14 @@ fn openpi_clients_send_images_prompts_and_state_concurrently() {
     let all: Vec<&RobotObs> = lists.iter().flatten().collect();
     let want = reference(&cfg, &all, &dir);
     let mut server = bundle_server(&["--max-batch", "2", "--batch-window-ms", "300"]);
-    let to_json = |f: Fields| -> serde_json::Value {
-        let m = f.into_iter().map(|(k, v)| {
-            let spec = match &v {
-                Value::String(t) => serde_json::json!({"str": t.as_str().unwrap()}),
-                other => common::serve::json_spec(other),
-            };
-            (k, spec)
-        });
-        serde_json::Value::Object(m.collect())
-    };
     let mut bad = lists[0][0].fields(&cfg);
     bad[0].1 = f32_nd(&[8, 8, 3], &[0.5; 192]);
     let cases = serde_json::json!({
-        "good": [to_json(lists[0][0].fields(&cfg))],
-        "bad": [{"obs": to_json(bad), "expect": "`observation/image`: dtype <f4 (float32)"}],
+        "good": [fields_json(lists[0][0].fields(&cfg))],
+        "bad": [{"obs": fields_json(bad), "expect": "`observation/image`: dtype <f4 (float32)"}],
         "concurrent": lists
             .iter()
-            .map(|l| l.iter().map(|o| to_json(o.fields(&cfg))).collect::<Vec<_>>())
+            .map(|l| l.iter().map(|o| fields_json(o.fields(&cfg))).collect::<Vec<_>>())
             .collect::<Vec<_>>(),
     });
     let res = openpi_client_check(&python, &server, &cases, &dir);
@@ -404,15 +342,7 @@ fn openpi_clients_send_images_prompts_and_state_concurrently() {
             r["shape"],
             serde_json::json!([cfg.action.chunk, cfg.action.action_dim])
         );
-        Reply {
-            actions: hex_f32s(r["actions_hex"].as_str().unwrap()),
-            shape: vec![],
-            phase: r["phase"].as_f64().unwrap() as f32,
-            infer_ms: 0.0,
-            gpu_ms: 0.0,
-            queue_ms: 0.0,
-            batch_size: r["server_timing"]["batch_size"].as_f64().unwrap() as usize,
-        }
+        script_reply(r)
     };
     assert_close("openpi good", &reply(&res["good"][0]), &want[0].0);
     let b = &res["bad"][0];
@@ -447,54 +377,14 @@ fn bad_images_on_a_bundle_get_named_errors() {
     let cfg = cfg();
     let mut server = bundle_server(&["--max-batch", "1"]);
     let good = RobotObs::random(&cfg, &[(64, 64)], PROMPT, 3);
-    let set = |key: &str, v: Value| {
-        let mut f = good.fields(&cfg);
-        match f.iter_mut().find(|(k, _)| k == key) {
-            Some(e) => e.1 = v,
-            None => f.push((key.into(), v)),
-        }
-        encode(&f)
-    };
-    let huge = 4097 * 4096;
+    let set = |key: &str, v: Value| encode_with(good.fields(&cfg), key, v);
     let no_cond = {
         let mut f = Obs::random(&cfg, 9, 1, 0).fields(&cfg);
         f.retain(|(k, _)| k != "video/cond_latent");
         encode(&f)
     };
-    let cases = [
-        (
-            "float32 image",
-            set("observation/image", f32_nd(&[8, 8, 3], &[0.5; 192])),
-            "`observation/image`: dtype <f4 (float32), expected a uint8 array",
-        ),
-        (
-            "four channels",
-            set("observation/image", u8_nd(&[8, 8, 4], vec![0; 256])),
-            "`observation/image`: shape [8, 8, 4] has 4 channels, expected 3",
-        ),
-        (
-            "rank 2",
-            set("observation/image", u8_nd(&[8, 8], vec![0; 64])),
-            "`observation/image`: shape is [8, 8], expected [H, W, 3]",
-        ),
-        (
-            "empty",
-            set("observation/image", u8_nd(&[0, 0, 3], vec![])),
-            "`observation/image`: shape [0, 0, 3] is empty",
-        ),
-        (
-            "too large",
-            set(
-                "observation/image",
-                u8_nd(&[4097, 4096, 3], vec![0; huge * 3]),
-            ),
-            "`observation/image`: size 4096 x 4097 pixels is over the limit MAX_IMAGE_PIXELS",
-        ),
-        (
-            "bad wrist image",
-            set("observation/wrist_image", u8_nd(&[8, 8, 1], vec![0; 64])),
-            "`observation/wrist_image`: shape [8, 8, 1] has 1 channels",
-        ),
+    let mut cases = bad_image_cases(set);
+    cases.extend([
         (
             "wrong state size",
             set("observation/state", f32_nd(&[1], &[0.0])),
@@ -505,23 +395,10 @@ fn bad_images_on_a_bundle_get_named_errors() {
             no_cond,
             "`video/cond_latent`: missing",
         ),
-    ];
+    ]);
     let rt = runtime();
     rt.block_on(async {
-        for (name, msg, want) in cases {
-            let mut c = Client::connect(server.addr).await;
-            match c.send(Message::Binary(msg.into())).await {
-                Ok(r) => panic!("{name}: got a reply {r:?}"),
-                Err(Rejected { text, close_code }) => {
-                    eprintln!("{name}: {text}");
-                    assert!(
-                        text.contains(want),
-                        "{name}: `{text}` does not contain `{want}`"
-                    );
-                    assert_eq!(close_code, Some(1011), "{name}: close code ({text})");
-                }
-            }
-        }
+        expect_named_errors(server.addr, cases).await;
         let mut c = Client::connect(server.addr).await;
         let r = c
             .infer(good.msg(&cfg))

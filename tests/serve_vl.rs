@@ -20,16 +20,15 @@ use ewam::io::{Array, Arrays};
 use ewam::kernels::rng::SplitMix64;
 use ewam::model::{Config, WeightFile};
 use rmpv::Value;
-use tokio_tungstenite::tungstenite::Message;
 
+use common::cli::run_ok;
 use common::files;
 use common::serve::{
-    action_phase, bits, concurrently, encode, f32_nd, hex_f32s, infer_command, meta, np_int64,
-    openpi_client_check, openpi_python, run_infer, runtime, u8_nd, Client, Obs, Rejected, Reply,
-    ServerProcess,
+    action_phase, bad_image_cases, bits, concurrently, encode, encode_with, expect_named_errors,
+    f32_nd, fields_json, infer_command, meta, np_int64, openpi_client_check, openpi_python,
+    pixel_fields, run_infer, runtime, script_reply, u8_nd, Client, Fields, Image, Obs, Rejected,
+    Reply, ServerProcess,
 };
-
-type Fields = Vec<(String, Value)>;
 
 const PROMPT: &str = "pick up the red block";
 const OTHER_PROMPT: &str = "put the cup on the plate, then wave";
@@ -44,17 +43,12 @@ fn bundle() -> &'static (PathBuf, PathBuf) {
     B.get_or_init(|| {
         let dir = files::scratch("serve-vl-bundle");
         let (w, vl) = (dir.join("w.safetensors"), dir.join("vl"));
-        let out = Command::new(exe())
-            .args(["init-weights", "--preset", "tiny", "--seed", "1", "--out"])
-            .arg(&w)
-            .arg("--vl-out")
-            .arg(&vl)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
+        run_ok(
+            Command::new(exe())
+                .args(["init-weights", "--preset", "tiny", "--seed", "1", "--out"])
+                .arg(&w)
+                .arg("--vl-out")
+                .arg(&vl),
         );
         (w, vl)
     })
@@ -72,38 +66,8 @@ fn vl_server(args: &[&str]) -> ServerProcess {
     ServerProcess::start(exe(), w, &all)
 }
 
-/// An image `[H, W, 3]`: rows top to bottom, RGB interleaved.
-#[derive(Debug, Clone)]
-struct Image {
-    height: usize,
-    width: usize,
-    data: Vec<u8>,
-}
-
-impl Image {
-    fn random(height: usize, width: usize, seed: u64) -> Image {
-        let mut rng = SplitMix64::new(seed ^ 0x1234_5678);
-        let data = (0..height * width * 3)
-            .map(|_| (rng.next_u64() >> 56) as u8)
-            .collect();
-        Image {
-            height,
-            width,
-            data,
-        }
-    }
-
-    fn value(&self) -> Value {
-        u8_nd(&[self.height, self.width, 3], self.data.clone())
-    }
-
-    fn save_png(&self, path: &Path) {
-        let img =
-            image::RgbImage::from_raw(self.width as u32, self.height as u32, self.data.clone())
-                .unwrap();
-        img.save(path).unwrap();
-    }
-}
+/// This binary's salt of the images' seeds ([`Image::list`]).
+const IMAGE_SALT: u64 = 0x1234_5678;
 
 /// A pixel observation: image(s), an instruction, the policy's own inputs.
 #[derive(Debug, Clone)]
@@ -121,11 +85,7 @@ impl PixelObs {
     fn random(cfg: &Config, sizes: &[(usize, usize)], prompt: &str, seed: u64) -> PixelObs {
         let mut rng = SplitMix64::new(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15));
         PixelObs {
-            images: sizes
-                .iter()
-                .enumerate()
-                .map(|(i, &(h, w))| Image::random(h, w, seed * 10 + i as u64))
-                .collect(),
+            images: Image::list(sizes, seed, IMAGE_SALT),
             prompt: prompt.into(),
             cond: rng.normals(cfg.cond_latent_len()),
             state: rng.normals(cfg.action.state_dim),
@@ -141,14 +101,7 @@ impl PixelObs {
     fn fields(&self, cfg: &Config) -> Fields {
         let v = &cfg.video;
         let (c, h, w) = (v.latent_channels, v.latent_height, v.latent_width);
-        let mut out: Fields = vec![];
-        for (key, img) in ["observation/image", "observation/wrist_image"]
-            .iter()
-            .zip(&self.images)
-        {
-            out.push((key.to_string(), img.value()));
-        }
-        out.push(("prompt".into(), Value::from(self.prompt.as_str())));
+        let mut out = pixel_fields(&self.images, &self.prompt);
         out.push((
             "video/cond_latent".into(),
             f32_nd(&[c, v.cond_frames, h, w], &self.cond),
@@ -413,64 +366,24 @@ fn concurrent_pixel_clients_batch_and_get_their_own_answers() {
 /// Bad variants of `good` (on a server with `--vl-tokens 64`): `(case,
 /// message, what the error frame must contain)`.
 fn bad_cases(cfg: &Config, good: &PixelObs) -> Vec<(&'static str, Vec<u8>, &'static str)> {
-    let set = |key: &str, v: Value| {
-        let mut f = good.fields(cfg);
-        match f.iter_mut().find(|(k, _)| k == key) {
-            Some(e) => e.1 = v,
-            None => f.push((key.into(), v)),
-        }
-        encode(&f)
-    };
+    let set = |key: &str, v: Value| encode_with(good.fields(cfg), key, v);
     let drop_key = |key: &str| {
         let mut f = good.fields(cfg);
         f.retain(|(k, _)| k != key);
         encode(&f)
     };
-    let huge = 4097 * 4096;
     let pre = Obs::random(cfg, 9, 1, 0).fields(cfg);
     let with_hidden = {
         let mut f = good.fields(cfg);
         f.push(pre.iter().find(|(k, _)| k == "vl/hidden").unwrap().clone());
         encode(&f)
     };
-    vec![
-        (
-            "float32 image",
-            set("observation/image", f32_nd(&[8, 8, 3], &[0.5; 192])),
-            "`observation/image`: dtype <f4 (float32), expected a uint8 array",
-        ),
-        (
-            "four channels",
-            set("observation/image", u8_nd(&[8, 8, 4], vec![0; 256])),
-            "`observation/image`: shape [8, 8, 4] has 4 channels, expected 3",
-        ),
-        (
-            "rank 2",
-            set("observation/image", u8_nd(&[8, 8], vec![0; 64])),
-            "`observation/image`: shape is [8, 8], expected [H, W, 3]",
-        ),
-        (
-            "empty",
-            set("observation/image", u8_nd(&[0, 0, 3], vec![])),
-            "`observation/image`: shape [0, 0, 3] is empty",
-        ),
+    let mut cases = bad_image_cases(set);
+    cases.extend([
         (
             "data shorter than the shape",
             set("observation/image", u8_nd(&[8, 8, 3], vec![0; 100])),
             "`observation/image`: `data` holds 100 bytes, but shape [8, 8, 3]",
-        ),
-        (
-            "huge",
-            set(
-                "observation/image",
-                u8_nd(&[4097, 4096, 3], vec![0; huge * 3]),
-            ),
-            "`observation/image`: size 4096 x 4097 pixels is over the limit MAX_IMAGE_PIXELS",
-        ),
-        (
-            "bad wrist image",
-            set("observation/wrist_image", u8_nd(&[8, 8, 1], vec![0; 64])),
-            "`observation/wrist_image`: shape [8, 8, 1] has 1 channels",
         ),
         ("missing prompt", drop_key("prompt"), "`prompt`: missing"),
         (
@@ -485,7 +398,10 @@ fn bad_cases(cfg: &Config, good: &PixelObs) -> Vec<(&'static str, Vec<u8>, &'sta
         ),
         (
             "more VL tokens than --vl-tokens",
-            set("observation/image", Image::random(256, 256, 5).value()),
+            set(
+                "observation/image",
+                Image::random(256, 256, 5 ^ IMAGE_SALT).value(),
+            ),
             "`prompt`: with the image(s), 87 VL tokens (23 text + 64 image tokens), more than the 64",
         ),
         (
@@ -516,7 +432,8 @@ fn bad_cases(cfg: &Config, good: &PixelObs) -> Vec<(&'static str, Vec<u8>, &'sta
             },
             "`observation/image`: missing (observation/wrist_image is given",
         ),
-    ]
+    ]);
+    cases
 }
 
 /// Bad images and prompts: an error frame naming the field and the problem,
@@ -532,20 +449,7 @@ fn bad_pixel_observations_get_named_errors() {
     let cases = bad_cases(&cfg, &good);
     let rt = runtime();
     rt.block_on(async {
-        for (name, msg, want) in cases {
-            let mut c = Client::connect(server.addr).await;
-            match c.send(Message::Binary(msg.into())).await {
-                Ok(r) => panic!("{name}: got a reply {r:?}"),
-                Err(Rejected { text, close_code }) => {
-                    eprintln!("{name}: {text}");
-                    assert!(
-                        text.contains(want),
-                        "{name}: `{text}` does not contain `{want}`"
-                    );
-                    assert_eq!(close_code, Some(1011), "{name}: close code ({text})");
-                }
-            }
-        }
+        expect_named_errors(server.addr, cases).await;
         let mut c = Client::connect(server.addr).await;
         c.infer(good.msg(&cfg))
             .await
@@ -601,38 +505,16 @@ fn openpi_client_sends_images_and_a_prompt() {
         PixelObs::random(&cfg, &[(64, 64)], PROMPT, 31),
         PixelObs::random(&cfg, &[(32, 64), (64, 32)], OTHER_PROMPT, 32),
     ];
-    let to_json = |f: Fields| -> serde_json::Value {
-        let m = f.into_iter().map(|(k, v)| {
-            let spec = match &v {
-                Value::String(t) => serde_json::json!({"str": t.as_str().unwrap()}),
-                other => common::serve::json_spec(other),
-            };
-            (k, spec)
-        });
-        serde_json::Value::Object(m.collect())
-    };
     let mut bad = good[0].fields(&cfg);
     bad[0].1 = f32_nd(&[8, 8, 3], &[0.5; 192]);
     let cases = serde_json::json!({
-        "good": good.iter().map(|o| to_json(o.fields(&cfg))).collect::<Vec<_>>(),
-        "bad": [{"obs": to_json(bad), "expect": "`observation/image`: dtype <f4 (float32)"}],
+        "good": good.iter().map(|o| fields_json(o.fields(&cfg))).collect::<Vec<_>>(),
+        "bad": [{"obs": fields_json(bad), "expect": "`observation/image`: dtype <f4 (float32)"}],
     });
     let dir = files::scratch("serve-vl-openpi");
     let res = openpi_client_check(&python, &server, &cases, &dir);
     let fe = &res["metadata"]["front_end"];
     assert_eq!(fe["prompt"], serde_json::json!(true), "{fe}");
-    let reply = |r: &serde_json::Value| -> Reply {
-        let actions = hex_f32s(r["actions_hex"].as_str().unwrap());
-        Reply {
-            actions,
-            shape: vec![],
-            phase: r["phase"].as_f64().unwrap() as f32,
-            infer_ms: 0.0,
-            gpu_ms: 0.0,
-            queue_ms: 0.0,
-            batch_size: 1,
-        }
-    };
     for (i, (r, o)) in res["good"]
         .as_array()
         .unwrap()
@@ -641,7 +523,11 @@ fn openpi_client_sends_images_and_a_prompt() {
         .enumerate()
     {
         let want = o.infer(&cfg, steps, &dir, &format!("py{i}"));
-        assert_close(&format!("openpi client, observation {i}"), &reply(r), &want);
+        assert_close(
+            &format!("openpi client, observation {i}"),
+            &script_reply(r),
+            &want,
+        );
     }
     let b = &res["bad"][0];
     assert_eq!(b["close_code"], 1011, "{b}");

@@ -10,26 +10,10 @@ mod common;
 
 use std::path::Path;
 
+use common::cli::{ewam, p};
 use common::wan_vae::{case_dir, CASES, TOL};
 use ewam::io::read_arrays;
 use ewam::kernels::tolerance::rel_l2;
-
-fn ewam(args: &[&str]) -> (bool, String) {
-    let out = common::command(env!("CARGO_BIN_EXE_ewam"))
-        .args(args)
-        .output()
-        .expect("run ewam");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    (out.status.success(), text)
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().unwrap()
-}
 
 #[test]
 fn vae_encode_matches_diffusers() {

@@ -16,7 +16,7 @@ use ewam::models::wan_vae::decoder_ref::{decode_normalised, Clip};
 use ewam::models::wan_vae::engine::VaeDecoder;
 use ewam::models::wan_vae::weights::{load_host_decoder, VaeDir};
 
-use common::wan_vae::{case_dir, CASES, TOL};
+use common::wan_vae::{assert_f16, case_dir, CASES, TOL};
 
 /// `[1, C, T, H, W]` f32 array: its data and `[C, T, H, W]`.
 fn latent(a: &Arrays, name: &str) -> (Vec<f32>, [usize; 4]) {
@@ -137,13 +137,9 @@ fn gpu_decoder_rejects_bad_latents_by_name() {
 /// cooperative matrices (CI runs it on Mesa 26's lavapipe).
 #[test]
 fn f16_precision_stays_within_its_tolerance() {
-    if common::gpu::coop_ctx().is_none() {
+    let Some(ctx) = common::gpu::f16_ctx() else {
         return;
-    }
-    let ctx = ewam::Context::new()
-        .and_then(|c| c.with_precision(ewam::kernels::Precision::F16))
-        .unwrap();
-    let tol = ewam::call::F16_REL_L2;
+    };
     for case in CASES {
         let dir = case_dir(case);
         let dec = VaeDecoder::open(&ctx, &dir).unwrap_or_else(|e| panic!("{case}: {e}"));
@@ -151,9 +147,7 @@ fn f16_precision_stays_within_its_tolerance() {
         for (input, what) in [("cond_latent", "decoded_1"), ("latent_3", "decoded_3")] {
             let (z, s) = latent(&want, input);
             let got = dec.decode(&ctx, &z, s).unwrap();
-            let e = rel_l2(&got.to_cthw(), want[what].as_f32().unwrap());
-            println!("{case}  f16 {what} rel L2 vs diffusers {e:.2e} (tolerance {tol:e})");
-            assert!(e < tol, "{case}: f16 {what} rel L2 {e:.3e} over {tol:e}");
+            assert_f16(case, what, &got.to_cthw(), &want);
         }
     }
 }

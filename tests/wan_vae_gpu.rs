@@ -14,7 +14,7 @@ use ewam::models::wan_vae::engine::VaeEncoder;
 use ewam::models::wan_vae::reference::{self, Feature};
 use ewam::models::wan_vae::weights::{load_host_encoder, VaeDir};
 
-use common::wan_vae::{case_dir, CASES, TOL};
+use common::wan_vae::{assert_f16, case_dir, CASES, TOL};
 
 /// Compare a feature against a `[1, C, 1, h, w]` expected tensor; print and
 /// return the error.
@@ -92,13 +92,9 @@ fn gpu_encoder_rejects_bad_sizes() {
 /// matrices (CI runs it on Mesa 26's lavapipe).
 #[test]
 fn f16_precision_stays_within_its_tolerance() {
-    if common::gpu::coop_ctx().is_none() {
+    let Some(ctx) = common::gpu::f16_ctx() else {
         return;
-    }
-    let ctx = ewam::Context::new()
-        .and_then(|c| c.with_precision(ewam::kernels::Precision::F16))
-        .unwrap();
-    let tol = ewam::call::F16_REL_L2;
+    };
     for case in CASES {
         let dir = case_dir(case);
         let enc = VaeEncoder::open(&ctx, &dir).unwrap_or_else(|e| panic!("{case}: {e}"));
@@ -107,9 +103,7 @@ fn f16_precision_stays_within_its_tolerance() {
         let image = reference::image_from_rgb8(&enc.cfg, &png).unwrap();
         let got = enc.encode(&ctx, &image).unwrap();
         for (what, f) in [("mu", &got.mu), ("cond_latent", &got.cond_latent)] {
-            let e = rel_l2(&f.data, want[what].as_f32().unwrap());
-            println!("{case}  f16 {what:12} rel L2 vs diffusers {e:.2e} (tolerance {tol:e})");
-            assert!(e < tol, "{case}: f16 {what} rel L2 {e:.3e} over {tol:e}");
+            assert_f16(case, what, &f.data, &want);
         }
     }
 }

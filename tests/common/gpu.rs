@@ -36,3 +36,15 @@ pub fn coop_ctx() -> Option<&'static Context> {
     }
     Some(ctx)
 }
+
+/// A context of its own at the f16 precision (weights held as f16, f16
+/// operands on the matrix units, f32 accumulation) when the adapter has
+/// matrix units, else `None` after [`coop_ctx`]'s skip. The precision tests
+/// start with this call.
+pub fn f16_ctx() -> Option<Context> {
+    coop_ctx()?;
+    let f16 = Context::new()
+        .and_then(|c| c.with_precision(ewam::kernels::Precision::F16))
+        .unwrap();
+    Some(f16)
+}

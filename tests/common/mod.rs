@@ -2,7 +2,9 @@
 //! `benches/serve_load.rs`, through a `#[path]` attribute), by job:
 //!
 //! - [`gpu`]: the shared GPU context, [`ctx`], that every GPU test starts
-//!   with;
+//!   with, and the f16 context of the precision tests;
+//! - [`cli`]: the `ewam` binary run as a command, expected to succeed or to
+//!   fail with a message;
 //! - [`attention`]: the attention kernel tests' scenarios and comparison;
 //! - [`gemm`]: the GEMM kernel tests' cases and comparison;
 //! - [`data`]: seeded data and error assertions of the kernel tests;
@@ -10,8 +12,9 @@
 //! - [`qwen3vl`]: the Qwen3-VL fixtures, their tensors, rel-L2 with the
 //!   worst element;
 //! - [`wan_vae`]: the Wan2.2 VAE fixtures' names, directories and tolerance;
-//! - [`serve`]: the `ewam serve` process, an openpi-protocol client, and
-//!   observations with their expected replies.
+//! - [`serve`]: the `ewam serve` process, an openpi-protocol client,
+//!   observations with their expected replies, and pixel observations'
+//!   images and named errors.
 //!
 //! Skips: without an adapter (or another prerequisite), a test prints one
 //! line naming itself and the reason and returns, except when `CI=true` (or
@@ -25,6 +28,7 @@
 use std::io::Write;
 
 pub mod attention;
+pub mod cli;
 pub mod data;
 pub mod files;
 pub mod gemm;

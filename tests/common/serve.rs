@@ -603,12 +603,7 @@ pub fn infer_command(
 /// Run an [`infer_command`] (asserting success, its stderr the message)
 /// and read its outputs.
 pub fn run_infer((mut cmd, out): (Command, PathBuf)) -> Arrays {
-    let st = cmd.output().unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    super::cli::run_ok(&mut cmd);
     ewam::io::read_arrays(&out).unwrap()
 }
 
@@ -702,4 +697,171 @@ pub fn concurrently(addr: SocketAddr, msgs: Vec<Vec<Vec<u8>>>) -> Vec<Vec<Reply>
         }
         all
     })
+}
+
+/// An observation's fields: `(key, value)` in the order they are sent.
+pub type Fields = Vec<(String, Value)>;
+
+/// A camera image `[H, W, 3]` of a pixel observation: rows top to bottom,
+/// RGB interleaved.
+#[derive(Debug, Clone)]
+pub struct Image {
+    pub height: usize,
+    pub width: usize,
+    pub data: Vec<u8>,
+}
+
+impl Image {
+    /// Seeded pixels (SplitMix64 of `seed` as given).
+    pub fn random(height: usize, width: usize, seed: u64) -> Image {
+        let mut rng = SplitMix64::new(seed);
+        let data = (0..height * width * 3)
+            .map(|_| (rng.next_u64() >> 56) as u8)
+            .collect();
+        Image {
+            height,
+            width,
+            data,
+        }
+    }
+
+    /// One image per `(height, width)` of `sizes`, image `i` seeded with
+    /// `(seed * 10 + i) ^ salt` (each test binary its own salt).
+    pub fn list(sizes: &[(usize, usize)], seed: u64, salt: u64) -> Vec<Image> {
+        sizes
+            .iter()
+            .enumerate()
+            .map(|(i, &(h, w))| Image::random(h, w, (seed * 10 + i as u64) ^ salt))
+            .collect()
+    }
+
+    /// The msgpack-numpy `uint8` array.
+    pub fn value(&self) -> Value {
+        u8_nd(&[self.height, self.width, 3], self.data.clone())
+    }
+
+    /// Written losslessly (as PNG), for the command-line reference.
+    pub fn save_png(&self, path: &Path) {
+        let img =
+            image::RgbImage::from_raw(self.width as u32, self.height as u32, self.data.clone())
+                .unwrap();
+        img.save(path).unwrap();
+    }
+}
+
+/// The pixel fields of an observation: `observation/image` (then
+/// `observation/wrist_image`) of `images`, and `prompt`.
+pub fn pixel_fields(images: &[Image], prompt: &str) -> Fields {
+    let mut out: Fields = vec![];
+    for (key, img) in ["observation/image", "observation/wrist_image"]
+        .iter()
+        .zip(images)
+    {
+        out.push((key.to_string(), img.value()));
+    }
+    out.push(("prompt".into(), Value::from(prompt)));
+    out
+}
+
+/// `fields` with `key` set to `value` (replaced where present, else added),
+/// encoded.
+pub fn encode_with(mut fields: Fields, key: &str, value: Value) -> Vec<u8> {
+    match fields.iter_mut().find(|(k, _)| k == key) {
+        Some(e) => e.1 = value,
+        None => fields.push((key.into(), value)),
+    }
+    encode(&fields)
+}
+
+/// The bad images both pixel servers name alike: `(case, message, what the
+/// error frame must contain)`, each message from `set(key, value)` (a good
+/// observation with `key` set to `value`).
+pub fn bad_image_cases(
+    set: impl Fn(&str, Value) -> Vec<u8>,
+) -> Vec<(&'static str, Vec<u8>, &'static str)> {
+    let huge = 4097 * 4096;
+    vec![
+        (
+            "float32 image",
+            set("observation/image", f32_nd(&[8, 8, 3], &[0.5; 192])),
+            "`observation/image`: dtype <f4 (float32), expected a uint8 array",
+        ),
+        (
+            "four channels",
+            set("observation/image", u8_nd(&[8, 8, 4], vec![0; 256])),
+            "`observation/image`: shape [8, 8, 4] has 4 channels, expected 3",
+        ),
+        (
+            "rank 2",
+            set("observation/image", u8_nd(&[8, 8], vec![0; 64])),
+            "`observation/image`: shape is [8, 8], expected [H, W, 3]",
+        ),
+        (
+            "empty",
+            set("observation/image", u8_nd(&[0, 0, 3], vec![])),
+            "`observation/image`: shape [0, 0, 3] is empty",
+        ),
+        (
+            "too large",
+            set(
+                "observation/image",
+                u8_nd(&[4097, 4096, 3], vec![0; huge * 3]),
+            ),
+            "`observation/image`: size 4096 x 4097 pixels is over the limit MAX_IMAGE_PIXELS",
+        ),
+        (
+            "bad wrist image",
+            set("observation/wrist_image", u8_nd(&[8, 8, 1], vec![0; 64])),
+            "`observation/wrist_image`: shape [8, 8, 1] has 1 channels",
+        ),
+    ]
+}
+
+/// Each `(case, message, want)` on a connection of its own: an error frame
+/// containing `want`, then close 1011.
+pub async fn expect_named_errors(
+    addr: SocketAddr,
+    cases: impl IntoIterator<Item = (&'static str, Vec<u8>, &'static str)>,
+) {
+    for (name, msg, want) in cases {
+        let mut c = Client::connect(addr).await;
+        match c.send(Message::Binary(msg.into())).await {
+            Ok(r) => panic!("{name}: got a reply {r:?}"),
+            Err(Rejected { text, close_code }) => {
+                eprintln!("{name}: {text}");
+                assert!(
+                    text.contains(want),
+                    "{name}: `{text}` does not contain `{want}`"
+                );
+                assert_eq!(close_code, Some(1011), "{name}: close code ({text})");
+            }
+        }
+    }
+}
+
+/// Observation fields as `tools/openpi_client_check.py`'s JSON: a string
+/// (the prompt) as `{"str"}`, everything else as [`json_spec`].
+pub fn fields_json(fields: Fields) -> serde_json::Value {
+    let m = fields.into_iter().map(|(k, v)| {
+        let spec = match &v {
+            Value::String(t) => serde_json::json!({"str": t.as_str().unwrap()}),
+            other => json_spec(other),
+        };
+        (k, spec)
+    });
+    serde_json::Value::Object(m.collect())
+}
+
+/// One reply as `tools/openpi_client_check.py` reports it: the actions, the
+/// phase and the batch size (no shape, zero times).
+pub fn script_reply(r: &serde_json::Value) -> Reply {
+    Reply {
+        actions: hex_f32s(r["actions_hex"].as_str().unwrap()),
+        shape: vec![],
+        phase: r["phase"].as_f64().unwrap() as f32,
+        infer_ms: 0.0,
+        gpu_ms: 0.0,
+        queue_ms: 0.0,
+        batch_size: r["server_timing"]["batch_size"].as_f64().unwrap() as usize,
+    }
 }

@@ -16,7 +16,7 @@ use ewam::models::wan_vae::decoder_ref::{decode_normalised, Clip};
 use ewam::models::wan_vae::engine::VaeDecoder;
 use ewam::models::wan_vae::weights::{load_host_decoder, VaeDir};
 
-use common::wan_vae::{assert_f16, case_dir, CASES, TOL};
+use common::wan_vae::{assert_f16, case_dir, check_f32, CASES, TOL};
 
 /// `[1, C, T, H, W]` f32 array: its data and `[C, T, H, W]`.
 fn latent(a: &Arrays, name: &str) -> (Vec<f32>, [usize; 4]) {
@@ -29,24 +29,8 @@ fn latent(a: &Arrays, name: &str) -> (Vec<f32>, [usize; 4]) {
 /// Compare a clip against a `[1, C, T, H, W]` expected tensor; print and
 /// return the error.
 fn check(case: &str, what: &str, got: &Clip, want: &Arrays) -> f64 {
-    let x = want
-        .get(what)
-        .unwrap_or_else(|| panic!("expected.safetensors has no `{what}`"));
-    assert_eq!(
-        x.shape,
-        [1, got.c, got.t(), got.h, got.w],
-        "{case}: shape of {what}"
-    );
-    let e = rel_l2(&got.to_cthw(), x.as_f32().expect("F32"));
-    println!(
-        "{case}  gpu {what:16} [{:3}, {}, {:3}, {:3}]  rel L2 vs diffusers {e:.2e}",
-        got.c,
-        got.t(),
-        got.h,
-        got.w
-    );
-    assert!(e < TOL, "{case}: {what} rel L2 {e:.3e} over {TOL:e}");
-    e
+    let shape = [1, got.c, got.t(), got.h, got.w];
+    check_f32(case, what, &got.to_cthw(), &shape, want)
 }
 
 #[test]

@@ -14,26 +14,12 @@ use ewam::models::wan_vae::engine::VaeEncoder;
 use ewam::models::wan_vae::reference::{self, Feature};
 use ewam::models::wan_vae::weights::{load_host_encoder, VaeDir};
 
-use common::wan_vae::{assert_f16, case_dir, CASES, TOL};
+use common::wan_vae::{assert_f16, case_dir, check_f32, CASES, TOL};
 
 /// Compare a feature against a `[1, C, 1, h, w]` expected tensor; print and
 /// return the error.
 fn check(case: &str, what: &str, got: &Feature, want: &Arrays) -> f64 {
-    let x = want
-        .get(what)
-        .unwrap_or_else(|| panic!("expected.safetensors has no `{what}`"));
-    assert_eq!(
-        x.shape,
-        [1, got.c, 1, got.h, got.w],
-        "{case}: shape of {what}"
-    );
-    let e = rel_l2(&got.data, x.as_f32().expect("F32"));
-    println!(
-        "{case}  gpu {what:12} [{:3}, {:3}, {:3}]  rel L2 vs diffusers {e:.2e}",
-        got.c, got.h, got.w
-    );
-    assert!(e < TOL, "{case}: {what} rel L2 {e:.3e} over {TOL:e}");
-    e
+    check_f32(case, what, &got.data, &[1, got.c, 1, got.h, got.w], want)
 }
 
 #[test]

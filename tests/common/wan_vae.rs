@@ -25,3 +25,22 @@ pub fn assert_f16(case: &str, what: &str, got: &[f32], want: &ewam::io::Arrays) 
     println!("{case}  f16 {what:12} rel L2 vs diffusers {e:.2e} (tolerance {tol:e})");
     assert!(e < tol, "{case}: f16 {what} rel L2 {e:.3e} over {tol:e}");
 }
+
+/// A GPU result of fixture `case` against diffusers' `want[what]`: the
+/// shape `shape` exactly and rel-L2 within [`TOL`]; printed; the error.
+pub fn check_f32(
+    case: &str,
+    what: &str,
+    got: &[f32],
+    shape: &[usize],
+    want: &ewam::io::Arrays,
+) -> f64 {
+    let x = want
+        .get(what)
+        .unwrap_or_else(|| panic!("expected.safetensors has no `{what}`"));
+    assert_eq!(x.shape, shape, "{case}: shape of {what}");
+    let e = ewam::kernels::tolerance::rel_l2(got, x.as_f32().expect("F32"));
+    println!("{case}  gpu {what:16} {shape:?}  rel L2 vs diffusers {e:.2e}");
+    assert!(e < TOL, "{case}: {what} rel L2 {e:.3e} over {TOL:e}");
+    e
+}

@@ -257,7 +257,7 @@ fn clamp_keeps_nan_and_clamps_infinities() {
     x[7] = f32::NEG_INFINITY;
     let out = op.out_dims(1, 12, 1, 2).unwrap();
     let xb = ctx.upload_f32("x", &dims, &x).unwrap();
-    let yb = ctx.upload_f32("y", &out, &vec![0.0; 24]).unwrap();
+    let yb = ctx.upload_f32("y", &out, &[0.0; 24]).unwrap();
     let a = ShuffleArgs {
         label: "test",
         x: &xb,
@@ -280,5 +280,5 @@ fn clamp_keeps_nan_and_clamps_infinities() {
             "y[{i}]: GPU {g} vs CPU {w}"
         );
     }
-    assert!(got.iter().any(|v| *v == 1.0) && got.iter().any(|v| *v == -1.0));
+    assert!(got.contains(&1.0) && got.contains(&-1.0));
 }

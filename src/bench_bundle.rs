@@ -21,8 +21,7 @@ use ewam_kernels::{Error, Result};
 
 use crate::call::CallOptions;
 use crate::io::Arrays;
-use crate::models::qwen3vl::image::resize_to;
-use crate::models::wan_vae::reference::image_from_rgb8;
+use crate::models::wan_vae::reference::canvas_image;
 use crate::pipeline::{BundleEngine, BundleOptions, BundleProfile, Observation};
 
 /// One part's repeated measurement.
@@ -103,7 +102,7 @@ pub fn run(be: &BundleEngine, steps: usize, reps: usize) -> Result<BundleBench> 
     let image = crate::demo::camera_image(h, w)?;
     let images = [image];
 
-    let x = image_from_rgb8(&be.vae.cfg, &resize_to(&images[0], h, w)?)?;
+    let x = canvas_image(&be.vae.cfg, &images[0], h, w)?;
     let plan = be.vae.plan(ctx, h, w)?;
     let plan = plan
         .lock()

@@ -399,13 +399,12 @@ pub fn vae_encode(choice: &AdapterChoice, a: &VaeEncodeArgs) -> Result<()> {
         (Some(wf), _) => {
             let cfg = WeightFile::open(wf)?.config().clone();
             check_vae_fits(&cfg, &enc.cfg, &a.vae)?;
-            (16 * cfg.video.latent_height, 16 * cfg.video.latent_width)
+            crate::bundle::canvas(&cfg, &enc.cfg)
         }
         (None, Some(hw)) => hw,
         (None, None) => (img.height, img.width),
     };
-    let img = crate::models::qwen3vl::image::resize_to(&img, h, w)?;
-    let x = reference::image_from_rgb8(&enc.cfg, &img)?;
+    let x = reference::canvas_image(&enc.cfg, &img, h, w)?;
     let start = std::time::Instant::now();
     let out = enc.encode(&ctx, &x)?;
     let (z, (lh, lw)) = (enc.cfg.z_dim, WanVaeConfig::latent_hw(&enc.cfg, h, w)?);

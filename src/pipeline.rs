@@ -32,10 +32,10 @@ use crate::io::{Arrays, Inputs};
 use crate::model::config::Config;
 use crate::models::ewam::{CallProfile, CallTiming, Engine, Front, Profile, TimingSource};
 use crate::models::qwen3vl::engine::VlEngine;
-use crate::models::qwen3vl::image::{resize_to, Rgb8};
+use crate::models::qwen3vl::image::Rgb8;
 use crate::models::wan_vae::decoder_ref::Clip;
 use crate::models::wan_vae::engine::{VaeDecoder, VaeEncoder};
-use crate::models::wan_vae::reference::image_from_rgb8;
+use crate::models::wan_vae::reference::canvas_image;
 use crate::PlanOptions;
 
 /// The three parts of a bundle on one device.
@@ -256,7 +256,7 @@ impl BundleEngine {
             )
         })?;
         let (h, w) = self.canvas();
-        let x = image_from_rgb8(&self.vae.cfg, &resize_to(first, h, w)?)?;
+        let x = canvas_image(&self.vae.cfg, first, h, w)?;
         let req = self.vl.prepare(obs.images, obs.prompt)?;
         let mask: Vec<u8> = req.prompt.image_mask.iter().map(|&m| u8::from(m)).collect();
         let inputs =

@@ -34,9 +34,9 @@ use std::sync::Arc;
 
 use super::wire::{text, Field, FieldError, Kind};
 use crate::models::qwen3vl::engine::{VlEngine, VlRequest};
-use crate::models::qwen3vl::image::{resize_to, smart_resize, Rgb8, MAX_IMAGE_PIXELS};
+use crate::models::qwen3vl::image::{smart_resize, Rgb8, MAX_IMAGE_PIXELS};
 use crate::models::wan_vae::config::WanVaeConfig;
-use crate::models::wan_vae::reference::{image_from_rgb8, Feature};
+use crate::models::wan_vae::reference::{canvas_image, Feature};
 use crate::Error;
 
 /// The image keys, in prompt order.
@@ -247,8 +247,7 @@ pub fn cond_input(
             format!("resizing to the VAE canvas {h} x {w}: {}", describe(e)),
         )
     };
-    let resized = resize_to(img, h, w).map_err(err)?;
-    let image = image_from_rgb8(cfg, &resized).map_err(err)?;
+    let image = canvas_image(cfg, img, h, w).map_err(err)?;
     Ok(CondInput { image })
 }
 

@@ -381,6 +381,23 @@ pub fn image_feature(cfg: &WanVaeConfig, h: usize, w: usize, data: Vec<f32>) -> 
     Feature::new(channels, h, w, data)
 }
 
+/// A camera image as the encoder's input on a `height x width` canvas:
+/// resized when its size differs (Catmull-Rom,
+/// [`crate::models::qwen3vl::image::resize_to`]), then
+/// [`image_from_rgb8`]. What `ewam vae encode`, the bundle call and
+/// `serve --bundle` all feed the VAE.
+pub fn canvas_image(
+    cfg: &WanVaeConfig,
+    img: &Rgb8,
+    height: usize,
+    width: usize,
+) -> Result<Feature> {
+    image_from_rgb8(
+        cfg,
+        &crate::models::qwen3vl::image::resize_to(img, height, width)?,
+    )
+}
+
 /// An 8-bit RGB image as the encoder's input `[3, H, W]`:
 /// `x = v / 127.5 - 1` in f32 (so 0 -> -1, 255 -> 1), checking its size.
 pub fn image_from_rgb8(cfg: &WanVaeConfig, img: &Rgb8) -> Result<Feature> {

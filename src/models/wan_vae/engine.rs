@@ -62,8 +62,44 @@ impl std::fmt::Debug for EncPlan {
     }
 }
 
-/// Plans kept per image size (least recently built dropped first).
+/// Encoder plans kept per image size (the least recently used dropped).
 pub const MAX_PLANS: usize = 4;
+
+/// Plans per `(height, width)`, shared between callers (each locks its plan
+/// for a call), built on first use; beyond `max`, the least recently used
+/// is dropped. The encoder's per image size, the decoder's per latent size.
+struct PlanCache<P> {
+    max: usize,
+    what: &'static str,
+    plans: Mutex<Vec<((usize, usize), Arc<Mutex<P>>)>>,
+}
+
+impl<P> PlanCache<P> {
+    fn new(max: usize, what: &'static str) -> Self {
+        PlanCache {
+            max,
+            what,
+            plans: Mutex::new(Vec::new()),
+        }
+    }
+
+    /// The plan for `hw`, built by `build` when missing.
+    fn get(&self, hw: (usize, usize), build: impl FnOnce() -> Result<P>) -> Result<Arc<Mutex<P>>> {
+        let mut plans = self
+            .plans
+            .lock()
+            .map_err(|_| Error::Internal(format!("{} plan cache lock poisoned", self.what)))?;
+        let plan = match plans.iter().position(|(k, _)| *k == hw) {
+            Some(i) => plans.remove(i).1,
+            None => Arc::new(Mutex::new(build()?)),
+        };
+        plans.push((hw, plan.clone()));
+        if plans.len() > self.max {
+            plans.remove(0);
+        }
+        Ok(plan)
+    }
+}
 
 /// A plan shared between callers (a server's workers lock it per call).
 pub type SharedEncPlan = Arc<Mutex<EncPlan>>;
@@ -72,7 +108,7 @@ pub type SharedEncPlan = Arc<Mutex<EncPlan>>;
 pub struct VaeEncoder {
     pub cfg: WanVaeConfig,
     tensors: HashMap<String, Tensor>,
-    plans: Mutex<Vec<((usize, usize), SharedEncPlan)>>,
+    plans: PlanCache<EncPlan>,
 }
 
 impl EncPlan {
@@ -130,26 +166,15 @@ impl VaeEncoder {
         Ok(VaeEncoder {
             cfg,
             tensors,
-            plans: Mutex::new(Vec::new()),
+            plans: PlanCache::new(MAX_PLANS, "VAE encoder"),
         })
     }
 
     /// The cached plan for `height x width` images, built on first use (at
-    /// most [`MAX_PLANS`] kept).
+    /// most [`MAX_PLANS`] kept, the least recently used dropped).
     pub fn plan(&self, ctx: &Context, height: usize, width: usize) -> Result<SharedEncPlan> {
-        let mut plans = self
-            .plans
-            .lock()
-            .map_err(|_| Error::Internal("VAE plan cache lock poisoned".into()))?;
-        if let Some((_, p)) = plans.iter().find(|(hw, _)| *hw == (height, width)) {
-            return Ok(p.clone());
-        }
-        let plan = Arc::new(Mutex::new(self.build_plan(ctx, height, width)?));
-        if plans.len() >= MAX_PLANS {
-            plans.remove(0);
-        }
-        plans.push(((height, width), plan.clone()));
-        Ok(plan)
+        self.plans
+            .get((height, width), || self.build_plan(ctx, height, width))
     }
 
     /// Record and resolve the encoder for `height x width` images.
@@ -319,7 +344,7 @@ pub struct VaeDecoder {
     pub cfg: WanVaeConfig,
     tensors: HashMap<String, Tensor>,
     /// Plans by latent `(h, w)`, most recently used last.
-    plans: Mutex<Vec<((usize, usize), SharedPlan)>>,
+    plans: PlanCache<DecPlan>,
 }
 
 impl std::fmt::Debug for VaeDecoder {
@@ -351,7 +376,7 @@ impl VaeDecoder {
         Ok(VaeDecoder {
             cfg,
             tensors,
-            plans: Mutex::new(Vec::new()),
+            plans: PlanCache::new(MAX_DEC_PLANS, "VAE decoder"),
         })
     }
 
@@ -386,19 +411,8 @@ impl VaeDecoder {
     /// The cached plan for `lh x lw` latents (built on first use; at most
     /// [`MAX_DEC_PLANS`] kept, the least recently used dropped).
     pub fn plan(&self, ctx: &Context, lh: usize, lw: usize) -> Result<SharedPlan> {
-        let mut plans = self
-            .plans
-            .lock()
-            .map_err(|_| Error::Internal("VAE decoder plan cache poisoned".into()))?;
-        let plan = match plans.iter().position(|(hw, _)| *hw == (lh, lw)) {
-            Some(i) => plans.remove(i).1,
-            None => Arc::new(Mutex::new(self.build_plan_with(ctx, lh, lw, false)?)),
-        };
-        plans.push(((lh, lw), plan.clone()));
-        if plans.len() > MAX_DEC_PLANS {
-            plans.remove(0);
-        }
-        Ok(plan)
+        self.plans
+            .get((lh, lw), || self.build_plan_with(ctx, lh, lw, false))
     }
 
     /// Decode a normalised latent `[z, T, h, w]` (`shape`; one sample of

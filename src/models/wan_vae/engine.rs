@@ -71,8 +71,13 @@ pub const MAX_PLANS: usize = 4;
 struct PlanCache<P> {
     max: usize,
     what: &'static str,
-    plans: Mutex<Vec<((usize, usize), Arc<Mutex<P>>)>>,
+    plans: Mutex<Vec<Entry<P>>>,
 }
+
+/// A plan its callers lock per call.
+type Shared<P> = Arc<Mutex<P>>;
+/// A cached plan and its `(height, width)`.
+type Entry<P> = ((usize, usize), Shared<P>);
 
 impl<P> PlanCache<P> {
     fn new(max: usize, what: &'static str) -> Self {
@@ -84,7 +89,7 @@ impl<P> PlanCache<P> {
     }
 
     /// The plan for `hw`, built by `build` when missing.
-    fn get(&self, hw: (usize, usize), build: impl FnOnce() -> Result<P>) -> Result<Arc<Mutex<P>>> {
+    fn get(&self, hw: (usize, usize), build: impl FnOnce() -> Result<P>) -> Result<Shared<P>> {
         let mut plans = self
             .plans
             .lock()

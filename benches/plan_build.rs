@@ -16,7 +16,7 @@
 use std::time::Instant;
 
 use ewam::context::Context;
-use ewam::model::WeightFile;
+use ewam::models::ewam::WeightFile;
 use ewam::{Engine, PlanOptions, PlanShape};
 use ewam_kernels::Dtype;
 

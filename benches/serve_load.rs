@@ -20,7 +20,7 @@ mod common;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use ewam::model::WeightFile;
+use ewam::models::ewam::WeightFile;
 use ewam::serve::{ServeOptions, Server};
 use ewam::Engine;
 

@@ -15,9 +15,9 @@
 //! handoff curve with its crossover block. `docs/DECISIONS.md` ("Probe")
 //! states each definition.
 
-use crate::call::{hidden_sources, Intervention};
-use crate::io::Inputs;
-use crate::model::Config;
+use crate::models::ewam::call::{hidden_sources, Intervention};
+use crate::models::ewam::io::Inputs;
+use crate::models::ewam::Config;
 use crate::{Error, Result};
 
 /// A range of blocks, inclusive.
@@ -54,7 +54,8 @@ pub fn parse_stages(spec: &str, layers: usize) -> Result<Vec<Stage>> {
     let bad = |m: String| Error::arg("--stages", spec, m);
     spec.split(',')
         .map(|part| {
-            let (first, last) = crate::call::parse_block_range(part, layers).map_err(bad)?;
+            let (first, last) =
+                crate::models::ewam::call::parse_block_range(part, layers).map_err(bad)?;
             Ok(Stage {
                 name: format!("blocks {first}-{last}"),
                 first,

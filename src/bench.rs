@@ -24,8 +24,8 @@ use ewam_kernels::Family;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
-use crate::call::CallOptions;
-use crate::io::Inputs;
+use crate::models::ewam::call::CallOptions;
+use crate::models::ewam::io::Inputs;
 use crate::models::ewam::{CallProfile, Engine, Plan, PlanOptions, Profile};
 use crate::{Error, Result};
 

@@ -19,8 +19,8 @@ use std::time::Instant;
 
 use ewam_kernels::{Error, Result};
 
-use crate::call::CallOptions;
-use crate::io::Arrays;
+use crate::files::arrays::Arrays;
+use crate::models::ewam::call::CallOptions;
 use crate::models::wan_vae::reference::canvas_image;
 use crate::pipeline::{BundleEngine, BundleOptions, BundleProfile, Observation};
 

@@ -20,8 +20,8 @@ use std::path::{Path, PathBuf};
 
 use ewam_kernels::Dtype;
 
-use crate::model::config::Config;
-use crate::model::weights::WeightFile;
+use crate::models::ewam::checkpoint::WeightFile;
+use crate::models::ewam::config::Config;
 use crate::models::qwen3vl::config::Qwen3VlConfig;
 use crate::models::wan_vae::config::WanVaeConfig;
 use crate::{Error, Result};
@@ -220,7 +220,8 @@ pub fn write_random(preset: &str, seed: u64, dtype: Dtype, dir: &Path) -> Result
         path: dir.to_path_buf(),
         source,
     })?;
-    let policy = crate::model::init_weights(&cfg, seed, dtype, &dir.join(POLICY_FILE), true)?;
+    let policy =
+        crate::models::ewam::init_weights(&cfg, seed, dtype, &dir.join(POLICY_FILE), true)?;
     let vl_bytes =
         crate::models::qwen3vl::init::write_checkpoint(&vl, seed, dtype, &dir.join(VL_DIR), true)?;
     let vae_bytes =

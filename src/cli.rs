@@ -5,11 +5,11 @@ use std::path::PathBuf;
 use clap::{Parser, Subcommand};
 use ewam_kernels::{Dtype, Gpu, Precision};
 
-use crate::call::{CallOptions, Intervention, Outputs};
 use crate::context::{AdapterChoice, Context, OPTIONAL_FEATURES};
-use crate::flow::{Rtc, RtcMode};
-use crate::io::Inputs;
-use crate::model::{Config, WeightFile, Weights};
+use crate::models::ewam::call::{CallOptions, Intervention, Outputs};
+use crate::models::ewam::flow::{Rtc, RtcMode};
+use crate::models::ewam::io::Inputs;
+use crate::models::ewam::{Config, WeightFile, Weights};
 use crate::tune::TuneMode;
 use crate::{Error, Result};
 
@@ -712,7 +712,7 @@ fn bench_vl(choice: &AdapterChoice, a: &BenchVlArgs) -> Result<()> {
     print!("{}", crate::bench_vl::render(&b));
     if let Some(j) = &a.json {
         let text = serde_json::to_string_pretty(&b).map_err(|e| Error::Internal(e.to_string()))?;
-        crate::stfile::write_atomic(j, text.as_bytes())?;
+        crate::files::stfile::write_atomic(j, text.as_bytes())?;
     }
     Ok(())
 }
@@ -796,7 +796,7 @@ fn tune(
 }
 
 /// Check a command's call-shape flags (`--batch`, `--vl-tokens`, `--steps`,
-/// each list at its largest) against [`crate::model::bounds`] before any
+/// each list at its largest) against [`crate::models::ewam::bounds`] before any
 /// weights are uploaded or buffers allocated.
 fn check_sizes(
     cfg: &Config,
@@ -807,13 +807,13 @@ fn check_sizes(
     steps: &[usize],
 ) -> Result<()> {
     let most = |v: &[usize]| v.iter().copied().max().unwrap_or(1);
-    let shape = crate::model::bounds::Shape {
+    let shape = crate::models::ewam::bounds::Shape {
         batch: ("--batch", most(batches)),
         vl_tokens: ("--vl-tokens", vl_tokens),
         text_len: ("text rows", text_len),
         steps: ("--steps", most(steps).max(crate::DEFAULT_MAX_STEPS)),
     };
-    crate::model::bounds::check_shape(cfg, command, &shape)
+    crate::models::ewam::bounds::check_shape(cfg, command, &shape)
 }
 
 /// The context of a command: the chosen adapter, with the precision asked
@@ -972,10 +972,10 @@ fn bench(choice: &AdapterChoice, a: BenchArgs) -> Result<()> {
     };
     let file = WeightFile::open(&path)?;
     if check_weights {
-        crate::model::finite::check(&file)?;
+        crate::models::ewam::finite::check(&file)?;
     }
     let text_len = if file.config().video.cross_attn {
-        crate::io::SYNTHETIC_TEXT_LEN
+        crate::models::ewam::io::SYNTHETIC_TEXT_LEN
     } else {
         0
     };
@@ -1027,14 +1027,14 @@ fn bench(choice: &AdapterChoice, a: BenchArgs) -> Result<()> {
             ),
         }
         .map_err(|e| Error::Internal(e.to_string()))?;
-        crate::stfile::write_atomic(&j, text.as_bytes())?;
+        crate::files::stfile::write_atomic(&j, text.as_bytes())?;
         eprintln!("wrote {}", j.display());
     }
     Ok(())
 }
 
 /// Check that a writing command may write the file `out` (given by `flag`)
-/// before it computes anything: [`crate::outfile::check`].
+/// before it computes anything: [`crate::files::outfile::check`].
 fn check_out(
     command: &str,
     flag: &str,
@@ -1042,10 +1042,10 @@ fn check_out(
     force: bool,
     inputs: &[(&str, &std::path::Path)],
 ) -> Result<()> {
-    crate::outfile::check(&crate::outfile::Output {
+    crate::files::outfile::check(&crate::files::outfile::Output {
         command,
         flag,
-        target: crate::outfile::Target::File(out),
+        target: crate::files::outfile::Target::File(out),
         force,
         inputs,
     })
@@ -1093,10 +1093,10 @@ struct InitOuts<'a> {
 /// Check that `init-weights` may write the files `names` in `dir` (`flag`).
 fn check_dir_out(flag: &str, dir: &std::path::Path, names: &[&str], force: bool) -> Result<()> {
     let names: Vec<String> = names.iter().map(|s| s.to_string()).collect();
-    crate::outfile::check(&crate::outfile::Output {
+    crate::files::outfile::check(&crate::files::outfile::Output {
         command: "init-weights",
         flag,
-        target: crate::outfile::Target::Dir(dir, &names),
+        target: crate::files::outfile::Target::Dir(dir, &names),
         force,
         inputs: &[],
     })
@@ -1122,13 +1122,13 @@ fn init_bundle(
     force: bool,
 ) -> Result<()> {
     let dtype = init_dtype(dtype)?;
-    if !crate::model::config::PRESETS.contains(&preset) {
+    if !crate::models::ewam::config::PRESETS.contains(&preset) {
         return Err(Error::arg(
             "init-weights",
             "--preset",
             format!(
                 "`{preset}`: expected one of {}",
-                crate::model::config::PRESETS.join(", ")
+                crate::models::ewam::config::PRESETS.join(", ")
             ),
         ));
     }
@@ -1162,7 +1162,7 @@ fn init_weights(
             "--preset",
             format!(
                 "`{preset}`: expected one of {}",
-                crate::model::config::PRESETS.join(", ")
+                crate::models::ewam::config::PRESETS.join(", ")
             ),
         )
     })?;
@@ -1187,7 +1187,7 @@ fn init_weights(
     }
     let mib = |b: u64| b as f64 / (1 << 20) as f64;
     if let Some(out) = out {
-        let bytes = crate::model::init_weights(&cfg, seed, dtype, out, true)?;
+        let bytes = crate::models::ewam::init_weights(&cfg, seed, dtype, out, true)?;
         eprintln!(
             "wrote {} ({preset}, seed {seed}, {dtype}, {:.1} MiB of tensors)",
             out.display(),
@@ -1246,7 +1246,7 @@ fn infer(choice: &AdapterChoice, args: &InferArgs) -> Result<()> {
     )?;
     let file = WeightFile::open(weights)?;
     if args.check_weights {
-        crate::model::finite::check(&file)?;
+        crate::models::ewam::finite::check(&file)?;
     }
     let cfg = file.config().clone();
     let call = args.call_options(&cfg)?;
@@ -1297,12 +1297,12 @@ fn probe(choice: &AdapterChoice, args: &ProbeArgs) -> Result<()> {
     let capture = args
         .capture
         .as_deref()
-        .map(|c| crate::call::KvCapture::parse(c, cfg.layers, "--capture"))
+        .map(|c| crate::models::ewam::call::KvCapture::parse(c, cfg.layers, "--capture"))
         .transpose()?;
     let inject = match &args.inject {
         Some(p) => Some((
             p.display().to_string(),
-            std::sync::Arc::new(crate::call::KvData::read(p, &cfg)?),
+            std::sync::Arc::new(crate::models::ewam::call::KvData::read(p, &cfg)?),
         )),
         None => None,
     };
@@ -1319,10 +1319,10 @@ fn probe(choice: &AdapterChoice, args: &ProbeArgs) -> Result<()> {
         ("--inputs", &args.call.inputs),
     ];
     inputs.extend(args.inject.iter().map(|p| ("--inject", p.as_path())));
-    crate::outfile::check(&crate::outfile::Output {
+    crate::files::outfile::check(&crate::files::outfile::Output {
         command: "probe",
         flag: "--out",
-        target: crate::outfile::Target::Dir(&args.out, &names),
+        target: crate::files::outfile::Target::Dir(&args.out, &names),
         force: args.force,
         inputs: &inputs,
     })?;
@@ -1368,16 +1368,16 @@ fn serve(choice: &AdapterChoice, args: &ServeArgs) -> Result<()> {
         }
     };
     if args.check_weights {
-        crate::model::finite::check(&file)?;
+        crate::models::ewam::finite::check(&file)?;
     }
     let cfg = file.config().clone();
-    let shape = crate::model::bounds::Shape {
+    let shape = crate::models::ewam::bounds::Shape {
         batch: ("--max-batch", args.max_batch),
         vl_tokens: ("--vl-tokens", args.vl_tokens),
         text_len: ("--max-text-len", args.max_text_len),
         steps: ("--steps", args.steps.max(crate::DEFAULT_MAX_STEPS)),
     };
-    crate::model::bounds::check_shape(&cfg, "serve", &shape)?;
+    crate::models::ewam::bounds::check_shape(&cfg, "serve", &shape)?;
     let rtc = rtc_options(
         "serve",
         args.rtc.as_deref(),
@@ -1487,14 +1487,14 @@ pub fn cached_weights(
         "demo: writing random `{preset}` weights to {} (once)",
         path.display()
     );
-    crate::model::init_weights(&cfg, seed, dtype, &path, true)?;
+    crate::models::ewam::init_weights(&cfg, seed, dtype, &path, true)?;
     Ok(path)
 }
 
 /// One call on the CPU reference (weights dequantised to f32 in memory).
 pub fn infer_cpu(file: &WeightFile, inputs: &Inputs, call: &CallOptions) -> Result<Outputs> {
     let weights = Weights::from_file(file)?;
-    crate::reference::policy_call(&weights, inputs, call)
+    crate::models::ewam::reference::policy_call(&weights, inputs, call)
 }
 
 /// One call on the GPU.
@@ -1513,9 +1513,9 @@ pub fn infer_gpu(
 /// `ewam check-weights`: every tensor holding NaN/Inf on stdout, rc 1 when any.
 fn check_weights(path: &std::path::Path) -> Result<()> {
     let file = WeightFile::open(path)?;
-    let bad = crate::model::finite::scan(&file)?;
+    let bad = crate::models::ewam::finite::scan(&file)?;
     for t in &bad {
-        println!("{}", crate::model::finite::describe(t));
+        println!("{}", crate::models::ewam::finite::describe(t));
     }
     if bad.is_empty() {
         println!(
@@ -1524,7 +1524,7 @@ fn check_weights(path: &std::path::Path) -> Result<()> {
             file.tensors().len()
         );
     }
-    crate::model::finite::verdict(&file, &bad)
+    crate::models::ewam::finite::verdict(&file, &bad)
 }
 
 /// `ewam info`'s cooperative-matrix line: the configurations the device was

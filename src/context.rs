@@ -312,7 +312,7 @@ impl Context {
     /// range, features, limits and cooperative-matrix configurations to the
     /// kernels' choices. No tuner: the fixed heuristics decide. For the plan
     /// report (`ewam plan`); buffers hold host memory, so plans are built
-    /// with placeholder weights ([`crate::model::DeviceWeights::placeholder`]).
+    /// with placeholder weights ([`crate::models::ewam::DeviceWeights::placeholder`]).
     pub fn for_profile(
         p: &ewam_kernels::profiles::AdapterProfile,
         precision: Option<Precision>,

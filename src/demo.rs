@@ -24,8 +24,8 @@ use std::time::Instant;
 use ewam_kernels::Dtype;
 
 use crate::bundle::Bundle;
-use crate::call::{CallOptions, Outputs};
-use crate::io::Arrays;
+use crate::files::arrays::Arrays;
+use crate::models::ewam::call::{CallOptions, Outputs};
 use crate::models::qwen3vl::image::Rgb8;
 use crate::pipeline::{BundleEngine, BundleOptions, BundleProfile, Observation};
 use crate::{Error, Result};
@@ -146,10 +146,10 @@ pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
     let n_future = crate::models::wan_vae::engine::out_frames(&bundle.vae, cfg.video.future_frames);
     let mut names = vec!["camera.png".to_string()];
     names.extend(crate::frontend::frame_names(n_future));
-    crate::outfile::check(&crate::outfile::Output {
+    crate::files::outfile::check(&crate::files::outfile::Output {
         command: "demo",
         flag: "--out",
-        target: crate::outfile::Target::Dir(&out_dir, &names),
+        target: crate::files::outfile::Target::Dir(&out_dir, &names),
         force: replace,
         inputs: &[],
     })?;
@@ -195,7 +195,7 @@ pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
     let written = crate::frontend::write_frame_pngs(&out_dir, &frames)?;
     let camera = out_dir.join("camera.png");
     crate::frontend::write_rgb_png(&camera, &images[0])?;
-    crate::stfile::write_atomic(
+    crate::files::stfile::write_atomic(
         &out_dir.join(MARKER),
         b"pictures written by `ewam demo`, which replaces them on its next run\n",
     )?;
@@ -224,7 +224,7 @@ pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
     Ok(())
 }
 
-fn print_actions(cfg: &crate::model::config::Config, out: &Outputs) {
+fn print_actions(cfg: &crate::models::ewam::config::Config, out: &Outputs) {
     let ad = cfg.action.action_dim;
     println!("\naction chunk [{}, {ad}], first 4 rows:", cfg.action.chunk);
     for r in 0..4.min(cfg.action.chunk) {

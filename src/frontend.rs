@@ -9,12 +9,12 @@ use std::path::{Path, PathBuf};
 
 use ewam_kernels::{Error, Result};
 
-use crate::call::CallOptions;
 use crate::cli::{open, InferArgs, VaeDecodeArgs, VaeEncodeArgs, VlArgs, VlFiles};
 use crate::context::AdapterChoice;
-use crate::io::{read_arrays, write_arrays, Array, Arrays};
-use crate::model::config::Config;
-use crate::model::weights::WeightFile;
+use crate::files::arrays::{read_arrays, write_arrays, Array, Arrays};
+use crate::models::ewam::call::CallOptions;
+use crate::models::ewam::checkpoint::WeightFile;
+use crate::models::ewam::config::Config;
 use crate::models::ewam::{Engine, Front};
 use crate::models::qwen3vl::config::Qwen3VlConfig;
 use crate::models::qwen3vl::engine::{VlEngine, VlOutput};
@@ -79,10 +79,10 @@ pub fn vl_arrays(cfg: &Qwen3VlConfig, out: &VlOutput) -> Arrays {
 }
 
 fn check_out(command: &str, out: &Path, force: bool, inputs: &[(&str, &Path)]) -> Result<()> {
-    crate::outfile::check(&crate::outfile::Output {
+    crate::files::outfile::check(&crate::files::outfile::Output {
         command,
         flag: "--out",
-        target: crate::outfile::Target::File(out),
+        target: crate::files::outfile::Target::File(out),
         force,
         inputs,
     })
@@ -218,7 +218,7 @@ pub fn infer_with_vl(
     let mask: Vec<u8> = req.prompt.image_mask.iter().map(|&m| u8::from(m)).collect();
     let arrays = read_arrays(inputs_path)?;
     let label = inputs_path.display().to_string();
-    let inputs = crate::io::Inputs::from_arrays_front(
+    let inputs = crate::models::ewam::io::Inputs::from_arrays_front(
         &cfg,
         &arrays,
         args.call.seed,
@@ -287,10 +287,10 @@ pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Res
             bundle.config().video.future_frames,
         );
         let names = frame_names(n);
-        crate::outfile::check(&crate::outfile::Output {
+        crate::files::outfile::check(&crate::files::outfile::Output {
             command: "infer",
             flag: "--future-png",
-            target: crate::outfile::Target::Dir(png_dir, &names),
+            target: crate::files::outfile::Target::Dir(png_dir, &names),
             force: args.force,
             inputs: &inputs_named,
         })?;
@@ -311,7 +311,7 @@ pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Res
         )
     })?;
     if args.check_weights {
-        crate::model::finite::check(&bundle.policy)?;
+        crate::models::ewam::finite::check(&bundle.policy)?;
     }
     let call = args.call_options(bundle.config())?;
     let (arrays, label) = match &args.call.state {
@@ -363,7 +363,7 @@ pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Res
 /// and write its frames into `dir` (the caller checked the names).
 fn write_future_pngs(
     engine: &crate::pipeline::BundleEngine,
-    outputs: &crate::call::Outputs,
+    outputs: &crate::models::ewam::call::Outputs,
     dir: &Path,
 ) -> Result<()> {
     let start = std::time::Instant::now();
@@ -489,18 +489,18 @@ pub fn vae_decode(choice: &AdapterChoice, a: &VaeDecodeArgs) -> Result<()> {
     let vae_files = crate::bundle::dir_files(&a.vae);
     let mut inputs: Vec<(&str, &Path)> = vec![("--latent", a.latent.as_path())];
     inputs.extend(vae_files.iter().map(|f| ("--vae", f.as_path())));
-    crate::outfile::check(&crate::outfile::Output {
+    crate::files::outfile::check(&crate::files::outfile::Output {
         command,
         flag: "--out",
-        target: crate::outfile::Target::Dir(&a.out, &names),
+        target: crate::files::outfile::Target::Dir(&a.out, &names),
         force: a.force,
         inputs: &inputs,
     })?;
     if let Some(path) = &a.arrays {
-        crate::outfile::check(&crate::outfile::Output {
+        crate::files::outfile::check(&crate::files::outfile::Output {
             command,
             flag: "--arrays",
-            target: crate::outfile::Target::File(path),
+            target: crate::files::outfile::Target::File(path),
             force: a.force,
             inputs: &inputs,
         })?;
@@ -564,7 +564,7 @@ fn write_png(path: &Path, width: usize, height: usize, rgb: &[u8]) -> Result<()>
             path: path.to_path_buf(),
             message: format!("PNG encoding: {e}"),
         })?;
-    crate::stfile::write_atomic(path, &png)
+    crate::files::stfile::write_atomic(path, &png)
 }
 
 /// Write an image as a PNG file at `path`, atomically (whether an existing
@@ -576,7 +576,7 @@ pub fn write_rgb_png(path: &Path, image: &Rgb8) -> Result<()> {
 /// Write 3-channel frames (`[3, H, W]` each, values in [-1, 1]) as RGB8 PNG
 /// files [`frame_names`] into `dir` (created if missing), each atomically;
 /// returns the paths in frame order. Whether existing files may be replaced
-/// is the caller's check ([`crate::outfile`]).
+/// is the caller's check ([`crate::files::outfile`]).
 pub fn write_frame_pngs(
     dir: &Path,
     frames: &crate::models::wan_vae::decoder_ref::Clip,

@@ -26,10 +26,11 @@ use std::time::Instant;
 use ewam_kernels::{Dispatch, Error, Result};
 
 use crate::bundle::Bundle;
-use crate::call::{CallOptions, Outputs};
 use crate::context::Context;
-use crate::io::{Arrays, Inputs};
-use crate::model::config::Config;
+use crate::files::arrays::Arrays;
+use crate::models::ewam::call::{CallOptions, Outputs};
+use crate::models::ewam::config::Config;
+use crate::models::ewam::io::Inputs;
 use crate::models::ewam::{CallProfile, CallTiming, Engine, Front, Profile, TimingSource};
 use crate::models::qwen3vl::engine::VlEngine;
 use crate::models::qwen3vl::image::Rgb8;

@@ -16,7 +16,7 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 use plotters::style::FontTransform;
 
 use crate::analysis::{Crossover, Stage};
-use crate::call::Source;
+use crate::models::ewam::call::Source;
 use crate::{Error, Result};
 
 const FONT: &str = "sans-serif";

@@ -26,9 +26,9 @@ use serde::Serialize;
 use crate::analysis::{
     key_counts, parse_stages, table, thirds, Cells, Crossover, Routing, Stability, Stage,
 };
-use crate::call::{CallOptions, Intervention, KvCapture, KvData, Outputs, Source};
-use crate::io::Inputs;
-use crate::model::Config;
+use crate::models::ewam::call::{CallOptions, Intervention, KvCapture, KvData, Outputs, Source};
+use crate::models::ewam::io::Inputs;
+use crate::models::ewam::Config;
 use crate::models::ewam::Engine;
 use crate::plot;
 use crate::{Error, Result};
@@ -136,7 +136,7 @@ impl ProbeSpec {
 
     /// The names of every file in the output folder a probe of this spec
     /// writes or removes (the stale intervened/injected files go too), for
-    /// checking the folder before the calls run (`crate::outfile`).
+    /// checking the folder before the calls run (`crate::files::outfile`).
     pub fn file_names(&self) -> Vec<String> {
         let mut names: Vec<String> = ["allocation.csv", "allocation.json", "routing.png"]
             .into_iter()
@@ -659,7 +659,7 @@ impl Probe {
         let mut written = Vec::new();
         for (name, bytes) in files {
             let p = dir.join(&name);
-            crate::stfile::write_atomic(&p, &bytes)?;
+            crate::files::stfile::write_atomic(&p, &bytes)?;
             written.push(p);
         }
         if let Some((kv, cfg)) = &self.captured {

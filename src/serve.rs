@@ -84,9 +84,9 @@ use self::batch::{BatchConfig, Job, Reply, Stats};
 use self::http::{Head, Request, Response};
 use self::observation::Limits;
 use self::wire::{f32_ndarray, map, s};
-use crate::flow::Rtc;
-use crate::io::Inputs;
-use crate::model::Config;
+use crate::models::ewam::flow::Rtc;
+use crate::models::ewam::io::Inputs;
+use crate::models::ewam::Config;
 use crate::models::ewam::{Engine, PlanOptions, PlanShape, DEFAULT_MAX_STEPS};
 use crate::models::qwen3vl::engine::VlEngine;
 use crate::models::wan_vae::config::WanVaeConfig;
@@ -552,7 +552,7 @@ impl Server {
             };
             engine.plan(shape, PlanOptions::default())?;
             let warm = Inputs::synthetic(cfg, b, opts.vl_tokens, 0);
-            let call = crate::call::CallOptions {
+            let call = crate::models::ewam::call::CallOptions {
                 steps: opts.steps,
                 ..Default::default()
             };
@@ -781,8 +781,8 @@ fn metadata(
             (
                 "mode",
                 s(match r.mode {
-                    crate::flow::RtcMode::Inpaint => "inpaint",
-                    crate::flow::RtcMode::Guided => "guided",
+                    crate::models::ewam::flow::RtcMode::Inpaint => "inpaint",
+                    crate::models::ewam::flow::RtcMode::Guided => "guided",
                 }),
             ),
             ("horizon", rmpv::Value::from(r.horizon as u64)),

@@ -4,8 +4,8 @@
 
 mod common;
 
-use ewam::model::bounds::{self, Shape, MAX_DIM};
-use ewam::model::Config;
+use ewam::models::ewam::bounds::{self, Shape, MAX_DIM};
+use ewam::models::ewam::Config;
 use ewam::serve::observation::{parse, Limits};
 use ewam::Error;
 use serde_json::{json, Value};
@@ -211,7 +211,7 @@ fn products_of_bounded_fields_are_named() {
             other => panic!("{field}: expected a config error, got {other:?}"),
         }
     }
-    for p in ewam::model::config::PRESETS {
+    for p in ewam::models::ewam::config::PRESETS {
         Config::preset(p).unwrap().validate().unwrap();
     }
 }
@@ -249,7 +249,7 @@ fn call_shapes_are_bounded_by_flag() {
 
 #[test]
 fn steps_over_the_bound_are_refused_by_the_call_options() {
-    let opts = ewam::call::CallOptions {
+    let opts = ewam::models::ewam::call::CallOptions {
         steps: bounds::MAX_STEPS + 1,
         ..Default::default()
     };

@@ -10,7 +10,7 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use common::cli::{fails, ok, p};
-use ewam::io::{read_arrays, write_arrays, Array, Arrays};
+use ewam::files::arrays::{read_arrays, write_arrays, Array, Arrays};
 use ewam::kernels::tolerance::rel_l2;
 
 /// A smooth synthetic RGB picture, `h x w`, as PNG.
@@ -358,7 +358,7 @@ fn bundle_mistakes_are_named() {
 /// one submission's outputs bit for bit, and a split with every part.
 #[test]
 fn pipeline_profile_mode_gives_the_same_outputs() {
-    use ewam::call::CallOptions;
+    use ewam::models::ewam::call::CallOptions;
     use ewam::models::qwen3vl::image::Rgb8;
     use ewam::pipeline::{BundleEngine, BundleOptions, Observation};
     if common::ctx().is_none() {

@@ -19,8 +19,8 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use ewam::call::CallOptions;
-use ewam::model::{Config, WeightFile};
+use ewam::models::ewam::call::CallOptions;
+use ewam::models::ewam::{Config, WeightFile};
 use ewam::Engine;
 
 use common::files::{self, tiny_weights};

@@ -18,9 +18,9 @@ mod fuzz_logic;
 use std::path::{Path, PathBuf};
 
 use common::files::{fixture, scratch, CASES};
-use ewam::io::{arrays_from_bytes, read_arrays};
-use ewam::model::WeightFile;
-use ewam::stfile::{header_from_bytes, read_header, Header};
+use ewam::files::arrays::{arrays_from_bytes, read_arrays};
+use ewam::files::stfile::{header_from_bytes, read_header, Header};
+use ewam::models::ewam::WeightFile;
 
 fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))

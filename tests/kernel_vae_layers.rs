@@ -10,7 +10,7 @@
 
 mod common;
 
-use ewam::io::{read_arrays, Arrays};
+use ewam::files::arrays::{read_arrays, Arrays};
 use ewam::kernels::channel_norm::{self, channel_norm_gpu, ChannelNormArgs};
 use ewam::kernels::conv2d::{self, conv2d_gpu, Conv2dArgs, Geometry};
 use ewam::kernels::shuffle::{self, shuffle_gpu, Shuffle, ShuffleArgs};

@@ -10,13 +10,14 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use ewam::call::{CallOptions, Intervention, Outputs};
-use ewam::flow::{Rtc, RtcMode};
-use ewam::io::{read_arrays, Inputs, RtcInputs};
+use ewam::files::arrays::read_arrays;
 use ewam::kernels::rng::SplitMix64;
 use ewam::kernels::tolerance::rel_l2;
 use ewam::kernels::Dtype;
-use ewam::model::{ActionRope, ConditionAttention, Config, WeightFile, Weights};
+use ewam::models::ewam::call::{CallOptions, Intervention, Outputs};
+use ewam::models::ewam::flow::{Rtc, RtcMode};
+use ewam::models::ewam::io::{Inputs, RtcInputs};
+use ewam::models::ewam::{ActionRope, ConditionAttention, Config, WeightFile, Weights};
 use ewam::Context;
 use ewam::{Engine, PlanOptions};
 
@@ -100,7 +101,7 @@ fn infer_matches_every_reference_fixture() {
 }
 
 /// The f16 path (matrix units) on every fixture, within its documented
-/// tolerance ([`ewam::call::F16_REL_L2`]); needs cooperative matrices.
+/// tolerance ([`ewam::models::ewam::call::F16_REL_L2`]); needs cooperative matrices.
 #[test]
 fn infer_on_the_matrix_units_matches_every_fixture_within_the_f16_tolerance() {
     let Some(ctx) = common::ctx() else { return };
@@ -114,7 +115,7 @@ fn infer_on_the_matrix_units_matches_every_fixture_within_the_f16_tolerance() {
         );
         return;
     }
-    infer_fixtures("f16", ewam::call::F16_REL_L2);
+    infer_fixtures("f16", ewam::models::ewam::call::F16_REL_L2);
 }
 
 /// A model variant of the sweep.
@@ -246,7 +247,7 @@ fn variants() -> Vec<Variant> {
 /// Random weights of `cfg` in `dtype`, written to a scratch file.
 fn weights_file(dir: &Path, name: &str, cfg: &Config, dtype: Dtype, seed: u64) -> PathBuf {
     let path = dir.join(format!("{}.safetensors", name.replace(' ', "_")));
-    ewam::model::init_weights(cfg, seed, dtype, &path, false).unwrap();
+    ewam::models::ewam::init_weights(cfg, seed, dtype, &path, false).unwrap();
     path
 }
 
@@ -300,9 +301,12 @@ fn gpu_matches_cpu_reference_across_the_sweep() {
         let gpu = engine
             .run(&inputs, &v.call)
             .unwrap_or_else(|e| panic!("{}: {e}", v.name));
-        let cpu =
-            ewam::reference::policy_call(&Weights::from_file(&file).unwrap(), &inputs, &v.call)
-                .unwrap();
+        let cpu = ewam::models::ewam::reference::policy_call(
+            &Weights::from_file(&file).unwrap(),
+            &inputs,
+            &v.call,
+        )
+        .unwrap();
         compare(v.name, &gpu, &cpu);
         // Telemetry: every (sample, step, block) sums to 1, hidden sources get 0.
         let a = gpu.allocation.as_ref().unwrap();
@@ -315,7 +319,7 @@ fn gpu_matches_cpu_reference_across_the_sweep() {
                 v.name
             );
             let block = i % layers;
-            let hidden = ewam::call::hidden_sources(&v.call.interventions, block);
+            let hidden = ewam::models::ewam::call::hidden_sources(&v.call.interventions, block);
             for (src, &h) in hidden.iter().enumerate() {
                 if h {
                     assert_eq!(
@@ -537,7 +541,7 @@ fn cli_errors_write_nothing() {
 /// the actions; K/V of another batch size are rejected by name.
 #[test]
 fn capture_then_inject_reproduces_the_call() {
-    use ewam::call::{KvCapture, KvSource};
+    use ewam::models::ewam::call::{KvCapture, KvSource};
     use std::sync::Arc;
     let Some(_) = common::ctx() else { return };
     let dir = files::scratch("capture_inject");
@@ -644,7 +648,7 @@ fn capture_then_inject_reproduces_the_call() {
 /// rejected naming `--inject`.
 #[test]
 fn capture_files_round_trip_and_check_the_config() {
-    use ewam::call::{KvCapture, KvData, KvSource};
+    use ewam::models::ewam::call::{KvCapture, KvData, KvSource};
     let Some(_) = common::ctx() else { return };
     let dir = files::scratch("capture_file");
     let cfg = tiny();

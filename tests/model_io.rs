@@ -3,8 +3,9 @@
 
 mod common;
 
-use ewam::io::{read_arrays, seeded_noise, write_arrays, Array, ArrayData, Arrays, Inputs};
-use ewam::model::Config;
+use ewam::files::arrays::{read_arrays, write_arrays, Array, ArrayData, Arrays};
+use ewam::models::ewam::io::{seeded_noise, Inputs};
+use ewam::models::ewam::Config;
 use ewam::Error;
 
 use common::files::{fixture, scratch};

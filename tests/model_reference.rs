@@ -5,14 +5,15 @@
 mod common;
 
 use clap::Parser;
-use ewam::call::{CallOptions, Intervention};
 use ewam::cli::Cli;
-use ewam::flow::{Rtc, RtcMode};
-use ewam::io::{read_arrays, Inputs};
+use ewam::files::arrays::read_arrays;
 use ewam::kernels::tolerance::rel_l2;
 use ewam::kernels::Dtype;
-use ewam::model::{Config, Weights};
-use ewam::reference::policy_call;
+use ewam::models::ewam::call::{CallOptions, Intervention};
+use ewam::models::ewam::flow::{Rtc, RtcMode};
+use ewam::models::ewam::io::Inputs;
+use ewam::models::ewam::reference::policy_call;
+use ewam::models::ewam::{Config, Weights};
 
 use common::files::{fixture, scratch, CASES};
 
@@ -42,7 +43,7 @@ fn cli_flags(case: &str) -> Vec<&'static str> {
 }
 
 /// Relative L2 error of every expected output; all must be < 1e-4.
-fn compare(case: &str, got: &ewam::io::Arrays) -> Vec<(String, f64)> {
+fn compare(case: &str, got: &ewam::files::arrays::Arrays) -> Vec<(String, f64)> {
     let want = read_arrays(&fixture(case, "expected")).unwrap();
     let mut errs = Vec::new();
     for (name, w) in &want {
@@ -260,7 +261,7 @@ fn random_small_weights_stay_order_one() {
 /// tools/ewam_ref.py for the temporal-patch case; see docs/DECISIONS.md.)
 #[test]
 fn config_corners_run() {
-    use ewam::model::{ActionRope, ConditionAttention, VlRope};
+    use ewam::models::ewam::{ActionRope, ConditionAttention, VlRope};
     let mut variants = Vec::new();
     let mut c = Config::tiny();
     c.video.patch = [2, 2, 2];

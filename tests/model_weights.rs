@@ -4,7 +4,7 @@
 mod common;
 
 use ewam::kernels::Dtype;
-use ewam::model::{init_weights, schema, Config, WeightFile, Weights};
+use ewam::models::ewam::{init_weights, schema, Config, WeightFile, Weights};
 use ewam::Error;
 use serde_json::{json, Value};
 

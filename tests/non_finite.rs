@@ -12,9 +12,9 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
-use ewam::call::CallOptions;
-use ewam::io::Inputs;
-use ewam::model::WeightFile;
+use ewam::models::ewam::call::CallOptions;
+use ewam::models::ewam::io::Inputs;
+use ewam::models::ewam::WeightFile;
 use ewam::{Engine, Error, PlanOptions};
 use serde_json::{Map, Value};
 

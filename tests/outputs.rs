@@ -338,7 +338,7 @@ fn existing_file_needs_force() {
     refused(&a, &out, &dir, &["--out", s(&out), "--force"]);
     let o = ewam(&infer_args(&w, &i, &out, &["--force"]));
     assert!(o.status.success(), "{}", stderr(&o));
-    let arrays = ewam::io::read_arrays(&out).unwrap();
+    let arrays = ewam::files::arrays::read_arrays(&out).unwrap();
     assert!(arrays.contains_key("action"), "{:?}", arrays.keys());
     assert_no_temp(&dir);
     // A directory where a file is expected is never replaced.
@@ -473,6 +473,6 @@ fn weights_cache_rewrites_a_bad_file_but_never_a_fifo() {
     }
     let o = ewam(&bench);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(ewam::model::WeightFile::open(&cached).is_ok());
+    assert!(ewam::models::ewam::WeightFile::open(&cached).is_ok());
     assert_no_temp(&dir);
 }

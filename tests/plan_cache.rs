@@ -3,8 +3,8 @@
 
 mod common;
 
-use ewam::model::WeightFile;
 use ewam::models::ewam::engine::MAX_PLANS;
+use ewam::models::ewam::WeightFile;
 use ewam::{Engine, PlanShape};
 
 #[test]

@@ -8,10 +8,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use ewam::analysis::{crossover, enrichment, key_counts, pearson, visible_keys, Routing};
-use ewam::call::{CallOptions, Intervention};
-use ewam::io::Inputs;
 use ewam::kernels::Dtype;
-use ewam::model::{Config, WeightFile};
+use ewam::models::ewam::call::{CallOptions, Intervention};
+use ewam::models::ewam::io::Inputs;
+use ewam::models::ewam::{Config, WeightFile};
 use ewam::plot;
 use ewam::Context;
 use ewam::Engine;
@@ -39,7 +39,7 @@ fn s(p: &Path) -> &str {
 fn tiny_files(dir: &Path) -> (Config, PathBuf, PathBuf) {
     let cfg = Config::tiny();
     let w = dir.join("weights.safetensors");
-    ewam::model::init_weights(&cfg, 11, Dtype::F32, &w, false).unwrap();
+    ewam::models::ewam::init_weights(&cfg, 11, Dtype::F32, &w, false).unwrap();
     let i = dir.join("inputs.safetensors");
     Inputs::synthetic(&cfg, 2, 7, 11).write(&i, &cfg).unwrap();
     (cfg, w, i)
@@ -199,7 +199,7 @@ fn probe_files_equal_the_telemetry() {
                 k % 5,
             );
             assert_eq!((row.0, row.1, row.2), (b, j, l), "{name}.csv row {k}");
-            assert_eq!(row.3, ewam::call::Source::ALL[m].name());
+            assert_eq!(row.3, ewam::models::ewam::call::Source::ALL[m].name());
             assert_eq!(row.7, t, "{name}.csv R at row {k}");
             let vis = visible_keys(&keys[b], &routing.hidden[l]);
             assert_eq!(row.4, vis[m]);
@@ -666,9 +666,9 @@ fn capture_then_inject_through_the_cli() {
     assert!(moved > 0.0, "foreign K/V left the actions unchanged");
     // Bad input.
     let mut other = cfg.clone();
-    other.video.condition_attention = ewam::model::ConditionAttention::Full;
+    other.video.condition_attention = ewam::models::ewam::ConditionAttention::Full;
     let w_full = dir.join("weights-full.safetensors");
-    ewam::model::init_weights(&other, 11, Dtype::F32, &w_full, false).unwrap();
+    ewam::models::ewam::init_weights(&other, 11, Dtype::F32, &w_full, false).unwrap();
     let e = dir.join("e");
     for (args, needle) in [
         (

@@ -22,7 +22,7 @@ use common::cli;
 use ewam::kernels::coop::{self, lanes};
 use ewam::kernels::profiles::{self, AdapterProfile};
 use ewam::kernels::{Dtype, Gpu, Precision};
-use ewam::model::{Config, DeviceWeights};
+use ewam::models::ewam::{Config, DeviceWeights};
 use ewam::models::ewam::{Plan, PlanOptions, PlanReport, PlanShape};
 use ewam::Context;
 
@@ -288,7 +288,11 @@ fn small_bench_runs_on_the_matrix_units() {
     assert_eq!(att, 1.0, "attention launches on the matrix units");
     assert_eq!(r["plan"]["precision"], "f16");
     assert_eq!(r["dispatches_per_step"], r["plan"]["dispatches_per_step"]);
-    assert!(r["plan"]["gemm_classes"].as_array().unwrap().iter().all(|c| c["matrix_units"] == true));
+    assert!(r["plan"]["gemm_classes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|c| c["matrix_units"] == true));
     eprintln!(
         "small on the matrix units: {} dispatches per step, {:.1}% of GEMM FLOPs",
         r["dispatches_per_step"],

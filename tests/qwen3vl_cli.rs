@@ -9,7 +9,7 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use common::cli::{ewam, ok, p};
-use ewam::io::{read_arrays, write_arrays, Arrays};
+use ewam::files::arrays::{read_arrays, write_arrays, Arrays};
 use ewam::kernels::tolerance::rel_l2;
 
 /// A smooth synthetic RGB picture, `h x w`, as PNG.

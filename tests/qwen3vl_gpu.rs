@@ -20,14 +20,14 @@ fn gpu_hidden_states_match_transformers() {
 
 /// The f16 precision (matrix units: f16 operands, f32 accumulation, weights
 /// held as f16) within the policy's f16 tolerance
-/// ([`ewam::call::F16_REL_L2`]; measured on Mesa 26's lavapipe at 7e-4 to
+/// ([`ewam::models::ewam::call::F16_REL_L2`]; measured on Mesa 26's lavapipe at 7e-4 to
 /// 9e-4 per layer); needs cooperative matrices.
 #[test]
 fn f16_precision_on_the_matrix_units_stays_within_its_tolerance() {
     let Some(f16) = common::gpu::f16_ctx() else {
         return;
     };
-    check_fixtures(&f16, ewam::call::F16_REL_L2);
+    check_fixtures(&f16, ewam::models::ewam::call::F16_REL_L2);
 }
 
 fn check_fixtures(ctx: &ewam::Context, tol: f64) {

@@ -9,7 +9,7 @@ mod common;
 
 use std::path::PathBuf;
 
-use ewam::io::{read_arrays, Array, ArrayData, Arrays};
+use ewam::files::arrays::{read_arrays, Array, ArrayData, Arrays};
 use ewam::kernels::tolerance::rel_l2;
 use ewam::models::qwen3vl::config::Qwen3VlConfig;
 use ewam::models::qwen3vl::positions::{self, Grid};

@@ -13,8 +13,8 @@ use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
 use std::time::Duration;
 
-use ewam::call::{CallOptions, Outputs};
-use ewam::model::{Config, WeightFile};
+use ewam::models::ewam::call::{CallOptions, Outputs};
+use ewam::models::ewam::{Config, WeightFile};
 use ewam::Engine;
 use rmpv::Value;
 use tokio_tungstenite::tungstenite::Message;
@@ -286,8 +286,8 @@ fn rtc_and_text_context_requests_are_grouped_and_exact() {
             "5",
         ],
     );
-    let rtc = ewam::flow::Rtc {
-        mode: ewam::flow::RtcMode::Guided,
+    let rtc = ewam::models::ewam::flow::Rtc {
+        mode: ewam::models::ewam::flow::RtcMode::Guided,
         horizon: 5,
         beta: 5.0,
     };

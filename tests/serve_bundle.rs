@@ -22,7 +22,7 @@ use std::process::Command;
 use std::sync::OnceLock;
 
 use ewam::kernels::rng::SplitMix64;
-use ewam::model::{Config, WeightFile};
+use ewam::models::ewam::{Config, WeightFile};
 use rmpv::Value;
 
 use common::cli::run_ok;
@@ -159,7 +159,7 @@ impl RobotObs {
                 .arg(&out)
                 .arg("--force"),
         );
-        let a = ewam::io::read_arrays(&out).unwrap();
+        let a = ewam::files::arrays::read_arrays(&out).unwrap();
         let c = a["video.cond_latent"].as_f32().unwrap().to_vec();
         assert_eq!(c.len(), cfg.cond_latent_len(), "{name}: latent size");
         c

@@ -218,7 +218,7 @@ fn connections_over_the_cap_get_503_with_the_reason() {
     }
     let mut server = start(&["--max-connections", "2"]);
     let addr = server.addr;
-    let cfg = ewam::model::WeightFile::open(tiny_weights())
+    let cfg = ewam::models::ewam::WeightFile::open(tiny_weights())
         .unwrap()
         .config()
         .clone();

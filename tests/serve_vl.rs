@@ -16,9 +16,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
-use ewam::io::{Array, Arrays};
+use ewam::files::arrays::{Array, Arrays};
 use ewam::kernels::rng::SplitMix64;
-use ewam::model::{Config, WeightFile};
+use ewam::models::ewam::{Config, WeightFile};
 use rmpv::Value;
 
 use common::cli::run_ok;

@@ -12,7 +12,7 @@ use std::path::Path;
 
 use common::cli::{ewam, p};
 use common::wan_vae::{case_dir, CASES, TOL};
-use ewam::io::read_arrays;
+use ewam::files::arrays::read_arrays;
 use ewam::kernels::tolerance::rel_l2;
 
 #[test]
@@ -152,7 +152,7 @@ fn vae_encode_on_a_policy_canvas() {
 
 /// The fixture's frames `[1, 3, T, H, W]` of `key` as 8-bit levels, frame
 /// by frame `[H, W, 3]` (the mapping of `ewam vae decode`).
-fn levels(want: &ewam::io::Arrays, key: &str) -> Vec<Vec<u8>> {
+fn levels(want: &ewam::files::arrays::Arrays, key: &str) -> Vec<Vec<u8>> {
     let x = &want[key];
     let &[_, c, t, h, w] = x.shape.as_slice() else {
         panic!("{key} rank")
@@ -208,11 +208,11 @@ fn vae_decode_matches_diffusers() {
         let fx = case_dir(case);
         let want = read_arrays(&fx.join("expected.safetensors")).unwrap();
         // An infer-like outputs file: the condition latent and 3 future frames.
-        let mut arrays = ewam::io::Arrays::new();
+        let mut arrays = ewam::files::arrays::Arrays::new();
         arrays.insert("video.cond_latent".into(), want["cond_latent"].clone());
         arrays.insert("video.future_latent".into(), want["latent_3"].clone());
         let lat = dir.join(format!("{case}.safetensors"));
-        ewam::io::write_arrays(&lat, &arrays, &Default::default()).unwrap();
+        ewam::files::arrays::write_arrays(&lat, &arrays, &Default::default()).unwrap();
         let hw = {
             let s = &want["decoded_3"].shape;
             (s[3] as u32, s[4] as u32)
@@ -304,11 +304,11 @@ fn vae_decode_rejects_bad_latent_files() {
     let dir = common::files::scratch("vae_decode_bad");
     let fx = case_dir("b");
     let want = read_arrays(&fx.join("expected.safetensors")).unwrap();
-    let write = |name: &str, key: &str, a: &ewam::io::Array| {
-        let mut arrays = ewam::io::Arrays::new();
+    let write = |name: &str, key: &str, a: &ewam::files::arrays::Array| {
+        let mut arrays = ewam::files::arrays::Arrays::new();
         arrays.insert(key.into(), a.clone());
         let path = dir.join(name);
-        ewam::io::write_arrays(&path, &arrays, &Default::default()).unwrap();
+        ewam::files::arrays::write_arrays(&path, &arrays, &Default::default()).unwrap();
         path
     };
     let decode = |lat: &Path, extra: &[&str]| {

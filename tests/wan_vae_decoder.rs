@@ -7,7 +7,7 @@
 
 mod common;
 
-use ewam::io::{read_arrays, Arrays};
+use ewam::files::arrays::{read_arrays, Arrays};
 use ewam::kernels::tolerance::rel_l2;
 use ewam::models::wan_vae::decoder_ref::{
     decode_normalised, denormalise, dup_up, unpatchify, Clip, Decoder,

@@ -10,7 +10,7 @@
 
 mod common;
 
-use ewam::io::{read_arrays, Arrays};
+use ewam::files::arrays::{read_arrays, Arrays};
 use ewam::kernels::tolerance::rel_l2;
 use ewam::models::wan_vae::decoder_ref::{decode_normalised, Clip};
 use ewam::models::wan_vae::engine::VaeDecoder;
@@ -117,7 +117,7 @@ fn gpu_decoder_rejects_bad_latents_by_name() {
 /// The f16 precision (weights held as f16, f16 operands on the matrix units
 /// where the adapter has them, f32 accumulation): `decoded_1` and
 /// `decoded_3` (the multi-frame path) of every fixture within the policy's
-/// f16 tolerance ([`ewam::call::F16_REL_L2`]) of diffusers' float32; needs
+/// f16 tolerance ([`ewam::models::ewam::call::F16_REL_L2`]) of diffusers' float32; needs
 /// cooperative matrices (CI runs it on Mesa 26's lavapipe).
 #[test]
 fn f16_precision_stays_within_its_tolerance() {

@@ -7,7 +7,7 @@
 
 mod common;
 
-use ewam::io::{read_arrays, Arrays};
+use ewam::files::arrays::{read_arrays, Arrays};
 use ewam::kernels::tolerance::rel_l2;
 use ewam::models::qwen3vl::image::Rgb8;
 use ewam::models::wan_vae::engine::VaeEncoder;
@@ -74,7 +74,7 @@ fn gpu_encoder_rejects_bad_sizes() {
 /// The f16 precision (weights held as f16, f16 operands on the matrix units
 /// where the adapter has them, f32 accumulation): `mu` and `cond_latent`
 /// of every fixture within the policy's f16 tolerance
-/// ([`ewam::call::F16_REL_L2`]) of diffusers' float32; needs cooperative
+/// ([`ewam::models::ewam::call::F16_REL_L2`]) of diffusers' float32; needs cooperative
 /// matrices (CI runs it on Mesa 26's lavapipe).
 #[test]
 fn f16_precision_stays_within_its_tolerance() {

@@ -9,7 +9,7 @@ mod common;
 
 use std::path::PathBuf;
 
-use ewam::io::{read_arrays, Arrays};
+use ewam::files::arrays::{read_arrays, Arrays};
 use ewam::kernels::tolerance::rel_l2;
 use ewam::models::qwen3vl::image::Rgb8;
 use ewam::models::wan_vae::config::WanVaeConfig;
@@ -322,15 +322,21 @@ fn presets_validate_and_round_trip() {
     // z_dim matches the policy presets' video.latent_channels.
     assert_eq!(
         WanVaeConfig::tiny().z_dim,
-        ewam::model::config::Config::tiny().video.latent_channels
+        ewam::models::ewam::config::Config::tiny()
+            .video
+            .latent_channels
     );
     assert_eq!(
         WanVaeConfig::small().z_dim,
-        ewam::model::config::Config::small().video.latent_channels
+        ewam::models::ewam::config::Config::small()
+            .video
+            .latent_channels
     );
     assert_eq!(
         WanVaeConfig::paper().z_dim,
-        ewam::model::config::Config::paper().video.latent_channels
+        ewam::models::ewam::config::Config::paper()
+            .video
+            .latent_channels
     );
     let p = WanVaeConfig::paper();
     assert_eq!(p.encoder_dims(), vec![160, 160, 320, 640, 640]);

@@ -6,11 +6,12 @@
 
 use std::path::Path;
 
-use ewam::io::{arrays_from_bytes, Inputs};
-use ewam::model::{Config, WeightFile};
+use ewam::files::arrays::arrays_from_bytes;
+use ewam::files::stfile::header_from_bytes;
+use ewam::models::ewam::io::Inputs;
+use ewam::models::ewam::{Config, WeightFile};
 use ewam::serve::observation::{parse, Limits};
 use ewam::serve::wire::{decode_observation, f32_array, int_scalar, mask_array, Field};
-use ewam::stfile::header_from_bytes;
 
 /// The most a header-only input is padded to (see [`weights_header`]).
 pub const PAD_LIMIT: u64 = 16 << 20;

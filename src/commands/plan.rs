@@ -11,7 +11,7 @@ use ewam_kernels::profiles;
 use ewam_kernels::{Dtype, Error, Result};
 
 use crate::context::{AdapterChoice, Context};
-use crate::model::{Config, DeviceWeights, WeightFile};
+use crate::models::ewam::{Config, DeviceWeights, WeightFile};
 use crate::models::ewam::{Plan, PlanOptions, PlanReport, PlanShape};
 
 /// Arguments of `ewam plan`.
@@ -63,10 +63,10 @@ pub fn run(choice: &AdapterChoice, a: &PlanArgs) -> Result<()> {
             .iter()
             .map(|w| ("--weights", w.as_path()))
             .collect();
-        crate::outfile::check(&crate::outfile::Output {
+        crate::files::outfile::check(&crate::files::outfile::Output {
             command: "plan",
             flag: "--json",
-            target: crate::outfile::Target::File(j),
+            target: crate::files::outfile::Target::File(j),
             force: a.force,
             inputs: &inputs,
         })?;
@@ -105,7 +105,7 @@ pub fn run(choice: &AdapterChoice, a: &PlanArgs) -> Result<()> {
         (None, None) => Dtype::F32,
     };
     let text_len = if cfg.video.cross_attn {
-        crate::io::SYNTHETIC_TEXT_LEN
+        crate::models::ewam::io::SYNTHETIC_TEXT_LEN
     } else {
         0
     };
@@ -122,7 +122,7 @@ pub fn run(choice: &AdapterChoice, a: &PlanArgs) -> Result<()> {
     if let Some(j) = &a.json {
         let text =
             serde_json::to_string_pretty(&report).map_err(|e| Error::Internal(e.to_string()))?;
-        crate::stfile::write_atomic(j, text.as_bytes())?;
+        crate::files::stfile::write_atomic(j, text.as_bytes())?;
         eprintln!("wrote {}", j.display());
     }
     Ok(())

@@ -40,9 +40,9 @@ use tokio::sync::oneshot;
 use super::front::{CallResult, FrontEnd};
 use super::observation::GroupKey;
 use super::pixels::FrontRequest;
-use crate::call::CallOptions;
-use crate::flow::Rtc;
-use crate::io::Inputs;
+use crate::models::ewam::call::CallOptions;
+use crate::models::ewam::flow::Rtc;
+use crate::models::ewam::io::Inputs;
 use crate::models::ewam::{Engine, PlanOptions};
 
 /// Server timings of one reply (`server_timing` in the reply).

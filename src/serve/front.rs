@@ -43,9 +43,9 @@ use std::sync::Arc;
 use ewam_kernels::{Dtype, Error, Result, Tensor};
 
 use super::pixels::{CacheKey, FrontRequest};
-use crate::call::{CallOptions, Outputs};
 use crate::context::Context;
-use crate::io::Inputs;
+use crate::models::ewam::call::{CallOptions, Outputs};
+use crate::models::ewam::io::Inputs;
 use crate::models::ewam::{CallTiming, Engine, Front, PlanOptions};
 use crate::models::qwen3vl::engine::{VlEngine, VlPlan};
 use crate::models::qwen3vl::forward::VlShape;

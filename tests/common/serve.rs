@@ -10,9 +10,10 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use ewam::io::{Array, Arrays, Inputs};
+use ewam::files::arrays::{Array, Arrays};
 use ewam::kernels::rng::SplitMix64;
-use ewam::model::Config;
+use ewam::models::ewam::io::Inputs;
+use ewam::models::ewam::Config;
 use futures_util::{SinkExt, StreamExt};
 use rmpv::Value;
 use tokio::net::TcpStream;
@@ -587,7 +588,7 @@ pub fn infer_command(
 ) -> (Command, PathBuf) {
     let inputs = dir.join(format!("{name}-inputs.safetensors"));
     let out = dir.join(format!("{name}-out.safetensors"));
-    ewam::io::write_arrays(&inputs, arrays, &Default::default()).unwrap();
+    ewam::files::arrays::write_arrays(&inputs, arrays, &Default::default()).unwrap();
     let mut cmd = Command::new(exe);
     cmd.args(["infer", "--steps", &steps.to_string()])
         .args(["--seed", &seed.to_string()])
@@ -604,7 +605,7 @@ pub fn infer_command(
 /// and read its outputs.
 pub fn run_infer((mut cmd, out): (Command, PathBuf)) -> Arrays {
     super::cli::run_ok(&mut cmd);
-    ewam::io::read_arrays(&out).unwrap()
+    ewam::files::arrays::read_arrays(&out).unwrap()
 }
 
 /// `(action, phase[0])` of `ewam infer`'s outputs.

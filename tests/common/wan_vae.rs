@@ -18,9 +18,9 @@ pub fn case_dir(case: &str) -> PathBuf {
 }
 
 /// An f16 result of fixture `case` against diffusers' float32 `want[what]`:
-/// within the policy's f16 tolerance ([`ewam::call::F16_REL_L2`]), printed.
-pub fn assert_f16(case: &str, what: &str, got: &[f32], want: &ewam::io::Arrays) {
-    let tol = ewam::call::F16_REL_L2;
+/// within the policy's f16 tolerance ([`ewam::models::ewam::call::F16_REL_L2`]), printed.
+pub fn assert_f16(case: &str, what: &str, got: &[f32], want: &ewam::files::arrays::Arrays) {
+    let tol = ewam::models::ewam::call::F16_REL_L2;
     let e = ewam::kernels::tolerance::rel_l2(got, want[what].as_f32().unwrap());
     println!("{case}  f16 {what:12} rel L2 vs diffusers {e:.2e} (tolerance {tol:e})");
     assert!(e < tol, "{case}: f16 {what} rel L2 {e:.3e} over {tol:e}");
@@ -33,7 +33,7 @@ pub fn check_f32(
     what: &str,
     got: &[f32],
     shape: &[usize],
-    want: &ewam::io::Arrays,
+    want: &ewam::files::arrays::Arrays,
 ) -> f64 {
     let x = want
         .get(what)

@@ -5,10 +5,10 @@ use std::sync::{Arc, Mutex};
 
 use super::exec::CallTiming;
 use super::plan::{Plan, PlanOptions, PlanShape};
-use crate::call::{CallOptions, Outputs};
 use crate::context::Context;
-use crate::io::Inputs;
-use crate::model::{Config, DeviceWeights, WeightFile};
+use crate::models::ewam::call::{CallOptions, Outputs};
+use crate::models::ewam::io::Inputs;
+use crate::models::ewam::{Config, DeviceWeights, WeightFile};
 use crate::Result;
 
 /// Default step capacity of a plan; calls with more steps get a larger plan.

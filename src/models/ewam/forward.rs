@@ -31,7 +31,7 @@ use crate::graph::{
     Attention, Axpby, CheckFinite, CheckSlot, CopyRows, Gemm, Graph, MeanRows, Modulation, Norm,
     Patch, QkNorm, RopeTable, Silu, Tiles, TimeEmbed, Val,
 };
-use crate::model::{ActionRope, Config, VlRope};
+use crate::models::ewam::{ActionRope, Config, VlRope};
 
 /// Time-embedding tables of one stream: rows are timestep rows.
 #[derive(Debug, Clone)]

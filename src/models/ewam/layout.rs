@@ -14,8 +14,8 @@ use ewam_kernels::Result;
 use ewam_kernels::RowMap;
 
 use super::plan::PlanShape;
-use crate::call::KvSource;
-use crate::model::{ConditionAttention, Config};
+use crate::models::ewam::call::KvSource;
+use crate::models::ewam::{ConditionAttention, Config};
 
 /// Rows and sizes of one plan.
 #[derive(Debug, Clone, Copy)]

@@ -20,9 +20,9 @@ use super::forward::{Bufs, Fwd, Temps};
 use super::layout::{Geom, JointLayout};
 use super::weights::EwamWeights;
 use crate::context::Context;
-use crate::flow::{Rtc, RtcMode};
 use crate::graph::{resolve, AttentionTensors, Env, Graph, Layout, Memory, Val};
-use crate::model::{Config, DeviceWeights};
+use crate::models::ewam::flow::{Rtc, RtcMode};
+use crate::models::ewam::{Config, DeviceWeights};
 use ewam_kernels::Gpu;
 
 /// What a plan is built for.
@@ -153,13 +153,13 @@ fn check_shape(cfg: &Config, shape: &PlanShape) -> Result<()> {
         ));
     }
     // Every buffer size below is a product of these: bound them first.
-    let bounded = crate::model::bounds::Shape {
+    let bounded = crate::models::ewam::bounds::Shape {
         batch: ("batch", shape.batch),
         vl_tokens: ("vl_tokens", shape.vl_tokens),
         text_len: ("text_len", shape.text_len),
         steps: ("max_steps", shape.max_steps),
     };
-    crate::model::bounds::check_shape(cfg, "plan", &bounded)
+    crate::models::ewam::bounds::check_shape(cfg, "plan", &bounded)
 }
 
 impl Plan {

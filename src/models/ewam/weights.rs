@@ -5,7 +5,7 @@
 use ewam_kernels::Result;
 
 use crate::graph::{Graph, Val};
-use crate::model::DeviceWeights;
+use crate::models::ewam::DeviceWeights;
 
 /// `y = x W^T (+ b)`.
 #[derive(Debug, Clone)]

@@ -37,7 +37,7 @@
 use serde::de::DeserializeOwned;
 use serde_json::{json, Map, Value};
 
-use crate::model::bounds::{MAX_DIM, MAX_ELEMENTS};
+use crate::models::ewam::bounds::{MAX_DIM, MAX_ELEMENTS};
 use crate::{Error, Result};
 
 /// Largest vocabulary accepted (2^20; Qwen's is 151936).

@@ -24,7 +24,7 @@ use super::prompt::{Prompt, Tokenizer};
 use super::weights::{self, Checkpoint};
 use crate::context::Context;
 use crate::graph::{resolve, Graph, Layout, Memory, Resolved, Val};
-use crate::model::device::{upload_all, Stored};
+use crate::models::ewam::device::{upload_all, Stored};
 
 /// Plans kept per engine (distinct prompt lengths and image grids); the
 /// oldest is dropped beyond this.

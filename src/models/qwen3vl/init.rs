@@ -16,9 +16,9 @@ use ewam_kernels::{Dtype, Error, Result};
 use super::config::Qwen3VlConfig;
 use super::prompt::{Tokenizer, EMBEDDED_TOKENIZER};
 use super::weights::schema;
-use crate::model::schema::{Init, TensorSpec};
-use crate::model::weights::write_random;
-use crate::stfile::write_atomic;
+use crate::files::stfile::write_atomic;
+use crate::models::ewam::checkpoint::write_random;
+use crate::models::ewam::schema::{Init, TensorSpec};
 
 /// The files a checkpoint directory holds, in writing order.
 pub const FILES: [&str; 4] = [

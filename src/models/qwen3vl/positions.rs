@@ -19,7 +19,7 @@
 use std::ops::Range;
 
 use super::config::{Qwen3VlConfig, VisionConfig};
-use crate::model::bounds::MAX_ELEMENTS;
+use crate::models::ewam::bounds::MAX_ELEMENTS;
 use crate::{Error, Result};
 
 /// One image's patch grid `[t, h, w]` (`image_grid_thw` row).

@@ -2,7 +2,7 @@
 //! transformers 5.x for images and text): the oracle of the GPU path.
 //!
 //! Storage is f32; dot products and norms accumulate in f64 (the building
-//! blocks of [`crate::reference`]); nothing is fused or cached. With `n`
+//! blocks of [`crate::models::ewam::reference`]); nothing is fused or cached. With `n`
 //! patches, `m` the merge size, `D` the text width:
 //!
 //! ```text
@@ -32,7 +32,7 @@ use ewam_kernels::gemm::{gelu_cpu, silu_cpu};
 use super::config::{Qwen3VlConfig, TextConfig, VisionConfig};
 use super::positions::{self, Grid};
 use super::weights::{HostTensor, HostWeights, LayerNorm, Linear, Merger, TextLayer, VisionBlock};
-use crate::reference::{dot, layernorm, rmsnorm};
+use crate::math::{dot, layernorm, rmsnorm};
 use crate::{Error, Result};
 
 /// LayerNorm epsilon of every vision norm (`nn.LayerNorm(..., eps=1e-6)`).
@@ -94,7 +94,7 @@ pub fn gelu_erf(v: f32) -> f32 {
 
 fn lin(x: &[f32], l: &Linear<HostTensor>) -> Vec<f32> {
     let bias = l.bias.as_ref().map(|b| b.data.as_slice());
-    crate::reference::linear(x, &l.weight.data, bias, l.weight.shape[0])
+    crate::models::ewam::reference::linear(x, &l.weight.data, bias, l.weight.shape[0])
 }
 
 fn ln(x: &[f32], n: &LayerNorm<HostTensor>) -> Vec<f32> {

@@ -51,9 +51,9 @@ use ewam_kernels::Dtype;
 use serde_json::Value;
 
 use super::config::{Qwen3VlConfig, VisionConfig};
-use crate::model::strict::{check_entry, check_extras, problems_error, Problems};
-use crate::model::weights::st_dtype;
-use crate::stfile::{self, Entry, Header};
+use crate::files::stfile::{self, Entry, Header};
+use crate::files::strict::{check_entry, check_extras, problems_error, Problems};
+use crate::models::ewam::checkpoint::st_dtype;
 use crate::tensor::decode;
 use crate::{Error, Result};
 

@@ -30,7 +30,7 @@
 use serde::de::DeserializeOwned;
 use serde_json::{json, Map, Value};
 
-use crate::model::bounds::MAX_DIM;
+use crate::models::ewam::bounds::MAX_DIM;
 use crate::{Error, Result};
 
 /// Preset names accepted by [`WanVaeConfig::preset`].

@@ -314,7 +314,7 @@ pub fn attention(x: &Clip, gamma: &[f32], qkv: ConvView, proj: ConvView) -> Resu
         for i in 0..hw {
             let s: Vec<f64> = k
                 .iter()
-                .map(|kj| crate::reference::dot(&q[i], kj) * scale)
+                .map(|kj| crate::math::dot(&q[i], kj) * scale)
                 .collect();
             let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
             let e: Vec<f64> = s.iter().map(|v| (v - m).exp()).collect();

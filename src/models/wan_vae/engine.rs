@@ -32,7 +32,7 @@ use super::reference::Feature;
 use super::weights::{build_decoder, build_encoder, VaeDir};
 use crate::context::Context;
 use crate::graph::{resolve, Graph, Layout, Resolved, Val};
-use crate::model::device::{upload_all, Stored};
+use crate::models::ewam::device::{upload_all, Stored};
 
 /// An encoding's results, read back.
 #[derive(Debug, Clone)]

@@ -12,9 +12,9 @@ use ewam_kernels::{Dtype, Error, Result};
 
 use super::config::WanVaeConfig;
 use super::weights::{schema, WEIGHTS_FILE};
-use crate::model::schema::{Init, TensorSpec};
-use crate::model::weights::write_random;
-use crate::stfile::write_atomic;
+use crate::files::stfile::write_atomic;
+use crate::models::ewam::checkpoint::write_random;
+use crate::models::ewam::schema::{Init, TensorSpec};
 
 /// The files a VAE directory holds, in writing order.
 pub const FILES: [&str; 2] = ["config.json", WEIGHTS_FILE];

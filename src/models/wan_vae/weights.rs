@@ -49,9 +49,9 @@ use std::sync::Mutex;
 use ewam_kernels::Dtype;
 
 use super::config::WanVaeConfig;
-use crate::model::strict::{check_entry, check_extras, problems_error, Problems};
-use crate::model::weights::st_dtype;
-use crate::stfile::{self, Entry, Header};
+use crate::files::stfile::{self, Entry, Header};
+use crate::files::strict::{check_entry, check_extras, problems_error, Problems};
+use crate::models::ewam::checkpoint::st_dtype;
 use crate::tensor::decode;
 use crate::{Error, Result};
 

@@ -15,8 +15,8 @@ use ewam_kernels::{Dispatch, Dtype, Error, Result, Tensor};
 use super::super::layout::{input, Fused, KvLayout};
 use super::super::plan::Plan;
 use super::hidden_mask;
-use crate::call::{CallOptions, KvCapture, KvData};
 use crate::context::Context;
+use crate::models::ewam::call::{CallOptions, KvCapture, KvData};
 
 /// Per-call additions to the recorded plan.
 #[derive(Default)]
@@ -72,9 +72,9 @@ impl Plan {
     }
 
     /// The per-layer caches of a call-constant stream.
-    fn caches_of(&self, src: crate::call::KvSource) -> Result<Vec<Tensor>> {
+    fn caches_of(&self, src: crate::models::ewam::call::KvSource) -> Result<Vec<Tensor>> {
         let v = match src {
-            crate::call::KvSource::Vl => &self.bufs.vl_cache,
+            crate::models::ewam::call::KvSource::Vl => &self.bufs.vl_cache,
             _ => &self.bufs.cond_cache,
         };
         v.iter().map(|c| self.t(c)).collect()

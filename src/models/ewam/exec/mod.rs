@@ -28,9 +28,9 @@ pub use front::Front;
 pub use profile::{CallProfile, Profile, TimingSource};
 
 use super::plan::Plan;
-use crate::call::{hidden_sources, CallOptions, Outputs};
 use crate::context::Context;
-use crate::io::Inputs;
+use crate::models::ewam::call::{hidden_sources, CallOptions, Outputs};
+use crate::models::ewam::io::Inputs;
 
 /// Host-side timings of one call.
 #[derive(Debug, Clone, Copy, Default)]
@@ -47,7 +47,10 @@ pub struct CallTiming {
 }
 
 /// The hide mask of block `layer` under `interventions`.
-pub(crate) fn hidden_mask(interventions: &[crate::call::Intervention], layer: usize) -> u32 {
+pub(crate) fn hidden_mask(
+    interventions: &[crate::models::ewam::call::Intervention],
+    layer: usize,
+) -> u32 {
     hidden_sources(interventions, layer)
         .iter()
         .enumerate()

@@ -7,9 +7,9 @@ use ewam_kernels::{Dispatch, Error, Gpu, Result};
 
 use super::super::plan::Plan;
 use super::Front;
-use crate::call::{CallOptions, Outputs};
 use crate::context::Context;
-use crate::io::Inputs;
+use crate::models::ewam::call::{CallOptions, Outputs};
+use crate::models::ewam::io::Inputs;
 
 /// How finely to time a call.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

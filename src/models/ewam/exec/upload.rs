@@ -7,11 +7,11 @@ use ewam_kernels::{Error, Gpu, Result};
 
 use super::super::plan::Plan;
 use super::hidden_mask;
-use crate::call::CallOptions;
 use crate::context::Context;
-use crate::flow::{sigmas, timestep, RtcMode};
 use crate::graph::Tiles;
-use crate::io::Inputs;
+use crate::models::ewam::call::CallOptions;
+use crate::models::ewam::flow::{sigmas, timestep, RtcMode};
+use crate::models::ewam::io::Inputs;
 
 impl Plan {
     /// Write the inputs (the VL hidden states only when `vl_hidden`: a

@@ -32,164 +32,11 @@ use std::path::Path;
 
 use ewam_kernels::rng::SplitMix64;
 
-use crate::call::Outputs;
-use crate::model::Config;
-use crate::stfile::{self, Blob};
+use super::call::Outputs;
+use super::config::Config;
+use crate::files::arrays::{read_arrays, write_arrays, Array, ArrayData, Arrays};
+use crate::files::stfile;
 use crate::{Error, Result};
-
-/// The values of one array of an inputs/outputs file.
-#[derive(Debug, Clone, PartialEq)]
-pub enum ArrayData {
-    F32(Vec<f32>),
-    I32(Vec<i32>),
-    U8(Vec<u8>),
-}
-
-impl ArrayData {
-    pub fn dtype(&self) -> &'static str {
-        match self {
-            ArrayData::F32(_) => "F32",
-            ArrayData::I32(_) => "I32",
-            ArrayData::U8(_) => "U8",
-        }
-    }
-    pub fn len(&self) -> usize {
-        match self {
-            ArrayData::F32(v) => v.len(),
-            ArrayData::I32(v) => v.len(),
-            ArrayData::U8(v) => v.len(),
-        }
-    }
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-    fn to_bytes(&self) -> Vec<u8> {
-        match self {
-            ArrayData::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-            ArrayData::I32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-            ArrayData::U8(v) => v.clone(),
-        }
-    }
-}
-
-/// One named array: shape and values (C order).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Array {
-    pub shape: Vec<usize>,
-    pub data: ArrayData,
-}
-
-impl Array {
-    pub fn f32(shape: &[usize], v: Vec<f32>) -> Array {
-        Array {
-            shape: shape.to_vec(),
-            data: ArrayData::F32(v),
-        }
-    }
-    pub fn i32(shape: &[usize], v: Vec<i32>) -> Array {
-        Array {
-            shape: shape.to_vec(),
-            data: ArrayData::I32(v),
-        }
-    }
-    pub fn u8(shape: &[usize], v: Vec<u8>) -> Array {
-        Array {
-            shape: shape.to_vec(),
-            data: ArrayData::U8(v),
-        }
-    }
-    /// The f32 values, if this is an f32 array.
-    pub fn as_f32(&self) -> Option<&[f32]> {
-        match &self.data {
-            ArrayData::F32(v) => Some(v),
-            _ => None,
-        }
-    }
-}
-
-/// Arrays by name.
-pub type Arrays = BTreeMap<String, Array>;
-
-/// Read every array of a safetensors file (F32, I32 or U8 only).
-pub fn read_arrays(path: &Path) -> Result<Arrays> {
-    let (mut file, header) = stfile::read_header(path)?;
-    let mut out = Arrays::new();
-    for e in header.entries.values() {
-        let bytes = stfile::read_entry(&mut file, path, e)?;
-        out.insert(e.name.clone(), entry_array(path, e, bytes)?);
-    }
-    Ok(out)
-}
-
-/// [`read_arrays`] of a whole file held in memory (`path` only names it in
-/// errors): the same checks and messages, no file system access.
-pub fn arrays_from_bytes(path: &Path, bytes: &[u8]) -> Result<Arrays> {
-    let header = stfile::header_from_bytes(path, bytes)?;
-    let mut out = Arrays::new();
-    for e in header.entries.values() {
-        let data = bytes[e.start as usize..e.end as usize].to_vec();
-        out.insert(e.name.clone(), entry_array(path, e, data)?);
-    }
-    Ok(out)
-}
-
-/// The array of entry `e` from its stored `bytes`.
-fn entry_array(path: &Path, e: &stfile::Entry, bytes: Vec<u8>) -> Result<Array> {
-    let data = match e.dtype.as_str() {
-        "F32" => ArrayData::F32(
-            bytes
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect(),
-        ),
-        "I32" => ArrayData::I32(
-            bytes
-                .chunks_exact(4)
-                .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect(),
-        ),
-        "U8" => ArrayData::U8(bytes),
-        other => {
-            return Err(Error::Tensor {
-                file: path.display().to_string(),
-                name: e.name.clone(),
-                message: format!("dtype {other}; input/output arrays are F32, I32 or U8"),
-            })
-        }
-    };
-    Ok(Array {
-        shape: e.shape.clone(),
-        data,
-    })
-}
-
-/// Write arrays atomically (in name order).
-pub fn write_arrays(
-    path: &Path,
-    arrays: &Arrays,
-    metadata: &BTreeMap<String, String>,
-) -> Result<()> {
-    for (name, a) in arrays {
-        let n: usize = a.shape.iter().product();
-        if n != a.data.len() {
-            return Err(Error::Internal(format!(
-                "array `{name}`: {} values for shape {:?}",
-                a.data.len(),
-                a.shape
-            )));
-        }
-    }
-    let blobs: Vec<Blob> = arrays
-        .iter()
-        .map(|(name, a)| Blob {
-            name,
-            dtype: a.data.dtype(),
-            shape: a.shape.clone(),
-            bytes: a.data.to_bytes(),
-        })
-        .collect();
-    stfile::write_blobs(path, metadata, &blobs)
-}
 
 /// RTC inputs of a batch.
 #[derive(Debug, Clone, PartialEq)]
@@ -755,7 +602,7 @@ impl Inputs {
 
     /// [`Inputs::synthetic`] for sizes from user input (`context` and the
     /// flags `--batch`, `--vl-tokens` name them): checked against
-    /// [`crate::model::bounds`] before anything is allocated.
+    /// [`crate::models::ewam::bounds`] before anything is allocated.
     pub fn try_synthetic(
         cfg: &Config,
         context: &str,
@@ -768,13 +615,13 @@ impl Inputs {
         } else {
             0
         };
-        let shape = crate::model::bounds::Shape {
+        let shape = crate::models::ewam::bounds::Shape {
             batch: ("--batch", batch),
             vl_tokens: ("--vl-tokens", vl_tokens),
             text_len: ("text rows", text_len),
             steps: ("--steps", 1),
         };
-        crate::model::bounds::check_shape(cfg, context, &shape)?;
+        crate::models::ewam::bounds::check_shape(cfg, context, &shape)?;
         Ok(Self::synthetic(cfg, batch, vl_tokens, seed))
     }
 
@@ -1033,7 +880,7 @@ impl Outputs {
 /// Metadata key of a K/V capture file's layout.
 pub const CAPTURE_KEY: &str = "ewam.capture";
 
-impl crate::call::KvData {
+impl crate::models::ewam::call::KvData {
     /// Write the capture as safetensors: array `kv [blocks, steps, rows, ld]`,
     /// metadata `ewam.capture` (layout) and `ewam.config` (the model's config,
     /// checked on injection).
@@ -1057,14 +904,17 @@ impl crate::call::KvData {
         });
         let mut meta = BTreeMap::new();
         meta.insert(CAPTURE_KEY.to_string(), layout.to_string());
-        meta.insert(crate::model::weights::CONFIG_KEY.to_string(), cfg.to_json());
+        meta.insert(
+            crate::models::ewam::checkpoint::CONFIG_KEY.to_string(),
+            cfg.to_json(),
+        );
         write_arrays(path, &arrays, &meta)
     }
 
     /// Read a capture written by [`KvData::write`] for a model with config
     /// `cfg`; a file from another config is an error naming `--inject`.
-    pub fn read(path: &Path, cfg: &Config) -> Result<crate::call::KvData> {
-        use crate::call::{KvCapture, KvData, KvSource};
+    pub fn read(path: &Path, cfg: &Config) -> Result<crate::models::ewam::call::KvData> {
+        use crate::models::ewam::call::{KvCapture, KvData, KvSource};
         let bad = |m: String| Error::arg("--inject", path.display().to_string(), m);
         let (_, header) = stfile::read_header(path)?;
         let layout = header.metadata.get(CAPTURE_KEY).ok_or_else(|| {
@@ -1074,7 +924,7 @@ impl crate::call::KvData {
         })?;
         let their = header
             .metadata
-            .get(crate::model::weights::CONFIG_KEY)
+            .get(crate::models::ewam::checkpoint::CONFIG_KEY)
             .ok_or_else(|| bad("no model config in the capture's metadata".into()))?;
         match Config::from_json(their) {
             Ok(c) if c == *cfg => {}

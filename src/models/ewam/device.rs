@@ -14,8 +14,8 @@ use std::collections::HashMap;
 use ewam_kernels::{Dtype, Error, Gpu, Precision, Result, Tensor};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use super::checkpoint::WeightFile;
 use super::config::Config;
-use super::weights::WeightFile;
 use crate::context::Context;
 use crate::tensor::decode;
 

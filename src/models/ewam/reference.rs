@@ -29,32 +29,17 @@
 //! phase = W2 SiLU(W1 mean(x_a after the last block of the last step))
 //! ```
 
-use crate::call::{hidden_sources, CallOptions, Outputs, Source};
-use crate::flow::{self, Rtc, RtcMode};
-use crate::io::Inputs;
-use crate::model::{ActionRope, ConditionAttention, Config, VlRope, Weights};
+use crate::math::{dot, layernorm, rmsnorm};
+use crate::models::ewam::call::{hidden_sources, CallOptions, Outputs, Source};
+use crate::models::ewam::flow::{self, Rtc, RtcMode};
+use crate::models::ewam::io::Inputs;
+use crate::models::ewam::{ActionRope, ConditionAttention, Config, VlRope, Weights};
 use crate::{Error, Result};
 use ewam_kernels::gemm::{gelu_cpu, silu_cpu};
 
 // ---------------------------------------------------------------------------
 // Building blocks
 // ---------------------------------------------------------------------------
-
-/// `sum a_i b_i` in f64 (four partial sums, a fixed order).
-pub fn dot(a: &[f32], b: &[f32]) -> f64 {
-    let mut s = [0f64; 4];
-    let n4 = a.len() / 4 * 4;
-    for i in (0..n4).step_by(4) {
-        for k in 0..4 {
-            s[k] += a[i + k] as f64 * b[i + k] as f64;
-        }
-    }
-    let mut tail = 0f64;
-    for i in n4..a.len() {
-        tail += a[i] as f64 * b[i] as f64;
-    }
-    (s[0] + s[1]) + (s[2] + s[3]) + tail
-}
 
 /// `Linear(x) = x W^T + b`: x `[n, in]`, w `[out, in]`, b `[out]` -> `[n, out]`.
 pub fn linear(x: &[f32], w: &[f32], b: Option<&[f32]>, out: usize) -> Vec<f32> {
@@ -71,48 +56,6 @@ pub fn linear(x: &[f32], w: &[f32], b: Option<&[f32]>, out: usize) -> Vec<f32> {
                 acc += b[o] as f64;
             }
             y[i * out + o] = acc as f32;
-        }
-    }
-    y
-}
-
-/// LayerNorm over rows of `dim`: `(x - mean) / sqrt(var + eps)` (biased
-/// variance), then `* weight + bias` when given.
-pub fn layernorm(
-    x: &[f32],
-    dim: usize,
-    eps: f64,
-    weight: Option<&[f32]>,
-    bias: Option<&[f32]>,
-) -> Vec<f32> {
-    let mut y = vec![0f32; x.len()];
-    for (xr, yr) in x.chunks_exact(dim).zip(y.chunks_exact_mut(dim)) {
-        let mean = xr.iter().map(|&v| v as f64).sum::<f64>() / dim as f64;
-        let var = xr.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / dim as f64;
-        let inv = 1.0 / (var + eps).sqrt();
-        for i in 0..dim {
-            let mut v = (xr[i] as f64 - mean) * inv;
-            if let Some(w) = weight {
-                v *= w[i] as f64;
-            }
-            if let Some(b) = bias {
-                v += b[i] as f64;
-            }
-            yr[i] = v as f32;
-        }
-    }
-    y
-}
-
-/// `RMS(x, w) = x / sqrt(mean(x^2) + eps) * w` over rows of `w.len()`.
-pub fn rmsnorm(x: &[f32], w: &[f32], eps: f64) -> Vec<f32> {
-    let dim = w.len();
-    let mut y = vec![0f32; x.len()];
-    for (xr, yr) in x.chunks_exact(dim).zip(y.chunks_exact_mut(dim)) {
-        let ms = dot(xr, xr) / dim as f64;
-        let inv = 1.0 / (ms + eps).sqrt();
-        for i in 0..dim {
-            yr[i] = (xr[i] as f64 * inv * w[i] as f64) as f32;
         }
     }
     y

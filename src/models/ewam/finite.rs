@@ -3,7 +3,7 @@
 //! each dtype, so a half-precision Inf is found without widening.
 
 use crate::kernels::Dtype;
-use crate::model::WeightFile;
+use crate::models::ewam::WeightFile;
 use crate::{Error, Result};
 
 /// A tensor holding non-finite values.

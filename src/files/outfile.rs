@@ -5,7 +5,7 @@
 //! `init-inputs --out`, `probe --out DIR` and the files in it, `bench
 //! --json`) calls [`check`] first. The writers themselves stay atomic (a
 //! temporary `.<name>.partial-<pid>` in the same directory, renamed into
-//! place, removed on every error path: `crate::stfile`), so what this module
+//! place, removed on every error path: `crate::files::stfile`), so what this module
 //! decides is only *whether* the rename may happen:
 //!
 //! - a missing path in an existing directory: yes;

@@ -11,8 +11,8 @@
 //! `first_block..=last_block`; their softmax renormalises over what remains
 //! and hidden sources get 0 allocation. Other queries are never affected.
 
-use crate::flow::Rtc;
-use crate::model::Config;
+use crate::models::ewam::flow::Rtc;
+use crate::models::ewam::Config;
 use crate::{Error, Result};
 
 /// Relative L2 error of every output of the f16 path (matrix units: f16
@@ -268,7 +268,7 @@ impl CallOptions {
         if self.steps == 0 {
             return Err(Error::arg("call", "--steps", "must be >= 1"));
         }
-        let max = crate::model::bounds::MAX_STEPS;
+        let max = crate::models::ewam::bounds::MAX_STEPS;
         if self.steps > max {
             return Err(Error::arg(
                 "call",

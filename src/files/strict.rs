@@ -8,7 +8,7 @@ use std::path::Path;
 
 use ewam_kernels::{Dtype, Error, Result};
 
-use crate::stfile::Entry;
+use crate::files::stfile::Entry;
 
 /// `(tensor, what is wrong)` problems found so far.
 pub type Problems = Vec<(String, String)>;

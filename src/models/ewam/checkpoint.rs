@@ -31,8 +31,8 @@ use ewam_kernels::Dtype;
 
 use super::config::Config;
 use super::schema::{schema, Init, TensorSpec};
-use super::strict::{check_entry, check_extras, problems_error, Problems};
-use crate::stfile::{self, Planned, StWriter};
+use crate::files::stfile::{self, Planned, StWriter};
+use crate::files::strict::{check_entry, check_extras, problems_error, Problems};
 use crate::tensor::{decode, encode};
 use crate::{Error, Result};
 

@@ -20,8 +20,8 @@ use std::time::Instant;
 use ewam_kernels::{Error, Result};
 
 use crate::files::arrays::Arrays;
+use crate::images::canvas_image;
 use crate::models::ewam::call::CallOptions;
-use crate::models::wan_vae::reference::canvas_image;
 use crate::pipeline::{BundleEngine, BundleOptions, BundleProfile, Observation};
 
 /// One part's repeated measurement.
@@ -99,7 +99,7 @@ pub fn run(be: &BundleEngine, steps: usize, reps: usize) -> Result<BundleBench> 
     }
     let ctx = be.ctx();
     let (h, w) = be.canvas();
-    let image = crate::demo::camera_image(h, w)?;
+    let image = crate::images::camera_image(h, w)?;
     let images = [image];
 
     let x = canvas_image(&be.vae.cfg, &images[0], h, w)?;

@@ -12,7 +12,6 @@ use ewam_kernels::{Dtype, Error, Result};
 use crate::context::Context;
 use crate::models::qwen3vl::config::Qwen3VlConfig;
 use crate::models::qwen3vl::engine::VlEngine;
-use crate::models::qwen3vl::image::Rgb8;
 
 /// The instruction every measured call uses.
 pub const INSTRUCTION: &str = "pick up the red block and place it in the bowl";
@@ -38,19 +37,6 @@ pub struct VlBench {
     pub host_peak_bytes: Option<u64>,
 }
 
-/// A smooth synthetic camera frame `h x w` (the demo's picture).
-pub fn synthetic_image(h: usize, w: usize) -> Result<Rgb8> {
-    let mut data = Vec::with_capacity(h * w * 3);
-    for y in 0..h {
-        for x in 0..w {
-            data.push((x * 255 / w.max(1)) as u8);
-            data.push((y * 255 / h.max(1)) as u8);
-            data.push(((x + y) * 97 % 256) as u8);
-        }
-    }
-    Rgb8::new(w, h, data)
-}
-
 /// The random checkpoint of a preset in the cache, written on first use.
 pub fn cached_checkpoint(dir: &Path, preset: &str, seed: u64, dtype: Dtype) -> Result<PathBuf> {
     let path = dir.join(format!("qwen3vl-{preset}-seed{seed}-{dtype}"));
@@ -72,7 +58,10 @@ pub fn run(ctx: &Context, dir: &Path, size: [usize; 2], reps: usize) -> Result<V
         return Err(Error::arg("bench-vl", "--reps", "must be >= 1"));
     }
     let engine = VlEngine::open(ctx, dir, true)?;
-    let req = engine.prepare(&[synthetic_image(size[0], size[1])?], INSTRUCTION)?;
+    let req = engine.prepare(
+        &[crate::images::gradient_image(size[0], size[1])?],
+        INSTRUCTION,
+    )?;
     let t0 = Instant::now();
     let plan = engine.plan(ctx, &req.shape)?;
     let plan_build_ms = t0.elapsed().as_secs_f64() * 1e3;

@@ -26,7 +26,6 @@ use ewam_kernels::Dtype;
 use crate::bundle::Bundle;
 use crate::files::arrays::Arrays;
 use crate::models::ewam::call::{CallOptions, Outputs};
-use crate::models::qwen3vl::image::Rgb8;
 use crate::pipeline::{BundleEngine, BundleOptions, BundleProfile, Observation};
 use crate::{Error, Result};
 
@@ -96,44 +95,6 @@ pub fn cached_bundle(cache: &Path, preset: &str, seed: u64) -> Result<PathBuf> {
     Ok(dir)
 }
 
-/// A synthetic camera image `height x width`: a table top seen from above
-/// (wood-coloured gradient), a red block, a blue bowl and a gripper shadow.
-pub fn camera_image(height: usize, width: usize) -> Result<Rgb8> {
-    let (h, w) = (height as f32, width as f32);
-    let mut data = Vec::with_capacity(height * width * 3);
-    for y in 0..height {
-        for x in 0..width {
-            let (fx, fy) = (x as f32 / w, y as f32 / h);
-            // table: warm gradient with faint grain
-            let grain = ((x * 31 + y * 17) % 13) as f32 / 13.0 * 12.0;
-            let mut rgb = [
-                150.0 + 60.0 * fy + grain,
-                110.0 + 40.0 * fy + grain,
-                70.0 + 20.0 * fx,
-            ];
-            // blue bowl: a ring around (0.7, 0.6)
-            let r = ((fx - 0.7).powi(2) + (fy - 0.6).powi(2) * (h * h) / (w * w)).sqrt();
-            if r < 0.16 {
-                rgb = if r > 0.12 {
-                    [40.0, 70.0, 200.0]
-                } else {
-                    [80.0, 120.0, 230.0]
-                };
-            }
-            // red block: a square at (0.3, 0.4)
-            if (fx - 0.3).abs() < 0.07 && (fy - 0.4).abs() < 0.07 * w / h {
-                rgb = [210.0 - 40.0 * fy, 30.0, 35.0];
-            }
-            // gripper shadow: a dark bar from the top
-            if (fx - 0.45).abs() < 0.03 && fy < 0.25 {
-                rgb = rgb.map(|c| c * 0.45);
-            }
-            data.extend(rgb.map(|c| c.clamp(0.0, 255.0) as u8));
-        }
-    }
-    Rgb8::new(width, height, data)
-}
-
 /// `ewam demo`.
 pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
     let dir = cached_bundle(&a.cache, "small", a.seed)?;
@@ -158,7 +119,7 @@ pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
     let be = BundleEngine::new(ctx, bundle, true)?;
 
     let (h, w) = be.canvas();
-    let image = camera_image(h, w)?;
+    let image = crate::images::camera_image(h, w)?;
     let arrays = Arrays::new();
     let images = [image];
     let obs = Observation {

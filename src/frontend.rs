@@ -12,13 +12,13 @@ use ewam_kernels::{Error, Result};
 use crate::cli::{open, InferArgs, VaeDecodeArgs, VaeEncodeArgs, VlArgs, VlFiles};
 use crate::context::AdapterChoice;
 use crate::files::arrays::{read_arrays, write_arrays, Array, Arrays};
+use crate::images::Rgb8;
 use crate::models::ewam::call::CallOptions;
 use crate::models::ewam::checkpoint::WeightFile;
 use crate::models::ewam::config::Config;
 use crate::models::ewam::{Engine, Front};
 use crate::models::qwen3vl::config::Qwen3VlConfig;
 use crate::models::qwen3vl::engine::{VlEngine, VlOutput};
-use crate::models::qwen3vl::image::Rgb8;
 use crate::PlanOptions;
 
 /// `--image`/`--prompt` without `--vl` would be silently ignored: an error.
@@ -384,7 +384,7 @@ fn write_future_pngs(
 /// differs (Catmull-Rom), in [-1, 1], through the VAE encoder on the GPU as
 /// one causal first frame; writes `video.cond_latent [1, z, 1, H/16, W/16]`.
 pub fn vae_encode(choice: &AdapterChoice, a: &VaeEncodeArgs) -> Result<()> {
-    use crate::models::wan_vae::{config::WanVaeConfig, engine::VaeEncoder, reference};
+    use crate::models::wan_vae::{config::WanVaeConfig, engine::VaeEncoder};
     let vae_files = crate::bundle::dir_files(&a.vae);
     let mut inputs: Vec<(&str, &Path)> = vec![("--image", a.image.as_path())];
     if let Some(w) = &a.weights {
@@ -404,7 +404,7 @@ pub fn vae_encode(choice: &AdapterChoice, a: &VaeEncodeArgs) -> Result<()> {
         (None, Some(hw)) => hw,
         (None, None) => (img.height, img.width),
     };
-    let x = reference::canvas_image(&enc.cfg, &img, h, w)?;
+    let x = crate::images::canvas_image(&enc.cfg, &img, h, w)?;
     let start = std::time::Instant::now();
     let out = enc.encode(&ctx, &x)?;
     let (z, (lh, lw)) = (enc.cfg.z_dim, WanVaeConfig::latent_hw(&enc.cfg, h, w)?);

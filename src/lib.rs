@@ -41,6 +41,7 @@ pub mod demo;
 pub mod files;
 pub mod frontend;
 pub mod graph;
+pub mod images;
 pub mod math;
 pub mod models;
 pub mod pipeline;

@@ -28,15 +28,15 @@ use ewam_kernels::{Dispatch, Error, Result};
 use crate::bundle::Bundle;
 use crate::context::Context;
 use crate::files::arrays::Arrays;
+use crate::images::canvas_image;
+use crate::images::Rgb8;
 use crate::models::ewam::call::{CallOptions, Outputs};
 use crate::models::ewam::config::Config;
 use crate::models::ewam::io::Inputs;
 use crate::models::ewam::{CallProfile, CallTiming, Engine, Front, Profile, TimingSource};
 use crate::models::qwen3vl::engine::VlEngine;
-use crate::models::qwen3vl::image::Rgb8;
 use crate::models::wan_vae::decoder_ref::Clip;
 use crate::models::wan_vae::engine::{VaeDecoder, VaeEncoder};
-use crate::models::wan_vae::reference::canvas_image;
 use crate::PlanOptions;
 
 /// The three parts of a bundle on one device.

@@ -647,10 +647,7 @@ fn open_front(engine: &Engine, dir: &std::path::Path) -> Result<VlEngine> {
     // One call on a small synthetic image compiles the front end's
     // pipelines, so a first pixel request pays only its own plan's build.
     let f = vl.image.factor();
-    let req = vl.prepare(
-        &[crate::bench_vl::synthetic_image(2 * f, 2 * f)?],
-        "warm up",
-    )?;
+    let req = vl.prepare(&[crate::images::gradient_image(2 * f, 2 * f)?], "warm up")?;
     vl.run(&engine.ctx, &req)?;
     eprintln!(
         "ewam serve: Qwen3-VL front end {} loaded and warmed up ({:.1} MiB of weights, {:.2} s)",
@@ -735,10 +732,7 @@ fn front_metadata(
         ("prompt", rmpv::Value::Boolean(true)),
         ("prompt_required", rmpv::Value::Boolean(true)),
         ("image_dtype", s("uint8")),
-        (
-            "max_image_pixels",
-            u(crate::models::qwen3vl::image::MAX_IMAGE_PIXELS),
-        ),
+        ("max_image_pixels", u(crate::images::MAX_IMAGE_PIXELS)),
         ("max_prompt_bytes", u(pixels::MAX_PROMPT_BYTES)),
         ("vl_cache", u(opts.vl_cache)),
         ("state_keys", strs(&["observation/state", "action/state"])),

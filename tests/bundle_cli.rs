@@ -358,8 +358,8 @@ fn bundle_mistakes_are_named() {
 /// one submission's outputs bit for bit, and a split with every part.
 #[test]
 fn pipeline_profile_mode_gives_the_same_outputs() {
+    use ewam::images::Rgb8;
     use ewam::models::ewam::call::CallOptions;
-    use ewam::models::qwen3vl::image::Rgb8;
     use ewam::pipeline::{BundleEngine, BundleOptions, Observation};
     if common::ctx().is_none() {
         return;

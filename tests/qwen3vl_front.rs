@@ -9,10 +9,10 @@ mod common;
 use common::data::max_abs_worst;
 use common::expect_err;
 use common::qwen3vl::{f32s, fixtures, i32s, images};
+use ewam::images::{Rgb8, MAX_IMAGE_PIXELS};
 use ewam::kernels::rng::SplitMix64;
 use ewam::models::qwen3vl::image::{
-    merged_tokens, preprocess, preprocess_all, smart_resize, ImageProcessorConfig, Rgb8,
-    MAX_IMAGE_PIXELS,
+    merged_tokens, preprocess, preprocess_all, smart_resize, ImageProcessorConfig,
 };
 use ewam::models::qwen3vl::prompt::{template, Tokenizer, EMBEDDED_TOKENIZER};
 use safetensors::{Dtype, SafeTensors};

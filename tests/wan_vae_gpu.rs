@@ -8,8 +8,8 @@
 mod common;
 
 use ewam::files::arrays::{read_arrays, Arrays};
+use ewam::images::Rgb8;
 use ewam::kernels::tolerance::rel_l2;
-use ewam::models::qwen3vl::image::Rgb8;
 use ewam::models::wan_vae::engine::VaeEncoder;
 use ewam::models::wan_vae::reference::{self, Feature};
 use ewam::models::wan_vae::weights::{load_host_encoder, VaeDir};

@@ -10,8 +10,8 @@ mod common;
 use std::path::PathBuf;
 
 use ewam::files::arrays::{read_arrays, Arrays};
+use ewam::images::Rgb8;
 use ewam::kernels::tolerance::rel_l2;
-use ewam::models::qwen3vl::image::Rgb8;
 use ewam::models::wan_vae::config::WanVaeConfig;
 use ewam::models::wan_vae::reference::{self, Feature};
 use ewam::models::wan_vae::weights::{

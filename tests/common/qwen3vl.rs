@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use ewam::models::qwen3vl::image::Rgb8;
+use ewam::images::Rgb8;
 use safetensors::{Dtype, SafeTensors};
 
 /// `tests/fixtures/qwen3vl/CASE` (`CASE`: `a`, `b`; see its README).

@@ -18,12 +18,13 @@ use ewam_kernels::{Dispatch, Error, Result, Tensor};
 
 use super::config::Qwen3VlConfig;
 use super::forward::{record, VlBufs, VlShape};
-use super::image::{preprocess, ImageProcessorConfig, Rgb8};
+use super::image::{preprocess, ImageProcessorConfig};
 use super::positions;
 use super::prompt::{Prompt, Tokenizer};
 use super::weights::{self, Checkpoint};
 use crate::context::Context;
 use crate::graph::{resolve, Graph, Layout, Memory, Resolved, Val};
+use crate::images::Rgb8;
 use crate::models::ewam::device::{upload_all, Stored};
 
 /// Plans kept per engine (distinct prompt lengths and image grids); the

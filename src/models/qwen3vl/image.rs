@@ -22,125 +22,15 @@
 //!    block), each row `(c, t, py, px)` with the one frame repeated `T`
 //!    times: `pixel_values[Np = gh * gw, 3 * T * P * P]`.
 
-use std::io::Cursor;
 use std::path::Path;
 
 use serde_json::Value;
 
+use crate::images::{resize_to, Rgb8};
 use crate::{Error, Result};
-
-/// The most pixels (width x height) an image may have before decoding or
-/// preprocessing: 2^24 = 4096 x 4096, Qwen3-VL-2B's `max_pixels`
-/// (`size.longest_edge`). Larger images are refused, not resized.
-pub const MAX_IMAGE_PIXELS: usize = 1 << 24;
 
 /// Largest width / height ratio `smart_resize` accepts (as transformers).
 pub const MAX_ASPECT_RATIO: f64 = 200.0;
-
-/// An 8-bit RGB image, rows top to bottom, pixels interleaved (`[H, W, 3]`).
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Rgb8 {
-    pub width: usize,
-    pub height: usize,
-    /// `height * width * 3` bytes.
-    pub data: Vec<u8>,
-}
-
-impl Rgb8 {
-    /// Wrap `data` (`[height, width, 3]`), checking that it is not empty, not
-    /// over [`MAX_IMAGE_PIXELS`] and holds exactly `height * width * 3` bytes.
-    pub fn new(width: usize, height: usize, data: Vec<u8>) -> Result<Self> {
-        Self::from_hwc(&[height, width, 3], data)
-    }
-
-    /// From a raw `u8 [H, W, 3]` array (the server's `observation/image`).
-    pub fn from_hwc(shape: &[usize], data: Vec<u8>) -> Result<Self> {
-        let bad = |arg: &str, msg: String| Err(Error::arg("image", arg, msg));
-        if shape.len() != 3 {
-            return bad("shape", format!("is {shape:?}, expected [H, W, 3]"));
-        }
-        let (height, width, channels) = (shape[0], shape[1], shape[2]);
-        if channels != 3 {
-            return bad(
-                "shape",
-                format!("{shape:?} has {channels} channels, expected 3 (RGB)"),
-            );
-        }
-        if height == 0 || width == 0 {
-            return bad("shape", format!("{shape:?} is empty"));
-        }
-        check_pixels(width, height)?;
-        let need = height * width * 3;
-        if data.len() != need {
-            return bad(
-                "data",
-                format!("holds {} bytes, shape {shape:?} needs {need}", data.len()),
-            );
-        }
-        Ok(Rgb8 {
-            width,
-            height,
-            data,
-        })
-    }
-
-    /// Decode a PNG or JPEG file (grey and alpha images are converted to
-    /// RGB, alpha dropped; 16-bit samples are scaled to 8 bits).
-    pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
-        let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::from_bytes(&bytes, path)
-    }
-
-    /// Decode PNG or JPEG bytes; `name` is what errors call them.
-    pub fn from_bytes(bytes: &[u8], name: impl AsRef<Path>) -> Result<Self> {
-        let path = name.as_ref().to_path_buf();
-        let fail = |message: String| Error::File {
-            path: path.clone(),
-            message,
-        };
-        if bytes.is_empty() {
-            return Err(fail("empty image data".into()));
-        }
-        let reader = || {
-            image::ImageReader::new(Cursor::new(bytes))
-                .with_guessed_format()
-                .map_err(|e| fail(format!("reading the image format: {e}")))
-        };
-        let (w, h) = reader()?
-            .into_dimensions()
-            .map_err(|e| fail(format!("not a readable PNG or JPEG image: {e}")))?;
-        check_pixels(w as usize, h as usize).map_err(|e| fail(e.to_string()))?;
-        let mut r = reader()?;
-        let mut limits = image::Limits::default();
-        limits.max_image_width = Some(w);
-        limits.max_image_height = Some(h);
-        r.limits(limits);
-        let img = r
-            .decode()
-            .map_err(|e| fail(format!("decoding the image: {e}")))?
-            .to_rgb8();
-        let (width, height) = (img.width() as usize, img.height() as usize);
-        Self::new(width, height, img.into_raw()).map_err(|e| fail(e.to_string()))
-    }
-}
-
-/// `width * height` within [`MAX_IMAGE_PIXELS`].
-fn check_pixels(width: usize, height: usize) -> Result<()> {
-    match width.checked_mul(height) {
-        Some(n) if n <= MAX_IMAGE_PIXELS => Ok(()),
-        _ => Err(Error::arg(
-            "image",
-            "size",
-            format!(
-                "{width} x {height} pixels is over the limit MAX_IMAGE_PIXELS = {MAX_IMAGE_PIXELS}"
-            ),
-        )),
-    }
-}
 
 /// The fields of a checkpoint's `preprocessor_config.json` the preprocessing
 /// uses (`Qwen2VLImageProcessor`'s; a missing or `null` field takes that
@@ -430,24 +320,6 @@ pub fn resized(img: &Rgb8, cfg: &ImageProcessorConfig) -> Result<Rgb8> {
         return Ok(img.clone());
     }
     resize_to(img, h, w)
-}
-
-/// `img` resized to `h x w` with the Catmull-Rom (bicubic) filter (the
-/// engine's one resize filter: Qwen3-VL's and the VAE canvas's).
-pub fn resize_to(img: &Rgb8, h: usize, w: usize) -> Result<Rgb8> {
-    check_pixels(w, h)?;
-    if (h, w) == (img.height, img.width) {
-        return Ok(img.clone());
-    }
-    let buf = image::RgbImage::from_raw(img.width as u32, img.height as u32, img.data.clone())
-        .ok_or_else(|| Error::Internal("Rgb8 data does not match its size".into()))?;
-    let out = image::imageops::resize(
-        &buf,
-        w as u32,
-        h as u32,
-        image::imageops::FilterType::CatmullRom,
-    );
-    Rgb8::new(w, h, out.into_raw())
 }
 
 /// Per-channel planes `[3][H * W]` of `v = (f32(x * rescale) - mean_c) / std_c`

@@ -33,7 +33,7 @@
 
 use super::config::WanVaeConfig;
 use super::weights::{Attention, Conv, DownBlock, EncoderWeights, HostTensor, MidBlock, ResBlock};
-use crate::models::qwen3vl::image::Rgb8;
+use crate::images::Rgb8;
 use crate::{Error, Result};
 
 /// One frame's feature map `[c, h, w]`, channel-major.
@@ -379,23 +379,6 @@ pub fn image_feature(cfg: &WanVaeConfig, h: usize, w: usize, data: Vec<f32>) -> 
     cfg.latent_hw(h, w)?;
     let channels = cfg.in_channels / (cfg.patch_size * cfg.patch_size);
     Feature::new(channels, h, w, data)
-}
-
-/// A camera image as the encoder's input on a `height x width` canvas:
-/// resized when its size differs (Catmull-Rom,
-/// [`crate::models::qwen3vl::image::resize_to`]), then
-/// [`image_from_rgb8`]. What `ewam vae encode`, the bundle call and
-/// `serve --bundle` all feed the VAE.
-pub fn canvas_image(
-    cfg: &WanVaeConfig,
-    img: &Rgb8,
-    height: usize,
-    width: usize,
-) -> Result<Feature> {
-    image_from_rgb8(
-        cfg,
-        &crate::models::qwen3vl::image::resize_to(img, height, width)?,
-    )
 }
 
 /// An 8-bit RGB image as the encoder's input `[3, H, W]`:

@@ -41,8 +41,8 @@ fn main() -> ewam::Result<()> {
     let batch: usize = arg(&args, "--batch", "1").parse().unwrap_or(1);
     let vl_tokens: usize = arg(&args, "--vl-tokens", "192").parse().unwrap_or(192);
     let reps: usize = arg(&args, "--reps", "3").parse().unwrap_or(3);
-    let dir = ewam::cli::cache_dir(None);
-    let path = ewam::cli::cached_weights(&dir, &preset, 0, dtype)?;
+    let dir = ewam::cache::cache_dir(None);
+    let path = ewam::cache::cached_weights(&dir, &preset, 0, dtype)?;
     let file = WeightFile::open(&path)?;
     let ctx = Context::new()?;
     let adapter = ctx.describe();

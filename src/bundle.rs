@@ -228,3 +228,52 @@ pub fn write_random(preset: &str, seed: u64, dtype: Dtype, dir: &Path) -> Result
         crate::models::wan_vae::init::write_vae(&vae, seed, dtype, &dir.join(VAE_DIR), true)?;
     Ok([policy, vl_bytes, vae_bytes])
 }
+
+/// A bundle's parts must agree: the VL width and layer count against the
+/// policy's `vl.dim` and `vl.source_layers`.
+pub fn check_vl_fits(policy: &Config, vl: &Qwen3VlConfig, vl_dir: &Path) -> Result<()> {
+    let t = &vl.text;
+    for (what, got, want) in [
+        ("text hidden_size", t.hidden_size, ("vl.dim", policy.vl.dim)),
+        (
+            "text num_hidden_layers",
+            t.num_hidden_layers,
+            ("vl.source_layers", policy.vl.source_layers),
+        ),
+    ] {
+        if got != want.1 {
+            return Err(Error::arg(
+                "front end",
+                "--vl",
+                format!(
+                    "{}: Qwen3-VL {what} = {got}, but the policy's {} = {}",
+                    vl_dir.display(),
+                    want.0,
+                    want.1
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The VAE's latent channels must be the policy's `video.latent_channels`.
+pub fn check_vae_fits(
+    policy: &Config,
+    vae: &crate::models::wan_vae::config::WanVaeConfig,
+    dir: &Path,
+) -> Result<()> {
+    if vae.z_dim != policy.video.latent_channels {
+        return Err(Error::arg(
+            "front end",
+            "--vae",
+            format!(
+                "{}: the VAE's z_dim = {}, but the policy's video.latent_channels = {}",
+                dir.display(),
+                vae.z_dim,
+                policy.video.latent_channels
+            ),
+        ));
+    }
+    Ok(())
+}

@@ -81,8 +81,8 @@ pub fn naga_capabilities(features: wgpu::Features) -> wgpu::naga::valid::Capabil
 pub struct AdapterChoice {
     /// Case-insensitive substring of the adapter name.
     pub name: Option<String>,
-    /// Arithmetic of GEMM and attention (default f32; the command line
-    /// defaults to f16 where the adapter has cooperative matrices).
+    /// Arithmetic of GEMM and attention; `None`: the adapter's default
+    /// ([`Context::default_precision`]: f16 where the matrix units are).
     pub precision: Option<Precision>,
     /// What the autotuner may do (default: `EWAM_TUNE`, see [`crate::tune`]).
     pub tune: Option<TuneMode>,
@@ -219,11 +219,18 @@ pub fn adapters() -> Vec<wgpu::Adapter> {
 }
 
 impl Context {
-    /// Open the default adapter (see the module docs for the order).
+    /// Open the default adapter (see the module docs for the order) at the
+    /// f32 precision, the exact path the tests and benches compare against.
     pub fn new() -> Result<Context> {
-        Context::with_choice(&AdapterChoice::default())
+        Context::with_choice(&AdapterChoice {
+            precision: Some(Precision::F32),
+            ..AdapterChoice::default()
+        })
     }
 
+    /// Open the adapter `choice` names (else the default one) at the
+    /// precision it asks for, else the adapter's default
+    /// ([`Context::default_precision`]); every command opens its context here.
     pub fn with_choice(choice: &AdapterChoice) -> Result<Context> {
         let list = adapters();
         if list.is_empty() {
@@ -262,7 +269,8 @@ impl Context {
             None => TuneMode::from_env()?,
         };
         let ctx = Context::from_adapter(adapter)?.with_tuner(mode, &tune::default_path())?;
-        ctx.with_precision(choice.precision.unwrap_or_default())
+        let precision = choice.precision.unwrap_or_else(|| ctx.default_precision());
+        ctx.with_precision(precision)
     }
 
     /// This context with an autotuner in `mode` whose cache is `path`.
@@ -295,8 +303,9 @@ impl Context {
         Ok(self)
     }
 
-    /// The precision the command line uses when none is asked for: f16 where
-    /// the matrix units are there, else f32.
+    /// The precision used when none is asked for (the one rule, for
+    /// [`Context::with_choice`] and [`Context::for_profile`]): f16 where the
+    /// matrix units are there, else f32.
     pub fn default_precision(&self) -> Precision {
         if ewam_kernels::gpu::coop_tile(self).is_some() {
             Precision::F16

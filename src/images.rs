@@ -153,6 +153,9 @@ pub fn canvas_image(
     image_from_rgb8(cfg, &resize_to(img, height, width)?)
 }
 
+/// The instruction that goes with [`camera_image`]'s scene (the demo's).
+pub const CAMERA_INSTRUCTION: &str = "pick up the red block and put it in the blue bowl";
+
 /// A synthetic camera image `height x width`: a table top seen from above
 /// (wood-coloured gradient), a red block, a blue bowl and a gripper shadow.
 pub fn camera_image(height: usize, width: usize) -> Result<Rgb8> {

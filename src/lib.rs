@@ -28,18 +28,12 @@
 //! - [`serve`]: `ewam serve`, the openpi-compatible WebSocket policy server;
 //! - [`outfile`]: which output paths a writing command may replace;
 //! - [`cli`]: the `ewam` command line.
-
 pub mod analysis;
-pub mod bench;
-pub mod bench_bundle;
-pub mod bench_vl;
 pub mod bundle;
-pub mod cli;
+pub mod cache;
 pub mod commands;
 pub mod context;
-pub mod demo;
 pub mod files;
-pub mod frontend;
 pub mod graph;
 pub mod images;
 pub mod math;

@@ -1,3 +1,3 @@
 fn main() {
-    std::process::exit(ewam::cli::main());
+    std::process::exit(ewam::commands::main());
 }

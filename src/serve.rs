@@ -643,7 +643,7 @@ async fn wait_for_signal() {
 fn open_front(engine: &Engine, dir: &std::path::Path) -> Result<VlEngine> {
     let t = Instant::now();
     let vl = VlEngine::open(&engine.ctx, dir, false)?;
-    crate::frontend::check_vl_fits(engine.config(), &vl.cfg, dir)?;
+    crate::bundle::check_vl_fits(engine.config(), &vl.cfg, dir)?;
     // One call on a small synthetic image compiles the front end's
     // pipelines, so a first pixel request pays only its own plan's build.
     let f = vl.image.factor();

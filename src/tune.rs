@@ -155,7 +155,7 @@ pub fn adapter_key(info: &wgpu::AdapterInfo) -> String {
 pub fn default_path() -> PathBuf {
     match std::env::var_os("EWAM_TUNE_CACHE") {
         Some(p) => PathBuf::from(p),
-        None => crate::cli::cache_dir(None).join("tune.json"),
+        None => crate::cache::cache_dir(None).join("tune.json"),
     }
 }
 

@@ -422,22 +422,22 @@ fn pipeline_profile_mode_gives_the_same_outputs() {
 #[test]
 fn bundle_flags_parse() {
     use clap::{CommandFactory, Parser};
-    ewam::cli::Cli::command().debug_assert();
+    ewam::commands::Cli::command().debug_assert();
     let argv = [
         "ewam", "infer", "--bundle", "B", "--image", "i.png", "--prompt", "p", "--out", "o",
     ];
-    let cli = ewam::cli::Cli::try_parse_from(argv).unwrap();
-    let ewam::cli::Command::Infer(a) = cli.command else {
+    let cli = ewam::commands::Cli::try_parse_from(argv).unwrap();
+    let ewam::commands::Command::Infer(a) = cli.command else {
         panic!("not infer");
     };
     assert!(a.call.weights.is_none() && a.call.inputs.is_none());
     assert_eq!(a.call.bundle.as_deref(), Some(Path::new("B")));
     // --inputs is no more optional without --bundle than before.
-    let e = ewam::cli::Cli::try_parse_from(["ewam", "infer", "--weights", "w", "--out", "o"])
+    let e = ewam::commands::Cli::try_parse_from(["ewam", "infer", "--weights", "w", "--out", "o"])
         .unwrap_err()
         .to_string();
     assert!(e.contains("--inputs"), "{e}");
-    let e = ewam::cli::Cli::try_parse_from([
+    let e = ewam::commands::Cli::try_parse_from([
         "ewam", "infer", "--bundle", "B", "--inputs", "i", "--out", "o",
     ])
     .unwrap_err()

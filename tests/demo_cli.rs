@@ -61,7 +61,10 @@ fn demo_prints_the_split_and_writes_pictures() {
         );
     }
 
-    assert!(cache.join("demo").join(ewam::demo::MARKER).is_file());
+    assert!(cache
+        .join("demo")
+        .join(ewam::commands::demo::MARKER)
+        .is_file());
 
     // Again: the cached bundle is reused and the demo's own pictures replaced.
     let (ok, text) = demo(&["--steps", "1", "--cache", c]);

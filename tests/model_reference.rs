@@ -5,7 +5,7 @@
 mod common;
 
 use clap::Parser;
-use ewam::cli::Cli;
+use ewam::commands::Cli;
 use ewam::files::arrays::read_arrays;
 use ewam::kernels::tolerance::rel_l2;
 use ewam::kernels::Dtype;
@@ -101,7 +101,7 @@ fn cli_infer_cpu_matches_the_fixtures() {
             "--attention-allocation".into(),
         ];
         argv.extend(cli_flags(case).iter().map(|s| s.to_string()));
-        ewam::cli::run(Cli::try_parse_from(argv).unwrap()).unwrap();
+        ewam::commands::run(Cli::try_parse_from(argv).unwrap()).unwrap();
         let got = read_arrays(&out).unwrap();
         for (name, e) in compare(case, &got) {
             assert!(e < 1e-4, "{case}: `{name}` rel L2 {e:.3e}");
@@ -137,7 +137,7 @@ fn failed_infer_writes_nothing() {
     ];
     for extra in bad {
         let argv: Vec<&str> = base.iter().chain(extra.iter()).copied().collect();
-        let e = ewam::cli::run(Cli::try_parse_from(&argv).unwrap()).unwrap_err();
+        let e = ewam::commands::run(Cli::try_parse_from(&argv).unwrap()).unwrap_err();
         println!("{extra:?}: {e}");
         assert!(!out.exists(), "{extra:?} left an output file");
         assert_eq!(

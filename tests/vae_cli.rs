@@ -162,7 +162,7 @@ fn levels(want: &ewam::files::arrays::Arrays, key: &str) -> Vec<Vec<u8>> {
         .map(|f| {
             (0..h * w)
                 .flat_map(|p| (0..c).map(move |ch| (ch, p)))
-                .map(|(ch, p)| ewam::frontend::to_u8(d[(ch * t + f) * h * w + p]))
+                .map(|(ch, p)| ewam::commands::vae::to_u8(d[(ch * t + f) * h * w + p]))
                 .collect()
         })
         .collect()

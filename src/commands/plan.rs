@@ -96,7 +96,7 @@ pub fn run(choice: &AdapterChoice, a: &PlanArgs) -> Result<()> {
     };
     let ctx = match &profile {
         Some(p) => Context::for_profile(p, choice.precision)?,
-        None => crate::cli::open(choice)?,
+        None => Context::with_choice(choice)?,
     };
     let stored = match (a.dtype.as_deref(), file_dtype) {
         (Some(d), _) => Dtype::parse_weight(d)?,

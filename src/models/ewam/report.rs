@@ -166,7 +166,7 @@ impl PlanReport {
         };
         let (gemm_roofline_ms_per_step, gemm_roofline_ms_once) =
             (roofline(&per_step), roofline(&per_call));
-        let (_, gemm_matrix_share, attention_matrix_share) = crate::bench::variants(&[once, step]);
+        let (_, gemm_matrix_share, attention_matrix_share) = variants(&[once, step]);
         PlanReport {
             adapter: ctx.adapter_info().name.clone(),
             profile: profile.map(|p| p.name.to_string()),
@@ -254,4 +254,34 @@ impl PlanReport {
         }
         s
     }
+}
+
+/// The variants of each family in `lists` and the matrix units' shares
+/// (GEMM by FLOPs, attention by launches: their FLOPs depend on the call).
+pub fn variants(lists: &[&[ewam_kernels::Dispatch]]) -> (BTreeMap<String, Vec<String>>, f64, f64) {
+    let mut v: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    let (mut gemm, mut gemm_mu, mut att, mut att_mu) = (0u64, 0u64, 0usize, 0usize);
+    for d in lists.iter().flat_map(|l| l.iter()) {
+        let e = v.entry(d.family.name().to_string()).or_default();
+        if !e.iter().any(|x| x == d.variant) {
+            e.push(d.variant.to_string());
+        }
+        match d.family {
+            Family::Gemm => {
+                gemm += d.flops;
+                gemm_mu += if d.matrix_units { d.flops } else { 0 };
+            }
+            Family::Attention => {
+                att += 1;
+                att_mu += usize::from(d.matrix_units);
+            }
+            _ => {}
+        }
+    }
+    let share = |a: f64, b: f64| if b > 0.0 { a / b } else { 0.0 };
+    (
+        v,
+        share(gemm_mu as f64, gemm as f64),
+        share(att_mu as f64, att as f64),
+    )
 }

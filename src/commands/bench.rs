@@ -16,7 +16,14 @@
 //! same counts for the once-per-call part. Norms, rope, embeddings and the
 //! flow update are bandwidth-bound and not counted as FLOPs.
 
+use super::common::*;
+use crate::cache::cache_dir;
+use crate::context::{AdapterChoice, Context};
+use crate::models::ewam::report::variants;
+use crate::models::ewam::WeightFile;
+use ewam_kernels::Dtype;
 use std::collections::BTreeMap;
+use std::path::PathBuf;
 use std::time::Instant;
 
 use ewam_kernels::attention::TileList;
@@ -107,36 +114,6 @@ pub struct ConfigResult {
     pub plan: crate::models::ewam::PlanReport,
 }
 
-/// The variants of each family in `lists` and the matrix units' shares
-/// (GEMM by FLOPs, attention by launches: their FLOPs depend on the call).
-pub fn variants(lists: &[&[ewam_kernels::Dispatch]]) -> (BTreeMap<String, Vec<String>>, f64, f64) {
-    let mut v: BTreeMap<String, Vec<String>> = BTreeMap::new();
-    let (mut gemm, mut gemm_mu, mut att, mut att_mu) = (0u64, 0u64, 0usize, 0usize);
-    for d in lists.iter().flat_map(|l| l.iter()) {
-        let e = v.entry(d.family.name().to_string()).or_default();
-        if !e.iter().any(|x| x == d.variant) {
-            e.push(d.variant.to_string());
-        }
-        match d.family {
-            Family::Gemm => {
-                gemm += d.flops;
-                gemm_mu += if d.matrix_units { d.flops } else { 0 };
-            }
-            Family::Attention => {
-                att += 1;
-                att_mu += usize::from(d.matrix_units);
-            }
-            _ => {}
-        }
-    }
-    let share = |a: f64, b: f64| if b > 0.0 { a / b } else { 0.0 };
-    (
-        v,
-        share(gemm_mu as f64, gemm as f64),
-        share(att_mu as f64, att as f64),
-    )
-}
-
 /// Device memory of a plan (bytes) and the process's peak resident memory.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct Memory {
@@ -158,14 +135,6 @@ pub struct BenchReport {
     pub timing_source: String,
     pub results: Vec<ConfigResult>,
     pub paper_reference: Vec<BTreeMap<String, serde_json::Value>>,
-}
-
-/// Peak resident memory of this process, if the OS says.
-pub fn host_peak_bytes() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb * 1024)
 }
 
 /// FLOPs of a plan's once-per-call part and of one step for `inputs`.
@@ -517,4 +486,164 @@ impl Plan {
         }
         Ok(out)
     }
+}
+
+/// Arguments of `ewam bench`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct BenchArgs {
+    /// small or paper (random weights, cached like the demo's).
+    #[arg(long, default_value = "small", conflicts_with = "weights")]
+    pub preset: String,
+    /// Benchmark this weights file instead of a preset.
+    #[arg(long, value_name = "FILE")]
+    pub weights: Option<PathBuf>,
+    /// Flow steps, comma-separated.
+    #[arg(long, default_value = "5", value_delimiter = ',')]
+    pub steps: Vec<usize>,
+    /// Batch sizes, comma-separated.
+    #[arg(long, default_value = "1", value_delimiter = ',')]
+    pub batch: Vec<usize>,
+    /// Weight dtype of the preset (default: bf16 for paper, f32 otherwise).
+    #[arg(long)]
+    pub dtype: Option<String>,
+    /// Measured repetitions after the warm-up (min and median reported).
+    #[arg(long, default_value_t = 3)]
+    pub reps: usize,
+    /// VL tokens per sample of the synthetic observation.
+    #[arg(long, default_value_t = 192)]
+    pub vl_tokens: usize,
+    /// Also measure recomputing the cached rows every step.
+    #[arg(long)]
+    pub recompute: bool,
+    /// Write every figure as JSON.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    /// Replace an existing regular file at --json.
+    #[arg(long)]
+    pub force: bool,
+    /// Where preset weights are cached (as for the demo).
+    #[arg(long, value_name = "DIR")]
+    pub cache: Option<PathBuf>,
+    /// Scan the weights for NaN/Inf at load (as `ewam check-weights`).
+    #[arg(long)]
+    pub check_weights: bool,
+    /// Also measure the preset's Qwen3-VL front end (its random checkpoint,
+    /// cached), reported apart from the policy (as `ewam bench-vl`).
+    #[arg(long, conflicts_with = "weights")]
+    pub vl: bool,
+    /// Benchmark a bundle (SPEC section 11): its policy as above, then
+    /// the front end's parts apart (VAE encode, Qwen3-VL, the whole
+    /// one-submission call, a profiled split, the future decode).
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["weights", "vl", "preset", "dtype", "cache"])]
+    pub bundle: Option<PathBuf>,
+}
+
+/// `ewam bench` (with `--bundle`, the front end's parts after the policy's report).
+pub fn run_command(choice: &AdapterChoice, a: BenchArgs) -> Result<()> {
+    let BenchArgs {
+        preset,
+        weights,
+        steps,
+        batch,
+        dtype,
+        reps,
+        vl_tokens,
+        recompute,
+        json,
+        force,
+        cache,
+        check_weights,
+        vl,
+        bundle,
+    } = a;
+    if steps.contains(&0) || batch.contains(&0) {
+        return Err(Error::arg(
+            "bench",
+            "--steps/--batch",
+            "every value must be >= 1",
+        ));
+    }
+    if let Some(j) = &json {
+        let bundle_files = bundle
+            .as_deref()
+            .map(crate::bundle::input_files)
+            .unwrap_or_default();
+        let mut inputs: Vec<(&str, &std::path::Path)> =
+            weights.iter().map(|w| ("--weights", w.as_path())).collect();
+        inputs.extend(bundle_files.iter().map(|f| ("--bundle", f.as_path())));
+        check_out("bench", "--json", j, force, &inputs)?;
+    }
+    let be = match &bundle {
+        Some(d) => Some(crate::pipeline::BundleEngine::open(
+            Context::with_choice(choice)?,
+            d,
+            true,
+        )?),
+        None => None,
+    };
+    let path = match &bundle {
+        Some(d) => d.join(crate::bundle::POLICY_FILE),
+        None => preset_weights("bench", &preset, weights, dtype, cache.clone())?,
+    };
+    let file = WeightFile::open(&path)?;
+    if check_weights {
+        crate::models::ewam::finite::check(&file)?;
+    }
+    let text_len = if file.config().video.cross_attn {
+        crate::models::ewam::io::SYNTHETIC_TEXT_LEN
+    } else {
+        0
+    };
+    check_sizes(file.config(), "bench", &batch, vl_tokens, text_len, &steps)?;
+    let wdtype = file
+        .tensors()
+        .iter()
+        .map(|t| t.dtype)
+        .max_by_key(|d| d.size())
+        .unwrap_or(Dtype::F32);
+    let own;
+    let engine = match &be {
+        Some(be) => &be.engine,
+        None => {
+            own = crate::models::ewam::Engine::new(Context::with_choice(choice)?, &file, true)?;
+            &own
+        }
+    };
+    let opts = super::bench::BenchOptions {
+        steps,
+        batches: batch,
+        reps,
+        vl_tokens,
+        recompute,
+        progress: true,
+    };
+    let first_steps = opts.steps[0];
+    let mut report = super::bench::run(engine, &opts)?;
+    report.weights_dtype = wdtype.name().to_string();
+    print!("{}", super::bench::render(&report));
+    if vl {
+        let dir = crate::cache::cached_checkpoint(&cache_dir(cache), &preset, 0, wdtype)?;
+        let b = super::bench_vl::run(&engine.ctx, &dir, [320, 384], reps)?;
+        print!("\n{}", super::bench_vl::render(&b));
+    }
+    let front = match &be {
+        Some(be) => {
+            let b = super::bench_bundle::run(be, first_steps, reps)?;
+            print!("\n{}", super::bench_bundle::render(&b));
+            Some(b)
+        }
+        None => None,
+    };
+    if let Some(j) = json {
+        let text = match &front {
+            None => serde_json::to_string_pretty(&report),
+            Some(f) => serde_json::to_string_pretty(
+                &serde_json::json!({ "policy": &report, "front_end": f }),
+            ),
+        }
+        .map_err(|e| Error::Internal(e.to_string()))?;
+        crate::files::stfile::write_atomic(&j, text.as_bytes())?;
+        eprintln!("wrote {}", j.display());
+    }
+    Ok(())
 }

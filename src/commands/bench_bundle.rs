@@ -113,7 +113,7 @@ pub fn run(be: &BundleEngine, steps: usize, reps: usize) -> Result<BundleBench> 
     vae_encode.dispatches = plan.dispatches().len();
     drop(plan);
 
-    let req = be.vl.prepare(&images, crate::demo::INSTRUCTION)?;
+    let req = be.vl.prepare(&images, crate::images::CAMERA_INSTRUCTION)?;
     let vplan = be.vl.plan(ctx, &req.shape)?;
     let vplan = vplan
         .lock()
@@ -127,7 +127,7 @@ pub fn run(be: &BundleEngine, steps: usize, reps: usize) -> Result<BundleBench> 
     let arrays = Arrays::new();
     let obs = Observation {
         images: &images,
-        prompt: crate::demo::INSTRUCTION,
+        prompt: crate::images::CAMERA_INSTRUCTION,
         arrays: &arrays,
         label: "bench observation",
         seed: 0,
@@ -161,7 +161,7 @@ pub fn run(be: &BundleEngine, steps: usize, reps: usize) -> Result<BundleBench> 
         one_submission,
         profiled,
         future_decode,
-        host_peak_bytes: crate::bench::host_peak_bytes(),
+        host_peak_bytes: super::common::host_peak_bytes(),
     })
 }
 

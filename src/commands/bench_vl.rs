@@ -4,13 +4,15 @@
 //! compiled), then `reps` measured calls (submit to completion, host
 //! clock), min and median reported.
 
+use super::common::*;
+use crate::cache::cache_dir;
+use crate::context::AdapterChoice;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use ewam_kernels::{Dtype, Error, Result};
+use ewam_kernels::{Error, Result};
 
 use crate::context::Context;
-use crate::models::qwen3vl::config::Qwen3VlConfig;
 use crate::models::qwen3vl::engine::VlEngine;
 
 /// The instruction every measured call uses.
@@ -35,21 +37,6 @@ pub struct VlBench {
     pub persistent_bytes: u64,
     pub temporary_bytes: u64,
     pub host_peak_bytes: Option<u64>,
-}
-
-/// The random checkpoint of a preset in the cache, written on first use.
-pub fn cached_checkpoint(dir: &Path, preset: &str, seed: u64, dtype: Dtype) -> Result<PathBuf> {
-    let path = dir.join(format!("qwen3vl-{preset}-seed{seed}-{dtype}"));
-    if crate::models::qwen3vl::weights::Checkpoint::open(&path).is_ok() {
-        return Ok(path);
-    }
-    let cfg = Qwen3VlConfig::preset(preset)?;
-    eprintln!(
-        "bench-vl: writing a random `{preset}` Qwen3-VL checkpoint to {} (once)",
-        path.display()
-    );
-    crate::models::qwen3vl::init::write_checkpoint(&cfg, seed, dtype, &path, true)?;
-    Ok(path)
 }
 
 /// Measure one checkpoint on `ctx` with an `h x w` image.
@@ -94,7 +81,7 @@ pub fn run(ctx: &Context, dir: &Path, size: [usize; 2], reps: usize) -> Result<V
         weight_bytes: engine.weight_bytes,
         persistent_bytes: mem.persistent,
         temporary_bytes: mem.temporaries,
-        host_peak_bytes: crate::bench::host_peak_bytes(),
+        host_peak_bytes: super::common::host_peak_bytes(),
     })
 }
 
@@ -127,4 +114,56 @@ pub fn render(b: &VlBench) -> String {
         s += &format!("host peak resident memory: {:.0} MiB\n", mib(p));
     }
     s
+}
+
+/// Arguments of `ewam bench-vl`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct BenchVlArgs {
+    /// tiny, small or paper (Qwen3-VL-2B), random weights.
+    #[arg(long, default_value = "small", conflicts_with = "vl")]
+    pub preset: String,
+    /// Benchmark this checkpoint directory instead of a preset.
+    #[arg(long, value_name = "DIR")]
+    pub vl: Option<PathBuf>,
+    /// Camera image height and width (the paper's canvas: 320 x 384).
+    #[arg(long, default_value_t = 320)]
+    pub height: usize,
+    #[arg(long, default_value_t = 384)]
+    pub width: usize,
+    #[arg(long, default_value_t = 3)]
+    pub reps: usize,
+    /// Weight dtype of the preset (default: bf16 for paper, f32 otherwise).
+    #[arg(long)]
+    pub dtype: Option<String>,
+    /// Where preset checkpoints are cached.
+    #[arg(long, value_name = "DIR")]
+    pub cache: Option<PathBuf>,
+    /// Write the figures as JSON.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    /// Replace an existing regular file at --json.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// `ewam bench-vl`.
+pub fn run_command(choice: &AdapterChoice, a: &BenchVlArgs) -> Result<()> {
+    if let Some(j) = &a.json {
+        check_out("bench-vl", "--json", j, a.force, &[])?;
+    }
+    let dir = match &a.vl {
+        Some(d) => d.clone(),
+        None => {
+            let dtype = preset_dtype("bench-vl", &a.preset, a.dtype.as_deref())?;
+            crate::cache::cached_checkpoint(&cache_dir(a.cache.clone()), &a.preset, 0, dtype)?
+        }
+    };
+    let ctx = Context::with_choice(choice)?;
+    let b = super::bench_vl::run(&ctx, &dir, [a.height, a.width], a.reps)?;
+    print!("{}", super::bench_vl::render(&b));
+    if let Some(j) = &a.json {
+        let text = serde_json::to_string_pretty(&b).map_err(|e| Error::Internal(e.to_string()))?;
+        crate::files::stfile::write_atomic(j, text.as_bytes())?;
+    }
+    Ok(())
 }

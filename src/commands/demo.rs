@@ -18,95 +18,56 @@
 //! the demo shows the data path, its cost on this adapter and what a
 //! trained bundle would give back.
 
-use std::path::{Path, PathBuf};
+use crate::context::Context;
+use crate::images::CAMERA_INSTRUCTION as INSTRUCTION;
+use std::path::PathBuf;
 use std::time::Instant;
-
-use ewam_kernels::Dtype;
 
 use crate::bundle::Bundle;
 use crate::files::arrays::Arrays;
 use crate::models::ewam::call::{CallOptions, Outputs};
 use crate::pipeline::{BundleEngine, BundleOptions, BundleProfile, Observation};
-use crate::{Error, Result};
-
-/// The demo's instruction.
-pub const INSTRUCTION: &str = "pick up the red block and put it in the blue bowl";
+use crate::Result;
 
 /// The file that marks a directory's pictures as the demo's own.
 pub const MARKER: &str = ".ewam-demo";
 
-/// What `ewam demo` is asked for.
-#[derive(Debug, Clone)]
+/// Arguments of `ewam demo`.
+#[derive(clap::Args, Debug, Clone)]
 pub struct DemoArgs {
+    /// Flow steps.
+    #[arg(long, default_value_t = 5)]
     pub steps: usize,
-    /// The cache holding the random bundle (written on first use).
-    pub cache: PathBuf,
-    pub seed: u64,
-    /// Where the PNGs go; `None`: `<cache>/demo`. The demo's own earlier
-    /// pictures (a directory holding [`MARKER`]) are replaced.
+    /// Where the random bundle is cached (default: $EWAM_CACHE,
+    /// $XDG_CACHE_HOME/ewam or ~/.cache/ewam).
+    #[arg(long, value_name = "DIR")]
+    pub cache: Option<PathBuf>,
+    /// Where the PNGs go (default: the cache's `demo/`); the demo's own
+    /// earlier pictures there are replaced.
+    #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
-    /// Replace existing files of the PNGs' names the demo did not write.
+    /// Replace existing files of the PNGs' names that an earlier demo did
+    /// not write (in --out, or in the cache's `demo/`).
+    #[arg(long)]
     pub force: bool,
-}
-
-/// The random bundle of `preset` in `cache`, written on first use (into a
-/// temporary directory renamed into place, so an interrupted write never
-/// leaves a half bundle behind).
-pub fn cached_bundle(cache: &Path, preset: &str, seed: u64) -> Result<PathBuf> {
-    let dir = cache.join(format!("bundle-{preset}-seed{seed}-f32"));
-    if Bundle::open(&dir).is_ok() {
-        return Ok(dir);
-    }
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| Error::Io { path, source }
-    };
-    if std::fs::symlink_metadata(&dir).is_ok() {
-        return Err(Error::arg(
-            "demo",
-            "--cache",
-            format!(
-                "{} exists but is not a loadable bundle; remove it to have the demo write a fresh one",
-                dir.display()
-            ),
-        ));
-    }
-    std::fs::create_dir_all(cache).map_err(io(cache))?;
-    let partial = cache.join(format!(
-        ".bundle-{preset}-seed{seed}-f32.partial-{}",
-        std::process::id()
-    ));
-    eprintln!(
-        "demo: writing a random `{preset}` bundle to {} (once)",
-        dir.display()
-    );
-    let cleanup = |e: Error| {
-        let _ = std::fs::remove_dir_all(&partial);
-        e
-    };
-    crate::bundle::write_random(preset, seed, Dtype::F32, &partial).map_err(cleanup)?;
-    if let Err(e) = std::fs::rename(&partial, &dir) {
-        let _ = std::fs::remove_dir_all(&partial);
-        // Another demo may have finished the same bundle first.
-        if Bundle::open(&dir).is_err() {
-            return Err(io(&dir)(e));
-        }
-    }
-    Ok(dir)
+    /// Seed of the weights and of the noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
 }
 
 /// `ewam demo`.
 pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
-    let dir = cached_bundle(&a.cache, "small", a.seed)?;
+    let cache = crate::cache::cache_dir(a.cache.clone());
+    let dir = crate::cache::cached_bundle(&cache, "small", a.seed)?;
     let bundle = Bundle::open(&dir)?;
     let cfg = bundle.config().clone();
-    let out_dir = a.out.clone().unwrap_or_else(|| a.cache.join("demo"));
+    let out_dir = a.out.clone().unwrap_or_else(|| cache.join("demo"));
     // The demo replaces its own earlier pictures (the directory holds its
     // marker), anything else only with --force.
     let replace = a.force || out_dir.join(MARKER).is_file();
     let n_future = crate::models::wan_vae::engine::out_frames(&bundle.vae, cfg.video.future_frames);
     let mut names = vec!["camera.png".to_string()];
-    names.extend(crate::frontend::frame_names(n_future));
+    names.extend(super::vae::frame_names(n_future));
     crate::files::outfile::check(&crate::files::outfile::Output {
         command: "demo",
         flag: "--out",
@@ -114,7 +75,7 @@ pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
         force: replace,
         inputs: &[],
     })?;
-    let ctx = crate::cli::open(choice)?;
+    let ctx = Context::with_choice(choice)?;
     let adapter = ctx.describe();
     let be = BundleEngine::new(ctx, bundle, true)?;
 
@@ -153,9 +114,9 @@ pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
     let t0 = Instant::now();
     let frames = be.decode_future(&out)?;
     let decode_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let written = crate::frontend::write_frame_pngs(&out_dir, &frames)?;
+    let written = super::vae::write_frame_pngs(&out_dir, &frames)?;
     let camera = out_dir.join("camera.png");
-    crate::frontend::write_rgb_png(&camera, &images[0])?;
+    super::vae::write_rgb_png(&camera, &images[0])?;
     crate::files::stfile::write_atomic(
         &out_dir.join(MARKER),
         b"pictures written by `ewam demo`, which replaces them on its next run\n",

@@ -1,0 +1,498 @@
+//! `ewam infer`: one policy call from an inputs file, or (with `--vl`)
+//! images and an instruction through Qwen3-VL first, or (with `--bundle`)
+//! the VAE encoder, Qwen3-VL and the policy in one submission.
+
+use std::path::{Path, PathBuf};
+
+use super::common::*;
+use super::vae::{frame_names, write_frame_pngs};
+use super::vl::{borrowed, front_inputs, front_parts, VlFiles};
+use crate::bundle::check_vl_fits;
+use crate::context::{AdapterChoice, Context};
+use crate::files::arrays::{read_arrays, Arrays};
+use crate::images::Rgb8;
+use crate::models::ewam::call::{CallOptions, Intervention, Outputs};
+use crate::models::ewam::flow::{Rtc, RtcMode};
+use crate::models::ewam::io::Inputs;
+use crate::models::ewam::{Config, Engine, Front, PlanOptions, WeightFile, Weights};
+use crate::models::qwen3vl::engine::VlEngine;
+use crate::{Error, Result};
+
+/// The weights, the observation and the call's length and seed: shared by
+/// `infer` and `probe`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct CallFiles {
+    /// Weights file (safetensors with `ewam.config` metadata).
+    #[arg(long, value_name = "FILE")]
+    pub weights: PathBuf,
+    /// Inputs file (SPEC section 6 arrays).
+    #[arg(long, value_name = "FILE")]
+    pub inputs: PathBuf,
+    /// Flow steps.
+    #[arg(long, default_value_t = 5)]
+    pub steps: usize,
+    /// Seed of the noise the inputs do not carry.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// What `ewam infer` runs: a weights file on an inputs file, or a bundle
+/// on camera images, an instruction and an optional state file; and the
+/// call's length and seed.
+#[derive(clap::Args, Debug, Clone)]
+pub struct InferFiles {
+    /// Weights file (safetensors with `ewam.config` metadata); required
+    /// unless --bundle.
+    #[arg(long, value_name = "FILE", required_unless_present = "bundle")]
+    pub weights: Option<PathBuf>,
+    /// Inputs file (SPEC section 6 arrays); required unless --bundle.
+    #[arg(long, value_name = "FILE", required_unless_present = "bundle")]
+    pub inputs: Option<PathBuf>,
+    /// A bundle directory (SPEC section 11: ewam.safetensors, vl/, vae/):
+    /// the first --image, resized to the policy's canvas, through the VAE
+    /// encoder into the condition latent; every --image and --prompt
+    /// through Qwen3-VL; then the policy, all in one submission.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["weights", "inputs", "vl"])]
+    pub bundle: Option<PathBuf>,
+    /// With --bundle: an arrays file with `action.state [1, state_dim]` and
+    /// optionally `video.noise`, `action.noise`, `rtc.prefix`/`rtc.delay`
+    /// (never `vl.*` or `video.cond_latent`: the bundle computes them).
+    /// Default: zero state, noise from --seed.
+    #[arg(long, value_name = "FILE", requires = "bundle")]
+    pub state: Option<PathBuf>,
+    /// Flow steps.
+    #[arg(long, default_value_t = 5)]
+    pub steps: usize,
+    /// Seed of the noise the inputs do not carry.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl InferFiles {
+    /// `--weights` and `--inputs` (clap requires them without --bundle).
+    pub fn files(&self) -> Result<(&std::path::Path, &std::path::Path)> {
+        fn need<'a>(v: &'a Option<PathBuf>, flag: &str, what: &str) -> Result<&'a std::path::Path> {
+            v.as_deref().ok_or_else(|| {
+                Error::arg("infer", flag, format!("required unless --bundle: {what}"))
+            })
+        }
+        Ok((
+            need(&self.weights, "--weights", "the weights file")?,
+            need(&self.inputs, "--inputs", "the inputs file")?,
+        ))
+    }
+}
+
+/// Arguments of `ewam infer`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct InferArgs {
+    #[command(flatten)]
+    pub call: InferFiles,
+    /// Compute the VL hidden states in the engine (Qwen3-VL), in the same
+    /// submission as the policy call; the inputs file then holds no `vl.*`
+    /// (--vl), or the bundle's Qwen3-VL reads --image and --prompt.
+    #[command(flatten)]
+    pub front: VlFiles,
+    /// Outputs file; written only when the call succeeds.
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    /// Replace an existing regular file at --out (never a device, FIFO,
+    /// socket, directory or symbolic link, nor an input file), and existing
+    /// frames in --future-png.
+    #[arg(long)]
+    pub force: bool,
+    /// With --bundle: also decode the predicted future latent with the
+    /// bundle's VAE decoder and write its frames as `frame_NNN.png` into DIR
+    /// (created if missing).
+    #[arg(long, value_name = "DIR")]
+    pub future_png: Option<PathBuf>,
+    /// Run the plain CPU reference instead of the GPU.
+    #[arg(long)]
+    pub cpu: bool,
+    /// Also write `attention.allocation [B, steps, layers, 5]`.
+    #[arg(long)]
+    pub attention_allocation: bool,
+    /// Hide sources from action queries in a block range, e.g. `future@10-19`
+    /// (sources: vl, vl_text, vl_image, condition, future, video, action;
+    /// several joined by commas; repeatable).
+    #[arg(long, value_name = "SOURCE@FIRST-LAST")]
+    pub intervene: Vec<String>,
+    /// Real-time chunking against `rtc.prefix`/`rtc.delay`: inpaint or guided.
+    #[arg(long, value_name = "MODE")]
+    pub rtc: Option<String>,
+    /// RTC execution horizon s (required with --rtc).
+    #[arg(long, value_name = "S")]
+    pub rtc_horizon: Option<usize>,
+    /// Guided RTC weight clip beta (default 5).
+    #[arg(long, value_name = "B")]
+    pub rtc_beta: Option<f64>,
+    /// Scan the weights for NaN/Inf at load (as `ewam check-weights`).
+    #[arg(long)]
+    pub check_weights: bool,
+    /// Also check the residual streams after every block of every step, so
+    /// that a non-finite result names the first (step, block, stream) that
+    /// went non-finite (also `EWAM_CHECK_ACTIVATIONS=1`; GPU only).
+    #[arg(long)]
+    pub check_activations: bool,
+}
+
+impl InferArgs {
+    /// The call options these arguments ask of a model with config `cfg`.
+    pub fn call_options(&self, cfg: &Config) -> Result<CallOptions> {
+        let rtc = rtc_options(
+            "infer",
+            self.rtc.as_deref(),
+            self.rtc_horizon,
+            self.rtc_beta,
+        )?;
+        let interventions = self
+            .intervene
+            .iter()
+            .map(|s| Intervention::parse(s, cfg.layers))
+            .collect::<Result<Vec<_>>>()?;
+        let call = CallOptions {
+            steps: self.call.steps,
+            telemetry: self.attention_allocation,
+            interventions,
+            rtc,
+            ..Default::default()
+        };
+        call.validate(cfg)?;
+        Ok(call)
+    }
+}
+
+/// The RTC options of `--rtc MODE --rtc-horizon S [--rtc-beta B]` (`command`
+/// names the subcommand in errors).
+pub fn rtc_options(
+    command: &str,
+    mode: Option<&str>,
+    horizon: Option<usize>,
+    beta: Option<f64>,
+) -> Result<Option<Rtc>> {
+    Ok(match (mode, horizon, beta) {
+        (None, None, None) => None,
+        (None, _, _) => {
+            return Err(Error::arg(
+                command,
+                "--rtc-horizon/--rtc-beta",
+                "given without --rtc inpaint|guided",
+            ))
+        }
+        (Some(mode), horizon, beta) => {
+            let mode = RtcMode::parse(mode).map_err(|_| {
+                Error::arg(
+                    command,
+                    "--rtc",
+                    format!("`{mode}`: expected inpaint or guided"),
+                )
+            })?;
+            let horizon = horizon.ok_or_else(|| {
+                Error::arg(
+                    command,
+                    "--rtc-horizon",
+                    "required with --rtc (the execution horizon s)",
+                )
+            })?;
+            if mode == RtcMode::Inpaint && beta.is_some() {
+                return Err(Error::arg(
+                    command,
+                    "--rtc-beta",
+                    "applies to --rtc guided only",
+                ));
+            }
+            Some(Rtc {
+                mode,
+                horizon,
+                beta: beta.unwrap_or(5.0),
+            })
+        }
+    })
+}
+
+/// `ewam infer`: check everything, run, and only then write `--out`.
+pub fn run(choice: &AdapterChoice, args: &InferArgs) -> Result<()> {
+    if let Some(dir) = &args.call.bundle {
+        return infer_bundle(choice, args, dir);
+    }
+    if args.call.state.is_some() {
+        // clap's `requires` does not fire while --weights (which conflicts
+        // with --bundle) is given.
+        return Err(Error::arg(
+            "infer",
+            "--state",
+            "only with --bundle (without it, the state is in the --inputs file)",
+        ));
+    }
+    if args.future_png.is_some() {
+        return Err(Error::arg(
+            "infer",
+            "--future-png",
+            "only with --bundle (its VAE decodes the predicted future; without a bundle, \
+             run `ewam vae decode` on the outputs file)",
+        ));
+    }
+    let (weights, inputs_path) = args.call.files()?;
+    check_out(
+        "infer",
+        "--out",
+        &args.out,
+        args.force,
+        &[("--weights", weights), ("--inputs", inputs_path)],
+    )?;
+    let file = WeightFile::open(weights)?;
+    if args.check_weights {
+        crate::models::ewam::finite::check(&file)?;
+    }
+    let cfg = file.config().clone();
+    let call = args.call_options(&cfg)?;
+    if args.front.vl.is_some() {
+        let o = crate::PlanOptions {
+            check_activations: args.check_activations,
+            ..Default::default()
+        };
+        return infer_with_vl(choice, args, &file, &call, o);
+    }
+    super::vl::no_front_flags("infer", &args.front)?;
+    let inputs = Inputs::read(inputs_path, &cfg, args.call.seed)?;
+    if call.rtc.is_some() && inputs.rtc.is_none() {
+        return Err(Error::arg(
+            "infer",
+            "--rtc",
+            format!("{} has no `rtc.prefix`/`rtc.delay`", inputs_path.display()),
+        ));
+    }
+    let start = std::time::Instant::now();
+    let outputs = if args.cpu {
+        infer_cpu(&file, &inputs, &call)?
+    } else {
+        let options = crate::PlanOptions {
+            check_activations: args.check_activations,
+            ..Default::default()
+        };
+        infer_gpu(choice, &file, &inputs, &call, options)?
+    };
+    outputs.write(&args.out, &cfg)?;
+    eprintln!(
+        "wrote {} (batch {}, {} steps, {} in {:.2} s)",
+        args.out.display(),
+        outputs.batch,
+        outputs.steps,
+        if args.cpu { "CPU reference" } else { "GPU" },
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// One call on the CPU reference (weights dequantised to f32 in memory).
+pub fn infer_cpu(file: &WeightFile, inputs: &Inputs, call: &CallOptions) -> Result<Outputs> {
+    let weights = Weights::from_file(file)?;
+    crate::models::ewam::reference::policy_call(&weights, inputs, call)
+}
+
+/// One call on the GPU.
+pub fn infer_gpu(
+    choice: &AdapterChoice,
+    file: &WeightFile,
+    inputs: &Inputs,
+    call: &CallOptions,
+    options: crate::PlanOptions,
+) -> Result<Outputs> {
+    let ctx = Context::with_choice(choice)?;
+    let engine = crate::models::ewam::Engine::new(ctx, file, true)?;
+    engine.run_with(inputs, call, options).map(|(o, _)| o)
+}
+
+/// `ewam infer --vl DIR --image FILE --prompt TEXT`: Qwen3-VL and the policy
+/// call in one submission; the hidden states stay on the device.
+pub fn infer_with_vl(
+    choice: &AdapterChoice,
+    args: &InferArgs,
+    file: &WeightFile,
+    call: &CallOptions,
+    options: PlanOptions,
+) -> Result<()> {
+    let (weights, inputs_path) = args.call.files()?;
+    let mut inputs_named: Vec<(&str, &Path)> =
+        vec![("--weights", weights), ("--inputs", inputs_path)];
+    let front = front_inputs(&args.front);
+    inputs_named.extend(borrowed(&front));
+    check_out("infer", "--out", &args.out, args.force, &inputs_named)?;
+    if args.cpu {
+        return Err(Error::arg(
+            "infer",
+            "--cpu",
+            "not with --vl: run `ewam vl --cpu` and then `ewam infer --cpu`",
+        ));
+    }
+    let (dir, images, prompt) = front_parts("infer", &args.front)?;
+    let cfg = file.config().clone();
+    let start = std::time::Instant::now();
+    let engine = Engine::new(Context::with_choice(choice)?, file, true)?;
+    let vl = VlEngine::open(&engine.ctx, dir, true)?;
+    check_vl_fits(&cfg, &vl.cfg, dir)?;
+    let req = vl.prepare(&images, prompt)?;
+    let mask: Vec<u8> = req.prompt.image_mask.iter().map(|&m| u8::from(m)).collect();
+    let arrays = read_arrays(inputs_path)?;
+    let label = inputs_path.display().to_string();
+    let inputs = crate::models::ewam::io::Inputs::from_arrays_front(
+        &cfg,
+        &arrays,
+        args.call.seed,
+        &label,
+        &[mask],
+        false,
+    )?;
+    if call.rtc.is_some() && inputs.rtc.is_none() {
+        return Err(Error::arg(
+            "infer",
+            "--rtc",
+            format!("{label} has no `rtc.prefix`/`rtc.delay`"),
+        ));
+    }
+    let plan = vl.plan(&engine.ctx, &req.shape)?;
+    let plan = plan
+        .lock()
+        .map_err(|_| Error::Internal("VL plan lock poisoned".into()))?;
+    plan.upload(&engine.ctx, &vl.cfg, &req)?;
+    let front = Front {
+        dispatches: plan.dispatches().iter().collect(),
+        hidden: vec![plan.hidden()?],
+        cond: Vec::new(),
+    };
+    let (outputs, _) = engine.run_front(&inputs, call, options, &front)?;
+    outputs.write(&args.out, &cfg)?;
+    eprintln!(
+        "wrote {} (Qwen3-VL {} tokens + policy, {} steps, \
+         GPU, one submission, {:.2} s)",
+        args.out.display(),
+        req.prompt.ids.len(),
+        outputs.steps,
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// `ewam infer --bundle DIR --image FILE [--image FILE] --prompt TEXT
+/// [--state FILE]`: the bundle's VAE encoder (first image), Qwen3-VL (all
+/// images and the prompt) and the policy in one submission
+/// ([`crate::pipeline::BundleEngine`]).
+pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Result<()> {
+    use crate::pipeline::{BundleEngine, BundleOptions, Observation};
+    let bundle_files = crate::bundle::input_files(dir);
+    let mut inputs_named: Vec<(&str, &Path)> = bundle_files
+        .iter()
+        .map(|f| ("--bundle", f.as_path()))
+        .collect();
+    let front = front_inputs(&args.front);
+    inputs_named.extend(borrowed(&front));
+    if let Some(st) = &args.call.state {
+        inputs_named.push(("--state", st.as_path()));
+    }
+    check_out("infer", "--out", &args.out, args.force, &inputs_named)?;
+    if args.cpu {
+        return Err(Error::arg(
+            "infer",
+            "--cpu",
+            "not with --bundle: the bundle's front end runs on the GPU",
+        ));
+    }
+    let bundle = crate::bundle::Bundle::open(dir)?;
+    if let Some(png_dir) = &args.future_png {
+        let n = crate::models::wan_vae::engine::out_frames(
+            &bundle.vae,
+            bundle.config().video.future_frames,
+        );
+        let names = frame_names(n);
+        crate::files::outfile::check(&crate::files::outfile::Output {
+            command: "infer",
+            flag: "--future-png",
+            target: crate::files::outfile::Target::Dir(png_dir, &names),
+            force: args.force,
+            inputs: &inputs_named,
+        })?;
+    }
+    if args.front.image.is_empty() {
+        return Err(Error::arg(
+            "infer",
+            "--image",
+            "required with --bundle: the camera image (the first one is also the VAE's \
+             condition frame)",
+        ));
+    }
+    let prompt = args.front.prompt.as_deref().ok_or_else(|| {
+        Error::arg(
+            "infer",
+            "--prompt",
+            "required with --bundle: the instruction",
+        )
+    })?;
+    if args.check_weights {
+        crate::models::ewam::finite::check(&bundle.policy)?;
+    }
+    let call = args.call_options(bundle.config())?;
+    let (arrays, label) = match &args.call.state {
+        Some(st) => (read_arrays(st)?, st.display().to_string()),
+        None => (Arrays::new(), "the default state (zeros)".to_string()),
+    };
+    crate::pipeline::check_arrays(bundle.config(), &arrays, &label)?;
+    let images = args
+        .front
+        .image
+        .iter()
+        .map(Rgb8::from_file)
+        .collect::<Result<Vec<_>>>()?;
+    let start = std::time::Instant::now();
+    let engine = BundleEngine::new(Context::with_choice(choice)?, bundle, true)?;
+    let obs = Observation {
+        images: &images,
+        prompt,
+        arrays: &arrays,
+        label: &label,
+        seed: args.call.seed,
+    };
+    let options = BundleOptions {
+        plan: PlanOptions {
+            check_activations: args.check_activations,
+            ..Default::default()
+        },
+        profile: false,
+    };
+    let (outputs, timing) = engine.call(&obs, &call, options)?;
+    outputs.write(&args.out, engine.config())?;
+    if let Some(png_dir) = &args.future_png {
+        write_future_pngs(&engine, &outputs, png_dir)?;
+    }
+    let (h, w) = engine.canvas();
+    eprintln!(
+        "wrote {} (bundle: VAE {h} x {w} canvas + Qwen3-VL {} image(s) + policy, {} steps, \
+         GPU, one submission of {:.1} ms; {:.2} s with loading)",
+        args.out.display(),
+        images.len(),
+        outputs.steps,
+        timing.call.gpu_ms,
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// Decode sample 0's predicted future latent with the bundle's VAE decoder
+/// and write its frames into `dir` (the caller checked the names).
+fn write_future_pngs(
+    engine: &crate::pipeline::BundleEngine,
+    outputs: &crate::models::ewam::call::Outputs,
+    dir: &Path,
+) -> Result<()> {
+    let start = std::time::Instant::now();
+    let frames = engine.decode_future(outputs)?;
+    let written = write_frame_pngs(dir, &frames)?;
+    eprintln!(
+        "wrote {} predicted future frames {} x {} into {} (VAE decoder on the GPU, {:.2} s)",
+        written.len(),
+        frames.w,
+        frames.h,
+        dir.display(),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}

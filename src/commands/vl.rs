@@ -1,0 +1,174 @@
+//! `ewam vl`: Qwen3-VL on images and an instruction, writing the hidden
+//! states a policy call reads; the `--vl` flags `infer` shares.
+
+use std::path::{Path, PathBuf};
+
+use super::common::*;
+use crate::context::{AdapterChoice, Context};
+use crate::files::arrays::{write_arrays, Array, Arrays};
+use crate::images::Rgb8;
+use crate::models::qwen3vl::config::Qwen3VlConfig;
+use crate::models::qwen3vl::engine::{VlEngine, VlOutput};
+use crate::{Error, Result};
+
+/// The front end of a call: a Qwen3-VL checkpoint, images and an instruction.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct VlFiles {
+    /// Qwen3-VL checkpoint directory (config.json, model.safetensors or
+    /// shards, tokenizer.json, preprocessor_config.json).
+    #[arg(long, value_name = "DIR")]
+    pub vl: Option<PathBuf>,
+    /// Camera image (PNG or JPEG), in prompt order; repeatable (with
+    /// `infer --bundle`, the first is also the VAE's condition frame).
+    #[arg(long, value_name = "FILE")]
+    pub image: Vec<PathBuf>,
+    /// The instruction.
+    #[arg(long, value_name = "TEXT")]
+    pub prompt: Option<String>,
+}
+
+/// Arguments of `ewam vl`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct VlArgs {
+    #[command(flatten)]
+    pub front: VlFiles,
+    /// Outputs file (safetensors); written only when the call succeeds.
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    /// Replace an existing regular file at --out.
+    #[arg(long)]
+    pub force: bool,
+    /// Run the plain CPU reference instead of the GPU.
+    #[arg(long)]
+    pub cpu: bool,
+}
+
+/// `--image`/`--prompt` without `--vl` would be silently ignored: an error.
+pub fn no_front_flags(command: &str, f: &VlFiles) -> Result<()> {
+    if f.vl.is_none() && (!f.image.is_empty() || f.prompt.is_some()) {
+        return Err(Error::arg(
+            command,
+            "--image/--prompt",
+            "given without --vl (the Qwen3-VL checkpoint that reads them)",
+        ));
+    }
+    Ok(())
+}
+
+/// The checkpoint, the decoded images and the instruction of `f`.
+pub(super) fn front_parts<'a>(
+    command: &str,
+    f: &'a VlFiles,
+) -> Result<(&'a Path, Vec<Rgb8>, &'a str)> {
+    let dir = f.vl.as_deref().ok_or_else(|| {
+        Error::arg(
+            command,
+            "--vl",
+            "required: the Qwen3-VL checkpoint directory",
+        )
+    })?;
+    let prompt = f
+        .prompt
+        .as_deref()
+        .ok_or_else(|| Error::arg(command, "--prompt", "required: the instruction"))?;
+    let images = f
+        .image
+        .iter()
+        .map(Rgb8::from_file)
+        .collect::<Result<Vec<_>>>()?;
+    Ok((dir, images, prompt))
+}
+
+/// SPEC section 11's arrays of one call: `vl.hidden [1, L, N, D]`,
+/// `vl.image_mask [1, N]`, `vl.tokens [1, N]`.
+pub fn vl_arrays(cfg: &Qwen3VlConfig, out: &VlOutput) -> Arrays {
+    let (l, n, d) = (
+        cfg.text.num_hidden_layers,
+        out.tokens.len(),
+        cfg.text.hidden_size,
+    );
+    let mut a = Arrays::new();
+    a.insert(
+        "vl.hidden".into(),
+        Array::f32(&[1, l, n, d], out.hidden.clone()),
+    );
+    a.insert(
+        "vl.image_mask".into(),
+        Array::u8(&[1, n], out.image_mask.clone()),
+    );
+    a.insert(
+        "vl.tokens".into(),
+        Array::i32(&[1, n], out.tokens.iter().map(|&t| t as i32).collect()),
+    );
+    a
+}
+
+/// The files a front end reads (the images and the `--vl` checkpoint's
+/// files), which its outputs must never overwrite.
+pub(super) fn front_inputs(f: &VlFiles) -> Vec<(&'static str, PathBuf)> {
+    let mut v: Vec<(&'static str, PathBuf)> =
+        f.image.iter().map(|p| ("--image", p.clone())).collect();
+    if let Some(dir) = &f.vl {
+        v.extend(
+            crate::bundle::dir_files(dir)
+                .into_iter()
+                .map(|p| ("--vl", p)),
+        );
+    }
+    v
+}
+
+pub(super) fn borrowed<'a>(v: &'a [(&'static str, PathBuf)]) -> Vec<(&'static str, &'a Path)> {
+    v.iter().map(|(k, p)| (*k, p.as_path())).collect()
+}
+
+/// `ewam vl`.
+pub fn run(choice: &AdapterChoice, args: &VlArgs) -> Result<()> {
+    let front = front_inputs(&args.front);
+    check_out("vl", "--out", &args.out, args.force, &borrowed(&front))?;
+    let (dir, images, prompt) = front_parts("vl", &args.front)?;
+    let start = std::time::Instant::now();
+    let (cfg, out) = if args.cpu {
+        run_cpu(dir, &images, prompt)?
+    } else {
+        let ctx = Context::with_choice(choice)?;
+        let engine = VlEngine::open(&ctx, dir, true)?;
+        let req = engine.prepare(&images, prompt)?;
+        (engine.cfg.clone(), engine.run(&ctx, &req)?)
+    };
+    write_arrays(&args.out, &vl_arrays(&cfg, &out), &Default::default())?;
+    eprintln!(
+        "wrote {} ({} tokens, {} image tokens, {} layers, {} in {:.2} s)",
+        args.out.display(),
+        out.tokens.len(),
+        out.image_mask.iter().filter(|&&m| m == 1).count(),
+        cfg.text.num_hidden_layers,
+        if args.cpu { "CPU reference" } else { "GPU" },
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// The CPU reference on a checkpoint directory: same preprocessing and
+/// prompt as the GPU path.
+pub fn run_cpu(dir: &Path, images: &[Rgb8], prompt: &str) -> Result<(Qwen3VlConfig, VlOutput)> {
+    use crate::models::qwen3vl::{image, prompt::Tokenizer, reference, weights};
+    let cfg = Qwen3VlConfig::load(&dir.join("config.json"))?;
+    let icfg = image::ImageProcessorConfig::from_file(dir.join("preprocessor_config.json"))?;
+    let tok = Tokenizer::from_file(dir.join("tokenizer.json"))?;
+    let ck = weights::Checkpoint::open_with(dir, cfg.clone())?;
+    let w = weights::load_host(&ck)?;
+    let (pixels, grids) = image::preprocess_all(images, &icfg)?;
+    let counts: Vec<usize> = grids
+        .iter()
+        .map(|&g| image::merged_tokens(g, cfg.vision.spatial_merge_size))
+        .collect();
+    let p = tok.prompt(prompt, &counts)?;
+    let out = reference::forward(&w, &cfg, &p.ids, &pixels, &grids)?;
+    let vl = VlOutput {
+        hidden: out.hidden.concat(),
+        tokens: p.ids.clone(),
+        image_mask: p.image_mask.iter().map(|&m| u8::from(m)).collect(),
+    };
+    Ok((cfg, vl))
+}

@@ -39,8 +39,6 @@ pub mod images;
 pub mod math;
 pub mod models;
 pub mod pipeline;
-pub mod plot;
-pub mod probe;
 pub mod serve;
 pub mod tensor;
 pub mod tune;

@@ -7,12 +7,12 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use ewam::analysis::{crossover, enrichment, key_counts, pearson, visible_keys, Routing};
+use ewam::analysis::plot;
+use ewam::analysis::routing::{crossover, enrichment, key_counts, pearson, visible_keys, Routing};
 use ewam::kernels::Dtype;
 use ewam::models::ewam::call::{CallOptions, Intervention};
 use ewam::models::ewam::io::Inputs;
 use ewam::models::ewam::{Config, WeightFile};
-use ewam::plot;
 use ewam::Context;
 use ewam::Engine;
 use serde_json::Value;
@@ -321,7 +321,7 @@ fn probe_files_equal_the_telemetry() {
         "{}",
         String::from_utf8_lossy(&st.stderr)
     );
-    for f in ewam::probe::INTERVENED_FILES {
+    for f in ewam::analysis::probe::INTERVENED_FILES {
         assert!(!out.join(f).exists(), "stale {f}");
     }
     let j = read_json(&out.join("allocation.json"));
@@ -400,7 +400,7 @@ fn enrichment_formula_on_hand_made_numbers() {
     // action: sample 0 mean(1, 2) = 1.5, sample 1 mean(1, 2) = 1.5.
     assert!((all[7].unwrap() - 1.5).abs() < 1e-6, "{all:?}");
     // The stage allocation is the plain mean over samples then blocks.
-    let st = ewam::analysis::Stage {
+    let st = ewam::analysis::routing::Stage {
         name: "all".into(),
         first: 0,
         last: 1,
@@ -483,7 +483,7 @@ fn pictures_are_pngs_that_follow_the_data() {
         crossover: crossover(&diff.iter().map(|&d| Some(d)).collect::<Vec<_>>()),
         diff,
     };
-    let stages = ewam::analysis::thirds(layers);
+    let stages = ewam::analysis::routing::thirds(layers);
     let h1 =
         plot::handoff_png(&[curve(vec![-0.3, -0.2, 0.1, 0.2, 0.3, 0.1])], &stages, "t").unwrap();
     assert_eq!(png_size(&h1), plot::HANDOFF_SIZE);

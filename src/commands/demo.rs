@@ -134,13 +134,16 @@ pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
         println!("  predicted frame:  {}", p.display());
     }
     if let Some(alloc) = &out.allocation {
-        let blocks = crate::analysis::per_block(alloc, 0, a.steps, cfg.layers);
+        let blocks = crate::analysis::routing::per_block(alloc, 0, a.steps, cfg.layers);
         println!(
             "\nattention allocation of the action queries by stage (% of their attention, mean over steps and blocks):"
         );
         print!(
             "{}",
-            crate::analysis::stage_table(&blocks, &crate::analysis::thirds(cfg.layers))
+            crate::analysis::routing::stage_table(
+                &blocks,
+                &crate::analysis::routing::thirds(cfg.layers)
+            )
         );
     }
     Ok(())

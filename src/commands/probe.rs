@@ -15,7 +15,7 @@ pub struct ProbeArgs {
     #[command(flatten)]
     pub call: CallFiles,
     /// Output folder (an existing one, or created in an existing folder).
-    #[arg(long, value_name = "DIR", default_value = crate::probe::DEFAULT_OUT)]
+    #[arg(long, value_name = "DIR", default_value = crate::analysis::probe::DEFAULT_OUT)]
     pub out: PathBuf,
     /// Replace (or remove stale) regular files of an earlier probe in --out.
     #[arg(long)]
@@ -46,7 +46,7 @@ pub struct ProbeArgs {
 /// `ewam probe`: check every argument, run, render, and only then write
 /// `--out`.
 pub fn run(choice: &AdapterChoice, args: &ProbeArgs) -> Result<()> {
-    use crate::probe::{self, ProbeSpec, Provenance};
+    use crate::analysis::probe::{self, ProbeSpec, Provenance};
     let file = WeightFile::open(&args.call.weights)?;
     let cfg = file.config().clone();
     let capture = args

@@ -15,7 +15,7 @@ use plotters::style::colors::colormaps::ViridisRGB;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 use plotters::style::FontTransform;
 
-use crate::analysis::{Crossover, Stage};
+use crate::analysis::routing::{Crossover, Stage};
 use crate::models::ewam::call::Source;
 use crate::{Error, Result};
 

@@ -2,7 +2,7 @@
 //!
 //! A probe runs the call with telemetry (and, with `--intervene`, the same
 //! call again with those keys hidden from the action queries), derives the
-//! analysis of [`crate::analysis::Routing`] from each allocation and writes,
+//! analysis of [`crate::analysis::routing::Routing`] from each allocation and writes,
 //! into one folder:
 //!
 //! | file | what |
@@ -23,14 +23,14 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use crate::analysis::{
+use crate::analysis::plot;
+use crate::analysis::routing::{
     key_counts, parse_stages, table, thirds, Cells, Crossover, Routing, Stability, Stage,
 };
 use crate::models::ewam::call::{CallOptions, Intervention, KvCapture, KvData, Outputs, Source};
 use crate::models::ewam::io::Inputs;
 use crate::models::ewam::Config;
 use crate::models::ewam::Engine;
-use crate::plot;
 use crate::{Error, Result};
 
 /// Default output folder of `ewam probe`.

@@ -2,6 +2,24 @@
 
 use super::launch::Inject;
 use super::tiles::{QuerySeg, Source};
+use crate::tolerance::Tolerance;
+
+/// Tolerance against [`attention_cpu`]: the online softmax rescales partial
+/// sums in a different order than the plain two-pass reference (f64), giving
+/// errors of a few f32 ulps of the largest |v| (values here are O(1)).
+pub const TOLERANCE: Tolerance = Tolerance::new(1e-4, 2e-5);
+
+/// Tolerance of the matrix-unit kernel ([`AttentionStrategy::Coop`]) against
+/// [`attention_cpu`] run on Q, K and V rounded to f16 (what the matrix units
+/// multiply; f16 x f16 products are exact in the f32 accumulators). What is
+/// left is P rounded to f16 for P V, while the row sum `l` and the telemetry
+/// use the f32 probabilities: each `p_j` gains a relative error of at most
+/// `u = 2^-11` (round to nearest; below f16's normal range an absolute
+/// `2^-25`, negligible), so `|sum_j (p~_j - p_j) v_j| / l <= u * max_j |v_j|`.
+/// The tests' values lie in [-1, 1]: `atol = 2^-11` plus the f32 tolerance
+/// of [`TOLERANCE`]. The bound scales with `max |v|` for other data
+/// (docs/DECISIONS.md).
+pub const COOP_TOLERANCE: Tolerance = Tolerance::new(1e-4, 4.883e-4 + 2e-5);
 
 /// Plain reference: scores and softmax materialised per (query row, head)
 /// over the visible keys, in f64. Applies the same hide mask and injection to

@@ -2,7 +2,7 @@
 //! (`shaders/attention.wgsl`, `shaders/attention_subgroup.wgsl`,
 //! `shaders/attention_coop8.wgsl` / `attention_coop16.wgsl`).
 
-use super::{BQ, QT};
+use super::tiles::{BQ, QT};
 use crate::coop::{coop_tiles, lanes, CoopTile};
 use crate::error::{Error, Result};
 use crate::gpu::{self, bind_storage, Dispatch, Family, Gpu, Launch, PipelineKey, TileInfo};

@@ -21,58 +21,26 @@
 //! source) drops those key tiles; injected sources read their K/V from input
 //! 4 (`[rows, 2, heads*head_dim]` per step) instead of the live buffers.
 //!
-//! The module is split by role: `tiles` (streams, visibility, segments and
-//! the tile lists the host builds), `launch` (the parameter block and the
-//! GPU launcher) and `cpu` (the plain reference). Everything is re-exported
-//! here, so `ewam_kernels::attention::X` names every public item.
+//! The module is split by role: `tiles` (streams, visibility, segments,
+//! the tile sizes and the tile lists the host builds), `launch` (the
+//! parameter block and the GPU launcher), `cpu` (the plain reference and the
+//! tolerances against it) and `tune` (the autotuner's side). This file only
+//! declares and re-exports, so `ewam_kernels::attention::X` names every
+//! public item and no child imports it (no import cycle through it).
 
 mod cpu;
 mod launch;
 mod tiles;
 mod tune;
 
-pub use cpu::attention_cpu;
+pub use cpu::{attention_cpu, COOP_TOLERANCE, TOLERANCE};
 pub use launch::{
     attention_flops, attention_gpu, attention_params, auto_strategy, candidates, coop_heuristic,
     AttentionArgs, AttentionShape, AttentionStrategy, AttnCoop, Inject, Params, TelemetryOut,
 };
-pub use tiles::{joint_segments, KeySeg, QuerySeg, Source, Stream, TileList, Visibility};
+pub use tiles::{
+    joint_segments, KeySeg, QuerySeg, Source, Stream, TileList, Visibility, BK, BQ, KT, QT,
+};
 
 pub(crate) use launch::PARAMS_SIZE;
 pub use tune::PROBE_ROWS;
-
-use crate::tolerance::Tolerance;
-
-/// Query rows per tile (one workgroup): must match `BQ` in
-/// `shaders/attention.wgsl` (4 threads per row of its 64) and the two groups
-/// of `R = 8u` rows of `shaders/attention_subgroup.wgsl`.
-pub const BQ: usize = 16;
-/// Keys per tile: must match `BK` in `shaders/attention.wgsl` (whose score
-/// and P V loops spell out 16 keys) and be a multiple of the 8-key chunks of
-/// `shaders/attention_subgroup.wgsl`.
-pub const BK: usize = 16;
-/// u32 fields per query tile in the tile lists: must match `QT` in
-/// `shaders/common/attention_io.wgsl`.
-pub const QT: usize = 10;
-/// u32 fields per key tile in the tile lists: must match `KT` in
-/// `shaders/common/attention_io.wgsl`.
-pub const KT: usize = 8;
-/// Tile-list marker for "no telemetry index" / "no source".
-const NONE: u32 = u32::MAX;
-
-/// Tolerance against [`attention_cpu`]: the online softmax rescales partial
-/// sums in a different order than the plain two-pass reference (f64), giving
-/// errors of a few f32 ulps of the largest |v| (values here are O(1)).
-pub const TOLERANCE: Tolerance = Tolerance::new(1e-4, 2e-5);
-
-/// Tolerance of the matrix-unit kernel ([`AttentionStrategy::Coop`]) against
-/// [`attention_cpu`] run on Q, K and V rounded to f16 (what the matrix units
-/// multiply; f16 x f16 products are exact in the f32 accumulators). What is
-/// left is P rounded to f16 for P V, while the row sum `l` and the telemetry
-/// use the f32 probabilities: each `p_j` gains a relative error of at most
-/// `u = 2^-11` (round to nearest; below f16's normal range an absolute
-/// `2^-25`, negligible), so `|sum_j (p~_j - p_j) v_j| / l <= u * max_j |v_j|`.
-/// The tests' values lie in [-1, 1]: `atol = 2^-11` plus the f32 tolerance
-/// of [`TOLERANCE`]. The bound scales with `max |v|` for other data
-/// (docs/DECISIONS.md).
-pub const COOP_TOLERANCE: Tolerance = Tolerance::new(1e-4, 4.883e-4 + 2e-5);

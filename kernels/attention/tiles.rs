@@ -3,8 +3,24 @@
 
 use std::collections::BTreeMap;
 
-use super::{BK, BQ, KT, NONE, QT};
 use crate::error::{Error, Result};
+
+/// Query rows per tile (one workgroup): must match `BQ` in
+/// `shaders/attention.wgsl` (4 threads per row of its 64) and the two groups
+/// of `R = 8u` rows of `shaders/attention_subgroup.wgsl`.
+pub const BQ: usize = 16;
+/// Keys per tile: must match `BK` in `shaders/attention.wgsl` (whose score
+/// and P V loops spell out 16 keys) and be a multiple of the 8-key chunks of
+/// `shaders/attention_subgroup.wgsl`.
+pub const BK: usize = 16;
+/// u32 fields per query tile in the tile lists: must match `QT` in
+/// `shaders/common/attention_io.wgsl`.
+pub const QT: usize = 10;
+/// u32 fields per key tile in the tile lists: must match `KT` in
+/// `shaders/common/attention_io.wgsl`.
+pub const KT: usize = 8;
+/// Tile-list marker for "no telemetry index" / "no source".
+const NONE: u32 = u32::MAX;
 
 /// The key sources of the telemetry, in SPEC order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]

@@ -17,6 +17,8 @@ use ewam::kernels::attention::*;
 use ewam::kernels::attention_naive::*;
 use ewam::kernels::rng::SplitMix64;
 use ewam::kernels::{Dispatch, Dtype, Tensor};
+use ewam::models::ewam::visibility::{table, vl_row_sources, Source};
+use ewam::models::ewam::ConditionAttention;
 use ewam::Context;
 
 const HEADS: usize = 24;
@@ -57,8 +59,8 @@ fn setup() -> Setup {
         sample_rows: rows,
         rows: vec![rows],
         width: HD,
-        source: Some(source),
-        image_mask: None,
+        source: Some(Source::id(source)),
+        row_sources: None,
         o_base: 0,
         o_ld: HD,
         inject_row0: 0,
@@ -67,9 +69,9 @@ fn setup() -> Setup {
     let mut vl = stream("vl", 3, VL, Source::VlText);
     vl.o_base = (FUTURE + ACTION) * HD;
     // Qwen3-VL order: a text prefix, the image block, the rest of the text.
-    vl.image_mask = Some(vec![(0..VL)
+    vl.row_sources = Some(vl_row_sources(&[(0..VL)
         .map(|i| (24..24 + IMAGE).contains(&i))
-        .collect()]);
+        .collect()]));
     let mut action = stream("action", 1, ACTION, Source::Action);
     action.o_base = FUTURE * HD;
     let mut cond_s = stream("condition", 2, COND, Source::Condition);
@@ -94,8 +96,14 @@ struct Prepared {
 }
 
 fn prepare(ctx: &Context, s: &Setup, gpu_slots: &[Tensor], queries: &[&str]) -> Prepared {
-    let segs =
-        joint_segments(&s.streams, queries, &Visibility::spec(false), 1, true).expect("segments");
+    let segs = joint_segments(
+        &s.streams,
+        queries,
+        &table(ConditionAttention::Isolated),
+        1,
+        true,
+    )
+    .expect("segments");
     let input_len: [usize; 5] = std::array::from_fn(|i| s.inputs[i].len());
     let tiles = TileList::build(&segs, HD, &input_len).expect("tiles");
     let qt = ctx
@@ -131,7 +139,7 @@ fn prepare(ctx: &Context, s: &Setup, gpu_slots: &[Tensor], queries: &[&str]) -> 
             hide_mask: 0,
             inject: None,
             kv_f16: false,
-            split_action: false,
+            split_steered: false,
             strategy: Default::default(),
         },
     )

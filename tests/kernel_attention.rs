@@ -65,7 +65,7 @@ fn per_step_rows_match_reference_across_batches_modes_and_dims() {
         for full in [false, true] {
             for cached in [false, true] {
                 let sc = Scenario::new(&mut rng, s.clone(), cached);
-                let vis = Visibility::spec(full);
+                let vis = spec(full);
                 let segs =
                     joint_segments(&sc.streams, &["future", "action"], &vis, batch, true).unwrap();
                 let tel = run_case(
@@ -115,14 +115,7 @@ fn every_intervention_source_and_injection() {
     let mut rng = SplitMix64::new(21);
     let s = random_sizes(&mut rng, 2, 64);
     let sc = Scenario::new(&mut rng, s.clone(), true);
-    let segs = joint_segments(
-        &sc.streams,
-        &["future", "action"],
-        &Visibility::spec(false),
-        2,
-        true,
-    )
-    .unwrap();
+    let segs = joint_segments(&sc.streams, &["future", "action"], &spec(false), 2, true).unwrap();
     for src in Source::ALL {
         let tel = run_case(
             ctx,
@@ -170,14 +163,7 @@ fn every_intervention_source_and_injection() {
     // so the future stream's row 0 is row `cond` of each sample.
     let mut streams = sc.streams.clone();
     streams[1].inject_row0 = s.cond;
-    let segs = joint_segments(
-        &streams,
-        &["future", "action"],
-        &Visibility::spec(false),
-        2,
-        true,
-    )
-    .unwrap();
+    let segs = joint_segments(&streams, &["future", "action"], &spec(false), 2, true).unwrap();
     run_case(
         ctx,
         &sc,
@@ -218,14 +204,7 @@ fn hidden_tiles_are_never_read() {
             poisoned[VL][row + hd..row + 3 * hd].fill(f32::NAN);
         }
     }
-    let segs = joint_segments(
-        &sc.streams,
-        &["future", "action"],
-        &Visibility::spec(false),
-        2,
-        true,
-    )
-    .unwrap();
+    let segs = joint_segments(&sc.streams, &["future", "action"], &spec(false), 2, true).unwrap();
     run_case(ctx, &sc, &segs, 0, None, 0, &poisoned, "NaN VL padding");
 
     // Isolated condition queries never read future keys.
@@ -236,14 +215,7 @@ fn hidden_tiles_are_never_read() {
             p2[VIDEO][row + hd..row + 3 * hd].fill(f32::NAN);
         }
     }
-    let segs = joint_segments(
-        &sc.streams,
-        &["condition"],
-        &Visibility::spec(false),
-        2,
-        false,
-    )
-    .unwrap();
+    let segs = joint_segments(&sc.streams, &["condition"], &spec(false), 2, false).unwrap();
     run_case(
         ctx,
         &sc,
@@ -258,7 +230,7 @@ fn hidden_tiles_are_never_read() {
     // Action queries with VL hidden: the whole VL input may be NaN.
     let mut p3 = sc.inputs.clone();
     p3[VL].fill(f32::NAN);
-    let segs = joint_segments(&sc.streams, &["action"], &Visibility::spec(false), 2, true).unwrap();
+    let segs = joint_segments(&sc.streams, &["action"], &spec(false), 2, true).unwrap();
     let vl_bits = Source::VlText.bit() | Source::VlImage.bit();
     run_case(
         ctx,
@@ -299,11 +271,11 @@ fn f16_kv_storage() {
                 ld: 2 * hd,
                 rows: nk,
                 width: hd,
-                source: Some(Source::Future),
+                source: Some(Source::Future.id()),
                 inject_row0: 0,
             }],
             telemetry: false,
-            action: false,
+            steered: false,
         };
         let tl = TileList::build(
             std::slice::from_ref(&seg),
@@ -346,7 +318,7 @@ fn f16_kv_storage() {
                 hide_mask: 0,
                 inject: None,
                 kv_f16: true,
-                split_action: false,
+                split_steered: false,
                 strategy,
             };
             ctx.run("f16", &attention_gpu(ctx, &args).unwrap()).unwrap();
@@ -371,31 +343,25 @@ fn bad_segments_are_named() {
     // Mismatched width (head count or dim) of one segment.
     let mut streams = sc.streams.clone();
     streams[2].width = hd + 32;
-    let segs = joint_segments(&streams, &["action"], &Visibility::spec(false), 2, true).unwrap();
+    let segs = joint_segments(&streams, &["action"], &spec(false), 2, true).unwrap();
     let e = err_text(TileList::build(&segs, hd, &input_len));
     assert!(e.contains("`action[0]`") && e.contains("width"), "{e}");
     // A VL length longer than its buffer.
     let mut streams = sc.streams.clone();
     streams[3].rows[1] = s.vl_max + 1;
-    let e = err_text(joint_segments(
-        &streams,
-        &["action"],
-        &Visibility::spec(false),
-        2,
-        true,
-    ));
+    let e = err_text(joint_segments(&streams, &["action"], &spec(false), 2, true));
     assert!(
         e.contains("`vl`") && e.contains("longer than its buffer"),
         "{e}"
     );
     // A visibility table naming an unknown segment.
-    let vis = Visibility::spec(false).with("action", &["future", "audio"]);
+    let vis = spec(false).with("action", &["future", "audio"]);
     let e = err_text(joint_segments(&sc.streams, &["action"], &vis, 2, true));
     assert!(e.contains("unknown segment `audio`"), "{e}");
     // A segment that runs past its input.
     let mut streams = sc.streams.clone();
     streams[0].k_base += sc.inputs[0].len();
-    let segs = joint_segments(&streams, &["future"], &Visibility::spec(false), 2, false).unwrap();
+    let segs = joint_segments(&streams, &["future"], &spec(false), 2, false).unwrap();
     let e = err_text(TileList::build(&segs, hd, &input_len));
     assert!(
         e.contains("condition") && e.contains("input 0 holds"),
@@ -413,14 +379,7 @@ fn naive_path_matches_reference() {
     let s = random_sizes(&mut rng, 2, 32);
     let sc = Scenario::new(&mut rng, s.clone(), true);
     let hd = s.heads * s.head_dim;
-    let segs = joint_segments(
-        &sc.streams,
-        &["future", "action"],
-        &Visibility::spec(false),
-        2,
-        false,
-    )
-    .unwrap();
+    let segs = joint_segments(&sc.streams, &["future", "action"], &spec(false), 2, false).unwrap();
     let host: [&[f32]; 5] = std::array::from_fn(|i| &sc.inputs[i][..]);
     let d = dense_from_segments(host, &segs, hd);
     let qt = ctx.upload_f32("q", &[d.q.len()], &d.q).unwrap();

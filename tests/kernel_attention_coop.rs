@@ -118,7 +118,7 @@ fn per_step_rows_match_reference_across_batches_modes_and_dims() {
         for full in [false, true] {
             for cached in [false, true] {
                 let sc = Scenario::new(&mut rng, s.clone(), cached);
-                let vis = Visibility::spec(full);
+                let vis = spec(full);
                 let segs =
                     joint_segments(&sc.streams, &["future", "action"], &vis, batch, true).unwrap();
                 let label = format!("case {i} per-step");
@@ -160,14 +160,7 @@ fn every_intervention_source_and_injection() {
     let mut rng = SplitMix64::new(21);
     let s = random_sizes(&mut rng, 2, 64);
     let sc = Scenario::new(&mut rng, s.clone(), true);
-    let segs = joint_segments(
-        &sc.streams,
-        &["future", "action"],
-        &Visibility::spec(false),
-        2,
-        true,
-    )
-    .unwrap();
+    let segs = joint_segments(&sc.streams, &["future", "action"], &spec(false), 2, true).unwrap();
     let mut worst = 0.0f32;
     for src in Source::ALL {
         let label = format!("hide {}", src.name());
@@ -219,14 +212,7 @@ fn every_intervention_source_and_injection() {
     // Injected future K/V at step 1 (rows mirror the live video rows).
     let mut streams = sc.streams.clone();
     streams[1].inject_row0 = s.cond;
-    let segs = joint_segments(
-        &streams,
-        &["future", "action"],
-        &Visibility::spec(false),
-        2,
-        true,
-    )
-    .unwrap();
+    let segs = joint_segments(&streams, &["future", "action"], &spec(false), 2, true).unwrap();
     let (_, w) = run_case(
         ctx,
         &strategies,
@@ -270,7 +256,7 @@ fn hidden_tiles_are_never_read() {
             poisoned[VL][row + hd..row + 3 * hd].fill(f32::NAN);
         }
     }
-    let vis = Visibility::spec(false);
+    let vis = spec(false);
     let segs = joint_segments(&sc.streams, &["future", "action"], &vis, 2, true).unwrap();
     let run = |segs: &[QuerySeg], hide: u32, slots: &[Vec<f32>], label: &str| {
         run_case(ctx, &strategies, &sc, segs, hide, None, 0, slots, label)
@@ -320,11 +306,11 @@ fn f16_kv_storage() {
                 ld: 2 * hd,
                 rows: nk,
                 width: hd,
-                source: Some(Source::Future),
+                source: Some(Source::Future.id()),
                 inject_row0: 0,
             }],
             telemetry: false,
-            action: false,
+            steered: false,
         };
         let segs = std::slice::from_ref(&seg);
         let tl = TileList::build(segs, hd, &[q.len(), kv.len(), 0, 0, 0]).unwrap();
@@ -454,7 +440,7 @@ fn coop_attention_f16_output() {
     for d in [32, 64] {
         let s = random_sizes(&mut rng, 2, d);
         let sc = Scenario::new(&mut rng, s.clone(), true);
-        let vis = Visibility::spec(false);
+        let vis = spec(false);
         for streams in [&["future", "action"][..], &["vl", "condition"][..]] {
             let segs =
                 joint_segments(&sc.streams, streams, &vis, 2, streams[0] == "future").unwrap();

@@ -1,7 +1,7 @@
 //! The plain CPU reference of the attention kernels.
 
 use super::launch::Inject;
-use super::tiles::{QuerySeg, Source};
+use super::tiles::{QuerySeg, SourceId, MAX_SOURCES};
 use crate::tolerance::Tolerance;
 
 /// Tolerance against [`attention_cpu`]: the online softmax rescales partial
@@ -23,9 +23,10 @@ pub const COOP_TOLERANCE: Tolerance = Tolerance::new(1e-4, 4.883e-4 + 2e-5);
 
 /// Plain reference: scores and softmax materialised per (query row, head)
 /// over the visible keys, in f64. Applies the same hide mask and injection to
-/// action segments. `inputs` are f32 views of the input tensors (f16 already
+/// steered segments. `inputs` are f32 views of the input tensors (f16 already
 /// decoded); `inject` reads input 4 at `base + step * step_stride + row * ld`.
-/// Writes `out` and returns per-segment telemetry sums `[segments][5]`.
+/// Writes `out` and returns per-segment telemetry sums
+/// `[segments][MAX_SOURCES]`.
 #[allow(clippy::too_many_arguments)]
 pub fn attention_cpu(
     inputs: [&[f32]; 5],
@@ -36,21 +37,21 @@ pub fn attention_cpu(
     inject: Option<Inject>,
     step: usize,
     out: &mut [f32],
-) -> Vec<[f64; 5]> {
+) -> Vec<[f64; MAX_SOURCES]> {
     let scale = 1.0 / (head_dim as f64).sqrt();
     let width = heads * head_dim;
-    let mut tel = vec![[0.0f64; 5]; segs.len()];
+    let mut tel = vec![[0.0f64; MAX_SOURCES]; segs.len()];
     for (si, q) in segs.iter().enumerate() {
         // Gather the visible keys: (input, k offset, v offset, source).
-        let mut keys: Vec<(usize, usize, usize, Option<Source>)> = Vec::new();
+        let mut keys: Vec<(usize, usize, usize, Option<SourceId>)> = Vec::new();
         for k in &q.keys {
-            if q.action && k.source.is_some_and(|s| hide_mask & s.bit() != 0) {
+            if q.steered && k.source.is_some_and(|s| hide_mask & s.bit() != 0) {
                 continue;
             }
             for j in 0..k.rows {
                 match inject {
                     Some(inj)
-                        if q.action && k.source.is_some_and(|s| inj.sources & s.bit() != 0) =>
+                        if q.steered && k.source.is_some_and(|s| inj.sources & s.bit() != 0) =>
                     {
                         let b = inj.base + step * inj.step_stride + (k.inject_row0 + j) * inj.ld;
                         keys.push((4, b, b + width, k.source));
@@ -88,7 +89,7 @@ pub fn attention_cpu(
                 if q.telemetry && z > 0.0 {
                     for (ki, &(_, _, _, src)) in keys.iter().enumerate() {
                         if let Some(s) = src {
-                            tel[si][s as usize] += e[ki] / z;
+                            tel[si][s.index()] += e[ki] / z;
                         }
                     }
                 }

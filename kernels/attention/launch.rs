@@ -46,17 +46,17 @@ pub struct Params {
 pub(crate) const PARAMS_SIZE: usize = std::mem::size_of::<Params>();
 
 impl Params {
-    /// The same launch with another set of sources hidden from action queries.
+    /// The same launch with another set of sources hidden from steered queries.
     pub fn with_hide_mask(mut self, mask: u32) -> Params {
         self.hide_mask = mask;
         self
     }
 }
 
-/// Injected K/V read by action queries for one source.
+/// Injected K/V read by steered queries for some sources.
 #[derive(Debug, Clone, Copy)]
 pub struct Inject {
-    /// Sources read from input 4 ([`super::Source::bit`]s).
+    /// Sources read from input 4 ([`super::SourceId::bit`]s).
     pub sources: u32,
     /// Element base within input 4 of the K of row 0 (V follows K at
     /// `heads * head_dim`), elements between steps, elements per row.
@@ -102,7 +102,7 @@ pub struct AttnCoop {
     pub kb: u32,
     /// Subgroup slots of the O tiles (1, 2 or 4).
     pub slots: u32,
-    /// Shares of an action query tile's key list (split-KV; 1 = none).
+    /// Shares of a steered query tile's key list (split-KV; 1 = none).
     pub kv_split: u32,
 }
 
@@ -209,7 +209,7 @@ impl AttnCoop {
 /// The matrix-unit attention kernel the fixed heuristics pick at head_dim
 /// `d`: the largest tile dividing `d`, 64 keys per block where workgroup
 /// memory allows (else 32), the most slots (4, 2, 1) that divide the O
-/// tiles; with `split` (action query tiles that see far more keys than the
+/// tiles; with `split` (steered query tiles that see far more keys than the
 /// others) their key lists in two shares on GPUs (software adapters run
 /// workgroups one per core: nothing to balance).
 pub fn coop_heuristic(gpu: &dyn Gpu, d: usize, split: bool) -> Option<AttnCoop> {
@@ -238,7 +238,7 @@ pub fn coop_heuristic(gpu: &dyn Gpu, d: usize, split: bool) -> Option<AttnCoop> 
 /// f16 precision ([`crate::gpu::Precision::F16`]) the matrix units with the
 /// largest tile that divides head_dim; otherwise the SIMT kernels.
 /// (The launcher adds split-KV for launches that ask for it,
-/// [`AttentionArgs::split_action`].)
+/// [`AttentionArgs::split_steered`].)
 /// `EWAM_ATTENTION=tiled` (or `subgroup`) overrides the per-adapter choice,
 /// to turn a fast path off on a driver that misbehaves or to compare them.
 pub fn auto_strategy(gpu: &dyn Gpu, head_dim: usize) -> AttentionStrategy {
@@ -372,10 +372,10 @@ pub struct AttentionArgs<'a> {
     pub inject: Option<Inject>,
     /// K/V inputs hold packed f16 (Q rows must then live in an f32 input).
     pub kv_f16: bool,
-    /// The action query tiles see far more keys than the others (the joint
-    /// attention): the matrix-unit kernel may split their key lists over
-    /// several workgroups and merge them in a second pass (split-KV).
-    pub split_action: bool,
+    /// The steered query tiles see far more keys than the others: the
+    /// matrix-unit kernel may split their key lists over several workgroups
+    /// and merge them in a second pass (split-KV).
+    pub split_steered: bool,
     pub strategy: AttentionStrategy,
 }
 
@@ -407,7 +407,7 @@ impl<'a> AttentionArgs<'a> {
             hide_mask: 0,
             inject: None,
             kv_f16: false,
-            split_action: false,
+            split_steered: false,
             strategy: AttentionStrategy::Auto,
         }
     }
@@ -501,7 +501,7 @@ fn resolve(gpu: &dyn Gpu, a: &AttentionArgs<'_>) -> AttentionStrategy {
         s => return s,
     };
     match s {
-        AttentionStrategy::Coop(c) if a.split_action => {
+        AttentionStrategy::Coop(c) if a.split_steered => {
             let kv_split = coop_heuristic(gpu, d, true).map_or(1, |h| h.kv_split);
             AttentionStrategy::Coop(AttnCoop { kv_split, ..c })
         }

@@ -6,20 +6,21 @@
 //! Queries and keys come in *segments*: rows of one stream of one sample,
 //! living in one of five buffers (*inputs*: fresh fused q/k/v buffers, K/V
 //! caches, injected K/V). A query segment lists the key segments it sees
-//! ([`Visibility`], SPEC's table by default). The host splits query segments
+//! ([`Visibility`], the caller's table over its stream names). The host splits query segments
 //! into tiles of [`BQ`] rows and key segments into tiles of at most [`BK`]
 //! rows ([`TileList`]); each workgroup runs one (query tile, head) over its
 //! key tiles only, so a hidden (query tile, key tile) pair is never loaded.
 //!
 //! Telemetry: for query segments flagged `telemetry`, the kernel also returns
-//! the softmax mass on each [`Source`], summed over the tile's rows, per
-//! (tile, head); [`TileList::reduce_telemetry`] sums tiles per segment.
-//! SPEC's allocation `R_l^m` is that sum over a sample's action queries and
-//! heads divided by `rows * heads`.
+//! the softmax mass on each key source ([`SourceId`], at most
+//! [`MAX_SOURCES`] per call, named by the caller), summed over the tile's
+//! rows, per (tile, head); [`TileList::reduce_telemetry`] sums tiles per
+//! segment.
 //!
-//! Interventions act on action query tiles only: a hide mask (bit per
-//! source) drops those key tiles; injected sources read their K/V from input
-//! 4 (`[rows, 2, heads*head_dim]` per step) instead of the live buffers.
+//! Interventions act on steered query tiles only ([`Visibility::steered`]):
+//! a hide mask (bit per source) drops those key tiles; injected sources read
+//! their K/V from input 4 (`[rows, 2, heads*head_dim]` per step) instead of
+//! the live buffers.
 //!
 //! The module is split by role: `tiles` (streams, visibility, segments,
 //! the tile sizes and the tile lists the host builds), `launch` (the
@@ -39,7 +40,8 @@ pub use launch::{
     AttentionArgs, AttentionShape, AttentionStrategy, AttnCoop, Inject, Params, TelemetryOut,
 };
 pub use tiles::{
-    joint_segments, KeySeg, QuerySeg, Source, Stream, TileList, Visibility, BK, BQ, KT, QT,
+    joint_segments, KeySeg, QuerySeg, SourceId, Stream, TileList, Visibility, BK, BQ, KT,
+    MAX_SOURCES, QT,
 };
 
 pub(crate) use launch::PARAMS_SIZE;

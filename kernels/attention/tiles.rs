@@ -22,42 +22,37 @@ pub const KT: usize = 8;
 /// Tile-list marker for "no telemetry index" / "no source".
 const NONE: u32 = u32::MAX;
 
-/// The key sources of the telemetry, in SPEC order.
+/// Telemetry slots per (query tile, head): the most key sources one call
+/// tells apart. Must match the per-source arrays (`5u`) of
+/// `shaders/attention.wgsl`, `shaders/attention_subgroup.wgsl` and
+/// `shaders/common/attention_coop.wgsl`; key tiles of a source at or above it
+/// are neither counted, hidden nor injected.
+pub const MAX_SOURCES: usize = 5;
+
+/// A key source of one attention call: the telemetry slot its softmax mass
+/// is summed into and its bit in the hide and injection masks. What the
+/// sources are is the caller's (a model names its own and maps them here).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum Source {
-    VlText = 0,
-    VlImage = 1,
-    Condition = 2,
-    Future = 3,
-    Action = 4,
-}
+pub struct SourceId(u8);
 
-impl Source {
-    pub const ALL: [Source; 5] = [
-        Source::VlText,
-        Source::VlImage,
-        Source::Condition,
-        Source::Future,
-        Source::Action,
-    ];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Source::VlText => "vl_text",
-            Source::VlImage => "vl_image",
-            Source::Condition => "condition",
-            Source::Future => "future",
-            Source::Action => "action",
+impl SourceId {
+    /// Source `index`; `None` from [`MAX_SOURCES`] on.
+    pub const fn new(index: usize) -> Option<SourceId> {
+        if index < MAX_SOURCES {
+            Some(SourceId(index as u8))
+        } else {
+            None
         }
     }
 
-    pub fn bit(self) -> u32 {
-        1 << self as u32
+    /// Its telemetry slot.
+    pub const fn index(self) -> usize {
+        self.0 as usize
     }
 
-    /// Position in telemetry order.
-    pub fn index(self) -> usize {
-        self as usize
+    /// Its bit in a hide mask or an injection mask.
+    pub const fn bit(self) -> u32 {
+        1 << self.0
     }
 }
 
@@ -74,8 +69,8 @@ pub struct KeySeg {
     pub rows: usize,
     /// heads * head_dim of the stream.
     pub width: usize,
-    /// Telemetry source (None: not counted, e.g. text-context keys).
-    pub source: Option<Source>,
+    /// Telemetry source (None: not counted, hidden nor injected).
+    pub source: Option<SourceId>,
     /// Row index of this segment's row 0 in an injected K/V buffer.
     pub inject_row0: usize,
 }
@@ -94,8 +89,9 @@ pub struct QuerySeg {
     pub o_ld: usize,
     pub keys: Vec<KeySeg>,
     pub telemetry: bool,
-    /// Action queries: interventions and injection apply.
-    pub action: bool,
+    /// The call's interventions act on these queries: the hide mask and the
+    /// injected K/V apply (and split-KV, where the launch asks for it).
+    pub steered: bool,
 }
 
 /// Host-built work lists of one attention call.
@@ -152,7 +148,7 @@ impl TileList {
                         u(k.v_base + r0 * k.ld),
                         u(k.ld),
                         nk as u32,
-                        k.source.map_or(NONE, |s| s as u32),
+                        k.source.map_or(NONE, |s| s.index() as u32),
                         u(k.inject_row0 + r0),
                         0,
                     ]);
@@ -179,7 +175,7 @@ impl TileList {
                     kv_begin as u32,
                     kv_end as u32,
                     tel,
-                    q.action as u32,
+                    q.steered as u32,
                 ]);
                 tl.n_qtiles += 1;
                 r0 += nq;
@@ -189,23 +185,24 @@ impl TileList {
         Ok(tl)
     }
 
-    /// Sum per-(tile, head) telemetry (`[n_tel, heads, 5]`) into per-segment
-    /// totals `[segments][5]` (summed over rows and heads, not normalised).
-    pub fn reduce_telemetry(&self, tel: &[f32], heads: usize) -> Vec<[f64; 5]> {
-        let mut out = vec![[0.0f64; 5]; self.seg_rows.len()];
+    /// Sum per-(tile, head) telemetry (`[n_tel, heads, MAX_SOURCES]`) into
+    /// per-segment totals `[segments][MAX_SOURCES]` (summed over rows and
+    /// heads, not normalised).
+    pub fn reduce_telemetry(&self, tel: &[f32], heads: usize) -> Vec<[f64; MAX_SOURCES]> {
+        let mut out = vec![[0.0f64; MAX_SOURCES]; self.seg_rows.len()];
         for (ti, &seg) in self.tel_segment.iter().enumerate() {
             for h in 0..heads {
-                for s in 0..5 {
-                    out[seg][s] += tel[(ti * heads + h) * 5 + s] as f64;
+                for s in 0..MAX_SOURCES {
+                    out[seg][s] += tel[(ti * heads + h) * MAX_SOURCES + s] as f64;
                 }
             }
         }
         out
     }
 
-    /// Number of telemetry entries (`tiles * heads * 5` floats).
+    /// Number of telemetry entries (`tiles * heads * MAX_SOURCES` floats).
     pub fn tel_len(&self, heads: usize) -> usize {
-        self.tel_segment.len() * heads * 5
+        self.tel_segment.len() * heads * MAX_SOURCES
     }
 
     /// (query rows, key rows) pairs visited, summed over tiles, counting
@@ -215,10 +212,10 @@ impl TileList {
         let mut padded = 0u64;
         for t in 0..self.n_qtiles {
             let q = &self.qtiles[t * QT..][..QT];
-            let (nq, b, e, action) = (q[3] as u64, q[6] as usize, q[7] as usize, q[9] & 1 == 1);
+            let (nq, b, e, steered) = (q[3] as u64, q[6] as usize, q[7] as usize, q[9] & 1 == 1);
             for k in b..e {
                 let kt = &self.ktiles[k * KT..][..KT];
-                if action && kt[5] < 5 && (hide_mask >> kt[5]) & 1 == 1 {
+                if steered && (kt[5] as usize) < MAX_SOURCES && (hide_mask >> kt[5]) & 1 == 1 {
                     continue;
                 }
                 exact += nq * kt[4] as u64;
@@ -289,10 +286,12 @@ pub struct Stream {
     /// Valid rows per sample (VL lengths vary; other streams are constant).
     pub rows: Vec<usize>,
     pub width: usize,
-    pub source: Option<Source>,
-    /// For the VL stream: per sample, per row, true for image tokens; key rows
-    /// are split into runs of equal source (vl_text / vl_image).
-    pub image_mask: Option<Vec<Vec<bool>>>,
+    /// The source of its key rows.
+    pub source: Option<SourceId>,
+    /// Sources row by row where they differ within the stream: per sample,
+    /// per row (rows past a sample's list take `source`); key rows are split
+    /// into runs of equal source.
+    pub row_sources: Option<Vec<Vec<SourceId>>>,
     /// Output placement (element offset of sample 0 row 0, row stride) when
     /// this stream is queried.
     pub o_base: usize,
@@ -305,40 +304,54 @@ pub struct Stream {
     pub q_place: Option<(usize, usize, usize)>,
 }
 
-/// `query stream -> key streams`.
-#[derive(Debug, Clone, Default)]
-pub struct Visibility(pub BTreeMap<String, Vec<String>>);
+/// What one query stream reads.
+#[derive(Debug, Clone, Default, PartialEq)]
+struct Rule {
+    keys: Vec<String>,
+    steered: bool,
+}
+
+/// Which key streams each query stream reads, and which query streams the
+/// call's interventions act on: the caller's table over its own stream names
+/// (the kernels know no streams of their own).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Visibility {
+    rules: BTreeMap<String, Rule>,
+}
 
 impl Visibility {
-    /// SPEC's table: action reads all; future reads condition + future;
-    /// condition reads condition (`isolated`) or condition + future (`full`);
-    /// VL reads VL.
-    pub fn spec(full: bool) -> Visibility {
-        let mut m = BTreeMap::new();
-        let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
-        m.insert("action".into(), s(&["condition", "future", "action", "vl"]));
-        m.insert("future".into(), s(&["condition", "future"]));
-        m.insert(
-            "condition".into(),
-            if full {
-                s(&["condition", "future"])
-            } else {
-                s(&["condition"])
-            },
-        );
-        m.insert("vl".into(), s(&["vl"]));
-        Visibility(m)
+    /// `query` reads `keys`, in this order (the order of its key tiles);
+    /// replaces an earlier entry of `query`.
+    pub fn with(self, query: &str, keys: &[&str]) -> Self {
+        self.rule(query, keys, false)
     }
 
-    pub fn with(mut self, query: &str, keys: &[&str]) -> Self {
-        self.0
-            .insert(query.into(), keys.iter().map(|s| s.to_string()).collect());
+    /// As [`Visibility::with`], and `query` is steered: the hide mask, the
+    /// injected K/V and the telemetry of a call apply to its tiles
+    /// ([`QuerySeg::steered`]).
+    pub fn steered(self, query: &str, keys: &[&str]) -> Self {
+        self.rule(query, keys, true)
+    }
+
+    fn rule(mut self, query: &str, keys: &[&str], steered: bool) -> Self {
+        let keys = keys.iter().map(|s| s.to_string()).collect();
+        self.rules.insert(query.into(), Rule { keys, steered });
         self
+    }
+
+    /// The key streams `query` reads, if it has an entry.
+    pub fn keys(&self, query: &str) -> Option<&[String]> {
+        self.rules.get(query).map(|r| &r.keys[..])
+    }
+
+    /// Whether `query` is steered.
+    pub fn is_steered(&self, query: &str) -> bool {
+        self.rules.get(query).is_some_and(|r| r.steered)
     }
 }
 
 /// Query segments for `queries` (stream names) over `streams`, one per sample,
-/// with keys per `vis`. `telemetry` flags the action stream's tiles.
+/// with keys per `vis`. `telemetry` flags the steered streams' tiles.
 pub fn joint_segments(
     streams: &[Stream],
     queries: &[&str],
@@ -356,9 +369,9 @@ pub fn joint_segments(
             )
         })
     };
-    for (q, ks) in &vis.0 {
+    for (q, rule) in &vis.rules {
         find(q, "query")?;
-        for k in ks {
+        for k in &rule.keys {
             find(k, "key")?;
         }
     }
@@ -380,12 +393,19 @@ pub fn joint_segments(
                 ),
             ));
         }
+        if let Some(r) = s.row_sources.as_ref().filter(|r| r.len() != batch) {
+            return Err(Error::arg(
+                format!("attention stream `{}`", s.name),
+                "row_sources",
+                format!("{} per-sample lists for batch {batch}", r.len()),
+            ));
+        }
     }
     let mut out = Vec::new();
     for b in 0..batch {
         for &qn in queries {
             let q = find(qn, "queries")?;
-            let keys_of = vis.0.get(qn).ok_or_else(|| {
+            let keys_of = vis.keys(qn).ok_or_else(|| {
                 Error::arg(
                     "attention visibility",
                     "query",
@@ -408,8 +428,8 @@ pub fn joint_segments(
                 o_base: q.o_base + b * q.sample_rows * q.o_ld,
                 o_ld: q.o_ld,
                 keys,
-                telemetry: telemetry && qn == "action",
-                action: qn == "action",
+                telemetry: telemetry && vis.is_steered(qn),
+                steered: vis.is_steered(qn),
             });
         }
     }
@@ -419,7 +439,7 @@ pub fn joint_segments(
 /// Key segments of stream `k` for sample `b`, split into runs of equal source.
 fn key_runs(k: &Stream, b: usize) -> Vec<KeySeg> {
     let base_row = b * k.sample_rows;
-    let seg = |r0: usize, rows: usize, source: Option<Source>| KeySeg {
+    let seg = |r0: usize, rows: usize, source: Option<SourceId>| KeySeg {
         name: format!("{}[{b}]", k.name),
         input: k.input,
         k_base: k.k_base + (base_row + r0) * k.ld,
@@ -431,22 +451,20 @@ fn key_runs(k: &Stream, b: usize) -> Vec<KeySeg> {
         inject_row0: k.inject_row0 + base_row + r0,
     };
     let n = k.rows[b];
-    match &k.image_mask {
-        None => vec![seg(0, n, k.source)],
-        Some(mask) => {
-            let mut v = Vec::new();
-            let mut r0 = 0;
-            while r0 < n {
-                let img = mask[b].get(r0).copied().unwrap_or(false);
-                let mut r1 = r0;
-                while r1 < n && mask[b].get(r1).copied().unwrap_or(false) == img {
-                    r1 += 1;
-                }
-                let src = if img { Source::VlImage } else { Source::VlText };
-                v.push(seg(r0, r1 - r0, Some(src)));
-                r0 = r1;
-            }
-            v
+    let Some(rows) = &k.row_sources else {
+        return vec![seg(0, n, k.source)];
+    };
+    let source = |r: usize| rows[b].get(r).copied().or(k.source);
+    let mut v = Vec::new();
+    let mut r0 = 0;
+    while r0 < n {
+        let src = source(r0);
+        let mut r1 = r0;
+        while r1 < n && source(r1) == src {
+            r1 += 1;
         }
+        v.push(seg(r0, r1 - r0, src));
+        r0 = r1;
     }
+    v
 }

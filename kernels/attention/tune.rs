@@ -9,8 +9,7 @@ use std::collections::BTreeMap;
 
 use super::{
     attention_cpu, attention_gpu, candidates, joint_segments, AttentionArgs, AttentionShape,
-    AttentionStrategy, QuerySeg, Source, Stream, TileList, Visibility, BQ, COOP_TOLERANCE,
-    TOLERANCE,
+    AttentionStrategy, QuerySeg, Stream, TileList, Visibility, BQ, COOP_TOLERANCE, TOLERANCE,
 };
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, Timed, Tunable};
@@ -49,8 +48,8 @@ impl Problem {
             sample_rows: rows,
             rows: vec![rows],
             width,
-            source: Some(Source::Future),
-            image_mask: None,
+            source: None,
+            row_sources: None,
             o_base: 0,
             o_ld: width,
             inject_row0: 0,

@@ -606,7 +606,7 @@ impl Attention {
             });
         }
         a.step = t.step.as_ref();
-        a.split_action = self.split_action;
+        a.split_steered = self.split_action;
         a
     }
 }

@@ -7,6 +7,9 @@ use ewam::kernels::attention::*;
 use ewam::kernels::rng::SplitMix64;
 use ewam::kernels::tolerance::Tolerance;
 use ewam::kernels::{Dtype, Tensor};
+pub use ewam::models::ewam::visibility::Source;
+use ewam::models::ewam::visibility::{table, vl_row_sources};
+use ewam::models::ewam::ConditionAttention;
 use ewam::tensor::quantize;
 use ewam::Context;
 
@@ -93,8 +96,8 @@ impl Scenario {
             sample_rows,
             rows,
             width: hd,
-            source: Some(src),
-            image_mask: None,
+            source: Some(Source::id(src)),
+            row_sources: None,
             o_base: o_row0 * hd,
             o_ld: hd,
             inject_row0: 0,
@@ -145,7 +148,7 @@ impl Scenario {
             Source::VlText,
             b * (vrows + s.action),
         );
-        vl.image_mask = Some(mask);
+        vl.row_sources = Some(vl_row_sources(&mask));
         Scenario {
             s,
             inputs,
@@ -240,7 +243,7 @@ pub fn compare_call(
             hide_mask,
             inject,
             kv_f16: false,
-            split_action: false,
+            split_steered: false,
             strategy,
         };
         let view = k.lanes.map(|l| super::gpu::Lanes::new(ctx, l));
@@ -291,12 +294,22 @@ pub fn per_step_scenario(
     let segs = joint_segments(
         &sc.streams,
         &["future", "action"],
-        &Visibility::spec(false),
+        &spec(false),
         batch,
         true,
     )
     .unwrap();
     (sc, segs)
+}
+
+/// EWAM's visibility table (the engine's joint attention); `full`: the
+/// condition frame reads the future too.
+pub fn spec(full: bool) -> Visibility {
+    table(if full {
+        ConditionAttention::Full
+    } else {
+        ConditionAttention::Isolated
+    })
 }
 
 pub fn pad(v: &[u32]) -> Vec<u32> {

@@ -1,8 +1,8 @@
 //! What one policy call is asked for and what it returns, shared by the CPU
 //! reference and the GPU executor.
 //!
-//! Attention sources (SPEC section 8), in telemetry order:
-//! `0 vl_text, 1 vl_image, 2 condition, 3 future, 4 action`.
+//! Attention sources (SPEC section 8, [`super::visibility`]), in telemetry
+//! order: `0 vl_text, 1 vl_image, 2 condition, 3 future, 4 action`.
 //! `Outputs::allocation` is `[B, steps, layers, 5]`: for the action queries of
 //! block l at step j, the softmax mass on each source summed over all action
 //! queries (state, chunk, registers) and heads, normalised to sum 1.
@@ -22,7 +22,7 @@ use crate::{Error, Result};
 /// worst is `phase`, one value per sample); see docs/DECISIONS.md, "Precision".
 pub const F16_REL_L2: f64 = 5e-3;
 
-pub use ewam_kernels::attention::Source;
+pub use super::visibility::{KvSource, Source};
 
 /// Parse a source group name as used by `--intervene`: `vl_text`,
 /// `vl_image`, `vl` (both), `condition`, `future`, `video`
@@ -141,47 +141,6 @@ pub fn hidden_sources(interventions: &[Intervention], block: usize) -> [bool; 5]
         }
     }
     h
-}
-
-/// A stream whose post-rope K/V can be captured and injected (SPEC section 8).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum KvSource {
-    Condition,
-    Future,
-    Action,
-    /// The VL stream (text and image tokens).
-    Vl,
-}
-
-impl KvSource {
-    pub fn parse(s: &str) -> Option<KvSource> {
-        Some(match s {
-            "condition" => KvSource::Condition,
-            "future" => KvSource::Future,
-            "action" => KvSource::Action,
-            "vl" => KvSource::Vl,
-            _ => return None,
-        })
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            KvSource::Condition => "condition",
-            KvSource::Future => "future",
-            KvSource::Action => "action",
-            KvSource::Vl => "vl",
-        }
-    }
-
-    /// The telemetry sources whose keys come from this stream.
-    pub fn sources(self) -> &'static [Source] {
-        match self {
-            KvSource::Condition => &[Source::Condition],
-            KvSource::Future => &[Source::Future],
-            KvSource::Action => &[Source::Action],
-            KvSource::Vl => &[Source::VlText, Source::VlImage],
-        }
-    }
 }
 
 /// Which K/V to capture: a stream in blocks `first_block..=last_block`.

@@ -9,12 +9,12 @@
 //! input bindings and their streams, the output placement, the tile-list
 //! capacities and the K/V capture layout.
 
-use ewam_kernels::attention::{joint_segments, Source, Stream, TileList, Visibility, BK, BQ};
+use ewam_kernels::attention::{joint_segments, Stream, TileList, Visibility, BK, BQ};
 use ewam_kernels::Result;
 use ewam_kernels::RowMap;
 
 use super::plan::PlanShape;
-use crate::models::ewam::call::KvSource;
+use super::visibility::{self, vl_row_sources, KvSource, Query, Source};
 use crate::models::ewam::{ConditionAttention, Config};
 
 /// Rows and sizes of one plan.
@@ -225,6 +225,7 @@ impl JointLayout {
     pub fn streams(&self, vl_lengths: &[usize], image_mask: &[Vec<bool>]) -> Vec<Stream> {
         let g = &self.g;
         let hd = g.hd;
+        let q = Query::name;
         // Fused rows hold Q, K, V side by side from row `base`; caches K, V
         // (their queries, when queried, come from input 0).
         let stream = |name: &str,
@@ -253,8 +254,8 @@ impl JointLayout {
                 sample_rows,
                 rows,
                 width: hd,
-                source: Some(source),
-                image_mask: None,
+                source: Some(source.id()),
+                row_sources: None,
                 o_base: 0,
                 o_ld: hd,
                 inject_row0: 0,
@@ -284,21 +285,48 @@ impl JointLayout {
             o_base: g.f0 * hd,
             // Injected K/V mirror the live video rows: future rows start at f0.
             inject_row0: g.f0,
-            ..fused("future", input::VIDEO, g.f0, g.tf, g.tv, Source::Future)
+            ..fused(
+                q(Query::Future),
+                input::VIDEO,
+                g.f0,
+                g.tf,
+                g.tv,
+                Source::Future,
+            )
         };
         let action = Stream {
             o_base: self.action_out_offset(),
-            ..fused("action", input::ACTION, 0, g.ta, g.ta, Source::Action)
+            ..fused(
+                q(Query::Action),
+                input::ACTION,
+                0,
+                g.ta,
+                g.ta,
+                Source::Action,
+            )
         };
         let vl = Stream {
-            image_mask: Some(image_mask.to_vec()),
-            ..cached("vl", input::VL, vl_lengths.to_vec(), g.n, Source::VlText)
+            row_sources: Some(vl_row_sources(image_mask)),
+            ..cached(
+                q(Query::Vl),
+                input::VL,
+                vl_lengths.to_vec(),
+                g.n,
+                Source::VlText,
+            )
         };
         let condition = if g.full {
-            fused("condition", input::VIDEO, 0, g.tc, g.tv, Source::Condition)
+            fused(
+                q(Query::Condition),
+                input::VIDEO,
+                0,
+                g.tc,
+                g.tv,
+                Source::Condition,
+            )
         } else {
             cached(
-                "condition",
+                q(Query::Condition),
                 input::CONDITION,
                 vec![g.tc; g.b],
                 g.tc,
@@ -309,13 +337,18 @@ impl JointLayout {
     }
 
     /// Query streams of the per-step joint attention and the visibility table.
-    pub fn queries(&self) -> (&'static [&'static str], Visibility) {
-        let vis = Visibility::spec(self.g.full);
-        if self.g.full {
-            (&["condition", "future", "action"], vis)
+    pub fn queries(&self) -> (Vec<&'static str>, Visibility) {
+        let (mode, queries) = if self.g.full {
+            let q = [Query::Condition, Query::Future, Query::Action];
+            (ConditionAttention::Full, q.to_vec())
         } else {
-            (&["future", "action"], vis)
-        }
+            (
+                ConditionAttention::Isolated,
+                vec![Query::Future, Query::Action],
+            )
+        };
+        let names = queries.into_iter().map(Query::name).collect();
+        (names, visibility::table(mode))
     }
 
     /// Streams of the cross-attention: `rows` video query rows per sample in
@@ -334,7 +367,7 @@ impl JointLayout {
             rows: vec![rows; g.b],
             width: hd,
             source: None,
-            image_mask: None,
+            row_sources: None,
             o_base: 0,
             o_ld: hd,
             inject_row0: 0,
@@ -349,21 +382,22 @@ impl JointLayout {
         let streams = self.streams(vl_lengths, masks);
         let (queries, vis) = self.queries();
         let joint = TileList::build(
-            &joint_segments(&streams, queries, &vis, g.b, true)?,
+            &joint_segments(&streams, &queries, &vis, g.b, true)?,
             g.hd,
             &self.input_lens(),
         )?;
         let vl = TileList::build(
-            &joint_segments(&streams, &["vl"], &vis, g.b, false)?,
+            &joint_segments(&streams, &[Query::Vl.name()], &vis, g.b, false)?,
             g.hd,
             &self.vl_input_lens(),
         )?;
         let cond = if g.full {
             None
         } else {
-            let v = Visibility::spec(false);
+            // Isolated: `vis` is the isolated table.
+            let cond = [Query::Condition.name()];
             Some(TileList::build(
-                &joint_segments(&streams, &["condition"], &v, g.b, false)?,
+                &joint_segments(&streams, &cond, &vis, g.b, false)?,
                 g.hd,
                 &self.cond_input_lens(),
             )?)

@@ -1,8 +1,9 @@
 //! The EWAM policy: its host side (configuration [`config`], the tensor
 //! schema [`schema`], size [`bounds`], the checkpoint reader and writer
 //! [`checkpoint`], the NaN/Inf scan [`finite`]), the call's contract
-//! ([`call`], inputs and outputs files [`io`], the flow schedule and RTC
-//! [`flow`]), the CPU reference ([`reference`]), and on the GPU: the weights
+//! ([`call`], the attention sources and visibility table [`visibility`],
+//! inputs and outputs files [`io`], the flow schedule and RTC [`flow`]), the
+//! CPU reference ([`reference`]), and on the GPU: the weights
 //! as uploaded ([`device`]) and typed ([`weights`]), the joint-attention
 //! layout ([`layout`]), one block ([`block`]), the call's phases
 //! ([`forward`]), the resolved plan ([`plan`]), one call on it ([`exec`]),
@@ -26,6 +27,7 @@ pub mod plan;
 pub mod reference;
 pub mod report;
 pub mod schema;
+pub mod visibility;
 pub mod weights;
 
 pub use checkpoint::{init_weights, TensorInfo, WeightFile, Weights};

@@ -33,7 +33,8 @@ use crate::math::{dot, layernorm, rmsnorm};
 use crate::models::ewam::call::{hidden_sources, CallOptions, Outputs, Source};
 use crate::models::ewam::flow::{self, Rtc, RtcMode};
 use crate::models::ewam::io::Inputs;
-use crate::models::ewam::{ActionRope, ConditionAttention, Config, VlRope, Weights};
+use crate::models::ewam::visibility::{visible, Query};
+use crate::models::ewam::{ActionRope, Config, VlRope, Weights};
 use crate::{Error, Result};
 use ewam_kernels::gemm::{gelu_cpu, silu_cpu};
 
@@ -282,29 +283,6 @@ pub fn attention(
         }
     }
     (out, probs)
-}
-
-/// Query groups of the joint attention.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Query {
-    Condition,
-    Future,
-    Action,
-}
-
-/// The SPEC visibility table (section 4) for the joint attention:
-/// may a `query` row read a key of `source`? (VL queries only ever read VL
-/// keys and run in their own pass; padded VL tokens are never keys.)
-pub fn visible(query: Query, source: Source, mode: ConditionAttention) -> bool {
-    use Source::*;
-    match (query, source) {
-        (Query::Condition, Condition) => true,
-        (Query::Condition, Future) => mode == ConditionAttention::Full,
-        (Query::Condition, _) => false,
-        (Query::Future, Condition | Future) => true,
-        (Query::Future, _) => false,
-        (Query::Action, _) => true,
-    }
 }
 
 /// Video tokens from a latent `[C, F, H, W]`: `[tokens, C*pt*ph*pw]`,
@@ -1080,17 +1058,5 @@ mod tests {
         let (o, p) = attention(&q, &k, &v, 1, 2, &[false; 3]);
         assert_eq!(o, vec![0.0, 0.0]);
         assert!(p.iter().all(|&x| x == 0.0));
-    }
-
-    #[test]
-    fn visibility_table() {
-        use ConditionAttention::*;
-        assert!(!visible(Query::Condition, Source::Future, Isolated));
-        assert!(visible(Query::Condition, Source::Future, Full));
-        assert!(!visible(Query::Future, Source::Action, Full));
-        assert!(!visible(Query::Future, Source::VlText, Full));
-        assert!(Source::ALL
-            .iter()
-            .all(|&s| visible(Query::Action, s, Isolated)));
     }
 }

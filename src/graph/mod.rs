@@ -1,7 +1,8 @@
 //! The model-agnostic graph layer: a model's forward records kernel launches
 //! against symbolic buffers ([`Graph`], [`ops`]); [`resolve`] lays the
 //! recording out into dispatch lists, computes liveness from it, places
-//! temporaries by liveness ([`arena`]) and builds every launch once.
+//! temporaries by liveness ([`arena`]) and builds every launch once; a
+//! model's engine keeps its resolved plans in a [`PlanCache`] ([`cache`]).
 //!
 //! ```text
 //! forward ──records──> Graph { buffers (id, shape, dtype, class), ops (typed launches), marks }
@@ -11,6 +12,7 @@
 //! ```
 
 pub mod arena;
+pub mod cache;
 pub mod ops;
 pub mod ops_conv;
 pub mod ops_rows;
@@ -19,6 +21,7 @@ pub mod ops_vl;
 pub mod recorder;
 pub mod resolve;
 
+pub use cache::PlanCache;
 pub use ops::{
     Attention, AttentionTensors, Axpby, CheckFinite, CheckSlot, CopyRows, Gate, Gemm, Kernel,
     MeanRows, Modulation, Norm, Patch, QkNorm, RopeTable, Silu, Telemetry, Tiles, TimeEmbed,

@@ -1,11 +1,11 @@
 //! [`Engine`]: a loaded model on one device and the plans built so far.
 
-use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 use super::exec::CallTiming;
 use super::plan::{Plan, PlanOptions, PlanShape};
 use crate::context::Context;
+use crate::graph::PlanCache;
 use crate::models::ewam::call::{CallOptions, Outputs};
 use crate::models::ewam::io::Inputs;
 use crate::models::ewam::{Config, DeviceWeights, WeightFile};
@@ -19,24 +19,17 @@ pub const DEFAULT_MAX_STEPS: usize = 16;
 pub type SharedPlan = Arc<Mutex<Plan>>;
 
 /// Plans an engine keeps: beyond this, the least recently used plan that no
-/// caller holds is dropped (a server that sees many VL lengths would
-/// otherwise keep one plan per length and batch size forever).
+/// caller holds is dropped ([`PlanCache`]; a server that sees many VL
+/// lengths would otherwise keep one plan per length and batch size forever).
 pub const MAX_PLANS: usize = 32;
 
 type PlanKey = (PlanShape, PlanOptions);
-
-/// The plan cache: each plan with the tick of its last use.
-#[derive(Default)]
-struct Plans {
-    map: HashMap<PlanKey, (SharedPlan, u64)>,
-    tick: u64,
-}
 
 /// A loaded model ready to serve calls on one device.
 pub struct Engine {
     pub ctx: Context,
     pub weights: DeviceWeights,
-    plans: Mutex<Plans>,
+    plans: PlanCache<PlanKey, Mutex<Plan>>,
 }
 
 impl std::fmt::Debug for Engine {
@@ -58,7 +51,7 @@ impl Engine {
         Ok(Engine {
             ctx,
             weights,
-            plans: Mutex::new(Plans::default()),
+            plans: PlanCache::new("EWAM", MAX_PLANS),
         })
     }
 
@@ -74,33 +67,14 @@ impl Engine {
     /// The plan for this shape (built on first use).
     /// At most [`MAX_PLANS`] are kept (least recently used, unheld, dropped).
     pub fn plan(&self, shape: PlanShape, options: PlanOptions) -> Result<SharedPlan> {
-        let mut plans = self.plans.lock().map_err(poisoned)?;
-        plans.tick += 1;
-        let tick = plans.tick;
-        if let Some((p, used)) = plans.map.get_mut(&(shape, options)) {
-            *used = tick;
-            return Ok(p.clone());
-        }
-        let p = Arc::new(Mutex::new(self.build_plan(shape, options)?));
-        plans.map.insert((shape, options), (p.clone(), tick));
-        while plans.map.len() > MAX_PLANS {
-            let oldest = plans
-                .map
-                .iter()
-                .filter(|(_, (p, _))| Arc::strong_count(p) == 1)
-                .min_by_key(|(_, (_, used))| *used)
-                .map(|(k, _)| *k);
-            match oldest {
-                Some(k) => plans.map.remove(&k),
-                None => break,
-            };
-        }
-        Ok(p)
+        self.plans.get_or_build(&(shape, options), || {
+            Ok(Mutex::new(self.build_plan(shape, options)?))
+        })
     }
 
     /// Plans currently cached.
     pub fn plan_count(&self) -> usize {
-        self.plans.lock().map_or(0, |p| p.map.len())
+        self.plans.len()
     }
 
     /// The plan shape a call on `inputs` needs.

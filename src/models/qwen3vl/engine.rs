@@ -23,13 +23,17 @@ use super::positions;
 use super::prompt::{Prompt, Tokenizer};
 use super::weights::{self, Checkpoint};
 use crate::context::Context;
-use crate::graph::{resolve, Graph, Layout, Memory, Resolved, Val};
+use crate::graph::{resolve, Graph, Layout, Memory, PlanCache, Resolved, Val};
 use crate::images::Rgb8;
 use crate::models::ewam::device::{upload_all, Stored};
 
-/// Plans kept per engine (distinct prompt lengths and image grids); the
-/// oldest is dropped beyond this.
+/// Plans kept per engine (distinct prompt lengths and image grids); beyond
+/// this the least recently used plan no caller holds is dropped
+/// ([`PlanCache`]).
 pub const MAX_PLANS: usize = 8;
+
+/// A plan shared between callers (each locks it for a call).
+pub type SharedVlPlan = Arc<Mutex<VlPlan>>;
 
 /// One call's host-side inputs.
 #[derive(Debug, Clone)]
@@ -65,7 +69,7 @@ pub struct VlEngine {
     tensors: HashMap<String, Tensor>,
     /// Device bytes of the weights.
     pub weight_bytes: u64,
-    plans: Mutex<Vec<(VlShape, Arc<Mutex<VlPlan>>)>>,
+    plans: PlanCache<VlShape, Mutex<VlPlan>>,
 }
 
 impl std::fmt::Debug for VlEngine {
@@ -94,7 +98,7 @@ impl VlEngine {
             tokenizer,
             tensors,
             weight_bytes,
-            plans: Mutex::new(Vec::new()),
+            plans: PlanCache::new("VL", MAX_PLANS),
         })
     }
 
@@ -130,21 +134,11 @@ impl VlEngine {
         })
     }
 
-    /// The plan of `shape`, built on first use.
-    pub fn plan(&self, ctx: &Context, shape: &VlShape) -> Result<Arc<Mutex<VlPlan>>> {
-        let mut plans = self
-            .plans
-            .lock()
-            .map_err(|_| Error::Internal("VL plan cache lock poisoned".into()))?;
-        if let Some((_, p)) = plans.iter().find(|(s, _)| s == shape) {
-            return Ok(p.clone());
-        }
-        let plan = Arc::new(Mutex::new(self.build_plan(ctx, shape)?));
-        if plans.len() >= MAX_PLANS {
-            plans.remove(0);
-        }
-        plans.push((shape.clone(), plan.clone()));
-        Ok(plan)
+    /// The plan of `shape`, built on first use (at most [`MAX_PLANS`] kept,
+    /// the least recently used that no caller holds dropped).
+    pub fn plan(&self, ctx: &Context, shape: &VlShape) -> Result<SharedVlPlan> {
+        self.plans
+            .get_or_build(shape, || Ok(Mutex::new(self.build_plan(ctx, shape)?)))
     }
 
     /// Record and resolve the forward for `shape`.

@@ -31,7 +31,7 @@ use super::forward::{record, EncBufs, MAIN};
 use super::reference::Feature;
 use super::weights::{build_decoder, build_encoder, VaeDir};
 use crate::context::Context;
-use crate::graph::{resolve, Graph, Layout, Resolved, Val};
+use crate::graph::{resolve, Graph, Layout, PlanCache, Resolved, Val};
 use crate::models::ewam::device::{upload_all, Stored};
 
 /// An encoding's results, read back.
@@ -62,49 +62,9 @@ impl std::fmt::Debug for EncPlan {
     }
 }
 
-/// Encoder plans kept per image size (the least recently used dropped).
+/// Encoder plans kept per image size (beyond this the least recently used
+/// plan no caller holds is dropped, [`PlanCache`]).
 pub const MAX_PLANS: usize = 4;
-
-/// Plans per `(height, width)`, shared between callers (each locks its plan
-/// for a call), built on first use; beyond `max`, the least recently used
-/// is dropped. The encoder's per image size, the decoder's per latent size.
-struct PlanCache<P> {
-    max: usize,
-    what: &'static str,
-    plans: Mutex<Vec<Entry<P>>>,
-}
-
-/// A plan its callers lock per call.
-type Shared<P> = Arc<Mutex<P>>;
-/// A cached plan and its `(height, width)`.
-type Entry<P> = ((usize, usize), Shared<P>);
-
-impl<P> PlanCache<P> {
-    fn new(max: usize, what: &'static str) -> Self {
-        PlanCache {
-            max,
-            what,
-            plans: Mutex::new(Vec::new()),
-        }
-    }
-
-    /// The plan for `hw`, built by `build` when missing.
-    fn get(&self, hw: (usize, usize), build: impl FnOnce() -> Result<P>) -> Result<Shared<P>> {
-        let mut plans = self
-            .plans
-            .lock()
-            .map_err(|_| Error::Internal(format!("{} plan cache lock poisoned", self.what)))?;
-        let plan = match plans.iter().position(|(k, _)| *k == hw) {
-            Some(i) => plans.remove(i).1,
-            None => Arc::new(Mutex::new(build()?)),
-        };
-        plans.push((hw, plan.clone()));
-        if plans.len() > self.max {
-            plans.remove(0);
-        }
-        Ok(plan)
-    }
-}
 
 /// A plan shared between callers (a server's workers lock it per call).
 pub type SharedEncPlan = Arc<Mutex<EncPlan>>;
@@ -113,7 +73,7 @@ pub type SharedEncPlan = Arc<Mutex<EncPlan>>;
 pub struct VaeEncoder {
     pub cfg: WanVaeConfig,
     tensors: HashMap<String, Tensor>,
-    plans: PlanCache<EncPlan>,
+    plans: PlanCache<(usize, usize), Mutex<EncPlan>>,
 }
 
 impl EncPlan {
@@ -171,15 +131,17 @@ impl VaeEncoder {
         Ok(VaeEncoder {
             cfg,
             tensors,
-            plans: PlanCache::new(MAX_PLANS, "VAE encoder"),
+            plans: PlanCache::new("VAE encoder", MAX_PLANS),
         })
     }
 
     /// The cached plan for `height x width` images, built on first use (at
-    /// most [`MAX_PLANS`] kept, the least recently used dropped).
+    /// most [`MAX_PLANS`] kept, the least recently used that no caller
+    /// holds dropped).
     pub fn plan(&self, ctx: &Context, height: usize, width: usize) -> Result<SharedEncPlan> {
-        self.plans
-            .get((height, width), || self.build_plan(ctx, height, width))
+        self.plans.get_or_build(&(height, width), || {
+            Ok(Mutex::new(self.build_plan(ctx, height, width)?))
+        })
     }
 
     /// Record and resolve the encoder for `height x width` images.
@@ -349,7 +311,7 @@ pub struct VaeDecoder {
     pub cfg: WanVaeConfig,
     tensors: HashMap<String, Tensor>,
     /// Plans by latent `(h, w)`, most recently used last.
-    plans: PlanCache<DecPlan>,
+    plans: PlanCache<(usize, usize), Mutex<DecPlan>>,
 }
 
 impl std::fmt::Debug for VaeDecoder {
@@ -381,7 +343,7 @@ impl VaeDecoder {
         Ok(VaeDecoder {
             cfg,
             tensors,
-            plans: PlanCache::new(MAX_DEC_PLANS, "VAE decoder"),
+            plans: PlanCache::new("VAE decoder", MAX_DEC_PLANS),
         })
     }
 
@@ -414,10 +376,12 @@ impl VaeDecoder {
     }
 
     /// The cached plan for `lh x lw` latents (built on first use; at most
-    /// [`MAX_DEC_PLANS`] kept, the least recently used dropped).
+    /// [`MAX_DEC_PLANS`] kept, the least recently used that no caller holds
+    /// dropped).
     pub fn plan(&self, ctx: &Context, lh: usize, lw: usize) -> Result<SharedPlan> {
-        self.plans
-            .get((lh, lw), || self.build_plan_with(ctx, lh, lw, false))
+        self.plans.get_or_build(&(lh, lw), || {
+            Ok(Mutex::new(self.build_plan_with(ctx, lh, lw, false)?))
+        })
     }
 
     /// Decode a normalised latent `[z, T, h, w]` (`shape`; one sample of

@@ -3,7 +3,8 @@
 use std::sync::{Arc, Mutex};
 
 use super::exec::CallTiming;
-use super::plan::{Plan, PlanOptions, PlanShape};
+use super::layout::PlanShape;
+use super::plan::{Plan, PlanOptions};
 use crate::context::Context;
 use crate::graph::PlanCache;
 use crate::models::ewam::call::{CallOptions, Outputs};

@@ -24,8 +24,8 @@ use ewam_kernels::RowMap;
 use ewam_kernels::{Dtype, Result};
 
 use super::block::{self, attention_in, attention_out, linear, QkvOut, StreamRows};
+use super::layout::PlanShape;
 use super::layout::{input, Geom, JointLayout, TileCaps};
-use super::plan::PlanShape;
 use super::weights::{EwamWeights, HeadWeights, Linear, TimeWeights};
 use crate::graph::{
     Attention, Axpby, CheckFinite, CheckSlot, CopyRows, Gemm, Graph, MeanRows, Modulation, Norm,

@@ -13,9 +13,20 @@ use ewam_kernels::attention::{joint_segments, Stream, TileList, Visibility, BK, 
 use ewam_kernels::Result;
 use ewam_kernels::RowMap;
 
-use super::plan::PlanShape;
 use super::visibility::{self, vl_row_sources, KvSource, Query, Source};
 use crate::models::ewam::{ConditionAttention, Config};
+
+/// What a plan is built for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct PlanShape {
+    pub batch: usize,
+    /// Rows per sample of `vl.hidden` (the longest VL sequence).
+    pub vl_tokens: usize,
+    /// Rows per sample of `text.context` (0 without cross-attention).
+    pub text_len: usize,
+    /// Most flow steps a call may ask for.
+    pub max_steps: usize,
+}
 
 /// Rows and sizes of one plan.
 #[derive(Debug, Clone, Copy)]

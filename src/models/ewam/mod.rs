@@ -37,6 +37,7 @@ pub use config::{
 pub use device::DeviceWeights;
 pub use engine::{Engine, DEFAULT_MAX_STEPS};
 pub use exec::{CallProfile, CallTiming, Front, Profile, TimingSource};
-pub use plan::{FlowVariant, Plan, PlanOptions, PlanShape};
+pub use layout::PlanShape;
+pub use plan::{FlowVariant, Plan, PlanOptions};
 pub use report::PlanReport;
 pub use schema::{schema, Init, TensorSpec};

@@ -25,17 +25,7 @@ use crate::models::ewam::flow::{Rtc, RtcMode};
 use crate::models::ewam::{Config, DeviceWeights};
 use ewam_kernels::Gpu;
 
-/// What a plan is built for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub struct PlanShape {
-    pub batch: usize,
-    /// Rows per sample of `vl.hidden` (the longest VL sequence).
-    pub vl_tokens: usize,
-    /// Rows per sample of `text.context` (0 without cross-attention).
-    pub text_len: usize,
-    /// Most flow steps a call may ask for.
-    pub max_steps: usize,
-}
+use super::layout::PlanShape;
 
 /// Plan variants.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]

@@ -32,13 +32,13 @@
 use std::hash::{Hash, Hasher};
 use std::sync::Arc;
 
-use super::wire::{text, Field, FieldError, Kind};
 use crate::images::canvas_image;
 use crate::images::{Rgb8, MAX_IMAGE_PIXELS};
 use crate::models::qwen3vl::engine::{VlEngine, VlRequest};
 use crate::models::qwen3vl::image::smart_resize;
 use crate::models::wan_vae::config::WanVaeConfig;
 use crate::models::wan_vae::reference::Feature;
+use crate::serve::wire::{text, Field, FieldError, Kind};
 use crate::Error;
 
 /// The image keys, in prompt order.

@@ -42,10 +42,12 @@
 //! changes it.
 
 use super::pixels::{self, FrontRequest, Pixels, IMAGE_KEYS, PROMPT_KEY};
-use super::wire::{decode_observation, f32_array, int_scalar, mask_array, Field, FieldError};
 use crate::files::arrays::{Array, Arrays};
 use crate::models::ewam::io::Inputs;
 use crate::models::ewam::Config;
+use crate::serve::wire::{
+    decode_observation, f32_array, int_scalar, mask_array, Field, FieldError,
+};
 use crate::Error;
 
 /// Observation keys and the SPEC input name each carries (`seed` has none).

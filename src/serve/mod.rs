@@ -54,12 +54,11 @@
 //! and send its reply, close each with 1001 "going away", then stop the
 //! worker.
 
-pub mod batch;
-pub mod front;
+mod backend;
 pub mod http;
-pub mod observation;
-pub mod pixels;
 pub mod wire;
+
+pub use self::backend::{batch, front, observation, pixels};
 
 use std::net::{SocketAddr, TcpListener as StdListener};
 use std::path::PathBuf;

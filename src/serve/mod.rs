@@ -56,12 +56,19 @@
 
 mod backend;
 pub mod http;
+mod metadata;
+mod options;
 pub mod wire;
+
+pub use self::options::{
+    timeout_seconds, ServeOptions, DEFAULT_IDLE_TIMEOUT, DEFAULT_MAX_CONNECTIONS,
+    DEFAULT_MAX_TEXT_LEN, DEFAULT_READ_TIMEOUT, DEFAULT_VL_TOKENS, MAX_CONNECTIONS, MAX_TIMEOUT_S,
+    MESSAGE_SLACK,
+};
 
 pub use self::backend::{batch, front, observation, pixels};
 
 use std::net::{SocketAddr, TcpListener as StdListener};
-use std::path::PathBuf;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc;
@@ -82,8 +89,7 @@ use tokio_tungstenite::WebSocketStream;
 use self::batch::{BatchConfig, Job, Reply, Stats};
 use self::http::{Head, Request, Response};
 use self::observation::Limits;
-use self::wire::{f32_ndarray, map, s};
-use crate::models::ewam::flow::Rtc;
+use self::wire::{f32_ndarray, map};
 use crate::models::ewam::io::Inputs;
 use crate::models::ewam::Config;
 use crate::models::ewam::{Engine, PlanOptions, PlanShape, DEFAULT_MAX_STEPS};
@@ -92,25 +98,6 @@ use crate::models::wan_vae::config::WanVaeConfig;
 use crate::models::wan_vae::engine::VaeEncoder;
 use crate::{Error, Result};
 
-/// Default VL rows every observation is padded to: the paper's longest
-/// sequence (85 text + 120 image tokens) rounded up.
-pub const DEFAULT_VL_TOKENS: usize = 256;
-/// Default most text-context rows (cross-attention models only).
-pub const DEFAULT_MAX_TEXT_LEN: usize = 512;
-/// msgpack framing and key overhead allowed on top of the largest observation.
-pub const MESSAGE_SLACK: usize = 64 * 1024;
-/// Default `--read-timeout-s`: a message (or request head) stalled this long closes.
-pub const DEFAULT_READ_TIMEOUT: Duration = Duration::from_secs(30);
-/// Default `--idle-timeout-s`: a connection without any frame this long closes.
-pub const DEFAULT_IDLE_TIMEOUT: Duration = Duration::from_secs(300);
-/// Default `--max-connections`.
-pub const DEFAULT_MAX_CONNECTIONS: usize = 64;
-/// Longest timeout accepted (one week).
-pub const MAX_TIMEOUT_S: f64 = 7.0 * 24.0 * 3600.0;
-/// Most connections accepted for `--max-connections` (about the descriptors
-/// a process may hold).
-pub const MAX_CONNECTIONS: usize = 1 << 20;
-
 /// How long shutdown waits for connections to finish their requests.
 const DRAIN_TIMEOUT: Duration = Duration::from_secs(60);
 /// How long a closing connection waits for the client's close frame.
@@ -118,147 +105,6 @@ const CLOSE_TIMEOUT: Duration = Duration::from_secs(3);
 /// Most time allowed for a client to send its HTTP request head (less if
 /// the read timeout is shorter).
 const HEAD_TIMEOUT: Duration = Duration::from_secs(10);
-
-/// Options of [`Server::start`] (the `ewam serve` flags).
-#[derive(Debug, Clone)]
-pub struct ServeOptions {
-    pub host: String,
-    /// 0 picks a free port (see [`Server::local_addr`]).
-    pub port: u16,
-    pub steps: usize,
-    pub max_batch: usize,
-    pub batch_window: Duration,
-    /// Plan VL rows: every observation's VL sequence is padded to this.
-    pub vl_tokens: usize,
-    pub max_text_len: usize,
-    /// `None`: sized for the largest valid observation.
-    pub max_message_bytes: Option<usize>,
-    pub rtc: Option<Rtc>,
-    /// A message begun but not completed closes after this long without a byte.
-    pub read_timeout: Duration,
-    /// A connection closes after this long without a frame (requests, pings).
-    pub idle_timeout: Duration,
-    /// Most WebSocket connections at once; more get HTTP 503.
-    pub max_connections: usize,
-    /// Print one line per connection opened and closed.
-    pub verbose: bool,
-    /// A Qwen3-VL checkpoint directory: accept pixel observations.
-    pub vl: Option<PathBuf>,
-    /// Most cached VL results (0: no cache).
-    pub vl_cache: usize,
-    /// Most bytes the VL cache holds (device hidden states plus host keys).
-    pub vl_cache_bytes: u64,
-    /// A Wan2.2 VAE directory (a bundle's `vae/`, with [`Self::vl`]): the
-    /// condition latent of pixel observations comes from the camera image.
-    pub vae: Option<PathBuf>,
-}
-
-impl Default for ServeOptions {
-    fn default() -> Self {
-        ServeOptions {
-            host: "127.0.0.1".into(),
-            port: 8000,
-            steps: 5,
-            max_batch: 8,
-            batch_window: Duration::from_millis(2),
-            vl_tokens: DEFAULT_VL_TOKENS,
-            max_text_len: DEFAULT_MAX_TEXT_LEN,
-            max_message_bytes: None,
-            rtc: None,
-            read_timeout: DEFAULT_READ_TIMEOUT,
-            idle_timeout: DEFAULT_IDLE_TIMEOUT,
-            max_connections: DEFAULT_MAX_CONNECTIONS,
-            verbose: false,
-            vl: None,
-            vl_cache: front::DEFAULT_VL_CACHE,
-            vl_cache_bytes: front::DEFAULT_VL_CACHE_BYTES,
-            vae: None,
-        }
-    }
-}
-
-/// A timeout flag's value in seconds: finite, > 0, at most [`MAX_TIMEOUT_S`].
-pub fn timeout_seconds(flag: &str, value: f64) -> Result<Duration> {
-    if !(value.is_finite() && value > 0.0 && value <= MAX_TIMEOUT_S) {
-        return Err(Error::arg(
-            "serve",
-            flag,
-            format!("{value} must be > 0 and at most {MAX_TIMEOUT_S} s (one week)"),
-        ));
-    }
-    Ok(Duration::from_secs_f64(value))
-}
-
-impl ServeOptions {
-    fn limits(&self) -> Limits {
-        Limits {
-            vl_tokens: self.vl_tokens,
-            max_text_len: self.max_text_len,
-            rtc: self.rtc.is_some(),
-        }
-    }
-
-    /// The message size limit in force for model `cfg` (by default the
-    /// largest valid observation, with both images at their largest when
-    /// the server has a front end, plus [`MESSAGE_SLACK`]).
-    pub fn message_limit(&self, cfg: &Config) -> usize {
-        self.max_message_bytes.unwrap_or_else(|| {
-            let front = if self.vl.is_some() {
-                pixels::MAX_FRONT_BYTES
-            } else {
-                0
-            };
-            observation::largest_observation_bytes(cfg, &self.limits()) + front + MESSAGE_SLACK
-        })
-    }
-
-    /// The checks that need no model (run before binding).
-    fn validate_server(&self) -> Result<()> {
-        let bad = |arg: &str, m: String| Err(Error::arg("serve", arg, m));
-        if self.steps == 0 {
-            return bad("--steps", "must be >= 1".into());
-        }
-        if self.max_batch == 0 {
-            return bad("--max-batch", "must be >= 1".into());
-        }
-        if self.vl_tokens == 0 {
-            return bad("--vl-tokens", "must be >= 1".into());
-        }
-        if self.vae.is_some() && self.vl.is_none() {
-            return bad(
-                "--bundle",
-                "a VAE front end needs the Qwen3-VL one too (ServeOptions::vae without vl)".into(),
-            );
-        }
-        if !(1..=MAX_CONNECTIONS).contains(&self.max_connections) {
-            return bad(
-                "--max-connections",
-                format!(
-                    "{} must be between 1 and {MAX_CONNECTIONS}",
-                    self.max_connections
-                ),
-            );
-        }
-        for (flag, t) in [
-            ("--read-timeout-s", self.read_timeout),
-            ("--idle-timeout-s", self.idle_timeout),
-        ] {
-            timeout_seconds(flag, t.as_secs_f64())?;
-        }
-        Ok(())
-    }
-
-    fn validate(&self, cfg: &Config) -> Result<()> {
-        self.validate_server()?;
-        if cfg.video.cross_attn && self.max_text_len == 0 {
-            return Err(Error::arg("serve", "--max-text-len", "must be >= 1"));
-        }
-        if let Some(r) = &self.rtc {
-            r.validate(cfg.action.chunk)?;
-        }
-        Ok(())
-    }
-}
 
 /// What a server did, reported when it stops.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -497,7 +343,14 @@ impl Server {
         }
         let message_limit = opts.message_limit(&cfg);
         let canvas = vae.as_ref().map(|p| p.canvas);
-        let metadata = wire::encode(&metadata(&engine, &opts, message_limit, canvas));
+        let adapter = engine.ctx.describe();
+        let metadata = wire::encode(&metadata::metadata(
+            &cfg,
+            &adapter,
+            &opts,
+            message_limit,
+            canvas,
+        ));
         let vae_host = vae.as_ref().map(|p| (p.enc.cfg.clone(), p.canvas));
         let front = vl.as_ref().map(|vl| {
             let cache = front::HiddenCache::new(opts.vl_cache, opts.vl_cache_bytes);
@@ -682,129 +535,6 @@ fn open_vae(
         t.elapsed().as_secs_f64()
     );
     Ok(pool)
-}
-
-/// The metadata's `front_end` entry: what a pixel observation carries
-/// (`canvas`: the bundle's VAE canvas, `--bundle` only).
-fn front_metadata(
-    cfg: &Config,
-    opts: &ServeOptions,
-    canvas: Option<(usize, usize)>,
-) -> rmpv::Value {
-    if opts.vl.is_none() {
-        return rmpv::Value::Nil;
-    }
-    let u = |x: usize| rmpv::Value::from(x as u64);
-    let strs = |v: &[&str]| rmpv::Value::Array(v.iter().map(|k| s(k)).collect());
-    let v = &cfg.video;
-    let (models, cond) = match canvas {
-        None => (strs(&["qwen3-vl"]), rmpv::Value::Nil),
-        Some((h, w)) => (
-            strs(&["qwen3-vl", "wan2.2-vae"]),
-            map(vec![
-                ("model", s("wan2.2-vae")),
-                ("image_key", s(pixels::IMAGE_KEYS[0])),
-                ("canvas", rmpv::Value::Array(vec![u(h), u(w)])),
-                ("resize", s("catmull-rom")),
-                (
-                    "range",
-                    rmpv::Value::Array(vec![rmpv::Value::F64(-1.0), rmpv::Value::F64(1.0)]),
-                ),
-                (
-                    "latent_shape",
-                    rmpv::Value::Array(vec![
-                        u(v.latent_channels),
-                        u(v.cond_frames),
-                        u(v.latent_height),
-                        u(v.latent_width),
-                    ]),
-                ),
-                ("precomputed_accepted", rmpv::Value::Boolean(true)),
-            ]),
-        ),
-    };
-    map(vec![
-        ("model", s("qwen3-vl")),
-        ("models", models),
-        ("image_keys", strs(&pixels::IMAGE_KEYS)),
-        ("vl_image_keys", strs(&pixels::IMAGE_KEYS)),
-        ("prompt", rmpv::Value::Boolean(true)),
-        ("prompt_required", rmpv::Value::Boolean(true)),
-        ("image_dtype", s("uint8")),
-        ("max_image_pixels", u(crate::images::MAX_IMAGE_PIXELS)),
-        ("max_prompt_bytes", u(pixels::MAX_PROMPT_BYTES)),
-        ("vl_cache", u(opts.vl_cache)),
-        ("state_keys", strs(&["observation/state", "action/state"])),
-        ("state_dim", u(cfg.action.state_dim)),
-        ("cond_latent", cond),
-    ])
-}
-
-/// The metadata map sent on connect.
-fn metadata(
-    engine: &Engine,
-    opts: &ServeOptions,
-    message_limit: usize,
-    canvas: Option<(usize, usize)>,
-) -> rmpv::Value {
-    let cfg = engine.config();
-    let limits = opts.limits();
-    let config_json: serde_json::Value =
-        serde_json::from_str(&cfg.to_json()).unwrap_or(serde_json::Value::Null);
-    let obs = rmpv::Value::Map(
-        observation::key_shapes(cfg, &limits, opts.vl.is_some(), canvas.is_some())
-            .into_iter()
-            .map(|(k, shape, required)| {
-                (
-                    s(k),
-                    map(vec![
-                        (
-                            "shape",
-                            rmpv::Value::Array(shape.into_iter().map(rmpv::Value::from).collect()),
-                        ),
-                        ("required", rmpv::Value::Boolean(required)),
-                    ]),
-                )
-            })
-            .collect(),
-    );
-    let rtc = match &opts.rtc {
-        None => rmpv::Value::Nil,
-        Some(r) => map(vec![
-            (
-                "mode",
-                s(match r.mode {
-                    crate::models::ewam::flow::RtcMode::Inpaint => "inpaint",
-                    crate::models::ewam::flow::RtcMode::Guided => "guided",
-                }),
-            ),
-            ("horizon", rmpv::Value::from(r.horizon as u64)),
-            ("beta", rmpv::Value::F64(r.beta)),
-        ]),
-    };
-    let u = |x: usize| rmpv::Value::from(x as u64);
-    map(vec![
-        ("server", s("ewam-wgpu")),
-        ("version", s(env!("CARGO_PKG_VERSION"))),
-        ("adapter", s(&engine.ctx.describe())),
-        ("model", wire::from_json(&config_json)),
-        (
-            "action_shape",
-            rmpv::Value::Array(vec![u(cfg.action.chunk), u(cfg.action.action_dim)]),
-        ),
-        ("steps", u(opts.steps)),
-        ("max_batch", u(opts.max_batch)),
-        (
-            "batch_window_ms",
-            rmpv::Value::F64(opts.batch_window.as_secs_f64() * 1e3),
-        ),
-        ("vl_tokens", u(opts.vl_tokens)),
-        ("max_message_bytes", u(message_limit)),
-        ("default_seed", u(0)),
-        ("rtc", rtc),
-        ("front_end", front_metadata(cfg, opts, canvas)),
-        ("observation", obs),
-    ])
 }
 
 async fn accept_loop(listener: StdListener, gate: Arc<Gate>, mut shutdown: watch::Receiver<bool>) {

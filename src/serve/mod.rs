@@ -66,12 +66,11 @@ pub use self::options::{
     MESSAGE_SLACK,
 };
 
-pub use self::backend::{batch, front, observation, pixels};
+pub use self::backend::{batch, encode_reply, front, observation, pixels};
 
 use std::net::{SocketAddr, TcpListener as StdListener};
 use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
-use std::sync::mpsc;
 use std::sync::Arc;
 use std::task::{Context as TaskContext, Poll};
 use std::time::{Duration, Instant};
@@ -79,23 +78,16 @@ use std::time::{Duration, Instant};
 use futures_util::{SinkExt, StreamExt};
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt, ReadBuf};
 use tokio::net::TcpStream;
-use tokio::sync::{oneshot, watch};
+use tokio::sync::watch;
 use tokio_tungstenite::tungstenite::error::{CapacityError, Error as WsError};
 use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
 use tokio_tungstenite::tungstenite::protocol::{CloseFrame, WebSocketConfig};
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::WebSocketStream;
 
-use self::batch::{BatchConfig, Job, Reply, Stats};
+use self::backend::{Engine, Handle};
+use self::batch::Stats;
 use self::http::{Head, Request, Response};
-use self::observation::Limits;
-use self::wire::{f32_ndarray, map};
-use crate::models::ewam::io::Inputs;
-use crate::models::ewam::Config;
-use crate::models::ewam::{Engine, PlanOptions, PlanShape, DEFAULT_MAX_STEPS};
-use crate::models::qwen3vl::engine::VlEngine;
-use crate::models::wan_vae::config::WanVaeConfig;
-use crate::models::wan_vae::engine::VaeEncoder;
 use crate::{Error, Result};
 
 /// How long shutdown waits for connections to finish their requests.
@@ -163,20 +155,6 @@ impl std::fmt::Display for Summary {
     }
 }
 
-/// What the connections need once the model is ready.
-struct Shared {
-    cfg: Config,
-    limits: Limits,
-    /// The front end (`--vl`): the connections prepare pixel observations.
-    vl: Option<Arc<VlEngine>>,
-    /// The bundle's VAE configuration and canvas (`--bundle`): the
-    /// connections resize the camera image for it.
-    vae: Option<(WanVaeConfig, (usize, usize))>,
-    metadata: Vec<u8>,
-    message_limit: usize,
-    jobs: mpsc::Sender<Job>,
-}
-
 /// What the connections need from the moment the port is bound: the network
 /// limits, the counters, and the model state once it is ready.
 struct Gate {
@@ -190,7 +168,7 @@ struct Gate {
     rejected: AtomicU64,
     refused: AtomicU64,
     timed_out: AtomicU64,
-    ready: watch::Receiver<Option<Arc<Shared>>>,
+    ready: watch::Receiver<Option<Arc<Handle>>>,
 }
 
 /// One of `--max-connections` slots, released on drop.
@@ -223,7 +201,7 @@ pub struct Server {
     addr: SocketAddr,
     opts: ServeOptions,
     shutdown: watch::Sender<bool>,
-    ready: watch::Sender<Option<Arc<Shared>>>,
+    ready: watch::Sender<Option<Arc<Handle>>>,
     gate: Arc<Gate>,
     stats: Arc<Stats>,
     thread: Option<std::thread::JoinHandle<()>>,
@@ -327,95 +305,15 @@ impl Server {
         if self.worker.is_some() {
             return Err(Error::Internal("Server::serve called twice".into()));
         }
-        let opts = self.opts.clone();
-        let cfg = engine.config().clone();
-        opts.validate(&cfg)?;
-        let vl = match &opts.vl {
-            None => None,
-            Some(dir) => Some(Arc::new(open_front(&engine, dir)?)),
-        };
-        let vae = match (&opts.vae, &vl) {
-            (Some(dir), Some(vl)) => Some(open_vae(&engine, vl, dir, opts.max_batch)?),
-            _ => None,
-        };
-        if !self.warm_up(&engine, &opts)? {
+        let stopped = || *self.shutdown.borrow();
+        let Some((handle, worker)) =
+            backend::start(engine, &self.opts, stopped, self.stats.clone())?
+        else {
             return Ok(());
-        }
-        let message_limit = opts.message_limit(&cfg);
-        let canvas = vae.as_ref().map(|p| p.canvas);
-        let adapter = engine.ctx.describe();
-        let metadata = wire::encode(&metadata::metadata(
-            &cfg,
-            &adapter,
-            &opts,
-            message_limit,
-            canvas,
-        ));
-        let vae_host = vae.as_ref().map(|p| (p.enc.cfg.clone(), p.canvas));
-        let front = vl.as_ref().map(|vl| {
-            let cache = front::HiddenCache::new(opts.vl_cache, opts.vl_cache_bytes);
-            front::FrontEnd::new(vl.clone(), vae, opts.max_batch, cache)
-        });
-        let (tx, rx) = mpsc::channel::<Job>();
-        let batch_cfg = BatchConfig {
-            max_batch: opts.max_batch,
-            window: opts.batch_window,
-            steps: opts.steps,
-            rtc: opts.rtc,
         };
-        let worker_stats = self.stats.clone();
-        let worker = std::thread::Builder::new()
-            .name("ewam-gpu".into())
-            .spawn(move || batch::worker(engine, front, batch_cfg, rx, worker_stats))
-            .map_err(|e| Error::Internal(format!("GPU worker thread: {e}")))?;
         self.worker = Some(worker);
-        self.ready.send_replace(Some(Arc::new(Shared {
-            cfg,
-            limits: opts.limits(),
-            vl,
-            vae: vae_host,
-            metadata,
-            message_limit,
-            jobs: tx,
-        })));
+        self.ready.send_replace(Some(Arc::new(handle)));
         Ok(())
-    }
-
-    /// Build and warm up every plan of the precomputed VL rows (plans of
-    /// pixel observations, whose VL rows are their prompts' N, are built on
-    /// first use); `false` if a shutdown was requested meanwhile.
-    fn warm_up(&self, engine: &Engine, opts: &ServeOptions) -> Result<bool> {
-        let cfg = engine.config();
-        if cfg.video.cross_attn {
-            // Text-context rows are part of a plan's shape: with cross-attention
-            // they vary per request and those plans are built on first use.
-            return Ok(true);
-        }
-        let t = Instant::now();
-        for b in 1..=opts.max_batch {
-            if *self.shutdown.borrow() {
-                return Ok(false);
-            }
-            let shape = PlanShape {
-                batch: b,
-                vl_tokens: opts.vl_tokens,
-                text_len: 0,
-                max_steps: opts.steps.max(DEFAULT_MAX_STEPS),
-            };
-            engine.plan(shape, PlanOptions::default())?;
-            let warm = Inputs::synthetic(cfg, b, opts.vl_tokens, 0);
-            let call = crate::models::ewam::call::CallOptions {
-                steps: opts.steps,
-                ..Default::default()
-            };
-            engine.run(&warm, &call)?;
-        }
-        eprintln!(
-            "ewam serve: {} plans built and warmed up in {:.2} s",
-            opts.max_batch,
-            t.elapsed().as_secs_f64()
-        );
-        Ok(true)
     }
 
     pub fn local_addr(&self) -> SocketAddr {
@@ -488,53 +386,6 @@ async fn wait_for_signal() {
     {
         let _ = tokio::signal::ctrl_c().await;
     }
-}
-
-/// Open the Qwen3-VL checkpoint `dir` on the policy's device and check that
-/// it fits the policy (width and layers).
-fn open_front(engine: &Engine, dir: &std::path::Path) -> Result<VlEngine> {
-    let t = Instant::now();
-    let vl = VlEngine::open(&engine.ctx, dir, false)?;
-    crate::frontend::check_vl_fits(engine.config(), &vl.cfg, dir)?;
-    // One call on a small synthetic image compiles the front end's
-    // pipelines, so a first pixel request pays only its own plan's build.
-    let f = vl.image.factor();
-    let req = vl.prepare(&[crate::images::gradient_image(2 * f, 2 * f)?], "warm up")?;
-    vl.run(&engine.ctx, &req)?;
-    eprintln!(
-        "ewam serve: Qwen3-VL front end {} loaded and warmed up ({:.1} MiB of weights, {:.2} s)",
-        dir.display(),
-        vl.weight_bytes as f64 / (1 << 20) as f64,
-        t.elapsed().as_secs_f64()
-    );
-    Ok(vl)
-}
-
-/// Open the Wan2.2 VAE directory `dir` (a bundle's `vae/`) on the policy's
-/// device, check that the parts agree (as [`crate::bundle::Bundle::open`]
-/// does), and build and run its first plan of the canvas once (the warm-up
-/// before `/healthz` answers 200).
-fn open_vae(
-    engine: &Engine,
-    vl: &VlEngine,
-    dir: &std::path::Path,
-    max_batch: usize,
-) -> Result<front::VaePool> {
-    let t = Instant::now();
-    let cfg = engine.config();
-    let enc = VaeEncoder::open(&engine.ctx, dir)?;
-    let parent = dir.parent().unwrap_or(dir);
-    crate::bundle::check_parts(parent, cfg, &vl.cfg, &enc.cfg)?;
-    let canvas = crate::bundle::canvas(cfg, &enc.cfg);
-    let pool = front::VaePool::new(&engine.ctx, Arc::new(enc), canvas, max_batch)?;
-    eprintln!(
-        "ewam serve: Wan2.2 VAE encoder {} loaded and warmed up (canvas {} x {}, {:.2} s)",
-        dir.display(),
-        canvas.0,
-        canvas.1,
-        t.elapsed().as_secs_f64()
-    );
-    Ok(pool)
 }
 
 async fn accept_loop(listener: StdListener, gate: Arc<Gate>, mut shutdown: watch::Receiver<bool>) {
@@ -743,19 +594,19 @@ async fn connection(
     // Upgrades wait for the warm-up (the client's handshake is answered
     // once the plans are ready).
     let mut ready = gate.ready.clone();
-    let shared = tokio::select! {
+    let backend = tokio::select! {
         r = ready.wait_for(|s| s.is_some()) => r.ok().and_then(|s| s.clone()),
         _ = shutdown.wait_for(|s| *s) => None,
     };
-    let Some(shared) = shared else {
+    let Some(backend) = backend else {
         let resp = Response::new(503, "Service Unavailable", "server shutting down");
         http::respond(&mut stream, &resp, false).await;
         return;
     };
     let activity = Arc::new(Activity::new());
     let config = WebSocketConfig::default()
-        .max_message_size(Some(shared.message_limit))
-        .max_frame_size(Some(shared.message_limit));
+        .max_message_size(Some(backend.message_limit()))
+        .max_frame_size(Some(backend.message_limit()));
     let prefixed = Prefixed {
         head,
         pos: 0,
@@ -777,7 +628,7 @@ async fn connection(
     if gate.verbose {
         eprintln!("ewam serve: {peer}: connected");
     }
-    let why = serve_connection(&mut ws, &gate, &shared, &activity, &mut shutdown).await;
+    let why = serve_connection(&mut ws, &gate, &backend, &activity, &mut shutdown).await;
     if gate.verbose {
         eprintln!("ewam serve: {peer}: {why}");
     }
@@ -829,12 +680,12 @@ async fn next_message(
 async fn serve_connection(
     ws: &mut Ws,
     gate: &Gate,
-    shared: &Shared,
+    backend: &Handle,
     activity: &Activity,
     shutdown: &mut watch::Receiver<bool>,
 ) -> String {
     if ws
-        .send(Message::Binary(shared.metadata.clone().into()))
+        .send(Message::Binary(backend.metadata().to_vec().into()))
         .await
         .is_err()
     {
@@ -902,15 +753,10 @@ async fn serve_connection(
         // Pixel observations are preprocessed here (tokenising, resizing,
         // patches): `block_in_place` hands this runtime thread's other
         // tasks to another thread meanwhile.
-        let request = match &shared.vl {
-            None => observation::parse(&shared.cfg, &shared.limits, &bytes),
-            Some(vl) => tokio::task::block_in_place(|| {
-                let px = pixels::Pixels {
-                    vl,
-                    vae: shared.vae.as_ref().map(|(c, hw)| (c, *hw)),
-                };
-                observation::parse_with(&shared.cfg, &shared.limits, Some(&px), &bytes)
-            }),
+        let request = if backend.preprocesses() {
+            tokio::task::block_in_place(|| backend.parse(&bytes))
+        } else {
+            backend.parse(&bytes)
         };
         let request = match request {
             Ok(r) => r,
@@ -922,18 +768,10 @@ async fn serve_connection(
             }
         };
         drop(bytes);
-        let (tx, mut rx) = oneshot::channel();
-        let job = Job {
-            inputs: request.inputs,
-            key: request.key,
-            front: request.front,
-            arrived: Instant::now(),
-            reply: tx,
-        };
-        if shared.jobs.send(job).is_err() {
+        let Some(mut rx) = backend.submit(request) else {
             reject(ws, "the inference worker has stopped").await;
             return "worker stopped".into();
-        }
+        };
         // Wait for the reply; notice a client that goes away meanwhile (its
         // dropped receiver tells the worker to skip the request).
         let reply = loop {
@@ -950,7 +788,7 @@ async fn serve_connection(
         match reply {
             Ok(Ok(r)) => {
                 if ws
-                    .send(Message::Binary(encode_reply(&shared.cfg, &r).into()))
+                    .send(Message::Binary(backend.encode_reply(&r).into()))
                     .await
                     .is_err()
                 {
@@ -968,27 +806,6 @@ async fn serve_connection(
             }
         }
     }
-}
-
-/// The reply to one observation.
-pub fn encode_reply(cfg: &Config, r: &Reply) -> Vec<u8> {
-    let t = &r.timing;
-    wire::encode(&map(vec![
-        (
-            "actions",
-            f32_ndarray(&[cfg.action.chunk, cfg.action.action_dim], &r.action),
-        ),
-        ("phase", rmpv::Value::F32(r.phase)),
-        (
-            "server_timing",
-            map(vec![
-                ("infer_ms", rmpv::Value::F64(t.infer_ms)),
-                ("gpu_ms", rmpv::Value::F64(t.gpu_ms)),
-                ("queue_ms", rmpv::Value::F64(t.queue_ms)),
-                ("batch_size", rmpv::Value::from(t.batch_size as u64)),
-            ]),
-        ),
-    ]))
 }
 
 /// Send the error text, close with 1011 and wait for the client's close.

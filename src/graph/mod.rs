@@ -11,6 +11,7 @@
 //! ```
 
 pub mod arena;
+pub mod kernel;
 pub mod ops;
 pub mod ops_conv;
 pub mod ops_rows;
@@ -19,9 +20,10 @@ pub mod ops_vl;
 pub mod recorder;
 pub mod resolve;
 
+pub use kernel::Kernel;
 pub use ops::{
-    Attention, AttentionTensors, Axpby, CheckFinite, CheckSlot, CopyRows, Gate, Gemm, Kernel,
-    MeanRows, Modulation, Norm, Patch, QkNorm, RopeTable, Silu, Telemetry, Tiles, TimeEmbed,
+    Attention, AttentionTensors, Axpby, CheckFinite, CheckSlot, CopyRows, Gate, Gemm, MeanRows,
+    Modulation, Norm, Patch, QkNorm, RopeTable, Silu, Telemetry, Tiles, TimeEmbed,
 };
 pub use ops_conv::{ChannelNorm, Conv2d, Resample};
 pub use ops_rows::{Gather, Scatter, Swiglu};

@@ -23,24 +23,12 @@ use ewam_kernels::patch::{
 use ewam_kernels::reduce::{mean_rows_gpu, MeanRowsArgs};
 use ewam_kernels::rope::{qk_norm_rope_gpu, QkNormRopeArgs, QkSecond, Rope as RopeArgs};
 use ewam_kernels::RowMap;
-use ewam_kernels::{Dispatch, Error, Result};
+use ewam_kernels::{Dispatch, Result, Tensor};
 
+use super::kernel::{binds, require, Binds, Kernel};
 use super::recorder::{BufId, Val};
 use super::resolve::Env;
 use crate::context::Context;
-
-/// A recorded launch.
-pub trait Kernel {
-    fn label(&self) -> &str;
-    /// Every buffer the launch binds.
-    fn uses(&self) -> Vec<BufId>;
-    /// The launch on the resolved tensors.
-    fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>>;
-}
-
-fn ids<'a>(vals: impl IntoIterator<Item = Option<&'a Val>>) -> Vec<BufId> {
-    vals.into_iter().flatten().map(|v| v.id).collect()
-}
 
 /// The per-row gate of a gated-residual GEMM: `y += (weight[off..] +
 /// table[slots[row]][table_offset..]) * v`.
@@ -51,6 +39,34 @@ pub struct Gate {
     pub table_offset: usize,
     pub table_ld: usize,
     pub slots: Val,
+}
+
+impl Binds for Gate {
+    fn binds(&self, out: &mut Vec<BufId>) {
+        (&self.weight, &self.table, &self.slots).binds(out);
+    }
+}
+
+impl Gate {
+    /// Its weight, table and slots after resolution.
+    fn tensors(&self, env: &Env) -> Result<(Option<Tensor>, [Tensor; 2])> {
+        let weight = env.opt(self.weight.as_ref().map(|w| &w.0))?;
+        Ok((weight, env.ts([&self.table, &self.slots])?))
+    }
+
+    /// The kernel's gate on those tensors.
+    fn args<'a>(
+        &self,
+        (weight, [table, slots]): &'a (Option<Tensor>, [Tensor; 2]),
+    ) -> ewam_kernels::gemm::Gate<'a> {
+        ewam_kernels::gemm::Gate {
+            weight: weight.as_ref().zip(self.weight.as_ref().map(|w| w.1)),
+            table,
+            table_offset: self.table_offset,
+            table_ld: self.table_ld,
+            slots,
+        }
+    }
 }
 
 /// `y (op)= act(x W^T + b)` ([`gemm_gpu`]).
@@ -133,70 +149,20 @@ impl Gemm {
 }
 
 impl Kernel for Gemm {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        let g = self.gate.as_ref();
-        let ln = self.ln.as_ref().map(|l| &l.0);
-        ids([
-            Some(&self.x),
-            Some(&self.w),
-            self.bias.as_ref(),
-            Some(&self.y),
-            g.and_then(|g| g.weight.as_ref().map(|w| &w.0)),
-            g.map(|g| &g.table),
-            g.map(|g| &g.slots),
-            ln.map(|l| &l.weight),
-            ln.map(|l| &l.table),
-            ln.map(|l| &l.slots),
-        ])
-    }
+    binds!(x, w, bias, y, gate, ln);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        if self.m == 0 {
-            return Err(Error::Internal(format!(
-                "gemm `{}`: rows not set",
-                self.label
-            )));
-        }
-        let (x, w, y) = (env.t(&self.x)?, env.t(&self.w)?, env.t(&self.y)?);
-        let bias = self.bias.as_ref().map(|b| env.t(b)).transpose()?;
-        let gate = match &self.gate {
-            Some(g) => Some((
-                g.weight
-                    .as_ref()
-                    .map(|(w, o)| Ok::<_, Error>((env.t(w)?, *o)))
-                    .transpose()?,
-                env.t(&g.table)?,
-                env.t(&g.slots)?,
-                g,
-            )),
-            None => None,
-        };
-        let ln = match &self.ln {
-            Some((md, eps)) => Some((
-                env.t(&md.weight)?,
-                env.t(&md.table)?,
-                env.t(&md.slots)?,
-                md,
-                *eps,
-            )),
-            None => None,
-        };
+        require("gemm", &self.label, &[(self.m == 0, "rows")])?;
+        let [x, w, y] = env.ts([&self.x, &self.w, &self.y])?;
+        let bias = env.opt(self.bias.as_ref())?;
+        let gate = self.gate.as_ref().map(|g| g.tensors(env)).transpose()?;
+        let ln = self.ln.as_ref().map(|l| l.0.tensors(env)).transpose()?;
         let mut a = GemmArgs::new(&self.label, &x, &w, &y, self.m);
-        a.ln = ln
+        a.ln = self
+            .ln
             .as_ref()
-            .map(|(weight, table, slots, md, eps)| LnPrologue {
-                modulation: ModArgs {
-                    weight,
-                    weight_scale: md.weight_scale,
-                    weight_shift: md.weight_shift,
-                    table,
-                    table_ld: md.table_ld,
-                    table_scale: md.table_scale,
-                    table_shift: md.table_shift,
-                    slots,
-                },
+            .zip(ln.as_ref())
+            .map(|((md, eps), t)| LnPrologue {
+                modulation: md.args(t),
                 eps: *eps,
             });
         a.x_rows = self.x_rows;
@@ -204,15 +170,11 @@ impl Kernel for Gemm {
         a.bias = bias.as_ref();
         a.act = self.act;
         a.out = self.out;
-        a.gate = gate
+        a.gate = self
+            .gate
             .as_ref()
-            .map(|(w, table, slots, g)| ewam_kernels::gemm::Gate {
-                weight: w.as_ref().map(|(t, o)| (t, *o)),
-                table,
-                table_offset: g.table_offset,
-                table_ld: g.table_ld,
-                slots,
-            });
+            .zip(gate.as_ref())
+            .map(|(g, t)| g.args(t));
         gemm_gpu(ctx, &a)
     }
 }
@@ -228,6 +190,16 @@ pub enum NormKind {
     Rms { weight: Val },
 }
 
+impl Binds for NormKind {
+    fn binds(&self, out: &mut Vec<BufId>) {
+        match self {
+            NormKind::Modulated(m) => m.binds(out),
+            NormKind::Affine { weight, bias } => (weight, bias).binds(out),
+            NormKind::Rms { weight } => weight.binds(out),
+        }
+    }
+}
+
 /// A modulation table read per row (see [`ewam_kernels::norm::Modulation`]).
 #[derive(Debug, Clone)]
 pub struct Modulation {
@@ -241,7 +213,32 @@ pub struct Modulation {
     pub slots: Val,
 }
 
+impl Binds for Modulation {
+    fn binds(&self, out: &mut Vec<BufId>) {
+        (&self.weight, &self.table, &self.slots).binds(out);
+    }
+}
+
 impl Modulation {
+    /// Its weight, table and slots after resolution.
+    fn tensors(&self, env: &Env) -> Result<[Tensor; 3]> {
+        env.ts([&self.weight, &self.table, &self.slots])
+    }
+
+    /// The kernel's modulation on those tensors.
+    fn args<'a>(&self, [weight, table, slots]: &'a [Tensor; 3]) -> ModArgs<'a> {
+        ModArgs {
+            weight,
+            weight_scale: self.weight_scale,
+            weight_shift: self.weight_shift,
+            table,
+            table_ld: self.table_ld,
+            table_scale: self.table_scale,
+            table_shift: self.table_shift,
+            slots,
+        }
+    }
+
     /// A block's: `modulation [1, 6, dim] + e0[slot]`, shift chunk `shift`
     /// and scale chunk `shift + 1`.
     pub fn block(weight: &Val, e0: &Val, slots: &Val, dim: usize, shift: usize) -> Modulation {
@@ -337,41 +334,16 @@ impl Norm {
 }
 
 impl Kernel for Norm {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        let mut v = ids([Some(&self.x), Some(&self.y)]);
-        match &self.kind {
-            NormKind::Modulated(m) => {
-                v.extend(ids([Some(&m.weight), Some(&m.table), Some(&m.slots)]))
-            }
-            NormKind::Affine { weight, bias } => v.extend(ids([Some(weight), Some(bias)])),
-            NormKind::Rms { weight } => v.push(weight.id),
-        }
-        v
-    }
+    binds!(x, y, kind);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let (x, y) = (env.t(&self.x)?, env.t(&self.y)?);
+        let [x, y] = env.ts([&self.x, &self.y])?;
         let mut a = NormArgs::new(&self.label, &x, &y, self.m, self.n, self.eps);
         a.x_rows = self.x_rows;
         let d = match &self.kind {
-            NormKind::Modulated(m) => {
-                let (w, table, slots) = (env.t(&m.weight)?, env.t(&m.table)?, env.t(&m.slots)?);
-                let md = ModArgs {
-                    weight: &w,
-                    weight_scale: m.weight_scale,
-                    weight_shift: m.weight_shift,
-                    table: &table,
-                    table_ld: m.table_ld,
-                    table_scale: m.table_scale,
-                    table_shift: m.table_shift,
-                    slots: &slots,
-                };
-                layernorm_mod_gpu(ctx, &a, &md)?
-            }
+            NormKind::Modulated(m) => layernorm_mod_gpu(ctx, &a, &m.args(&m.tensors(env)?))?,
             NormKind::Affine { weight, bias } => {
-                layernorm_affine_gpu(ctx, &a, &env.t(weight)?, &env.t(bias)?)?
+                let [w, b] = env.ts([weight, bias])?;
+                layernorm_affine_gpu(ctx, &a, &w, &b)?
             }
             NormKind::Rms { weight } => rmsnorm_gpu(ctx, &a, &env.t(weight)?)?,
         };
@@ -385,6 +357,12 @@ pub struct RopeTable {
     pub table: Val,
     pub pos_offset: usize,
     pub tokens_per_sample: usize,
+}
+
+impl Binds for RopeTable {
+    fn binds(&self, out: &mut Vec<BufId>) {
+        self.table.binds(out);
+    }
 }
 
 /// Per-head RMS norm over the full width, then RoPE, in place on `m` rows of `x`.
@@ -441,26 +419,15 @@ impl QkNorm {
 }
 
 impl Kernel for QkNorm {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        let k = self.second.as_ref();
-        ids([
-            Some(&self.x),
-            Some(&self.weight),
-            self.rope.as_ref().map(|r| &r.table),
-            k.map(|k| &k.0),
-            k.map(|k| &k.1),
-        ])
-    }
+    binds!(x, weight, rope, second);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let (x, weight) = (env.t(&self.x)?, env.t(&self.weight)?);
-        let second = match &self.second {
-            Some((k, w)) => Some((env.t(k)?, env.t(w)?)),
-            None => None,
-        };
-        let table = self.rope.as_ref().map(|r| env.t(&r.table)).transpose()?;
+        let [x, weight] = env.ts([&self.x, &self.weight])?;
+        let second = self
+            .second
+            .as_ref()
+            .map(|(k, w)| env.ts([k, w]))
+            .transpose()?;
+        let table = env.opt(self.rope.as_ref().map(|r| &r.table))?;
         let rope = match (&self.rope, &table) {
             (Some(r), Some(table)) => RopeArgs::Table {
                 table,
@@ -480,7 +447,7 @@ impl Kernel for QkNorm {
             eps: self.eps,
             rope,
             threads: None,
-            second: second.as_ref().map(|(x, weight)| QkSecond { x, weight }),
+            second: second.as_ref().map(|[x, weight]| QkSecond { x, weight }),
         };
         Ok(vec![qk_norm_rope_gpu(ctx, &a)?])
     }
@@ -492,6 +459,12 @@ pub struct Telemetry {
     pub buffer: Val,
     pub base: usize,
     pub step_stride: usize,
+}
+
+impl Binds for Telemetry {
+    fn binds(&self, out: &mut Vec<BufId>) {
+        self.buffer.binds(out);
+    }
 }
 
 /// Segmented flash attention over tile lists ([`attention_gpu`]): query and
@@ -559,29 +532,29 @@ impl Attention {
 /// The resolved tensors of an [`Attention`], to rebuild its launch per call.
 #[derive(Clone)]
 pub struct AttentionTensors {
-    pub inputs: [Option<ewam_kernels::Tensor>; 5],
-    pub out: ewam_kernels::Tensor,
-    pub qtiles: ewam_kernels::Tensor,
-    pub ktiles: ewam_kernels::Tensor,
-    pub telemetry: Option<ewam_kernels::Tensor>,
-    pub step: Option<ewam_kernels::Tensor>,
+    pub inputs: [Option<Tensor>; 5],
+    pub out: Tensor,
+    pub qtiles: Tensor,
+    pub ktiles: Tensor,
+    pub telemetry: Option<Tensor>,
+    pub step: Option<Tensor>,
 }
 
 impl Attention {
     /// Its tensors after resolution.
     pub fn tensors(&self, env: &Env) -> Result<AttentionTensors> {
-        let opt = |v: &Option<Val>| v.as_ref().map(|v| env.t(v)).transpose();
-        let mut inputs: [Option<ewam_kernels::Tensor>; 5] = Default::default();
+        let mut inputs: [Option<Tensor>; 5] = Default::default();
         for (t, v) in inputs.iter_mut().zip(&self.inputs) {
-            *t = opt(v)?;
+            *t = env.opt(v.as_ref())?;
         }
+        let [out, qtiles, ktiles] = env.ts([&self.out, &self.qtiles, &self.ktiles])?;
         Ok(AttentionTensors {
             inputs,
-            out: env.t(&self.out)?,
-            qtiles: env.t(&self.qtiles)?,
-            ktiles: env.t(&self.ktiles)?,
-            telemetry: opt(&self.telemetry.as_ref().map(|t| t.buffer.clone()))?,
-            step: opt(&self.step)?,
+            out,
+            qtiles,
+            ktiles,
+            telemetry: env.opt(self.telemetry.as_ref().map(|t| &t.buffer))?,
+            step: env.opt(self.step.as_ref())?,
         })
     }
 
@@ -612,20 +585,7 @@ impl Attention {
 }
 
 impl Kernel for Attention {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        let mut v = ids(self.inputs.iter().map(|i| i.as_ref()));
-        v.extend(ids([
-            Some(&self.out),
-            Some(&self.qtiles),
-            Some(&self.ktiles),
-            self.telemetry.as_ref().map(|t| &t.buffer),
-            self.step.as_ref(),
-        ]));
-        v
-    }
+    binds!(inputs, out, qtiles, ktiles, telemetry, step);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
         let t = self.tensors(env)?;
         attention_gpu(ctx, &self.args(&t))
@@ -668,14 +628,9 @@ impl CopyRows {
 }
 
 impl Kernel for CopyRows {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        ids([Some(&self.src), Some(&self.dst)])
-    }
+    binds!(src, dst);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let (src, dst) = (env.t(&self.src)?, env.t(&self.dst)?);
+        let [src, dst] = env.ts([&self.src, &self.dst])?;
         let a = CopyRowsArgs {
             label: &self.label,
             src: &src,
@@ -692,39 +647,41 @@ impl Kernel for CopyRows {
 /// `y = a x1 + b x2` over the first `n` elements.
 #[derive(Debug, Clone)]
 pub struct Axpby {
-    pub label: String,
-    pub a: f32,
-    pub x1: Val,
-    pub b: f32,
-    pub x2: Val,
-    pub y: Val,
-    pub n: usize,
+    label: String,
+    a: f32,
+    x1: Val,
+    b: f32,
+    x2: Val,
+    y: Val,
+    n: usize,
 }
 
 impl Axpby {
+    /// `y = a x1 + b x2` over all of `y`.
+    pub fn new(label: &str, a: f32, x1: &Val, b: f32, x2: &Val, y: &Val) -> Axpby {
+        Axpby {
+            label: label.into(),
+            a,
+            x1: x1.clone(),
+            b,
+            x2: x2.clone(),
+            y: y.clone(),
+            n: y.numel(),
+        }
+    }
     /// `y = x` (as `1 x + 0 x`) over all of `x`.
     pub fn copy(label: &str, x: &Val, y: &Val) -> Axpby {
         Axpby {
-            label: label.into(),
-            a: 1.0,
-            x1: x.clone(),
-            b: 0.0,
-            x2: x.clone(),
-            y: y.clone(),
             n: x.numel(),
+            ..Axpby::new(label, 1.0, x, 0.0, x, y)
         }
     }
 }
 
 impl Kernel for Axpby {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        ids([Some(&self.x1), Some(&self.x2), Some(&self.y)])
-    }
+    binds!(x1, x2, y);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let (x1, x2, y) = (env.t(&self.x1)?, env.t(&self.x2)?, env.t(&self.y)?);
+        let [x1, x2, y] = env.ts([&self.x1, &self.x2, &self.y])?;
         let a = AxpbyArgs {
             label: &self.label,
             a: self.a,
@@ -744,21 +701,28 @@ impl Kernel for Axpby {
 /// `y = SiLU(x)` over the first `n` elements.
 #[derive(Debug, Clone)]
 pub struct Silu {
-    pub label: String,
-    pub x: Val,
-    pub y: Val,
-    pub n: usize,
+    label: String,
+    x: Val,
+    y: Val,
+    n: usize,
+}
+
+impl Silu {
+    /// Over all of `x`.
+    pub fn new(label: &str, x: &Val, y: &Val) -> Silu {
+        Silu {
+            label: label.into(),
+            x: x.clone(),
+            y: y.clone(),
+            n: x.numel(),
+        }
+    }
 }
 
 impl Kernel for Silu {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        ids([Some(&self.x), Some(&self.y)])
-    }
+    binds!(x, y);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let (x, y) = (env.t(&self.x)?, env.t(&self.y)?);
+        let [x, y] = env.ts([&self.x, &self.y])?;
         let a = SiluArgs {
             label: &self.label,
             x: &x,
@@ -774,23 +738,32 @@ impl Kernel for Silu {
 /// Sinusoidal embedding of `m` timesteps (given as pieces) into `out`.
 #[derive(Debug, Clone)]
 pub struct TimeEmbed {
-    pub label: String,
-    pub times: Val,
-    pub freqs: Val,
-    pub out: Val,
-    pub m: usize,
-    pub freq_dim: usize,
+    label: String,
+    times: Val,
+    freqs: Val,
+    out: Val,
+    m: usize,
+    freq_dim: usize,
+}
+
+impl TimeEmbed {
+    /// Every row of `out [m, freq_dim]`.
+    pub fn new(label: &str, times: &Val, freqs: &Val, out: &Val) -> TimeEmbed {
+        TimeEmbed {
+            label: label.into(),
+            times: times.clone(),
+            freqs: freqs.clone(),
+            out: out.clone(),
+            m: out.dim_from_end(1),
+            freq_dim: out.dim_from_end(0),
+        }
+    }
 }
 
 impl Kernel for TimeEmbed {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        ids([Some(&self.times), Some(&self.freqs), Some(&self.out)])
-    }
+    binds!(times, freqs, out);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let (times, freqs, out) = (env.t(&self.times)?, env.t(&self.freqs)?, env.t(&self.out)?);
+        let [times, freqs, out] = env.ts([&self.times, &self.freqs, &self.out])?;
         let a = TimestepEmbeddingArgs {
             label: &self.label,
             times: &times,
@@ -803,49 +776,63 @@ impl Kernel for TimeEmbed {
     }
 }
 
-/// Latent `[B, C, F, H, W]` to patch tokens (`Unpatchify: false`) or back.
+/// Latent `[B, C, F, H, W]` to patch tokens, or back ([`Patch::unpatchify`]).
 #[derive(Debug, Clone)]
 pub struct Patch {
-    pub label: String,
-    pub latent: Val,
-    pub geometry: PatchGeometry,
-    pub tokens: Val,
-    pub token_rows: RowMap,
+    label: String,
+    latent: Val,
+    geometry: PatchGeometry,
+    tokens: Val,
+    token_rows: RowMap,
     /// Tokens to latent instead.
-    pub inverse: bool,
+    inverse: bool,
+}
+
+impl Patch {
+    /// `tokens = patchify(latent)`, dense token rows.
+    pub fn patchify(label: &str, latent: &Val, geometry: PatchGeometry, tokens: &Val) -> Patch {
+        Patch {
+            label: label.into(),
+            latent: latent.clone(),
+            geometry,
+            tokens: tokens.clone(),
+            token_rows: RowMap::dense(tokens.dim_from_end(0)),
+            inverse: false,
+        }
+    }
+    /// `latent = unpatchify(tokens)`, dense token rows.
+    pub fn unpatchify(label: &str, tokens: &Val, geometry: PatchGeometry, latent: &Val) -> Patch {
+        Patch {
+            inverse: true,
+            ..Patch::patchify(label, latent, geometry, tokens)
+        }
+    }
 }
 
 impl Kernel for Patch {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        ids([Some(&self.latent), Some(&self.tokens)])
-    }
+    binds!(latent, tokens);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let (latent, tokens) = (env.t(&self.latent)?, env.t(&self.tokens)?);
+        let [latent, tokens] = env.ts([&self.latent, &self.tokens])?;
+        let (label, geometry, token_rows) = (self.label.as_str(), self.geometry, self.token_rows);
+        let (latent, tokens) = (&latent, &tokens);
         let d = if self.inverse {
-            unpatchify_gpu(
-                ctx,
-                &UnpatchifyArgs {
-                    label: &self.label,
-                    tokens: &tokens,
-                    token_rows: self.token_rows,
-                    geometry: self.geometry,
-                    latent: &latent,
-                },
-            )?
+            let a = UnpatchifyArgs {
+                label,
+                tokens,
+                token_rows,
+                geometry,
+                latent,
+            };
+            unpatchify_gpu(ctx, &a)?
         } else {
-            patchify_gpu(
-                ctx,
-                &PatchifyArgs {
-                    label: &self.label,
-                    latent: &latent,
-                    geometry: self.geometry,
-                    tokens: &tokens,
-                    token_rows: self.token_rows,
-                },
-            )?
+            let a = PatchifyArgs {
+                label,
+                latent,
+                geometry,
+                tokens,
+                token_rows,
+            };
+            patchify_gpu(ctx, &a)?
         };
         Ok(vec![d])
     }
@@ -854,23 +841,33 @@ impl Kernel for Patch {
 /// Mean of each group of `rows` rows: `out [groups, cols]`.
 #[derive(Debug, Clone)]
 pub struct MeanRows {
-    pub label: String,
-    pub x: Val,
-    pub out: Val,
-    pub groups: usize,
-    pub rows: usize,
-    pub cols: usize,
+    label: String,
+    x: Val,
+    out: Val,
+    groups: usize,
+    rows: usize,
+    cols: usize,
+}
+
+impl MeanRows {
+    /// One group of `x`'s rows per row of `out`.
+    pub fn new(label: &str, x: &Val, out: &Val) -> MeanRows {
+        let groups = out.dim_from_end(1);
+        MeanRows {
+            label: label.into(),
+            x: x.clone(),
+            out: out.clone(),
+            groups,
+            rows: x.dim_from_end(1) / groups.max(1),
+            cols: x.dim_from_end(0),
+        }
+    }
 }
 
 impl Kernel for MeanRows {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        ids([Some(&self.x), Some(&self.out)])
-    }
+    binds!(x, out);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let (x, out) = (env.t(&self.x)?, env.t(&self.out)?);
+        let [x, out] = env.ts([&self.x, &self.out])?;
         let a = MeanRowsArgs {
             x: &x,
             x_rows: RowMap::dense(self.cols),
@@ -892,31 +889,53 @@ pub enum CheckSlot {
     First { step: Val, step_mul: u32, code: u32 },
 }
 
+impl Binds for CheckSlot {
+    fn binds(&self, out: &mut Vec<BufId>) {
+        if let CheckSlot::First { step, .. } = self {
+            step.binds(out);
+        }
+    }
+}
+
 /// A read-only non-finite check of `groups` groups of `n` consecutive
 /// elements of `x` into `flags[0..groups]` ([`check_finite_gpu`]).
 #[derive(Debug, Clone)]
 pub struct CheckFinite {
-    pub label: String,
-    pub x: Val,
-    pub groups: usize,
-    pub n: usize,
-    pub flags: Val,
-    pub slot: CheckSlot,
+    label: String,
+    x: Val,
+    groups: usize,
+    n: usize,
+    flags: Val,
+    slot: CheckSlot,
+}
+
+impl CheckFinite {
+    /// Count the non-finite elements of each group ([`CheckSlot::Count`]).
+    pub fn new(label: &str, x: &Val, groups: usize, n: usize, flags: &Val) -> CheckFinite {
+        CheckFinite {
+            label: label.into(),
+            x: x.clone(),
+            groups,
+            n,
+            flags: flags.clone(),
+            slot: CheckSlot::Count,
+        }
+    }
+    /// Keep the first non-finite position instead ([`CheckSlot::First`]).
+    pub fn first(mut self, step: &Val, step_mul: u32, code: u32) -> Self {
+        self.slot = CheckSlot::First {
+            step: step.clone(),
+            step_mul,
+            code,
+        };
+        self
+    }
 }
 
 impl Kernel for CheckFinite {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        let step = match &self.slot {
-            CheckSlot::Count => None,
-            CheckSlot::First { step, .. } => Some(step),
-        };
-        ids([Some(&self.x), Some(&self.flags), step])
-    }
+    binds!(x, flags, slot);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let (x, flags) = (env.t(&self.x)?, env.t(&self.flags)?);
+        let [x, flags] = env.ts([&self.x, &self.flags])?;
         let step = match &self.slot {
             CheckSlot::Count => None,
             CheckSlot::First { step, .. } => Some(env.t(step)?),

@@ -23,8 +23,8 @@ use ewam_kernels::conv2d::{conv2d_gpu, Conv2dArgs, Geometry};
 use ewam_kernels::shuffle::{shuffle_gpu, Shuffle, ShuffleArgs};
 use ewam_kernels::{Dispatch, Result};
 
-use super::ops::Kernel;
-use super::recorder::{BufId, Val};
+use super::kernel::{binds, Kernel};
+use super::recorder::Val;
 use super::resolve::Env;
 use crate::context::Context;
 
@@ -99,24 +99,10 @@ impl Conv2d {
 }
 
 impl Kernel for Conv2d {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        [
-            Some(&self.x),
-            Some(&self.weight),
-            self.bias.as_ref(),
-            Some(&self.y),
-        ]
-        .into_iter()
-        .flatten()
-        .map(|v| v.id)
-        .collect()
-    }
+    binds!(x, weight, bias, y);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let (x, w, y) = (env.t(&self.x)?, env.t(&self.weight)?, env.t(&self.y)?);
-        let b = self.bias.as_ref().map(|b| env.t(b)).transpose()?;
+        let [x, w, y] = env.ts([&self.x, &self.weight, &self.y])?;
+        let b = env.opt(self.bias.as_ref())?;
         let (h, wd) = self.hw;
         let mut a = Conv2dArgs::new(&self.label, &x, &w, &y, self.frames, h, wd, self.geometry);
         if let Some(t) = self.tap {
@@ -173,24 +159,10 @@ impl ChannelNorm {
 }
 
 impl Kernel for ChannelNorm {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        [
-            Some(&self.x),
-            Some(&self.gamma),
-            self.bias.as_ref(),
-            Some(&self.y),
-        ]
-        .into_iter()
-        .flatten()
-        .map(|v| v.id)
-        .collect()
-    }
+    binds!(x, gamma, bias, y);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let (x, g, y) = (env.t(&self.x)?, env.t(&self.gamma)?, env.t(&self.y)?);
-        let b = self.bias.as_ref().map(|b| env.t(b)).transpose()?;
+        let [x, g, y] = env.ts([&self.x, &self.gamma, &self.y])?;
+        let b = env.opt(self.bias.as_ref())?;
         let (frames, channels, pixels) = self.dims;
         let a = ChannelNormArgs {
             label: &self.label,
@@ -237,14 +209,9 @@ impl Resample {
 }
 
 impl Kernel for Resample {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        vec![self.x.id, self.y.id]
-    }
+    binds!(x, y);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let (x, y) = (env.t(&self.x)?, env.t(&self.y)?);
+        let [x, y] = env.ts([&self.x, &self.y])?;
         let (frames, channels, h, w) = nchw(&self.x);
         let a = ShuffleArgs {
             label: &self.label,

@@ -13,14 +13,10 @@ use ewam_kernels::elementwise::{swiglu_gpu, SwigluArgs};
 use ewam_kernels::gather::{gather_gpu, scatter_gpu, GatherArgs, Mode, ScatterArgs};
 use ewam_kernels::{Dispatch, Result, RowMap};
 
-use super::ops::Kernel;
-use super::recorder::{BufId, Val};
+use super::kernel::{binds, Kernel};
+use super::recorder::Val;
 use super::resolve::Env;
 use crate::context::Context;
-
-fn ids<'a>(vals: impl IntoIterator<Item = Option<&'a Val>>) -> Vec<BufId> {
-    vals.into_iter().flatten().map(|v| v.id).collect()
-}
 
 /// `y[r] (=|+=) sum_t w[r, t] table[idx[r, t]]` ([`gather_gpu`]): `table`
 /// `[rows, n]` (f32, f16 or bf16; `n` its last dimension), `idx` u32
@@ -82,20 +78,10 @@ impl Gather {
 }
 
 impl Kernel for Gather {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        ids([
-            Some(&self.table),
-            Some(&self.idx),
-            self.weights.as_ref(),
-            Some(&self.y),
-        ])
-    }
+    binds!(table, idx, weights, y);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let (table, idx, y) = (env.t(&self.table)?, env.t(&self.idx)?, env.t(&self.y)?);
-        let weights = self.weights.as_ref().map(|w| env.t(w)).transpose()?;
+        let [table, idx, y] = env.ts([&self.table, &self.idx, &self.y])?;
+        let weights = env.opt(self.weights.as_ref())?;
         let m = self.m.unwrap_or(self.idx.numel() / self.taps.max(1));
         let mut a = GatherArgs::new(&self.label, &table, &idx, &y, m, self.taps);
         a.weights = weights.as_ref();
@@ -151,14 +137,9 @@ impl Scatter {
 }
 
 impl Kernel for Scatter {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        ids([Some(&self.x), Some(&self.idx), Some(&self.y)])
-    }
+    binds!(x, idx, y);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let (x, idx, y) = (env.t(&self.x)?, env.t(&self.idx)?, env.t(&self.y)?);
+        let [x, idx, y] = env.ts([&self.x, &self.idx, &self.y])?;
         let a = ScatterArgs {
             label: &self.label,
             x: &x,
@@ -207,14 +188,9 @@ impl Swiglu {
 }
 
 impl Kernel for Swiglu {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        ids([Some(&self.x), Some(&self.y)])
-    }
+    binds!(x, y);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let (x, y) = (env.t(&self.x)?, env.t(&self.y)?);
+        let [x, y] = env.ts([&self.x, &self.y])?;
         let a = SwigluArgs {
             label: &self.label,
             x: &x,

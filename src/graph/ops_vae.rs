@@ -14,8 +14,8 @@
 use ewam_kernels::attention_wide::{attention_wide_gpu, WideArgs};
 use ewam_kernels::{Dispatch, Result};
 
-use super::ops::Kernel;
-use super::recorder::{BufId, Val};
+use super::kernel::{binds, Kernel};
+use super::recorder::Val;
 use super::resolve::Env;
 use crate::context::Context;
 
@@ -66,14 +66,9 @@ impl WideAttention {
 }
 
 impl Kernel for WideAttention {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        vec![self.qkv.id, self.out.id]
-    }
+    binds!(qkv, out);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let (qkv, out) = (env.t(&self.qkv)?, env.t(&self.out)?);
+        let [qkv, out] = env.ts([&self.qkv, &self.out])?;
         let a = WideArgs {
             label: &self.label,
             qkv: &qkv,

@@ -13,10 +13,10 @@
 use ewam_kernels::attention_gqa::{attention_gqa_gpu, Cols, GqaArgs};
 use ewam_kernels::head_rope::{head_norm_rope_gpu, HeadNormRopeArgs};
 use ewam_kernels::RowMap;
-use ewam_kernels::{Dispatch, Error, Result};
+use ewam_kernels::{Dispatch, Result};
 
-use super::ops::Kernel;
-use super::recorder::{BufId, Val};
+use super::kernel::{binds, require, unset, Kernel};
+use super::recorder::Val;
 use super::resolve::Env;
 use crate::context::Context;
 
@@ -78,25 +78,13 @@ impl HeadNormRope {
 }
 
 impl Kernel for HeadNormRope {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        let mut v = vec![self.x.id];
-        v.extend(self.norm.iter().map(|n| n.0.id));
-        v.extend(self.table.iter().map(|t| t.id));
-        v
-    }
+    binds!(x, norm, table);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        if self.m == 0 || self.heads == 0 {
-            return Err(Error::Internal(format!(
-                "head_norm_rope `{}`: rows or heads not set",
-                self.label
-            )));
-        }
+        let unset = [(self.m == 0, "rows"), (self.heads == 0, "heads")];
+        require("head_norm_rope", &self.label, &unset)?;
         let x = env.t(&self.x)?;
-        let weight = self.norm.as_ref().map(|n| env.t(&n.0)).transpose()?;
-        let table = self.table.as_ref().map(|t| env.t(t)).transpose()?;
+        let weight = env.opt(self.norm.as_ref().map(|n| &n.0))?;
+        let table = env.opt(self.table.as_ref())?;
         let a = HeadNormRopeArgs {
             label: &self.label,
             x: &x,
@@ -244,37 +232,18 @@ impl AttentionGqa {
 }
 
 impl Kernel for AttentionGqa {
-    fn label(&self) -> &str {
-        &self.label
-    }
-    fn uses(&self) -> Vec<BufId> {
-        let mut v = vec![self.q.id, self.k.id, self.v.id, self.out.id];
-        v.extend(self.ranges.iter().map(|r| r.id));
-        v
-    }
+    binds!(q, k, v, out, ranges);
     fn build(&self, ctx: &Context, env: &Env) -> Result<Vec<Dispatch>> {
-        let missing = [
+        let unset_args = [
             (self.m == 0, "rows"),
             (self.heads == 0, "heads"),
             (self.head_dim == 0, "head_dim"),
-            (self.ranges.is_none(), "ranges"),
-        ]
-        .into_iter()
-        .find_map(|(unset, what)| unset.then_some(what));
-        let (Some(rv), None) = (&self.ranges, missing) else {
-            return Err(Error::Internal(format!(
-                "attention_gqa `{}`: {} not set",
-                self.label,
-                missing.unwrap_or("ranges")
-            )));
-        };
-        let ranges = env.t(rv)?;
-        let (q, k, v, out) = (
-            env.t(&self.q)?,
-            env.t(&self.k)?,
-            env.t(&self.v)?,
-            env.t(&self.out)?,
-        );
+        ];
+        require("attention_gqa", &self.label, &unset_args)?;
+        let ranges = self.ranges.as_ref();
+        let ranges = ranges.ok_or_else(|| unset("attention_gqa", &self.label, "ranges"))?;
+        let ranges = env.t(ranges)?;
+        let [q, k, v, out] = env.ts([&self.q, &self.k, &self.v, &self.out])?;
         let qw = self.heads * self.head_dim;
         let kw = self.kv_heads * self.head_dim;
         let a = GqaArgs {

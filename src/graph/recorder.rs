@@ -11,7 +11,7 @@ use std::collections::HashMap;
 
 use ewam_kernels::{Dtype, Error, Result, Tensor};
 
-use super::ops::Kernel;
+use super::kernel::Kernel;
 
 /// Handle of a declared buffer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]

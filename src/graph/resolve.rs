@@ -29,6 +29,21 @@ impl Env {
         }
         base.slice(v.offset, &v.shape, &base.name)
     }
+
+    /// The real tensors behind `vals` (an op's launcher prologue).
+    pub fn ts<const N: usize>(&self, vals: [&Val; N]) -> Result<[Tensor; N]> {
+        let ts = vals
+            .into_iter()
+            .map(|v| self.t(v))
+            .collect::<Result<Vec<_>>>()?;
+        ts.try_into()
+            .map_err(|_| Error::Internal("tensor count".into()))
+    }
+
+    /// The real tensor behind `v`, when there is one.
+    pub fn opt(&self, v: Option<&Val>) -> Result<Option<Tensor>> {
+        v.map(|v| self.t(v)).transpose()
+    }
 }
 
 /// Which sections, in which order, make each dispatch list.

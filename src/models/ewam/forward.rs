@@ -28,8 +28,8 @@ use super::layout::{input, Geom, JointLayout, TileCaps};
 use super::plan::PlanShape;
 use super::weights::{EwamWeights, HeadWeights, Linear, TimeWeights};
 use crate::graph::{
-    Attention, Axpby, CheckFinite, CheckSlot, CopyRows, Gemm, Graph, MeanRows, Modulation, Norm,
-    Patch, QkNorm, RopeTable, Silu, Tiles, TimeEmbed, Val,
+    Attention, Axpby, CheckFinite, CopyRows, Gemm, Graph, MeanRows, Modulation, Norm, Patch,
+    QkNorm, RopeTable, Silu, Tiles, TimeEmbed, Val,
 };
 use crate::models::ewam::{ActionRope, Config, VlRope};
 
@@ -406,14 +406,7 @@ impl Fwd {
         let emb = t.time_emb.slice(0, &[rows, tb.freq_dim])?;
         let hid = t.time_hidden.slice(0, &[rows, tb.dim])?;
         let sil = t.time_silu.slice(0, &[rows, tb.dim])?;
-        g.op(TimeEmbed {
-            label: s.into(),
-            times: tb.times.clone(),
-            freqs: tb.freqs.clone(),
-            out: emb.clone(),
-            m: rows,
-            freq_dim: tb.freq_dim,
-        });
+        g.op(TimeEmbed::new(s, &tb.times, &tb.freqs, &emb));
         g.op(linear(
             &format!("{s}.time_embedding.0"),
             &emb,
@@ -429,12 +422,7 @@ impl Fwd {
             &tb.e,
             rows,
         ));
-        g.op(Silu {
-            label: s.into(),
-            x: tb.e.clone(),
-            y: sil.clone(),
-            n: rows * tb.dim,
-        });
+        g.op(Silu::new(s, &tb.e, &sil));
         g.op(linear(
             &format!("{s}.time_projection.1"),
             &sil,
@@ -493,15 +481,7 @@ impl Fwd {
             if l == 0 {
                 g.op(CopyRows::new("vl.x0", &q_src, &b.zvl, m, dvl));
             } else {
-                g.op(Axpby {
-                    label: "vl.x".into(),
-                    a: 0.5,
-                    x1: q_src,
-                    b: 0.5,
-                    x2: b.zvl.clone(),
-                    y: b.zvl.clone(),
-                    n: m * dvl,
-                });
+                g.op(Axpby::new("vl.x", 0.5, &q_src, 0.5, &b.zvl, &b.zvl));
             }
             g.op(Norm::rms(&format!("{p}norm"), &b.zvl, &t.h_vl, &w.norm)
                 .rows(m)
@@ -576,21 +556,14 @@ impl Fwd {
     /// through every block at t = 0 (each block's K/V land in the cache).
     pub fn condition_frame(&self, g: &mut Graph) -> Result<()> {
         let (ge, b, t) = (self.geom(), &self.b, &self.t);
-        let (m, dv, cpp, hd) = (
-            ge.b * ge.tc,
-            self.cfg.video.dim,
-            self.cfg.patch_features(),
-            ge.hd,
-        );
+        let (m, dv, hd) = (ge.b * ge.tc, self.cfg.video.dim, ge.hd);
         let geometry = self.patch_geometry(self.cfg.video.cond_frames);
-        g.op(Patch {
-            label: "condition".into(),
-            latent: b.cond_latent.clone(),
+        g.op(Patch::patchify(
+            "condition",
+            &b.cond_latent,
             geometry,
-            tokens: t.tokens.clone(),
-            token_rows: RowMap::dense(cpp),
-            inverse: false,
-        });
+            &t.tokens,
+        ));
         g.op(linear(
             "video.patch_embedding(condition)",
             &t.tokens,
@@ -727,21 +700,10 @@ impl Fwd {
     /// the chunk tokens from the noisy chunk.
     pub fn step_inputs(&self, g: &mut Graph) -> Result<()> {
         let (ge, b, t) = (self.geom(), &self.b, &self.t);
-        let (dv, da, cpp) = (
-            self.cfg.video.dim,
-            self.cfg.action.dim,
-            self.cfg.patch_features(),
-        );
+        let (dv, da) = (self.cfg.video.dim, self.cfg.action.dim);
         let geometry = self.patch_geometry(self.cfg.video.future_frames);
         let w = &self.w;
-        g.op(Patch {
-            label: "future".into(),
-            latent: b.x_video.clone(),
-            geometry,
-            tokens: t.tokens.clone(),
-            token_rows: RowMap::dense(cpp),
-            inverse: false,
-        });
+        g.op(Patch::patchify("future", &b.x_video, geometry, &t.tokens));
         g.op(linear(
             "video.patch_embedding(future)",
             &t.tokens,
@@ -811,18 +773,9 @@ impl Fwd {
             (&b.xa, ge.ta * self.cfg.action.dim),
         ];
         for (s, (x, n)) in streams.into_iter().enumerate() {
-            g.op(CheckFinite {
-                label: format!("check.blocks.{l}.{}", ["video", "action"][s]),
-                x: x.clone(),
-                groups: ge.b,
-                n,
-                flags: slots.clone(),
-                slot: CheckSlot::First {
-                    step: b.cur_step.clone(),
-                    step_mul: (2 * self.cfg.layers) as u32,
-                    code: (2 * l + s) as u32,
-                },
-            });
+            let label = format!("check.blocks.{l}.{}", ["video", "action"][s]);
+            let (step_mul, code) = ((2 * self.cfg.layers) as u32, (2 * l + s) as u32);
+            g.op(CheckFinite::new(&label, x, ge.b, n, &slots).first(&b.cur_step, step_mul, code));
         }
         Ok(())
     }
@@ -839,14 +792,14 @@ impl Fwd {
             outputs.push(("phase", &b.phase, 1));
         }
         for (i, (name, x, n)) in outputs.into_iter().enumerate() {
-            g.op(CheckFinite {
-                label: format!("check.{name}"),
-                x: x.clone(),
-                groups: ge.b,
+            let flags = b.checks.slice(i * ge.b, &[ge.b])?;
+            g.op(CheckFinite::new(
+                &format!("check.{name}"),
+                x,
+                ge.b,
                 n,
-                flags: b.checks.slice(i * ge.b, &[ge.b])?,
-                slot: CheckSlot::Count,
-            });
+                &flags,
+            ));
         }
         Ok(())
     }
@@ -879,7 +832,6 @@ impl Fwd {
     /// latent layout), action on the chunk rows.
     pub fn heads(&self, g: &mut Graph) -> Result<()> {
         let (ge, b, t, w) = (self.geom(), &self.b, &self.t, &self.w);
-        let cpp = self.cfg.patch_features();
         let (tv, ta) = (&b.time_video, &b.time_action);
         self.head(
             g,
@@ -894,14 +846,12 @@ impl Fwd {
             &t.head_video,
         );
         let geometry = self.patch_geometry(self.cfg.video.future_frames);
-        g.op(Patch {
-            label: "video.head".into(),
-            latent: b.v_video.clone(),
+        g.op(Patch::unpatchify(
+            "video.head",
+            &t.head_video,
             geometry,
-            tokens: t.head_video.clone(),
-            token_rows: RowMap::dense(cpp),
-            inverse: true,
-        });
+            &b.v_video,
+        ));
         // Its rows [B chunk, action_dim] are v_action's layout: written in place.
         self.head(
             g,
@@ -924,15 +874,11 @@ impl Fwd {
         let Some((w0, w2)) = &self.w.action.phase_head else {
             return Ok(());
         };
-        let da = self.cfg.action.dim;
-        g.op(MeanRows {
-            label: "action.phase_head.mean".into(),
-            x: b.xa.clone(),
-            out: t.phase_mean.clone(),
-            groups: ge.b,
-            rows: ge.ta,
-            cols: da,
-        });
+        g.op(MeanRows::new(
+            "action.phase_head.mean",
+            &b.xa,
+            &t.phase_mean,
+        ));
         g.op(linear(
             "action.phase_head.0",
             &t.phase_mean,

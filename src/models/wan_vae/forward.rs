@@ -171,15 +171,14 @@ pub fn down_block(
                 .residual());
         }
         None => {
-            g.op(Axpby {
-                label: format!("{p}.add_shortcut"),
-                a: 1.0,
-                x1: cur.clone(),
-                b: 1.0,
-                x2: s.clone(),
-                y: s.clone(),
-                n: s.numel(),
-            });
+            g.op(Axpby::new(
+                &format!("{p}.add_shortcut"),
+                1.0,
+                &cur,
+                1.0,
+                &s,
+                &s,
+            ));
         }
     }
     Ok(s)

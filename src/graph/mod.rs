@@ -22,11 +22,12 @@ pub mod resolve;
 
 pub use kernel::Kernel;
 pub use ops::{
-    Attention, AttentionTensors, Axpby, CheckFinite, CheckSlot, CopyRows, Gate, Gemm, MeanRows,
-    Modulation, Norm, Patch, QkNorm, RopeTable, Silu, Telemetry, Tiles, TimeEmbed,
+    linear, Attention, AttentionTensors, Axpby, CheckFinite, CheckSlot, CopyRows, Gate, Gemm,
+    MeanRows, Modulation, Norm, Patch, Projection, QkNorm, RopeTable, Silu, Telemetry, Tiles,
+    TimeEmbed,
 };
 pub use ops_conv::{ChannelNorm, Conv2d, Resample};
 pub use ops_rows::{Gather, Scatter, Swiglu};
 pub use ops_vae::WideAttention;
-pub use recorder::{BufId, Class, Graph, OpId, Val};
+pub use recorder::{BufId, Class, Graph, OpId, ScopeName, Val, HERE};
 pub use resolve::{resolve, Env, Layout, Memory, Placed, Resolved};

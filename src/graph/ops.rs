@@ -69,6 +69,18 @@ impl Gate {
     }
 }
 
+/// A model's typed projection `x W^T (+ b)`, for [`linear`].
+pub trait Projection {
+    fn weight(&self) -> &Val;
+    fn bias(&self) -> Option<&Val>;
+}
+
+/// `y = x W^T + b` of projection `w` over `m` rows of `x` (the output mode
+/// and row maps set with the builders).
+pub fn linear(label: &str, x: &Val, w: &impl Projection, y: &Val, m: usize) -> Gemm {
+    Gemm::new(label, x, w.weight(), y).bias(w.bias()).rows(m)
+}
+
 /// `y (op)= act(x W^T + b)` ([`gemm_gpu`]).
 #[derive(Debug, Clone)]
 pub struct Gemm {

@@ -6,8 +6,25 @@
 //! op is a typed launch description ([`super::ops`]) whose fields are `Val`s,
 //! so the buffers an op touches are known from the recording itself: that is
 //! what liveness is computed from.
+//!
+//! Names nest: [`Graph::scope`] pushes a name onto the recorder's scope
+//! path, and every launch recorded and every buffer declared inside is
+//! named by that path and its own short name, joined by dots, as the
+//! checkpoints name weights:
+//!
+//! ```ignore
+//! g.scope(("blocks", 3), |g| {
+//!     g.op(Norm::rms("norm", &x, &h, &w.norm));        // "blocks.3.norm"
+//!     g.scope("self_attn", |g| {
+//!         let q = g.temp("q", &[m, hd], Dtype::F32);    // buffer "blocks.3.self_attn.q"
+//!         g.op(linear("q_proj", &h, &w.q, &q, m));      // "blocks.3.self_attn.q_proj"
+//!         Ok(())
+//!     })
+//! })?;
+//! ```
 
 use std::collections::HashMap;
+use std::fmt::Write;
 
 use ewam_kernels::{Dtype, Error, Result, Tensor};
 
@@ -136,6 +153,30 @@ pub struct Graph {
     /// External tensors already declared, by buffer address and offset (a
     /// weight used by several ops is one buffer).
     externals: HashMap<(usize, u64), BufId>,
+    /// The scope path launches and buffers are named under (`vl.visual.blocks.3`).
+    path: String,
+}
+
+/// The name of a launch or buffer that is its scope itself: it is named by
+/// the scope's path alone (the attention core of `attentions.0`).
+pub const HERE: &str = "";
+
+/// The name of a scope: `"mlp"`, `"self_attn"`, or `("blocks", 3)` for
+/// `blocks.3`.
+pub trait ScopeName {
+    fn push_onto(&self, path: &mut String);
+}
+
+impl ScopeName for &str {
+    fn push_onto(&self, path: &mut String) {
+        path.push_str(self);
+    }
+}
+
+impl ScopeName for (&str, usize) {
+    fn push_onto(&self, path: &mut String) {
+        let _ = write!(path, "{}.{}", self.0, self.1);
+    }
 }
 
 impl Default for Graph {
@@ -152,6 +193,43 @@ impl Graph {
             section: "main",
             marks: HashMap::new(),
             externals: HashMap::new(),
+            path: String::new(),
+        }
+    }
+
+    /// Record what `f` records under `name`: the launches' labels and the
+    /// buffers' names inside are `{path}.{name}.{their own}`.
+    pub fn scope<R>(
+        &mut self,
+        name: impl ScopeName,
+        f: impl FnOnce(&mut Graph) -> Result<R>,
+    ) -> Result<R> {
+        let len = self.path.len();
+        if len > 0 {
+            self.path.push('.');
+        }
+        name.push_onto(&mut self.path);
+        let r = f(self);
+        self.path.truncate(len);
+        r
+    }
+
+    /// Record what `f` records outside every scope (names that are no
+    /// module's, such as a trace's fixture keys).
+    pub fn unscoped<R>(&mut self, f: impl FnOnce(&mut Graph) -> R) -> R {
+        let path = std::mem::take(&mut self.path);
+        let r = f(self);
+        self.path = path;
+        r
+    }
+
+    /// `name` under the current scope: `{path}.{name}`, the path alone for
+    /// [`HERE`], `name` alone outside every scope.
+    pub fn name(&self, name: &str) -> String {
+        match (self.path.as_str(), name) {
+            ("", name) => name.into(),
+            (path, "") => path.into(),
+            (path, name) => format!("{path}.{name}"),
         }
     }
 
@@ -164,7 +242,7 @@ impl Graph {
         init: Init,
     ) -> Val {
         self.bufs.push(BufDecl {
-            name: name.into(),
+            name: self.name(name),
             shape: shape.to_vec(),
             dtype,
             class,
@@ -216,13 +294,16 @@ impl Graph {
                 };
             }
         }
-        let v = self.declare(
-            &t.name,
-            &t.shape,
-            t.dtype,
-            Class::External,
-            Init::Tensor(t.clone()),
-        );
+        // A weight keeps its checkpoint name, in whatever scope it is used.
+        let v = self.unscoped(|g| {
+            g.declare(
+                &t.name,
+                &t.shape,
+                t.dtype,
+                Class::External,
+                Init::Tensor(t.clone()),
+            )
+        });
         self.externals.insert(key, v.id);
         v
     }
@@ -232,11 +313,30 @@ impl Graph {
         self.section = section;
     }
 
-    /// Record one launch.
+    /// Record one launch, labelled by the current scope and its own label
+    /// ([`Graph::name`]).
     pub fn op(&mut self, kernel: impl Kernel + 'static) -> OpId {
+        let kernel = self.named(kernel);
+        self.push(Box::new(kernel))
+    }
+
+    /// [`Graph::op`], handing back the launch as recorded (its full label):
+    /// for a launch the executor rebuilds per call.
+    pub fn op_kept<K: Kernel + Clone + 'static>(&mut self, kernel: K) -> K {
+        let kernel = self.named(kernel);
+        self.push(Box::new(kernel.clone()));
+        kernel
+    }
+
+    fn named<K: Kernel>(&self, mut kernel: K) -> K {
+        *kernel.label_mut() = self.name(kernel.label());
+        kernel
+    }
+
+    fn push(&mut self, kernel: Box<dyn Kernel>) -> OpId {
         self.ops.push(Op {
             section: self.section,
-            kernel: Box::new(kernel),
+            kernel,
         });
         OpId(self.ops.len() - 1)
     }

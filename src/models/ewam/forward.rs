@@ -23,13 +23,13 @@ use ewam_kernels::rope::{rope1d_table, rope3d_table};
 use ewam_kernels::RowMap;
 use ewam_kernels::{Dtype, Result};
 
-use super::block::{self, attention_in, attention_out, linear, QkvOut, StreamRows};
+use super::block::{QkvOut, StreamRows};
 use super::layout::{input, Geom, JointLayout, TileCaps};
 use super::plan::PlanShape;
-use super::weights::{EwamWeights, HeadWeights, Linear, TimeWeights};
+use super::weights::{EwamWeights, HeadWeights, Linear, TimeWeights, VlBlockWeights};
 use crate::graph::{
-    Attention, Axpby, CheckFinite, CopyRows, Gemm, Graph, MeanRows, Modulation, Norm, Patch,
-    QkNorm, RopeTable, Silu, Tiles, TimeEmbed, Val,
+    linear, Attention, Axpby, CheckFinite, CopyRows, Gemm, Graph, MeanRows, Modulation, Norm,
+    Patch, QkNorm, RopeTable, Silu, Tiles, TimeEmbed, Val, HERE,
 };
 use crate::models::ewam::{ActionRope, Config, VlRope};
 
@@ -346,11 +346,10 @@ impl Fwd {
     }
 
     /// K and V of `m` rows of `x` into a cache `[rows, 2 HD]` (K then V):
-    /// one GEMM where the weights are one buffer (`kv`), else two.
+    /// one GEMM `kv` where the weights are one buffer, else `k` and `v`.
     pub fn kv_gemms(
         &self,
         g: &mut Graph,
-        p: &str,
         x: &Val,
         (k, v, kv): (&Linear, &Linear, Option<&Linear>),
         cache: &Val,
@@ -360,11 +359,11 @@ impl Fwd {
         let rows = self.layout.cache_rows();
         match kv {
             Some(kv) => {
-                g.op(linear(&format!("{p}.kv"), x, kv, &cache.cols(kc)?, m).y_rows(rows));
+                g.op(linear("kv", x, kv, &cache.cols(kc)?, m).y_rows(rows));
             }
             None => {
-                g.op(linear(&format!("{p}.k"), x, k, &cache.cols(kc)?, m).y_rows(rows));
-                g.op(linear(&format!("{p}.v"), x, v, &cache.cols(vc)?, m).y_rows(rows));
+                g.op(linear("k", x, k, &cache.cols(kc)?, m).y_rows(rows));
+                g.op(linear("v", x, v, &cache.cols(vc)?, m).y_rows(rows));
             }
         }
         Ok(())
@@ -394,37 +393,53 @@ impl Fwd {
         }
     }
 
-    /// `e = L2(SiLU(L0(sinusoid(t))))` and `e0 = P(SiLU(e))` for every timestep row.
-    pub fn time_embedding(
-        &self,
-        g: &mut Graph,
-        s: &'static str,
-        tb: &TimeBufs,
-        w: &TimeWeights,
-    ) -> Result<()> {
+    /// Record the whole call into sections (see the module docs).
+    pub fn record(&self, g: &mut Graph) -> Result<Vec<Attention>> {
+        let (b, w) = (&self.b, &self.w);
+        g.section("time");
+        g.scope("video", |g| {
+            self.time_embedding(g, &b.time_video, &w.video.time)
+        })?;
+        g.scope("action", |g| {
+            self.time_embedding(g, &b.time_action, &w.action.time)
+        })?;
+        g.section("template");
+        g.scope("action", |g| self.action_template(g))?;
+        g.section("vl");
+        g.scope("vl", |g| self.vl_stream(g))?;
+        g.section("text");
+        g.scope("video", |g| self.text_context(g))?;
+        g.section("condition");
+        self.condition_frame(g)?;
+        g.section("step");
+        self.step_inputs(g)?;
+        let joint = self.blocks(g)?;
+        self.heads(g)?;
+        g.section("tail");
+        g.scope("action.phase_head", |g| self.phase_head(g))?;
+        g.scope("check", |g| self.output_checks(g))?;
+        Ok(joint)
+    }
+
+    /// A stream's `e = L2(SiLU(L0(sinusoid(t))))` and `e0 = P(SiLU(e))` for
+    /// every timestep row (the sinusoid and the SiLU labelled by the stream).
+    pub fn time_embedding(&self, g: &mut Graph, tb: &TimeBufs, w: &TimeWeights) -> Result<()> {
         let (rows, t) = (self.geom().timestep_rows, &self.t);
         let emb = t.time_emb.slice(0, &[rows, tb.freq_dim])?;
         let hid = t.time_hidden.slice(0, &[rows, tb.dim])?;
         let sil = t.time_silu.slice(0, &[rows, tb.dim])?;
-        g.op(TimeEmbed::new(s, &tb.times, &tb.freqs, &emb));
+        g.op(TimeEmbed::new(HERE, &tb.times, &tb.freqs, &emb));
+        g.op(linear("time_embedding.0", &emb, &w.embedding_0, &hid, rows).act(Activation::Silu));
         g.op(linear(
-            &format!("{s}.time_embedding.0"),
-            &emb,
-            &w.embedding_0,
-            &hid,
-            rows,
-        )
-        .act(Activation::Silu));
-        g.op(linear(
-            &format!("{s}.time_embedding.2"),
+            "time_embedding.2",
             &hid,
             &w.embedding_2,
             &tb.e,
             rows,
         ));
-        g.op(Silu::new(s, &tb.e, &sil));
+        g.op(Silu::new(HERE, &tb.e, &sil));
         g.op(linear(
-            &format!("{s}.time_projection.1"),
+            "time_projection.1",
             &sil,
             &w.projection,
             &tb.e0,
@@ -438,7 +453,7 @@ impl Fwd {
         let (ge, b, w) = (self.geom(), &self.b, &self.w.action);
         let da = self.cfg.action.dim;
         g.op(linear(
-            "action.state_embedding",
+            "state_embedding",
             &b.state,
             &w.state_embedding,
             &b.xa_template,
@@ -448,7 +463,7 @@ impl Fwd {
         if let Some(reg) = &w.registers {
             let r = self.cfg.action.registers;
             g.op(
-                CopyRows::new("action.registers", reg, &b.xa_template, ge.b * r, da)
+                CopyRows::new("registers", reg, &b.xa_template, ge.b * r, da)
                     .src_rows(RowMap::grouped(da, r, 0, 0))
                     .dst_rows(RowMap::grouped(da, r, ge.ta, 1 + ge.chunk)),
             );
@@ -456,12 +471,31 @@ impl Fwd {
         Ok(())
     }
 
-    /// VL stream: `x_l = q[map[0]]` (l = 0) or `(q[map[l]] + z_{l-1}) / 2`;
-    /// `h = RMS(x)`; Q, K, V; norms; VL attention; `z_l = x + O(attn)`.
-    /// Only K/V are needed from the last block.
+    /// VL stream: `x_l = q[map[0]]` (l = 0) or `(q[map[l]] + z_{l-1}) / 2`,
+    /// then block l.
     pub fn vl_stream(&self, g: &mut Graph) -> Result<()> {
+        let (ge, b) = (self.geom(), &self.b);
+        let (m, dvl) = (ge.b * ge.n, self.cfg.vl.dim);
+        for (l, (w, kv)) in self.w.vl.iter().zip(&b.vl_cache).enumerate() {
+            let q_src = b
+                .vl_hidden
+                .slice(self.cfg.vl.layer_map[l] * m * dvl, &[m, dvl])?;
+            if l == 0 {
+                g.op(CopyRows::new("x0", &q_src, &b.zvl, m, dvl));
+            } else {
+                g.op(Axpby::new("x", 0.5, &q_src, 0.5, &b.zvl, &b.zvl));
+            }
+            let last = l + 1 == self.cfg.layers;
+            g.scope(("blocks", l), |g| self.vl_block(g, w, kv, last))?;
+        }
+        Ok(())
+    }
+
+    /// VL block: `h = RMS(x)`; Q, K, V; norms; VL attention; `z = x +
+    /// O(attn)`. Only K/V are needed from the `last` block.
+    fn vl_block(&self, g: &mut Graph, w: &VlBlockWeights, kv: &Val, last: bool) -> Result<()> {
         let (ge, b, t) = (self.geom(), &self.b, &self.t);
-        let (m, dvl, hd) = (ge.b * ge.n, self.cfg.vl.dim, ge.hd);
+        let m = ge.b * ge.n;
         let rope = match self.cfg.vl.rope {
             VlRope::None => None,
             VlRope::OneD => Some(RopeTable {
@@ -470,65 +504,47 @@ impl Fwd {
                 tokens_per_sample: ge.n,
             }),
         };
-        let layers = self.cfg.layers;
-        for (l, (w, kv)) in self.w.vl.iter().zip(&b.vl_cache).enumerate() {
-            let p = format!("vl.blocks.{l}.");
-            let q_src = b
-                .vl_hidden
-                .slice(self.cfg.vl.layer_map[l] * m * dvl, &[m, dvl])?;
-            let last = l + 1 == layers;
-            let kv_rows = self.layout.cache_rows();
-            if l == 0 {
-                g.op(CopyRows::new("vl.x0", &q_src, &b.zvl, m, dvl));
-            } else {
-                g.op(Axpby::new("vl.x", 0.5, &q_src, 0.5, &b.zvl, &b.zvl));
-            }
-            g.op(Norm::rms(&format!("{p}norm"), &b.zvl, &t.h_vl, &w.norm)
-                .rows(m)
-                .eps(self.eps));
-            if !last {
-                g.op(linear(
-                    &format!("{p}self_attn.q"),
-                    &t.h_vl,
-                    &w.q,
-                    &t.q_vl,
-                    m,
-                ));
-            }
-            let attn = format!("{p}self_attn");
-            self.kv_gemms(g, &attn, &t.h_vl, (&w.k, &w.v, w.kv.as_ref()), kv, m)?;
-            if !last {
-                let q_rows = RowMap::dense(hd);
-                g.op(self
-                    .qk_norm(&format!("{p}norm_q"), &t.q_vl, &w.norm_q, m, q_rows)
-                    .rope(rope.as_ref()));
-            }
+        g.op(Norm::rms("norm", &b.zvl, &t.h_vl, &w.norm)
+            .rows(m)
+            .eps(self.eps));
+        if !last {
+            g.op(linear("self_attn.q", &t.h_vl, &w.q, &t.q_vl, m));
+        }
+        let kv_weights = (&w.k, &w.v, w.kv.as_ref());
+        g.scope("self_attn", |g| {
+            self.kv_gemms(g, &t.h_vl, kv_weights, kv, m)
+        })?;
+        if !last {
+            let q_rows = RowMap::dense(ge.hd);
             g.op(self
-                .qk_norm(&format!("{p}norm_k"), kv, &w.norm_k, m, kv_rows)
+                .qk_norm("norm_q", &t.q_vl, &w.norm_q, m, q_rows)
                 .rope(rope.as_ref()));
-            if !last {
-                g.op(self
-                    .attention(&format!("{p}attn"), &t.o_vl, &b.tiles_vl)
-                    .input(0, Some(&t.q_vl))
-                    .input(input::VL, Some(kv)));
-                g.op(Gemm::new(&format!("{p}o"), &t.o_vl, &w.o, &b.zvl)
-                    .rows(m)
-                    .residual());
-            }
+        }
+        let kv_rows = self.layout.cache_rows();
+        g.op(self
+            .qk_norm("norm_k", kv, &w.norm_k, m, kv_rows)
+            .rope(rope.as_ref()));
+        if !last {
+            g.op(self
+                .attention("attn", &t.o_vl, &b.tiles_vl)
+                .input(0, Some(&t.q_vl))
+                .input(input::VL, Some(kv)));
+            g.op(Gemm::new("o", &t.o_vl, &w.o, &b.zvl).rows(m).residual());
         }
         Ok(())
     }
 
-    /// Text context K/V of every block (cross-attention models).
+    /// Text context K/V of every block (cross-attention models), in the
+    /// video stream's scope.
     pub fn text_context(&self, g: &mut Graph) -> Result<()> {
         let (ge, b, t) = (self.geom(), &self.b, &self.t);
         let (Some(text), Some((w0, w2))) = (&b.text, &self.w.video.text_embedding) else {
             return Ok(());
         };
         let m = ge.b * ge.lt;
-        g.op(linear("video.text_embedding.0", text, w0, &t.text_hidden, m).act(Activation::Gelu));
+        g.op(linear("text_embedding.0", text, w0, &t.text_hidden, m).act(Activation::Gelu));
         g.op(linear(
-            "video.text_embedding.2",
+            "text_embedding.2",
             &t.text_hidden,
             w2,
             &t.text_embedded,
@@ -537,17 +553,13 @@ impl Fwd {
         let kv_rows = self.layout.cache_rows();
         for (l, (blk, kv)) in self.w.video.blocks.iter().zip(&b.text_cache).enumerate() {
             let Some(w) = &blk.cross else { continue };
-            let p = format!("video.blocks.{l}.cross_attn.");
-            let attn = format!("video.blocks.{l}.cross_attn");
-            self.kv_gemms(
-                g,
-                &attn,
-                &t.text_embedded,
-                (&w.k, &w.v, w.kv.as_ref()),
-                kv,
-                m,
-            )?;
-            g.op(self.qk_norm(&format!("{p}norm_k"), kv, &w.norm_k, m, kv_rows));
+            let cross_kv = |g: &mut Graph| {
+                let kv_weights = (&w.k, &w.v, w.kv.as_ref());
+                self.kv_gemms(g, &t.text_embedded, kv_weights, kv, m)?;
+                g.op(self.qk_norm("norm_k", kv, &w.norm_k, m, kv_rows));
+                Ok(())
+            };
+            g.scope(("blocks", l), |g| g.scope("cross_attn", cross_kv))?;
         }
         Ok(())
     }
@@ -608,19 +620,17 @@ impl Fwd {
         };
         for (l, (w, kv)) in self.w.video.blocks.iter().zip(&b.cond_cache).enumerate() {
             let s = rows(kv)?;
-            attention_in(g, self, &s, w, l)?;
-            if l + 1 == self.cfg.layers {
-                break; // only the last block's K/V are read
-            }
-            g.op(self
-                .attention(
-                    &format!("video.blocks.{l}.attn(condition)"),
-                    &s.attn_out,
-                    tiles,
-                )
-                .input(0, Some(&t.q_condition))
-                .input(input::CONDITION, Some(kv)));
-            attention_out(g, self, &s, w, l)?;
+            s.in_block(g, l, |g| {
+                self.attention_in(g, &s, w)?;
+                if l + 1 == self.cfg.layers {
+                    return Ok(()); // only the last block's K/V are read
+                }
+                g.op(self
+                    .attention("attn(condition)", &s.attn_out, tiles)
+                    .input(0, Some(&t.q_condition))
+                    .input(input::CONDITION, Some(kv)));
+                self.attention_out(g, &s, w, l)
+            })?;
         }
         Ok(())
     }
@@ -699,17 +709,17 @@ impl Fwd {
     /// full mode, the embedded condition rows); the action template, then
     /// the chunk tokens from the noisy chunk.
     pub fn step_inputs(&self, g: &mut Graph) -> Result<()> {
-        let (ge, b, t) = (self.geom(), &self.b, &self.t);
+        let (ge, b, t, w) = (self.geom(), &self.b, &self.t, &self.w);
         let (dv, da) = (self.cfg.video.dim, self.cfg.action.dim);
         let geometry = self.patch_geometry(self.cfg.video.future_frames);
-        let w = &self.w;
         g.op(Patch::patchify("future", &b.x_video, geometry, &t.tokens));
+        let (embedding, m) = (&w.video.patch_embedding, ge.b * ge.tf);
         g.op(linear(
             "video.patch_embedding(future)",
             &t.tokens,
-            &w.video.patch_embedding,
+            embedding,
             &b.xv,
-            ge.b * ge.tf,
+            m,
         )
         .y_rows(self.future_rows()));
         if ge.full {
@@ -725,14 +735,11 @@ impl Fwd {
             ge.b * ge.ta,
             da,
         ));
-        g.op(linear(
-            "action.action_embedding",
-            &b.x_action,
-            &w.action.action_embedding,
-            &b.xa,
-            ge.b * ge.chunk,
-        )
-        .y_rows(self.chunk_rows()));
+        let (embedding, m) = (&w.action.action_embedding, ge.b * ge.chunk);
+        g.op(
+            linear("action.action_embedding", &b.x_action, embedding, &b.xa, m)
+                .y_rows(self.chunk_rows()),
+        );
         Ok(())
     }
 
@@ -753,9 +760,9 @@ impl Fwd {
         let (video, action) = (self.video_rows()?, self.action_rows()?);
         (0..self.cfg.layers)
             .map(|l| {
-                let joint = block::block(g, self, &video, &action, l)?;
+                let joint = self.block(g, &video, &action, l)?;
                 if self.check_activations {
-                    self.check_streams(g, l)?;
+                    g.scope(("check.blocks", l), |g| self.check_streams(g, l))?;
                 }
                 Ok(joint)
             })
@@ -769,13 +776,13 @@ impl Fwd {
         let (ge, b) = (self.geom(), &self.b);
         let slots = b.checks.slice(3 * ge.b, &[ge.b])?;
         let streams = [
-            (&b.xv, ge.tv * self.cfg.video.dim),
-            (&b.xa, ge.ta * self.cfg.action.dim),
+            ("video", &b.xv, ge.tv * self.cfg.video.dim),
+            ("action", &b.xa, ge.ta * self.cfg.action.dim),
         ];
-        for (s, (x, n)) in streams.into_iter().enumerate() {
-            let label = format!("check.blocks.{l}.{}", ["video", "action"][s]);
-            let (step_mul, code) = ((2 * self.cfg.layers) as u32, (2 * l + s) as u32);
-            g.op(CheckFinite::new(&label, x, ge.b, n, &slots).first(&b.cur_step, step_mul, code));
+        let step_mul = (2 * self.cfg.layers) as u32;
+        for (s, (name, x, n)) in streams.into_iter().enumerate() {
+            let code = (2 * l + s) as u32;
+            g.op(CheckFinite::new(name, x, ge.b, n, &slots).first(&b.cur_step, step_mul, code));
         }
         Ok(())
     }
@@ -793,13 +800,7 @@ impl Fwd {
         }
         for (i, (name, x, n)) in outputs.into_iter().enumerate() {
             let flags = b.checks.slice(i * ge.b, &[ge.b])?;
-            g.op(CheckFinite::new(
-                &format!("check.{name}"),
-                x,
-                ge.b,
-                n,
-                &flags,
-            ));
+            g.op(CheckFinite::new(name, x, ge.b, n, &flags));
         }
         Ok(())
     }
@@ -810,22 +811,20 @@ impl Fwd {
     fn head(
         &self,
         g: &mut Graph,
-        s: &str,
-        x: &Val,
+        (x, x_rows, m): (&Val, RowMap, usize),
         h: &Val,
         e: &Val,
         timestep: &Val,
-        x_rows: RowMap,
-        m: usize,
         w: &HeadWeights,
         out: &Val,
-    ) {
+    ) -> Result<()> {
         let md = Modulation::head(&w.modulation, e, timestep, x.dim_from_end(0));
-        g.op(Norm::modulated(&format!("{s}.head.norm"), x, h, md)
+        g.op(Norm::modulated("norm", x, h, md)
             .rows(m)
             .x_rows(x_rows)
             .eps(self.eps));
-        g.op(linear(&format!("{s}.head.head"), h, &w.head, out, m));
+        g.op(linear("head", h, &w.head, out, m));
+        Ok(())
     }
 
     /// The two heads: video on the future rows (unpatchified into the
@@ -833,39 +832,24 @@ impl Fwd {
     pub fn heads(&self, g: &mut Graph) -> Result<()> {
         let (ge, b, t, w) = (self.geom(), &self.b, &self.t, &self.w);
         let (tv, ta) = (&b.time_video, &b.time_action);
-        self.head(
-            g,
-            "video",
-            &b.xv,
-            &t.h_video,
-            &tv.cur_e,
-            &b.timestep_future,
-            self.future_rows(),
-            ge.b * ge.tf,
-            &w.video.head,
-            &t.head_video,
-        );
         let geometry = self.patch_geometry(self.cfg.video.future_frames);
-        g.op(Patch::unpatchify(
-            "video.head",
-            &t.head_video,
-            geometry,
-            &b.v_video,
-        ));
+        let future = (&b.xv, self.future_rows(), ge.b * ge.tf);
+        g.scope("video", |g| {
+            let (e, timestep) = (&tv.cur_e, &b.timestep_future);
+            let (h, out) = (&t.h_video, &t.head_video);
+            g.scope("head", |g| {
+                self.head(g, future, h, e, timestep, &w.video.head, out)
+            })?;
+            g.op(Patch::unpatchify("head", out, geometry, &b.v_video));
+            Ok(())
+        })?;
         // Its rows [B chunk, action_dim] are v_action's layout: written in place.
-        self.head(
-            g,
-            "action",
-            &b.xa,
-            &t.h_action,
-            &ta.cur_e,
-            &b.timestep_chunk,
-            self.chunk_rows(),
-            ge.b * ge.chunk,
-            &w.action.head,
-            &b.v_action,
-        );
-        Ok(())
+        let chunk = (&b.xa, self.chunk_rows(), ge.b * ge.chunk);
+        let (e, timestep) = (&ta.cur_e, &b.timestep_chunk);
+        let (h, out) = (&t.h_action, &b.v_action);
+        g.scope("action.head", |g| {
+            self.head(g, chunk, h, e, timestep, &w.action.head, out)
+        })
     }
 
     /// Phase head on the last step's action stream: `L2(SiLU(L0(mean(x))))`.
@@ -874,49 +858,9 @@ impl Fwd {
         let Some((w0, w2)) = &self.w.action.phase_head else {
             return Ok(());
         };
-        g.op(MeanRows::new(
-            "action.phase_head.mean",
-            &b.xa,
-            &t.phase_mean,
-        ));
-        g.op(linear(
-            "action.phase_head.0",
-            &t.phase_mean,
-            w0,
-            &t.phase_hidden,
-            ge.b,
-        )
-        .act(Activation::Silu));
-        g.op(linear(
-            "action.phase_head.2",
-            &t.phase_hidden,
-            w2,
-            &b.phase,
-            ge.b,
-        ));
+        g.op(MeanRows::new("mean", &b.xa, &t.phase_mean));
+        g.op(linear("0", &t.phase_mean, w0, &t.phase_hidden, ge.b).act(Activation::Silu));
+        g.op(linear("2", &t.phase_hidden, w2, &b.phase, ge.b));
         Ok(())
-    }
-
-    /// Record the whole call into sections (see the module docs).
-    pub fn record(&self, g: &mut Graph) -> Result<Vec<Attention>> {
-        g.section("time");
-        self.time_embedding(g, "video", &self.b.time_video, &self.w.video.time)?;
-        self.time_embedding(g, "action", &self.b.time_action, &self.w.action.time)?;
-        g.section("template");
-        self.action_template(g)?;
-        g.section("vl");
-        self.vl_stream(g)?;
-        g.section("text");
-        self.text_context(g)?;
-        g.section("condition");
-        self.condition_frame(g)?;
-        g.section("step");
-        self.step_inputs(g)?;
-        let joint = self.blocks(g)?;
-        self.heads(g)?;
-        g.section("tail");
-        self.phase_head(g)?;
-        self.output_checks(g)?;
-        Ok(joint)
     }
 }

@@ -4,7 +4,7 @@
 
 use ewam_kernels::Result;
 
-use crate::graph::{Graph, Val};
+use crate::graph::{Graph, Projection, Val};
 use crate::models::ewam::DeviceWeights;
 
 /// `y = x W^T (+ b)`.
@@ -12,6 +12,15 @@ use crate::models::ewam::DeviceWeights;
 pub struct Linear {
     pub weight: Val,
     pub bias: Option<Val>,
+}
+
+impl Projection for Linear {
+    fn weight(&self) -> &Val {
+        &self.weight
+    }
+    fn bias(&self) -> Option<&Val> {
+        self.bias.as_ref()
+    }
 }
 
 /// Looks tensors up by name under a prefix and registers them in the graph.

@@ -40,11 +40,10 @@ use ewam_kernels::shuffle::Shuffle;
 use ewam_kernels::{Dtype, Error, Result};
 
 use super::config::WanVaeConfig;
-use super::weights::{Attention, Conv, DecoderWeights, ResBlock, Resample as Upsampler, UpBlock};
-use crate::graph::ops::Axpby;
+use super::forward::{attention, conv_op, copy, dims, shortcut, temp, Trace};
+use super::weights::{Conv, DecoderWeights, ResBlock, Resample as Upsampler, UpBlock};
 use crate::graph::ops_conv::{ChannelNorm, Conv2d, Resample};
-use crate::graph::ops_vae::WideAttention;
-use crate::graph::{Graph, Val};
+use crate::graph::{Graph, Val, HERE};
 
 /// The section (and dispatch list) of chunk 0.
 pub const FIRST: &str = "first";
@@ -72,24 +71,6 @@ pub struct DecBufs {
     pub trace: Vec<(String, Val)>,
 }
 
-/// `[T, C, H, W]` of a frame-major value (zeros for other ranks, which the
-/// launchers reject by name).
-fn dims(v: &Val) -> [usize; 4] {
-    match *v.shape.as_slice() {
-        [t, c, h, w] => [t, c, h, w],
-        _ => [0; 4],
-    }
-}
-
-fn temp(g: &mut Graph, name: &str, d: [usize; 4]) -> Val {
-    g.temp(name, &d, Dtype::F32)
-}
-
-/// `y = x` ([`Axpby::copy`]).
-fn copy(g: &mut Graph, label: &str, x: &Val, y: &Val) {
-    g.op(Axpby::copy(label, x, y));
-}
-
 /// The causal caches (diffusers' `feat_cache`): one `[2, C, H, W]` buffer
 /// per cached convolution, handed out in visiting order each chunk.
 #[derive(Debug, Default)]
@@ -104,7 +85,8 @@ impl Caches {
         self.idx = 0;
     }
 
-    /// The next slot (declared on first use), `[2, c, h, w]`.
+    /// The next slot `[2, c, h, w]`, declared on first use as `name` in the
+    /// current scope.
     fn slot(&mut self, g: &mut Graph, name: &str, [c, h, w]: [usize; 3]) -> Result<Val> {
         let shape = [CACHE_T, c, h, w];
         if self.idx == self.vals.len() {
@@ -115,7 +97,7 @@ impl Caches {
         if v.shape != shape {
             return Err(Error::shape(
                 "wan vae decoder",
-                format!("{name} (cache slot {})", self.idx - 1),
+                format!("{} (cache slot {})", g.name(name), self.idx - 1),
                 format!("{shape:?} in every chunk"),
                 &v.shape,
             ));
@@ -133,14 +115,11 @@ struct Hist {
 }
 
 impl Hist {
-    fn new(g: &mut Graph, name: &str, [t, c, h, w]: [usize; 4]) -> Hist {
-        let buf = g.temp(
-            &format!("{name}.history"),
-            &[CACHE_T + t, c, h, w],
-            Dtype::F32,
-        );
+    /// The history of a `[t, c, h, w]` input, named `history` in the scope
+    /// of what it holds.
+    fn new(g: &mut Graph, [t, c, h, w]: [usize; 4]) -> Hist {
         Hist {
-            buf,
+            buf: temp(g, "history", [CACHE_T + t, c, h, w]),
             t,
             frame: c * h * w,
         }
@@ -156,265 +135,18 @@ impl Hist {
     }
 }
 
-/// One chunk's recording: the graph, the shared caches, which chunk.
-struct Rec<'a> {
-    g: &'a mut Graph,
-    caches: &'a mut Caches,
-    first: bool,
-    trace: Option<&'a mut Vec<(String, Val)>>,
+/// `y = silu(norm(x))` into a new history buffer (a cached conv's input).
+fn norm_silu(g: &mut Graph, name: &str, x: &Val, gamma: &Val) -> Result<Hist> {
+    let h = g.scope(name, |g| Ok(Hist::new(g, dims(x))))?;
+    g.op(ChannelNorm::new(name, x, gamma, &h.x()?).silu());
+    Ok(h)
 }
 
-impl Rec<'_> {
-    /// With a trace (chunk 0 only): copy `v` into a persistent buffer.
-    fn keep(&mut self, name: &str, v: &Val) {
-        if let Some(kept) = self.trace.as_deref_mut() {
-            let y = self.g.persistent(name, &v.shape, Dtype::F32);
-            copy(self.g, name, v, &y);
-            kept.push((name.into(), y));
-        }
-    }
-
-    /// `y (=|+=) b + sum_k W[:, :, k] * h[k .. k + T]` over the history
-    /// `cache ++ x` of a causal `[O, I, 3, kh, kw]` weight; the cache
-    /// updated to the last two history frames (module docs).
-    fn cached_conv(
-        &mut self,
-        label: &str,
-        h: &Hist,
-        c: &Conv<Val>,
-        geom: Geometry,
-        y: &Val,
-        accumulate: bool,
-    ) -> Result<()> {
-        let [t, ci, hh, ww] = dims(&h.x()?);
-        let kt = c.weight.shape.get(2).copied().unwrap_or(0);
-        if c.weight.shape.len() != 5 || kt != CACHE_T + 1 {
-            return Err(Error::shape(
-                label,
-                "weight",
-                "[O, I, 3, kh, kw] (a causal 3-tap conv)",
-                &c.weight.shape,
-            ));
-        }
-        let cache = self
-            .caches
-            .slot(self.g, &format!("{label}.cache"), [ci, hh, ww])?;
-        copy(
-            self.g,
-            &format!("{label}.cache_in"),
-            &cache,
-            &h.frames(0, CACHE_T)?,
-        );
-        let taps: Vec<usize> = (0..kt)
-            .filter(|&k| !(self.first && k + t <= CACHE_T))
-            .collect();
-        for (n, &k) in taps.iter().enumerate() {
-            let l = format!("{label}.tap{k}");
-            let op = Conv2d::new(&l, &h.frames(k, t)?, &c.weight, y, geom).tap(k);
-            let op = if n == 0 { op.bias(&c.bias) } else { op };
-            self.g.op(if n > 0 || accumulate {
-                op.residual()
-            } else {
-                op
-            });
-        }
-        copy(
-            self.g,
-            &format!("{label}.cache_out"),
-            &h.frames(t, CACHE_T)?,
-            &cache,
-        );
-        Ok(())
-    }
-
-    /// `y = silu(norm(x))` into a new history buffer (a cached conv's input).
-    fn norm_silu(&mut self, label: &str, x: &Val, gamma: &Val) -> Result<Hist> {
-        let h = Hist::new(self.g, label, dims(x));
-        self.g.op(ChannelNorm::new(label, x, gamma, &h.x()?).silu());
-        Ok(h)
-    }
-
-    /// `WanResidualBlock` into `out` `[T, Cout, H, W]`:
-    /// `out = shortcut(x) + conv2(silu(norm2(conv1(silu(norm1(x))))))`.
-    fn res_block(&mut self, p: &str, x: &Val, r: &ResBlock<Val>, out: &Val) -> Result<()> {
-        match &r.shortcut {
-            Some(s) => {
-                let l = format!("{p}.conv_shortcut");
-                let op = Conv2d::new(&l, x, &s.weight, out, Geometry::Pointwise);
-                self.g.op(op.bias(&s.bias));
-            }
-            None => copy(self.g, &format!("{p}.shortcut"), x, out),
-        }
-        let [t, _, h, w] = dims(x);
-        let cout = dims(out)[1];
-        let n1 = self.norm_silu(&format!("{p}.norm1"), x, &r.norm1)?;
-        let c1 = temp(self.g, &format!("{p}.conv1"), [t, cout, h, w]);
-        self.cached_conv(
-            &format!("{p}.conv1"),
-            &n1,
-            &r.conv1,
-            Geometry::Same3x3,
-            &c1,
-            false,
-        )?;
-        let n2 = self.norm_silu(&format!("{p}.norm2"), &c1, &r.norm2)?;
-        self.cached_conv(
-            &format!("{p}.conv2"),
-            &n2,
-            &r.conv2,
-            Geometry::Same3x3,
-            out,
-            true,
-        )
-    }
-
-    /// `WanAttentionBlock` into `out`: `out = x + proj(attn(to_qkv(norm(x))))`,
-    /// per frame, one head of width C over the pixels ([`WideAttention`]).
-    fn attention(&mut self, p: &str, x: &Val, a: &Attention<Val>, out: &Val) -> Result<()> {
-        let [t, c, h, w] = dims(x);
-        let n = temp(self.g, &format!("{p}.norm"), [t, c, h, w]);
-        self.g
-            .op(ChannelNorm::new(&format!("{p}.norm"), x, &a.norm, &n));
-        let qkv = temp(self.g, &format!("{p}.to_qkv"), [t, 3 * c, h, w]);
-        let l = format!("{p}.to_qkv");
-        let op = Conv2d::new(&l, &n, &a.to_qkv.weight, &qkv, Geometry::Pointwise);
-        self.g.op(op.bias(&a.to_qkv.bias));
-        let o = temp(self.g, &format!("{p}.attn"), [t, c, h, w]);
-        self.g.op(WideAttention::new(p, &qkv, &o));
-        copy(self.g, &format!("{p}.shortcut"), x, out);
-        let l = format!("{p}.proj");
-        let op = Conv2d::new(&l, &o, &a.proj.weight, out, Geometry::Pointwise);
-        self.g.op(op.bias(&a.proj.bias).residual());
-        Ok(())
-    }
-
-    /// `upsample3d`'s temporal doubling: the slot only on the first chunk
-    /// (`Rep`), else the cached `time_conv` whose `[T, 2C, H, W]` output is
-    /// the interleaved `[2T, C, H, W]`.
-    fn time_upsample(&mut self, label: &str, x: &Val, tc: &Conv<Val>) -> Result<Val> {
-        let [t, c, h, w] = dims(x);
-        if self.first {
-            self.caches
-                .slot(self.g, &format!("{label}.cache"), [c, h, w])?;
-            return Ok(x.clone());
-        }
-        let hist = Hist::new(self.g, label, [t, c, h, w]);
-        copy(self.g, &format!("{label}.input"), x, &hist.x()?);
-        let y = temp(self.g, label, [t, 2 * c, h, w]);
-        self.cached_conv(label, &hist, tc, Geometry::Pointwise, &y, false)?;
-        y.reshape(&[2 * t, c, h, w])
-    }
-
-    /// `WanResample` (`upsample2d` / `upsample3d`) of `x`, accumulated onto
-    /// `out` (which holds the block's DupUp3D shortcut).
-    fn upsample(&mut self, p: &str, x: &Val, u: &Upsampler<Val>, out: &Val) -> Result<()> {
-        let x = match &u.time_conv {
-            Some(tc) => self.time_upsample(&format!("{p}.time_conv"), x, tc)?,
-            None => x.clone(),
-        };
-        let [t, c, h, w] = dims(&x);
-        let up = temp(self.g, &format!("{p}.upsample"), [t, c, 2 * h, 2 * w]);
-        let l = format!("{p}.upsample");
-        self.g.op(Resample::new(&l, &x, &up, Shuffle::Upsample2x));
-        let l = format!("{p}.resample.1");
-        let op = Conv2d::new(&l, &up, &u.conv.weight, out, Geometry::Same3x3);
-        self.g.op(op.bias(&u.conv.bias).residual());
-        Ok(())
-    }
-
-    /// One `WanResidualUpBlock` (level `i`): the residual blocks, then (all
-    /// but the last level) the upsampler onto the DupUp3D shortcut of x.
-    fn up_block(&mut self, cfg: &WanVaeConfig, i: usize, x: &Val, b: &UpBlock<Val>) -> Result<Val> {
-        let p = format!("vae.decoder.up_blocks.{i}");
-        let [t, cin, h, w] = dims(x);
-        let cout = cfg.decoder_dims()[i + 1];
-        let mut cur = x.clone();
-        for (j, r) in b.resnets.iter().enumerate() {
-            let out = temp(self.g, &format!("{p}.resnets.{j}"), [t, cout, h, w]);
-            self.res_block(&format!("{p}.resnets.{j}"), &cur, r, &out)?;
-            cur = out;
-        }
-        let Some(u) = &b.upsampler else {
-            return Ok(cur);
-        };
-        let ft = if u.time_conv.is_some() { 2 } else { 1 };
-        let op = Shuffle::dup_up(cin, cout, ft, self.first);
-        let d = op
-            .out_dims(t, cin, h, w)
-            .map_err(|m| Error::arg(&p, "avg_shortcut", format!("DupUp3D {cin} -> {cout}: {m}")))?;
-        let s = temp(self.g, &format!("{p}.avg_shortcut"), d);
-        self.g
-            .op(Resample::new(&format!("{p}.avg_shortcut"), x, &s, op));
-        self.upsample(&format!("{p}.upsampler"), &cur, u, &s)?;
-        Ok(s)
-    }
-
-    /// `WanDecoder3d.forward` on one chunk after `post_quant_conv`: frames
-    /// `[T', 3, 2H', 2W']` in [-1, 1] into a new persistent `name`.
-    fn chunk(
-        &mut self,
-        cfg: &WanVaeConfig,
-        wt: &DecoderWeights<Val>,
-        latent: &Val,
-        name: &str,
-    ) -> Result<Val> {
-        self.caches.start_chunk();
-        let [t, z, h, w] = dims(latent);
-        let pq = Hist::new(self.g, "vae.decoder.conv_in", [t, z, h, w]);
-        let pqc = &wt.post_quant_conv;
-        let op = Conv2d::new(
-            "vae.post_quant_conv",
-            latent,
-            &pqc.weight,
-            &pq.x()?,
-            Geometry::Pointwise,
-        );
-        self.g.op(op.bias(&pqc.bias));
-        self.keep("dec1.post_quant", &pq.x()?);
-        let d0 = cfg.decoder_dims()[0];
-        let x = temp(self.g, "vae.decoder.conv_in", [t, d0, h, w]);
-        self.cached_conv(
-            "vae.decoder.conv_in",
-            &pq,
-            &wt.conv_in,
-            Geometry::Same3x3,
-            &x,
-            false,
-        )?;
-        self.keep("dec1.conv_in", &x);
-        let m = "vae.decoder.mid_block";
-        let r0 = temp(self.g, &format!("{m}.resnets.0"), dims(&x));
-        self.res_block(&format!("{m}.resnets.0"), &x, &wt.mid.res0, &r0)?;
-        let a = temp(self.g, &format!("{m}.attentions.0"), dims(&x));
-        self.attention(&format!("{m}.attentions.0"), &r0, &wt.mid.attn, &a)?;
-        let mut x = temp(self.g, &format!("{m}.resnets.1"), dims(&x));
-        self.res_block(&format!("{m}.resnets.1"), &a, &wt.mid.res1, &x)?;
-        self.keep("dec1.mid", &x);
-        for (i, b) in wt.up_blocks.iter().enumerate() {
-            x = self.up_block(cfg, i, &x, b)?;
-            self.keep(&format!("dec1.up.{i}"), &x);
-        }
-        let [t, _, h, w] = dims(&x);
-        let n = self.norm_silu("vae.decoder.norm_out", &x, &wt.norm_out)?;
-        let co = temp(self.g, "vae.decoder.conv_out", [t, cfg.out_channels, h, w]);
-        self.cached_conv(
-            "vae.decoder.conv_out",
-            &n,
-            &wt.conv_out,
-            Geometry::Same3x3,
-            &co,
-            false,
-        )?;
-        self.keep("dec1.out", &co);
-        let op = Shuffle::unpatchify();
-        let d = op
-            .out_dims(t, cfg.out_channels, h, w)
-            .map_err(|m| Error::arg("vae.unpatchify", "conv_out", m))?;
-        let frames = self.g.persistent(name, &d, Dtype::F32);
-        self.g
-            .op(Resample::new("vae.unpatchify", &co, &frames, op).clamp(-1.0, 1.0));
-        Ok(frames)
-    }
+/// What one chunk's recording reads: the model, and which chunk.
+struct Dec<'a> {
+    cfg: &'a WanVaeConfig,
+    w: &'a DecoderWeights<Val>,
+    first: bool,
 }
 
 /// Record the decoder for `lh x lw` latent frames: section [`FIRST`] (chunk
@@ -438,25 +170,239 @@ pub fn record(
             ),
         ));
     }
-    let latent = g.persistent("vae.latent", &[1, cfg.z_dim, lh, lw], Dtype::F32);
     let mut caches = Caches::default();
-    let mut kept = Vec::new();
-    g.section(FIRST);
-    let mut rec = Rec {
-        g,
-        caches: &mut caches,
-        first: true,
-        trace: trace.then_some(&mut kept),
-    };
-    let first = rec.chunk(cfg, wt, &latent, "vae.frames.first")?;
-    rec.g.section(LATER);
-    (rec.first, rec.trace) = (false, None);
-    let later = rec.chunk(cfg, wt, &latent, "vae.frames.later")?;
+    let mut tr = Trace::new(trace);
+    let (latent, first, later) = g.scope("vae", |g| {
+        let latent = g.persistent("latent", &[1, cfg.z_dim, lh, lw], Dtype::F32);
+        g.section(FIRST);
+        let dec = Dec {
+            cfg,
+            w: wt,
+            first: true,
+        };
+        let first = dec.chunk(g, &mut caches, &mut tr, &latent, "frames.first")?;
+        g.section(LATER);
+        let dec = Dec {
+            first: false,
+            ..dec
+        };
+        let mut untraced = Trace::new(false);
+        let later = dec.chunk(g, &mut caches, &mut untraced, &latent, "frames.later")?;
+        Ok((latent, first, later))
+    })?;
     Ok(DecBufs {
         latent,
         first,
         later,
         caches: caches.vals,
-        trace: kept,
+        trace: tr.kept,
     })
+}
+
+impl Dec<'_> {
+    /// One chunk of `AutoencoderKLWan.decode`: `post_quant_conv`, the
+    /// decoder, the unpatchify clamped to [-1, 1] into a new persistent
+    /// `name`.
+    fn chunk(
+        &self,
+        g: &mut Graph,
+        c: &mut Caches,
+        tr: &mut Trace,
+        latent: &Val,
+        name: &str,
+    ) -> Result<Val> {
+        c.start_chunk();
+        let pq = g.scope("decoder.conv_in", |g| Ok(Hist::new(g, dims(latent))))?;
+        let pqc = &self.w.post_quant_conv;
+        g.op(conv_op(
+            "post_quant_conv",
+            latent,
+            pqc,
+            &pq.x()?,
+            Geometry::Pointwise,
+        ));
+        tr.keep(g, "dec1.post_quant", &pq.x()?);
+        let co = g.scope("decoder", |g| self.decoder(g, c, tr, &pq))?;
+        let [t, ch, h, w] = dims(&co);
+        let op = Shuffle::unpatchify();
+        let d = op
+            .out_dims(t, ch, h, w)
+            .map_err(|m| Error::arg(g.name("unpatchify"), "conv_out", m))?;
+        let frames = g.persistent(name, &d, Dtype::F32);
+        g.op(Resample::new("unpatchify", &co, &frames, op).clamp(-1.0, 1.0));
+        Ok(frames)
+    }
+
+    /// `WanDecoder3d.forward` on one chunk after `post_quant_conv` (`pq`
+    /// the history of `conv_in`'s input): conv_out's frames `[T', 12, H, W]`.
+    fn decoder(&self, g: &mut Graph, c: &mut Caches, tr: &mut Trace, pq: &Hist) -> Result<Val> {
+        let (cfg, wt) = (self.cfg, self.w);
+        let [t, _, h, w] = dims(&pq.x()?);
+        let x = temp(g, "conv_in", [t, cfg.decoder_dims()[0], h, w]);
+        let geom = Geometry::Same3x3;
+        g.scope("conv_in", |g| {
+            self.cached_conv(g, c, pq, &wt.conv_in, geom, &x, false)
+        })?;
+        tr.keep(g, "dec1.conv_in", &x);
+        let m = &wt.mid;
+        let ch = dims(&x)[1];
+        let mut x = g.scope("mid_block", |g| {
+            let r0 = g.scope(("resnets", 0), |g| self.res_block(g, c, &x, &m.res0, ch))?;
+            let a = g.scope(("attentions", 0), |g| attention(g, &r0, &m.attn))?;
+            g.scope(("resnets", 1), |g| self.res_block(g, c, &a, &m.res1, ch))
+        })?;
+        tr.keep(g, "dec1.mid", &x);
+        for (i, b) in wt.up_blocks.iter().enumerate() {
+            x = g.scope(("up_blocks", i), |g| self.up_block(g, c, i, &x, b))?;
+            tr.keep(g, &format!("dec1.up.{i}"), &x);
+        }
+        let [t, _, h, w] = dims(&x);
+        let n = norm_silu(g, "norm_out", &x, &wt.norm_out)?;
+        let co = temp(g, "conv_out", [t, cfg.out_channels, h, w]);
+        g.scope("conv_out", |g| {
+            self.cached_conv(g, c, &n, &wt.conv_out, geom, &co, false)
+        })?;
+        tr.keep(g, "dec1.out", &co);
+        Ok(co)
+    }
+
+    /// `y (=|+=) b + sum_k W[:, :, k] * h[k .. k + T]` over the history
+    /// `cache ++ x` of a causal `[O, I, 3, kh, kw]` weight; the cache
+    /// updated to the last two history frames (module docs). Launches
+    /// `cache_in`, `tap{k}` and `cache_out` in the conv's scope.
+    #[allow(clippy::too_many_arguments)]
+    fn cached_conv(
+        &self,
+        g: &mut Graph,
+        caches: &mut Caches,
+        h: &Hist,
+        c: &Conv<Val>,
+        geom: Geometry,
+        y: &Val,
+        accumulate: bool,
+    ) -> Result<()> {
+        let [t, ci, hh, ww] = dims(&h.x()?);
+        let kt = c.weight.shape.get(2).copied().unwrap_or(0);
+        if c.weight.shape.len() != 5 || kt != CACHE_T + 1 {
+            return Err(Error::shape(
+                g.name(HERE),
+                "weight",
+                "[O, I, 3, kh, kw] (a causal 3-tap conv)",
+                &c.weight.shape,
+            ));
+        }
+        let cache = caches.slot(g, "cache", [ci, hh, ww])?;
+        copy(g, "cache_in", &cache, &h.frames(0, CACHE_T)?);
+        let taps: Vec<usize> = (0..kt)
+            .filter(|&k| !(self.first && k + t <= CACHE_T))
+            .collect();
+        for (n, &k) in taps.iter().enumerate() {
+            let op = Conv2d::new(&format!("tap{k}"), &h.frames(k, t)?, &c.weight, y, geom).tap(k);
+            let op = if n == 0 { op.bias(&c.bias) } else { op };
+            g.op(if n > 0 || accumulate {
+                op.residual()
+            } else {
+                op
+            });
+        }
+        copy(g, "cache_out", &h.frames(t, CACHE_T)?, &cache);
+        Ok(())
+    }
+
+    /// `WanResidualBlock` into a new temporary `[T, cout, H, W]` named by
+    /// the scope: `out = shortcut(x) + conv2(silu(norm2(conv1(silu(norm1(x))))))`.
+    fn res_block(
+        &self,
+        g: &mut Graph,
+        c: &mut Caches,
+        x: &Val,
+        r: &ResBlock<Val>,
+        cout: usize,
+    ) -> Result<Val> {
+        let [t, _, h, w] = dims(x);
+        let out = temp(g, HERE, [t, cout, h, w]);
+        shortcut(g, x, r, &out);
+        let geom = Geometry::Same3x3;
+        let n1 = norm_silu(g, "norm1", x, &r.norm1)?;
+        let c1 = temp(g, "conv1", [t, cout, h, w]);
+        g.scope("conv1", |g| {
+            self.cached_conv(g, c, &n1, &r.conv1, geom, &c1, false)
+        })?;
+        let n2 = norm_silu(g, "norm2", &c1, &r.norm2)?;
+        g.scope("conv2", |g| {
+            self.cached_conv(g, c, &n2, &r.conv2, geom, &out, true)
+        })?;
+        Ok(out)
+    }
+
+    /// `upsample3d`'s temporal doubling (in the scope of `time_conv`): the
+    /// slot only on the first chunk (`Rep`), else the cached `time_conv`
+    /// whose `[T, 2C, H, W]` output is the interleaved `[2T, C, H, W]`.
+    fn time_upsample(&self, g: &mut Graph, c: &mut Caches, x: &Val, tc: &Conv<Val>) -> Result<Val> {
+        let [t, ch, h, w] = dims(x);
+        if self.first {
+            c.slot(g, "cache", [ch, h, w])?;
+            return Ok(x.clone());
+        }
+        let hist = Hist::new(g, [t, ch, h, w]);
+        copy(g, "input", x, &hist.x()?);
+        let y = temp(g, HERE, [t, 2 * ch, h, w]);
+        self.cached_conv(g, c, &hist, tc, Geometry::Pointwise, &y, false)?;
+        y.reshape(&[2 * t, ch, h, w])
+    }
+
+    /// `WanResample` (`upsample2d` / `upsample3d`) of `x`, accumulated onto
+    /// `out` (which holds the block's DupUp3D shortcut).
+    fn upsample(
+        &self,
+        g: &mut Graph,
+        c: &mut Caches,
+        x: &Val,
+        u: &Upsampler<Val>,
+        out: &Val,
+    ) -> Result<()> {
+        let x = match &u.time_conv {
+            Some(tc) => g.scope("time_conv", |g| self.time_upsample(g, c, x, tc))?,
+            None => x.clone(),
+        };
+        let [t, ch, h, w] = dims(&x);
+        let up = temp(g, "upsample", [t, ch, 2 * h, 2 * w]);
+        g.op(Resample::new("upsample", &x, &up, Shuffle::Upsample2x));
+        g.op(conv_op("resample.1", &up, &u.conv, out, Geometry::Same3x3).residual());
+        Ok(())
+    }
+
+    /// One `WanResidualUpBlock` (level `i`): the residual blocks, then (all
+    /// but the last level) the upsampler onto the DupUp3D shortcut of x.
+    fn up_block(
+        &self,
+        g: &mut Graph,
+        c: &mut Caches,
+        i: usize,
+        x: &Val,
+        b: &UpBlock<Val>,
+    ) -> Result<Val> {
+        let [t, cin, h, w] = dims(x);
+        let cout = self.cfg.decoder_dims()[i + 1];
+        let mut cur = x.clone();
+        for (j, r) in b.resnets.iter().enumerate() {
+            cur = g.scope(("resnets", j), |g| self.res_block(g, c, &cur, r, cout))?;
+        }
+        let Some(u) = &b.upsampler else {
+            return Ok(cur);
+        };
+        let ft = if u.time_conv.is_some() { 2 } else { 1 };
+        let op = Shuffle::dup_up(cin, cout, ft, self.first);
+        let d = op.out_dims(t, cin, h, w).map_err(|m| {
+            Error::arg(
+                g.name(HERE),
+                "avg_shortcut",
+                format!("DupUp3D {cin} -> {cout}: {m}"),
+            )
+        })?;
+        let s = temp(g, "avg_shortcut", d);
+        g.op(Resample::new("avg_shortcut", x, &s, op));
+        g.scope("upsampler", |g| self.upsample(g, c, &cur, u, &s))?;
+        Ok(s)
+    }
 }

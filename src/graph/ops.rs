@@ -510,7 +510,7 @@ pub struct Attention {
     /// The current step index (telemetry rows per step).
     pub step: Option<Val>,
     /// The action query tiles see far more keys than the others (split-KV
-    /// where the kernel benefits; [`AttentionArgs::split_action`]).
+    /// where the kernel benefits; [`AttentionArgs::split_steered`]).
     pub split_action: bool,
 }
 

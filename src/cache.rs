@@ -47,13 +47,7 @@ pub fn cached_weights(
     if std::fs::metadata(&path).is_ok_and(|m| m.is_file()) && WeightFile::open(&path).is_ok() {
         return Ok(path);
     }
-    crate::files::outfile::check(&crate::files::outfile::Output {
-        command: "weights cache",
-        flag: "--cache",
-        target: crate::files::outfile::Target::File(&path),
-        force: true,
-        inputs: &[],
-    })?;
+    crate::files::outfile::check_out_file("weights cache", "--cache", &path, true, &[])?;
     let cfg = Config::preset(preset)?;
     eprintln!(
         "demo: writing random `{preset}` weights to {} (once)",

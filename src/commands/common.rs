@@ -64,23 +64,7 @@ pub fn check_sizes(
     crate::models::ewam::bounds::check_shape(cfg, command, &shape)
 }
 
-/// Check that a writing command may write the file `out` (given by `flag`)
-/// before it computes anything: [`crate::files::outfile::check`].
-pub fn check_out(
-    command: &str,
-    flag: &str,
-    out: &std::path::Path,
-    force: bool,
-    inputs: &[(&str, &std::path::Path)],
-) -> Result<()> {
-    crate::files::outfile::check(&crate::files::outfile::Output {
-        command,
-        flag,
-        target: crate::files::outfile::Target::File(out),
-        force,
-        inputs,
-    })
-}
+pub use crate::files::outfile::check_out_file as check_out;
 
 /// Check that `init-weights` may write the files `names` in `dir` (`flag`).
 pub fn check_dir_out(flag: &str, dir: &std::path::Path, names: &[&str], force: bool) -> Result<()> {

@@ -182,3 +182,21 @@ fn check_file(out: &Output, path: &Path) -> Result<()> {
     }
     Ok(())
 }
+
+/// Check that a writing command may write the file `out` (given by `flag`)
+/// before it computes anything: [`check`].
+pub fn check_out_file(
+    command: &str,
+    flag: &str,
+    out: &std::path::Path,
+    force: bool,
+    inputs: &[(&str, &std::path::Path)],
+) -> Result<()> {
+    check(&Output {
+        command,
+        flag,
+        target: Target::File(out),
+        force,
+        inputs,
+    })
+}

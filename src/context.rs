@@ -523,7 +523,11 @@ impl Context {
     }
 
     /// Record `dispatches` into one compute pass, submit and wait.
-    pub fn run(&self, label: &str, dispatches: &[Dispatch]) -> Result<()> {
+    pub fn run<'d>(
+        &self,
+        label: &str,
+        dispatches: impl IntoIterator<Item = &'d Dispatch>,
+    ) -> Result<()> {
         let mut enc = self.encoder(label);
         {
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
@@ -541,7 +545,11 @@ impl Context {
     /// time it (ms): GPU timestamps at the pass's beginning and end when the
     /// device has timestamp queries (`true`), else the host clock around
     /// submit and wait (`false`).
-    pub fn time_pass(&self, label: &str, dispatches: &[Dispatch]) -> Result<(f64, bool)> {
+    pub fn time_pass<'d>(
+        &self,
+        label: &str,
+        dispatches: impl IntoIterator<Item = &'d Dispatch>,
+    ) -> Result<(f64, bool)> {
         if !self.features.contains(wgpu::Features::TIMESTAMP_QUERY) {
             let t = std::time::Instant::now();
             self.run(label, dispatches)?;

@@ -1,33 +1,30 @@
 //! ewam-wgpu: a portable wgpu inference engine for EWAM-style world-action
 //! robot policies.
 //!
-//! Layers, bottom up (see `docs/ARCHITECTURE.md`):
-//! - [`ewam_kernels`]: WGSL kernels with launchers, CPU references, tolerances;
-//! - [`context`]: adapter, device, pipeline cache, error capture;
-//! - [`tensor`]: GPU tensors, upload/download, buffer pool;
-//! - [`model`]: configuration, tensor schema, weights files;
-//! - [`io`]: inputs and outputs files; [`flow`]: schedule and RTC;
-//! - [`call`]: call options and outputs; [`reference`]: the CPU reference model;
+//! Layers, bottom up (see `docs/ARCHITECTURE.md`, "The house"):
+//! - [`ewam_kernels`]: WGSL kernels with launchers, CPU references,
+//!   tolerances; it names no model;
+//! - [`context`]: adapter, device, the one default-precision rule, pipeline
+//!   cache, error capture; [`tensor`]: GPU tensors, upload/download;
+//! - [`files`]: named arrays files, safetensors reading and writing, the
+//!   strict checkpoint reader, which output paths a command may replace;
+//!   [`math`]: the CPU math the references share; [`images`]: RGB images,
+//!   resizing, the VAE canvas and synthetic images; [`cache`]: the cache
+//!   directory; [`tune`]: the autotuner;
 //! - [`graph`]: the model-agnostic graph layer (symbolic buffers, typed
-//!   launches, liveness, resolution into dispatch lists);
-//! - [`models`]: the models on the graph layer: [`models::ewam`] (typed
-//!   weights, joint-attention layout, block, forward, plans, calls, [`Engine`])
-//!   [`models::qwen3vl`] (the VL front end, SPEC section 11) and
+//!   launches, liveness, resolution into dispatch lists, the plan cache);
+//! - [`models`]: one folder per model: [`models::ewam`] (configuration,
+//!   schema, weights, CPU reference, inputs, calls, flow, forward, plans,
+//!   [`Engine`]), [`models::qwen3vl`] (the VL front end, SPEC section 11) and
 //!   [`models::wan_vae`] (the Wan2.2 VAE encoder and decoder);
-//! - [`frontend`]: the commands that run the front end (`ewam vl`,
-//!   `ewam infer --vl`, `ewam infer --bundle [--future-png]`, `ewam vae
-//!   encode`, `ewam vae decode`) and the PNG writers;
 //! - [`bundle`]: a bundle directory's parts and their agreement;
-//!   [`pipeline`]: [`pipeline::BundleEngine`], a bundle's VAE encoder,
-//!   Qwen3-VL and policy in one submission per call;
-//! - [`demo`]: `ewam demo`, pixels to actions on a random `small` bundle;
-//!   [`bench`], [`bench_vl`], [`bench_bundle`]: `ewam bench` (and `--vl`,
-//!   `--bundle`) and `ewam bench-vl`;
-//! - [`analysis`], [`probe`], [`plot`]: attention-routing analysis, `ewam probe`
-//!   and its pictures;
-//! - [`serve`]: `ewam serve`, the openpi-compatible WebSocket policy server;
-//! - [`outfile`]: which output paths a writing command may replace;
-//! - [`cli`]: the `ewam` command line.
+//!   [`pipeline`]: the one front-end pipeline (Qwen3-VL and the VAE encoder
+//!   in front of a policy call, its plans and cache), used by the commands,
+//!   the demo, the bench and the server;
+//! - [`analysis`]: attention-routing analysis, the probe and its pictures;
+//! - [`serve`]: the openpi-compatible WebSocket policy server;
+//! - [`commands`]: the `ewam` command line, a file per command; no library
+//!   module imports it.
 pub mod analysis;
 pub mod bundle;
 pub mod cache;

@@ -603,7 +603,7 @@ pub fn run_command(choice: &AdapterChoice, a: BenchArgs) -> Result<()> {
         .unwrap_or(Dtype::F32);
     let own;
     let engine = match &be {
-        Some(be) => &be.engine,
+        Some(be) => be.engine(),
         None => {
             own = crate::models::ewam::Engine::new(Context::with_choice(choice)?, &file, true)?;
             &own

@@ -20,7 +20,6 @@ use std::time::Instant;
 use ewam_kernels::{Error, Result};
 
 use crate::files::arrays::Arrays;
-use crate::images::canvas_image;
 use crate::models::ewam::call::CallOptions;
 use crate::pipeline::{BundleEngine, BundleOptions, BundleProfile, Observation};
 
@@ -102,27 +101,22 @@ pub fn run(be: &BundleEngine, steps: usize, reps: usize) -> Result<BundleBench> 
     let image = crate::images::camera_image(h, w)?;
     let images = [image];
 
-    let x = canvas_image(&be.vae.cfg, &images[0], h, w)?;
-    let plan = be.vae.plan(ctx, h, w)?;
-    let plan = plan
-        .lock()
-        .map_err(|_| Error::Internal("VAE plan lock poisoned".into()))?;
-    plan.upload(ctx, &x)?;
-    let mut vae_encode = measure(reps, || ctx.run("bench vae encode", plan.dispatches()))?;
-    vae_encode.flops = plan.dispatches().iter().map(|d| d.flops as f64).sum();
-    vae_encode.dispatches = plan.dispatches().len();
-    drop(plan);
-
-    let req = be.vl.prepare(&images, crate::images::CAMERA_INSTRUCTION)?;
-    let vplan = be.vl.plan(ctx, &req.shape)?;
-    let vplan = vplan
-        .lock()
-        .map_err(|_| Error::Internal("VL plan lock poisoned".into()))?;
-    vplan.upload(ctx, &be.vl.cfg, &req)?;
-    let mut qwen3vl = measure(reps, || ctx.run("bench qwen3-vl", vplan.dispatches()))?;
-    qwen3vl.flops = vplan.dispatches().iter().map(|d| d.flops as f64).sum();
-    qwen3vl.dispatches = vplan.dispatches().len();
-    drop(vplan);
+    // The parts on the pipeline's own front end: its recorded pass, each
+    // model's launches timed apart (nothing cached).
+    let req = be
+        .front()
+        .request(images.to_vec(), crate::images::CAMERA_INSTRUCTION)?;
+    let ((vae_encode, qwen3vl), _) = be.front().run(ctx, &[&req], |pass| {
+        let part = |label: &str, dispatches: &[&ewam_kernels::Dispatch]| -> Result<Part> {
+            let mut p = measure(reps, || ctx.run(label, dispatches.iter().copied()))?;
+            p.flops = dispatches.iter().map(|d| d.flops as f64).sum();
+            p.dispatches = dispatches.len();
+            Ok(p)
+        };
+        let vae = part("bench vae encode", &pass.vae)?;
+        let vl = part("bench qwen3-vl", &pass.vl)?;
+        Ok(((vae, vl), vec![false]))
+    })?;
 
     let arrays = Arrays::new();
     let obs = Observation {

@@ -103,7 +103,7 @@ pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
 
     println!(
         "ewam demo: a random `small` bundle ({} policy blocks, Qwen3-VL {} layers x {}, Wan2.2 VAE z {}), seed {}",
-        cfg.layers, be.vl.cfg.text.num_hidden_layers, be.vl.cfg.text.hidden_size, be.vae.cfg.z_dim, a.seed
+        cfg.layers, be.vl().cfg.text.num_hidden_layers, be.vl().cfg.text.hidden_size, be.vae().cfg.z_dim, a.seed
     );
     println!("bundle: {}", dir.display());
     println!("adapter: {adapter}");

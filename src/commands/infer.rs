@@ -3,6 +3,7 @@
 //! the VAE encoder, Qwen3-VL and the policy in one submission.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use super::common::*;
 use super::vae::{frame_names, write_frame_pngs};
@@ -14,8 +15,9 @@ use crate::images::Rgb8;
 use crate::models::ewam::call::{CallOptions, Intervention, Outputs};
 use crate::models::ewam::flow::{Rtc, RtcMode};
 use crate::models::ewam::io::Inputs;
-use crate::models::ewam::{Config, Engine, Front, PlanOptions, WeightFile, Weights};
+use crate::models::ewam::{Config, Engine, PlanOptions, WeightFile, Weights};
 use crate::models::qwen3vl::engine::VlEngine;
+use crate::pipeline::{BundleEngine, BundleOptions, FrontEnd, HiddenCache, Observation, Pipeline};
 use crate::{Error, Result};
 
 /// The weights, the observation and the call's length and seed: shared by
@@ -331,42 +333,28 @@ pub fn infer_with_vl(
     let engine = Engine::new(Context::with_choice(choice)?, file, true)?;
     let vl = VlEngine::open(&engine.ctx, dir, true)?;
     check_vl_fits(&cfg, &vl.cfg, dir)?;
-    let req = vl.prepare(&images, prompt)?;
-    let mask: Vec<u8> = req.prompt.image_mask.iter().map(|&m| u8::from(m)).collect();
+    let front = FrontEnd::new(Arc::new(vl), None, 1, HiddenCache::disabled());
+    let pipeline = Pipeline::new(engine, front);
     let arrays = read_arrays(inputs_path)?;
     let label = inputs_path.display().to_string();
-    let inputs = crate::models::ewam::io::Inputs::from_arrays_front(
-        &cfg,
-        &arrays,
-        args.call.seed,
-        &label,
-        &[mask],
-        false,
-    )?;
-    if call.rtc.is_some() && inputs.rtc.is_none() {
-        return Err(Error::arg(
-            "infer",
-            "--rtc",
-            format!("{label} has no `rtc.prefix`/`rtc.delay`"),
-        ));
-    }
-    let plan = vl.plan(&engine.ctx, &req.shape)?;
-    let plan = plan
-        .lock()
-        .map_err(|_| Error::Internal("VL plan lock poisoned".into()))?;
-    plan.upload(&engine.ctx, &vl.cfg, &req)?;
-    let front = Front {
-        dispatches: plan.dispatches().iter().collect(),
-        hidden: vec![plan.hidden()?],
-        cond: Vec::new(),
+    let obs = Observation {
+        images: &images,
+        prompt,
+        arrays: &arrays,
+        label: &label,
+        seed: args.call.seed,
     };
-    let (outputs, _) = engine.run_front(&inputs, call, options, &front)?;
+    let options = BundleOptions {
+        plan: options,
+        profile: false,
+    };
+    let (outputs, timing) = pipeline.call(&obs, call, options)?;
     outputs.write(&args.out, &cfg)?;
     eprintln!(
         "wrote {} (Qwen3-VL {} tokens + policy, {} steps, \
          GPU, one submission, {:.2} s)",
         args.out.display(),
-        req.prompt.ids.len(),
+        timing.vl_tokens,
         outputs.steps,
         start.elapsed().as_secs_f64()
     );
@@ -378,7 +366,6 @@ pub fn infer_with_vl(
 /// images and the prompt) and the policy in one submission
 /// ([`crate::pipeline::BundleEngine`]).
 pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Result<()> {
-    use crate::pipeline::{BundleEngine, BundleOptions, Observation};
     let bundle_files = crate::bundle::input_files(dir);
     let mut inputs_named: Vec<(&str, &Path)> = bundle_files
         .iter()
@@ -479,7 +466,7 @@ pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Res
 /// Decode sample 0's predicted future latent with the bundle's VAE decoder
 /// and write its frames into `dir` (the caller checked the names).
 fn write_future_pngs(
-    engine: &crate::pipeline::BundleEngine,
+    engine: &BundleEngine,
     outputs: &crate::models::ewam::call::Outputs,
     dir: &Path,
 ) -> Result<()> {

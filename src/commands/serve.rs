@@ -78,7 +78,7 @@ pub struct ServeArgs {
     #[arg(long, value_name = "DIR")]
     pub vl: Option<PathBuf>,
     /// Most cached VL results of repeated prompt + image(s) (0: no cache).
-    #[arg(long, default_value_t = crate::serve::front::DEFAULT_VL_CACHE, value_name = "N")]
+    #[arg(long, default_value_t = crate::pipeline::front::DEFAULT_VL_CACHE, value_name = "N")]
     pub vl_cache: usize,
 }
 
@@ -141,7 +141,7 @@ pub fn run(choice: &AdapterChoice, args: &ServeArgs) -> Result<()> {
         verbose: args.verbose,
         vl,
         vl_cache: args.vl_cache,
-        vl_cache_bytes: crate::serve::front::DEFAULT_VL_CACHE_BYTES,
+        vl_cache_bytes: crate::pipeline::front::DEFAULT_VL_CACHE_BYTES,
         vae,
     };
     // Bind first: a bad address or one in use fails before the model loads.

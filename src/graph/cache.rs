@@ -11,6 +11,7 @@
 //! holds more than its capacity (the new plan is cached all the same) and
 //! shrinks back at the insertions after the plans are released.
 
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 use crate::{Error, Result};
@@ -19,7 +20,7 @@ use crate::{Error, Result};
 /// each call locks); see the module documentation for the eviction rule.
 pub struct PlanCache<K, P> {
     what: &'static str,
-    capacity: usize,
+    capacity: AtomicUsize,
     /// Least recently used first.
     plans: Mutex<Vec<(K, Arc<P>)>>,
 }
@@ -28,7 +29,7 @@ impl<K, P> std::fmt::Debug for PlanCache<K, P> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("PlanCache")
             .field("what", &self.what)
-            .field("capacity", &self.capacity)
+            .field("capacity", &self.capacity())
             .field("len", &self.len())
             .finish()
     }
@@ -48,7 +49,13 @@ impl<K, P> PlanCache<K, P> {
 
     /// Plans kept when some are not in use.
     pub fn capacity(&self) -> usize {
-        self.capacity
+        self.capacity.load(Ordering::Relaxed)
+    }
+
+    /// Raise the capacity to at least `n` (a front end that runs `n` plans
+    /// of one model per call keeps them all); never lowers it.
+    pub fn reserve(&self, n: usize) {
+        self.capacity.fetch_max(n, Ordering::Relaxed);
     }
 }
 
@@ -58,7 +65,7 @@ impl<K: PartialEq + Clone, P> PlanCache<K, P> {
     pub fn new(what: &'static str, capacity: usize) -> Self {
         PlanCache {
             what,
-            capacity: capacity.max(1),
+            capacity: AtomicUsize::new(capacity.max(1)),
             plans: Mutex::new(Vec::new()),
         }
     }
@@ -86,7 +93,7 @@ impl<K: PartialEq + Clone, P> PlanCache<K, P> {
     /// Drop the least recently used plans no caller holds while over
     /// capacity.
     fn evict(&self, plans: &mut Vec<(K, Arc<P>)>) {
-        while plans.len() > self.capacity {
+        while plans.len() > self.capacity() {
             match plans.iter().position(|(_, p)| Arc::strong_count(p) == 1) {
                 Some(i) => drop(plans.remove(i)),
                 None => break,
@@ -175,5 +182,18 @@ mod tests {
         assert!(e.is_err());
         assert!(c.is_empty());
         assert_eq!(PlanCache::<u32, u32>::new("test", 0).capacity(), 1);
+    }
+
+    #[test]
+    fn reserve_raises_the_capacity_and_never_lowers_it() {
+        let c = PlanCache::new("test", 2);
+        let mut built = 0;
+        c.reserve(3);
+        c.reserve(1);
+        assert_eq!(c.capacity(), 3);
+        for k in [1, 2, 3, 4] {
+            get(&c, k, &mut built);
+        }
+        assert_eq!(keys(&c), vec![2, 3, 4]);
     }
 }

@@ -9,7 +9,8 @@
 //! - [`Server`] (`server.rs`): the running server, its start-up, shutdown
 //!   and [`Summary`];
 //! - `backend/`: the only part that names the models: it opens the front
-//!   ends, warms up the plans and runs the GPU worker ([`batch`], [`front`]);
+//!   ends, warms up the plans and runs the GPU worker ([`batch`], on
+//!   [`crate::pipeline::FrontEnd`]);
 //!   the transport hands it raw messages through its `Handle`, which checks
 //!   them into validated requests ([`observation`], [`pixels`]), queues them
 //!   and encodes the replies;
@@ -23,7 +24,7 @@ mod server;
 mod transport;
 pub mod wire;
 
-pub use self::backend::{batch, encode_reply, front, observation, pixels};
+pub use self::backend::{batch, encode_reply, observation, pixels};
 pub use self::options::{
     timeout_seconds, ServeOptions, DEFAULT_IDLE_TIMEOUT, DEFAULT_MAX_CONNECTIONS,
     DEFAULT_MAX_TEXT_LEN, DEFAULT_READ_TIMEOUT, DEFAULT_VL_TOKENS, MAX_CONNECTIONS, MAX_TIMEOUT_S,

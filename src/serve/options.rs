@@ -7,7 +7,8 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use super::backend::observation::{self, Limits};
-use super::backend::{front, pixels, Config, Rtc};
+use super::backend::{pixels, Config, Rtc};
+use crate::pipeline::front;
 use crate::{Error, Result};
 
 /// Default VL rows every observation is padded to: the paper's longest

@@ -69,7 +69,9 @@ pub struct VlEngine {
     tensors: HashMap<String, Tensor>,
     /// Device bytes of the weights.
     pub weight_bytes: u64,
-    plans: PlanCache<VlShape, Mutex<VlPlan>>,
+    /// Keyed by shape and slot (a batch's `k`-th sample of one shape runs
+    /// on slot `k`: every plan owns its activations).
+    plans: PlanCache<(VlShape, usize), Mutex<VlPlan>>,
 }
 
 impl std::fmt::Debug for VlEngine {
@@ -137,8 +139,20 @@ impl VlEngine {
     /// The plan of `shape`, built on first use (at most [`MAX_PLANS`] kept,
     /// the least recently used that no caller holds dropped).
     pub fn plan(&self, ctx: &Context, shape: &VlShape) -> Result<SharedVlPlan> {
+        self.plan_slot(ctx, shape, 0)
+    }
+
+    /// [`Self::plan`] of slot `slot`: a plan of its own for the `slot`-th
+    /// sample of `shape` in one call.
+    pub fn plan_slot(&self, ctx: &Context, shape: &VlShape, slot: usize) -> Result<SharedVlPlan> {
+        let key = (shape.clone(), slot);
         self.plans
-            .get_or_build(shape, || Ok(Mutex::new(self.build_plan(ctx, shape)?)))
+            .get_or_build(&key, || Ok(Mutex::new(self.build_plan(ctx, shape)?)))
+    }
+
+    /// Keep at least `n` plans cached ([`PlanCache::reserve`]).
+    pub fn reserve_plans(&self, n: usize) {
+        self.plans.reserve(n);
     }
 
     /// Record and resolve the forward for `shape`.

@@ -24,7 +24,7 @@ use crate::graph::{linear, CopyRows, Graph, Norm, Projection, Val, HERE};
 pub const VISION_EPS: f32 = 1e-6;
 
 /// What one recording is specialised to.
-#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct VlShape {
     /// N: prompt tokens.
     pub tokens: usize,

@@ -73,7 +73,9 @@ pub type SharedEncPlan = Arc<Mutex<EncPlan>>;
 pub struct VaeEncoder {
     pub cfg: WanVaeConfig,
     tensors: HashMap<String, Tensor>,
-    plans: PlanCache<(usize, usize), Mutex<EncPlan>>,
+    /// Keyed by `(height, width, slot)` (slot `k` encodes a call's `k`-th
+    /// image of that size).
+    plans: PlanCache<(usize, usize, usize), Mutex<EncPlan>>,
 }
 
 impl EncPlan {
@@ -139,9 +141,26 @@ impl VaeEncoder {
     /// most [`MAX_PLANS`] kept, the least recently used that no caller
     /// holds dropped).
     pub fn plan(&self, ctx: &Context, height: usize, width: usize) -> Result<SharedEncPlan> {
-        self.plans.get_or_build(&(height, width), || {
+        self.plan_slot(ctx, height, width, 0)
+    }
+
+    /// [`Self::plan`] of slot `slot`: a plan of its own for the `slot`-th
+    /// image of one call.
+    pub fn plan_slot(
+        &self,
+        ctx: &Context,
+        height: usize,
+        width: usize,
+        slot: usize,
+    ) -> Result<SharedEncPlan> {
+        self.plans.get_or_build(&(height, width, slot), || {
             Ok(Mutex::new(self.build_plan(ctx, height, width)?))
         })
+    }
+
+    /// Keep at least `n` plans cached ([`PlanCache::reserve`]).
+    pub fn reserve_plans(&self, n: usize) {
+        self.plans.reserve(n);
     }
 
     /// Record and resolve the encoder for `height x width` images.

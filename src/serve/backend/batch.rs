@@ -37,13 +37,13 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::oneshot;
 
-use super::front::{CallResult, FrontEnd};
 use super::observation::GroupKey;
-use super::pixels::FrontRequest;
 use crate::models::ewam::call::CallOptions;
 use crate::models::ewam::flow::Rtc;
 use crate::models::ewam::io::Inputs;
 use crate::models::ewam::{Engine, PlanOptions};
+use crate::pipeline::front::CallResult;
+use crate::pipeline::{FrontEnd, FrontRequest};
 
 /// Server timings of one reply (`server_timing` in the reply).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -108,7 +108,7 @@ pub struct Stats {
 /// server started with `--vl`.
 pub fn worker(
     engine: Engine,
-    mut front: Option<FrontEnd>,
+    front: Option<FrontEnd>,
     cfg: BatchConfig,
     rx: Receiver<Job>,
     stats: Arc<Stats>,
@@ -148,14 +148,14 @@ pub fn worker(
             }
         }
         for (key, jobs) in groups {
-            run_group(&engine, front.as_mut(), &cfg, key, jobs, &stats);
+            run_group(&engine, front.as_ref(), &cfg, key, jobs, &stats);
         }
     }
 }
 
 fn run_group(
     engine: &Engine,
-    front: Option<&mut FrontEnd>,
+    front: Option<&FrontEnd>,
     cfg: &BatchConfig,
     key: GroupKey,
     jobs: Vec<Job>,
@@ -178,7 +178,7 @@ fn run_group(
 /// A group of pixel observations: Qwen3-VL and the policy in one call.
 fn run_front(
     engine: &Engine,
-    front: Option<&mut FrontEnd>,
+    front: Option<&FrontEnd>,
     batch: &Inputs,
     call: &CallOptions,
     jobs: &[Job],
@@ -192,7 +192,7 @@ fn run_front(
         .map(|j| j.front.as_ref())
         .collect::<Option<Vec<_>>>()
         .ok_or_else(|| crate::Error::Internal("a front-end group without pixels".into()))?;
-    let (result, counts) = front.run(engine, batch, call, &reqs)?;
+    let (result, counts) = front.call(engine, batch, call, PlanOptions::default(), &reqs)?;
     stats
         .vl_computed
         .fetch_add(counts.computed as u64, Ordering::Relaxed);

@@ -24,7 +24,6 @@
 //! the device, its dispatches first in the same front-end pass.
 
 pub mod batch;
-pub mod front;
 pub mod observation;
 pub mod pixels;
 
@@ -46,6 +45,7 @@ use crate::models::ewam::{PlanOptions, PlanShape, DEFAULT_MAX_STEPS};
 use crate::models::qwen3vl::engine::VlEngine;
 use crate::models::wan_vae::config::WanVaeConfig;
 use crate::models::wan_vae::engine::VaeEncoder;
+use crate::pipeline::{FrontEnd, HiddenCache, Vae};
 use crate::{Error, Result};
 
 pub use crate::models::ewam::flow::{Rtc, RtcMode};
@@ -140,20 +140,20 @@ pub(super) fn start(
         Some(dir) => Some(Arc::new(open_front(&engine, dir)?)),
     };
     let vae = match (&opts.vae, &vl) {
-        (Some(dir), Some(vl)) => Some(open_vae(&engine, vl, dir, opts.max_batch)?),
+        (Some(dir), Some(vl)) => Some(open_vae(&engine, vl, dir)?),
         _ => None,
     };
     if !warm_up(&engine, opts, stopped)? {
         return Ok(None);
     }
     let message_limit = opts.message_limit(&cfg);
-    let canvas = vae.as_ref().map(|p| p.canvas);
+    let canvas = vae.as_ref().map(|v| v.canvas);
     let adapter = engine.ctx.describe();
     let metadata = wire::encode(&metadata(&cfg, &adapter, opts, message_limit, canvas));
-    let vae_host = vae.as_ref().map(|p| (p.enc.cfg.clone(), p.canvas));
+    let vae_host = vae.as_ref().map(|v| (v.enc.cfg.clone(), v.canvas));
     let front = vl.as_ref().map(|vl| {
-        let cache = front::HiddenCache::new(opts.vl_cache, opts.vl_cache_bytes);
-        front::FrontEnd::new(vl.clone(), vae, opts.max_batch, cache)
+        let cache = HiddenCache::new(opts.vl_cache, opts.vl_cache_bytes);
+        FrontEnd::new(vl.clone(), vae, opts.max_batch, cache)
     });
     let (tx, rx) = mpsc::channel::<Job>();
     let batch_cfg = BatchConfig {
@@ -239,19 +239,18 @@ fn open_front(engine: &Engine, dir: &Path) -> Result<VlEngine> {
 /// device, check that the parts agree (as [`crate::bundle::Bundle::open`]
 /// does), and build and run its first plan of the canvas once (the warm-up
 /// before `/healthz` answers 200).
-fn open_vae(
-    engine: &Engine,
-    vl: &VlEngine,
-    dir: &Path,
-    max_batch: usize,
-) -> Result<front::VaePool> {
+fn open_vae(engine: &Engine, vl: &VlEngine, dir: &Path) -> Result<Vae> {
     let t = Instant::now();
     let cfg = engine.config();
     let enc = VaeEncoder::open(&engine.ctx, dir)?;
     let parent = dir.parent().unwrap_or(dir);
     crate::bundle::check_parts(parent, cfg, &vl.cfg, &enc.cfg)?;
     let canvas = crate::bundle::canvas(cfg, &enc.cfg);
-    let pool = front::VaePool::new(&engine.ctx, Arc::new(enc), canvas, max_batch)?;
+    let vae = Vae {
+        enc: Arc::new(enc),
+        canvas,
+    };
+    vae.warm_up(&engine.ctx)?;
     eprintln!(
         "ewam serve: Wan2.2 VAE encoder {} loaded and warmed up (canvas {} x {}, {:.2} s)",
         dir.display(),
@@ -259,7 +258,7 @@ fn open_vae(
         canvas.1,
         t.elapsed().as_secs_f64()
     );
-    Ok(pool)
+    Ok(vae)
 }
 
 /// The reply to one observation.

@@ -41,10 +41,11 @@
 //! as for a call on this observation alone (batch 1), so batching never
 //! changes it.
 
-use super::pixels::{self, FrontRequest, Pixels, IMAGE_KEYS, PROMPT_KEY};
+use super::pixels::{self, Pixels, IMAGE_KEYS, PROMPT_KEY};
 use crate::files::arrays::{Array, Arrays};
 use crate::models::ewam::io::Inputs;
 use crate::models::ewam::Config;
+use crate::pipeline::FrontRequest;
 use crate::serve::wire::{
     decode_observation, f32_array, int_scalar, mask_array, Field, FieldError,
 };

@@ -29,15 +29,11 @@
 //! prompt's N tokens (text and image tokens) must fit the server's
 //! `--vl-tokens`.
 
-use std::hash::{Hash, Hasher};
-use std::sync::Arc;
-
-use crate::images::canvas_image;
 use crate::images::{Rgb8, MAX_IMAGE_PIXELS};
-use crate::models::qwen3vl::engine::{VlEngine, VlRequest};
+use crate::models::qwen3vl::engine::VlEngine;
 use crate::models::qwen3vl::image::smart_resize;
 use crate::models::wan_vae::config::WanVaeConfig;
-use crate::models::wan_vae::reference::Feature;
+use crate::pipeline::FrontRequest;
 use crate::serve::wire::{text, Field, FieldError, Kind};
 use crate::Error;
 
@@ -51,70 +47,14 @@ pub const MAX_PROMPT_BYTES: usize = 64 * 1024;
 /// [`MAX_IMAGE_PIXELS`] and the longest prompt.
 pub const MAX_FRONT_BYTES: usize = IMAGE_KEYS.len() * MAX_IMAGE_PIXELS * 3 + MAX_PROMPT_BYTES;
 
-/// What the VL result of a request depends on, compared byte for byte: the
-/// instruction and every image (size and pixels), in prompt order.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct CacheKey {
-    pub prompt: String,
-    pub images: Vec<Rgb8>,
-}
-
-impl Hash for CacheKey {
-    fn hash<H: Hasher>(&self, state: &mut H) {
-        self.prompt.hash(state);
-        for img in &self.images {
-            (img.width, img.height).hash(state);
-            img.data.hash(state);
-        }
-    }
-}
-
-impl CacheKey {
-    /// Host bytes the key holds (counted against the cache's byte bound).
-    pub fn bytes(&self) -> usize {
-        self.prompt.len() + self.images.iter().map(|i| i.data.len()).sum::<usize>()
-    }
-}
-
 /// What the server's front end computes from pixels: the VL hidden states
 /// (Qwen3-VL, `--vl` or `--bundle`) and, with a bundle, the condition latent
-/// (the Wan2.2 VAE encoder's input is prepared here; see [`CondInput`]).
+/// (the Wan2.2 VAE encoder's input is prepared here; see [`crate::pipeline::CondInput`]).
 pub struct Pixels<'a> {
     pub vl: &'a VlEngine,
     /// The VAE's configuration and the canvas `(height, width)` it encodes
     /// (`--bundle` only).
     pub vae: Option<(&'a WanVaeConfig, (usize, usize))>,
-}
-
-/// The VAE encoder's input of one observation: `observation/image` at the
-/// canvas size, in [-1, 1], `[3, H, W]`.
-#[derive(Debug, Clone)]
-pub struct CondInput {
-    pub image: Feature,
-}
-
-/// One observation's front-end work.
-#[derive(Debug, Clone)]
-pub struct FrontRequest {
-    /// Prompt ids, image mask, pixel values and shape, as `prepare` makes them.
-    pub request: VlRequest,
-    pub key: Arc<CacheKey>,
-    /// The VAE's input (a bundle's server, when the observation carries no
-    /// precomputed `video/cond_latent`).
-    pub cond: Option<CondInput>,
-}
-
-impl FrontRequest {
-    /// N: the prompt's tokens (the sample's VL rows).
-    pub fn tokens(&self) -> usize {
-        self.request.prompt.ids.len()
-    }
-
-    /// `vl.image_mask [N]` (1 = image token).
-    pub fn image_mask(&self) -> Vec<u8> {
-        let m = &self.request.prompt.image_mask;
-        m.iter().map(|&b| u8::from(b)).collect()
-    }
 }
 
 /// The error for pixel keys sent to a server without `--vl`.
@@ -224,33 +164,14 @@ pub fn front_request<'f, 'a: 'f>(
             ),
         ));
     }
-    let cond = match (encode, px.vae) {
-        (true, Some((cfg, (h, w)))) => Some(cond_input(cfg, (h, w), &images[0])?),
-        _ => None,
-    };
-    let key = Arc::new(CacheKey {
-        prompt: prompt.to_string(),
-        images,
-    });
-    Ok(FrontRequest { request, key, cond })
-}
-
-/// The camera image as the VAE's input: resized to `canvas` (Catmull-Rom,
-/// unless it is that size already) and mapped to [-1, 1], as `ewam vae
-/// encode` prepares it.
-pub fn cond_input(
-    cfg: &WanVaeConfig,
-    (h, w): (usize, usize),
-    img: &Rgb8,
-) -> Result<CondInput, FieldError> {
-    let err = |e: Error| {
+    let vae = px.vae.filter(|_| encode);
+    FrontRequest::with_request(request, vae, images, prompt).map_err(|e| {
+        let (h, w) = vae.map_or((0, 0), |v| v.1);
         FieldError::field(
             IMAGE_KEYS[0],
             format!("resizing to the VAE canvas {h} x {w}: {}", describe(e)),
         )
-    };
-    let image = canvas_image(cfg, img, h, w).map_err(err)?;
-    Ok(CondInput { image })
+    })
 }
 
 /// An engine error as a field message: an argument error's argument and

@@ -7,45 +7,49 @@
 //! state / noise / rtc arrays ─────────────────────────────────────────────────┴─> policy call
 //! ```
 //!
-//! [`BundleEngine::open`] loads the three parts once onto one [`Context`]
-//! (the policy [`Engine`], [`VlEngine`], [`VaeEncoder`]); each
-//! [`BundleEngine::call`] records the VAE encoder's dispatches, then
-//! Qwen3-VL's, then the policy call into ONE command buffer and submits it
-//! once: neither the condition latent nor the hidden states leave the
-//! device. Plans are cached per shape by each engine (the VAE's per canvas,
-//! the VL's per token/patch count, the policy's per plan shape) and locked
-//! for the call, VAE, then VL, then policy, so concurrent callers on one
-//! `BundleEngine` serialise per plan and never deadlock.
-//!
-//! A call is one sample (batch 1): the VL and VAE plans hold one sample's
-//! buffers.
+//! [`Pipeline`] is the policy [`Engine`] behind a [`FrontEnd`] (Qwen3-VL,
+//! and with a bundle the VAE encoder, on the policy's [`Context`]); each
+//! [`Pipeline::call`] is one observation (batch 1): the front end records
+//! the VAE encoder's dispatches, then Qwen3-VL's, then the policy call into
+//! ONE command buffer, submitted once: neither the condition latent nor the
+//! hidden states leave the device. [`BundleEngine`] is the pipeline of a
+//! bundle directory, with its VAE decoder for pictures of the predicted
+//! future. `ewam infer --vl` is a pipeline without a VAE (the inputs file
+//! carries `video.cond_latent`).
 
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use ewam_kernels::{Dispatch, Error, Result};
 
+use super::cache::HiddenCache;
+use super::front::{FrontEnd, FrontPass, Vae};
 use crate::bundle::Bundle;
 use crate::context::Context;
 use crate::files::arrays::Arrays;
-use crate::images::canvas_image;
 use crate::images::Rgb8;
 use crate::models::ewam::call::{CallOptions, Outputs};
 use crate::models::ewam::config::Config;
 use crate::models::ewam::io::Inputs;
-use crate::models::ewam::{CallProfile, CallTiming, Engine, Front, Profile, TimingSource};
+use crate::models::ewam::{CallProfile, CallTiming, Engine, Profile, TimingSource};
 use crate::models::qwen3vl::engine::VlEngine;
 use crate::models::wan_vae::decoder_ref::Clip;
 use crate::models::wan_vae::engine::{VaeDecoder, VaeEncoder};
 use crate::PlanOptions;
 
+/// The policy behind its front end, on one device.
+pub struct Pipeline {
+    /// The policy (its [`Context`] is the one all parts share: `engine.ctx`).
+    pub engine: Engine,
+    pub front: FrontEnd,
+}
+
 /// The three parts of a bundle on one device.
 pub struct BundleEngine {
     pub bundle: Bundle,
-    /// The policy (its [`Context`] is the one all parts share: `engine.ctx`).
-    pub engine: Engine,
-    pub vl: VlEngine,
-    pub vae: VaeEncoder,
+    pub pipeline: Pipeline,
+    /// The VAE encoder (also the pipeline's).
+    vae: Arc<VaeEncoder>,
     /// The VAE decoder, loaded on first use ([`BundleEngine::decoder`]):
     /// four times the encoder's weights, needed only for pictures.
     decoder: Mutex<Option<Arc<VaeDecoder>>>,
@@ -108,6 +112,8 @@ pub struct BundleTiming {
     pub call: CallTiming,
     /// The per-part split; only in profile mode ([`BundleOptions::profile`]).
     pub profile: Option<BundleProfile>,
+    /// N: the prompt's VL tokens (text and image tokens).
+    pub vl_tokens: usize,
 }
 // Not in any figure: building the policy's plan on a call's first shape
 // (inside `Engine::run_front`, before its timing starts); the VAE and VL
@@ -144,29 +150,10 @@ impl BundleProfile {
     }
 }
 
-fn poisoned(what: &str) -> Error {
-    Error::Internal(format!("{what} plan lock poisoned"))
-}
-
-impl BundleEngine {
-    /// Load an opened bundle's parts onto `ctx` (`progress`: print upload
-    /// progress).
-    pub fn new(ctx: Context, bundle: Bundle, progress: bool) -> Result<BundleEngine> {
-        let engine = Engine::new(ctx, &bundle.policy, progress)?;
-        let vl = VlEngine::open(&engine.ctx, &bundle.vl_dir, progress)?;
-        let vae = VaeEncoder::open(&engine.ctx, &bundle.vae_dir)?;
-        Ok(BundleEngine {
-            bundle,
-            engine,
-            vl,
-            vae,
-            decoder: Mutex::new(None),
-        })
-    }
-
-    /// [`Bundle::open`] then [`BundleEngine::new`].
-    pub fn open(ctx: Context, dir: &std::path::Path, progress: bool) -> Result<BundleEngine> {
-        BundleEngine::new(ctx, Bundle::open(dir)?, progress)
+impl Pipeline {
+    /// `engine` behind `front` (whose models are on `engine.ctx`).
+    pub fn new(engine: Engine, front: FrontEnd) -> Pipeline {
+        Pipeline { engine, front }
     }
 
     /// The shared device context.
@@ -174,14 +161,101 @@ impl BundleEngine {
         &self.engine.ctx
     }
 
-    /// The policy's configuration.
-    pub fn config(&self) -> &Config {
-        self.bundle.config()
+    /// One call (batch 1): see the module documentation. With a VAE the
+    /// front end computes `video.cond_latent` (the arrays must not carry
+    /// it); without one the arrays do.
+    pub fn call(
+        &self,
+        obs: &Observation<'_>,
+        call: &CallOptions,
+        options: BundleOptions,
+    ) -> Result<(Outputs, BundleTiming)> {
+        let t0 = Instant::now();
+        let what = match self.front.vae {
+            Some(_) => "bundle call",
+            None => "VL call",
+        };
+        if obs.images.is_empty() {
+            return Err(Error::arg(
+                what,
+                "--image",
+                "required: at least one camera image (the first is the VAE's condition frame)",
+            ));
+        }
+        let req = self.front.request(obs.images.to_vec(), obs.prompt)?;
+        let cfg = self.engine.config();
+        let on_device = self.front.vae.is_some();
+        let masks = [req.image_mask()];
+        let inputs =
+            Inputs::from_arrays_front(cfg, obs.arrays, obs.seed, obs.label, &masks, on_device)?;
+        if call.rtc.is_some() && inputs.rtc.is_none() {
+            return Err(Error::arg(
+                what,
+                "--rtc",
+                format!("{} has no `rtc.prefix`/`rtc.delay`", obs.label),
+            ));
+        }
+        let ((out, mut timing), _) = self.front.run(self.ctx(), &[&req], |pass| {
+            let prepare_ms = t0.elapsed().as_secs_f64() * 1e3;
+            let (out, call, profile) = match options.profile {
+                false => {
+                    let front = pass.front();
+                    let (out, t) = self.engine.run_front(&inputs, call, options.plan, &front)?;
+                    (out, t, None)
+                }
+                true => {
+                    let (out, t, p) = self.profiled(&inputs, call, options.plan, pass)?;
+                    (out, t, Some(p))
+                }
+            };
+            let timing = BundleTiming {
+                prepare_ms,
+                call,
+                profile,
+                vl_tokens: 0,
+            };
+            // One-off calls keep nothing: a pipeline's cache is disabled.
+            Ok(((out, timing), vec![false]))
+        })?;
+        timing.vl_tokens = req.tokens();
+        Ok((out, timing))
     }
 
-    /// The VAE canvas `(height, width)` the first image is resized to.
-    pub fn canvas(&self) -> (usize, usize) {
-        self.bundle.canvas()
+    /// The profile mode's policy call: the VAE and Qwen3-VL as timed
+    /// submissions of their own, then the policy through its profiled path.
+    fn profiled(
+        &self,
+        inputs: &Inputs,
+        call: &CallOptions,
+        plan: PlanOptions,
+        pass: &FrontPass<'_>,
+    ) -> Result<(Outputs, CallTiming, BundleProfile)> {
+        let ctx = self.ctx();
+        let (vae_ms, vae_source) = match pass.vae.is_empty() {
+            true => (0.0, None),
+            false => {
+                let (ms, s) = timed_pass(ctx, "wan-vae-encoder", pass.vae.iter().copied())?;
+                (ms, Some(s))
+            }
+        };
+        let (vl_ms, vl_source) = timed_pass(ctx, "qwen3-vl", pass.vl.iter().copied())?;
+        // The front's results are on the device: the policy's submission
+        // only copies them into its inputs.
+        let t = Instant::now();
+        let (out, policy) =
+            self.engine
+                .run_front_profiled(inputs, call, plan, &pass.results(), Profile::Passes)?;
+        let timing = CallTiming {
+            gpu_ms: t.elapsed().as_secs_f64() * 1e3,
+            ..Default::default()
+        };
+        let profile = BundleProfile {
+            front_source: Some(vae_source.unwrap_or(vl_source)),
+            vae_ms,
+            vl_ms,
+            policy,
+        };
+        Ok((out, timing, profile))
     }
 
     /// One call in profile mode ([`BundleOptions::profile`]): the outputs
@@ -198,8 +272,89 @@ impl BundleEngine {
         let (out, t) = self.call(obs, call, options)?;
         let p = t
             .profile
-            .ok_or_else(|| Error::Internal("a profiled bundle call returned no profile".into()))?;
+            .ok_or_else(|| Error::Internal("a profiled call returned no profile".into()))?;
         Ok((out, p))
+    }
+}
+
+impl BundleEngine {
+    /// Load an opened bundle's parts onto `ctx` (`progress`: print upload
+    /// progress).
+    pub fn new(ctx: Context, bundle: Bundle, progress: bool) -> Result<BundleEngine> {
+        let engine = Engine::new(ctx, &bundle.policy, progress)?;
+        let vl = Arc::new(VlEngine::open(&engine.ctx, &bundle.vl_dir, progress)?);
+        let vae = Arc::new(VaeEncoder::open(&engine.ctx, &bundle.vae_dir)?);
+        let canvas = bundle.canvas();
+        let enc = Vae {
+            enc: vae.clone(),
+            canvas,
+        };
+        let front = FrontEnd::new(vl, Some(enc), 1, HiddenCache::disabled());
+        Ok(BundleEngine {
+            bundle,
+            pipeline: Pipeline::new(engine, front),
+            vae,
+            decoder: Mutex::new(None),
+        })
+    }
+
+    /// [`Bundle::open`] then [`BundleEngine::new`].
+    pub fn open(ctx: Context, dir: &std::path::Path, progress: bool) -> Result<BundleEngine> {
+        BundleEngine::new(ctx, Bundle::open(dir)?, progress)
+    }
+
+    /// The shared device context.
+    pub fn ctx(&self) -> &Context {
+        self.pipeline.ctx()
+    }
+
+    /// The policy.
+    pub fn engine(&self) -> &Engine {
+        &self.pipeline.engine
+    }
+
+    /// The front end (Qwen3-VL and the VAE encoder).
+    pub fn front(&self) -> &FrontEnd {
+        &self.pipeline.front
+    }
+
+    /// Qwen3-VL.
+    pub fn vl(&self) -> &VlEngine {
+        &self.pipeline.front.vl
+    }
+
+    /// The VAE encoder.
+    pub fn vae(&self) -> &VaeEncoder {
+        &self.vae
+    }
+
+    /// The policy's configuration.
+    pub fn config(&self) -> &Config {
+        self.bundle.config()
+    }
+
+    /// The VAE canvas `(height, width)` the first image is resized to.
+    pub fn canvas(&self) -> (usize, usize) {
+        self.bundle.canvas()
+    }
+
+    /// One call (batch 1): [`Pipeline::call`].
+    pub fn call(
+        &self,
+        obs: &Observation<'_>,
+        call: &CallOptions,
+        options: BundleOptions,
+    ) -> Result<(Outputs, BundleTiming)> {
+        self.pipeline.call(obs, call, options)
+    }
+
+    /// [`Pipeline::profile`].
+    pub fn profile(
+        &self,
+        obs: &Observation<'_>,
+        call: &CallOptions,
+    ) -> Result<(Outputs, BundleProfile)> {
+        self.pipeline.profile(obs, call)
     }
 
     /// The bundle's VAE decoder on the shared device, loaded once.
@@ -238,97 +393,6 @@ impl BundleEngine {
         })?;
         self.decoder()?.decode(self.ctx(), latent, shape)
     }
-
-    /// One call (batch 1): see the module documentation.
-    pub fn call(
-        &self,
-        obs: &Observation<'_>,
-        call: &CallOptions,
-        options: BundleOptions,
-    ) -> Result<(Outputs, BundleTiming)> {
-        let ctx = self.ctx();
-        let cfg = self.config();
-        let t0 = Instant::now();
-        let first = obs.images.first().ok_or_else(|| {
-            Error::arg(
-                "bundle call",
-                "--image",
-                "required: at least one camera image (the first is the VAE's condition frame)",
-            )
-        })?;
-        let (h, w) = self.canvas();
-        let x = canvas_image(&self.vae.cfg, first, h, w)?;
-        let req = self.vl.prepare(obs.images, obs.prompt)?;
-        let mask: Vec<u8> = req.prompt.image_mask.iter().map(|&m| u8::from(m)).collect();
-        let inputs =
-            Inputs::from_arrays_front(cfg, obs.arrays, obs.seed, obs.label, &[mask], true)?;
-        if call.rtc.is_some() && inputs.rtc.is_none() {
-            return Err(Error::arg(
-                "bundle call",
-                "--rtc",
-                format!("{} has no `rtc.prefix`/`rtc.delay`", obs.label),
-            ));
-        }
-        let vae_plan = self.vae.plan(ctx, h, w)?;
-        let vae_plan = vae_plan.lock().map_err(|_| poisoned("VAE"))?;
-        vae_plan.upload(ctx, &x)?;
-        let vl_plan = self.vl.plan(ctx, &req.shape)?;
-        let vl_plan = vl_plan.lock().map_err(|_| poisoned("VL"))?;
-        vl_plan.upload(ctx, &self.vl.cfg, &req)?;
-        let hidden = vec![vl_plan.hidden()?];
-        let cond = vec![vae_plan.cond()?];
-        let prepare_ms = t0.elapsed().as_secs_f64() * 1e3;
-        if !options.profile {
-            let front = Front {
-                dispatches: vae_plan
-                    .dispatches()
-                    .iter()
-                    .chain(vl_plan.dispatches())
-                    .collect(),
-                hidden,
-                cond,
-            };
-            let (out, timing) = self.engine.run_front(&inputs, call, options.plan, &front)?;
-            return Ok((
-                out,
-                BundleTiming {
-                    prepare_ms,
-                    call: timing,
-                    profile: None,
-                },
-            ));
-        }
-        let (vae_ms, source) = timed_pass(ctx, "wan-vae-encoder", vae_plan.dispatches())?;
-        let (vl_ms, _) = timed_pass(ctx, "qwen3-vl", vl_plan.dispatches())?;
-        // The front's results are on the device: the policy's submission
-        // only copies them into its inputs.
-        let front = Front {
-            dispatches: Vec::new(),
-            hidden,
-            cond,
-        };
-        let t = Instant::now();
-        let (out, policy) =
-            self.engine
-                .run_front_profiled(&inputs, call, options.plan, &front, Profile::Passes)?;
-        let policy_ms = t.elapsed().as_secs_f64() * 1e3;
-        Ok((
-            out,
-            BundleTiming {
-                prepare_ms,
-                call: CallTiming {
-                    gpu_ms: policy_ms,
-                    ..Default::default()
-                },
-                profile: Some(BundleProfile {
-                    front_source: Some(source),
-                    vae_ms,
-                    vl_ms,
-                    policy,
-                }),
-            },
-        ))
-    }
 }
 
 /// Check the non-front arrays of an observation for a policy `cfg` before
@@ -341,10 +405,10 @@ pub fn check_arrays(cfg: &Config, arrays: &Arrays, label: &str) -> Result<()> {
 /// Run `dispatches` as one compute pass in their own submission and time
 /// it: GPU timestamps at the pass's beginning and end when the device has
 /// timestamp queries, else the host clock around submit and wait.
-pub fn timed_pass(
+pub fn timed_pass<'d>(
     ctx: &Context,
     label: &str,
-    dispatches: &[Dispatch],
+    dispatches: impl IntoIterator<Item = &'d Dispatch>,
 ) -> Result<(f64, TimingSource)> {
     let (ms, stamps) = ctx.time_pass(label, dispatches)?;
     let source = if stamps {

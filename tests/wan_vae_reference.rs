@@ -185,12 +185,87 @@ fn strict_schema_names_missing_misshapen_mistyped_and_extra_tensors() {
         &["encoder.conv_out.weight", "expected [8, 32, 3, 3, 3]"],
     );
 
-    // No weights file; a sharded layout is named as unsupported.
+    // No weights file and no index: both named; an index without a
+    // `weight_map` is named too.
     let dir = scratch("wan-vae-nofile");
     std::fs::copy(case_dir("a").join("config.json"), dir.join("config.json")).unwrap();
-    expect_err(VaeDir::open(&dir), &[WEIGHTS_FILE, "not a diffusers"]);
+    expect_err(
+        VaeDir::open(&dir),
+        &[WEIGHTS_FILE, INDEX_FILE, "not a diffusers"],
+    );
     std::fs::write(dir.join(INDEX_FILE), "{}").unwrap();
-    expect_err(VaeDir::open(&dir), &[INDEX_FILE, "not supported"]);
+    expect_err(VaeDir::open(&dir), &[INDEX_FILE, "weight_map"]);
+}
+
+/// `a`'s weights cut into `n` shards (tensors dealt round-robin, each
+/// shard's data rebuilt) with diffusers' index, in a scratch directory.
+fn sharded_a(test: &str, n: usize) -> PathBuf {
+    let dir = scratch(test);
+    let src = case_dir("a");
+    std::fs::copy(src.join("config.json"), dir.join("config.json")).unwrap();
+    let (header, data) = split(&std::fs::read(src.join(WEIGHTS_FILE)).unwrap());
+    let mut shards = vec![(serde_json::Map::new(), Vec::new()); n];
+    let mut weight_map = serde_json::Map::new();
+    let names = header.keys().filter(|k| *k != "__metadata__");
+    for (i, name) in names.enumerate() {
+        let mut e = header[name].clone();
+        let o = e["data_offsets"].as_array().unwrap().clone();
+        let (a, b) = (
+            o[0].as_u64().unwrap() as usize,
+            o[1].as_u64().unwrap() as usize,
+        );
+        let (h, d) = &mut shards[i % n];
+        let at = d.len();
+        d.extend_from_slice(&data[a..b]);
+        e["data_offsets"] = json!([at, at + (b - a)]);
+        h.insert(name.clone(), e);
+        let file = format!(
+            "diffusion_pytorch_model-{:05}-of-{n:05}.safetensors",
+            i % n + 1
+        );
+        weight_map.insert(name.clone(), json!(file));
+    }
+    for (k, (h, d)) in shards.iter().enumerate() {
+        let file = format!("diffusion_pytorch_model-{:05}-of-{n:05}.safetensors", k + 1);
+        std::fs::write(dir.join(file), join(h, d)).unwrap();
+    }
+    let index = json!({"metadata": {}, "weight_map": weight_map});
+    std::fs::write(dir.join(INDEX_FILE), serde_json::to_vec(&index).unwrap()).unwrap();
+    dir
+}
+
+/// The shared checkpoint reader: a sharded VAE directory reads the same
+/// tensors as the single file, and a wrong index entry is named.
+#[test]
+fn sharded_vae_reads_the_same_tensors() {
+    let single = VaeDir::open(case_dir("a")).unwrap();
+    let dir = sharded_a("wan-vae-sharded", 3);
+    let sharded = VaeDir::open(&dir).unwrap();
+    assert_eq!(sharded.tensors().len(), single.tensors().len());
+    let shards: std::collections::BTreeSet<usize> =
+        sharded.tensors().iter().map(|t| t.shard).collect();
+    assert_eq!(shards.len(), 3, "tensors from every shard");
+    for t in single.tensors() {
+        let (a, b) = (single.read_f32(&t.name), sharded.read_f32(&t.name));
+        assert_eq!(a.unwrap(), b.unwrap(), "{}", t.name);
+    }
+    assert_eq!(
+        load_host_encoder(&sharded).unwrap(),
+        load_host_encoder(&single).unwrap()
+    );
+
+    let index_path = dir.join(INDEX_FILE);
+    let mut index: Value = serde_json::from_slice(&std::fs::read(&index_path).unwrap()).unwrap();
+    let name = "quant_conv.bias";
+    let holder = index["weight_map"][name].as_str().unwrap().to_string();
+    let wrong = if holder.contains("00001-") {
+        "diffusion_pytorch_model-00002-of-00003.safetensors"
+    } else {
+        "diffusion_pytorch_model-00001-of-00003.safetensors"
+    };
+    index["weight_map"][name] = json!(wrong);
+    std::fs::write(&index_path, serde_json::to_vec(&index).unwrap()).unwrap();
+    expect_err(VaeDir::open(&dir), &[name, "shard index maps it to", wrong]);
 }
 
 /// `a`'s config.json with the JSON edited.

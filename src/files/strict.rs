@@ -23,6 +23,16 @@ pub fn weight_dtype(s: &str) -> Option<Dtype> {
     }
 }
 
+/// The safetensors dtype string of a dtype ([`weight_dtype`]'s inverse).
+pub fn st_dtype(d: Dtype) -> &'static str {
+    match d {
+        Dtype::F32 => "F32",
+        Dtype::F16 => "F16",
+        Dtype::BF16 => "BF16",
+        Dtype::U32 => "U32",
+    }
+}
+
 /// Check the stored entry of `name` (`None`: not stored) against its
 /// expected shape, adding what is wrong to `problems`; its dtype when it
 /// passes.

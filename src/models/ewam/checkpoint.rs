@@ -22,79 +22,51 @@
 //! written in.
 
 use std::collections::{BTreeMap, HashMap};
-use std::fs::File;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
 
 use ewam_kernels::rng::SplitMix64;
 use ewam_kernels::Dtype;
 
 use super::config::Config;
 use super::schema::{schema, Init, TensorSpec};
+use crate::files::checkpoint::{check_headers, Checkpoint, Schema, Shards};
 use crate::files::stfile::{self, Planned, StWriter};
-use crate::files::strict::{check_entry, check_extras, problems_error, Problems};
+use crate::files::strict::st_dtype;
 use crate::tensor::{decode, encode};
 use crate::{Error, Result};
 
 /// Metadata key holding the config JSON.
 pub const CONFIG_KEY: &str = "ewam.config";
 
-/// Safetensors dtype string of a weight dtype.
-pub fn st_dtype(d: Dtype) -> &'static str {
-    match d {
-        Dtype::F32 => "F32",
-        Dtype::F16 => "F16",
-        Dtype::BF16 => "BF16",
-        Dtype::U32 => "U32",
-    }
-}
-
-/// One checked tensor of a weights file.
-#[derive(Debug, Clone, PartialEq)]
-pub struct TensorInfo {
-    pub name: String,
-    pub shape: Vec<usize>,
-    pub dtype: Dtype,
-    /// Absolute byte offset in the file.
-    pub offset: u64,
-    /// Bytes of storage (`numel * dtype.size()`, not word-padded).
-    pub bytes: u64,
-}
-
-impl TensorInfo {
-    pub fn numel(&self) -> usize {
-        self.shape.iter().product()
-    }
-}
+/// One checked tensor of a weights file (the shared reader's record; one
+/// shard).
+pub use crate::files::checkpoint::TensorInfo;
 
 /// An open, checked weights file. Tensors are read on demand.
 #[derive(Debug)]
 pub struct WeightFile {
     path: PathBuf,
-    file: Mutex<File>,
     config: Config,
     /// In schema order.
-    tensors: Vec<TensorInfo>,
-    index: HashMap<String, usize>,
+    ckpt: Checkpoint,
 }
 
 impl WeightFile {
     /// Open `path`, read and check its header (see the module docs).
     pub fn open(path: impl AsRef<Path>) -> Result<WeightFile> {
         let path = path.as_ref();
-        let (file, header) = stfile::read_header(path)?;
-        let (config, tensors) = Self::check_header(path, &header)?;
-        let index = tensors
-            .iter()
-            .enumerate()
-            .map(|(i, t)| (t.name.clone(), i))
-            .collect();
+        let shards = Shards::file(path)?;
+        let config = read_config(path, &shards.headers()[0])?;
+        let expected = expected(&config);
+        let ckpt = shards.check(&Schema {
+            tensors: &expected,
+            ignored: &[],
+            name: SCHEMA,
+        })?;
         Ok(WeightFile {
             path: path.to_path_buf(),
-            file: Mutex::new(file),
             config,
-            tensors,
-            index,
+            ckpt,
         })
     }
 
@@ -103,45 +75,14 @@ impl WeightFile {
     /// against the config's schema, in schema order. No file access (the
     /// fuzz target `weights_header` drives it from bytes).
     pub fn check_header(path: &Path, header: &stfile::Header) -> Result<(Config, Vec<TensorInfo>)> {
-        let text = header.metadata.get(CONFIG_KEY).ok_or_else(|| Error::File {
-            path: path.to_path_buf(),
-            message: format!(
-                "no `{CONFIG_KEY}` in the safetensors metadata: not an ewam weights file"
-            ),
-        })?;
-        let config = Config::from_json_validated(text).map_err(|e| match e {
-            Error::Config { field, message } => Error::Config {
-                field,
-                message: format!("{message} (in {} metadata `{CONFIG_KEY}`)", path.display()),
-            },
-            other => other,
-        })?;
-        let expected = schema(&config);
-
-        let mut problems = Problems::new();
-        let mut tensors = Vec::with_capacity(expected.len());
-        for spec in &expected {
-            let e = header.entries.get(&spec.name);
-            if let (Some(dtype), Some(e)) =
-                (check_entry(&spec.name, &spec.shape, e, &mut problems), e)
-            {
-                tensors.push(TensorInfo {
-                    name: spec.name.clone(),
-                    shape: e.shape.clone(),
-                    dtype,
-                    offset: e.start,
-                    bytes: e.len(),
-                });
-            }
-        }
-        let stored = header.entries.keys().map(String::as_str);
-        check_extras(
-            expected.iter().map(|s| s.name.as_str()),
-            stored,
-            &[],
-            &mut problems,
-        );
-        problems_error(path, "the config's schema", problems)?;
+        let config = read_config(path, header)?;
+        let expected = expected(&config);
+        let schema = Schema {
+            tensors: &expected,
+            ignored: &[],
+            name: SCHEMA,
+        };
+        let tensors = check_headers(path, std::slice::from_ref(header), None, &schema)?;
         Ok((config, tensors))
     }
 
@@ -155,48 +96,53 @@ impl WeightFile {
 
     /// Every tensor, in schema order.
     pub fn tensors(&self) -> &[TensorInfo] {
-        &self.tensors
+        self.ckpt.tensors()
     }
 
     /// Total bytes of tensor data.
     pub fn data_bytes(&self) -> u64 {
-        self.tensors.iter().map(|t| t.bytes).sum()
+        self.ckpt.data_bytes()
     }
 
     pub fn info(&self, name: &str) -> Result<&TensorInfo> {
-        self.index
-            .get(name)
-            .map(|&i| &self.tensors[i])
-            .ok_or_else(|| Error::Tensor {
-                file: self.path.display().to_string(),
-                name: name.into(),
-                message: "no such tensor in this model".into(),
-            })
+        self.ckpt.info(name)
     }
 
     /// The raw stored bytes of one tensor (seek + read of just that range).
     pub fn read_bytes(&self, name: &str) -> Result<Vec<u8>> {
-        let t = self.info(name)?;
-        let entry = stfile::Entry {
-            name: t.name.clone(),
-            dtype: st_dtype(t.dtype).into(),
-            shape: t.shape.clone(),
-            start: t.offset,
-            end: t.offset + t.bytes,
-        };
-        let mut f = self
-            .file
-            .lock()
-            .map_err(|_| Error::Internal("weights file lock poisoned".into()))?;
-        stfile::read_entry(&mut f, &self.path, &entry)
+        self.ckpt.read_bytes(name)
     }
 
     /// One tensor dequantised to f32.
     pub fn read_f32(&self, name: &str) -> Result<Vec<f32>> {
-        let t = self.info(name)?;
-        let bytes = self.read_bytes(name)?;
-        Ok(decode(&bytes, t.dtype, t.numel()))
+        self.ckpt.read_f32(name)
     }
+}
+
+/// What the schema is called in errors.
+const SCHEMA: &str = "the config's schema";
+
+/// `(name, shape)` of every tensor of `config`, in schema order.
+fn expected(config: &Config) -> Vec<(String, Vec<usize>)> {
+    schema(config)
+        .into_iter()
+        .map(|t| (t.name, t.shape))
+        .collect()
+}
+
+/// The header's `ewam.config`, validated (`path` names the file in errors).
+fn read_config(path: &Path, header: &stfile::Header) -> Result<Config> {
+    let text = header.metadata.get(CONFIG_KEY).ok_or_else(|| Error::File {
+        path: path.to_path_buf(),
+        message: format!("no `{CONFIG_KEY}` in the safetensors metadata: not an ewam weights file"),
+    })?;
+    Config::from_json_validated(text).map_err(|e| match e {
+        Error::Config { field, message } => Error::Config {
+            field,
+            message: format!("{message} (in {} metadata `{CONFIG_KEY}`)", path.display()),
+        },
+        other => other,
+    })
 }
 
 /// All tensors of a model dequantised to f32, by name (the CPU reference's

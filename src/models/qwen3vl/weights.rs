@@ -42,20 +42,13 @@
 //! non-float (F32/F16/BF16) tensor is an error naming it (all of them in one
 //! error, like the EWAM weights file).
 
-use std::collections::{BTreeMap, HashMap};
-use std::fs::File;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
-
-use ewam_kernels::Dtype;
-use serde_json::Value;
 
 use super::config::{Qwen3VlConfig, VisionConfig};
-use crate::files::stfile::{self, Entry, Header};
-use crate::files::strict::{check_entry, check_extras, problems_error, Problems};
-use crate::models::ewam::checkpoint::st_dtype;
-use crate::tensor::decode;
-use crate::{Error, Result};
+use crate::files::checkpoint as files;
+use crate::files::stfile::Header;
+use crate::Result;
 
 /// What the multi-problem error says the tensors do not match.
 const SCHEMA: &str = "the Qwen3-VL config's schema";
@@ -330,24 +323,7 @@ pub fn schema(cfg: &Qwen3VlConfig) -> Vec<(String, Vec<usize>)> {
     out
 }
 
-/// One checked tensor of a checkpoint.
-#[derive(Debug, Clone, PartialEq)]
-pub struct TensorInfo {
-    pub name: String,
-    pub shape: Vec<usize>,
-    pub dtype: Dtype,
-    /// Index into [`Checkpoint::shards`].
-    pub shard: usize,
-    /// Absolute byte range in the shard.
-    pub start: u64,
-    pub end: u64,
-}
-
-impl TensorInfo {
-    pub fn numel(&self) -> usize {
-        self.shape.iter().product()
-    }
-}
+pub use crate::files::checkpoint::{HostTensor, TensorInfo};
 
 /// The single file of an unsharded checkpoint.
 pub const SINGLE_FILE: &str = "model.safetensors";
@@ -356,62 +332,14 @@ pub const INDEX_FILE: &str = "model.safetensors.index.json";
 
 /// An open, checked Hugging Face Qwen3-VL checkpoint directory
 /// (`config.json` + `model.safetensors`, or shards listed by
-/// `model.safetensors.index.json`). Only headers are read on open; tensors
-/// are read one at a time.
+/// `model.safetensors.index.json`), read by the shared
+/// [`crate::files::checkpoint`] reader: only headers are read on open;
+/// tensors are read one at a time.
 #[derive(Debug)]
 pub struct Checkpoint {
     dir: PathBuf,
     config: Qwen3VlConfig,
-    shards: Vec<(PathBuf, Mutex<File>)>,
-    /// In [`schema`] order.
-    tensors: Vec<TensorInfo>,
-    index: HashMap<String, usize>,
-}
-
-fn file_err(path: &Path, message: impl Into<String>) -> Error {
-    Error::File {
-        path: path.to_path_buf(),
-        message: message.into(),
-    }
-}
-
-/// The shard file names of an index file (`weight_map`: tensor -> file),
-/// each a plain file name inside the directory; returns (files in first-use
-/// order, tensor -> file).
-fn read_index(path: &Path) -> Result<(Vec<String>, BTreeMap<String, String>)> {
-    let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let root: Value = serde_json::from_str(&text)
-        .map_err(|e| file_err(path, format!("not a JSON shard index: {e}")))?;
-    let map = root
-        .get("weight_map")
-        .and_then(Value::as_object)
-        .ok_or_else(|| file_err(path, "no `weight_map` object"))?;
-    let mut files: Vec<String> = Vec::new();
-    let mut weight_map = BTreeMap::new();
-    for (name, file) in map {
-        let file = file.as_str().ok_or_else(|| {
-            file_err(path, format!("weight_map `{name}`: not a file name string"))
-        })?;
-        let plain = !file.is_empty()
-            && file != "."
-            && file != ".."
-            && !file.contains(['/', '\\'])
-            && !file.contains('\0');
-        if !plain {
-            return Err(file_err(
-                path,
-                format!("weight_map `{name}`: {file:?} is not a file name inside the directory"),
-            ));
-        }
-        if !files.iter().any(|f| f == file) {
-            files.push(file.to_string());
-        }
-        weight_map.insert(name.clone(), file.to_string());
-    }
-    Ok((files, weight_map))
+    ckpt: files::Checkpoint,
 }
 
 impl Checkpoint {
@@ -427,81 +355,18 @@ impl Checkpoint {
     pub fn open_with(dir: impl AsRef<Path>, config: Qwen3VlConfig) -> Result<Checkpoint> {
         let dir = dir.as_ref();
         config.validate()?;
-        let single = dir.join(SINGLE_FILE);
-        let index_path = dir.join(INDEX_FILE);
-        let (files, weight_map) = if single.is_file() {
-            (vec![SINGLE_FILE.to_string()], None)
-        } else if index_path.is_file() {
-            let (files, map) = read_index(&index_path)?;
-            (files, Some(map))
-        } else {
-            return Err(file_err(
-                dir,
-                format!("no {SINGLE_FILE} or {INDEX_FILE}: not a checkpoint directory"),
-            ));
-        };
-        let mut shards = Vec::new();
-        let mut headers = Vec::new();
-        for f in &files {
-            let path = dir.join(f);
-            let (file, header) = stfile::read_header(&path)?;
-            shards.push((path, Mutex::new(file)));
-            headers.push(header);
-        }
-        let tensors = Self::check_headers(dir, &config, &headers, weight_map.as_ref())?;
-        let index = tensors
-            .iter()
-            .enumerate()
-            .map(|(i, t)| (t.name.clone(), i))
-            .collect();
+        let what = "a checkpoint directory";
+        // Errors name the directory, sharded or not.
+        let shards = files::Shards::dir(dir, SINGLE_FILE, INDEX_FILE, what)?.named(dir);
+        let expected = schema(&config);
+        let ckpt = shards.check(&qwen_schema(&expected))?;
         Ok(Checkpoint {
             dir: dir.to_path_buf(),
             config,
-            shards,
-            tensors,
-            index,
+            ckpt,
         })
     }
-}
 
-/// The tensors of all shards by name (`(shard, entry)`), with the problems of
-/// the sharding itself: a tensor in two shards, a `weight_map` entry naming a
-/// shard that lacks the tensor.
-fn merge_shards<'h>(
-    headers: &'h [Header],
-    weight_map: Option<&BTreeMap<String, String>>,
-    problems: &mut Problems,
-) -> BTreeMap<&'h str, (usize, &'h Entry)> {
-    let mut all: BTreeMap<&str, (usize, &Entry)> = BTreeMap::new();
-    for (s, h) in headers.iter().enumerate() {
-        for (name, e) in &h.entries {
-            if let Some((first, _)) = all.get(name.as_str()) {
-                problems.push((
-                    name.clone(),
-                    format!(
-                        "stored twice, in {} and {}",
-                        headers[*first].path.display(),
-                        h.path.display()
-                    ),
-                ));
-            } else {
-                all.insert(name, (s, e));
-            }
-        }
-    }
-    for (name, file) in weight_map.into_iter().flatten() {
-        let holder = all.get(name.as_str()).map(|(s, _)| &headers[*s].path);
-        if holder.and_then(|p| p.file_name()) != Some(std::ffi::OsStr::new(file)) {
-            problems.push((
-                name.clone(),
-                format!("the shard index maps it to {file}, which does not hold it"),
-            ));
-        }
-    }
-    all
-}
-
-impl Checkpoint {
     /// The checks of [`Checkpoint::open`] on parsed shard headers (`dir`
     /// names the checkpoint in errors): every [`schema`] tensor present once,
     /// of its shape and a float dtype; nothing else but [`IGNORED`]; the
@@ -512,52 +377,15 @@ impl Checkpoint {
         headers: &[Header],
         weight_map: Option<&BTreeMap<String, String>>,
     ) -> Result<Vec<TensorInfo>> {
-        let mut problems = Problems::new();
-        let all = merge_shards(headers, weight_map, &mut problems);
         let expected = schema(cfg);
-        let mut tensors = Vec::with_capacity(expected.len());
-        for (name, shape) in &expected {
-            let stored = all.get(name.as_str()).copied();
-            let dtype = check_entry(name, shape, stored.map(|(_, e)| e), &mut problems);
-            if let (Some(dtype), Some((shard, e))) = (dtype, stored) {
-                tensors.push(TensorInfo {
-                    name: name.clone(),
-                    shape: shape.clone(),
-                    dtype,
-                    shard,
-                    start: e.start,
-                    end: e.end,
-                });
-            }
-        }
-        let names = expected.iter().map(|(n, _)| n.as_str());
-        check_extras(names, all.keys().copied(), IGNORED, &mut problems);
-        problems_error(dir, SCHEMA, problems)?;
-        Ok(tensors)
+        files::check_headers(dir, headers, weight_map, &qwen_schema(&expected))
     }
 
     /// Check this checkpoint's tensors against `cfg`'s schema (a config other
-    /// than its own `config.json`, e.g. a preset): the checks of
-    /// [`Checkpoint::check_headers`] on the recorded tensors.
+    /// than its own `config.json`, e.g. a preset).
     pub fn check_schema(&self, cfg: &Qwen3VlConfig) -> Result<()> {
-        let mut problems = Problems::new();
         let expected = schema(cfg);
-        for (name, shape) in &expected {
-            match self.index.get(name) {
-                None => {
-                    problems.push((name.clone(), format!("missing (expected shape {shape:?})")))
-                }
-                Some(&i) if &self.tensors[i].shape != shape => problems.push((
-                    name.clone(),
-                    format!("shape {:?}, expected {shape:?}", self.tensors[i].shape),
-                )),
-                Some(_) => {}
-            }
-        }
-        let names = expected.iter().map(|(n, _)| n.as_str());
-        let stored = self.tensors.iter().map(|t| t.name.as_str());
-        check_extras(names, stored, &[], &mut problems);
-        problems_error(&self.dir, SCHEMA, problems)
+        self.ckpt.check_schema(&qwen_schema(&expected))
     }
 
     pub fn dir(&self) -> &Path {
@@ -570,55 +398,37 @@ impl Checkpoint {
 
     /// The shard files, in the order [`TensorInfo::shard`] indexes.
     pub fn shards(&self) -> Vec<&Path> {
-        self.shards.iter().map(|(p, _)| p.as_path()).collect()
+        self.ckpt.shards()
     }
 
     /// Every checked tensor, in [`schema`] order.
     pub fn tensors(&self) -> &[TensorInfo] {
-        &self.tensors
+        self.ckpt.tensors()
     }
 
     /// One tensor's record; an unknown name is an error naming it.
     pub fn info(&self, name: &str) -> Result<&TensorInfo> {
-        self.index
-            .get(name)
-            .map(|&i| &self.tensors[i])
-            .ok_or_else(|| Error::Tensor {
-                file: self.dir.display().to_string(),
-                name: name.into(),
-                message: "no such tensor in this model".into(),
-            })
+        self.ckpt.info(name)
     }
 
     /// The raw stored bytes of one tensor (seek + read of that range only).
     pub fn read_bytes(&self, name: &str) -> Result<Vec<u8>> {
-        let t = self.info(name)?;
-        let (path, file) = &self.shards[t.shard];
-        let entry = Entry {
-            name: t.name.clone(),
-            dtype: st_dtype(t.dtype).into(),
-            shape: t.shape.clone(),
-            start: t.start,
-            end: t.end,
-        };
-        let mut f = file
-            .lock()
-            .map_err(|_| Error::Internal("checkpoint file lock poisoned".into()))?;
-        stfile::read_entry(&mut f, path, &entry)
+        self.ckpt.read_bytes(name)
     }
 
     /// One tensor dequantised to f32 (exact: bf16 and f16 widen exactly).
     pub fn read_f32(&self, name: &str) -> Result<Vec<f32>> {
-        let t = self.info(name)?;
-        Ok(decode(&self.read_bytes(name)?, t.dtype, t.numel()))
+        self.ckpt.read_f32(name)
     }
 }
 
-/// A host tensor of the CPU reference: shape and f32 values (C order).
-#[derive(Debug, Clone, PartialEq)]
-pub struct HostTensor {
-    pub shape: Vec<usize>,
-    pub data: Vec<f32>,
+/// The Qwen3-VL schema of `expected` for the shared reader.
+fn qwen_schema(expected: &[(String, Vec<usize>)]) -> files::Schema<'_> {
+    files::Schema {
+        tensors: expected,
+        ignored: IGNORED,
+        name: SCHEMA,
+    }
 }
 
 /// The CPU reference's weights.
@@ -632,19 +442,5 @@ pub fn check_schema(cfg: &Qwen3VlConfig, ck: &Checkpoint) -> Result<()> {
 /// Read every tensor of `ck` into host f32 tensors (fine for test-sized
 /// checkpoints; the 2B model is ~8.5 GB at f32).
 pub fn load_host(ck: &Checkpoint) -> Result<HostWeights> {
-    let mut get = |name: &str, shape: &[usize]| -> Result<HostTensor> {
-        let info = ck.info(name)?;
-        if info.shape != shape {
-            return Err(Error::Tensor {
-                file: ck.dir().display().to_string(),
-                name: name.into(),
-                message: format!("shape {:?}, expected {shape:?}", info.shape),
-            });
-        }
-        Ok(HostTensor {
-            shape: shape.to_vec(),
-            data: ck.read_f32(name)?,
-        })
-    };
-    build(ck.config(), &mut get)
+    build(ck.config(), &mut ck.ckpt.host_get())
 }

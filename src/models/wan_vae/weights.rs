@@ -41,21 +41,14 @@
 //! error naming each tensor. Only the single-file layout is read (a sharded
 //! `diffusion_pytorch_model.safetensors.index.json` is an error saying so).
 
-use std::collections::HashMap;
-use std::fs::File;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
-
-use ewam_kernels::Dtype;
 
 use super::config::WanVaeConfig;
-use crate::files::stfile::{self, Entry, Header};
-use crate::files::strict::{check_entry, check_extras, problems_error, Problems};
-use crate::models::ewam::checkpoint::st_dtype;
-use crate::tensor::decode;
-use crate::{Error, Result};
+use crate::files::checkpoint as files;
+use crate::files::stfile::Header;
+use crate::Result;
 
-pub use crate::models::qwen3vl::weights::HostTensor;
+pub use crate::files::checkpoint::HostTensor;
 
 /// The weights file of a diffusers directory.
 pub const WEIGHTS_FILE: &str = "diffusion_pytorch_model.safetensors";
@@ -362,41 +355,20 @@ pub fn param_counts(cfg: &WanVaeConfig) -> (usize, usize) {
     (enc, n)
 }
 
-/// One checked tensor of the weights file.
-#[derive(Debug, Clone, PartialEq)]
-pub struct TensorInfo {
-    pub name: String,
-    pub shape: Vec<usize>,
-    pub dtype: Dtype,
-    /// Absolute byte range in the file.
-    pub start: u64,
-    pub end: u64,
-}
+pub use crate::files::checkpoint::TensorInfo;
 
-impl TensorInfo {
-    pub fn numel(&self) -> usize {
-        self.shape.iter().product()
-    }
-}
+/// What the schema is called in errors.
+const SCHEMA: &str = "the Wan VAE config's schema";
 
-/// An open, checked diffusers `AutoencoderKLWan` directory. Only the header
-/// is read on open; tensors are read one at a time.
+/// An open, checked diffusers `AutoencoderKLWan` directory (`config.json`
+/// and `diffusion_pytorch_model.safetensors`, or shards listed by its
+/// index), read by the shared [`crate::files::checkpoint`] reader: only
+/// headers are read on open; tensors are read one at a time.
 #[derive(Debug)]
 pub struct VaeDir {
     dir: PathBuf,
-    path: PathBuf,
     config: WanVaeConfig,
-    file: Mutex<File>,
-    /// In [`schema`] order.
-    tensors: Vec<TensorInfo>,
-    index: HashMap<String, usize>,
-}
-
-fn file_err(path: &Path, message: impl Into<String>) -> Error {
-    Error::File {
-        path: path.to_path_buf(),
-        message: message.into(),
-    }
+    ckpt: files::Checkpoint,
 }
 
 /// Check a parsed header against `cfg`'s [`schema`] (`path` names the file
@@ -404,30 +376,22 @@ fn file_err(path: &Path, message: impl Into<String>) -> Error {
 /// nothing else. No file access.
 pub fn check_header(path: &Path, cfg: &WanVaeConfig, header: &Header) -> Result<Vec<TensorInfo>> {
     let expected = schema(cfg);
-    let mut problems = Problems::new();
-    let mut tensors = Vec::with_capacity(expected.len());
-    for (name, shape) in &expected {
-        let e = header.entries.get(name);
-        if let (Some(dtype), Some(e)) = (check_entry(name, shape, e, &mut problems), e) {
-            tensors.push(TensorInfo {
-                name: name.clone(),
-                shape: shape.clone(),
-                dtype,
-                start: e.start,
-                end: e.end,
-            });
-        }
+    let headers = std::slice::from_ref(header);
+    files::check_headers(path, headers, None, &vae_schema(&expected))
+}
+
+/// The VAE schema of `expected` for the shared reader.
+fn vae_schema(expected: &[(String, Vec<usize>)]) -> files::Schema<'_> {
+    files::Schema {
+        tensors: expected,
+        ignored: &[],
+        name: SCHEMA,
     }
-    let names = expected.iter().map(|(n, _)| n.as_str());
-    let stored = header.entries.keys().map(String::as_str);
-    check_extras(names, stored, &[], &mut problems);
-    problems_error(path, "the Wan VAE config's schema", problems)?;
-    Ok(tensors)
 }
 
 impl VaeDir {
     /// Open `dir`: read and validate `config.json`, read the weights file's
-    /// header and check every tensor against the config's [`schema`].
+    /// header(s) and check every tensor against the config's [`schema`].
     pub fn open(dir: impl AsRef<Path>) -> Result<VaeDir> {
         let dir = dir.as_ref();
         let config = WanVaeConfig::load(&dir.join("config.json"))?;
@@ -438,29 +402,14 @@ impl VaeDir {
     pub fn open_with(dir: impl AsRef<Path>, config: WanVaeConfig) -> Result<VaeDir> {
         let dir = dir.as_ref();
         config.validate()?;
-        let path = dir.join(WEIGHTS_FILE);
-        if !path.is_file() {
-            let why = if dir.join(INDEX_FILE).is_file() {
-                format!("no {WEIGHTS_FILE}: sharded weights ({INDEX_FILE}) are not supported")
-            } else {
-                format!("no {WEIGHTS_FILE}: not a diffusers AutoencoderKLWan directory")
-            };
-            return Err(file_err(dir, why));
-        }
-        let (file, header) = stfile::read_header(&path)?;
-        let tensors = check_header(&path, &config, &header)?;
-        let index = tensors
-            .iter()
-            .enumerate()
-            .map(|(i, t)| (t.name.clone(), i))
-            .collect();
+        let what = "a diffusers AutoencoderKLWan directory";
+        let shards = files::Shards::dir(dir, WEIGHTS_FILE, INDEX_FILE, what)?;
+        let expected = schema(&config);
+        let ckpt = shards.check(&vae_schema(&expected))?;
         Ok(VaeDir {
             dir: dir.to_path_buf(),
-            path,
             config,
-            file: Mutex::new(file),
-            tensors,
-            index,
+            ckpt,
         })
     }
 
@@ -468,9 +417,9 @@ impl VaeDir {
         &self.dir
     }
 
-    /// The weights file.
+    /// The weights file (a sharded VAE: its directory).
     pub fn path(&self) -> &Path {
-        &self.path
+        self.ckpt.label()
     }
 
     pub fn config(&self) -> &WanVaeConfig {
@@ -479,61 +428,28 @@ impl VaeDir {
 
     /// Every checked tensor, in [`schema`] order.
     pub fn tensors(&self) -> &[TensorInfo] {
-        &self.tensors
+        self.ckpt.tensors()
     }
 
     /// One tensor's record; an unknown name is an error naming it.
     pub fn info(&self, name: &str) -> Result<&TensorInfo> {
-        self.index
-            .get(name)
-            .map(|&i| &self.tensors[i])
-            .ok_or_else(|| Error::Tensor {
-                file: self.path.display().to_string(),
-                name: name.into(),
-                message: "no such tensor in this VAE".into(),
-            })
+        self.ckpt.info(name)
     }
 
     /// The raw stored bytes of one tensor.
     pub fn read_bytes(&self, name: &str) -> Result<Vec<u8>> {
-        let t = self.info(name)?;
-        let entry = Entry {
-            name: t.name.clone(),
-            dtype: st_dtype(t.dtype).into(),
-            shape: t.shape.clone(),
-            start: t.start,
-            end: t.end,
-        };
-        let mut f = self
-            .file
-            .lock()
-            .map_err(|_| Error::Internal("VAE weights file lock poisoned".into()))?;
-        stfile::read_entry(&mut f, &self.path, &entry)
+        self.ckpt.read_bytes(name)
     }
 
     /// One tensor widened to f32 (exact for f16/bf16).
     pub fn read_f32(&self, name: &str) -> Result<Vec<f32>> {
-        let t = self.info(name)?;
-        Ok(decode(&self.read_bytes(name)?, t.dtype, t.numel()))
+        self.ckpt.read_f32(name)
     }
 
     /// A host `get` for [`build`] and its halves: reads `name`, checking the
     /// asked shape against the recorded one.
     pub fn host_get(&self) -> impl FnMut(&str, &[usize]) -> Result<HostTensor> + '_ {
-        move |name, shape| {
-            let info = self.info(name)?;
-            if info.shape != shape {
-                return Err(Error::Tensor {
-                    file: self.path.display().to_string(),
-                    name: name.into(),
-                    message: format!("shape {:?}, expected {shape:?}", info.shape),
-                });
-            }
-            Ok(HostTensor {
-                shape: shape.to_vec(),
-                data: self.read_f32(name)?,
-            })
-        }
+        self.ckpt.host_get()
     }
 }
 

@@ -67,11 +67,7 @@ impl Rgb8 {
     /// RGB, alpha dropped; 16-bit samples are scaled to 8 bits).
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::from_bytes(&bytes, path)
+        Self::from_bytes(&crate::files::read(path)?, path)
     }
 
     /// Decode PNG or JPEG bytes; `name` is what errors call them.

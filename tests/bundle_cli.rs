@@ -384,12 +384,15 @@ fn pipeline_profile_mode_gives_the_same_outputs() {
         steps: 3,
         ..Default::default()
     };
-    let (one, t1) = engine.call(&obs, &call, BundleOptions::default()).unwrap();
+    let (one, t1) = engine
+        .pipeline
+        .call(&obs, &call, BundleOptions::default())
+        .unwrap();
     let profiled = BundleOptions {
         profile: true,
         ..Default::default()
     };
-    let (two, t2) = engine.call(&obs, &call, profiled).unwrap();
+    let (two, t2) = engine.pipeline.call(&obs, &call, profiled).unwrap();
     assert_eq!(one, two, "profile mode changed the outputs");
     assert!(t1.profile.is_none() && t1.call.gpu_ms > 0.0, "{t1:?}");
     let p = t2.profile.expect("a profile");
@@ -410,6 +413,7 @@ fn pipeline_profile_mode_gives_the_same_outputs() {
     // No image: a named error, not a panic.
     let none = Observation { images: &[], ..obs };
     let e = engine
+        .pipeline
         .call(&none, &call, BundleOptions::default())
         .unwrap_err();
     assert!(e.to_string().contains("--image"), "{e}");

@@ -25,7 +25,7 @@ use serde::Serialize;
 
 use crate::analysis::plot;
 use crate::analysis::routing::{
-    key_counts, parse_stages, table, thirds, Cells, Crossover, Routing, Stability, Stage,
+    key_counts, parse_stages, table, thirds, Cells, Crossover, Routing, Stability, Stage, COLUMNS,
 };
 use crate::models::ewam::call::{CallOptions, Intervention, KvCapture, KvData, Outputs, Source};
 use crate::models::ewam::io::Inputs;
@@ -457,18 +457,6 @@ struct AllocationJson<'a> {
     action_change: Option<Vec<ActionChange>>,
 }
 
-/// Column keys of the stage JSON (the source `action` is the group `action`).
-const JSON_COLUMNS: [&str; 8] = [
-    "VL",
-    "video",
-    "action",
-    "vl_text",
-    "vl_image",
-    "condition",
-    "future",
-    "action",
-];
-
 impl Probe {
     /// Add the injected call's outputs (with telemetry).
     pub fn with_injected(&mut self, cfg: &Config, out: Option<Outputs>) -> Result<()> {
@@ -522,12 +510,12 @@ impl Probe {
                 name: st.name.clone(),
                 first: st.first,
                 last: st.last,
-                allocation: JSON_COLUMNS
+                allocation: COLUMNS
                     .iter()
                     .copied()
                     .zip(r.stage_allocation(st))
                     .collect(),
-                enrichment: JSON_COLUMNS
+                enrichment: COLUMNS
                     .iter()
                     .copied()
                     .zip(r.stage_enrichment(st))

@@ -133,10 +133,10 @@ pub fn run(be: &BundleEngine, steps: usize, reps: usize) -> Result<BundleBench> 
     call.validate(be.config())?;
     let mut last = None;
     let one_submission = measure(reps, || {
-        last = Some(be.call(&obs, &call, BundleOptions::default())?.0);
+        last = Some(be.pipeline.call(&obs, &call, BundleOptions::default())?.0);
         Ok(())
     })?;
-    let (_, prof) = be.profile(&obs, &call)?;
+    let (_, prof) = be.pipeline.profile(&obs, &call)?;
     let profiled = ProfiledSplit::from(&prof);
 
     let out = last.ok_or_else(|| Error::Internal("no measured bundle call".into()))?;

@@ -1,13 +1,78 @@
 //! What several commands share: a preset's weights and dtype, the call-shape
-//! bounds check of their flags, and whether an output path may be written.
+//! bounds check of their flags, the real-time chunking flags, and whether an
+//! output path may be written.
 
 use std::path::PathBuf;
 
 use ewam_kernels::Dtype;
 
 use crate::cache::{cache_dir, cached_weights};
+use crate::models::ewam::flow::{Rtc, RtcMode};
 use crate::models::ewam::Config;
 use crate::{Error, Result};
+
+/// Real-time chunking (SPEC section 7) against the observation's
+/// `rtc.prefix`/`rtc.delay` (`infer`: the inputs file's arrays; `serve`:
+/// an observation's `rtc/prefix` and `rtc/delay`).
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct RtcArgs {
+    /// Real-time chunking against the observation's `rtc.prefix`/`rtc.delay`
+    /// (`rtc/prefix`, `rtc/delay` on the server): inpaint or guided.
+    #[arg(long, value_name = "MODE")]
+    pub rtc: Option<String>,
+    /// RTC execution horizon s (required with --rtc).
+    #[arg(long, value_name = "S")]
+    pub rtc_horizon: Option<usize>,
+    /// Guided RTC weight clip beta (default 5).
+    #[arg(long, value_name = "B")]
+    pub rtc_beta: Option<f64>,
+}
+
+impl RtcArgs {
+    /// The RTC options of `--rtc MODE --rtc-horizon S [--rtc-beta B]`
+    /// (`command` names the subcommand in errors).
+    pub fn options(&self, command: &str) -> Result<Option<Rtc>> {
+        let (mode, horizon, beta) = (self.rtc.as_deref(), self.rtc_horizon, self.rtc_beta);
+        Ok(match (mode, horizon, beta) {
+            (None, None, None) => None,
+            (None, _, _) => {
+                return Err(Error::arg(
+                    command,
+                    "--rtc-horizon/--rtc-beta",
+                    "given without --rtc inpaint|guided",
+                ))
+            }
+            (Some(mode), horizon, beta) => {
+                let mode = RtcMode::parse(mode).map_err(|_| {
+                    Error::arg(
+                        command,
+                        "--rtc",
+                        format!("`{mode}`: expected inpaint or guided"),
+                    )
+                })?;
+                let horizon = horizon.ok_or_else(|| {
+                    Error::arg(
+                        command,
+                        "--rtc-horizon",
+                        "required with --rtc (the execution horizon s)",
+                    )
+                })?;
+                if mode == RtcMode::Inpaint && beta.is_some() {
+                    return Err(Error::arg(
+                        command,
+                        "--rtc-beta",
+                        "applies to --rtc guided only",
+                    ));
+                }
+                Some(Rtc {
+                    mode,
+                    horizon,
+                    beta: beta.unwrap_or(5.0),
+                })
+            }
+        })
+    }
+}
 
 /// The weights file of a preset (random, cached in `cache`) or `weights`.
 /// A preset's weight dtype: `--dtype`, else bf16 for `paper`, f32 otherwise.

@@ -97,9 +97,9 @@ pub fn run(choice: &crate::context::AdapterChoice, a: &DemoArgs) -> Result<()> {
     };
     call.validate(&cfg)?;
     // Warm-up: builds the plans and compiles every pipeline once.
-    be.call(&obs, &call, BundleOptions::default())?;
-    let (out, timing) = be.call(&obs, &call, BundleOptions::default())?;
-    let (_, prof) = be.profile(&obs, &call)?;
+    be.pipeline.call(&obs, &call, BundleOptions::default())?;
+    let (out, timing) = be.pipeline.call(&obs, &call, BundleOptions::default())?;
+    let (_, prof) = be.pipeline.profile(&obs, &call)?;
 
     println!(
         "ewam demo: a random `small` bundle ({} policy blocks, Qwen3-VL {} layers x {}, Wan2.2 VAE z {}), seed {}",

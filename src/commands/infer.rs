@@ -13,7 +13,6 @@ use crate::context::{AdapterChoice, Context};
 use crate::files::arrays::{read_arrays, Arrays};
 use crate::images::Rgb8;
 use crate::models::ewam::call::{CallOptions, Intervention, Outputs};
-use crate::models::ewam::flow::{Rtc, RtcMode};
 use crate::models::ewam::io::Inputs;
 use crate::models::ewam::{Config, Engine, PlanOptions, WeightFile, Weights};
 use crate::models::qwen3vl::engine::VlEngine;
@@ -119,15 +118,8 @@ pub struct InferArgs {
     /// several joined by commas; repeatable).
     #[arg(long, value_name = "SOURCE@FIRST-LAST")]
     pub intervene: Vec<String>,
-    /// Real-time chunking against `rtc.prefix`/`rtc.delay`: inpaint or guided.
-    #[arg(long, value_name = "MODE")]
-    pub rtc: Option<String>,
-    /// RTC execution horizon s (required with --rtc).
-    #[arg(long, value_name = "S")]
-    pub rtc_horizon: Option<usize>,
-    /// Guided RTC weight clip beta (default 5).
-    #[arg(long, value_name = "B")]
-    pub rtc_beta: Option<f64>,
+    #[command(flatten)]
+    pub rtc: RtcArgs,
     /// Scan the weights for NaN/Inf at load (as `ewam check-weights`).
     #[arg(long)]
     pub check_weights: bool,
@@ -141,12 +133,7 @@ pub struct InferArgs {
 impl InferArgs {
     /// The call options these arguments ask of a model with config `cfg`.
     pub fn call_options(&self, cfg: &Config) -> Result<CallOptions> {
-        let rtc = rtc_options(
-            "infer",
-            self.rtc.as_deref(),
-            self.rtc_horizon,
-            self.rtc_beta,
-        )?;
+        let rtc = self.rtc.options("infer")?;
         let interventions = self
             .intervene
             .iter()
@@ -162,54 +149,6 @@ impl InferArgs {
         call.validate(cfg)?;
         Ok(call)
     }
-}
-
-/// The RTC options of `--rtc MODE --rtc-horizon S [--rtc-beta B]` (`command`
-/// names the subcommand in errors).
-pub fn rtc_options(
-    command: &str,
-    mode: Option<&str>,
-    horizon: Option<usize>,
-    beta: Option<f64>,
-) -> Result<Option<Rtc>> {
-    Ok(match (mode, horizon, beta) {
-        (None, None, None) => None,
-        (None, _, _) => {
-            return Err(Error::arg(
-                command,
-                "--rtc-horizon/--rtc-beta",
-                "given without --rtc inpaint|guided",
-            ))
-        }
-        (Some(mode), horizon, beta) => {
-            let mode = RtcMode::parse(mode).map_err(|_| {
-                Error::arg(
-                    command,
-                    "--rtc",
-                    format!("`{mode}`: expected inpaint or guided"),
-                )
-            })?;
-            let horizon = horizon.ok_or_else(|| {
-                Error::arg(
-                    command,
-                    "--rtc-horizon",
-                    "required with --rtc (the execution horizon s)",
-                )
-            })?;
-            if mode == RtcMode::Inpaint && beta.is_some() {
-                return Err(Error::arg(
-                    command,
-                    "--rtc-beta",
-                    "applies to --rtc guided only",
-                ));
-            }
-            Some(Rtc {
-                mode,
-                horizon,
-                beta: beta.unwrap_or(5.0),
-            })
-        }
-    })
 }
 
 /// `ewam infer`: check everything, run, and only then write `--out`.
@@ -249,11 +188,7 @@ pub fn run(choice: &AdapterChoice, args: &InferArgs) -> Result<()> {
     let cfg = file.config().clone();
     let call = args.call_options(&cfg)?;
     if args.front.vl.is_some() {
-        let o = crate::PlanOptions {
-            check_activations: args.check_activations,
-            ..Default::default()
-        };
-        return infer_with_vl(choice, args, &file, &call, o);
+        return infer_with_vl(choice, args, &file, &call);
     }
     super::vl::no_front_flags("infer", &args.front)?;
     let inputs = Inputs::read(inputs_path, &cfg, args.call.seed)?;
@@ -312,7 +247,6 @@ pub fn infer_with_vl(
     args: &InferArgs,
     file: &WeightFile,
     call: &CallOptions,
-    options: PlanOptions,
 ) -> Result<()> {
     let (weights, inputs_path) = args.call.files()?;
     let mut inputs_named: Vec<(&str, &Path)> =
@@ -337,18 +271,8 @@ pub fn infer_with_vl(
     let pipeline = Pipeline::new(engine, front);
     let arrays = read_arrays(inputs_path)?;
     let label = inputs_path.display().to_string();
-    let obs = Observation {
-        images: &images,
-        prompt,
-        arrays: &arrays,
-        label: &label,
-        seed: args.call.seed,
-    };
-    let options = BundleOptions {
-        plan: options,
-        profile: false,
-    };
-    let (outputs, timing) = pipeline.call(&obs, call, options)?;
+    let (outputs, timing) =
+        call_pipeline(&pipeline, args, call, &images, prompt, (&arrays, &label))?;
     outputs.write(&args.out, &cfg)?;
     eprintln!(
         "wrote {} (Qwen3-VL {} tokens + policy, {} steps, \
@@ -431,21 +355,14 @@ pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Res
         .collect::<Result<Vec<_>>>()?;
     let start = std::time::Instant::now();
     let engine = BundleEngine::new(Context::with_choice(choice)?, bundle, true)?;
-    let obs = Observation {
-        images: &images,
+    let (outputs, timing) = call_pipeline(
+        &engine.pipeline,
+        args,
+        &call,
+        &images,
         prompt,
-        arrays: &arrays,
-        label: &label,
-        seed: args.call.seed,
-    };
-    let options = BundleOptions {
-        plan: PlanOptions {
-            check_activations: args.check_activations,
-            ..Default::default()
-        },
-        profile: false,
-    };
-    let (outputs, timing) = engine.call(&obs, &call, options)?;
+        (&arrays, &label),
+    )?;
     outputs.write(&args.out, engine.config())?;
     if let Some(png_dir) = &args.future_png {
         write_future_pngs(&engine, &outputs, png_dir)?;
@@ -461,6 +378,33 @@ pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Res
         start.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// One call of `pipeline` on the command's images, instruction and
+/// `(arrays, label)` (the inputs file or the state).
+fn call_pipeline(
+    pipeline: &Pipeline,
+    args: &InferArgs,
+    call: &CallOptions,
+    images: &[Rgb8],
+    prompt: &str,
+    (arrays, label): (&Arrays, &str),
+) -> Result<(Outputs, crate::pipeline::BundleTiming)> {
+    let obs = Observation {
+        images,
+        prompt,
+        arrays,
+        label,
+        seed: args.call.seed,
+    };
+    let options = BundleOptions {
+        plan: PlanOptions {
+            check_activations: args.check_activations,
+            ..Default::default()
+        },
+        profile: false,
+    };
+    pipeline.call(&obs, call, options)
 }
 
 /// Decode sample 0's predicted future latent with the bundle's VAE decoder

@@ -1,12 +1,11 @@
 //! `ewam serve`: the openpi-compatible WebSocket policy server
 //! ([`crate::serve`]) on a weights file or a bundle.
 
-use std::path::PathBuf;
-
-use super::infer::rtc_options;
+use super::common::RtcArgs;
 use crate::context::{AdapterChoice, Context};
 use crate::models::ewam::WeightFile;
 use crate::{Error, Result};
+use std::path::PathBuf;
 
 /// Arguments of `ewam serve`.
 #[derive(clap::Args, Debug, Clone)]
@@ -46,15 +45,8 @@ pub struct ServeArgs {
     /// Largest message accepted (default: the largest valid observation plus 64 KiB).
     #[arg(long, value_name = "BYTES")]
     pub max_message_bytes: Option<usize>,
-    /// Real-time chunking for observations with `rtc/prefix` and `rtc/delay`: inpaint or guided.
-    #[arg(long, value_name = "MODE")]
-    pub rtc: Option<String>,
-    /// RTC execution horizon s (required with --rtc).
-    #[arg(long, value_name = "S")]
-    pub rtc_horizon: Option<usize>,
-    /// Guided RTC weight clip beta (default 5).
-    #[arg(long, value_name = "B")]
-    pub rtc_beta: Option<f64>,
+    #[command(flatten)]
+    pub rtc: RtcArgs,
     /// Close a connection whose message (or request head) stalls this long
     /// without a byte (close code 1008).
     #[arg(long, default_value_t = 30.0, value_name = "S")]
@@ -109,12 +101,7 @@ pub fn run(choice: &AdapterChoice, args: &ServeArgs) -> Result<()> {
         steps: ("--steps", args.steps.max(crate::DEFAULT_MAX_STEPS)),
     };
     crate::models::ewam::bounds::check_shape(&cfg, "serve", &shape)?;
-    let rtc = rtc_options(
-        "serve",
-        args.rtc.as_deref(),
-        args.rtc_horizon,
-        args.rtc_beta,
-    )?;
+    let rtc = args.rtc.options("serve")?;
     if let Some(r) = &rtc {
         r.validate(cfg.action.chunk)?;
     }

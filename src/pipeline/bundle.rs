@@ -338,25 +338,6 @@ impl BundleEngine {
         self.bundle.canvas()
     }
 
-    /// One call (batch 1): [`Pipeline::call`].
-    pub fn call(
-        &self,
-        obs: &Observation<'_>,
-        call: &CallOptions,
-        options: BundleOptions,
-    ) -> Result<(Outputs, BundleTiming)> {
-        self.pipeline.call(obs, call, options)
-    }
-
-    /// [`Pipeline::profile`].
-    pub fn profile(
-        &self,
-        obs: &Observation<'_>,
-        call: &CallOptions,
-    ) -> Result<(Outputs, BundleProfile)> {
-        self.pipeline.profile(obs, call)
-    }
-
     /// The bundle's VAE decoder on the shared device, loaded once.
     pub fn decoder(&self) -> Result<Arc<VaeDecoder>> {
         let mut slot = self
@@ -397,7 +378,7 @@ impl BundleEngine {
 
 /// Check the non-front arrays of an observation for a policy `cfg` before
 /// anything is loaded (names, shapes, no `vl.*`, no `video.cond_latent`):
-/// [`BundleEngine::call`] checks them again against its prompt's length.
+/// [`Pipeline::call`] checks them again against its prompt's length.
 pub fn check_arrays(cfg: &Config, arrays: &Arrays, label: &str) -> Result<()> {
     Inputs::from_arrays_front(cfg, arrays, 0, label, &[vec![0]], true).map(|_| ())
 }

@@ -42,7 +42,8 @@ pub const CONFIG_KEY: &str = "ewam.config";
 /// shard).
 pub use crate::files::checkpoint::TensorInfo;
 
-/// An open, checked weights file. Tensors are read on demand.
+/// An open, checked weights file. Tensors are read on demand, through the
+/// shared [`Checkpoint`] it derefs to.
 #[derive(Debug)]
 pub struct WeightFile {
     path: PathBuf,
@@ -58,11 +59,7 @@ impl WeightFile {
         let shards = Shards::file(path)?;
         let config = read_config(path, &shards.headers()[0])?;
         let expected = expected(&config);
-        let ckpt = shards.check(&Schema {
-            tensors: &expected,
-            ignored: &[],
-            name: SCHEMA,
-        })?;
+        let ckpt = shards.check(&ewam_schema(&expected))?;
         Ok(WeightFile {
             path: path.to_path_buf(),
             config,
@@ -77,12 +74,8 @@ impl WeightFile {
     pub fn check_header(path: &Path, header: &stfile::Header) -> Result<(Config, Vec<TensorInfo>)> {
         let config = read_config(path, header)?;
         let expected = expected(&config);
-        let schema = Schema {
-            tensors: &expected,
-            ignored: &[],
-            name: SCHEMA,
-        };
-        let tensors = check_headers(path, std::slice::from_ref(header), None, &schema)?;
+        let headers = std::slice::from_ref(header);
+        let tensors = check_headers(path, headers, None, &ewam_schema(&expected))?;
         Ok((config, tensors))
     }
 
@@ -93,34 +86,26 @@ impl WeightFile {
     pub fn config(&self) -> &Config {
         &self.config
     }
+}
 
-    /// Every tensor, in schema order.
-    pub fn tensors(&self) -> &[TensorInfo] {
-        self.ckpt.tensors()
-    }
+/// The shared reader's tensors, in schema order: `tensors()`,
+/// `data_bytes()`, `info(name)`, `read_bytes(name)`, `read_f32(name)`.
+impl std::ops::Deref for WeightFile {
+    type Target = Checkpoint;
 
-    /// Total bytes of tensor data.
-    pub fn data_bytes(&self) -> u64 {
-        self.ckpt.data_bytes()
-    }
-
-    pub fn info(&self, name: &str) -> Result<&TensorInfo> {
-        self.ckpt.info(name)
-    }
-
-    /// The raw stored bytes of one tensor (seek + read of just that range).
-    pub fn read_bytes(&self, name: &str) -> Result<Vec<u8>> {
-        self.ckpt.read_bytes(name)
-    }
-
-    /// One tensor dequantised to f32.
-    pub fn read_f32(&self, name: &str) -> Result<Vec<f32>> {
-        self.ckpt.read_f32(name)
+    fn deref(&self) -> &Checkpoint {
+        &self.ckpt
     }
 }
 
-/// What the schema is called in errors.
-const SCHEMA: &str = "the config's schema";
+/// The policy's schema of `expected` for the shared reader.
+fn ewam_schema(expected: &[(String, Vec<usize>)]) -> Schema<'_> {
+    Schema {
+        tensors: expected,
+        ignored: &[],
+        name: "the config's schema",
+    }
+}
 
 /// `(name, shape)` of every tensor of `config`, in schema order.
 fn expected(config: &Config) -> Vec<(String, Vec<usize>)> {

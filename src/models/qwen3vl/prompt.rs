@@ -82,11 +82,7 @@ impl Tokenizer {
     /// Load `path` (a Hugging Face `tokenizer.json`).
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::from_bytes(&bytes, path)
+        Self::from_bytes(&crate::files::read(path)?, path)
     }
 
     /// Parse a `tokenizer.json` held in memory; `name` is what errors call it.

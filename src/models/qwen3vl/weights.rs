@@ -395,30 +395,15 @@ impl Checkpoint {
     pub fn config(&self) -> &Qwen3VlConfig {
         &self.config
     }
+}
 
-    /// The shard files, in the order [`TensorInfo::shard`] indexes.
-    pub fn shards(&self) -> Vec<&Path> {
-        self.ckpt.shards()
-    }
+/// The shared reader: `shards()`, `tensors()` (in [`schema`] order),
+/// `info(name)`, `read_bytes(name)`, `read_f32(name)`.
+impl std::ops::Deref for Checkpoint {
+    type Target = files::Checkpoint;
 
-    /// Every checked tensor, in [`schema`] order.
-    pub fn tensors(&self) -> &[TensorInfo] {
-        self.ckpt.tensors()
-    }
-
-    /// One tensor's record; an unknown name is an error naming it.
-    pub fn info(&self, name: &str) -> Result<&TensorInfo> {
-        self.ckpt.info(name)
-    }
-
-    /// The raw stored bytes of one tensor (seek + read of that range only).
-    pub fn read_bytes(&self, name: &str) -> Result<Vec<u8>> {
-        self.ckpt.read_bytes(name)
-    }
-
-    /// One tensor dequantised to f32 (exact: bf16 and f16 widen exactly).
-    pub fn read_f32(&self, name: &str) -> Result<Vec<f32>> {
-        self.ckpt.read_f32(name)
+    fn deref(&self) -> &files::Checkpoint {
+        &self.ckpt
     }
 }
 
@@ -442,5 +427,5 @@ pub fn check_schema(cfg: &Qwen3VlConfig, ck: &Checkpoint) -> Result<()> {
 /// Read every tensor of `ck` into host f32 tensors (fine for test-sized
 /// checkpoints; the 2B model is ~8.5 GB at f32).
 pub fn load_host(ck: &Checkpoint) -> Result<HostWeights> {
-    build(ck.config(), &mut ck.ckpt.host_get())
+    build(ck.config(), &mut ck.host_get())
 }

@@ -425,31 +425,16 @@ impl VaeDir {
     pub fn config(&self) -> &WanVaeConfig {
         &self.config
     }
+}
 
-    /// Every checked tensor, in [`schema`] order.
-    pub fn tensors(&self) -> &[TensorInfo] {
-        self.ckpt.tensors()
-    }
+/// The shared reader: `tensors()` (in [`schema`] order), `info(name)`,
+/// `read_bytes(name)`, `read_f32(name)`, `host_get()` (a host `get` for
+/// [`build`] and its halves).
+impl std::ops::Deref for VaeDir {
+    type Target = files::Checkpoint;
 
-    /// One tensor's record; an unknown name is an error naming it.
-    pub fn info(&self, name: &str) -> Result<&TensorInfo> {
-        self.ckpt.info(name)
-    }
-
-    /// The raw stored bytes of one tensor.
-    pub fn read_bytes(&self, name: &str) -> Result<Vec<u8>> {
-        self.ckpt.read_bytes(name)
-    }
-
-    /// One tensor widened to f32 (exact for f16/bf16).
-    pub fn read_f32(&self, name: &str) -> Result<Vec<f32>> {
-        self.ckpt.read_f32(name)
-    }
-
-    /// A host `get` for [`build`] and its halves: reads `name`, checking the
-    /// asked shape against the recorded one.
-    pub fn host_get(&self) -> impl FnMut(&str, &[usize]) -> Result<HostTensor> + '_ {
-        self.ckpt.host_get()
+    fn deref(&self) -> &files::Checkpoint {
+        &self.ckpt
     }
 }
 

@@ -34,6 +34,17 @@ impl Rgb8 {
 
     /// From a raw `u8 [H, W, 3]` array (the server's `observation/image`).
     pub fn from_hwc(shape: &[usize], data: Vec<u8>) -> Result<Self> {
+        let (height, width) = Self::check_hwc(shape, data.len())?;
+        Ok(Rgb8 {
+            width,
+            height,
+            data,
+        })
+    }
+
+    /// The checks of [`Rgb8::from_hwc`] on a shape and a byte count, before
+    /// anything is copied: `(height, width)`.
+    pub fn check_hwc(shape: &[usize], bytes: usize) -> Result<(usize, usize)> {
         let bad = |arg: &str, msg: String| Err(Error::arg("image", arg, msg));
         if shape.len() != 3 {
             return bad("shape", format!("is {shape:?}, expected [H, W, 3]"));
@@ -50,17 +61,13 @@ impl Rgb8 {
         }
         check_pixels(width, height)?;
         let need = height * width * 3;
-        if data.len() != need {
+        if bytes != need {
             return bad(
                 "data",
-                format!("holds {} bytes, shape {shape:?} needs {need}", data.len()),
+                format!("holds {bytes} bytes, shape {shape:?} needs {need}"),
             );
         }
-        Ok(Rgb8 {
-            width,
-            height,
-            data,
-        })
+        Ok((height, width))
     }
 
     /// Decode a PNG or JPEG file (grey and alpha images are converted to

@@ -177,7 +177,7 @@ fn a_non_ascii_dtype_is_a_named_field_error() {
     for bad in ["<é4", "<fé", "é<f4", "<f\u{663}"] {
         assert!(Dtype::parse(bad).is_none(), "{bad}");
         let msg = encode(&map(vec![("vl/hidden", ndarray(bad, &[1], vec![0; 4]))]));
-        let e = decode_observation(&msg).unwrap_err();
+        let e = decode_observation(&msg, ewam::serve::observation::KEYS.len()).unwrap_err();
         assert_eq!(e.field.as_deref(), Some("vl/hidden"), "{e}");
         assert!(e.message.contains("not a NumPy numeric dtype"), "{e}");
         let replies = fuzz_logic::observation(&msg);

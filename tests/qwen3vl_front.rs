@@ -16,6 +16,8 @@ use ewam::models::qwen3vl::image::{
 };
 use ewam::models::qwen3vl::prompt::{template, Tokenizer, EMBEDDED_TOKENIZER};
 use safetensors::{Dtype, SafeTensors};
+use serde_json::json;
+use std::path::PathBuf;
 
 /// Largest |ours - expected| allowed on `pixel_values`.
 const PIXEL_TOL: f32 = 1e-6;
@@ -228,9 +230,96 @@ fn preprocessor_config_fields_are_checked() {
         ),
         (r#"{"do_resize": 1}"#, &["do_resize", "true or false"][..]),
         ("[1", &["x.json", "JSON"][..]),
+        // Sizes past the bounds: once an abort allocating 52 TB.
+        (
+            r#"{"temporal_patch_size": 1073741824}"#,
+            &["temporal_patch_size", "1073741824", "over the bound"][..],
+        ),
+        (
+            r#"{"patch_size": 100000}"#,
+            &["patch_size", "over the bound"][..],
+        ),
+        (
+            r#"{"merge_size": 4096}"#,
+            &["merge_size", "over the bound"][..],
+        ),
+        (
+            r#"{"max_pixels": 1000000000000}"#,
+            &["max_pixels", "over the bound"][..],
+        ),
     ] {
         expect_err(ImageProcessorConfig::from_json_str(json, "x.json"), needles);
     }
+}
+
+/// A copy of fixture `a`'s configuration files with `file`'s JSON edited.
+fn edited_vl_dir(test: &str, file: &str, edit: impl FnOnce(&mut serde_json::Value)) -> PathBuf {
+    let src = &fixtures()[0];
+    let dir = common::files::scratch(test);
+    for f in ["config.json", "preprocessor_config.json", "tokenizer.json"] {
+        std::fs::copy(src.join(f), dir.join(f)).unwrap();
+    }
+    let path = dir.join(file);
+    let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    edit(&mut v);
+    std::fs::write(&path, serde_json::to_vec(&v).unwrap()).unwrap();
+    dir
+}
+
+/// The preprocessor and the tokenizer must agree with `config.json`, at
+/// load and naming both files: once a `merge_size` of 1 beside a
+/// `spatial_merge_size` of 2 ran with other hidden states, and other
+/// mismatches surfaced only on the GPU, naming no file.
+#[test]
+fn checkpoint_files_must_agree_with_each_other() {
+    use ewam::models::qwen3vl::dir::VlDir;
+    VlDir::open(&fixtures()[0]).unwrap();
+    let pre = "preprocessor_config.json";
+    for (name, key, value, needles) in [
+        (
+            "merge",
+            "merge_size",
+            json!(1),
+            &["merge_size", "spatial_merge_size", pre][..],
+        ),
+        (
+            "patch",
+            "patch_size",
+            json!(14),
+            &["patch_size", "config.json", pre][..],
+        ),
+        (
+            "temporal",
+            "temporal_patch_size",
+            json!(1),
+            &["temporal_patch_size", pre][..],
+        ),
+    ] {
+        let dir = edited_vl_dir(&format!("vl-dir-{name}"), pre, |v| v[key] = value);
+        expect_err(VlDir::open(&dir), needles);
+    }
+    // `{}`: every default (patch 14) against the checkpoint's 16.
+    let dir = edited_vl_dir("vl-dir-defaults", pre, |v| *v = json!({}));
+    expect_err(VlDir::open(&dir), &["patch_size", "14", pre]);
+    let dir = edited_vl_dir("vl-dir-image-token", "config.json", |v| {
+        v["image_token_id"] = json!(3);
+    });
+    expect_err(
+        VlDir::open(&dir),
+        &["image_token_id", "3", "tokenizer.json"],
+    );
+    // A template token that is not special could be spelled in an instruction.
+    let dir = edited_vl_dir("vl-dir-special", "tokenizer.json", |v| {
+        for t in v["added_tokens"].as_array_mut().unwrap() {
+            if t["content"] == "<|im_end|>" {
+                t["special"] = json!(false);
+            }
+        }
+    });
+    expect_err(
+        VlDir::open(&dir),
+        &["<|im_end|>", "not a special added token"],
+    );
 }
 
 #[test]

@@ -372,3 +372,41 @@ fn healthz_is_503_during_the_warm_up_then_200() {
         "{rest:?}"
     );
 }
+
+/// A message whose top-level map has 200,000 keys (inside a raised message
+/// limit) is refused by its size at once, not after a quadratic duplicate
+/// scan that once took minutes with both cores pinned, and `/healthz`
+/// answers while it is being refused.
+#[test]
+fn a_map_of_200000_keys_is_refused_at_once() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let mut server = start(&["--max-message-bytes", "8000000"]);
+    let addr = server.addr;
+    let entries: Vec<(rmpv::Value, rmpv::Value)> = (0..200_000)
+        .map(|i| (rmpv::Value::from(format!("k{i}")), rmpv::Value::from(i)))
+        .collect();
+    let mut msg = Vec::new();
+    rmpv::encode::write_value(&mut msg, &rmpv::Value::Map(entries)).unwrap();
+    let health = std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(20));
+        http(addr, b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+    });
+    let t = Instant::now();
+    let rejected = runtime().block_on(async {
+        let mut c = Client::connect(addr).await;
+        c.infer(msg).await.expect_err("refused")
+    });
+    let took = t.elapsed();
+    assert!(
+        rejected.text.contains("200000 keys") && rejected.text.contains("at most"),
+        "{rejected:?}"
+    );
+    // Today's bound is a size check: seconds would mean per-key work again.
+    assert!(took < Duration::from_secs(5), "refused after {took:?}");
+    let (status, _) = status_and_body(&health.join().unwrap());
+    assert_eq!(status, "HTTP/1.1 200 OK");
+    let (st, log) = server.terminate();
+    assert!(st.success(), "{log}");
+}

@@ -534,3 +534,62 @@ fn openpi_client_sends_images_and_a_prompt() {
     let (status, log) = server.terminate();
     assert!(status.success(), "{log}");
 }
+
+/// The server's peak resident memory (`VmHWM`), in bytes.
+fn peak_rss(server: &ServerProcess) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{}/status", server.child.id())).unwrap();
+    let line = status.lines().find(|l| l.starts_with("VmHWM:")).unwrap();
+    let kib: u64 = line.split_whitespace().nth(1).unwrap().parse().unwrap();
+    kib * 1024
+}
+
+/// Six concurrent 4096 x 4096 camera images (50 MB messages, inside the
+/// message limit) on a server that accepts 64 VL tokens: each refused from
+/// its size by the resize rule, naming the image and the token count,
+/// before its pixels are copied or preprocessed (once ~0.8 GB and seconds
+/// of CPU per request), the server's peak memory under 1 GB.
+#[test]
+fn huge_images_are_refused_before_preprocessing() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let cfg = cfg();
+    let mut server = vl_server(&["--steps", "1", "--max-batch", "1", "--vl-tokens", "64"]);
+    let good = PixelObs::random(&cfg, &[(64, 64)], PROMPT, 3);
+    let big = Image {
+        height: 4096,
+        width: 4096,
+        data: vec![128; 4096 * 4096 * 3],
+    };
+    let msg = encode_with(good.fields(&cfg), "observation/image", big.value());
+    let addr = server.addr;
+    let rejected = runtime().block_on(async {
+        let tasks: Vec<_> = (0..6)
+            .map(|_| {
+                let m = msg.clone();
+                tokio::spawn(async move {
+                    let mut c = Client::connect(addr).await;
+                    c.infer(m).await.expect_err("refused")
+                })
+            })
+            .collect();
+        let mut out = Vec::new();
+        for t in tasks {
+            out.push(t.await.unwrap());
+        }
+        out
+    });
+    for r in &rejected {
+        assert!(
+            r.text.contains("`observation/image`")
+                && r.text.contains("4096 x 4096 resizes to")
+                && r.text.contains("more than the 64 VL tokens"),
+            "{r:?}"
+        );
+    }
+    let peak = peak_rss(&server);
+    eprintln!("server peak RSS {:.0} MiB", peak as f64 / (1 << 20) as f64);
+    assert!(peak < 1 << 30, "peak RSS {peak} bytes");
+    let (status, log) = server.terminate();
+    assert!(status.success(), "{log}");
+}

@@ -10,7 +10,7 @@ use ewam::files::arrays::arrays_from_bytes;
 use ewam::files::stfile::header_from_bytes;
 use ewam::models::ewam::io::Inputs;
 use ewam::models::ewam::{Config, WeightFile};
-use ewam::serve::observation::{parse, Limits};
+use ewam::serve::observation::{parse, Limits, KEYS};
 use ewam::serve::wire::{decode_observation, f32_array, int_scalar, mask_array, Field};
 
 /// The most a header-only input is padded to (see [`weights_header`]).
@@ -92,7 +92,7 @@ pub fn inputs_file(data: &[u8]) -> Option<Vec<ewam::Result<()>>> {
 /// for both [`configs`] with and without RTC (12 VL rows, 8 text rows).
 /// Returns the four parse outcomes as error messages (`None`: accepted).
 pub fn observation(data: &[u8]) -> Vec<Option<String>> {
-    if let Ok(fields) = decode_observation(data) {
+    if let Ok(fields) = decode_observation(data, KEYS.len()) {
         for (name, field) in &fields {
             let _ = int_scalar(name, field, i128::MIN..=i128::MAX, "any");
             if let Field::Array(a) = field {

@@ -152,10 +152,12 @@ pub fn run(choice: &AdapterChoice, args: &VlArgs) -> Result<()> {
 /// The CPU reference on a checkpoint directory: same preprocessing and
 /// prompt as the GPU path.
 pub fn run_cpu(dir: &Path, images: &[Rgb8], prompt: &str) -> Result<(Qwen3VlConfig, VlOutput)> {
-    use crate::models::qwen3vl::{image, prompt::Tokenizer, reference, weights};
-    let cfg = Qwen3VlConfig::load(&dir.join("config.json"))?;
-    let icfg = image::ImageProcessorConfig::from_file(dir.join("preprocessor_config.json"))?;
-    let tok = Tokenizer::from_file(dir.join("tokenizer.json"))?;
+    use crate::models::qwen3vl::{dir::VlDir, image, reference, weights};
+    let VlDir {
+        cfg,
+        image: icfg,
+        tokenizer: tok,
+    } = VlDir::open(dir)?;
     let ck = weights::Checkpoint::open_with(dir, cfg.clone())?;
     let w = weights::load_host(&ck)?;
     let (pixels, grids) = image::preprocess_all(images, &icfg)?;

@@ -219,8 +219,19 @@ fn scalar_of(v: &ValueRef<'_>) -> Option<Scalar> {
     })
 }
 
-/// Decode one observation message into its fields (key order kept).
-pub fn decode_observation(bytes: &[u8]) -> Result<Vec<(String, Field<'_>)>, FieldError> {
+/// Most entries of an array's msgpack-numpy map (`__ndarray__` or `nd`,
+/// `data`, `dtype`, `shape`, `type`/`kind`, with room to spare); a larger
+/// map is refused before any lookup in it.
+pub const MAX_NDARRAY_KEYS: usize = 16;
+
+/// Decode one observation message into its fields (key order kept). A top
+/// level map of more than `max_keys` entries (an observation has at most
+/// that many keys) is refused before any per-key work; duplicates are found
+/// in linear time.
+pub fn decode_observation(
+    bytes: &[u8],
+    max_keys: usize,
+) -> Result<Vec<(String, Field<'_>)>, FieldError> {
     let mut rd = bytes;
     let value = rmpv::decode::read_value_ref_with_max_depth(&mut rd, 32)
         .map_err(|e| FieldError::message(format!("not a msgpack value ({e})")))?;
@@ -235,7 +246,14 @@ pub fn decode_observation(bytes: &[u8]) -> Result<Vec<(String, Field<'_>)>, Fiel
             "expected a msgpack map of observation arrays at the top level",
         ));
     };
+    if entries.len() > max_keys {
+        return Err(FieldError::message(format!(
+            "a map of {} keys; an observation has at most {max_keys}",
+            entries.len()
+        )));
+    }
     let mut out = Vec::with_capacity(entries.len());
+    let mut seen = std::collections::HashSet::with_capacity(entries.len());
     for (k, v) in entries {
         let name = key_text(&k).ok_or_else(|| {
             FieldError::message(format!(
@@ -243,7 +261,7 @@ pub fn decode_observation(bytes: &[u8]) -> Result<Vec<(String, Field<'_>)>, Fiel
                 k.to_owned()
             ))
         })?;
-        if out.iter().any(|(n, _)| *n == name) {
+        if !seen.insert(name.clone()) {
             return Err(FieldError::field(&name, "given twice"));
         }
         let field = decode_field(&name, v)?;
@@ -268,6 +286,12 @@ fn decode_field<'a>(name: &str, v: ValueRef<'a>) -> Result<Field<'a>, FieldError
             "expected a NumPy array in msgpack-numpy encoding (a map with keys __ndarray__, data, dtype, shape) or a number".into(),
         ));
     };
+    if entries.len() > MAX_NDARRAY_KEYS {
+        return Err(bad(format!(
+            "a msgpack-numpy map of {} entries; an array has at most {MAX_NDARRAY_KEYS}",
+            entries.len()
+        )));
+    }
     let get = |key: &[u8]| {
         entries
             .iter()
@@ -626,7 +650,7 @@ mod tests {
             f32_ndarray(&[2], &[1.5, -2.0]),
         ] {
             let msg = encode(&map(vec![("x", v)]));
-            let fields = decode_observation(&msg).unwrap();
+            let fields = decode_observation(&msg, 16).unwrap();
             assert_eq!(
                 f32_array("x", &fields[0].1, &[2], "n").unwrap(),
                 vec![1.5, -2.0]
@@ -648,7 +672,7 @@ mod tests {
             ),
             ("m", nd("|b1", &[3], vec![1, 0, 1])),
         ]));
-        let f = decode_observation(&msg).unwrap();
+        let f = decode_observation(&msg, 16).unwrap();
         for (_, field) in &f[..3] {
             assert_eq!(int_scalar("k", field, 0..=10, "k").unwrap(), 7);
         }
@@ -666,7 +690,7 @@ mod tests {
             ("y", nd("<f8", &[1], vec![0; 8])),
             ("z", nd("<f4", &[3], vec![0; 8])),
         ]));
-        let e = decode_observation(&msg).unwrap_err();
+        let e = decode_observation(&msg, 16).unwrap_err();
         assert_eq!(e.field.as_deref(), Some("z"), "{e}");
         let msg = encode(&map(vec![
             (
@@ -682,7 +706,7 @@ mod tests {
             ),
             ("y", nd("<f8", &[1], vec![0; 8])),
         ]));
-        let f = decode_observation(&msg).unwrap();
+        let f = decode_observation(&msg, 16).unwrap();
         let e = f32_array("x", &f[0].1, &[2], "n").unwrap_err();
         assert!(
             e.to_string().contains("`x`") && e.to_string().contains("non-finite"),
@@ -692,10 +716,43 @@ mod tests {
         assert!(e.to_string().contains("float64"), "{e}");
         let e = f32_array("x", &f[0].1, &[3], "n").unwrap_err();
         assert!(e.to_string().contains("shape [2], expected [3]"), "{e}");
-        assert!(decode_observation(b"\xc1").is_err());
-        assert!(decode_observation(&encode(&Value::from(3))).is_err());
+        assert!(decode_observation(b"\xc1", 16).is_err());
+        assert!(decode_observation(&encode(&Value::from(3)), 16).is_err());
         let mut two = encode(&map(vec![]));
         two.push(0);
-        assert!(decode_observation(&two).is_err());
+        assert!(decode_observation(&two, 16).is_err());
+    }
+
+    /// Maps past the bounds are refused by their size, before any per-key
+    /// work (a 200,000-key map once took minutes through a quadratic
+    /// duplicate check); duplicates are still found.
+    #[test]
+    fn oversized_maps_are_refused_by_size() {
+        let keys: Vec<(String, Value)> = (0..200_000)
+            .map(|i| (format!("k{i}"), Value::from(i)))
+            .collect();
+        let msg = encode(&Value::Map(
+            keys.into_iter().map(|(k, v)| (Value::from(k), v)).collect(),
+        ));
+        let e = decode_observation(&msg, 16).unwrap_err();
+        assert!(e.to_string().contains("200000 keys"), "{e}");
+        assert!(e.to_string().contains("at most 16"), "{e}");
+        let mut wide = vec![
+            ("__ndarray__", Value::from(true)),
+            ("dtype", Value::from("<f4")),
+        ];
+        let names: Vec<String> = (0..MAX_NDARRAY_KEYS).map(|i| format!("x{i}")).collect();
+        wide.extend(names.iter().map(|n| (n.as_str(), Value::from(0))));
+        let msg = encode(&map(vec![("a", map(wide))]));
+        let e = decode_observation(&msg, 16).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("a"), "{e}");
+        assert!(e.to_string().contains("at most 16"), "{e}");
+        let dup = encode(&Value::Map(vec![
+            (Value::from("a"), Value::from(1)),
+            (Value::from("b"), Value::from(1)),
+            (Value::from("a"), Value::from(2)),
+        ]));
+        let e = decode_observation(&dup, 16).unwrap_err();
+        assert!(e.to_string().contains("given twice"), "{e}");
     }
 }

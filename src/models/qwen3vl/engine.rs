@@ -17,6 +17,7 @@ use std::sync::{Arc, Mutex};
 use ewam_kernels::{Dispatch, Error, Result, Tensor};
 
 use super::config::Qwen3VlConfig;
+use super::dir::VlDir;
 use super::forward::{record, VlBufs, VlShape};
 use super::image::{preprocess, ImageProcessorConfig};
 use super::positions;
@@ -88,9 +89,11 @@ impl VlEngine {
     /// Load a checkpoint directory (SPEC section 11's `vl/`) and upload its
     /// weights to `ctx`'s device.
     pub fn open(ctx: &Context, dir: &Path, progress: bool) -> Result<VlEngine> {
-        let cfg = Qwen3VlConfig::load(&dir.join("config.json"))?;
-        let image = ImageProcessorConfig::from_file(dir.join("preprocessor_config.json"))?;
-        let tokenizer = Tokenizer::from_file(dir.join("tokenizer.json"))?;
+        let VlDir {
+            cfg,
+            image,
+            tokenizer,
+        } = VlDir::open(dir)?;
         let ckpt = Checkpoint::open_with(dir, cfg.clone())?;
         weights::check_schema(&cfg, &ckpt)?;
         let (tensors, weight_bytes) = upload(ctx, &ckpt, progress)?;

@@ -26,7 +26,7 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use crate::images::{resize_to, Rgb8};
+use crate::images::{resize_to, Rgb8, MAX_IMAGE_PIXELS};
 use crate::{Error, Result};
 
 /// Largest width / height ratio `smart_resize` accepts (as transformers).
@@ -119,17 +119,26 @@ impl ImageProcessorConfig {
         Ok(cfg)
     }
 
-    /// Every field in range: positive sizes, `min_pixels <= max_pixels`,
+    /// Every field in range: positive sizes within [`MAX_PATCH`],
+    /// [`MAX_TEMPORAL_PATCH`], [`MAX_MERGE`] and
+    /// [`crate::images::MAX_IMAGE_PIXELS`], `min_pixels <= max_pixels`,
     /// finite means, finite non-zero stds, a finite positive rescale factor.
     pub fn validate(&self) -> Result<()> {
-        for (field, v) in [
-            ("patch_size", self.patch_size),
-            ("temporal_patch_size", self.temporal_patch_size),
-            ("merge_size", self.merge_size),
-            ("max_pixels", self.max_pixels),
+        for (field, v, max) in [
+            ("patch_size", self.patch_size, MAX_PATCH),
+            (
+                "temporal_patch_size",
+                self.temporal_patch_size,
+                MAX_TEMPORAL_PATCH,
+            ),
+            ("merge_size", self.merge_size, MAX_MERGE),
+            ("max_pixels", self.max_pixels, MAX_IMAGE_PIXELS),
         ] {
             if v == 0 {
                 return Err(Error::config(field, "must be positive"));
+            }
+            if v > max {
+                return Err(Error::config(field, format!("{v} is over the bound {max}")));
             }
         }
         if self.min_pixels > self.max_pixels {
@@ -153,6 +162,34 @@ impl ImageProcessorConfig {
         Ok(())
     }
 
+    /// The size an `height x width` image is preprocessed at: [`smart_resize`]'s
+    /// (with `do_resize`), else its own, whose sides must then be multiples of
+    /// `P * M`.
+    pub fn resized_size(&self, height: usize, width: usize) -> Result<(usize, usize)> {
+        let factor = self.factor();
+        if self.do_resize {
+            return smart_resize(height, width, factor, self.min_pixels, self.max_pixels);
+        }
+        if height % factor != 0 || width % factor != 0 {
+            return Err(Error::arg(
+                "image preprocessing",
+                "do_resize",
+                format!(
+                    "is false, but the image ({height} x {width}) has a side that is not a multiple of patch_size * merge_size = {factor}"
+                ),
+            ));
+        }
+        Ok((height, width))
+    }
+
+    /// The VL tokens of an `height x width` image (one frame): its merged
+    /// patches at [`Self::resized_size`], computed from the size alone.
+    pub fn image_tokens(&self, height: usize, width: usize) -> Result<usize> {
+        let (h, w) = self.resized_size(height, width)?;
+        let p = self.patch_size;
+        Ok((h / p) * (w / p) / (self.merge_size * self.merge_size))
+    }
+
     /// `P * M`: the side every (resized) image is a multiple of.
     pub fn factor(&self) -> usize {
         self.patch_size * self.merge_size
@@ -163,6 +200,13 @@ impl ImageProcessorConfig {
         3 * self.temporal_patch_size * self.patch_size * self.patch_size
     }
 }
+
+/// Largest `patch_size` accepted (Qwen3-VL's is 16).
+pub const MAX_PATCH: usize = 64;
+/// Largest `temporal_patch_size` accepted (Qwen3-VL's is 2).
+pub const MAX_TEMPORAL_PATCH: usize = 16;
+/// Largest `merge_size` accepted (Qwen3-VL's is 2).
+pub const MAX_MERGE: usize = 16;
 
 /// Typed reads of `preprocessor_config.json` fields, errors naming them.
 struct Fields<'a> {
@@ -272,7 +316,7 @@ pub fn smart_resize(
         return Err(Error::arg(
             "image",
             "size",
-            format!("{height} x {width}: aspect ratio {ratio} is over {MAX_ASPECT_RATIO}"),
+            format!("{width} x {height} (width x height): aspect ratio {ratio} is over {MAX_ASPECT_RATIO}"),
         ));
     }
     let mut h_bar = (h / f).round_ties_even() * f;
@@ -295,27 +339,7 @@ pub fn smart_resize(
 /// `P * M`.
 pub fn resized(img: &Rgb8, cfg: &ImageProcessorConfig) -> Result<Rgb8> {
     cfg.validate()?;
-    let factor = cfg.factor();
-    if !cfg.do_resize {
-        if img.height % factor != 0 || img.width % factor != 0 {
-            return Err(Error::arg(
-                "image preprocessing",
-                "do_resize",
-                format!(
-                    "is false, but the image ({} x {}) has a side that is not a multiple of patch_size * merge_size = {factor}",
-                    img.height, img.width
-                ),
-            ));
-        }
-        return Ok(img.clone());
-    }
-    let (h, w) = smart_resize(
-        img.height,
-        img.width,
-        factor,
-        cfg.min_pixels,
-        cfg.max_pixels,
-    )?;
+    let (h, w) = cfg.resized_size(img.height, img.width)?;
     if (h, w) == (img.height, img.width) {
         return Ok(img.clone());
     }

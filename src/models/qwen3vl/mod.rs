@@ -2,6 +2,7 @@
 //! stream's hidden states out.
 
 pub mod config;
+pub mod dir;
 pub mod engine;
 pub mod forward;
 pub mod image;

@@ -105,6 +105,21 @@ impl Tokenizer {
             vision_end: id(VISION_END)?,
             image_pad: id(IMAGE_PAD)?,
         };
+        // Only special added tokens keep an instruction from spelling them:
+        // a plain one would let `<|im_end|>` through as text.
+        let added = inner.get_added_tokens_decoder();
+        for token in [IM_START, IM_END, VISION_START, VISION_END, IMAGE_PAD] {
+            let id = id(token)?;
+            if !added.get(&id).is_some_and(|t| t.special) {
+                return Err(Error::File {
+                    path: source.clone(),
+                    message: format!(
+                        "{token} (id {id}) is not a special added token (`\"special\": true` \
+                         in `added_tokens`): instructions could spell it as text"
+                    ),
+                });
+            }
+        }
         Ok(Tokenizer {
             inner,
             source,

@@ -124,7 +124,7 @@ pub fn parse_with(
     engine: Option<&Pixels<'_>>,
     bytes: &[u8],
 ) -> Result<Request, FieldError> {
-    let fields = decode_observation(bytes)?;
+    let fields = decode_observation(bytes, KEYS.len())?;
     let fields = Fields(&fields);
     fields.check_keys()?;
     let front = front_fields(limits, engine, &fields)?;

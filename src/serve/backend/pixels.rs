@@ -31,7 +31,6 @@
 
 use crate::images::{Rgb8, MAX_IMAGE_PIXELS};
 use crate::models::qwen3vl::engine::VlEngine;
-use crate::models::qwen3vl::image::smart_resize;
 use crate::models::wan_vae::config::WanVaeConfig;
 use crate::pipeline::FrontRequest;
 use crate::serve::wire::{text, Field, FieldError, Kind};
@@ -66,9 +65,13 @@ pub fn no_front(key: &str) -> FieldError {
     )
 }
 
-/// An image field: a uint8 `[H, W, 3]` array (checked by [`Rgb8::from_hwc`];
-/// its message names the problem: rank, channels, emptiness, size).
-pub fn image(name: &str, field: &Field<'_>) -> Result<Rgb8, FieldError> {
+/// An image field: a uint8 `[H, W, 3]` array (checked by [`Rgb8::check_hwc`];
+/// its message names the problem: rank, channels, emptiness, size), its
+/// pixels not yet copied: `(height, width, bytes)`.
+pub fn image_array<'f>(
+    name: &str,
+    field: &'f Field<'_>,
+) -> Result<(usize, usize, &'f [u8]), FieldError> {
     let want = "a uint8 array of shape [H, W, 3] (an RGB image)";
     let Field::Array(a) = field else {
         return Err(FieldError::field(
@@ -86,7 +89,15 @@ pub fn image(name: &str, field: &Field<'_>) -> Result<Rgb8, FieldError> {
             ),
         ));
     }
-    Rgb8::from_hwc(&a.shape, a.data.to_vec()).map_err(|e| FieldError::field(name, describe(e)))
+    let (h, w) = Rgb8::check_hwc(&a.shape, a.data.len())
+        .map_err(|e| FieldError::field(name, describe(e)))?;
+    Ok((h, w, &a.data[..]))
+}
+
+/// An image field as an [`Rgb8`] (see [`image_array`]).
+pub fn image(name: &str, field: &Field<'_>) -> Result<Rgb8, FieldError> {
+    let (h, w, data) = image_array(name, field)?;
+    Rgb8::from_hwc(&[h, w, 3], data.to_vec()).map_err(|e| FieldError::field(name, describe(e)))
 }
 
 /// The front-end request of one observation's pixel fields: the images (in
@@ -111,9 +122,9 @@ pub fn front_request<'f, 'a: 'f>(
             format!("missing ({given} is given: the front end reads the camera image and the instruction)"),
         ));
     };
-    let mut images = vec![image(IMAGE_KEYS[0], first)?];
+    let mut arrays = vec![(IMAGE_KEYS[0], image_array(IMAGE_KEYS[0], first)?)];
     if let Some(f) = get(IMAGE_KEYS[1]) {
-        images.push(image(IMAGE_KEYS[1], f)?);
+        arrays.push((IMAGE_KEYS[1], image_array(IMAGE_KEYS[1], f)?));
     }
     let prompt = get(PROMPT_KEY).ok_or_else(|| {
         FieldError::field(
@@ -131,20 +142,34 @@ pub fn front_request<'f, 'a: 'f>(
             ),
         ));
     }
-    // The size checks that preprocessing makes, under the image's own name.
-    let ic = &vl.image;
-    for (key, img) in IMAGE_KEYS.iter().zip(&images) {
-        if ic.do_resize {
-            smart_resize(
-                img.height,
-                img.width,
-                ic.factor(),
-                ic.min_pixels,
-                ic.max_pixels,
-            )
+    // The sizes' checks and the image tokens from the resize rule alone,
+    // before any pixel is copied or resized: an image whose tokens cannot
+    // fit costs no preprocessing.
+    let mut image_tokens = 0;
+    for (key, (h, w, _)) in &arrays {
+        let n = vl
+            .image
+            .image_tokens(*h, *w)
             .map_err(|e| FieldError::field(key, describe(e)))?;
+        image_tokens += n;
+        if image_tokens > max_tokens {
+            return Err(FieldError::field(
+                key,
+                format!(
+                    "{w} x {h} resizes to {image_tokens} image tokens, more than the \
+                     {max_tokens} VL tokens this server accepts (send a smaller image, or \
+                     start the server with a larger --vl-tokens)"
+                ),
+            ));
         }
     }
+    let images = arrays
+        .iter()
+        .map(|(key, (h, w, data))| {
+            Rgb8::from_hwc(&[*h, *w, 3], data.to_vec())
+                .map_err(|e| FieldError::field(key, describe(e)))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
     let request = vl.prepare(&images, prompt).map_err(|e| {
         let key = match &e {
             Error::Argument { context, .. } if context.contains("prompt") => PROMPT_KEY,

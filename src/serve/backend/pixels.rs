@@ -91,7 +91,7 @@ pub fn image_array<'f>(
     }
     let (h, w) = Rgb8::check_hwc(&a.shape, a.data.len())
         .map_err(|e| FieldError::field(name, describe(e)))?;
-    Ok((h, w, &a.data[..]))
+    Ok((h, w, a.data))
 }
 
 /// An image field as an [`Rgb8`] (see [`image_array`]).

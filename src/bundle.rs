@@ -98,6 +98,18 @@ impl Bundle {
         self.policy.config()
     }
 
+    /// `--check-weights` on a bundle: every part scanned for NaN and Inf
+    /// (the policy, Qwen3-VL, the VAE), one error per part at fault.
+    pub fn check_weights(&self) -> Result<()> {
+        crate::files::finite::check(&self.policy)?;
+        let vl =
+            crate::models::qwen3vl::weights::Checkpoint::open_with(&self.vl_dir, self.vl.clone())?;
+        crate::files::finite::check(&vl)?;
+        let vae =
+            crate::models::wan_vae::weights::VaeDir::open_with(&self.vae_dir, self.vae.clone())?;
+        crate::files::finite::check(&vae)
+    }
+
     /// The camera canvas `(height, width)` the VAE encodes: 16 latent
     /// pixels per side of the policy's condition latent.
     pub fn canvas(&self) -> (usize, usize) {

@@ -4,6 +4,8 @@
 //! the synthetic pictures of the demo, the benches and the server's warm-up
 //! ([`camera_image`], [`gradient_image`]).
 
+pub mod jpeg;
+
 use std::io::Cursor;
 use std::path::Path;
 
@@ -15,6 +17,10 @@ use crate::{Error, Result};
 /// preprocessing: 2^24 = 4096 x 4096, Qwen3-VL-2B's `max_pixels`
 /// (`size.longest_edge`). Larger images are refused, not resized.
 pub const MAX_IMAGE_PIXELS: usize = 1 << 24;
+
+/// The largest image file read (256 MiB: a 4096 x 4096 RGB PNG stored
+/// uncompressed is 48 MiB).
+pub const MAX_IMAGE_FILE_BYTES: u64 = 256 << 20;
 
 /// An 8-bit RGB image, rows top to bottom, pixels interleaved (`[H, W, 3]`).
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -74,7 +80,8 @@ impl Rgb8 {
     /// RGB, alpha dropped; 16-bit samples are scaled to 8 bits).
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        Self::from_bytes(&crate::files::read(path)?, path)
+        let bytes = crate::files::input::read_capped(path, MAX_IMAGE_FILE_BYTES)?;
+        Self::from_bytes(&bytes, path)
     }
 
     /// Decode PNG or JPEG bytes; `name` is what errors call them.
@@ -92,6 +99,9 @@ impl Rgb8 {
                 .with_guessed_format()
                 .map_err(|e| fail(format!("reading the image format: {e}")))
         };
+        if reader()?.format() == Some(image::ImageFormat::Jpeg) {
+            jpeg::check(bytes).map_err(&fail)?;
+        }
         let (w, h) = reader()?
             .into_dimensions()
             .map_err(|e| fail(format!("not a readable PNG or JPEG image: {e}")))?;

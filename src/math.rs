@@ -1,5 +1,27 @@
 //! CPU math the models' references share: an f64 dot product in a fixed
-//! order and the LayerNorm and RMSNorm every reference is built from.
+//! order and the LayerNorm and RMSNorm every reference is built from; and
+//! the finiteness check of a front end's outputs.
+
+use crate::{Error, Result};
+
+/// `values` (the output `name` of `what`) all finite, else an
+/// [`Error::NonFinite`] naming the output, how many values and the first
+/// index: a front end's outputs are checked like the policy's.
+pub fn check_finite(what: &str, name: &str, values: &[f32]) -> Result<()> {
+    let bad = values.iter().filter(|v| !v.is_finite()).count();
+    match values.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(first) => Err(Error::NonFinite {
+            outputs: vec![name.to_string()],
+            samples: vec![0],
+            message: format!(
+                "{what}: `{name}` holds {bad} NaN or infinite values of {} (the first at index \
+                 {first}); check the weights (`ewam check-weights`) and the inputs",
+                values.len()
+            ),
+        }),
+    }
+}
 
 /// `sum a_i b_i` in f64 (four partial sums, a fixed order).
 pub fn dot(a: &[f32], b: &[f32]) -> f64 {

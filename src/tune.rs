@@ -34,6 +34,7 @@ use ewam_kernels::{Error, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::context::Context;
+use crate::files::stfile;
 
 /// What the tuner may do.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -277,27 +278,28 @@ impl Tuner {
     }
 
     /// Write this adapter's entries into the cache file (other adapters'
-    /// entries kept), atomically.
+    /// entries kept), atomically: under an exclusive lock of `tune.json.lock`
+    /// (concurrent tuners on one cache merge their entries in turn), through
+    /// a temporary file created exclusively ([`stfile::write_atomic`]).
     pub fn save(&self) -> Result<()> {
+        let io = |path: &Path| {
+            let path = path.to_path_buf();
+            move |source| Error::Io { path, source }
+        };
+        if let Some(dir) = self.path.parent() {
+            std::fs::create_dir_all(dir).map_err(io(dir))?;
+        }
+        let lock = CacheLock::acquire(self.path.with_extension("json.lock"))?;
         let mut file = read_cache(&self.path)?;
-        file.adapters.insert(self.adapter.clone(), self.entries());
+        // Merged: another tuner's entries of this adapter stay unless this
+        // one measured the same class again.
+        let slot = file.adapters.entry(self.adapter.clone()).or_default();
+        slot.extend(self.entries());
         let json = serde_json::to_string_pretty(&file)
             .map_err(|e| Error::Internal(format!("tune cache: {e}")))?;
-        if let Some(dir) = self.path.parent() {
-            std::fs::create_dir_all(dir).map_err(|source| Error::Io {
-                path: dir.to_path_buf(),
-                source,
-            })?;
-        }
-        let tmp = self.path.with_extension("json.tmp");
-        std::fs::write(&tmp, json).map_err(|source| Error::Io {
-            path: tmp.clone(),
-            source,
-        })?;
-        std::fs::rename(&tmp, &self.path).map_err(|source| Error::Io {
-            path: self.path.clone(),
-            source,
-        })
+        let done = stfile::write_atomic(&self.path, json.as_bytes());
+        drop(lock);
+        done
     }
 
     /// The table `ewam tune` prints.
@@ -317,18 +319,66 @@ impl Tuner {
     }
 }
 
-fn read_cache(path: &Path) -> Result<CacheFile> {
-    match std::fs::read_to_string(path) {
-        Ok(s) => serde_json::from_str(&s).map_err(|e| Error::File {
-            path: path.to_path_buf(),
-            message: format!("tuner cache: {e} (delete it to start over)"),
-        }),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(CacheFile::default()),
-        Err(source) => Err(Error::Io {
-            path: path.to_path_buf(),
-            source,
-        }),
+/// The cache's lock: `tune.json.lock`, created exclusively (never through a
+/// symbolic link) and removed when dropped. A tuner waits while another
+/// holds it; a lock older than [`CacheLock::STALE`] is a dead tuner's and is
+/// taken over.
+struct CacheLock(PathBuf);
+
+impl CacheLock {
+    const STALE: std::time::Duration = std::time::Duration::from_secs(60);
+
+    fn acquire(path: PathBuf) -> Result<CacheLock> {
+        let start = std::time::Instant::now();
+        loop {
+            let created = std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&path);
+            match created {
+                Ok(_) => return Ok(CacheLock(path)),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    let age = std::fs::symlink_metadata(&path)
+                        .and_then(|m| m.modified())
+                        .ok()
+                        .and_then(|t| t.elapsed().ok());
+                    if age.is_some_and(|a| a > Self::STALE) {
+                        let _ = std::fs::remove_file(&path);
+                    } else if start.elapsed() > Self::STALE {
+                        return Err(Error::File {
+                            path,
+                            message: "tuner cache lock held for over 60 s by another tuner \
+                                      (delete it if no `ewam` is running)"
+                                .into(),
+                        });
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(10));
+                }
+                Err(source) => return Err(Error::Io { path, source }),
+            }
+        }
     }
+}
+
+impl Drop for CacheLock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+fn read_cache(path: &Path) -> Result<CacheFile> {
+    if std::fs::symlink_metadata(path).is_err_and(|e| e.kind() == std::io::ErrorKind::NotFound) {
+        return Ok(CacheFile::default());
+    }
+    let hint = |message: String| Error::File {
+        path: path.to_path_buf(),
+        message: format!("tuner cache: {message} (delete it to start over)"),
+    };
+    let text = crate::files::read_to_string(path).map_err(|e| match e {
+        Error::File { message, .. } => hint(message),
+        other => other,
+    })?;
+    serde_json::from_str(&text).map_err(|e| hint(e.to_string()))
 }
 
 /// Best time (ms) of `reps` runs of `t` after one warm-up, and how it was

@@ -226,3 +226,43 @@ fn corrupt_cache_and_bad_mode_are_named_errors() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("EWAM_TUNE"), "{err}");
 }
+
+/// The cache is written through a fresh temporary file created exclusively:
+/// symbolic links at the old fixed name (`tune.json.tmp`) and at the names
+/// this process would try first are never followed (a symlink there once
+/// got its target overwritten); two tuners on one cache keep each other's
+/// entries.
+#[test]
+fn cache_writes_follow_no_symlink_and_concurrent_tuners_merge() {
+    let Some(ctx) = common::ctx() else { return };
+    let path = cache_path("tune_symlink");
+    let dir = path.parent().unwrap().to_path_buf();
+    let victim = dir.join("victim.txt");
+    std::fs::write(&victim, "keep me").unwrap();
+    std::os::unix::fs::symlink(&victim, dir.join("tune.json.tmp")).unwrap();
+    for n in 0..64 {
+        let trap = dir.join(format!(".tune.json.partial-{}-{n}", std::process::id()));
+        std::os::unix::fs::symlink(&victim, trap).unwrap();
+    }
+    let a = GemmShape::new(8, 24, 16, Dtype::F32, Precision::F32);
+    let b = GemmShape::new(12, 40, 32, Dtype::F32, Precision::F32);
+    let (ta, tb) = (
+        Tuner::new(TuneMode::Quick, &path, ctx.adapter_info()).unwrap(),
+        Tuner::new(TuneMode::Quick, &path, ctx.adapter_info()).unwrap(),
+    );
+    std::thread::scope(|s| {
+        s.spawn(|| ta.measure(ctx, &a).unwrap());
+        s.spawn(|| tb.measure(ctx, &b).unwrap());
+    });
+    assert_eq!(std::fs::read_to_string(&victim).unwrap(), "keep me");
+    let cached = Tuner::new(TuneMode::Cached, &path, ctx.adapter_info()).unwrap();
+    let keys = cached.entries();
+    assert!(
+        keys.contains_key(&a.key()) && keys.contains_key(&b.key()),
+        "{keys:?}"
+    );
+    assert!(
+        !path.with_extension("json.lock").exists(),
+        "the lock is released"
+    );
+}

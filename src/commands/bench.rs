@@ -587,7 +587,7 @@ pub fn run_command(choice: &AdapterChoice, a: BenchArgs) -> Result<()> {
     };
     let file = WeightFile::open(&path)?;
     if check_weights {
-        crate::models::ewam::finite::check(&file)?;
+        crate::files::finite::check(&file)?;
     }
     let text_len = if file.config().video.cross_attn {
         crate::models::ewam::io::SYNTHETIC_TEXT_LEN

@@ -183,7 +183,7 @@ pub fn run(choice: &AdapterChoice, args: &InferArgs) -> Result<()> {
     )?;
     let file = WeightFile::open(weights)?;
     if args.check_weights {
-        crate::models::ewam::finite::check(&file)?;
+        crate::files::finite::check(&file)?;
     }
     let cfg = file.config().clone();
     let call = args.call_options(&cfg)?;
@@ -322,6 +322,16 @@ pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Res
             force: args.force,
             inputs: &inputs_named,
         })?;
+        crate::files::outfile::check_apart(
+            "infer",
+            &[
+                ("--out", crate::files::outfile::Target::File(&args.out)),
+                (
+                    "--future-png",
+                    crate::files::outfile::Target::Dir(png_dir, &names),
+                ),
+            ],
+        )?;
     }
     if args.front.image.is_empty() {
         return Err(Error::arg(
@@ -339,7 +349,7 @@ pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Res
         )
     })?;
     if args.check_weights {
-        crate::models::ewam::finite::check(&bundle.policy)?;
+        bundle.check_weights()?;
     }
     let call = args.call_options(bundle.config())?;
     let (arrays, label) = match &args.call.state {

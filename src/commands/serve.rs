@@ -79,6 +79,9 @@ pub fn run(choice: &AdapterChoice, args: &ServeArgs) -> Result<()> {
     let (file, vl, vae) = match (&args.bundle, &args.weights) {
         (Some(dir), _) => {
             let b = crate::bundle::Bundle::open(dir)?;
+            if args.check_weights {
+                b.check_weights()?;
+            }
             (b.policy, Some(b.vl_dir), Some(b.vae_dir))
         }
         (None, Some(w)) => (WeightFile::open(w)?, args.vl.clone(), None),
@@ -90,8 +93,12 @@ pub fn run(choice: &AdapterChoice, args: &ServeArgs) -> Result<()> {
             ))
         }
     };
-    if args.check_weights {
-        crate::models::ewam::finite::check(&file)?;
+    if args.check_weights && args.bundle.is_none() {
+        crate::files::finite::check(&file)?;
+        if let Some(dir) = &vl {
+            let ck = crate::models::qwen3vl::weights::Checkpoint::open(dir)?;
+            crate::files::finite::check(&ck)?;
+        }
     }
     let cfg = file.config().clone();
     let shape = crate::models::ewam::bounds::Shape {

@@ -108,6 +108,11 @@ pub fn encode(choice: &AdapterChoice, a: &VaeEncodeArgs) -> Result<()> {
     let x = crate::images::canvas_image(&enc.cfg, &img, h, w)?;
     let start = std::time::Instant::now();
     let out = enc.encode(&ctx, &x)?;
+    crate::math::check_finite(
+        "ewam vae encode",
+        "video.cond_latent",
+        &out.cond_latent.data,
+    )?;
     let (z, (lh, lw)) = (enc.cfg.z_dim, WanVaeConfig::latent_hw(&enc.cfg, h, w)?);
     let mut arrays = Arrays::new();
     arrays.insert(
@@ -205,6 +210,13 @@ pub fn decode(choice: &AdapterChoice, a: &VaeDecodeArgs) -> Result<()> {
             force: a.force,
             inputs: &inputs,
         })?;
+        crate::files::outfile::check_apart(
+            command,
+            &[
+                ("--out", crate::files::outfile::Target::Dir(&a.out, &names)),
+                ("--arrays", crate::files::outfile::Target::File(path)),
+            ],
+        )?;
     }
     let ctx = Context::with_choice(choice)?;
     let dec = engine::VaeDecoder::open(&ctx, &a.vae)?;
@@ -215,6 +227,7 @@ pub fn decode(choice: &AdapterChoice, a: &VaeDecodeArgs) -> Result<()> {
     let plan_secs = start.elapsed().as_secs_f64();
     let start = std::time::Instant::now();
     let frames = dec.decode(&ctx, sample, [z, t, h, w])?;
+    crate::math::check_finite("ewam vae decode", "video.frames", &frames.to_cthw())?;
     let secs = start.elapsed().as_secs_f64();
     let mut written = write_frame_pngs(&a.out, &frames)?;
     if let Some(path) = &a.arrays {

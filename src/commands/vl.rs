@@ -136,6 +136,7 @@ pub fn run(choice: &AdapterChoice, args: &VlArgs) -> Result<()> {
         let req = engine.prepare(&images, prompt)?;
         (engine.cfg.clone(), engine.run(&ctx, &req)?)
     };
+    crate::math::check_finite("ewam vl", "vl.hidden", &out.hidden)?;
     write_arrays(&args.out, &vl_arrays(&cfg, &out), &Default::default())?;
     eprintln!(
         "wrote {} ({} tokens, {} image tokens, {} layers, {} in {:.2} s)",

@@ -171,10 +171,7 @@ impl Shards {
 /// each a plain file name inside the directory; returns (files in first-use
 /// order, tensor -> file).
 fn read_index(path: &Path) -> Result<(Vec<String>, BTreeMap<String, String>)> {
-    let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let text = crate::files::read_to_string(path)?;
     let root: Value = serde_json::from_str(&text)
         .map_err(|e| file_err(path, format!("not a JSON shard index: {e}")))?;
     let map = root

@@ -118,7 +118,7 @@ fn parent_exists(out: &Output, path: &Path) -> Result<()> {
 }
 
 /// What is at `path` when it is not a regular file, in words.
-fn kind(path: &Path, t: std::fs::FileType) -> String {
+pub(crate) fn kind(path: &Path, t: std::fs::FileType) -> String {
     if t.is_symlink() {
         return match std::fs::read_link(path) {
             Ok(to) => format!("a symbolic link (to `{}`)", to.display()),
@@ -183,6 +183,53 @@ fn check_file(out: &Output, path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// The files a target writes, as absolute paths (the directory part
+/// resolved where it exists) for comparing outputs with each other.
+fn written_files(target: &Target<'_>) -> Vec<std::path::PathBuf> {
+    let files: Vec<std::path::PathBuf> = match target {
+        Target::File(p) => vec![p.to_path_buf()],
+        Target::Dir(d, names) => names.iter().map(|n| d.join(n)).collect(),
+    };
+    files
+        .into_iter()
+        .map(|f| {
+            let parent = f.parent().filter(|p| !p.as_os_str().is_empty());
+            let dir = parent.unwrap_or(Path::new("."));
+            let dir = std::fs::canonicalize(dir)
+                .or_else(|_| std::path::absolute(dir))
+                .unwrap_or_else(|_| dir.to_path_buf());
+            match f.file_name() {
+                Some(name) => dir.join(name),
+                None => f,
+            }
+        })
+        .collect()
+}
+
+/// Check that no two of one command's outputs (`(flag, target)`) write the
+/// same file: one would silently replace the other.
+pub fn check_apart(command: &str, outputs: &[(&str, Target<'_>)]) -> Result<()> {
+    let files: Vec<(&str, Vec<std::path::PathBuf>)> = outputs
+        .iter()
+        .map(|(flag, t)| (*flag, written_files(t)))
+        .collect();
+    for (i, (flag, mine)) in files.iter().enumerate() {
+        for (other, theirs) in &files[i + 1..] {
+            if let Some(f) = mine.iter().find(|f| theirs.contains(f)) {
+                return Err(Error::arg(
+                    command,
+                    *flag,
+                    format!(
+                        "`{}` is also written by {other}: one output would replace the other",
+                        f.display()
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Check that a writing command may write the file `out` (given by `flag`)
 /// before it computes anything: [`check`].
 pub fn check_out_file(
@@ -199,4 +246,53 @@ pub fn check_out_file(
         force,
         inputs,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two outputs of one command that name the same file (through other
+    /// spellings of the directory too) are refused, naming both flags: once
+    /// `infer --out d/frame_000.png --future-png d` replaced the outputs
+    /// file with a PNG and exited 0.
+    #[test]
+    fn outputs_of_one_command_must_not_collide() {
+        let dir = std::env::temp_dir().join(format!("ewam-apart-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("sub")).unwrap();
+        let names = vec!["frame_000.png".to_string(), "frame_001.png".to_string()];
+        let out = dir.join("sub/../frame_001.png");
+        let e = check_apart(
+            "infer",
+            &[
+                ("--out", Target::File(&out)),
+                ("--future-png", Target::Dir(&dir, &names)),
+            ],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("--out") && e.contains("--future-png"), "{e}");
+        assert!(e.contains("frame_001.png"), "{e}");
+        let other = dir.join("outputs.safetensors");
+        check_apart(
+            "infer",
+            &[
+                ("--out", Target::File(&other)),
+                ("--future-png", Target::Dir(&dir, &names)),
+            ],
+        )
+        .unwrap();
+        // A directory that does not exist yet.
+        let fresh = dir.join("new");
+        let inside = fresh.join("frame_000.png");
+        let e = check_apart(
+            "vae decode",
+            &[
+                ("--out", Target::Dir(&fresh, &names)),
+                ("--arrays", Target::File(&inside)),
+            ],
+        );
+        assert!(e.is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

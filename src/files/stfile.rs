@@ -106,7 +106,7 @@ fn header_len(path: &Path, file_len: u64, len: [u8; 8]) -> Result<u64> {
 /// Open `path` and read its header, checking that every tensor's byte range
 /// matches its dtype and shape, lies inside the file and overlaps no other.
 pub fn read_header(path: &Path) -> Result<(File, Header)> {
-    let mut file = File::open(path).map_err(io_err(path))?;
+    let mut file = super::input::open(path)?;
     let file_len = file.metadata().map_err(io_err(path))?.len();
     if file_len < 8 {
         return Err(too_short(path, file_len));
@@ -302,14 +302,7 @@ impl StWriter {
         // Pad with spaces so the data starts 8-byte aligned.
         text.resize(text.len().div_ceil(8) * 8, b' ');
 
-        let name = out
-            .file_name()
-            .ok_or_else(|| Error::arg("write", out.display().to_string(), "not a file path"))?;
-        let mut tmp_name = std::ffi::OsString::from(".");
-        tmp_name.push(name);
-        tmp_name.push(format!(".partial-{}", std::process::id()));
-        let tmp = out.with_file_name(tmp_name);
-        let f = File::create(&tmp).map_err(io_err(&tmp))?;
+        let (tmp, f) = temp_beside(out)?;
         let mut w = StWriter {
             out: out.to_path_buf(),
             tmp,
@@ -424,19 +417,39 @@ pub fn write_blobs(out: &Path, metadata: &BTreeMap<String, String>, blobs: &[Blo
     w.finish()
 }
 
-/// Write `bytes` to `out` atomically (any file, not only safetensors): a
-/// temporary `.<name>.partial-<pid>` beside it, synced, renamed into place;
-/// removed on error.
-pub fn write_atomic(out: &Path, bytes: &[u8]) -> Result<()> {
+/// A new temporary file beside `out`, `.<name>.partial-<pid>-<n>`, created
+/// exclusively (`create_new`: never an existing file, never through a
+/// symbolic link), `n` counting up past names other writers hold.
+pub fn temp_beside(out: &Path) -> Result<(PathBuf, File)> {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let name = out
         .file_name()
         .ok_or_else(|| Error::arg("write", out.display().to_string(), "not a file path"))?;
-    let mut tmp_name = std::ffi::OsString::from(".");
-    tmp_name.push(name);
-    tmp_name.push(format!(".partial-{}", std::process::id()));
-    let tmp = out.with_file_name(tmp_name);
+    loop {
+        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let mut tmp_name = std::ffi::OsString::from(".");
+        tmp_name.push(name);
+        tmp_name.push(format!(".partial-{}-{n}", std::process::id()));
+        let tmp = out.with_file_name(tmp_name);
+        match std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&tmp)
+        {
+            Ok(f) => return Ok((tmp, f)),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists && n < 1 << 20 => continue,
+            Err(e) => return Err(io_err(&tmp)(e)),
+        }
+    }
+}
+
+/// Write `bytes` to `out` atomically (any file, not only safetensors): a
+/// temporary file beside it ([`temp_beside`]), synced, renamed into place;
+/// removed on error.
+pub fn write_atomic(out: &Path, bytes: &[u8]) -> Result<()> {
+    let (tmp, f) = temp_beside(out)?;
     let done = (|| {
-        let mut f = File::create(&tmp).map_err(io_err(&tmp))?;
+        let mut f = f;
         f.write_all(bytes).map_err(io_err(&tmp))?;
         f.sync_all().map_err(io_err(&tmp))?;
         drop(f);

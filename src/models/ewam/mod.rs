@@ -18,7 +18,6 @@ pub mod config;
 pub mod device;
 pub mod engine;
 pub mod exec;
-pub mod finite;
 pub mod flow;
 pub mod forward;
 pub mod io;

@@ -418,10 +418,7 @@ impl Qwen3VlConfig {
     /// Read, parse and validate `path` (a checkpoint's `config.json`); errors
     /// name the file.
     pub fn load(path: &std::path::Path) -> Result<Qwen3VlConfig> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = crate::files::read_to_string(path)?;
         Self::from_json_validated(&text).map_err(|e| match e {
             Error::Config { field, message } => Error::Config {
                 field,

@@ -188,10 +188,7 @@ impl WanVaeConfig {
     /// Read, parse and validate `path` (a VAE directory's `config.json`);
     /// errors name the file.
     pub fn load(path: &std::path::Path) -> Result<WanVaeConfig> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = crate::files::read_to_string(path)?;
         Self::from_json_validated(&text).map_err(|e| match e {
             Error::Config { field, message } => Error::Config {
                 field,

@@ -1,9 +1,11 @@
-//! `ewam check-weights`: a scan of a checkpoint for NaN and infinite values,
-//! tensor by tensor (one tensor in memory at a time), on the stored bits of
-//! each dtype, so a half-precision Inf is found without widening.
+//! `ewam check-weights`: a scan of a checkpoint (any model's: the policy's
+//! weights file, a Qwen3-VL or a Wan2.2 VAE directory, read through
+//! [`super::checkpoint`]) for NaN and infinite values, tensor by tensor
+//! (one tensor in memory at a time), on the stored bits of each dtype, so a
+//! half-precision Inf is found without widening.
 
+use super::checkpoint::Checkpoint;
 use crate::kernels::Dtype;
-use crate::models::ewam::WeightFile;
 use crate::{Error, Result};
 
 /// A tensor holding non-finite values.
@@ -58,7 +60,7 @@ pub fn scan_bytes(bytes: &[u8], dtype: Dtype) -> Option<(usize, usize, &'static 
 }
 
 /// Every tensor of `file` that holds non-finite values, in schema order.
-pub fn scan(file: &WeightFile) -> Result<Vec<NonFiniteTensor>> {
+pub fn scan(file: &Checkpoint) -> Result<Vec<NonFiniteTensor>> {
     let mut out = Vec::new();
     for t in file.tensors() {
         let bytes = file.read_bytes(&t.name)?;
@@ -92,18 +94,18 @@ pub fn describe(t: &NonFiniteTensor) -> String {
 
 /// `--check-weights` and `ewam check-weights`: an error naming the file and
 /// every tensor that holds NaN or Inf.
-pub fn check(file: &WeightFile) -> Result<()> {
+pub fn check(file: &Checkpoint) -> Result<()> {
     verdict(file, &scan(file)?)
 }
 
 /// `Ok` when `bad` (the scan of `file`) is empty, else the error of [`check`].
-pub fn verdict(file: &WeightFile, bad: &[NonFiniteTensor]) -> Result<()> {
+pub fn verdict(file: &Checkpoint, bad: &[NonFiniteTensor]) -> Result<()> {
     if bad.is_empty() {
         return Ok(());
     }
     let lines: Vec<String> = bad.iter().map(describe).collect();
     Err(Error::File {
-        path: file.path().to_path_buf(),
+        path: file.label().to_path_buf(),
         message: format!(
             "{} of {} tensors hold non-finite values: {}",
             bad.len(),

@@ -374,11 +374,34 @@ fn read_cache(path: &Path) -> Result<CacheFile> {
         path: path.to_path_buf(),
         message: format!("tuner cache: {message} (delete it to start over)"),
     };
-    let text = crate::files::read_to_string(path).map_err(|e| match e {
+    let bytes = crate::files::read(path).map_err(|e| match e {
         Error::File { message, .. } => hint(message),
         other => other,
     })?;
-    serde_json::from_str(&text).map_err(|e| hint(e.to_string()))
+    parse_cache(path, &bytes)
+}
+
+/// The tuner cache held in `bytes` (`path` names it in errors); its
+/// adapters' entry counts are [`cache_adapters`]'. No file access (the fuzz
+/// target `tune_cache` drives it).
+fn parse_cache(path: &Path, bytes: &[u8]) -> Result<CacheFile> {
+    let hint = |message: String| Error::File {
+        path: path.to_path_buf(),
+        message: format!("tuner cache: {message} (delete it to start over)"),
+    };
+    let text = std::str::from_utf8(bytes).map_err(|e| hint(format!("not UTF-8 text ({e})")))?;
+    serde_json::from_str(text).map_err(|e| hint(e.to_string()))
+}
+
+/// Parse a tuner cache from `bytes` as [`Tuner::new`] reads `path`: the
+/// number of entries of each adapter key, or the error naming the file.
+pub fn cache_adapters(path: &Path, bytes: &[u8]) -> Result<BTreeMap<String, usize>> {
+    let file = parse_cache(path, bytes)?;
+    Ok(file
+        .adapters
+        .iter()
+        .map(|(k, v)| (k.clone(), v.len()))
+        .collect())
 }
 
 /// Best time (ms) of `reps` runs of `t` after one warm-up, and how it was

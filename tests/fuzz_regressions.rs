@@ -189,3 +189,48 @@ fn a_non_ascii_dtype_is_a_named_field_error() {
         );
     }
 }
+
+/// The seeds of the front end's targets go through their calls without a
+/// panic and reach what they are there for: the images decode (the cut
+/// JPEG is refused as truncated), the configs parse as their kind and pass
+/// the cross-checks where they belong together, the tuner caches parse.
+#[test]
+fn front_end_and_tuner_seeds_reach_their_checks() {
+    for p in corpus("image_file") {
+        let r = fuzz_logic::image_file(&std::fs::read(&p).unwrap());
+        let name = p.file_name().unwrap().to_string_lossy().into_owned();
+        match name.starts_with("cut") {
+            true => assert!(
+                r.as_ref().is_err_and(|e| e.contains("truncated")),
+                "{name}: {r:?}"
+            ),
+            false => assert!(r.is_ok(), "{name}: {r:?}"),
+        }
+    }
+    let mut kinds = [0usize; 3];
+    for p in corpus("front_configs") {
+        let out = fuzz_logic::front_configs(&std::fs::read(&p).unwrap());
+        for (k, e) in out.iter().take(3).enumerate() {
+            kinds[k] += usize::from(e.is_none());
+        }
+        if let Some(schema) = out.get(3) {
+            // An accepted Qwen3-VL config reaches its schema: against an
+            // empty checkpoint, every tensor is missing.
+            let e = schema.as_deref().unwrap_or_default();
+            assert!(e.contains("missing (expected shape"), "{p:?}: {e}");
+        }
+    }
+    assert!(
+        kinds.iter().all(|&n| n >= 1),
+        "each config kind parses from a seed: {kinds:?}"
+    );
+    for p in corpus("tune_cache") {
+        let r = fuzz_logic::tune_cache(&std::fs::read(&p).unwrap());
+        assert!(r.is_none(), "{p:?}: {r:?}");
+    }
+    let bad = fuzz_logic::tune_cache(&[0xff, 0xfe]).unwrap();
+    assert!(
+        bad.contains("tuner cache") && bad.contains("UTF-8"),
+        "{bad}"
+    );
+}

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Fuzz the engine's parsers for a bounded time: tools/fuzz.sh [SECONDS] [TARGET...]
 #
-# Runs each cargo-fuzz target of fuzz/ (default: all three) for SECONDS
+# Runs each cargo-fuzz target of fuzz/ (default: all six) for SECONDS
 # (default 60) one after another on one core, and prints per target the
 # executions, the working-corpus size and the findings (crash, timeout,
 # out-of-memory or leak inputs written to fuzz/artifacts/TARGET/). The
@@ -27,7 +27,7 @@ if ! [[ $seconds =~ ^[0-9]+$ ]] || [ "$seconds" -lt 1 ]; then
     exit 2
 fi
 shift || true
-all=(weights_header inputs_file observation)
+all=(weights_header inputs_file observation image_file front_configs tune_cache)
 targets=("$@")
 [ ${#targets[@]} -gt 0 ] || targets=("${all[@]}")
 for t in "${targets[@]}"; do

@@ -8,8 +8,15 @@ use std::path::Path;
 
 use ewam::files::arrays::arrays_from_bytes;
 use ewam::files::stfile::header_from_bytes;
+use ewam::images::Rgb8;
 use ewam::models::ewam::io::Inputs;
 use ewam::models::ewam::{Config, WeightFile};
+use ewam::models::qwen3vl::config::Qwen3VlConfig;
+use ewam::models::qwen3vl::dir::check_agree;
+use ewam::models::qwen3vl::image::ImageProcessorConfig;
+use ewam::models::qwen3vl::prompt::Tokenizer;
+use ewam::models::qwen3vl::weights::Checkpoint;
+use ewam::models::wan_vae::config::WanVaeConfig;
 use ewam::serve::observation::{parse, Limits, KEYS};
 use ewam::serve::wire::{decode_observation, f32_array, int_scalar, mask_array, Field};
 
@@ -113,4 +120,55 @@ pub fn observation(data: &[u8]) -> Vec<Option<String>> {
         }
     }
     out
+}
+
+/// Target `image_file`: PNG or JPEG bytes through the structural JPEG check
+/// and the decoder ([`Rgb8::from_bytes`]), then the size rules of Qwen3-VL's
+/// default preprocessing. Returns the decoded `(width, height)` or the error.
+pub fn image_file(data: &[u8]) -> Result<(usize, usize), String> {
+    let img = Rgb8::from_bytes(data, "fuzz.img").map_err(|e| e.to_string())?;
+    if let Ok(cfg) = ImageProcessorConfig::from_json_str("{}", "fuzz.json") {
+        let _ = cfg.image_tokens(img.height, img.width);
+    }
+    Ok((img.width, img.height))
+}
+
+/// Target `front_configs`: JSON bytes as each of the front end's configs
+/// (Qwen3-VL's `config.json` and `preprocessor_config.json`, the VAE's
+/// `config.json`), the preprocessor and `config.json` cross-checked (with
+/// the embedded tokenizer), and a parsed Qwen3-VL config's checkpoint schema
+/// checked against an empty checkpoint. Returns each step's error (`None`:
+/// accepted).
+pub fn front_configs(data: &[u8]) -> Vec<Option<String>> {
+    let Ok(text) = std::str::from_utf8(data) else {
+        return Vec::new();
+    };
+    let err = |r: Result<(), ewam::Error>| r.err().map(|e| e.to_string());
+    let vl = Qwen3VlConfig::from_json_validated(text);
+    let pre = ImageProcessorConfig::from_json_str(text, "fuzz.json");
+    let vae = WanVaeConfig::from_json_validated(text);
+    let mut out = vec![
+        vl.as_ref().err().map(ToString::to_string),
+        pre.as_ref().err().map(ToString::to_string),
+        err(vae.map(|_| ())),
+    ];
+    if let Ok(vl) = &vl {
+        let dir = Path::new("fuzz");
+        out.push(err(
+            Checkpoint::check_headers(dir, vl, &[], None).map(|_| ())
+        ));
+        if let (Ok(pre), Ok(tok)) = (&pre, Tokenizer::embedded()) {
+            out.push(err(check_agree(dir, vl, pre, &tok)));
+        }
+    }
+    out
+}
+
+/// Target `tune_cache`: the tuner cache parsed from bytes
+/// ([`ewam::tune::cache_adapters`]). Returns the error, `None` when it
+/// parsed.
+pub fn tune_cache(data: &[u8]) -> Option<String> {
+    ewam::tune::cache_adapters(Path::new("tune.json"), data)
+        .err()
+        .map(|e| e.to_string())
 }

@@ -410,3 +410,42 @@ fn a_map_of_200000_keys_is_refused_at_once() {
     let (st, log) = server.terminate();
     assert!(st.success(), "{log}");
 }
+
+/// SIGTERM with stuck clients (one silent, one stalled in the middle of a
+/// frame, one that sent a request and never reads): the server still exits
+/// 0 well within its grace period, counting them.
+#[test]
+fn sigterm_with_stuck_clients_exits_promptly() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let mut server = start(&["--read-timeout-s", "600", "--idle-timeout-s", "600"]);
+    let addr = server.addr;
+    let cfg = ewam::models::ewam::WeightFile::open(tiny_weights())
+        .unwrap()
+        .config()
+        .clone();
+    let rt = runtime();
+    let (st, log, took) = rt.block_on(async {
+        let _silent = Client::connect(addr).await;
+        let mut stalled = Client::connect(addr).await;
+        let mut half = vec![0x82, 0x80 | 126, 0x03, 0xE8, 1, 2, 3, 4];
+        half.extend_from_slice(&[0u8; 100]);
+        stalled.ws.get_mut().write_all(&half).await.unwrap();
+        let mut deaf = Client::connect(addr).await;
+        deaf.ws
+            .send(Message::binary(Obs::random(&cfg, 5, 1, 0).to_msg(&cfg)))
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let t = Instant::now();
+        let (st, log) = server.terminate();
+        (st, log, t.elapsed())
+    });
+    assert!(st.success(), "{log}");
+    assert!(
+        took < Duration::from_secs(20),
+        "exited after {took:?}\n{log}"
+    );
+    assert!(log.contains("3 connections"), "{log}");
+}

@@ -34,6 +34,10 @@ use crate::{Error, Result};
 
 /// How long shutdown waits for connections to finish their requests.
 const DRAIN_TIMEOUT: Duration = Duration::from_secs(60);
+/// How long shutdown then waits for the connections it aborted (work that
+/// cannot be cancelled, such as a message being parsed on a blocking
+/// thread, is left behind: the process exits without it).
+const ABORT_GRACE: Duration = Duration::from_secs(5);
 /// Most time allowed for a client to send its HTTP request head (less if
 /// the read timeout is shorter).
 const HEAD_TIMEOUT: Duration = Duration::from_secs(10);
@@ -133,7 +137,9 @@ impl Server {
                         });
                     }
                     accept_loop(listener, gate, shutdown_rx).await;
-                })
+                });
+                // Blocking work of aborted connections is not waited for.
+                rt.shutdown_timeout(ABORT_GRACE);
             })
             .map_err(|e| Error::Internal(format!("server thread: {e}")))?;
         Ok(Server::new(
@@ -207,7 +213,18 @@ async fn accept_loop(listener: StdListener, gate: Arc<Gate>, mut shutdown: watch
             DRAIN_TIMEOUT.as_secs()
         );
         tasks.abort_all();
-        while tasks.join_next().await.is_some() {}
+        let aborted = tokio::time::timeout(ABORT_GRACE, async {
+            while tasks.join_next().await.is_some() {}
+        })
+        .await;
+        if aborted.is_err() {
+            eprintln!(
+                "ewam serve: {} connections did not stop within {} s; leaving them",
+                tasks.len(),
+                ABORT_GRACE.as_secs()
+            );
+            tasks.detach_all();
+        }
     }
 }
 

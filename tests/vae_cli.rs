@@ -354,3 +354,44 @@ fn vae_decode_rejects_bad_latent_files() {
     let (ok, text) = decode(&flat, &[]);
     assert!(!ok && text.contains("[B, z, T, h, w]"), "{text}");
 }
+
+/// A canvas past the adapter's buffer limit: an error in the user's terms
+/// (the image size, the limit, what to do), not a kernel argument's name
+/// alone. Where the adapter binds buffers of 192 MiB (the 4096 x 4096
+/// patchify input) the encode may run, so the error is asked only of
+/// adapters that cannot.
+#[test]
+fn a_canvas_past_the_adapter_limit_is_named_in_image_terms() {
+    let Some(ctx) = common::ctx() else { return };
+    use ewam::kernels::Gpu;
+    if ctx.limits().max_storage_buffer_binding_size >= 201_326_592 {
+        eprintln!("this adapter binds 192 MiB: nothing to refuse");
+        return;
+    }
+    let dir = common::files::scratch("vae_encode_limit");
+    let fx = case_dir("a");
+    let out = dir.join("out.safetensors");
+    let (ok, text) = ewam(&[
+        "vae",
+        "encode",
+        "--vae",
+        p(&fx),
+        "--image",
+        p(&fx.join("image.png")),
+        "--height",
+        "4096",
+        "--width",
+        "4096",
+        "--out",
+        p(&out),
+    ]);
+    assert!(!ok, "{text}");
+    for needle in [
+        "a 4096 x 4096 image needs a buffer of",
+        "max_storage_buffer_binding_size",
+        "encode a smaller canvas",
+    ] {
+        assert!(text.contains(needle), "no {needle:?} in {text}");
+    }
+    assert!(!out.exists());
+}

@@ -34,3 +34,32 @@ pub use ops_rows::{Gather, Scatter, Swiglu};
 pub use ops_vae::WideAttention;
 pub use recorder::{BufId, Class, Graph, OpId, ScopeName, Val, HERE};
 pub use resolve::{resolve, Env, Layout, Memory, Placed, Resolved};
+
+/// A kernel's adapter-limit error ([`crate::Error::Limit`]) from building
+/// the plan of an input of `size` (the image, latent or prompt in the user's
+/// terms), said in those terms, with `advice` on what to do; other errors
+/// pass unchanged.
+pub fn limit_in_user_terms(
+    e: crate::Error,
+    (what, argument): (&str, &str),
+    size: &str,
+    advice: &str,
+) -> crate::Error {
+    match e {
+        crate::Error::Limit {
+            kernel,
+            argument: arg,
+            limit,
+            value,
+            max,
+        } => crate::Error::arg(
+            what,
+            argument,
+            format!(
+                "{size} needs a buffer of {value} bytes (`{arg}` of {kernel}), over this \
+                 adapter's {limit} of {max} bytes: {advice}"
+            ),
+        ),
+        other => other,
+    }
+}

@@ -282,9 +282,22 @@ fn decode_field<'a>(name: &str, v: ValueRef<'a>) -> Result<Field<'a>, FieldError
             .ok_or_else(|| bad("a string that is not valid UTF-8".into()));
     }
     let ValueRef::Map(entries) = v else {
-        return Err(bad(
-            "expected a NumPy array in msgpack-numpy encoding (a map with keys __ndarray__, data, dtype, shape) or a number".into(),
-        ));
+        let got = match &v {
+            ValueRef::Nil => "None (nil)".to_string(),
+            ValueRef::Binary(b) => format!(
+                "{} bytes of binary data (Python bytes: send text as str, arrays as NumPy arrays)",
+                b.len()
+            ),
+            ValueRef::Array(items) => format!(
+                "a list of {} items (send arrays as NumPy arrays, text as str)",
+                items.len()
+            ),
+            ValueRef::String(_) => "a string that is not valid UTF-8".to_string(),
+            other => format!("a msgpack {:?}", other.to_owned()),
+        };
+        return Err(bad(format!(
+            "expected a NumPy array in msgpack-numpy encoding (a map with keys __ndarray__, data, dtype, shape), a number or a string; got {got}"
+        )));
     };
     if entries.len() > MAX_NDARRAY_KEYS {
         return Err(bad(format!(
@@ -721,6 +734,28 @@ mod tests {
         let mut two = encode(&map(vec![]));
         two.push(0);
         assert!(decode_observation(&two, 16).is_err());
+    }
+
+    /// A value of no accepted kind names what it is (a prompt sent as
+    /// bytes, None or a list once got only the NumPy-array wording).
+    #[test]
+    fn values_of_other_kinds_are_named() {
+        for (v, needle) in [
+            (
+                Value::Binary(b"pick".to_vec()),
+                "4 bytes of binary data (Python bytes: send text as str",
+            ),
+            (Value::Nil, "None (nil)"),
+            (
+                Value::Array(vec![Value::from("a"), Value::from("b")]),
+                "a list of 2 items",
+            ),
+        ] {
+            let msg = encode(&map(vec![("prompt", v)]));
+            let e = decode_observation(&msg, 16).unwrap_err();
+            assert_eq!(e.field.as_deref(), Some("prompt"), "{e}");
+            assert!(e.to_string().contains(needle), "{e}");
+        }
     }
 
     /// Maps past the bounds are refused by their size, before any per-key

@@ -158,8 +158,37 @@ impl VlEngine {
         self.plans.reserve(n);
     }
 
-    /// Record and resolve the forward for `shape`.
+    /// Record and resolve the forward for `shape`; a buffer past the
+    /// adapter's limits is an error naming the images and the limit.
     pub fn build_plan(&self, ctx: &Context, shape: &VlShape) -> Result<VlPlan> {
+        self.record_plan(ctx, shape).map_err(|e| {
+            let grids: Vec<String> = shape
+                .grids
+                .iter()
+                .map(|[_, h, w]| {
+                    format!(
+                        "{} x {}",
+                        w * self.image.patch_size,
+                        h * self.image.patch_size
+                    )
+                })
+                .collect();
+            let size = format!(
+                "images resized to {} ({} VL tokens)",
+                grids.join(", "),
+                shape.tokens
+            );
+            crate::graph::limit_in_user_terms(
+                e,
+                ("Qwen3-VL", "image size"),
+                &size,
+                "send smaller images, or lower `max_pixels` (`size.longest_edge`) in \
+                 preprocessor_config.json",
+            )
+        })
+    }
+
+    fn record_plan(&self, ctx: &Context, shape: &VlShape) -> Result<VlPlan> {
         let mut g = Graph::new();
         let tensors = &self.tensors;
         // The patch embedding's Conv3d weight `[hidden, C, T, P, P]` is the

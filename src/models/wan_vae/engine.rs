@@ -178,11 +178,19 @@ impl VaeEncoder {
     ) -> Result<EncPlan> {
         let mut g = Graph::new();
         let w = build_encoder(&self.cfg, &mut device_get(&self.tensors, &mut g))?;
-        let bufs = record(&mut g, &self.cfg, &w, height, width, trace)?;
+        let in_user_terms = |e| {
+            crate::graph::limit_in_user_terms(
+                e,
+                ("VAE encoder", "image size"),
+                &format!("a {width} x {height} image"),
+                "encode a smaller canvas (--height/--width)",
+            )
+        };
+        let bufs = record(&mut g, &self.cfg, &w, height, width, trace).map_err(in_user_terms)?;
         let layout = Layout {
             lists: vec![(MAIN, vec![MAIN])],
         };
-        let resolved = resolve(ctx, &g, &layout, "wan-vae-encoder")?;
+        let resolved = resolve(ctx, &g, &layout, "wan-vae-encoder").map_err(in_user_terms)?;
         Ok(EncPlan {
             hw: (height, width),
             bufs,
@@ -382,11 +390,20 @@ impl VaeDecoder {
     ) -> Result<DecPlan> {
         let mut g = Graph::new();
         let w = build_decoder(&self.cfg, &mut device_get(&self.tensors, &mut g))?;
-        let bufs = dec_forward::record(&mut g, &self.cfg, &w, lh, lw, trace)?;
+        let in_user_terms = |e| {
+            crate::graph::limit_in_user_terms(
+                e,
+                ("VAE decoder", "latent size"),
+                &format!("a {lw} x {lh} latent"),
+                "decode a smaller latent",
+            )
+        };
+        let bufs =
+            dec_forward::record(&mut g, &self.cfg, &w, lh, lw, trace).map_err(in_user_terms)?;
         let layout = Layout {
             lists: vec![(FIRST, vec![FIRST]), (LATER, vec![LATER])],
         };
-        let resolved = resolve(ctx, &g, &layout, "wan-vae-decoder")?;
+        let resolved = resolve(ctx, &g, &layout, "wan-vae-decoder").map_err(in_user_terms)?;
         Ok(DecPlan {
             hw: (lh, lw),
             bufs,

@@ -32,6 +32,20 @@ fn start(extra: &[&str]) -> ServerProcess {
     ServerProcess::start(exe(), &tiny_weights(), &args)
 }
 
+/// A masked binary frame of 1000 bytes, of which 100 are sent.
+fn half_frame() -> Vec<u8> {
+    let mut half = vec![0x82, 0x80 | 126, 0x03, 0xE8, 1, 2, 3, 4];
+    half.extend_from_slice(&[0u8; 100]);
+    half
+}
+
+fn tiny_config() -> ewam::models::ewam::Config {
+    ewam::models::ewam::WeightFile::open(tiny_weights())
+        .unwrap()
+        .config()
+        .clone()
+}
+
 fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -160,10 +174,7 @@ fn a_stalled_half_frame_is_closed_after_the_read_timeout() {
     let addr = server.addr;
     runtime().block_on(async {
         let mut c = Client::connect(addr).await;
-        // A masked binary frame of 1000 bytes, of which 100 are sent.
-        let mut half = vec![0x82, 0x80 | 126, 0x03, 0xE8, 1, 2, 3, 4];
-        half.extend_from_slice(&[0u8; 100]);
-        c.ws.get_mut().write_all(&half).await.unwrap();
+        c.ws.get_mut().write_all(&half_frame()).await.unwrap();
         let t = Instant::now();
         let got = tokio::time::timeout(Duration::from_secs(10), c.receive())
             .await
@@ -218,10 +229,7 @@ fn connections_over_the_cap_get_503_with_the_reason() {
     }
     let mut server = start(&["--max-connections", "2"]);
     let addr = server.addr;
-    let cfg = ewam::models::ewam::WeightFile::open(tiny_weights())
-        .unwrap()
-        .config()
-        .clone();
+    let cfg = tiny_config();
     let rt = runtime();
     rt.block_on(async {
         let mut a = Client::connect(addr).await;
@@ -421,17 +429,12 @@ fn sigterm_with_stuck_clients_exits_promptly() {
     }
     let mut server = start(&["--read-timeout-s", "600", "--idle-timeout-s", "600"]);
     let addr = server.addr;
-    let cfg = ewam::models::ewam::WeightFile::open(tiny_weights())
-        .unwrap()
-        .config()
-        .clone();
+    let cfg = tiny_config();
     let rt = runtime();
     let (st, log, took) = rt.block_on(async {
         let _silent = Client::connect(addr).await;
         let mut stalled = Client::connect(addr).await;
-        let mut half = vec![0x82, 0x80 | 126, 0x03, 0xE8, 1, 2, 3, 4];
-        half.extend_from_slice(&[0u8; 100]);
-        stalled.ws.get_mut().write_all(&half).await.unwrap();
+        stalled.ws.get_mut().write_all(&half_frame()).await.unwrap();
         let mut deaf = Client::connect(addr).await;
         deaf.ws
             .send(Message::binary(Obs::random(&cfg, 5, 1, 0).to_msg(&cfg)))

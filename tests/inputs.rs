@@ -231,3 +231,31 @@ fn non_finite_front_end_weights_and_outputs_are_named() {
     );
     assert!(!out.exists());
 }
+
+/// An image of an aspect ratio Qwen3-VL refuses: the error names the image
+/// file and prints its size as width x height, as the other size errors do.
+#[test]
+fn image_size_errors_name_the_file() {
+    let dir = scratch("inputs-thin");
+    let thin = dir.join("thin.png");
+    image::RgbImage::from_fn(400, 2, |x, _| image::Rgb([x as u8, 0, 0]))
+        .save(&thin)
+        .unwrap();
+    let out = dir.join("out.safetensors");
+    fails(
+        &[
+            "vl",
+            "--cpu",
+            "--vl",
+            s(&fixtures()[0]),
+            "--image",
+            s(&thin),
+            "--prompt",
+            "hi",
+            "--out",
+            s(&out),
+        ],
+        &[],
+        &["thin.png", "400 x 2 (width x height)", "aspect ratio"],
+    );
+}

@@ -363,6 +363,7 @@ pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Res
         .iter()
         .map(Rgb8::from_file)
         .collect::<Result<Vec<_>>>()?;
+    super::vl::check_image_sizes(&bundle.vl_dir, &args.front.image, &images)?;
     let start = std::time::Instant::now();
     let engine = BundleEngine::new(Context::with_choice(choice)?, bundle, true)?;
     let (outputs, timing) = call_pipeline(

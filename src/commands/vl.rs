@@ -76,7 +76,26 @@ pub(super) fn front_parts<'a>(
         .iter()
         .map(Rgb8::from_file)
         .collect::<Result<Vec<_>>>()?;
+    check_image_sizes(dir, &f.image, &images)?;
     Ok((dir, images, prompt))
+}
+
+/// Each image's size against the checkpoint `vl_dir`'s resize rule (its
+/// aspect ratio, its sides without resizing), errors naming the image file;
+/// a preprocessor config that does not load is left to the model's loader.
+pub(super) fn check_image_sizes(vl_dir: &Path, paths: &[PathBuf], images: &[Rgb8]) -> Result<()> {
+    let pre = vl_dir.join("preprocessor_config.json");
+    let Ok(cfg) = crate::models::qwen3vl::image::ImageProcessorConfig::from_file(pre) else {
+        return Ok(());
+    };
+    for (path, img) in paths.iter().zip(images) {
+        cfg.resized_size(img.height, img.width)
+            .map_err(|e| Error::File {
+                path: path.clone(),
+                message: e.to_string(),
+            })?;
+    }
+    Ok(())
 }
 
 /// SPEC section 11's arrays of one call: `vl.hidden [1, L, N, D]`,

@@ -238,7 +238,7 @@ fn non_finite_front_end_weights_and_outputs_are_named() {
 fn image_size_errors_name_the_file() {
     let dir = scratch("inputs-thin");
     let thin = dir.join("thin.png");
-    image::RgbImage::from_fn(400, 2, |x, _| image::Rgb([x as u8, 0, 0]))
+    image::RgbImage::from_fn(500, 2, |x, _| image::Rgb([x as u8, 0, 0]))
         .save(&thin)
         .unwrap();
     let out = dir.join("out.safetensors");
@@ -256,6 +256,6 @@ fn image_size_errors_name_the_file() {
             s(&out),
         ],
         &[],
-        &["thin.png", "400 x 2 (width x height)", "aspect ratio"],
+        &["thin.png", "500 x 2 (width x height)", "aspect ratio"],
     );
 }

@@ -56,6 +56,17 @@ impl CondInput {
     }
 }
 
+/// Something a request keeps alive for as long as it lives (a server's
+/// lease on its budget of decoded pixels), opaque to the pipeline.
+#[derive(Clone)]
+pub struct Hold(pub Arc<dyn std::any::Any + Send + Sync>);
+
+impl std::fmt::Debug for Hold {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Hold")
+    }
+}
+
 /// One observation's front-end work.
 #[derive(Debug, Clone)]
 pub struct FrontRequest {
@@ -66,6 +77,8 @@ pub struct FrontRequest {
     /// The VAE's input, when the front end computes the condition latent
     /// (a bundle; `None` when the observation carries its own).
     pub cond: Option<CondInput>,
+    /// Released when the request (and every clone) is dropped.
+    pub hold: Option<Hold>,
 }
 
 impl FrontRequest {
@@ -98,7 +111,12 @@ impl FrontRequest {
             prompt: prompt.to_string(),
             images,
         });
-        Ok(FrontRequest { request, key, cond })
+        Ok(FrontRequest {
+            request,
+            key,
+            cond,
+            hold: None,
+        })
     }
 
     /// N: the prompt's tokens (the sample's VL rows).

@@ -68,6 +68,9 @@ pub struct Handle {
     metadata: Vec<u8>,
     message_limit: usize,
     jobs: mpsc::Sender<Job>,
+    /// Decoded image bytes held over every connection
+    /// ([`pixels::PIXEL_BUDGET_BYTES`]).
+    pixels: Arc<pixels::PixelBudget>,
 }
 
 impl Handle {
@@ -95,6 +98,7 @@ impl Handle {
                 let px = pixels::Pixels {
                     vl,
                     vae: self.vae.as_ref().map(|(c, hw)| (c, *hw)),
+                    budget: &self.pixels,
                 };
                 observation::parse_with(&self.cfg, &self.limits, Some(&px), bytes)
             }
@@ -174,6 +178,7 @@ pub(super) fn start(
         metadata,
         message_limit,
         jobs: tx,
+        pixels: pixels::PixelBudget::new(pixels::PIXEL_BUDGET_BYTES),
     };
     Ok(Some((handle, worker)))
 }

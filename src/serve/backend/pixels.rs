@@ -32,6 +32,10 @@
 use crate::images::{Rgb8, MAX_IMAGE_PIXELS};
 use crate::models::qwen3vl::engine::VlEngine;
 use crate::models::wan_vae::config::WanVaeConfig;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+
+use crate::pipeline::request::Hold;
 use crate::pipeline::FrontRequest;
 use crate::serve::wire::{text, Field, FieldError, Kind};
 use crate::Error;
@@ -46,6 +50,72 @@ pub const MAX_PROMPT_BYTES: usize = 64 * 1024;
 /// [`MAX_IMAGE_PIXELS`] and the longest prompt.
 pub const MAX_FRONT_BYTES: usize = IMAGE_KEYS.len() * MAX_IMAGE_PIXELS * 3 + MAX_PROMPT_BYTES;
 
+/// Most bytes of decoded images the server holds at once over every
+/// connection (parsed, queued or being computed): 1 GiB, about ten
+/// observations of two 4096 x 4096 images. A request past it is refused
+/// with a message to retry, before its pixels are copied.
+pub const PIXEL_BUDGET_BYTES: u64 = 1 << 30;
+
+/// The server's budget of decoded pixel bytes.
+#[derive(Debug)]
+pub struct PixelBudget {
+    held: AtomicU64,
+    max: u64,
+}
+
+/// `bytes` of a [`PixelBudget`], given back when dropped.
+#[derive(Debug)]
+struct Lease {
+    budget: Arc<PixelBudget>,
+    bytes: u64,
+}
+
+impl Drop for Lease {
+    fn drop(&mut self) {
+        self.budget.held.fetch_sub(self.bytes, Ordering::AcqRel);
+    }
+}
+
+impl PixelBudget {
+    pub fn new(max: u64) -> Arc<PixelBudget> {
+        Arc::new(PixelBudget {
+            held: AtomicU64::new(0),
+            max,
+        })
+    }
+
+    /// Bytes held now.
+    pub fn held(&self) -> u64 {
+        self.held.load(Ordering::Acquire)
+    }
+
+    /// A lease of `bytes`, or the bytes other requests hold when they do not
+    /// leave room.
+    fn reserve(self: &Arc<Self>, bytes: u64) -> Result<Hold, u64> {
+        let mut held = self.held.load(Ordering::Acquire);
+        loop {
+            if held.saturating_add(bytes) > self.max {
+                return Err(held);
+            }
+            match self.held.compare_exchange_weak(
+                held,
+                held + bytes,
+                Ordering::AcqRel,
+                Ordering::Acquire,
+            ) {
+                Ok(_) => {
+                    let lease = Lease {
+                        budget: self.clone(),
+                        bytes,
+                    };
+                    return Ok(Hold(Arc::new(lease)));
+                }
+                Err(now) => held = now,
+            }
+        }
+    }
+}
+
 /// What the server's front end computes from pixels: the VL hidden states
 /// (Qwen3-VL, `--vl` or `--bundle`) and, with a bundle, the condition latent
 /// (the Wan2.2 VAE encoder's input is prepared here; see [`crate::pipeline::CondInput`]).
@@ -54,6 +124,8 @@ pub struct Pixels<'a> {
     /// The VAE's configuration and the canvas `(height, width)` it encodes
     /// (`--bundle` only).
     pub vae: Option<(&'a WanVaeConfig, (usize, usize))>,
+    /// The budget of decoded pixels every pixel observation leases from.
+    pub budget: &'a Arc<PixelBudget>,
 }
 
 /// The error for pixel keys sent to a server without `--vl`.
@@ -163,6 +235,17 @@ pub fn front_request<'f, 'a: 'f>(
             ));
         }
     }
+    let bytes: usize = arrays.iter().map(|(_, (_, _, d))| d.len()).sum();
+    let hold = px.budget.reserve(bytes as u64).map_err(|held| {
+        FieldError::field(
+            IMAGE_KEYS[0],
+            format!(
+                "the server holds {held} bytes of other requests' images and its budget is {} \
+                 bytes ({bytes} more would pass it): retry shortly",
+                px.budget.max
+            ),
+        )
+    })?;
     let images = arrays
         .iter()
         .map(|(key, (h, w, data))| {
@@ -190,13 +273,15 @@ pub fn front_request<'f, 'a: 'f>(
         ));
     }
     let vae = px.vae.filter(|_| encode);
-    FrontRequest::with_request(request, vae, images, prompt).map_err(|e| {
+    let mut request = FrontRequest::with_request(request, vae, images, prompt).map_err(|e| {
         let (h, w) = vae.map_or((0, 0), |v| v.1);
         FieldError::field(
             IMAGE_KEYS[0],
             format!("resizing to the VAE canvas {h} x {w}: {}", describe(e)),
         )
-    })
+    })?;
+    request.hold = Some(hold);
+    Ok(request)
 }
 
 /// An engine error as a field message: an argument error's argument and
@@ -207,5 +292,39 @@ fn describe(e: Error) -> String {
             argument, message, ..
         } => format!("{argument} {message}"),
         other => other.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Leases add up to the budget, one past it is refused with what the
+    /// others hold, and dropping a request (every clone of its hold) gives
+    /// its bytes back.
+    #[test]
+    fn the_pixel_budget_is_leased_and_given_back() {
+        let budget = PixelBudget::new(100);
+        let a = budget.reserve(60).unwrap();
+        let a2 = a.clone();
+        let b = budget.reserve(40).unwrap();
+        assert_eq!(budget.held(), 100);
+        assert_eq!(budget.reserve(1).unwrap_err(), 100);
+        drop(b);
+        assert_eq!(budget.held(), 60);
+        drop(a);
+        assert_eq!(budget.held(), 60, "a clone still holds it");
+        drop(a2);
+        assert_eq!(budget.held(), 0);
+        let threads: Vec<_> = (0..8)
+            .map(|_| {
+                let b = budget.clone();
+                std::thread::spawn(move || (0..1000).filter(|_| b.reserve(30).is_ok()).count())
+            })
+            .collect();
+        for t in threads {
+            t.join().unwrap();
+        }
+        assert_eq!(budget.held(), 0, "every lease came back");
     }
 }

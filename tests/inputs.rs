@@ -53,6 +53,25 @@ fn fails(args: &[&str], env: &[(&str, &Path)], needles: &[&str]) {
     }
 }
 
+/// `ewam vl --cpu --vl VL --image IMAGE --prompt hi --out OUT` fails with
+/// `needles` and writes nothing.
+fn vl_cpu_fails(vl: &Path, image: &Path, out: &Path, needles: &[&str]) {
+    let args = [
+        "vl",
+        "--cpu",
+        "--vl",
+        s(vl),
+        "--image",
+        s(image),
+        "--prompt",
+        "hi",
+    ];
+    let mut all = args.to_vec();
+    all.extend(["--out", s(out)]);
+    fails(&all, &[], needles);
+    assert!(!out.exists(), "{} written", out.display());
+}
+
 fn mkfifo(path: &Path) {
     let st = Command::new("mkfifo").arg(path).status().unwrap();
     assert!(st.success(), "mkfifo {}", path.display());
@@ -165,23 +184,7 @@ fn truncated_jpegs_are_refused() {
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     let out = dir.join("out.safetensors");
     let vl = &fixtures()[0];
-    fails(
-        &[
-            "vl",
-            "--cpu",
-            "--vl",
-            s(vl),
-            "--image",
-            s(&cut),
-            "--prompt",
-            "hi",
-            "--out",
-            s(&out),
-        ],
-        &[],
-        &["cut.jpg", "truncated JPEG"],
-    );
-    assert!(!out.exists());
+    vl_cpu_fails(vl, &cut, &out, &["cut.jpg", "truncated JPEG"]);
 }
 
 /// A NaN in Qwen3-VL's final norm: `check-weights` on the directory names
@@ -213,23 +216,7 @@ fn non_finite_front_end_weights_and_outputs_are_named() {
         .save(&png)
         .unwrap();
     let out = dir.join("out.safetensors");
-    fails(
-        &[
-            "vl",
-            "--cpu",
-            "--vl",
-            s(&vl),
-            "--image",
-            s(&png),
-            "--prompt",
-            "hi",
-            "--out",
-            s(&out),
-        ],
-        &[],
-        &["vl.hidden", "non-finite"],
-    );
-    assert!(!out.exists());
+    vl_cpu_fails(&vl, &png, &out, &["vl.hidden", "non-finite"]);
 }
 
 /// An image of an aspect ratio Qwen3-VL refuses: the error names the image
@@ -242,20 +229,10 @@ fn image_size_errors_name_the_file() {
         .save(&thin)
         .unwrap();
     let out = dir.join("out.safetensors");
-    fails(
-        &[
-            "vl",
-            "--cpu",
-            "--vl",
-            s(&fixtures()[0]),
-            "--image",
-            s(&thin),
-            "--prompt",
-            "hi",
-            "--out",
-            s(&out),
-        ],
-        &[],
+    vl_cpu_fails(
+        &fixtures()[0],
+        &thin,
+        &out,
         &["thin.png", "500 x 2 (width x height)", "aspect ratio"],
     );
 }

@@ -15,6 +15,15 @@ use common::wan_vae::{case_dir, CASES, TOL};
 use ewam::files::arrays::read_arrays;
 use ewam::kernels::tolerance::rel_l2;
 
+/// `ewam vae encode --vae FX --image FX/image.png EXTRA.. --out OUT`.
+fn encode(fx: &Path, out: &Path, extra: &[&str]) -> (bool, String) {
+    let image = fx.join("image.png");
+    let mut args = vec!["vae", "encode", "--vae", p(fx), "--image", p(&image)];
+    args.extend_from_slice(extra);
+    args.extend(["--out", p(out)]);
+    ewam(&args)
+}
+
 #[test]
 fn vae_encode_matches_diffusers() {
     if common::ctx().is_none() {
@@ -24,16 +33,7 @@ fn vae_encode_matches_diffusers() {
     for case in CASES {
         let fx = case_dir(case);
         let out = dir.join(format!("{case}.safetensors"));
-        let (ok, text) = ewam(&[
-            "vae",
-            "encode",
-            "--vae",
-            p(&fx),
-            "--image",
-            p(&fx.join("image.png")),
-            "--out",
-            p(&out),
-        ]);
+        let (ok, text) = encode(&fx, &out, &[]);
         assert!(ok, "{text}");
         let got = read_arrays(&out).unwrap();
         let want = read_arrays(&fx.join("expected.safetensors")).unwrap();
@@ -371,20 +371,7 @@ fn a_canvas_past_the_adapter_limit_is_named_in_image_terms() {
     let dir = common::files::scratch("vae_encode_limit");
     let fx = case_dir("a");
     let out = dir.join("out.safetensors");
-    let (ok, text) = ewam(&[
-        "vae",
-        "encode",
-        "--vae",
-        p(&fx),
-        "--image",
-        p(&fx.join("image.png")),
-        "--height",
-        "4096",
-        "--width",
-        "4096",
-        "--out",
-        p(&out),
-    ]);
+    let (ok, text) = encode(&fx, &out, &["--height", "4096", "--width", "4096"]);
     assert!(!ok, "{text}");
     for needle in [
         "a 4096 x 4096 image needs a buffer of",

@@ -236,3 +236,86 @@ fn image_size_errors_name_the_file() {
         &["thin.png", "500 x 2 (width x height)", "aspect ratio"],
     );
 }
+
+/// A NaN in the front end of a pipeline call (`infer --vl`): the error names
+/// the front end's `vl.hidden`, not only the policy's outputs it spoiled.
+#[test]
+fn a_non_finite_front_end_is_named_in_a_pipeline_call() {
+    if common::ctx().is_none() {
+        return;
+    }
+    use ewam::files::arrays::{write_arrays, Array, Arrays};
+    let dir = scratch("inputs-nan-pipeline");
+    let (w, vl) = (dir.join("w.safetensors"), dir.join("vl"));
+    let (ok, text) = bounded(
+        &[
+            "init-weights",
+            "--preset",
+            "tiny",
+            "--seed",
+            "1",
+            "--out",
+            s(&w),
+            "--vl-out",
+            s(&vl),
+        ],
+        &[],
+    );
+    assert!(ok, "{text}");
+    let model = vl.join("model.safetensors");
+    let (h, mut data) = split(&std::fs::read(&model).unwrap());
+    let name = "model.language_model.norm.weight";
+    let start = h[name]["data_offsets"][0].as_u64().unwrap() as usize;
+    let nan: &[u8] = match h[name]["dtype"].as_str().unwrap() {
+        "F32" => &[0x00, 0x00, 0xc0, 0x7f],
+        _ => &[0xc0, 0x7f],
+    };
+    data[start..start + nan.len()].copy_from_slice(nan);
+    std::fs::write(&model, join(&h, &data)).unwrap();
+    let cfg = ewam::models::ewam::WeightFile::open(&w)
+        .unwrap()
+        .config()
+        .clone();
+    let v = &cfg.video;
+    let mut a = Arrays::new();
+    let cond = vec![0.1; cfg.cond_latent_len()];
+    let shape = [
+        1,
+        v.latent_channels,
+        v.cond_frames,
+        v.latent_height,
+        v.latent_width,
+    ];
+    a.insert("video.cond_latent".into(), Array::f32(&shape, cond));
+    let state = vec![0.0; cfg.action.state_dim];
+    a.insert(
+        "action.state".into(),
+        Array::f32(&[1, cfg.action.state_dim], state),
+    );
+    let inputs = dir.join("inputs.safetensors");
+    write_arrays(&inputs, &a, &Default::default()).unwrap();
+    let png = dir.join("image.png");
+    image::RgbImage::from_fn(64, 64, |x, y| image::Rgb([x as u8, y as u8, 7]))
+        .save(&png)
+        .unwrap();
+    let out = dir.join("out.safetensors");
+    let args = [
+        "infer",
+        "--weights",
+        s(&w),
+        "--inputs",
+        s(&inputs),
+        "--vl",
+        s(&vl),
+        "--image",
+        s(&png),
+        "--prompt",
+        "hi",
+        "--steps",
+        "1",
+        "--out",
+        s(&out),
+    ];
+    fails(&args, &[], &["vl.hidden", "Qwen3-VL", "non-finite"]);
+    assert!(!out.exists());
+}

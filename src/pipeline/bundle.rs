@@ -200,7 +200,13 @@ impl Pipeline {
             let (out, call, profile) = match options.profile {
                 false => {
                     let front = pass.front();
-                    let (out, t) = self.engine.run_front(&inputs, call, options.plan, &front)?;
+                    let run = self.engine.run_front(&inputs, call, options.plan, &front);
+                    let (out, t) = match run {
+                        Err(e @ Error::NonFinite { .. }) => {
+                            return Err(pass.non_finite_source(self.ctx(), 0).unwrap_or(e))
+                        }
+                        other => other?,
+                    };
                     (out, t, None)
                 }
                 true => {

@@ -119,6 +119,26 @@ impl<'a> FrontPass<'a> {
         }
     }
 
+    /// Where sample `i`'s non-finite policy outputs came from when its front
+    /// end already was: its hidden states (or condition latent) read back
+    /// and checked, an error naming that output (`None` when they are
+    /// finite). Run only on a sample whose call failed its checks.
+    pub fn non_finite_source(&self, ctx: &Context, i: usize) -> Option<Error> {
+        let parts = [
+            ("vl.hidden", "Qwen3-VL"),
+            ("video.cond_latent", "the VAE encoder"),
+        ];
+        let tensors = [self.hidden.get(i), self.cond.get(i)];
+        for ((name, model), t) in parts.iter().zip(tensors) {
+            let values = t.and_then(|t| ctx.download(t).ok())?;
+            let what = format!("the front end ({model}), sample {i}");
+            if let Err(e) = crate::math::check_finite(&what, name, &values) {
+                return Some(e);
+            }
+        }
+        None
+    }
+
     /// Only the results (the launches ran in submissions of their own).
     pub fn results(&self) -> Front<'a> {
         Front {
@@ -186,7 +206,15 @@ impl FrontEnd {
             let shape = engine.shape_for(inputs, call);
             let plan = engine.plan(shape, options.with_env())?;
             let mut plan = plan.lock().map_err(|_| poisoned("policy"))?;
-            let result = plan.run_each_front(&engine.ctx, inputs, call, Some(&pass.front()))?;
+            let mut result = plan.run_each_front(&engine.ctx, inputs, call, Some(&pass.front()))?;
+            // A failed sample whose front end went non-finite is named by it.
+            for (i, verdict) in result.2.iter_mut().enumerate() {
+                if verdict.is_err() {
+                    if let Some(e) = pass.non_finite_source(&engine.ctx, i) {
+                        *verdict = Err(e);
+                    }
+                }
+            }
             let ok = result.2.iter().map(Result::is_ok).collect();
             Ok((result, ok))
         })

@@ -357,15 +357,15 @@ fn vae_decode_rejects_bad_latent_files() {
 
 /// A canvas past the adapter's buffer limit: an error in the user's terms
 /// (the image size, the limit, what to do), not a kernel argument's name
-/// alone. Where the adapter binds buffers of 192 MiB (the 4096 x 4096
-/// patchify input) the encode may run, so the error is asked only of
-/// adapters that cannot.
+/// alone; likewise a 128 x 128 latent through the decoder. Where the
+/// adapter binds buffers of 256 MiB the encode may run, so the errors are
+/// asked only of adapters that cannot.
 #[test]
 fn a_canvas_past_the_adapter_limit_is_named_in_image_terms() {
     let Some(ctx) = common::ctx() else { return };
     use ewam::kernels::Gpu;
-    if ctx.limits().max_storage_buffer_binding_size >= 201_326_592 {
-        eprintln!("this adapter binds 192 MiB: nothing to refuse");
+    if ctx.limits().max_storage_buffer_binding_size >= 268_435_456 {
+        eprintln!("this adapter binds 256 MiB: nothing to refuse");
         return;
     }
     let dir = common::files::scratch("vae_encode_limit");
@@ -381,4 +381,30 @@ fn a_canvas_past_the_adapter_limit_is_named_in_image_terms() {
         assert!(text.contains(needle), "no {needle:?} in {text}");
     }
     assert!(!out.exists());
+    // A 128 x 128 latent through the decoder (its largest buffer is 256 MiB).
+    let z = ewam::models::wan_vae::config::WanVaeConfig::load(&fx.join("config.json"))
+        .unwrap()
+        .z_dim;
+    let mut a = ewam::files::arrays::Arrays::new();
+    let latent = ewam::files::arrays::Array::f32(&[1, z, 1, 128, 128], vec![0.0; z * 128 * 128]);
+    a.insert("video.cond_latent".into(), latent);
+    let lat = dir.join("latent.safetensors");
+    ewam::files::arrays::write_arrays(&lat, &a, &Default::default()).unwrap();
+    let frames = dir.join("frames");
+    let (ok, text) = ewam(&[
+        "vae",
+        "decode",
+        "--vae",
+        p(&fx),
+        "--latent",
+        p(&lat),
+        "--out",
+        p(&frames),
+    ]);
+    assert!(!ok, "{text}");
+    assert!(
+        text.contains("a 128 x 128 latent needs a buffer of"),
+        "{text}"
+    );
+    assert!(text.contains("decode a smaller latent"), "{text}");
 }

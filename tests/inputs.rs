@@ -167,7 +167,7 @@ fn fifos_and_devices_are_refused_by_name_at_once() {
 }
 
 /// A cut JPEG through `ewam vl`: an error naming the file, not hidden
-/// states of a grey-filled image.
+/// states of a grey-filled image; a cut PNG likewise.
 #[test]
 fn truncated_jpegs_are_refused() {
     let dir = scratch("inputs-jpeg");
@@ -185,6 +185,11 @@ fn truncated_jpegs_are_refused() {
     let out = dir.join("out.safetensors");
     let vl = &fixtures()[0];
     vl_cpu_fails(vl, &cut, &out, &["cut.jpg", "truncated JPEG"]);
+    // A cut PNG: its decoder refuses it itself.
+    let png = std::fs::read(vl.join("image0.png")).unwrap();
+    let cut_png = dir.join("cut.png");
+    std::fs::write(&cut_png, &png[..png.len() / 2]).unwrap();
+    vl_cpu_fails(vl, &cut_png, &out, &["cut.png", "decoding the image"]);
 }
 
 /// A NaN in Qwen3-VL's final norm: `check-weights` on the directory names

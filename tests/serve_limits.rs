@@ -407,6 +407,7 @@ fn a_map_of_200000_keys_is_refused_at_once() {
         c.infer(msg).await.expect_err("refused")
     });
     let took = t.elapsed();
+    eprintln!("a 200,000-key map refused after {took:?}");
     assert!(
         rejected.text.contains("200000 keys") && rejected.text.contains("at most"),
         "{rejected:?}"

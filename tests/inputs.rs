@@ -181,7 +181,11 @@ fn truncated_jpegs_are_refused() {
     )
     .unwrap();
     let cut = dir.join("cut.jpg");
-    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    // Cut just after the start-of-scan header: the decoder once filled the
+    // rest with grey and `ewam vl` exited 0.
+    let sos = bytes.windows(2).position(|p| p == [0xFF, 0xDA]).unwrap();
+    let sos_len = u16::from_be_bytes([bytes[sos + 2], bytes[sos + 3]]) as usize;
+    std::fs::write(&cut, &bytes[..sos + 2 + sos_len + 1]).unwrap();
     let out = dir.join("out.safetensors");
     let vl = &fixtures()[0];
     vl_cpu_fails(vl, &cut, &out, &["cut.jpg", "truncated JPEG"]);

@@ -102,12 +102,24 @@ impl Bundle {
     /// (the policy, Qwen3-VL, the VAE), one error per part at fault.
     pub fn check_weights(&self) -> Result<()> {
         crate::files::finite::check(&self.policy)?;
+        let (vl, vae) = self.front_checkpoints()?;
+        crate::files::finite::check(&vl)?;
+        crate::files::finite::check(&vae)
+    }
+
+    /// The front end's checkpoints, opened and checked against the configs
+    /// this bundle read (headers only).
+    pub fn front_checkpoints(
+        &self,
+    ) -> Result<(
+        crate::models::qwen3vl::weights::Checkpoint,
+        crate::models::wan_vae::weights::VaeDir,
+    )> {
         let vl =
             crate::models::qwen3vl::weights::Checkpoint::open_with(&self.vl_dir, self.vl.clone())?;
-        crate::files::finite::check(&vl)?;
         let vae =
             crate::models::wan_vae::weights::VaeDir::open_with(&self.vae_dir, self.vae.clone())?;
-        crate::files::finite::check(&vae)
+        Ok((vl, vae))
     }
 
     /// The camera canvas `(height, width)` the VAE encodes: 16 latent

@@ -282,14 +282,11 @@ impl Tuner {
     /// (concurrent tuners on one cache merge their entries in turn), through
     /// a temporary file created exclusively ([`stfile::write_atomic`]).
     pub fn save(&self) -> Result<()> {
-        let io = |path: &Path| {
-            let path = path.to_path_buf();
-            move |source| Error::Io { path, source }
-        };
         if let Some(dir) = self.path.parent() {
-            std::fs::create_dir_all(dir).map_err(io(dir))?;
+            std::fs::create_dir_all(dir).map_err(stfile::io_err(dir))?;
         }
-        let lock = CacheLock::acquire(self.path.with_extension("json.lock"))?;
+        // Held until the file is in place (dropped at the end of the call).
+        let _lock = CacheLock::acquire(self.path.with_extension("json.lock"))?;
         let mut file = read_cache(&self.path)?;
         // Merged: another tuner's entries of this adapter stay unless this
         // one measured the same class again.
@@ -297,9 +294,7 @@ impl Tuner {
         slot.extend(self.entries());
         let json = serde_json::to_string_pretty(&file)
             .map_err(|e| Error::Internal(format!("tune cache: {e}")))?;
-        let done = stfile::write_atomic(&self.path, json.as_bytes());
-        drop(lock);
-        done
+        stfile::write_atomic(&self.path, json.as_bytes())
     }
 
     /// The table `ewam tune` prints.
@@ -370,27 +365,28 @@ fn read_cache(path: &Path) -> Result<CacheFile> {
     if std::fs::symlink_metadata(path).is_err_and(|e| e.kind() == std::io::ErrorKind::NotFound) {
         return Ok(CacheFile::default());
     }
-    let hint = |message: String| Error::File {
-        path: path.to_path_buf(),
-        message: format!("tuner cache: {message} (delete it to start over)"),
-    };
     let bytes = crate::files::read(path).map_err(|e| match e {
-        Error::File { message, .. } => hint(message),
+        Error::File { message, .. } => cache_error(path, message),
         other => other,
     })?;
     parse_cache(path, &bytes)
+}
+
+/// An error of the tuner cache at `path`, saying how to start over.
+fn cache_error(path: &Path, message: String) -> Error {
+    Error::File {
+        path: path.to_path_buf(),
+        message: format!("tuner cache: {message} (delete it to start over)"),
+    }
 }
 
 /// The tuner cache held in `bytes` (`path` names it in errors); its
 /// adapters' entry counts are [`cache_adapters`]'. No file access (the fuzz
 /// target `tune_cache` drives it).
 fn parse_cache(path: &Path, bytes: &[u8]) -> Result<CacheFile> {
-    let hint = |message: String| Error::File {
-        path: path.to_path_buf(),
-        message: format!("tuner cache: {message} (delete it to start over)"),
-    };
-    let text = std::str::from_utf8(bytes).map_err(|e| hint(format!("not UTF-8 text ({e})")))?;
-    serde_json::from_str(text).map_err(|e| hint(e.to_string()))
+    let text = std::str::from_utf8(bytes)
+        .map_err(|e| cache_error(path, format!("not UTF-8 text ({e})")))?;
+    serde_json::from_str(text).map_err(|e| cache_error(path, e.to_string()))
 }
 
 /// Parse a tuner cache from `bytes` as [`Tuner::new`] reads `path`: the

@@ -51,19 +51,11 @@ fn open_all(path: &Path) -> Result<Vec<Part>> {
     let is_vae = |d: &Path| has(d, &[vae::WEIGHTS_FILE, vae::INDEX_FILE]);
     if path.join(crate::bundle::POLICY_FILE).is_file() {
         let b = crate::bundle::Bundle::open(path)?;
+        let (vl, vae) = b.front_checkpoints()?;
         return Ok(vec![
-            (
-                "policy",
-                Box::new(WeightFile::open(b.dir.join(crate::bundle::POLICY_FILE))?),
-            ),
-            (
-                "Qwen3-VL",
-                Box::new(VlCheckpoint::open_with(&b.vl_dir, b.vl.clone())?),
-            ),
-            (
-                "Wan2.2 VAE",
-                Box::new(VaeDir::open_with(&b.vae_dir, b.vae.clone())?),
-            ),
+            ("policy", Box::new(b.policy)),
+            ("Qwen3-VL", Box::new(vl)),
+            ("Wan2.2 VAE", Box::new(vae)),
         ]);
     }
     if is_vl(path) {

@@ -10,18 +10,12 @@ use std::io::Read;
 use std::path::Path;
 
 use super::outfile::kind;
+use super::stfile::io_err;
 use crate::{Error, Result};
 
 /// The largest file [`read`] and [`read_to_string`] take (1 GiB): images,
 /// configs, tokenizers, the tuner's cache (checkpoints are read by range).
 pub const MAX_READ_BYTES: u64 = 1 << 30;
-
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
-    move |source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    }
-}
 
 fn not_regular(path: &Path, t: std::fs::FileType) -> Error {
     Error::File {
@@ -32,12 +26,12 @@ fn not_regular(path: &Path, t: std::fs::FileType) -> Error {
 
 /// Open `path` for reading if it is a regular file (see the module docs).
 pub fn open(path: &Path) -> Result<File> {
-    let meta = std::fs::metadata(path).map_err(io(path))?;
+    let meta = std::fs::metadata(path).map_err(io_err(path))?;
     if !meta.is_file() {
         return Err(not_regular(path, meta.file_type()));
     }
-    let file = File::open(path).map_err(io(path))?;
-    let meta = file.metadata().map_err(io(path))?;
+    let file = File::open(path).map_err(io_err(path))?;
+    let meta = file.metadata().map_err(io_err(path))?;
     if !meta.is_file() {
         return Err(not_regular(path, meta.file_type()));
     }
@@ -48,7 +42,7 @@ pub fn open(path: &Path) -> Result<File> {
 /// file is an error naming its size and the bound).
 pub fn read_capped(path: &Path, max: u64) -> Result<Vec<u8>> {
     let file = open(path)?;
-    let len = file.metadata().map_err(io(path))?.len();
+    let len = file.metadata().map_err(io_err(path))?.len();
     if len > max {
         return Err(Error::File {
             path: path.to_path_buf(),
@@ -57,7 +51,9 @@ pub fn read_capped(path: &Path, max: u64) -> Result<Vec<u8>> {
     }
     let mut out = Vec::with_capacity(len as usize);
     // `take`: a file that grows while it is read still stops at the bound.
-    file.take(max + 1).read_to_end(&mut out).map_err(io(path))?;
+    file.take(max + 1)
+        .read_to_end(&mut out)
+        .map_err(io_err(path))?;
     if out.len() as u64 > max {
         return Err(Error::File {
             path: path.to_path_buf(),

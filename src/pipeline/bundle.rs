@@ -195,7 +195,7 @@ impl Pipeline {
                 format!("{} has no `rtc.prefix`/`rtc.delay`", obs.label),
             ));
         }
-        let ((out, mut timing), _) = self.front.run(self.ctx(), &[&req], |pass| {
+        let ((out, timing), _) = self.front.run(self.ctx(), &[&req], |pass| {
             let prepare_ms = t0.elapsed().as_secs_f64() * 1e3;
             let (out, call, profile) = match options.profile {
                 false => {
@@ -218,12 +218,11 @@ impl Pipeline {
                 prepare_ms,
                 call,
                 profile,
-                vl_tokens: 0,
+                vl_tokens: req.tokens(),
             };
             // One-off calls keep nothing: a pipeline's cache is disabled.
             Ok(((out, timing), vec![false]))
         })?;
-        timing.vl_tokens = req.tokens();
         Ok((out, timing))
     }
 

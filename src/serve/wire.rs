@@ -292,7 +292,6 @@ fn decode_field<'a>(name: &str, v: ValueRef<'a>) -> Result<Field<'a>, FieldError
                 "a list of {} items (send arrays as NumPy arrays, text as str)",
                 items.len()
             ),
-            ValueRef::String(_) => "a string that is not valid UTF-8".to_string(),
             other => format!("a msgpack {:?}", other.to_owned()),
         };
         return Err(bad(format!(

@@ -140,7 +140,7 @@ pub fn no_front(key: &str) -> FieldError {
 /// An image field: a uint8 `[H, W, 3]` array (checked by [`Rgb8::check_hwc`];
 /// its message names the problem: rank, channels, emptiness, size), its
 /// pixels not yet copied: `(height, width, bytes)`.
-pub fn image_array<'f>(
+fn image_array<'f>(
     name: &str,
     field: &'f Field<'_>,
 ) -> Result<(usize, usize, &'f [u8]), FieldError> {
@@ -164,12 +164,6 @@ pub fn image_array<'f>(
     let (h, w) = Rgb8::check_hwc(&a.shape, a.data.len())
         .map_err(|e| FieldError::field(name, describe(e)))?;
     Ok((h, w, a.data))
-}
-
-/// An image field as an [`Rgb8`] (see [`image_array`]).
-pub fn image(name: &str, field: &Field<'_>) -> Result<Rgb8, FieldError> {
-    let (h, w, data) = image_array(name, field)?;
-    Rgb8::from_hwc(&[h, w, 3], data.to_vec()).map_err(|e| FieldError::field(name, describe(e)))
 }
 
 /// The front-end request of one observation's pixel fields: the images (in

@@ -10,7 +10,10 @@
 # demo (random `small` weights, seed 0, one synthetic observation at 192 VL
 # tokens, 5 steps, telemetry), and a bf16 `small` model at batch 3. Output
 # files are safetensors written by `ewam infer`/`ewam probe`; their bytes are
-# hashed whole (header included, which holds only shapes and dtypes).
+# hashed whole (header included, which holds only shapes and dtypes), but the
+# outputs of `ewam infer`, whose arrays are hashed without
+# `attention.allocation_queries` (added with the bidirectional mask; its own
+# check is the fixtures), so lists from before and after it compare.
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 EWAM="${1:-$ROOT/target/release/ewam}"
@@ -19,12 +22,30 @@ WORK="$(mktemp -d)"
 trap 'rm -rf "$WORK"' EXIT
 
 hash() { sha256sum "$1" | cut -d' ' -f1; }
+# The arrays of a safetensors file but those named after it (name, dtype,
+# shape and bytes of each, in name order), hashed: an outputs file's older
+# arrays compare across versions that added new ones.
+arrays_hash() {
+    python3 - "$@" <<'PY'
+import hashlib, json, struct, sys
+path, skip = sys.argv[1], set(sys.argv[2:])
+raw = open(path, "rb").read()
+n = struct.unpack("<Q", raw[:8])[0]
+header, data = json.loads(raw[8:8 + n]), raw[8 + n:]
+h = hashlib.sha256()
+for name in sorted(k for k in header if k != "__metadata__" and k not in skip):
+    t = header[name]
+    a, b = t["data_offsets"]
+    h.update(json.dumps([name, t["dtype"], t["shape"]]).encode() + data[a:b])
+print(h.hexdigest())
+PY
+}
 infer() { # name, model, inputs, extra flags...
     local name=$1 model=$2 inputs=$3
     shift 3
     "$EWAM" infer --weights "$model" --inputs "$inputs" --out "$WORK/$name.safetensors" \
         --steps 5 --attention-allocation "$@" >/dev/null 2>&1
-    echo "$(hash "$WORK/$name.safetensors")  $name"
+    echo "$(arrays_hash "$WORK/$name.safetensors" attention.allocation_queries)  $name"
 }
 
 for f in tiny-isolated tiny-full tiny-cross; do

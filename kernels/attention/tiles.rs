@@ -351,7 +351,8 @@ impl Visibility {
 }
 
 /// Query segments for `queries` (stream names) over `streams`, one per sample,
-/// with keys per `vis`. `telemetry` flags the steered streams' tiles.
+/// with keys per `vis`. `telemetry` flags the tiles of every query stream
+/// (steered or not: telemetry observes, it does not steer).
 pub fn joint_segments(
     streams: &[Stream],
     queries: &[&str],
@@ -428,7 +429,7 @@ pub fn joint_segments(
                 o_base: q.o_base + b * q.sample_rows * q.o_ld,
                 o_ld: q.o_ld,
                 keys,
-                telemetry: telemetry && vis.is_steered(qn),
+                telemetry,
                 steered: vis.is_steered(qn),
             });
         }

@@ -147,9 +147,12 @@ pub fn flop_model(plan: &Plan, inputs: &Inputs) -> Result<(f64, f64)> {
     let tl = plan.tile_lists(inputs)?;
     let att = |p: f64| 4.0 * p * width;
     let layers = cfg.layers as f64;
-    // The VL attention of the last block is skipped (only its K/V are read),
-    // as is the isolated condition frame's.
-    let once_att = att(pairs(&tl.vl) + tl.cond.as_ref().map_or(0.0, pairs)) * (layers - 1.0)
+    // The once-per-call VL pass (asymmetric mask; bidirectional: its rows
+    // are in the joint attention) and the isolated condition pass attend in
+    // every block, the last one for its telemetry; the condition frame's
+    // cross-attention is skipped in the last block (its output is never read).
+    let once_att = att(tl.vl.as_ref().map_or(0.0, pairs) + tl.cond.as_ref().map_or(0.0, pairs))
+        * layers
         + tl.cross_cond
             .as_ref()
             .map_or(0.0, |t| att(pairs(t)) * (layers - 1.0));

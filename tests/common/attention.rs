@@ -8,8 +8,7 @@ use ewam::kernels::rng::SplitMix64;
 use ewam::kernels::tolerance::Tolerance;
 use ewam::kernels::{Dtype, Tensor};
 pub use ewam::models::ewam::visibility::Source;
-use ewam::models::ewam::visibility::{table, vl_row_sources};
-use ewam::models::ewam::ConditionAttention;
+use ewam::models::ewam::visibility::{table, vl_row_sources, Mask};
 use ewam::tensor::quantize;
 use ewam::Context;
 
@@ -305,11 +304,7 @@ pub fn per_step_scenario(
 /// EWAM's visibility table (the engine's joint attention); `full`: the
 /// condition frame reads the future too.
 pub fn spec(full: bool) -> Visibility {
-    table(if full {
-        ConditionAttention::Full
-    } else {
-        ConditionAttention::Isolated
-    })
+    table(if full { Mask::Full } else { Mask::Isolated })
 }
 
 pub fn pad(v: &[u32]) -> Vec<u32> {

@@ -104,9 +104,20 @@ impl Fwd {
         for (s, w) in streams {
             s.in_block(g, l, |g| self.attention_in(g, s, w))?;
         }
+        let vl = self.t.qkv_vl.as_ref().map(|qkv| (qkv, &self.w.vl[l]));
+        if let Some((qkv, w)) = vl {
+            g.scope("vl", |g| {
+                g.scope(("blocks", l), |g| self.vl_rows_in(g, w, qkv, l))
+            })?;
+        }
         let joint = g.scope(("blocks", l), |g| self.joint_attention(g, l))?;
         for (s, w) in streams {
             s.in_block(g, l, |g| self.attention_out(g, s, w, l))?;
+        }
+        if let Some((_, w)) = vl {
+            g.scope("vl", |g| {
+                g.scope(("blocks", l), |g| self.vl_rows_out(g, w, l))
+            })?;
         }
         Ok(joint)
     }
@@ -238,9 +249,10 @@ impl Fwd {
         })
     }
 
-    /// The joint masked attention of block `l`: future (+ condition) and
-    /// action queries over condition, future, action and VL keys; telemetry
-    /// of the action queries. Marked [`joint_mark`] for the executor.
+    /// The joint masked attention of block `l`: future (+ condition, + VL
+    /// under the bidirectional mask) and action queries over condition,
+    /// future, action and VL keys; telemetry of every query stream. Marked
+    /// [`joint_mark`] for the executor.
     fn joint_attention(&self, g: &mut Graph, l: usize) -> Result<Attention> {
         let (b, t, lay) = (&self.b, &self.t, &self.layout);
         let tel = Telemetry {
@@ -253,7 +265,7 @@ impl Fwd {
                 .input(input::VIDEO, Some(&t.qkv_video))
                 .input(input::ACTION, Some(&t.qkv_action))
                 .input(input::CONDITION, b.cond_cache.get(l))
-                .input(input::VL, Some(&b.vl_cache[l]))
+                .input(input::VL, t.qkv_vl.as_ref().or(b.vl_cache.get(l)))
                 .telemetry(tel, &b.cur_step)
                 .split_action(),
         );

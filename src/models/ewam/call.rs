@@ -6,6 +6,9 @@
 //! `Outputs::allocation` is `[B, steps, layers, 5]`: for the action queries of
 //! block l at step j, the softmax mass on each source summed over all action
 //! queries (state, chunk, registers) and heads, normalised to sum 1.
+//! `Outputs::allocation_queries` is `[B, steps, layers, 4, 5]`: the same for
+//! every query stream (condition, future, action, VL; SPEC section 8), whose
+//! action row is `allocation`.
 //!
 //! An [`Intervention`] hides sources from the ACTION queries in blocks
 //! `first_block..=last_block`; their softmax renormalises over what remains
@@ -197,7 +200,7 @@ pub struct KvData {
 pub struct CallOptions {
     /// Flow steps N (>= 1).
     pub steps: usize,
-    /// Return `attention.allocation`.
+    /// Return `attention.allocation` and `attention.allocation_queries`.
     pub telemetry: bool,
     pub interventions: Vec<Intervention>,
     pub rtc: Option<Rtc>,
@@ -291,6 +294,9 @@ pub struct Outputs {
     pub phase: Vec<f32>,
     /// `[B, steps, layers, 5]` when telemetry was asked for.
     pub allocation: Option<Vec<f32>>,
+    /// `[B, steps, layers, 4, 5]` (query streams condition, future, action,
+    /// VL) with `allocation`.
+    pub allocation_queries: Option<Vec<f32>>,
     /// The captured K/V when `CallOptions::capture` asked for it.
     pub captured: Option<KvData>,
 }

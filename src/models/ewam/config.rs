@@ -10,10 +10,14 @@
 //!             condition_attention: "isolated" | "full", cross_attn, text_dim },
 //!   action: { dim, ffn_dim, action_dim, chunk, state_dim, registers, freq_dim,
 //!             shift, rope: "1d" | "none", phase_head_dim },
-//!   vl:     { dim, source_layers, layer_map: [layers], rope: "none" | "1d" } }
+//!   vl:     { dim, source_layers, layer_map: [layers], rope: "none" | "1d" },
+//!   attention_mask: "asymmetric" | "bidirectional" }   (optional)
 //! ```
 //!
-//! Every field is required and unknown fields are rejected, so a typo cannot
+//! Every field is required (but `attention_mask`, whose absence is SPEC's
+//! default `"asymmetric"`; it is written only when `"bidirectional"`, so
+//! the files of asymmetric models stay byte-identical) and unknown fields
+//! are rejected, so a typo cannot
 //! silently fall back to a default. Parse errors and [`Config::validate`] both
 //! return [`Error::Config`] naming the field by its dotted path
 //! (`video.latent_height`).
@@ -37,6 +41,45 @@ pub enum ConditionAttention {
     /// Condition queries read condition and future keys.
     #[serde(rename = "full")]
     Full,
+}
+
+/// The joint attention's mask (SPEC sections 2, 4 and 8).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
+pub enum AttentionMask {
+    /// SPEC section 4's table: the VL stream reads VL keys only and is
+    /// computed once per call; video queries never read action or VL keys.
+    #[default]
+    #[serde(rename = "asymmetric")]
+    Asymmetric,
+    /// The paper's ablation (SPEC section 8): every query row of every
+    /// stream reads every key, so the VL stream and the condition frame run
+    /// in every step's joint attention (`video.condition_attention` has no
+    /// effect then).
+    #[serde(rename = "bidirectional")]
+    Bidirectional,
+}
+
+impl AttentionMask {
+    pub const NAMES: [&'static str; 2] = ["asymmetric", "bidirectional"];
+
+    pub fn parse(s: &str) -> Option<AttentionMask> {
+        match s {
+            "asymmetric" => Some(AttentionMask::Asymmetric),
+            "bidirectional" => Some(AttentionMask::Bidirectional),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            AttentionMask::Asymmetric => "asymmetric",
+            AttentionMask::Bidirectional => "bidirectional",
+        }
+    }
+
+    pub fn is_asymmetric(&self) -> bool {
+        *self == AttentionMask::Asymmetric
+    }
 }
 
 /// Positional encoding of the action stream.
@@ -115,6 +158,8 @@ pub struct Config {
     pub video: VideoConfig,
     pub action: ActionConfig,
     pub vl: VlConfig,
+    #[serde(skip_serializing_if = "AttentionMask::is_asymmetric")]
+    pub attention_mask: AttentionMask,
 }
 
 /// Preset names accepted by [`Config::preset`].
@@ -162,6 +207,16 @@ impl<'a> Fields<'a> {
         let v = self.value(name)?;
         serde_json::from_value(v.clone())
             .map_err(|e| Error::config(self.field_path(name), format!("{e} (got {v})")))
+    }
+
+    /// An optional field: `None` when absent.
+    fn opt<T: DeserializeOwned>(&mut self, name: &'static str) -> Result<Option<T>> {
+        if self.map.contains_key(name) {
+            self.get(name).map(Some)
+        } else {
+            self.used.push(name);
+            Ok(None)
+        }
     }
 
     /// Reject fields nobody asked for.
@@ -239,6 +294,7 @@ impl Config {
             rope: l.get("rope")?,
         };
         l.finish()?;
+        let attention_mask = r.opt("attention_mask")?.unwrap_or_default();
         r.finish()?;
 
         Ok(Config {
@@ -250,6 +306,7 @@ impl Config {
             video,
             action,
             vl,
+            attention_mask,
         })
     }
 
@@ -314,6 +371,7 @@ impl Config {
                 layer_map: vec![0, 1, 1],
                 rope: VlRope::None,
             },
+            attention_mask: AttentionMask::Asymmetric,
         }
     }
 
@@ -359,6 +417,7 @@ impl Config {
                 layer_map: (0..8).collect(),
                 rope: VlRope::None,
             },
+            attention_mask: AttentionMask::Asymmetric,
         }
     }
 
@@ -405,6 +464,7 @@ impl Config {
                 layer_map,
                 rope: VlRope::None,
             },
+            attention_mask: AttentionMask::Asymmetric,
         }
     }
 
@@ -536,6 +596,17 @@ impl Config {
             }
         }
         super::bounds::check_products(self)
+    }
+
+    /// Whether every stream sees every stream (SPEC section 8).
+    pub fn bidirectional(&self) -> bool {
+        self.attention_mask == AttentionMask::Bidirectional
+    }
+
+    /// Whether the condition frame's rows run in every step's joint
+    /// attention: `full` condition attention, or the bidirectional mask.
+    pub fn condition_per_step(&self) -> bool {
+        self.video.condition_attention == ConditionAttention::Full || self.bidirectional()
     }
 
     /// `heads * head_dim`: the width of the shared attention space.
@@ -692,6 +763,28 @@ mod tests {
             "action.rope"
         );
         assert_eq!(field_of(Config::from_json("[1, 2]").unwrap_err()), "(root)");
+        let bad_mask = json_with(&["attention_mask"], "causal".into());
+        assert_eq!(
+            field_of(Config::from_json(&bad_mask).unwrap_err()),
+            "attention_mask"
+        );
+    }
+
+    /// `attention_mask` is optional (absent: asymmetric), round-trips, and
+    /// is written only for the bidirectional mask, so asymmetric files keep
+    /// their bytes.
+    #[test]
+    fn attention_mask_is_optional_and_round_trips() {
+        let c = Config::from_json(TINY_FIXTURE).unwrap();
+        assert_eq!(c.attention_mask, AttentionMask::Asymmetric);
+        assert!(!c.to_json().contains("attention_mask"));
+        let bi = json_with(&["attention_mask"], "bidirectional".into());
+        let c = Config::from_json_validated(&bi).unwrap();
+        assert!(c.bidirectional() && c.condition_per_step());
+        assert!(c
+            .to_json()
+            .ends_with(r#","attention_mask":"bidirectional"}"#));
+        assert_eq!(Config::from_json(&c.to_json()).unwrap(), c);
     }
 
     #[test]

@@ -3,10 +3,11 @@
 //! ```text
 //! time      time embeddings e, e0 of every timestep row [t = 0, t_0 .. t_{N-1}]
 //! template  action template (state token, registers)
-//! vl        VL stream, all blocks          -> VL K/V cache per layer
+//! vl        VL stream, all blocks          -> VL K/V cache per layer (asymmetric)
 //! text      text context (cross_attn)      -> text K/V cache per layer
 //! condition condition frame (isolated)     -> condition K/V cache per layer
-//! step      stream inputs, every block (one joint attention each), heads
+//! step      stream inputs, every block (one joint attention each; under the
+//!           bidirectional mask the VL rows run in every block too), heads
 //! tail      phase head on the last step's action stream
 //! ```
 //!
@@ -28,7 +29,7 @@ use super::layout::{input, Geom, JointLayout, PlanShape, TileCaps};
 use super::weights::{EwamWeights, HeadWeights, Linear, TimeWeights, VlBlockWeights};
 use crate::graph::{
     linear, Attention, Axpby, CheckFinite, CopyRows, Gemm, Graph, MeanRows, Modulation, Norm,
-    Patch, QkNorm, RopeTable, Silu, Tiles, TimeEmbed, Val, HERE,
+    Patch, QkNorm, RopeTable, Silu, Telemetry, Tiles, TimeEmbed, Val, HERE,
 };
 use crate::models::ewam::{ActionRope, Config, VlRope};
 
@@ -83,8 +84,14 @@ pub struct Bufs {
     pub cur_step: Val,
     /// `[B]`
     pub phase: Val,
-    /// `[max_steps, layers, telemetry tiles, heads, 5]`
+    /// `[max_steps, layers, telemetry tiles, heads, 5]` of the joint attention.
     pub telemetry: Val,
+    /// `[layers, VL query tiles, heads, 5]` of the VL stream's own pass
+    /// (asymmetric mask).
+    pub telemetry_vl: Option<Val>,
+    /// `[layers, condition query tiles, heads, 5]` of the isolated
+    /// condition pass.
+    pub telemetry_cond: Option<Val>,
     /// u32 `[4, B]`: non-finite counts of `action`, `video.future_latent`
     /// and `phase` per sample (reset to 0 every call), then the first
     /// non-finite residual stream per sample as `step * 2 layers + 2 block +
@@ -105,12 +112,13 @@ pub struct Bufs {
     pub rope_video: Val,
     pub rope_action: Val,
     pub rope_vl: Val,
-    /// K/V caches per layer `[rows, 2 HD]` (K then V).
+    /// K/V caches per layer `[rows, 2 HD]` (K then V); the VL stream's
+    /// only under the asymmetric mask.
     pub vl_cache: Vec<Val>,
     pub cond_cache: Vec<Val>,
     pub text_cache: Vec<Val>,
     pub tiles_joint: Tiles,
-    pub tiles_vl: Tiles,
+    pub tiles_vl: Option<Tiles>,
     pub tiles_cond: Option<Tiles>,
     pub tiles_cross: Option<Tiles>,
     pub tiles_cross_cond: Option<Tiles>,
@@ -132,6 +140,8 @@ pub struct Temps {
     pub h_vl: Val,
     pub q_vl: Val,
     pub o_vl: Val,
+    /// The VL rows' fused Q/K/V `[B n, 3 HD]` (bidirectional mask).
+    pub qkv_vl: Option<Val>,
     pub tokens: Val,
     pub head_video: Val,
     pub time_emb: Val,
@@ -247,6 +257,14 @@ impl Bufs {
             cur_step: g.persistent("step.current", &[1], u32_),
             phase: g.persistent("phase", &[b], f32_),
             telemetry: g.persistent("telemetry", &[shape.max_steps * tel_per_step], f32_),
+            telemetry_vl: (!ge.vl_per_step).then(|| {
+                let n = layers * lay.vl_caps().q * cfg.heads * 5;
+                g.persistent("telemetry.vl", &[n], f32_)
+            }),
+            telemetry_cond: (!ge.full).then(|| {
+                let n = layers * lay.cond_caps().q * cfg.heads * 5;
+                g.persistent("telemetry.condition", &[n], f32_)
+            }),
             checks: g.persistent("check.flags", &[4 * b], u32_),
             xv: g.persistent("x.video", &[b * ge.tv, dv], f32_),
             xa: g.persistent("x.action", &[b * ge.ta, da], f32_),
@@ -271,7 +289,11 @@ impl Bufs {
                 &[n, half, 2],
                 rope1d_table(n, cfg.head_dim, cfg.rope_theta),
             ),
-            vl_cache: caches(g, "cache.vl", layers, b * n, hd)?,
+            vl_cache: if ge.vl_per_step {
+                Vec::new()
+            } else {
+                caches(g, "cache.vl", layers, b * n, hd)?
+            },
             cond_cache: if ge.full {
                 Vec::new()
             } else {
@@ -283,7 +305,7 @@ impl Bufs {
                 Vec::new()
             },
             tiles_joint: tiles(g, "joint", lay.joint_caps()),
-            tiles_vl: tiles(g, "vl", lay.vl_caps()),
+            tiles_vl: (!ge.vl_per_step).then(|| tiles(g, "vl", lay.vl_caps())),
             tiles_cond: (!ge.full).then(|| tiles(g, "cond", lay.cond_caps())),
             tiles_cross: (ge.lt > 0).then(|| tiles(g, "cross", lay.cross_caps(ge.tv))),
             tiles_cross_cond: (ge.lt > 0 && !ge.full)
@@ -317,6 +339,9 @@ impl Temps {
             h_vl: g.temp("h.vl", &[b * n, cfg.vl.dim], f32_),
             q_vl: g.temp("q.vl", &[b * n, hd], f32_),
             o_vl: g.temp("attn.vl", &[b * n, hd], act),
+            qkv_vl: ge
+                .vl_per_step
+                .then(|| g.temp("qkv.vl", &[b * n, 3 * hd], f32_)),
             tokens: g.temp("tokens", &[b * ge.tf.max(ge.tc), cpp], f32_),
             head_video: g.temp("head.video", &[b * ge.tf, cpp], f32_),
             time_emb: g.temp(
@@ -470,66 +495,145 @@ impl Fwd {
         Ok(())
     }
 
-    /// VL stream: `x_l = q[map[0]]` (l = 0) or `(q[map[l]] + z_{l-1}) / 2`,
-    /// then block l.
+    /// VL stream (asymmetric mask): `x_l = q[map[0]]` (l = 0) or
+    /// `(q[map[l]] + z_{l-1}) / 2`, then block l. Under the bidirectional
+    /// mask the VL rows run inside every step's blocks instead
+    /// ([`Fwd::vl_rows_in`]).
     pub fn vl_stream(&self, g: &mut Graph) -> Result<()> {
-        let (ge, b) = (self.geom(), &self.b);
-        let (m, dvl) = (ge.b * ge.n, self.cfg.vl.dim);
-        for (l, (w, kv)) in self.w.vl.iter().zip(&b.vl_cache).enumerate() {
-            let q_src = b
-                .vl_hidden
-                .slice(self.cfg.vl.layer_map[l] * m * dvl, &[m, dvl])?;
-            if l == 0 {
-                g.op(CopyRows::new("x0", &q_src, &b.zvl, m, dvl));
-            } else {
-                g.op(Axpby::new("x", 0.5, &q_src, 0.5, &b.zvl, &b.zvl));
-            }
+        if self.geom().vl_per_step {
+            return Ok(());
+        }
+        for (l, (w, kv)) in self.w.vl.iter().zip(&self.b.vl_cache).enumerate() {
+            self.vl_input(g, l)?;
             let last = l + 1 == self.cfg.layers;
-            g.scope(("blocks", l), |g| self.vl_block(g, w, kv, last))?;
+            g.scope(("blocks", l), |g| self.vl_block(g, w, kv, l, last))?;
         }
         Ok(())
     }
 
-    /// VL block: `h = RMS(x)`; Q, K, V; norms; VL attention; `z = x +
-    /// O(attn)`. Only K/V are needed from the `last` block.
-    fn vl_block(&self, g: &mut Graph, w: &VlBlockWeights, kv: &Val, last: bool) -> Result<()> {
-        let (ge, b, t) = (self.geom(), &self.b, &self.t);
-        let m = ge.b * ge.n;
-        let rope = match self.cfg.vl.rope {
+    /// The VL stream's input to block `l`, into `z.vl`: `x_0 = q[map[0]]`,
+    /// else `(q[map[l]] + z_{l-1}) / 2`.
+    fn vl_input(&self, g: &mut Graph, l: usize) -> Result<()> {
+        let (ge, b) = (self.geom(), &self.b);
+        let (m, dvl) = (ge.b * ge.n, self.cfg.vl.dim);
+        let q_src = b
+            .vl_hidden
+            .slice(self.cfg.vl.layer_map[l] * m * dvl, &[m, dvl])?;
+        if l == 0 {
+            g.op(CopyRows::new("x0", &q_src, &b.zvl, m, dvl));
+        } else {
+            g.op(Axpby::new("x", 0.5, &q_src, 0.5, &b.zvl, &b.zvl));
+        }
+        Ok(())
+    }
+
+    /// The VL rows' RoPE (none in every preset).
+    fn vl_rope(&self) -> Option<RopeTable> {
+        match self.cfg.vl.rope {
             VlRope::None => None,
             VlRope::OneD => Some(RopeTable {
-                table: b.rope_vl.clone(),
+                table: self.b.rope_vl.clone(),
                 pos_offset: 0,
-                tokens_per_sample: ge.n,
+                tokens_per_sample: self.geom().n,
             }),
+        }
+    }
+
+    /// VL block (once per call): `h = RMS(x)`; Q, K, V; norms; VL attention
+    /// (with its telemetry); `z = x + O(attn)`, but in the `last` block,
+    /// whose output nothing reads.
+    fn vl_block(
+        &self,
+        g: &mut Graph,
+        w: &VlBlockWeights,
+        kv: &Val,
+        l: usize,
+        last: bool,
+    ) -> Result<()> {
+        let (ge, b, t) = (self.geom(), &self.b, &self.t);
+        let (m, rope) = (ge.b * ge.n, self.vl_rope());
+        let (Some(tiles), Some(tel)) = (&b.tiles_vl, &b.telemetry_vl) else {
+            return Ok(());
         };
         g.op(Norm::rms("norm", &b.zvl, &t.h_vl, &w.norm)
             .rows(m)
             .eps(self.eps));
-        if !last {
-            g.op(linear("self_attn.q", &t.h_vl, &w.q, &t.q_vl, m));
-        }
+        g.op(linear("self_attn.q", &t.h_vl, &w.q, &t.q_vl, m));
         let kv_weights = (&w.k, &w.v, w.kv.as_ref());
         g.scope("self_attn", |g| {
             self.kv_gemms(g, &t.h_vl, kv_weights, kv, m)
         })?;
-        if !last {
-            let q_rows = RowMap::dense(ge.hd);
-            g.op(self
-                .qk_norm("norm_q", &t.q_vl, &w.norm_q, m, q_rows)
-                .rope(rope.as_ref()));
-        }
+        let q_rows = RowMap::dense(ge.hd);
+        g.op(self
+            .qk_norm("norm_q", &t.q_vl, &w.norm_q, m, q_rows)
+            .rope(rope.as_ref()));
         let kv_rows = self.layout.cache_rows();
         g.op(self
             .qk_norm("norm_k", kv, &w.norm_k, m, kv_rows)
             .rope(rope.as_ref()));
+        let tel = self.once_telemetry(tel, l, self.layout.vl_caps().q);
+        g.op(self
+            .attention("attn", &t.o_vl, tiles)
+            .input(0, Some(&t.q_vl))
+            .input(input::VL, Some(kv))
+            .telemetry(tel, &b.cur_step));
         if !last {
-            g.op(self
-                .attention("attn", &t.o_vl, &b.tiles_vl)
-                .input(0, Some(&t.q_vl))
-                .input(input::VL, Some(kv)));
             g.op(Gemm::new("o", &t.o_vl, &w.o, &b.zvl).rows(m).residual());
         }
+        Ok(())
+    }
+
+    /// The telemetry slots of block `l` of a once-per-call pass with
+    /// `tiles` query tiles (the same slots whatever the step).
+    fn once_telemetry(&self, buffer: &Val, l: usize, tiles: usize) -> Telemetry {
+        Telemetry {
+            buffer: buffer.clone(),
+            base: l * tiles * self.heads * 5,
+            step_stride: 0,
+        }
+    }
+
+    /// The VL rows' pre-attention half in block `l` of a step (bidirectional
+    /// mask): the block's input, `h = RMS(x)`, Q, K, V into the fused rows
+    /// `qkv`, q/k norms (+ RoPE).
+    pub fn vl_rows_in(&self, g: &mut Graph, w: &VlBlockWeights, qkv: &Val, l: usize) -> Result<()> {
+        let (ge, b, t, lay) = (self.geom(), &self.b, &self.t, &self.layout);
+        let (m, rope, rows) = (ge.b * ge.n, self.vl_rope(), lay.fused_rows());
+        let [qc, kc, vc] = lay.fused_cols();
+        self.vl_input(g, l)?;
+        g.op(Norm::rms("norm", &b.zvl, &t.h_vl, &w.norm)
+            .rows(m)
+            .eps(self.eps));
+        g.scope("self_attn", |g| {
+            g.op(linear("q", &t.h_vl, &w.q, &qkv.cols(qc)?, m).y_rows(rows));
+            match &w.kv {
+                Some(kv) => g.op(linear("kv", &t.h_vl, kv, &qkv.cols(kc)?, m).y_rows(rows)),
+                None => {
+                    g.op(linear("k", &t.h_vl, &w.k, &qkv.cols(kc)?, m).y_rows(rows));
+                    g.op(linear("v", &t.h_vl, &w.v, &qkv.cols(vc)?, m).y_rows(rows))
+                }
+            };
+            Ok(())
+        })?;
+        g.op(self
+            .qk_norm("norm_qk", qkv, &w.norm_q, m, rows)
+            .rope(rope.as_ref())
+            .second(&qkv.cols(kc)?, &w.norm_k));
+        Ok(())
+    }
+
+    /// The VL rows' residual in block `l` of a step (bidirectional mask):
+    /// `z = x + O(attn)`, but in the last block, whose output nothing reads.
+    pub fn vl_rows_out(&self, g: &mut Graph, w: &VlBlockWeights, l: usize) -> Result<()> {
+        let (ge, lay) = (self.geom(), &self.layout);
+        if l + 1 == self.cfg.layers {
+            return Ok(());
+        }
+        let m = ge.b * ge.n;
+        let attn = self.t.attn_out.slice(lay.vl_out_offset(), &[m, ge.hd])?;
+        g.op(Gemm::new("self_attn.o", &attn, &w.o, &self.b.zvl)
+            .rows(m)
+            .residual());
         Ok(())
     }
 
@@ -617,17 +721,23 @@ impl Fwd {
                 cross: b.tiles_cross_cond.clone().map(|c| (c, ge.tc)),
             })
         };
+        let tel_buffer = b.telemetry_cond.as_ref();
         for (l, (w, kv)) in self.w.video.blocks.iter().zip(&b.cond_cache).enumerate() {
             let s = rows(kv)?;
             s.in_block(g, l, |g| {
                 self.attention_in(g, &s, w)?;
-                if l + 1 == self.cfg.layers {
-                    return Ok(()); // only the last block's K/V are read
-                }
-                g.op(self
+                let mut attn = self
                     .attention("attn(condition)", &s.attn_out, tiles)
                     .input(0, Some(&t.q_condition))
-                    .input(input::CONDITION, Some(kv)));
+                    .input(input::CONDITION, Some(kv));
+                if let Some(buffer) = tel_buffer {
+                    let tel = self.once_telemetry(buffer, l, self.layout.cond_caps().q);
+                    attn = attn.telemetry(tel, &b.cur_step);
+                }
+                g.op(attn);
+                if l + 1 == self.cfg.layers {
+                    return Ok(()); // the last block's output is never read
+                }
                 self.attention_out(g, &s, w, l)
             })?;
         }

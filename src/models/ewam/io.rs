@@ -23,7 +23,8 @@
 //!
 //! Outputs: `action [B, chunk, action_dim]`, `video.future_latent
 //! [B, C, future_frames, H, W]`, `phase [B]`, and when asked
-//! `attention.allocation [B, steps, layers, 5]`, all f32.
+//! `attention.allocation [B, steps, layers, 5]` with
+//! `attention.allocation_queries [B, steps, layers, 4, 5]`, all f32.
 //!
 //! All writers are atomic (temporary file + rename).
 
@@ -864,6 +865,12 @@ impl Outputs {
             out.insert(
                 "attention.allocation".into(),
                 Array::f32(&[b, self.steps, cfg.layers, 5], alloc.clone()),
+            );
+        }
+        if let Some(alloc) = &self.allocation_queries {
+            out.insert(
+                "attention.allocation_queries".into(),
+                Array::f32(&[b, self.steps, cfg.layers, 4, 5], alloc.clone()),
             );
         }
         out

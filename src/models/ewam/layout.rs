@@ -1,10 +1,11 @@
 //! Row counts of a plan and the one owner of the joint-attention layout.
 //!
-//! Every step, the video rows (future, plus condition in `full` mode) and the
-//! action rows write their Q, K and V side by side into one fused buffer per
-//! stream (`[rows, 3 HD]`: Q at column 0, K at HD, V at 2 HD); the call-
-//! constant streams (VL, the isolated condition frame, the text context) keep
-//! K and V side by side in per-layer caches (`[rows, 2 HD]`). [`JointLayout`]
+//! Every step, the video rows (future, plus condition in `full` mode and
+//! under the bidirectional mask), the action rows and (bidirectional) the VL
+//! rows write their Q, K and V side by side into one fused buffer per stream
+//! (`[rows, 3 HD]`: Q at column 0, K at HD, V at 2 HD); the call-constant
+//! streams (asymmetric mask: VL, the isolated condition frame; always the
+//! text context) keep K and V side by side in per-layer caches (`[rows, 2 HD]`). [`JointLayout`]
 //! derives from that one description the projection row maps, the attention
 //! input bindings and their streams, the output placement, the tile-list
 //! capacities and the K/V capture layout.
@@ -13,8 +14,8 @@ use ewam_kernels::attention::{joint_segments, Stream, TileList, Visibility, BK, 
 use ewam_kernels::Result;
 use ewam_kernels::RowMap;
 
-use super::visibility::{self, vl_row_sources, KvSource, Query, Source};
-use crate::models::ewam::{ConditionAttention, Config};
+use super::visibility::{self, vl_row_sources, KvSource, Mask, Query, Source};
+use crate::models::ewam::Config;
 
 /// What a plan is built for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -43,7 +44,8 @@ pub struct Geom {
     pub tc: usize,
     /// Future tokens per sample.
     pub tf: usize,
-    /// Video rows per sample run every step: tf (isolated) or tc + tf (full).
+    /// Video rows per sample run every step: tf (isolated) or tc + tf (full,
+    /// bidirectional).
     pub tv: usize,
     /// First future row within a sample's per-step video rows.
     pub f0: usize,
@@ -51,15 +53,20 @@ pub struct Geom {
     pub ta: usize,
     /// Action chunk rows per sample.
     pub chunk: usize,
-    /// Condition frame in the joint attention every step (`full`).
+    /// Condition frame in the joint attention every step (`full`, or the
+    /// bidirectional mask).
     pub full: bool,
+    /// VL rows in the joint attention every step (the bidirectional mask).
+    pub vl_per_step: bool,
+    /// The visibility table.
+    pub mask: Mask,
     /// Timestep rows of the time-embedding tables: `1 + max_steps`.
     pub timestep_rows: usize,
 }
 
 impl Geom {
     pub fn new(cfg: &Config, s: &PlanShape) -> Geom {
-        let full = cfg.video.condition_attention == ConditionAttention::Full;
+        let full = cfg.condition_per_step();
         let (tc, tf) = (cfg.cond_tokens(), cfg.future_tokens());
         Geom {
             b: s.batch,
@@ -73,6 +80,8 @@ impl Geom {
             ta: cfg.action_tokens(),
             chunk: cfg.action.chunk,
             full,
+            vl_per_step: cfg.bidirectional(),
+            mask: Mask::of(cfg),
             timestep_rows: 1 + s.max_steps,
         }
     }
@@ -102,6 +111,8 @@ pub struct KvLayout {
 pub enum Fused {
     Video,
     Action,
+    /// The VL rows (bidirectional mask).
+    Vl,
 }
 
 /// Attention input bindings of the joint attention.
@@ -112,7 +123,8 @@ pub mod input {
     pub const ACTION: usize = 1;
     /// The isolated condition frame's cache of this layer `[B tc, 2 HD]`.
     pub const CONDITION: usize = 2;
-    /// The VL cache of this layer `[B n, 2 HD]`.
+    /// The VL cache of this layer `[B n, 2 HD]`, or (bidirectional) the
+    /// fresh VL rows `[B n, 3 HD]`.
     pub const VL: usize = 3;
     /// Injected K/V.
     pub const INJECT: usize = 4;
@@ -152,14 +164,39 @@ impl JointLayout {
     pub fn action_rows(&self) -> usize {
         self.g.b * self.g.ta
     }
-    /// Rows of the joint attention's output: video rows, then action rows
-    /// (at least the isolated condition pass's rows, which reuse it).
+    /// VL rows of the per-step joint attention (bidirectional), else 0.
+    pub fn vl_step_rows(&self) -> usize {
+        if self.g.vl_per_step {
+            self.g.b * self.g.n
+        } else {
+            0
+        }
+    }
+    /// Rows of the joint attention's output: video rows, action rows, then
+    /// (bidirectional) VL rows (at least the isolated condition pass's rows,
+    /// which reuse it).
     pub fn out_rows(&self) -> usize {
-        self.video_rows().max(self.g.b * self.g.tc) + self.action_rows()
+        self.video_rows().max(self.g.b * self.g.tc) + self.action_rows() + self.vl_step_rows()
     }
     /// First element of the action rows in the output.
     pub fn action_out_offset(&self) -> usize {
         self.video_rows() * self.g.hd
+    }
+    /// First element of the (bidirectional) VL rows in the output.
+    pub fn vl_out_offset(&self) -> usize {
+        (self.video_rows().max(self.g.b * self.g.tc) + self.action_rows()) * self.g.hd
+    }
+    /// The query streams of the per-step joint attention.
+    pub fn step_queries(&self) -> Vec<Query> {
+        let mut q = Vec::new();
+        if self.g.full {
+            q.push(Query::Condition);
+        }
+        q.extend([Query::Future, Query::Action]);
+        if self.g.vl_per_step {
+            q.push(Query::Vl);
+        }
+        q
     }
 
     /// Element counts of the joint attention's five inputs (what tile lists
@@ -167,11 +204,12 @@ impl JointLayout {
     pub fn input_lens(&self) -> [usize; 5] {
         let g = &self.g;
         let cond = if g.full { 0 } else { g.b * g.tc * 2 * g.hd };
+        let vl_ld = if g.vl_per_step { 3 } else { 2 };
         [
             self.video_rows() * 3 * g.hd,
             self.action_rows() * 3 * g.hd,
             cond,
-            g.b * g.n * 2 * g.hd,
+            g.b * g.n * vl_ld * g.hd,
             0,
         ]
     }
@@ -193,16 +231,24 @@ impl JointLayout {
     }
 
     /// Tile capacities of the joint attention: per sample, query segments
-    /// future + action (+ condition in full mode), each listing its key
-    /// tiles; VL keys may split into up to N runs.
+    /// future + action (+ condition in full mode and bidirectional, + VL
+    /// bidirectional), each listing its key tiles; VL keys may split into
+    /// up to N runs.
     pub fn joint_caps(&self) -> TileCaps {
         let g = &self.g;
         let q = |r: usize| r.div_ceil(BQ);
         let k = |r: usize| r.div_ceil(BK);
         let per_seg = k(g.tc) + k(g.tf) + k(g.ta) + g.n;
+        let rows = |query: &Query| match query {
+            Query::Condition => q(g.tc),
+            Query::Future => q(g.tf),
+            Query::Action => q(g.ta),
+            Query::Vl => q(g.n),
+        };
+        let queries = self.step_queries();
         TileCaps {
-            q: g.b * (q(g.tf) + q(g.ta) + if g.full { q(g.tc) } else { 0 }),
-            k: g.b * 3 * per_seg,
+            q: g.b * queries.iter().map(rows).sum::<usize>(),
+            k: g.b * queries.len() * per_seg,
         }
     }
     pub fn vl_caps(&self) -> TileCaps {
@@ -227,9 +273,10 @@ impl JointLayout {
             k: g.b * g.lt.div_ceil(BK),
         }
     }
-    /// Telemetry tiles per (step, layer): action query tiles of all samples.
+    /// Telemetry slots per (step, layer) of the joint attention: every
+    /// query tile it may have (the VL rows' tiles vary with the lengths).
     pub fn telemetry_tiles(&self) -> usize {
-        self.g.b * self.g.ta.div_ceil(BQ)
+        self.joint_caps().q
     }
 
     /// The streams of the joint attention for these VL lengths and image masks.
@@ -316,15 +363,32 @@ impl JointLayout {
                 Source::Action,
             )
         };
-        let vl = Stream {
-            row_sources: Some(vl_row_sources(image_mask)),
-            ..cached(
+        let vl_rows = if g.vl_per_step {
+            // Fresh fused rows, queried in the joint attention.
+            let s = stream(
+                q(Query::Vl),
+                input::VL,
+                Some(0),
+                vl_lengths.to_vec(),
+                g.n,
+                Source::VlText,
+            );
+            Stream {
+                o_base: self.vl_out_offset(),
+                ..s
+            }
+        } else {
+            cached(
                 q(Query::Vl),
                 input::VL,
                 vl_lengths.to_vec(),
                 g.n,
                 Source::VlText,
             )
+        };
+        let vl = Stream {
+            row_sources: Some(vl_row_sources(image_mask)),
+            ..vl_rows
         };
         let condition = if g.full {
             fused(
@@ -349,17 +413,8 @@ impl JointLayout {
 
     /// Query streams of the per-step joint attention and the visibility table.
     pub fn queries(&self) -> (Vec<&'static str>, Visibility) {
-        let (mode, queries) = if self.g.full {
-            let q = [Query::Condition, Query::Future, Query::Action];
-            (ConditionAttention::Full, q.to_vec())
-        } else {
-            (
-                ConditionAttention::Isolated,
-                vec![Query::Future, Query::Action],
-            )
-        };
-        let names = queries.into_iter().map(Query::name).collect();
-        (names, visibility::table(mode))
+        let names = self.step_queries().into_iter().map(Query::name).collect();
+        (names, visibility::table(self.g.mask))
     }
 
     /// Streams of the cross-attention: `rows` video query rows per sample in
@@ -397,18 +452,24 @@ impl JointLayout {
             g.hd,
             &self.input_lens(),
         )?;
-        let vl = TileList::build(
-            &joint_segments(&streams, &[Query::Vl.name()], &vis, g.b, false)?,
-            g.hd,
-            &self.vl_input_lens(),
-        )?;
+        // The once-per-call passes carry telemetry too (their query
+        // streams' rows of `attention.allocation_queries`).
+        let vl = if g.vl_per_step {
+            None
+        } else {
+            Some(TileList::build(
+                &joint_segments(&streams, &[Query::Vl.name()], &vis, g.b, true)?,
+                g.hd,
+                &self.vl_input_lens(),
+            )?)
+        };
         let cond = if g.full {
             None
         } else {
             // Isolated: `vis` is the isolated table.
             let cond = [Query::Condition.name()];
             Some(TileList::build(
-                &joint_segments(&streams, &cond, &vis, g.b, false)?,
+                &joint_segments(&streams, &cond, &vis, g.b, true)?,
                 g.hd,
                 &self.cond_input_lens(),
             )?)
@@ -456,6 +517,7 @@ impl JointLayout {
             KvSource::Condition if g.full => fused(Fused::Video, self.video_rows()),
             KvSource::Condition => cached(g.b * g.tc),
             KvSource::Action => fused(Fused::Action, self.action_rows()),
+            KvSource::Vl if g.vl_per_step => fused(Fused::Vl, g.b * g.n),
             KvSource::Vl => cached(g.b * g.n),
         }
     }
@@ -464,7 +526,8 @@ impl JointLayout {
 /// The attention tile lists of one call.
 pub struct CallTiles {
     pub joint: TileList,
-    pub vl: TileList,
+    /// The VL stream's own pass (asymmetric mask).
+    pub vl: Option<TileList>,
     pub cond: Option<TileList>,
     pub cross: Option<TileList>,
     pub cross_cond: Option<TileList>,

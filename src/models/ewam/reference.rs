@@ -12,7 +12,8 @@
 //! ```text
 //! VL, once:   x_0 = hidden[map[0]],  x_l = (hidden[map[l]] + z_{l-1}) / 2
 //!             h = RMS(x, norm); Q,K,V = h W^T; Q,K = RMS(.); z_l = x + Attn(Q,K,V) W_o^T
-//!             keep K_l, V_l [nl, hd]
+//!             keep K_l, V_l [nl, hd]   (bidirectional mask: in every step's blocks instead,
+//!             its rows joining the joint attention as queries and keys)
 //! text, once: ctx = Lin(GELU(Lin(text)));  per block K = RMS(k(ctx)), V = v(ctx)   (cross_attn)
 //! step j = 0..N-1 (sigma_v, sigma_a from flow::sigmas):
 //!   x_v = [patch(cond) | patch(x_future)] [nc+nf, vdim];  t = 0 | 1000 sigma_v
@@ -20,7 +21,9 @@
 //!   e, e0 = time_embedding(t) per token
 //!   block l: m = modulation + e0
 //!     h = LN(x)(1 + m1) + m0;  Q,K,V = Lin(h); Q,K = RMS(.); rope (3d video, 1d action)
-//!     joint attention, queries [cond | future | action], keys [cond | future | action | VL_l]
+//!     joint attention, queries [cond | future | action (| VL_l)], keys [cond | future | action | VL_l],
+//!     masked by SPEC's table (asymmetric) or not at all (bidirectional); the softmax
+//!     mass of every query stream on every key source is its allocation
 //!     x += m2 * Lin_o(attn);  (video) x += CrossAttn(LN_affine(x), ctx)
 //!     x += m5 * FFN(LN(x)(1 + m4) + m3)
 //!   v_video = unpatchify(head(x_v[future])),  v_action = head(x_a[chunk])
@@ -33,7 +36,7 @@ use crate::math::{dot, layernorm, rmsnorm};
 use crate::models::ewam::call::{hidden_sources, CallOptions, Outputs, Source};
 use crate::models::ewam::flow::{self, Rtc, RtcMode};
 use crate::models::ewam::io::Inputs;
-use crate::models::ewam::visibility::{visible, Query};
+use crate::models::ewam::visibility::{visible, Mask, Query};
 use crate::models::ewam::{ActionRope, Config, VlRope, Weights};
 use crate::{Error, Result};
 use ewam_kernels::gemm::{gelu_cpu, silu_cpu};
@@ -366,8 +369,50 @@ struct SampleOut {
     /// `[C, future_frames, H, W]`
     future_latent: Vec<f32>,
     phase: f32,
-    /// `[steps, layers, 5]`
+    /// `[steps, layers, 5]` (the action queries)
     allocation: Vec<f32>,
+    /// `[steps, layers, 4, 5]` (every query stream, [`Query::TELEMETRY`] order)
+    allocation_queries: Vec<f32>,
+}
+
+/// Rows of one query stream in the allocation: `[4, 5]` per layer.
+const QUERY_ROWS: usize = 4;
+
+/// The softmax mass of query rows `rows` on each key source, summed over
+/// them and the heads, normalised to sum 1 (all 0 when nothing was seen).
+fn allocation_of(
+    probs: &[f64],
+    (heads, nq, nk): (usize, usize, usize),
+    rows: std::ops::Range<usize>,
+    key_src: &[Source],
+) -> [f32; 5] {
+    let mut mass = [0f64; 5];
+    for h in 0..heads {
+        for i in rows.clone() {
+            let row = &probs[(h * nq + i) * nk..(h * nq + i + 1) * nk];
+            for (j, &p) in row.iter().enumerate() {
+                mass[key_src[j].index()] += p;
+            }
+        }
+    }
+    let total: f64 = mass.iter().sum();
+    let mut out = [0f32; 5];
+    if total > 0.0 {
+        for (o, m) in out.iter_mut().zip(mass) {
+            *o = (m / total) as f32;
+        }
+    }
+    out
+}
+
+/// The VL stream as the blocks read it.
+enum VlRows<'s> {
+    /// Asymmetric mask: computed once per call; per-layer K/V `[nl, hd]`
+    /// and the VL queries' allocation `[layers, 5]`.
+    Cached { kv: LayerKv, allocation: Vec<f32> },
+    /// Bidirectional mask: recomputed in every step, its rows in the joint
+    /// attention; the sample's `hidden [source_layers, n_tokens, vl.dim]`.
+    Live { hidden: &'s [f32], n_tokens: usize },
 }
 
 struct Model<'a> {
@@ -436,54 +481,86 @@ impl<'a> Model<'a> {
         Ok([q, k, v])
     }
 
-    /// VL stream of one sample (once per call): per-layer K, V `[nl, hd]` of
-    /// the `nl` valid tokens. Only valid tokens run as queries (decision 6).
-    fn vl_stream(&self, hidden: &[f32], n_tokens: usize, nl: usize) -> Result<LayerKv> {
+    /// The VL stream's input to block `l`: `x_0 = hidden[map[0]]`, else
+    /// `(hidden[map[l]] + z_{l-1}) / 2`, over the `nl` valid tokens.
+    fn vl_input(
+        &self,
+        (hidden, n_tokens): (&[f32], usize),
+        nl: usize,
+        l: usize,
+        z: &[f32],
+    ) -> Vec<f32> {
+        let d = self.cfg.vl.dim;
+        let src = self.cfg.vl.layer_map[l];
+        let q_src = &hidden[src * n_tokens * d..(src * n_tokens + nl) * d]; // [nl, vl.dim]
+        if l == 0 {
+            return q_src.to_vec();
+        }
+        q_src
+            .iter()
+            .zip(z)
+            .map(|(&a, &b)| ((a as f64 + b as f64) / 2.0) as f32)
+            .collect()
+    }
+
+    /// Q, K, V `[nl, hd]` of VL block `l` from its input `x`: `h = RMS(x)`,
+    /// unbiased projections, RMS norms, then rope (when configured).
+    fn vl_qkv(&self, l: usize, x: &[f32]) -> Result<[Vec<f32>; 3]> {
         let cfg = self.cfg;
-        let (d, hd, eps) = (cfg.vl.dim, cfg.hd(), cfg.eps);
-        let rope = match cfg.vl.rope {
-            VlRope::OneD => Some(rope1d(nl, cfg.head_dim, cfg.rope_theta)),
-            VlRope::None => None,
-        };
+        let (hd, eps) = (cfg.hd(), cfg.eps);
+        let p = format!("vl.blocks.{l}");
+        let h = rmsnorm(x, self.t(&format!("{p}.norm.weight"))?, eps);
+        let a = format!("{p}.self_attn");
+        let mut q = rmsnorm(
+            &linear(&h, self.t(&format!("{a}.q.weight"))?, None, hd),
+            self.t(&format!("{a}.norm_q.weight"))?,
+            eps,
+        );
+        let mut k = rmsnorm(
+            &linear(&h, self.t(&format!("{a}.k.weight"))?, None, hd),
+            self.t(&format!("{a}.norm_k.weight"))?,
+            eps,
+        );
+        let v = linear(&h, self.t(&format!("{a}.v.weight"))?, None, hd);
+        if cfg.vl.rope == VlRope::OneD {
+            let rope = rope1d(x.len() / cfg.vl.dim, cfg.head_dim, cfg.rope_theta);
+            apply_rope(&mut q, cfg.heads, &rope);
+            apply_rope(&mut k, cfg.heads, &rope);
+        }
+        Ok([q, k, v])
+    }
+
+    /// `z_l = x + attn W_o^T` of VL block `l`.
+    fn vl_output(&self, l: usize, x: &[f32], attn: &[f32]) -> Result<Vec<f32>> {
+        let w = self.t(&format!("vl.blocks.{l}.self_attn.o.weight"))?;
+        let mut z = x.to_vec();
+        add_gated(&mut z, &linear(attn, w, None, self.cfg.vl.dim), None);
+        Ok(z)
+    }
+
+    /// VL stream of one sample (once per call, asymmetric mask): per-layer
+    /// K, V `[nl, hd]` of the `nl` valid tokens and the VL queries'
+    /// allocation `[layers, 5]`. Only valid tokens run as queries (decision 6).
+    fn vl_stream(
+        &self,
+        hidden: &[f32],
+        n_tokens: usize,
+        vl_src: &[Source],
+    ) -> Result<VlRows<'static>> {
+        let cfg = self.cfg;
+        let nl = vl_src.len();
         let mut kv = Vec::with_capacity(cfg.layers);
+        let mut allocation = Vec::with_capacity(cfg.layers * 5);
         let mut z: Vec<f32> = Vec::new(); // [nl, vl.dim]
         for l in 0..cfg.layers {
-            let src = cfg.vl.layer_map[l];
-            let q_src = &hidden[src * n_tokens * d..(src * n_tokens + nl) * d]; // [nl, vl.dim]
-            let x: Vec<f32> = if l == 0 {
-                q_src.to_vec()
-            } else {
-                q_src
-                    .iter()
-                    .zip(&z)
-                    .map(|(&a, &b)| ((a as f64 + b as f64) / 2.0) as f32)
-                    .collect()
-            };
-            let p = format!("vl.blocks.{l}");
-            let h = rmsnorm(&x, self.t(&format!("{p}.norm.weight"))?, eps);
-            let a = format!("{p}.self_attn");
-            let mut q = rmsnorm(
-                &linear(&h, self.t(&format!("{a}.q.weight"))?, None, hd),
-                self.t(&format!("{a}.norm_q.weight"))?,
-                eps,
-            );
-            let mut k = rmsnorm(
-                &linear(&h, self.t(&format!("{a}.k.weight"))?, None, hd),
-                self.t(&format!("{a}.norm_k.weight"))?,
-                eps,
-            );
-            let v = linear(&h, self.t(&format!("{a}.v.weight"))?, None, hd);
-            if let Some(r) = &rope {
-                apply_rope(&mut q, cfg.heads, r);
-                apply_rope(&mut k, cfg.heads, r);
-            }
-            let (o, _) = attention(&q, &k, &v, cfg.heads, cfg.head_dim, &vec![true; nl * nl]);
-            let proj = linear(&o, self.t(&format!("{a}.o.weight"))?, None, d);
-            z = x;
-            add_gated(&mut z, &proj, None);
+            let x = self.vl_input((hidden, n_tokens), nl, l, &z);
+            let [q, k, v] = self.vl_qkv(l, &x)?;
+            let (o, probs) = attention(&q, &k, &v, cfg.heads, cfg.head_dim, &vec![true; nl * nl]);
+            allocation.extend(allocation_of(&probs, (cfg.heads, nl, nl), 0..nl, vl_src));
+            z = self.vl_output(l, &x, &o)?;
             kv.push((k, v));
         }
-        Ok(kv)
+        Ok(VlRows::Cached { kv, allocation })
     }
 
     /// Cross-attention K, V per block of one sample's text context `[Lt, text_dim]`.
@@ -578,8 +655,8 @@ impl<'a> Model<'a> {
     /// One pass through all blocks for one sample.
     ///
     /// xv `[nc+nf, vdim]`, e0v `[nc+nf, 6, vdim]`, xa `[na, adim]`, e0a `[na, 6, adim]`;
-    /// `vl` per-layer VL K/V `[nl, hd]` with `vl_src` the source of each VL key;
-    /// returns the allocation `[layers, 5]` of the action queries.
+    /// `vl` the VL stream (cached K/V, or live rows) with `vl_src` the source of each
+    /// valid VL token; returns the allocation `[layers, 4, 5]` of every query stream.
     #[allow(clippy::too_many_arguments)]
     fn forward(
         &self,
@@ -587,29 +664,35 @@ impl<'a> Model<'a> {
         e0v: &[f32],
         xa: &mut [f32],
         e0a: &[f32],
-        vl: &LayerKv,
+        vl: &VlRows<'_>,
         vl_src: &[Source],
         cross: Option<&LayerKv>,
         opts: &CallOptions,
     ) -> Result<Vec<f32>> {
         let cfg = self.cfg;
         let (vdim, adim, hd) = (cfg.video.dim, cfg.action.dim, cfg.hd());
-        let (nc, nf, na) = (self.nc, self.nf, self.na);
+        let (nc, nf, na, nl) = (self.nc, self.nf, self.na, vl_src.len());
         let nv = nc + nf;
-        let nq = nv + na;
-        let nk = nq + vl_src.len();
+        let live = matches!(vl, VlRows::Live { .. });
+        let n_av = nv + na; // video and action query rows
+        let nq = n_av + if live { nl } else { 0 };
+        let nk = n_av + nl;
         // Source of every key column: [cond | future | action | VL].
         let key_src: Vec<Source> = std::iter::repeat_n(Source::Condition, nc)
             .chain(std::iter::repeat_n(Source::Future, nf))
             .chain(std::iter::repeat_n(Source::Action, na))
             .chain(vl_src.iter().copied())
             .collect();
-        let query_of = |i: usize| match i {
-            i if i < nc => Query::Condition,
-            i if i < nv => Query::Future,
-            _ => Query::Action,
-        };
-        let mut alloc = vec![0f32; cfg.layers * 5];
+        let query_rows = [
+            (Query::Condition, 0..nc),
+            (Query::Future, nc..nv),
+            (Query::Action, nv..n_av),
+            (Query::Vl, n_av..nq),
+        ];
+        let query_of = |i: usize| query_rows.iter().find(|(_, r)| r.contains(&i)).unwrap().0;
+        let table = Mask::of(cfg);
+        let mut alloc = vec![0f32; cfg.layers * QUERY_ROWS * 5];
+        let mut z_vl: Vec<f32> = Vec::new(); // [nl, vl.dim], live VL rows only
 
         for l in 0..cfg.layers {
             // ---- video pre-attention ----
@@ -637,36 +720,48 @@ impl<'a> Model<'a> {
             let [qa, ka, va] =
                 self.qkv(&format!("{pa}.self_attn"), &ha, self.rope_action.as_ref())?; // [na, hd]
 
+            // ---- VL: this step's rows (bidirectional) or the call's cache ----
+            let (x_vl, [q_vl, k_vl, v_vl]) = match vl {
+                VlRows::Live { hidden, n_tokens } => {
+                    let x = self.vl_input((hidden, *n_tokens), nl, l, &z_vl);
+                    let qkv = self.vl_qkv(l, &x)?;
+                    (x, qkv)
+                }
+                VlRows::Cached { kv, .. } => {
+                    (Vec::new(), [Vec::new(), kv[l].0.clone(), kv[l].1.clone()])
+                }
+            };
+
             // ---- joint masked attention ----
-            let q = [qv, qa].concat(); // [nq, hd]
-            let k = [kv, ka, vl[l].0.clone()].concat(); // [nk, hd]
-            let v = [vv, va, vl[l].1.clone()].concat(); // [nk, hd]
+            let q = [qv, qa, q_vl].concat(); // [nq, hd]
+            let k = [kv, ka, k_vl].concat(); // [nk, hd]
+            let v = [vv, va, v_vl].concat(); // [nk, hd]
             let hidden = hidden_sources(&opts.interventions, l);
             let mut mask = vec![false; nq * nk]; // [nq, nk]
             for i in 0..nq {
                 let qg = query_of(i);
                 for (j, &s) in key_src.iter().enumerate() {
-                    mask[i * nk + j] = visible(qg, s, cfg.video.condition_attention)
-                        && !(qg == Query::Action && hidden[s.index()]);
+                    mask[i * nk + j] =
+                        visible(qg, s, table) && !(qg == Query::Action && hidden[s.index()]);
                 }
             }
             let (o, probs) = attention(&q, &k, &v, cfg.heads, cfg.head_dim, &mask); // [nq, hd], [heads, nq, nk]
 
-            // ---- allocation of the action queries (SPEC 8) ----
-            let mut mass = [0f64; 5];
-            for h in 0..cfg.heads {
-                for i in nv..nq {
-                    let row = &probs[(h * nq + i) * nk..(h * nq + i + 1) * nk];
-                    for (j, &p) in row.iter().enumerate() {
-                        mass[key_src[j].index()] += p;
+            // ---- allocation of every query stream (SPEC 8) ----
+            for (query, rows) in &query_rows {
+                let a = match vl {
+                    VlRows::Cached { allocation, .. } if *query == Query::Vl => {
+                        allocation[l * 5..(l + 1) * 5].try_into().unwrap()
                     }
-                }
+                    _ => allocation_of(&probs, (cfg.heads, nq, nk), rows.clone(), &key_src),
+                };
+                let o = (l * QUERY_ROWS + query.telemetry_row()) * 5;
+                alloc[o..o + 5].copy_from_slice(&a);
             }
-            let total: f64 = mass.iter().sum();
-            if total > 0.0 {
-                for (s, m) in mass.iter().enumerate() {
-                    alloc[l * 5 + s] = (m / total) as f32;
-                }
+
+            // ---- VL: residual ----
+            if live {
+                z_vl = self.vl_output(l, &x_vl, &o[n_av * hd..])?;
             }
 
             // ---- video: residual, cross-attention, FFN ----
@@ -679,7 +774,7 @@ impl<'a> Model<'a> {
             self.ffn(&pv, xv, &mv, vdim, cfg.video.ffn_dim)?;
 
             // ---- action: residual, FFN ----
-            let oa = self.lin(&format!("{pa}.self_attn.o"), &o[nv * hd..], adim)?;
+            let oa = self.lin(&format!("{pa}.self_attn.o"), &o[nv * hd..n_av * hd], adim)?;
             add_gated(xa, &oa, Some(&mod_row(&ma, 6, adim, 2)));
             self.ffn(&pa, xa, &ma, adim, cfg.action.ffn_dim)?;
         }
@@ -697,7 +792,7 @@ impl<'a> Model<'a> {
         let sig_v = flow::sigmas(opts.steps, cfg.video.shift);
         let sig_a = flow::sigmas(opts.steps, cfg.action.shift);
 
-        let mut allocs = Vec::with_capacity(opts.steps * cfg.layers * 5);
+        let mut allocs = Vec::with_capacity(opts.steps * cfg.layers * QUERY_ROWS * 5);
         let mut xa_last = Vec::new();
         for j in 0..opts.steps {
             let (alloc, xa) = self.step(
@@ -714,16 +809,23 @@ impl<'a> Model<'a> {
         ctx.pin_prefix(&mut x_action, cfg.action.action_dim);
 
         let phase = self.phase(&xa_last)?;
+        let action_row = Query::Action.telemetry_row() * 5;
+        let allocation = allocs
+            .chunks(QUERY_ROWS * 5)
+            .flat_map(|layer| layer[action_row..action_row + 5].to_vec())
+            .collect();
         Ok(SampleOut {
             action: x_action,
             future_latent: x_video,
             phase,
-            allocation: allocs,
+            allocation,
+            allocation_queries: allocs,
         })
     }
 
-    /// What every step of sample `b` shares: the VL and text context
-    /// (computed once), the fixed tokens and the sample's RTC inputs.
+    /// What every step of sample `b` shares: the VL stream (computed once
+    /// under the asymmetric mask) and text context, the fixed tokens and the
+    /// sample's RTC inputs.
     fn sample_context<'s>(
         &'s self,
         inputs: &'s Inputs,
@@ -736,9 +838,8 @@ impl<'a> Model<'a> {
         let (vdim, adim) = (v.dim, a.dim);
         let (chunk, ad) = (a.chunk, a.action_dim);
 
-        // ---- VL (once) ----
+        // ---- VL (once, asymmetric mask) ----
         let nl = inputs.vl_lengths[b];
-        let vl = self.vl_stream(inputs.vl_hidden_of(cfg, b), inputs.vl_tokens, nl)?;
         let vl_src: Vec<Source> = inputs.image_mask_of(b)[..nl]
             .iter()
             .map(|&m| {
@@ -749,6 +850,12 @@ impl<'a> Model<'a> {
                 }
             })
             .collect();
+        let (hidden, n_tokens) = (inputs.vl_hidden_of(cfg, b), inputs.vl_tokens);
+        let vl = if cfg.bidirectional() {
+            VlRows::Live { hidden, n_tokens }
+        } else {
+            self.vl_stream(hidden, n_tokens, &vl_src)?
+        };
 
         // ---- text context (once) ----
         let cross = if v.cross_attn {
@@ -803,7 +910,7 @@ impl<'a> Model<'a> {
     /// One Euler step of both flows, from sigmas `sig_v.0`/`sig_a.0` to
     /// `sig_v.1`/`sig_a.1`: embed the tokens, run the blocks and the heads,
     /// apply RTC and update `x_video` and `x_action` in place. Returns the
-    /// step's allocation `[layers, 5]` and the action stream `[na, adim]`
+    /// step's allocation `[layers, 4, 5]` and the action stream `[na, adim]`
     /// after the last block.
     fn step(
         &self,
@@ -933,8 +1040,8 @@ impl<'a> Model<'a> {
 
 /// What every step of one sample reads ([`Model::sample_context`]).
 struct SampleContext<'s> {
-    /// Per-layer VL K/V `[nl, hd]`.
-    vl: LayerKv,
+    /// The VL stream: per-layer K/V `[nl, hd]`, or its hidden states.
+    vl: VlRows<'s>,
     /// The source of each VL key `[nl]` (image or text).
     vl_src: Vec<Source>,
     /// Per-layer text K/V (cross-attention models only).
@@ -996,6 +1103,7 @@ pub fn policy_call(w: &Weights, inputs: &Inputs, opts: &CallOptions) -> Result<O
         future_latent: Vec::with_capacity(inputs.batch * cfg.future_latent_len()),
         phase: Vec::with_capacity(inputs.batch),
         allocation: opts.telemetry.then(Vec::new),
+        allocation_queries: opts.telemetry.then(Vec::new),
         captured: None,
     };
     for b in 0..inputs.batch {
@@ -1005,6 +1113,9 @@ pub fn policy_call(w: &Weights, inputs: &Inputs, opts: &CallOptions) -> Result<O
         out.phase.push(s.phase);
         if let Some(a) = &mut out.allocation {
             a.extend(s.allocation);
+        }
+        if let Some(a) = &mut out.allocation_queries {
+            a.extend(s.allocation_queries);
         }
     }
     Ok(out)

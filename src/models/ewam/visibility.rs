@@ -4,15 +4,38 @@
 //! Sources, in telemetry order: `0 vl_text, 1 vl_image, 2 condition,
 //! 3 future, 4 action` ([`Source`]; the kernels see them as
 //! [`SourceId`]s). Key streams ([`KvSource`]): condition, future, action and
-//! VL (text and image rows). Query groups ([`Query`]): VL (its own pass),
-//! condition, future and action. [`visible`] is the table by source;
-//! [`table`] the same table by stream for the kernels' tile lists, with the
-//! action queries steered (interventions, injection and telemetry act on
-//! them only).
+//! VL (text and image rows). Query groups ([`Query`]): VL (its own pass
+//! under the asymmetric mask), condition, future and action; their rows of
+//! `attention.allocation_queries` follow [`Query::TELEMETRY`]. [`Mask`] is
+//! the table in force (asymmetric with an isolated or a full condition
+//! frame, or bidirectional); [`visible`] is the table by source; [`table`]
+//! the same table by stream for the kernels' tile lists, with the action
+//! queries steered (interventions and injection act on them only).
 
 use ewam_kernels::attention::{SourceId, Visibility};
 
-use super::ConditionAttention;
+use super::{AttentionMask, ConditionAttention, Config};
+
+/// Which visibility table a model's joint attention uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Mask {
+    /// SPEC section 4, condition queries on condition keys only.
+    Isolated,
+    /// SPEC section 4, condition queries on condition and future keys.
+    Full,
+    /// SPEC section 8: every query row reads every key.
+    Bidirectional,
+}
+
+impl Mask {
+    pub fn of(cfg: &Config) -> Mask {
+        match (cfg.attention_mask, cfg.video.condition_attention) {
+            (AttentionMask::Bidirectional, _) => Mask::Bidirectional,
+            (_, ConditionAttention::Full) => Mask::Full,
+            (_, ConditionAttention::Isolated) => Mask::Isolated,
+        }
+    }
+}
 
 /// The key sources of the telemetry, in SPEC order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -118,7 +141,8 @@ impl KvSource {
 /// Query groups of the attention.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Query {
-    /// VL queries: their own pass, before the steps.
+    /// VL queries: their own pass before the steps (asymmetric), or rows of
+    /// every step's joint attention (bidirectional).
     Vl,
     Condition,
     Future,
@@ -127,6 +151,19 @@ pub enum Query {
 
 impl Query {
     pub const ALL: [Query; 4] = [Query::Vl, Query::Condition, Query::Future, Query::Action];
+    /// The query streams in the order of `attention.allocation_queries`
+    /// (SPEC section 8): condition, future, action, VL.
+    pub const TELEMETRY: [Query; 4] = [Query::Condition, Query::Future, Query::Action, Query::Vl];
+
+    /// Its row in `attention.allocation_queries`.
+    pub fn telemetry_row(self) -> usize {
+        match self {
+            Query::Condition => 0,
+            Query::Future => 1,
+            Query::Action => 2,
+            Query::Vl => 3,
+        }
+    }
 
     /// The name of its stream in the tile lists.
     pub fn name(self) -> &'static str {
@@ -139,16 +176,19 @@ impl Query {
     }
 }
 
-/// The SPEC visibility table (section 4): may a `query` row read a key of
-/// `source`? (VL queries only ever read VL keys; padded VL tokens are never
-/// keys.)
-pub fn visible(query: Query, source: Source, mode: ConditionAttention) -> bool {
+/// The SPEC visibility table (sections 4 and 8): may a `query` row read a
+/// key of `source`? (Asymmetric: VL queries only ever read VL keys.
+/// Bidirectional: everything. Padded VL tokens are never keys.)
+pub fn visible(query: Query, source: Source, mask: Mask) -> bool {
     use Source::*;
+    if mask == Mask::Bidirectional {
+        return true;
+    }
     match (query, source) {
         (Query::Vl, VlText | VlImage) => true,
         (Query::Vl, _) => false,
         (Query::Condition, Condition) => true,
-        (Query::Condition, Future) => mode == ConditionAttention::Full,
+        (Query::Condition, Future) => mask == Mask::Full,
         (Query::Condition, _) => false,
         (Query::Future, Condition | Future) => true,
         (Query::Future, _) => false,
@@ -159,13 +199,13 @@ pub fn visible(query: Query, source: Source, mode: ConditionAttention) -> bool {
 /// [`visible`] by stream, for the kernels: every query group reads the key
 /// streams whose sources it sees, in [`KvSource::ALL`] order; the action
 /// queries are steered.
-pub fn table(mode: ConditionAttention) -> Visibility {
+pub fn table(mask: Mask) -> Visibility {
     Query::ALL
         .into_iter()
         .fold(Visibility::default(), |vis, q| {
             let keys: Vec<&str> = KvSource::ALL
                 .into_iter()
-                .filter(|k| k.sources().iter().all(|&s| visible(q, s, mode)))
+                .filter(|k| k.sources().iter().all(|&s| visible(q, s, mask)))
                 .map(KvSource::name)
                 .collect();
             match q {
@@ -191,7 +231,7 @@ pub fn vl_row_sources(image_mask: &[Vec<bool>]) -> Vec<Vec<SourceId>> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use ConditionAttention::*;
+    use Mask::*;
 
     #[test]
     fn visibility_table() {
@@ -202,6 +242,21 @@ mod tests {
         assert!(Source::ALL
             .iter()
             .all(|&s| visible(Query::Action, s, Isolated)));
+        for q in Query::ALL {
+            assert!(Source::ALL.iter().all(|&s| visible(q, s, Bidirectional)));
+        }
+        let row: Vec<usize> = Query::TELEMETRY.iter().map(|q| q.telemetry_row()).collect();
+        assert_eq!(row, [0, 1, 2, 3]);
+    }
+
+    #[test]
+    fn mask_of_a_config() {
+        let mut c = Config::tiny();
+        assert_eq!(Mask::of(&c), Isolated);
+        c.video.condition_attention = ConditionAttention::Full;
+        assert_eq!(Mask::of(&c), Full);
+        c.attention_mask = AttentionMask::Bidirectional;
+        assert_eq!(Mask::of(&c), Bidirectional);
     }
 
     /// The table by stream is SPEC's (the order of the key streams is the
@@ -225,13 +280,19 @@ mod tests {
                 assert_eq!(t.is_steered(q), q == "action");
             }
         }
+        let t = table(Bidirectional);
+        let all = s(&["condition", "future", "action", "vl"]);
+        for q in ["action", "future", "condition", "vl"] {
+            assert_eq!(t.keys(q), Some(&all[..]), "bidirectional {q}");
+            assert_eq!(t.is_steered(q), q == "action");
+        }
     }
 
     /// A stream's sources are seen together or not at all, so the table by
     /// stream loses nothing.
     #[test]
     fn streams_are_seen_whole() {
-        for mode in [Isolated, Full] {
+        for mode in [Isolated, Full, Bidirectional] {
             for q in Query::ALL {
                 for k in KvSource::ALL {
                     let seen = k.sources().iter().map(|&s| visible(q, s, mode));

@@ -68,6 +68,10 @@ impl Plan {
         match f {
             Fused::Video => self.t(&self.temps.qkv_video),
             Fused::Action => self.t(&self.temps.qkv_action),
+            Fused::Vl => match &self.temps.qkv_vl {
+                Some(v) => self.t(v),
+                None => Err(Error::Internal("no per-step VL rows in this plan".into())),
+            },
         }
     }
 

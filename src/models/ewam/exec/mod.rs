@@ -21,13 +21,16 @@ mod upload;
 
 use std::time::Instant;
 
+use ewam_kernels::attention::TileList;
 use ewam_kernels::{Error, Result};
 
 pub use checks::merge as merge_checks;
 pub use front::Front;
 pub use profile::{CallProfile, Profile, TimingSource};
 
+use super::layout::CallTiles;
 use super::plan::Plan;
+use super::visibility::Query;
 use crate::context::Context;
 use crate::models::ewam::call::{hidden_sources, CallOptions, Outputs};
 use crate::models::ewam::io::Inputs;
@@ -164,7 +167,7 @@ impl Plan {
         let t1 = Instant::now();
         let encode_ms = self.record_submit(ctx, call.steps, &flow, &extras, front, None)?;
         let t2 = Instant::now();
-        let mut out = self.read_outputs(ctx, call)?;
+        let mut out = self.read_outputs(ctx, inputs, call)?;
         out.captured = self.read_capture(ctx, call, &extras)?;
         let checks = self.sample_checks(ctx)?;
         let t3 = Instant::now();
@@ -181,51 +184,99 @@ impl Plan {
         ))
     }
 
-    /// The attention allocation `[B, steps, layers, 5]` of the action queries
-    /// from the raw telemetry (per step, layer, tile, head, source).
-    fn allocation(&self, tel: &[f32], steps: usize) -> Vec<f32> {
+    /// The attention allocation `[B, steps, layers, 4, 5]` of every query
+    /// stream (SPEC section 8) from the raw telemetry of the joint attention
+    /// (`joint`: per step, layer, tile, head, source) and of the
+    /// once-per-call passes (`once`: per layer, tile, head, source; the same
+    /// at every step), with each call's tile lists `tiles` naming the
+    /// sample and stream of every telemetry tile.
+    fn allocation_queries(
+        &self,
+        joint: &[f32],
+        once: &[(Query, &TileList, Vec<f32>)],
+        tiles: &CallTiles,
+        steps: usize,
+    ) -> Vec<f32> {
         let g = self.geom();
-        let (layers, heads, tiles) = (self.cfg.layers, self.cfg.heads, self.telemetry_tiles());
-        let per_step = layers * tiles * heads * 5;
-        // Telemetry tiles are in segment order: sample-major, and within a
-        // sample only the action segment carries telemetry, in row order.
-        let tiles_per_sample = tiles / g.b;
-        let mut out = vec![0.0f32; g.b * steps * layers * 5];
-        for bi in 0..g.b {
-            for j in 0..steps {
-                for l in 0..layers {
-                    let mut sum = [0.0f64; 5];
-                    for t in 0..tiles_per_sample {
-                        let tile = bi * tiles_per_sample + t;
-                        for h in 0..heads {
-                            let o = j * per_step + ((l * tiles + tile) * heads + h) * 5;
-                            for (s, v) in sum.iter_mut().enumerate() {
-                                *v += tel[o + s] as f64;
-                            }
-                        }
-                    }
-                    let total: f64 = sum.iter().sum();
-                    let o = ((bi * steps + j) * layers + l) * 5;
-                    for s in 0..5 {
-                        out[o + s] = if total > 0.0 {
-                            (sum[s] / total) as f32
-                        } else {
-                            0.0
-                        };
+        let (layers, heads) = (self.cfg.layers, self.cfg.heads);
+        const ROWS: usize = 4;
+        let streams = self.layout.step_queries();
+        // Per (sample, step, layer, stream): summed over tiles in row order, then heads.
+        let mut sums = vec![[0.0f64; 5]; g.b * steps * layers * ROWS];
+        let mut add = |tel: &[f32], j: usize, l: usize, tile: usize, b: usize, q: Query| {
+            let sum = &mut sums[((b * steps + j) * layers + l) * ROWS + q.telemetry_row()];
+            for h in 0..heads {
+                let o = (tile * heads + h) * 5;
+                for (s, v) in sum.iter_mut().enumerate() {
+                    *v += tel[o + s] as f64;
+                }
+            }
+        };
+        let per_layer = self.telemetry_tiles() * heads * 5;
+        for j in 0..steps {
+            for l in 0..layers {
+                let tel = &joint[(j * layers + l) * per_layer..];
+                for (tile, &seg) in tiles.joint.tel_segment.iter().enumerate() {
+                    let (b, q) = (seg / streams.len(), streams[seg % streams.len()]);
+                    add(tel, j, l, tile, b, q);
+                }
+                for (q, list, raw) in once {
+                    let per_layer = raw.len() / layers;
+                    let tel = &raw[l * per_layer..];
+                    for (tile, &b) in list.tel_segment.iter().enumerate() {
+                        add(tel, j, l, tile, b, *q);
                     }
                 }
             }
         }
-        out
+        sums.iter()
+            .flat_map(|sum| {
+                let total: f64 = sum.iter().sum();
+                sum.map(|v| if total > 0.0 { (v / total) as f32 } else { 0.0 })
+            })
+            .collect()
     }
 
-    fn read_outputs(&self, ctx: &Context, call: &CallOptions) -> Result<Outputs> {
+    /// The action queries' rows of [`Plan::allocation_queries`]:
+    /// `attention.allocation [B, steps, layers, 5]`.
+    fn action_rows(queries: &[f32]) -> Vec<f32> {
+        let o = Query::Action.telemetry_row() * 5;
+        queries
+            .chunks(4 * 5)
+            .flat_map(|c| c[o..o + 5].to_vec())
+            .collect()
+    }
+
+    /// Both allocations of a call, downloaded and reduced.
+    fn read_allocation(
+        &self,
+        ctx: &Context,
+        inputs: &Inputs,
+        steps: usize,
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
         let b = &self.bufs;
-        let allocation = if call.telemetry {
-            let tel = ctx.download(&self.t(&b.telemetry)?)?;
-            Some(self.allocation(&tel, call.steps))
+        let tiles = self.tile_lists(inputs)?;
+        let joint = ctx.download(&self.t(&b.telemetry)?)?;
+        let mut once = Vec::new();
+        for (q, list, buffer) in [
+            (Query::Vl, &tiles.vl, &b.telemetry_vl),
+            (Query::Condition, &tiles.cond, &b.telemetry_cond),
+        ] {
+            if let (Some(list), Some(buffer)) = (list, buffer) {
+                once.push((q, list, ctx.download(&self.t(buffer)?)?));
+            }
+        }
+        let queries = self.allocation_queries(&joint, &once, &tiles, steps);
+        Ok((Self::action_rows(&queries), queries))
+    }
+
+    fn read_outputs(&self, ctx: &Context, inputs: &Inputs, call: &CallOptions) -> Result<Outputs> {
+        let b = &self.bufs;
+        let (allocation, allocation_queries) = if call.telemetry {
+            let (a, q) = self.read_allocation(ctx, inputs, call.steps)?;
+            (Some(a), Some(q))
         } else {
-            None
+            (None, None)
         };
         Ok(Outputs {
             batch: self.shape.batch,
@@ -234,6 +285,7 @@ impl Plan {
             future_latent: ctx.download(&self.t(&b.x_video)?)?,
             phase: ctx.download(&self.t(&b.phase)?)?,
             allocation,
+            allocation_queries,
             captured: None,
         })
     }

@@ -126,7 +126,7 @@ impl Plan {
             }
             self.host_profile(ctx, call.steps, &flow, front)?
         };
-        let mut out = self.read_outputs(ctx, call)?;
+        let mut out = self.read_outputs(ctx, inputs, call)?;
         out.captured = self.read_capture(ctx, call, &extras)?;
         Ok((out, prof))
     }

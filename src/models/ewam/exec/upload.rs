@@ -165,7 +165,7 @@ impl Plan {
     fn upload_tiles(&self, ctx: &Context, inp: &Inputs) -> Result<()> {
         let b = &self.bufs;
         let tl = self.tile_lists(inp)?;
-        if tl.joint.tel_segment.len() != self.telemetry_tiles() {
+        if tl.joint.tel_segment.len() > self.telemetry_tiles() {
             return Err(Error::Internal(format!(
                 "{} telemetry tiles, plan has {}",
                 tl.joint.tel_segment.len(),
@@ -173,9 +173,13 @@ impl Plan {
             )));
         }
         self.write_tiles(ctx, &b.tiles_joint, &tl.joint, "joint")?;
-        self.write_tiles(ctx, &b.tiles_vl, &tl.vl, "vl")?;
-        if let (Some(tb), Some(t)) = (&b.tiles_cond, &tl.cond) {
-            self.write_tiles(ctx, tb, t, "condition")?;
+        for (tb, t, what) in [
+            (&b.tiles_vl, &tl.vl, "vl"),
+            (&b.tiles_cond, &tl.cond, "condition"),
+        ] {
+            if let (Some(tb), Some(t)) = (tb, t) {
+                self.write_tiles(ctx, tb, t, what)?;
+            }
         }
         for (tb, t) in [
             (&b.tiles_cross, &tl.cross),

@@ -17,7 +17,9 @@ use ewam::kernels::Dtype;
 use ewam::models::ewam::call::{CallOptions, Intervention, Outputs};
 use ewam::models::ewam::flow::{Rtc, RtcMode};
 use ewam::models::ewam::io::{Inputs, RtcInputs};
-use ewam::models::ewam::{ActionRope, ConditionAttention, Config, WeightFile, Weights};
+use ewam::models::ewam::{
+    ActionRope, AttentionMask, ConditionAttention, Config, VlRope, WeightFile, Weights,
+};
 use ewam::Context;
 use ewam::{Engine, PlanOptions};
 
@@ -40,8 +42,9 @@ fn f32_array(path: &Path, name: &str) -> Vec<f32> {
 }
 
 /// `ewam --precision P infer --steps 5 --attention-allocation` (plus each
-/// case's RTC flags) on the five fixtures computed by an independent float64
-/// implementation, every output held to `tol`.
+/// case's RTC flags) on the seven fixtures computed by an independent float64
+/// implementation, every output held to `tol` (`attention.allocation_queries`
+/// too where the fixture holds it: tiny-queries, tiny-bidirectional).
 fn infer_fixtures(precision: &str, tol: f64) {
     let dir = files::scratch(&format!("infer_fixtures_{precision}"));
     for case in files::CASES {
@@ -76,12 +79,19 @@ fn infer_fixtures(precision: &str, tol: f64) {
             String::from_utf8_lossy(&st.stderr)
         );
         let expected = files::fixture(case, "expected");
-        for name in [
+        let mut names = vec![
             "action",
             "video.future_latent",
             "phase",
             "attention.allocation",
-        ] {
+        ];
+        if read_arrays(&expected)
+            .unwrap()
+            .contains_key("attention.allocation_queries")
+        {
+            names.push("attention.allocation_queries");
+        }
+        for name in names {
             let e = rel_l2(&f32_array(&out, name), &f32_array(&expected, name));
             eprintln!("{precision} {case:<18} {name:<22} rel L2 {e:.2e}");
             assert!(
@@ -234,12 +244,53 @@ fn variants() -> Vec<Variant> {
     hd128.action.phase_head_dim = 0;
     v.push(Variant {
         name: "hd128 4 layers b1 bf16",
-        cfg: hd128,
+        cfg: hd128.clone(),
         dtype: Dtype::BF16,
         batch: 1,
         vl_tokens: 37,
         call: opts(2, true),
         seed: 6,
+    });
+    // The bidirectional mask (SPEC section 8): VL and condition rows in every
+    // step's joint attention; interventions still act on the action queries.
+    let mut bi = tiny();
+    bi.attention_mask = AttentionMask::Bidirectional;
+    v.push(Variant {
+        name: "bidirectional b3 bf16 interventions",
+        cfg: bi.clone(),
+        dtype: Dtype::BF16,
+        batch: 3,
+        vl_tokens: 11,
+        call: CallOptions {
+            interventions: vec![
+                Intervention::parse("vl@1-2", 3).unwrap(),
+                Intervention::parse("future@0", 3).unwrap(),
+            ],
+            ..opts(3, true)
+        },
+        seed: 7,
+    });
+    // ... with cross-attention, VL rope, guided RTC, and VL rows over three
+    // query tiles.
+    let mut bi_cross = hd128;
+    bi_cross.attention_mask = AttentionMask::Bidirectional;
+    bi_cross.video.cross_attn = true;
+    bi_cross.vl.rope = VlRope::OneD;
+    v.push(Variant {
+        name: "bidirectional hd128 cross guided b2",
+        cfg: bi_cross,
+        dtype: Dtype::F32,
+        batch: 2,
+        vl_tokens: 37,
+        call: CallOptions {
+            rtc: Some(Rtc {
+                mode: RtcMode::Guided,
+                horizon: 4,
+                beta: 3.0,
+            }),
+            ..opts(2, true)
+        },
+        seed: 8,
     });
     v
 }
@@ -281,8 +332,17 @@ fn compare(tag: &str, g: &Outputs, c: &Outputs) {
     );
     let e = rel_l2(ga, ca);
     assert!(e < REL_L2, "{tag}: allocation GPU vs CPU rel L2 {e:.3e}");
+    let (gq, cq) = (
+        g.allocation_queries.as_ref().unwrap(),
+        c.allocation_queries.as_ref().unwrap(),
+    );
+    let eq = rel_l2(gq, cq);
+    assert!(
+        eq < REL_L2,
+        "{tag}: allocation_queries GPU vs CPU rel L2 {eq:.3e}"
+    );
     eprintln!(
-        "{tag:<32} action {:.1e} video {:.1e} phase {:.1e} allocation {e:.1e}",
+        "{tag:<36} action {:.1e} video {:.1e} phase {:.1e} allocation {e:.1e} queries {eq:.1e}",
         rel_l2(&g.action, &c.action),
         rel_l2(&g.future_latent, &c.future_latent),
         rel_l2(&g.phase, &c.phase)
@@ -537,7 +597,8 @@ fn cli_errors_write_nothing() {
 }
 
 /// Capture then inject of a call's own K/V reproduces that call exactly, for
-/// every stream in both condition modes; K/V of another observation change
+/// every stream in both condition modes and under the bidirectional mask
+/// (where every stream's K/V are per step); K/V of another observation change
 /// the actions; K/V of another batch size are rejected by name.
 #[test]
 fn capture_then_inject_reproduces_the_call() {
@@ -545,10 +606,17 @@ fn capture_then_inject_reproduces_the_call() {
     use std::sync::Arc;
     let Some(_) = common::ctx() else { return };
     let dir = files::scratch("capture_inject");
-    for mode in [ConditionAttention::Isolated, ConditionAttention::Full] {
+    let modes = [
+        (ConditionAttention::Isolated, AttentionMask::Asymmetric),
+        (ConditionAttention::Full, AttentionMask::Asymmetric),
+        (ConditionAttention::Isolated, AttentionMask::Bidirectional),
+    ];
+    for (condition, mask) in modes {
         let mut cfg = tiny();
-        cfg.video.condition_attention = mode;
-        let path = weights_file(&dir, &format!("{mode:?}"), &cfg, Dtype::F32, 9);
+        cfg.video.condition_attention = condition;
+        cfg.attention_mask = mask;
+        let mode = format!("{condition:?}/{}", mask.name());
+        let path = weights_file(&dir, &mode.replace('/', "-"), &cfg, Dtype::F32, 9);
         let file = WeightFile::open(&path).unwrap();
         let engine = Engine::new(Context::new().unwrap(), &file, false).unwrap();
         let inputs = Inputs::synthetic(&cfg, 2, 8, 9);
@@ -559,7 +627,7 @@ fn capture_then_inject_reproduces_the_call() {
             KvSource::Action,
             KvSource::Vl,
         ] {
-            let tag = format!("{mode:?} {}", source.name());
+            let tag = format!("{mode} {}", source.name());
             let capture = KvCapture {
                 source,
                 first_block: 1,

@@ -1,4 +1,4 @@
-//! The CPU reference model against the five float64 fixtures (tests/fixtures,
+//! The CPU reference model against the seven float64 fixtures (tests/fixtures,
 //! README there), through the library and through `ewam infer --cpu`, plus
 //! interventions and random weights end to end.
 
@@ -55,7 +55,12 @@ fn compare(case: &str, got: &ewam::files::arrays::Arrays) -> Vec<(String, f64)> 
         println!("{case:18} {name:22} rel L2 {e:.2e}");
         errs.push((name.clone(), e));
     }
-    assert_eq!(want.len(), 4, "{case}: the fixture holds four outputs");
+    let queries = want.contains_key("attention.allocation_queries");
+    assert_eq!(
+        want.len(),
+        4 + queries as usize,
+        "{case}: the fixture holds four outputs (and the allocation of every query stream)"
+    );
     errs
 }
 

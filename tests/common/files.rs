@@ -13,6 +13,8 @@ pub const CASES: &[&str] = &[
     "tiny-cross",
     "tiny-rtc-inpaint",
     "tiny-rtc-guided",
+    "tiny-queries",
+    "tiny-bidirectional",
 ];
 
 /// `tests/fixtures/CASE/FILE.safetensors` (`FILE`: `model`, `inputs`,

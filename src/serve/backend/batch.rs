@@ -65,6 +65,18 @@ pub struct Reply {
     pub action: Vec<f32>,
     pub phase: f32,
     pub timing: Timing,
+    /// When the observation asked for it (`attention_allocation`).
+    pub allocation: Option<Allocation>,
+}
+
+/// One sample's attention allocation (SPEC section 8).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Allocation {
+    pub steps: usize,
+    /// The action queries' `[steps, layers, 5]`.
+    pub actions: Vec<f32>,
+    /// Every query stream's `[steps, layers, 4, 5]`.
+    pub queries: Vec<f32>,
 }
 
 /// One queued request.
@@ -73,6 +85,8 @@ pub struct Job {
     pub key: GroupKey,
     /// The front end's work of a pixel observation.
     pub front: Option<FrontRequest>,
+    /// The observation asked for the attention allocation.
+    pub telemetry: bool,
     pub arrived: Instant,
     pub reply: oneshot::Sender<Result<Reply, String>>,
 }
@@ -162,8 +176,11 @@ fn run_group(
     stats: &Stats,
 ) {
     let start = Instant::now();
+    // Telemetry is computed in every call; reading it back is per call, and
+    // only the samples that asked get it.
     let call = CallOptions {
         steps: cfg.steps,
+        telemetry: jobs.iter().any(|j| j.telemetry),
         rtc: if key.rtc { cfg.rtc } else { None },
         ..Default::default()
     };
@@ -221,6 +238,10 @@ fn answer(
     match result {
         Ok((out, t, checks)) => {
             let per = engine.config().chunk_len();
+            let per_step = engine.config().layers * 5;
+            let slice = |v: &Option<Vec<f32>>, i: usize, n: usize| {
+                v.as_ref().map(|v| v[i * n..(i + 1) * n].to_vec())
+            };
             for (i, (j, check)) in jobs.into_iter().zip(checks).enumerate() {
                 if let Err(e) = check {
                     stats.non_finite.fetch_add(1, Ordering::Relaxed);
@@ -231,6 +252,16 @@ fn answer(
                 let reply = Reply {
                     action: out.action[i * per..(i + 1) * per].to_vec(),
                     phase: out.phase[i],
+                    allocation: match (j.telemetry, &out.allocation) {
+                        (true, Some(_)) => Some(Allocation {
+                            steps: out.steps,
+                            actions: slice(&out.allocation, i, out.steps * per_step)
+                                .unwrap_or_default(),
+                            queries: slice(&out.allocation_queries, i, out.steps * per_step * 4)
+                                .unwrap_or_default(),
+                        }),
+                        _ => None,
+                    },
                     timing: Timing {
                         infer_ms,
                         gpu_ms: t.gpu_ms,

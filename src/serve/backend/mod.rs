@@ -113,6 +113,7 @@ impl Handle {
             inputs: request.inputs,
             key: request.key,
             front: request.front,
+            telemetry: request.telemetry,
             arrived: Instant::now(),
             reply: tx,
         };
@@ -269,7 +270,7 @@ fn open_vae(engine: &Engine, vl: &VlEngine, dir: &Path) -> Result<Vae> {
 /// The reply to one observation.
 pub fn encode_reply(cfg: &Config, r: &Reply) -> Vec<u8> {
     let t = &r.timing;
-    wire::encode(&map(vec![
+    let mut entries = vec![
         (
             "actions",
             f32_ndarray(&[cfg.action.chunk, cfg.action.action_dim], &r.action),
@@ -284,5 +285,17 @@ pub fn encode_reply(cfg: &Config, r: &Reply) -> Vec<u8> {
                 ("batch_size", rmpv::Value::from(t.batch_size as u64)),
             ]),
         ),
-    ]))
+    ];
+    if let Some(a) = &r.allocation {
+        let (steps, layers) = (a.steps, cfg.layers);
+        entries.push((
+            "attention/allocation",
+            f32_ndarray(&[steps, layers, 5], &a.actions),
+        ));
+        entries.push((
+            "attention/allocation_queries",
+            f32_ndarray(&[steps, layers, 4, 5], &a.queries),
+        ));
+    }
+    wire::encode(&map(entries))
 }

@@ -15,6 +15,8 @@
 //! rtc/prefix         [chunk, action_dim]         float            optional, with rtc/delay (server started with --rtc)
 //! rtc/delay          []                          integer          in 0..=chunk
 //! seed               []                          integer          optional: 0; in 0..2^64
+//! attention_allocation []                        bool|integer     optional: false; 1/true adds
+//!                                                                  the attention allocation to the reply
 //! ```
 //!
 //! With a VL front end (`ewam serve --vl DIR`) the VL keys may instead be
@@ -47,7 +49,7 @@ use crate::models::ewam::io::Inputs;
 use crate::models::ewam::Config;
 use crate::pipeline::FrontRequest;
 use crate::serve::wire::{
-    decode_observation, f32_array, int_scalar, mask_array, Field, FieldError,
+    decode_observation, f32_array, int_scalar, mask_array, Field, FieldError, Scalar,
 };
 use crate::Error;
 
@@ -65,6 +67,7 @@ pub const KEYS: &[(&str, &str)] = &[
     ("rtc/prefix", "rtc.prefix"),
     ("rtc/delay", "rtc.delay"),
     ("seed", ""),
+    ("attention_allocation", ""),
     ("observation/image", ""),
     ("observation/wrist_image", ""),
     ("prompt", ""),
@@ -109,6 +112,8 @@ pub struct Request {
     pub key: GroupKey,
     /// The front end's work (pixel observations only).
     pub front: Option<FrontRequest>,
+    /// Reply with `attention/allocation` and `attention/allocation_queries`.
+    pub telemetry: bool,
 }
 
 /// Parse and check one observation message (a server without a front end).
@@ -147,6 +152,14 @@ pub fn parse_with(
         None => 0,
         Some(f) => int_scalar("seed", f, 0..=u64::MAX as i128, "the noise seed")? as u64,
     };
+    let telemetry = match fields.get("attention_allocation") {
+        None => false,
+        Some(Field::Scalar(Scalar::Bool(b), None)) => *b,
+        Some(f) => {
+            let meaning = "1 or true: reply with the attention allocation";
+            int_scalar("attention_allocation", f, 0..=1, meaning)? == 1
+        }
+    };
 
     let key = GroupKey {
         text_len: text.as_ref().map_or(0, |t| t.0),
@@ -169,7 +182,12 @@ pub fn parse_with(
         Error::Tensor { name, message, .. } => FieldError::field(&name.replace('.', "/"), message),
         other => FieldError::message(other.to_string()),
     })?;
-    Ok(Request { inputs, key, front })
+    Ok(Request {
+        inputs,
+        key,
+        front,
+        telemetry,
+    })
 }
 
 /// The front-end request of a pixel observation (`None` for one with the

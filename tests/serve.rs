@@ -21,9 +21,9 @@ use tokio_tungstenite::tungstenite::Message;
 
 use common::files::{self, tiny_weights};
 use common::serve::{
-    action_phase, bits, concurrently, encode, f32_nd, hex_f32s, infer_command, json_spec, meta,
-    ndarray, openpi_client_check, openpi_python, run_infer, runtime, Client, Obs, Rejected, Reply,
-    ServerProcess,
+    action_phase, bits, concurrently, encode, encode_with, f32_nd, hex_f32s, infer_command,
+    json_spec, meta, ndarray, openpi_client_check, openpi_python, run_infer, runtime, Client, Obs,
+    Rejected, Reply, ServerProcess,
 };
 
 const VL: usize = 16;
@@ -189,6 +189,79 @@ fn replies_match_ewam_infer_bit_for_bit() {
     let (status, log) = server.terminate();
     assert!(status.success(), "{log}");
     assert!(log.contains("stopped: 1 connections, 12 requests"), "{log}");
+}
+
+/// `attention_allocation: true` (or 1) adds the sample's allocation of the
+/// action queries and of every query stream to the reply, bit-identical to
+/// the observation's call alone with telemetry, on a bidirectional model in
+/// a batch with a request that did not ask (which gets none); a value other
+/// than 0/1/bool is named.
+#[test]
+fn the_attention_allocation_is_replied_on_request() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let weights = files::fixture("tiny-bidirectional", "model");
+    let mut server = ServerProcess::start(
+        exe(),
+        &weights,
+        &[
+            "--steps",
+            "2",
+            "--max-batch",
+            "2",
+            "--batch-window-ms",
+            "500",
+            "--vl-tokens",
+            "16",
+        ],
+    );
+    let file = WeightFile::open(&weights).unwrap();
+    let cfg = file.config().clone();
+    let engine = Engine::new(ewam::Context::new().unwrap(), &file, false).unwrap();
+    let call = CallOptions {
+        steps: 2,
+        telemetry: true,
+        ..Default::default()
+    };
+    let (asks, quiet) = (Obs::random(&cfg, 9, 41, 0), Obs::random(&cfg, 12, 42, 1));
+    let rt = runtime();
+    rt.block_on(async {
+        let (mut a, mut b) = (
+            Client::connect(server.addr).await,
+            Client::connect(server.addr).await,
+        );
+        for flag in [Value::Boolean(true), Value::from(1)] {
+            let (ra, rb) = tokio::join!(
+                a.infer(encode_with(asks.fields(&cfg), "attention_allocation", flag)),
+                b.infer(quiet.to_msg(&cfg)),
+            );
+            let (ra, rb) = (ra.unwrap(), rb.unwrap());
+            let want = engine.run(&asks.to_inputs(&cfg), &call).unwrap();
+            assert_eq!(bits(&ra.actions), bits(&want.action), "actions");
+            let (alloc, shape) = ra.allocation.clone().expect("no attention/allocation");
+            assert_eq!(shape, vec![2, cfg.layers, 5]);
+            assert_eq!(bits(&alloc), bits(want.allocation.as_ref().unwrap()));
+            let (q, shape) = ra
+                .allocation_queries
+                .clone()
+                .expect("no allocation_queries");
+            assert_eq!(shape, vec![2, cfg.layers, 4, 5]);
+            assert_eq!(bits(&q), bits(want.allocation_queries.as_ref().unwrap()));
+            // Bidirectional: the VL queries read every source.
+            assert!(q.chunks(5).all(|row| row.iter().all(|&m| m > 0.0)), "{q:?}");
+            assert!(rb.allocation.is_none() && rb.allocation_queries.is_none());
+            eprintln!(
+                "batch of {}: allocation replied to the request that asked",
+                ra.batch_size
+            );
+        }
+        let bad = encode_with(asks.fields(&cfg), "attention_allocation", Value::from(2));
+        let e = a.infer(bad).await.unwrap_err();
+        assert!(e.text.contains("attention_allocation"), "{e:?}");
+    });
+    let (status, log) = server.terminate();
+    assert!(status.success(), "{log}");
 }
 
 /// 8 clients, 3 to 8 requests each (so later calls are partial batches), all

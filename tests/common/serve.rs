@@ -134,6 +134,10 @@ pub struct Reply {
     pub gpu_ms: f64,
     pub queue_ms: f64,
     pub batch_size: usize,
+    /// `attention/allocation` and `attention/allocation_queries` (data, shape)
+    /// when the observation asked for them.
+    pub allocation: Option<(Vec<f32>, Vec<usize>)>,
+    pub allocation_queries: Option<(Vec<f32>, Vec<usize>)>,
 }
 
 /// What a rejected request got: the text frame and the close code.
@@ -164,10 +168,39 @@ fn num(v: &Value) -> f64 {
     }
 }
 
+/// A float32 msgpack-numpy array: its values and shape (binary keys checked).
+fn read_f32_nd(a: &Value) -> (Vec<f32>, Vec<usize>) {
+    let Value::Map(entries) = a else {
+        panic!("not an array map: {a:?}")
+    };
+    for (k, _) in entries {
+        assert!(
+            matches!(k, Value::Binary(_)),
+            "msgpack-numpy keys must be binary: {k:?}"
+        );
+    }
+    assert_eq!(get(a, b"__ndarray__"), Some(&Value::Boolean(true)));
+    assert_eq!(get(a, b"dtype").and_then(|d| d.as_str()), Some("<f4"));
+    let shape: Vec<usize> = get(a, b"shape")
+        .and_then(|s| s.as_array())
+        .unwrap()
+        .iter()
+        .map(|d| d.as_u64().unwrap() as usize)
+        .collect();
+    let data = get(a, b"data").and_then(|d| d.as_slice()).unwrap();
+    let values = data
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    (values, shape)
+}
+
 /// Decode a reply exactly as msgpack_numpy.unpackb would see it (binary
 /// array keys checked).
 pub fn decode_reply(bytes: &[u8]) -> Reply {
     let v = rmpv::decode::read_value(&mut &bytes[..]).expect("reply is msgpack");
+    let allocation = get(&v, b"attention/allocation").map(read_f32_nd);
+    let allocation_queries = get(&v, b"attention/allocation_queries").map(read_f32_nd);
     let a = get(&v, b"actions").expect("actions");
     let Value::Map(entries) = a else {
         panic!("actions is not a map")
@@ -203,6 +236,8 @@ pub fn decode_reply(bytes: &[u8]) -> Reply {
         gpu_ms: num(get(t, b"gpu_ms").unwrap()),
         queue_ms: num(get(t, b"queue_ms").unwrap()),
         batch_size: get(t, b"batch_size").unwrap().as_u64().unwrap() as usize,
+        allocation,
+        allocation_queries,
     }
 }
 
@@ -864,5 +899,7 @@ pub fn script_reply(r: &serde_json::Value) -> Reply {
         gpu_ms: 0.0,
         queue_ms: 0.0,
         batch_size: r["server_timing"]["batch_size"].as_f64().unwrap() as usize,
+        allocation: None,
+        allocation_queries: None,
     }
 }

@@ -4,7 +4,10 @@
 //! - on connect the server sends one binary msgpack map of metadata;
 //! - each binary msgpack observation gets one binary msgpack reply
 //!   `{actions: [chunk, action_dim] float32, phase: float32, server_timing:
-//!   {infer_ms, gpu_ms, queue_ms, batch_size}}`, arrays in msgpack-numpy's
+//!   {infer_ms, gpu_ms, queue_ms, batch_size}}` (plus
+//!   `attention/allocation [steps, layers, 5]` and
+//!   `attention/allocation_queries [steps, layers, 4, 5]` when the
+//!   observation set `attention_allocation`), arrays in msgpack-numpy's
 //!   encoding;
 //! - a bad message gets a text frame naming the problem, then close code
 //!   1011 for that connection only (the openpi client raises it as an

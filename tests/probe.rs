@@ -695,3 +695,159 @@ fn capture_then_inject_through_the_cli() {
         assert!(!e.exists(), "{args:?} created the output folder");
     }
 }
+
+/// Every query stream's files on the bidirectional and the asymmetric
+/// (`full`) fixture, against the outputs file `ewam infer
+/// --attention-allocation` writes for the same call: `queries.csv` holds
+/// `attention.allocation_queries` value for value with the keys each stream
+/// sees by the mask, `queries.json`'s per-block rows and stage tables are
+/// the means of those values, and `routing-queries.png` is, pixel for
+/// pixel, the VL queries' heatmap of those blocks beside the action
+/// queries'.
+#[test]
+fn probe_reports_every_query_stream_from_the_outputs_file() {
+    use ewam::analysis::queries::rows_of;
+    use ewam::analysis::routing::{stage_mean, thirds};
+    use ewam::files::arrays::read_arrays;
+    use ewam::models::ewam::visibility::Query;
+    let Some(_) = common::ctx() else { return };
+    let dir = files::scratch("probe_queries");
+    for case in ["tiny-bidirectional", "tiny-queries"] {
+        let (w, i) = (
+            files::fixture(case, "model"),
+            files::fixture(case, "inputs"),
+        );
+        let (out, outputs) = (dir.join(case), dir.join(format!("{case}.safetensors")));
+        let st = probe(&["--weights", s(&w), "--inputs", s(&i), "--out", s(&out)]);
+        assert!(
+            st.status.success(),
+            "{}",
+            String::from_utf8_lossy(&st.stderr)
+        );
+        let report = String::from_utf8_lossy(&st.stdout).to_string();
+        assert!(report.contains("vl queries:"), "{report}");
+        let st = Command::new(exe())
+            .args(["infer", "--steps", "5", "--attention-allocation"])
+            .args(["--weights", s(&w), "--inputs", s(&i), "--out", s(&outputs)])
+            .output()
+            .unwrap();
+        assert!(
+            st.status.success(),
+            "{}",
+            String::from_utf8_lossy(&st.stderr)
+        );
+        let arrays = read_arrays(&outputs).unwrap();
+        let q = arrays["attention.allocation_queries"]
+            .as_f32()
+            .unwrap()
+            .to_vec();
+        let cfg = WeightFile::open(&w).unwrap().config().clone();
+        let (layers, steps, batch) = (cfg.layers, 5, 2);
+        let bidirectional = cfg.bidirectional();
+
+        // queries.csv: (sample, step, block, query, source) in that order.
+        let text = std::fs::read_to_string(out.join("queries.csv")).unwrap();
+        let mut lines = text.lines();
+        assert_eq!(
+            lines.next().unwrap(),
+            "sample,step,block,query,source,keys,total_keys,R,E"
+        );
+        let rows: Vec<Vec<String>> = lines
+            .map(|l| l.split(',').map(String::from).collect())
+            .collect();
+        assert_eq!(rows.len(), q.len(), "{case}: queries.csv rows");
+        for (k, row) in rows.iter().enumerate() {
+            let (stream, m) = (Query::TELEMETRY[k / 5 % 4], k % 5);
+            let want = q[k];
+            assert_eq!(row[3], stream.name(), "{case} row {k}");
+            let r: f32 = row[7].parse().unwrap();
+            assert_eq!(r.to_bits(), want.to_bits(), "{case} row {k}: R");
+            let keys: usize = row[5].parse().unwrap();
+            // What each stream sees: everything (bidirectional); asymmetric
+            // full mode: VL queries only VL keys, condition queries the video.
+            let sees = bidirectional
+                || match stream {
+                    Query::Vl => m < 2,
+                    Query::Condition | Query::Future => m == 2 || m == 3,
+                    Query::Action => true,
+                };
+            assert_eq!(
+                keys > 0,
+                sees,
+                "{case} row {k}: keys of {} on {m}",
+                stream.name()
+            );
+            if !sees {
+                assert_eq!(want, 0.0, "{case} row {k}: mass on a hidden source");
+            }
+        }
+
+        // queries.json: per-block means and the stage tables.
+        let json = read_json(&out.join("queries.json"));
+        let mask = if bidirectional {
+            "bidirectional"
+        } else {
+            "asymmetric"
+        };
+        assert_eq!(json["attention_mask"], mask);
+        let mut vl_blocks = Vec::new();
+        let mut action_blocks = Vec::new();
+        for (si, stream) in Query::TELEMETRY.into_iter().enumerate() {
+            let js = &json["streams"][si];
+            assert_eq!(js["query"], stream.name());
+            let rows = rows_of(&q, stream);
+            let mut blocks = vec![[0.0f64; 5]; layers];
+            for b in 0..batch {
+                for j in 0..steps {
+                    for (l, blk) in blocks.iter_mut().enumerate() {
+                        for m in 0..5 {
+                            let v = rows[((b * steps + j) * layers + l) * 5 + m] as f64;
+                            blk[m] += v / steps as f64 / batch as f64;
+                        }
+                    }
+                }
+            }
+            let got = flat_f32(&js["blocks"]);
+            for (g, w) in got.iter().zip(blocks.iter().flatten()) {
+                assert!(
+                    (*g as f64 - w).abs() < 1e-6,
+                    "{case} {}: blocks",
+                    stream.name()
+                );
+            }
+            for (k, stage) in thirds(layers).iter().enumerate() {
+                let mean = stage_mean(&blocks, stage);
+                let a = &js["stages"][k]["allocation"];
+                let vl = a["VL"].as_f64().unwrap();
+                assert!((vl - (mean[0] + mean[1])).abs() < 1e-9, "{case}: stage VL");
+                let fut = a["future"].as_f64().unwrap();
+                assert!((fut - mean[3]).abs() < 1e-9, "{case}: stage future");
+            }
+            match stream {
+                Query::Vl => vl_blocks = blocks,
+                Query::Action => action_blocks = blocks,
+                _ => {}
+            }
+        }
+
+        // routing-queries.png: the two heatmaps of those blocks.
+        let png = std::fs::read(out.join("routing-queries.png")).unwrap();
+        assert_eq!(png_size(&png), plot::routing_pair_size(layers));
+        let want = plot::routing_pair_png(
+            ("VL", &vl_blocks, "VL-query attention allocation by block"),
+            (
+                "action",
+                &action_blocks,
+                "Action-query attention allocation by block",
+            ),
+            "mean over 5 steps and 2 samples",
+        )
+        .unwrap();
+        assert_eq!(
+            png_pixels(&png),
+            png_pixels(&want),
+            "{case}: routing-queries.png is not the outputs file's heatmaps"
+        );
+        eprintln!("{case}: queries.csv ({} rows), queries.json and routing-queries.png follow the outputs file", rows.len());
+    }
+}

@@ -99,6 +99,51 @@ pub fn routing_png(
     title: &str,
     subtitle: &str,
 ) -> Result<Vec<u8>> {
+    let (buf, size) = routing_rgb(blocks, hidden, title, subtitle, "action")?;
+    encode_png(&buf, size)
+}
+
+/// Pixel size of `routing-queries.png` for a model with `layers` blocks:
+/// two heatmaps side by side.
+pub fn routing_pair_size(layers: usize) -> (u32, u32) {
+    let (w, h) = routing_size(layers);
+    (2 * w, h)
+}
+
+/// Two heatmaps side by side, each as [`routing_png`] draws it for the
+/// query stream it names: `(queries, blocks, title)`, left then right (the
+/// paper's mask-ablation figure: the VL queries beside the action queries).
+pub fn routing_pair_png(
+    left: (&str, &[[f64; 5]], &str),
+    right: (&str, &[[f64; 5]], &str),
+    subtitle: &str,
+) -> Result<Vec<u8>> {
+    let (a, (w, h)) = routing_rgb(left.1, &[], left.2, subtitle, left.0)?;
+    let (b, size_b) = routing_rgb(right.1, &[], right.2, subtitle, right.0)?;
+    if size_b != (w, h) {
+        return Err(Error::Internal(format!(
+            "routing panels of {w} x {h} and {} x {} pixels",
+            size_b.0, size_b.1
+        )));
+    }
+    let row = 3 * w as usize;
+    let mut buf = Vec::with_capacity(2 * a.len());
+    for (ra, rb) in a.chunks_exact(row).zip(b.chunks_exact(row)) {
+        buf.extend_from_slice(ra);
+        buf.extend_from_slice(rb);
+    }
+    encode_png(&buf, (2 * w, h))
+}
+
+/// The heatmap of one query stream's allocation as an RGB buffer and its
+/// size (see [`routing_png`]); `queries` names the stream in the footer.
+pub fn routing_rgb(
+    blocks: &[[f64; 5]],
+    hidden: &[[bool; 5]],
+    title: &str,
+    subtitle: &str,
+    queries: &str,
+) -> Result<(Vec<u8>, (u32, u32))> {
     fonts();
     let layers = blocks.len();
     let (w, h) = routing_size(layers);
@@ -173,7 +218,7 @@ pub fn routing_png(
             .map_err(de)?;
         }
         root.draw_text(
-            "each row sums to 1 (share of the action queries' attention)",
+            &format!("each row sums to 1 (share of the {queries} queries' attention)"),
             &TextStyle::from((FONT, 13).into_font()).pos(Pos::new(HPos::Center, VPos::Top)),
             (mid_x, gb + 34),
         )
@@ -226,7 +271,7 @@ pub fn routing_png(
         .map_err(de)?;
         root.present().map_err(de)?;
     }
-    encode_png(&buf, (w, h))
+    Ok((buf, (w, h)))
 }
 
 // ---- handoff curve ----

@@ -10,6 +10,7 @@
 //! | `allocation.csv`, `allocation.json` | per sample, step, block and source: R, the visible key counts, E; the JSON adds the stage tables, stability, handoff and crossover |
 //! | `routing.png` | heatmap of the per-block allocation (blocks down, sources across, absolute 0-1 colour) |
 //! | `handoff.png` | future minus VL-image allocation per block, crossover marked |
+//! | `queries.csv`, `queries.json`, `routing-queries.png` | every query stream's allocation (condition, future, action, VL) with the keys it sees, its stage tables, and the VL queries' heatmap beside the action queries' ([`crate::analysis::queries`]) |
 //! | `allocation-intervened.{csv,json}`, `routing-intervened.png` | the same for the intervened call (with `--intervene`); its JSON adds the per-sample action change |
 //! | `kv-SOURCE-FIRST-LAST.safetensors` | with `--capture`: the baseline call's post-rope K/V of that stream in those blocks at every step |
 //! | `allocation-injected.{csv,json}`, `routing-injected.png` | with `--inject FILE`: the call whose action queries read the injected K/V (the paper's counterfactual feature injection); its JSON adds the action change |
@@ -24,6 +25,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use crate::analysis::plot;
+use crate::analysis::queries::{self, QueryStreams};
 use crate::analysis::routing::{
     key_counts, parse_stages, table, thirds, Cells, Crossover, Routing, Stability, Stage, COLUMNS,
 };
@@ -143,6 +145,7 @@ impl ProbeSpec {
             .chain(INTERVENED_FILES)
             .chain(INJECTED_FILES)
             .chain(["handoff.png"])
+            .chain(queries::FILES)
             .map(String::from)
             .collect();
         names.extend(self.capture.as_ref().map(capture_file));
@@ -268,6 +271,8 @@ pub struct Probe {
     /// The baseline's K/V when `--capture` asked for them, and the config to
     /// stamp the capture file with.
     pub captured: Option<(KvData, Config)>,
+    /// The baseline's routing of every query stream.
+    pub queries: QueryStreams,
 }
 
 /// Run a probe on `engine`: the baseline call, then the intervened call.
@@ -320,6 +325,7 @@ pub fn from_outputs(
             routing,
         })
     };
+    let queries = QueryStreams::new(cfg, &baseline, &keys)?;
     let baseline = make("baseline", baseline, &[])?;
     let intervened = match intervened {
         Some(o) => Some(make("intervened", o, &spec.interventions)?),
@@ -328,6 +334,7 @@ pub fn from_outputs(
     Ok(Probe {
         injected: None,
         captured: None,
+        queries,
         layers: cfg.layers,
         chunk_len: cfg.chunk_len(),
         chunk_shape: [cfg.action.chunk, cfg.action.action_dim],
@@ -622,6 +629,10 @@ impl Probe {
                 crossover: run.routing.crossover(),
             })
             .collect();
+        files.extend(
+            self.queries
+                .files(&self.spec.stages, &self.subtitle(&self.baseline))?,
+        );
         files.push((
             "handoff.png".into(),
             plot::handoff_png(
@@ -818,6 +829,8 @@ impl Probe {
         }
         s.push('\n');
         s.push_str(&self.routing_report(&self.baseline));
+        s.push('\n');
+        s.push_str(&self.queries.report(&self.spec.stages));
         if let Some(iv) = &self.intervened {
             s.push_str(&format!(
                 "\n---- intervention: {} (hidden from the action queries only; |K| of those blocks counts only the visible keys) ----\n",

@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 use ewam_kernels::Dtype;
 
 use crate::models::ewam::checkpoint::WeightFile;
-use crate::models::ewam::config::Config;
+use crate::models::ewam::config::{AttentionMask, Config};
 use crate::models::qwen3vl::config::Qwen3VlConfig;
 use crate::models::wan_vae::config::WanVaeConfig;
 use crate::{Error, Result};
@@ -236,7 +236,19 @@ pub fn files() -> Vec<String> {
 /// with the same seed. Returns the tensor bytes
 /// written per part (policy, VL, VAE).
 pub fn write_random(preset: &str, seed: u64, dtype: Dtype, dir: &Path) -> Result<[u64; 3]> {
-    let cfg = Config::preset(preset)?;
+    write_random_with(preset, AttentionMask::Asymmetric, seed, dtype, dir)
+}
+
+/// [`write_random`] with the policy's attention mask set to `mask`.
+pub fn write_random_with(
+    preset: &str,
+    mask: AttentionMask,
+    seed: u64,
+    dtype: Dtype,
+    dir: &Path,
+) -> Result<[u64; 3]> {
+    let mut cfg = Config::preset(preset)?;
+    cfg.attention_mask = mask;
     let vl = Qwen3VlConfig::preset(preset)?;
     let vae = WanVaeConfig::preset(preset)?;
     check_parts(dir, &cfg, &vl, &vae)?;

@@ -20,7 +20,7 @@ use super::common::*;
 use crate::cache::cache_dir;
 use crate::context::{AdapterChoice, Context};
 use crate::models::ewam::report::variants;
-use crate::models::ewam::WeightFile;
+use crate::models::ewam::{AttentionMask, WeightFile};
 use ewam_kernels::Dtype;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -83,6 +83,8 @@ pub struct ConfigResult {
     pub batch: usize,
     pub steps: usize,
     pub recompute: bool,
+    /// `asymmetric` or `bidirectional` (SPEC section 8).
+    pub attention_mask: &'static str,
     /// Chunk latency, its once-per-call part and the per-step part (ms).
     pub chunk_ms: Stat,
     pub once_ms: Stat,
@@ -297,6 +299,7 @@ pub fn run(engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
                     batch,
                     steps,
                     recompute,
+                    attention_mask: cfg.attention_mask.name(),
                     chunk_ms: chunk_stat,
                     host_encode_ms: Stat::of(&encode),
                     once_ms: Stat::of(&once),
@@ -352,6 +355,53 @@ fn mib(b: u64) -> f64 {
     b as f64 / (1u64 << 20) as f64
 }
 
+/// The mode column: `cached` / `recompute` (asymmetric), `bidirect.`
+/// (the bidirectional mask, where nothing is cached).
+fn mode(c: &ConfigResult) -> &'static str {
+    match (c.attention_mask, c.recompute) {
+        ("bidirectional", _) => "bidirect.",
+        (_, true) => "recompute",
+        _ => "cached",
+    }
+}
+
+/// The bidirectional mask against the asymmetric one, where both ran.
+fn mask_comparison(r: &BenchReport) -> String {
+    let mut s = String::new();
+    let bidirectional = r
+        .results
+        .iter()
+        .filter(|c| c.attention_mask == "bidirectional" && !c.recompute);
+    for c in bidirectional {
+        let Some(base) = r.results.iter().find(|b| {
+            b.attention_mask == "asymmetric"
+                && !b.recompute
+                && b.batch == c.batch
+                && b.steps == c.steps
+        }) else {
+            continue;
+        };
+        s.push_str(&format!(
+            "\nmasks, batch {} steps {}: per-step time asymmetric / bidirectional = {:.1} / {:.1} ms = {:.3}; per-step FLOPs {:.2} / {:.2} GFLOP = {:.3}; once {:.1} / {:.1} ms ({:.2} / {:.2} GFLOP); chunk {:.1} / {:.1} ms\n",
+            c.batch,
+            c.steps,
+            base.step_ms.min,
+            c.step_ms.min,
+            base.step_ms.min / c.step_ms.min,
+            base.flops_per_step / 1e9,
+            c.flops_per_step / 1e9,
+            base.flops_per_step / c.flops_per_step,
+            base.once_ms.min,
+            c.once_ms.min,
+            base.flops_once / 1e9,
+            c.flops_once / 1e9,
+            base.chunk_ms.min,
+            c.chunk_ms.min,
+        ));
+    }
+    s
+}
+
 /// The report as printed tables.
 pub fn render(r: &BenchReport) -> String {
     let mut s = String::new();
@@ -374,7 +424,7 @@ pub fn render(r: &BenchReport) -> String {
             "{:>5} {:>5} {:>9} | {:>10.1} / {:>8.1} | {:>8.1} / {:>6.1} | {:>8.1} / {:>6.1} | {:>9.3}\n",
             c.batch,
             c.steps,
-            if c.recompute { "recompute" } else { "cached" },
+            mode(c),
             c.chunk_ms.min,
             c.chunk_ms.median,
             c.once_ms.min,
@@ -398,7 +448,7 @@ pub fn render(r: &BenchReport) -> String {
             "  batch {} steps {} {}: {} dispatches ({} once), {:.2} GFLOP ({:.2} once), {:.1} MiB weights read -> {:.2} GFLOP/s, {:.2} GB/s of weights\n    family ms: {} ({})\n",
             c.batch,
             c.steps,
-            if c.recompute { "recompute" } else { "cached" },
+            mode(c),
             c.dispatches_per_step,
             c.dispatches_once,
             c.flops_per_step / 1e9,
@@ -431,9 +481,10 @@ pub fn render(r: &BenchReport) -> String {
     for c in &r.results {
         let m = c.memory;
         s.push_str(&format!(
-            "  batch {} steps {}: {:.1} / {:.1} / {:.1} / {:.1} / {}\n",
+            "  batch {} steps {} {}: {:.1} / {:.1} / {:.1} / {:.1} / {}\n",
             c.batch,
             c.steps,
+            mode(c),
             mib(m.weights),
             mib(m.activations),
             mib(m.caches),
@@ -442,13 +493,15 @@ pub fn render(r: &BenchReport) -> String {
                 .map_or("-".to_string(), |b| format!("{:.1}", mib(b)))
         ));
     }
+    s.push_str(&mask_comparison(r));
     // The cache comparison.
     for c in r.results.iter().filter(|c| c.recompute) {
-        if let Some(base) = r
-            .results
-            .iter()
-            .find(|b| !b.recompute && b.batch == c.batch && b.steps == c.steps)
-        {
+        if let Some(base) = r.results.iter().find(|b| {
+            !b.recompute
+                && b.batch == c.batch
+                && b.steps == c.steps
+                && b.attention_mask == c.attention_mask
+        }) {
             s.push_str(&format!(
                 "\ncaches, batch {} steps {}: per-step time cached / recompute = {:.1} / {:.1} ms = {:.3}; FLOP ratio {:.3} ({:.2} / {:.2} GFLOP)\n",
                 c.batch,
@@ -518,6 +571,11 @@ pub struct BenchArgs {
     /// Also measure recomputing the cached rows every step.
     #[arg(long)]
     pub recompute: bool,
+    /// The joint-attention mask to run the weights under (default: the
+    /// weights' own); `both` measures the asymmetric and the bidirectional
+    /// mask (SPEC section 8) on one upload and compares their per-step cost.
+    #[arg(long, value_parser = ["asymmetric", "bidirectional", "both"], conflicts_with = "bundle")]
+    pub attention_mask: Option<String>,
     /// Write every figure as JSON.
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
@@ -541,6 +599,33 @@ pub struct BenchArgs {
     pub bundle: Option<PathBuf>,
 }
 
+/// The policy's benchmark under each of `masks` (one report; `own` is
+/// switched between them, a bundle's engine runs its own mask).
+fn run_masks(
+    be: Option<&crate::pipeline::BundleEngine>,
+    mut own: Option<&mut Engine>,
+    masks: &[AttentionMask],
+    opts: &BenchOptions,
+) -> Result<BenchReport> {
+    let mut report: Option<BenchReport> = None;
+    for &mask in masks {
+        let engine: &Engine = match (be, own.as_deref_mut()) {
+            (Some(be), _) => be.engine(),
+            (None, Some(e)) => {
+                e.set_attention_mask(mask);
+                e
+            }
+            (None, None) => return Err(Error::Internal("bench without an engine".into())),
+        };
+        let r = run(engine, opts)?;
+        match &mut report {
+            None => report = Some(r),
+            Some(all) => all.results.extend(r.results),
+        }
+    }
+    report.ok_or_else(|| Error::Internal("bench ran no mask".into()))
+}
+
 /// `ewam bench` (with `--bundle`, the front end's parts after the policy's report).
 pub fn run_command(choice: &AdapterChoice, a: BenchArgs) -> Result<()> {
     let BenchArgs {
@@ -552,6 +637,7 @@ pub fn run_command(choice: &AdapterChoice, a: BenchArgs) -> Result<()> {
         reps,
         vl_tokens,
         recompute,
+        attention_mask,
         json,
         force,
         cache,
@@ -604,13 +690,20 @@ pub fn run_command(choice: &AdapterChoice, a: BenchArgs) -> Result<()> {
         .map(|t| t.dtype)
         .max_by_key(|d| d.size())
         .unwrap_or(Dtype::F32);
-    let own;
-    let engine = match &be {
-        Some(be) => be.engine(),
-        None => {
-            own = crate::models::ewam::Engine::new(Context::with_choice(choice)?, &file, true)?;
-            &own
-        }
+    let mut own = match &be {
+        Some(_) => None,
+        None => Some(Engine::new(Context::with_choice(choice)?, &file, true)?),
+    };
+    let masks = match attention_mask.as_deref() {
+        None => vec![file.config().attention_mask],
+        Some("both") => vec![AttentionMask::Asymmetric, AttentionMask::Bidirectional],
+        Some(m) => vec![AttentionMask::parse(m).ok_or_else(|| {
+            Error::arg(
+                "bench",
+                "--attention-mask",
+                format!("`{m}`: expected asymmetric, bidirectional or both"),
+            )
+        })?],
     };
     let opts = super::bench::BenchOptions {
         steps,
@@ -621,7 +714,12 @@ pub fn run_command(choice: &AdapterChoice, a: BenchArgs) -> Result<()> {
         progress: true,
     };
     let first_steps = opts.steps[0];
-    let mut report = super::bench::run(engine, &opts)?;
+    let mut report = run_masks(be.as_ref(), own.as_mut(), &masks, &opts)?;
+    let engine = match (&be, &own) {
+        (Some(be), _) => be.engine(),
+        (None, Some(e)) => e,
+        (None, None) => return Err(Error::Internal("bench without an engine".into())),
+    };
     report.weights_dtype = wdtype.name().to_string();
     print!("{}", super::bench::render(&report));
     if vl {

@@ -8,7 +8,7 @@ use ewam_kernels::Dtype;
 
 use super::common::*;
 use crate::models::ewam::io::Inputs;
-use crate::models::ewam::{Config, WeightFile};
+use crate::models::ewam::{AttentionMask, Config, WeightFile};
 use crate::{Error, Result};
 
 /// Arguments of `ewam init-weights`.
@@ -22,6 +22,11 @@ pub struct InitWeightsArgs {
     /// Storage dtype of every tensor: f32, f16 or bf16.
     #[arg(long, default_value = "f32")]
     pub dtype: String,
+    /// The policy's joint-attention mask: asymmetric (SPEC section 4) or
+    /// bidirectional (the paper's ablation, SPEC section 8: every stream
+    /// sees every stream). The weights are the same tensors either way.
+    #[arg(long, default_value = "asymmetric", value_parser = ["asymmetric", "bidirectional"])]
+    pub attention_mask: String,
     /// The policy's weights file.
     #[arg(long, value_name = "FILE", required_unless_present_any = ["vl_out", "vae_out", "bundle_out"])]
     pub out: Option<PathBuf>,
@@ -116,6 +121,7 @@ fn init_dtype(dtype: &str) -> Result<Dtype> {
 /// `init-weights --bundle-out DIR`.
 fn init_bundle(
     preset: &str,
+    mask: AttentionMask,
     seed: u64,
     dtype: &str,
     dir: &std::path::Path,
@@ -135,7 +141,7 @@ fn init_bundle(
     let names = crate::bundle::files();
     let names: Vec<&str> = names.iter().map(String::as_str).collect();
     check_dir_out("--bundle-out", dir, &names, force)?;
-    let [p, v, a] = crate::bundle::write_random(preset, seed, dtype, dir)?;
+    let [p, v, a] = crate::bundle::write_random_with(preset, mask, seed, dtype, dir)?;
     let mib = |b: u64| b as f64 / (1 << 20) as f64;
     eprintln!(
         "wrote bundle {} (`{preset}`, seed {seed}, {dtype}: policy {:.1} MiB, Qwen3-VL {:.1} MiB, \
@@ -151,8 +157,19 @@ fn init_bundle(
 /// `ewam init-weights`.
 pub fn init_weights(a: &InitWeightsArgs) -> Result<()> {
     let (preset, seed, dtype, force) = (a.preset.as_str(), a.seed, a.dtype.as_str(), a.force);
+    let mask = AttentionMask::parse(&a.attention_mask).ok_or_else(|| {
+        Error::arg(
+            "init-weights",
+            "--attention-mask",
+            format!(
+                "`{}`: expected one of {}",
+                a.attention_mask,
+                AttentionMask::NAMES.join(", ")
+            ),
+        )
+    })?;
     if let Some(dir) = &a.bundle_out {
-        return init_bundle(preset, seed, dtype, dir, force);
+        return init_bundle(preset, mask, seed, dtype, dir, force);
     }
     let outs = InitOuts {
         policy: a.out.as_deref(),
@@ -160,7 +177,7 @@ pub fn init_weights(a: &InitWeightsArgs) -> Result<()> {
         vae: a.vae_out.as_deref(),
     };
     let (out, vl_out) = (outs.policy, outs.vl);
-    let cfg = Config::preset(preset).map_err(|_| {
+    let mut cfg = Config::preset(preset).map_err(|_| {
         Error::arg(
             "init-weights",
             "--preset",
@@ -170,6 +187,7 @@ pub fn init_weights(a: &InitWeightsArgs) -> Result<()> {
             ),
         )
     })?;
+    cfg.attention_mask = mask;
     let dtype = init_dtype(dtype)?;
     if let Some(out) = out {
         check_out("init-weights", "--out", out, force, &[])?;
@@ -193,8 +211,9 @@ pub fn init_weights(a: &InitWeightsArgs) -> Result<()> {
     if let Some(out) = out {
         let bytes = crate::models::ewam::init_weights(&cfg, seed, dtype, out, true)?;
         eprintln!(
-            "wrote {} ({preset}, seed {seed}, {dtype}, {:.1} MiB of tensors)",
+            "wrote {} ({preset}, {} mask, seed {seed}, {dtype}, {:.1} MiB of tensors)",
             out.display(),
+            mask.name(),
             mib(bytes)
         );
     }

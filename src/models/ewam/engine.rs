@@ -60,6 +60,17 @@ impl Engine {
         &self.weights.config
     }
 
+    /// Run the same weights under another joint-attention mask (the
+    /// tensors of both masks are the same, SPEC section 8); drops every
+    /// plan built so far. For comparing the masks on one upload (`ewam
+    /// bench --attention-mask both`).
+    pub fn set_attention_mask(&mut self, mask: crate::models::ewam::AttentionMask) {
+        if self.weights.config.attention_mask != mask {
+            self.weights.config.attention_mask = mask;
+            self.plans = PlanCache::new("EWAM", MAX_PLANS);
+        }
+    }
+
     /// A new plan for this shape, not cached (benchmarks of the build).
     pub fn build_plan(&self, shape: PlanShape, options: PlanOptions) -> Result<Plan> {
         Plan::new(&self.ctx, &self.weights, shape, options)

@@ -78,7 +78,7 @@ fn per_step_rows_match_reference_across_batches_modes_and_dims() {
                     &sc.inputs,
                     &format!("case {i} per-step"),
                 );
-                // Action allocation sums to 1 per sample once normalised.
+                // Every query stream's allocation sums to 1 per sample once normalised.
                 for (seg, t) in segs.iter().zip(&tel) {
                     if seg.telemetry {
                         let total: f64 = t.iter().sum::<f64>() / (seg.rows * s.heads) as f64;
@@ -128,7 +128,8 @@ fn every_intervention_source_and_injection() {
             &format!("hide {}", src.name()),
         );
         for (seg, t) in segs.iter().zip(&tel) {
-            if seg.telemetry {
+            // Interventions act on the steered (action) queries only.
+            if seg.telemetry && seg.steered {
                 assert_eq!(
                     t[src as usize],
                     0.0,
@@ -154,7 +155,7 @@ fn every_intervention_source_and_injection() {
         "only action",
     );
     for (seg, t) in segs.iter().zip(&tel) {
-        if seg.telemetry {
+        if seg.telemetry && seg.steered {
             let a = t[Source::Action as usize] / (seg.rows * s.heads) as f64;
             assert!((a - 1.0).abs() < 1e-6, "allocation on action {a}");
         }

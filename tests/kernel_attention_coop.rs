@@ -125,7 +125,7 @@ fn per_step_rows_match_reference_across_batches_modes_and_dims() {
                 let (tel, w) =
                     run_case(ctx, &strategies, &sc, &segs, 0, None, 0, &sc.inputs, &label);
                 worst = worst.max(w);
-                // Action allocation sums to 1 per sample once normalised.
+                // Every query stream's allocation sums to 1 per sample once normalised.
                 for (seg, t) in segs.iter().zip(&tel) {
                     if seg.telemetry {
                         let total: f64 = t.iter().sum::<f64>() / (seg.rows * s.heads) as f64;
@@ -177,7 +177,8 @@ fn every_intervention_source_and_injection() {
         );
         worst = worst.max(w);
         for (seg, t) in segs.iter().zip(&tel) {
-            if seg.telemetry {
+            // Interventions act on the steered (action) queries only.
+            if seg.telemetry && seg.steered {
                 assert_eq!(
                     t[src as usize],
                     0.0,
@@ -204,7 +205,7 @@ fn every_intervention_source_and_injection() {
     );
     worst = worst.max(w);
     for (seg, t) in segs.iter().zip(&tel) {
-        if seg.telemetry {
+        if seg.telemetry && seg.steered {
             let a = t[Source::Action as usize] / (seg.rows * s.heads) as f64;
             assert!((a - 1.0).abs() < 1e-6, "allocation on action {a}");
         }

@@ -5,7 +5,7 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
 use ewam::analysis::plot;
 use ewam::analysis::routing::{crossover, enrichment, key_counts, pearson, visible_keys, Routing};
@@ -23,9 +23,11 @@ fn exe() -> &'static str {
     env!("CARGO_BIN_EXE_ewam")
 }
 
+/// `ewam --precision f32 probe ARGS` (the precision of `Context::new`, which
+/// the in-process calls compared with use, on any adapter).
 fn probe(args: &[&str]) -> Output {
-    Command::new(exe())
-        .arg("probe")
+    common::command(exe())
+        .args(["--precision", "f32", "probe"])
         .args(args)
         .output()
         .unwrap()
@@ -726,8 +728,15 @@ fn probe_reports_every_query_stream_from_the_outputs_file() {
         );
         let report = String::from_utf8_lossy(&st.stdout).to_string();
         assert!(report.contains("vl queries:"), "{report}");
-        let st = Command::new(exe())
-            .args(["infer", "--steps", "5", "--attention-allocation"])
+        let st = common::command(exe())
+            .args([
+                "--precision",
+                "f32",
+                "infer",
+                "--steps",
+                "5",
+                "--attention-allocation",
+            ])
             .args(["--weights", s(&w), "--inputs", s(&i), "--out", s(&outputs)])
             .output()
             .unwrap();

@@ -40,6 +40,10 @@ pub struct PlanArgs {
     /// f32 for the other presets); the f16 precision holds them as f16.
     #[arg(long)]
     pub dtype: Option<String>,
+    /// Plan the model under this joint-attention mask instead of its own
+    /// (asymmetric or bidirectional, SPEC section 8).
+    #[arg(long, value_parser = ["asymmetric", "bidirectional"])]
+    pub attention_mask: Option<String>,
     /// Write the report as JSON.
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
@@ -81,6 +85,16 @@ pub fn run(choice: &AdapterChoice, a: &PlanArgs) -> Result<()> {
         }
         None => (Config::preset(&a.preset)?, None),
     };
+    let mut cfg = cfg;
+    if let Some(m) = &a.attention_mask {
+        cfg.attention_mask = crate::models::ewam::AttentionMask::parse(m).ok_or_else(|| {
+            Error::arg(
+                "plan",
+                "--attention-mask",
+                format!("`{m}`: expected asymmetric or bidirectional"),
+            )
+        })?;
+    }
     let profile = match &a.adapter_profile {
         Some(name) => Some(profiles::profile(name).ok_or_else(|| {
             Error::arg(

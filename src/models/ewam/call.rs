@@ -20,9 +20,11 @@ use crate::{Error, Result};
 
 /// Relative L2 error of every output of the f16 path (matrix units: f16
 /// operands, f32 accumulation, weights held as f16) against the f32 path,
-/// which the fixtures hold to 1e-4 against float64. Measured on the five
+/// which the fixtures hold to 1e-4 against float64. Measured on the seven
 /// fixtures (GEMM and attention on the matrix units) at 6e-5 to 1.5e-3 (the
-/// worst is `phase`, one value per sample); see docs/DECISIONS.md, "Precision".
+/// worst is `phase`, one value per sample; the bidirectional fixture's worst
+/// 2.9e-4, `attention.allocation_queries` 7e-5 to 9e-5); see
+/// docs/DECISIONS.md, "Precision".
 pub const F16_REL_L2: f64 = 5e-3;
 
 pub use super::visibility::{KvSource, Source};

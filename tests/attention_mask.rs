@@ -7,8 +7,6 @@
 
 mod common;
 
-use std::process::Command;
-
 use ewam::commands::bench::flop_model;
 use ewam::models::ewam::call::CallOptions;
 use ewam::models::ewam::io::Inputs;
@@ -25,6 +23,21 @@ fn run(args: &[&str]) -> std::process::Output {
     common::command(exe()).args(args).output().unwrap()
 }
 
+/// `ewam init-weights --preset tiny --seed 5 --out OUT EXTRA...`.
+fn init_tiny(out: &str, extra: &[&str]) -> std::process::Output {
+    let mut a = vec![
+        "init-weights",
+        "--preset",
+        "tiny",
+        "--seed",
+        "5",
+        "--out",
+        out,
+    ];
+    a.extend_from_slice(extra);
+    run(&a)
+}
+
 /// `--attention-mask bidirectional` writes the mask into the config and
 /// nothing else changes (the tensors are the same bytes); the default
 /// writes the file it always wrote; a bad value is named.
@@ -38,17 +51,7 @@ fn init_weights_writes_the_mask_and_only_the_mask() {
         ("bi", vec!["--attention-mask", "bidirectional"]),
     ] {
         let out = p(&format!("{name}.safetensors"));
-        let mut a = vec![
-            "init-weights",
-            "--preset",
-            "tiny",
-            "--seed",
-            "5",
-            "--out",
-            &out,
-        ];
-        a.extend(extra);
-        let o = Command::new(exe()).args(&a).output().unwrap();
+        let o = init_tiny(&out, &extra);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     }
     let read = |n: &str| std::fs::read(dir.join(n)).unwrap();
@@ -75,19 +78,7 @@ fn init_weights_writes_the_mask_and_only_the_mask() {
         );
     }
     let bad = p("bad.safetensors");
-    let o = Command::new(exe())
-        .args([
-            "init-weights",
-            "--preset",
-            "tiny",
-            "--seed",
-            "5",
-            "--out",
-            &bad,
-        ])
-        .args(["--attention-mask", "causal"])
-        .output()
-        .unwrap();
+    let o = init_tiny(&bad, &["--attention-mask", "causal"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         !o.status.success() && err.contains("--attention-mask"),

@@ -19,7 +19,6 @@
 //! created, so bad input writes nothing. The printed report is
 //! [`Probe::report`].
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
@@ -27,7 +26,7 @@ use serde::Serialize;
 use crate::analysis::plot;
 use crate::analysis::queries::{self, QueryStreams};
 use crate::analysis::routing::{
-    key_counts, parse_stages, table, thirds, Cells, Crossover, Routing, Stability, Stage, COLUMNS,
+    key_counts, parse_stages, table, thirds, Cells, Crossover, Routing, Stability, Stage, StageJson,
 };
 use crate::models::ewam::call::{CallOptions, Intervention, KvCapture, KvData, Outputs, Source};
 use crate::models::ewam::io::Inputs;
@@ -384,16 +383,6 @@ pub fn csv(r: &Routing) -> String {
 }
 
 #[derive(Serialize)]
-struct StageJson {
-    name: String,
-    first: usize,
-    last: usize,
-    /// Fractions (not percent) of VL, video and the five sources.
-    allocation: BTreeMap<&'static str, f64>,
-    enrichment: BTreeMap<&'static str, Option<f64>>,
-}
-
-#[derive(Serialize)]
 struct CrossoverJson {
     block: usize,
     persistence: f64,
@@ -513,21 +502,7 @@ impl Probe {
             .spec
             .stages
             .iter()
-            .map(|st| StageJson {
-                name: st.name.clone(),
-                first: st.first,
-                last: st.last,
-                allocation: COLUMNS
-                    .iter()
-                    .copied()
-                    .zip(r.stage_allocation(st))
-                    .collect(),
-                enrichment: COLUMNS
-                    .iter()
-                    .copied()
-                    .zip(r.stage_enrichment(st))
-                    .collect(),
-            })
+            .map(|st| StageJson::of(r, st))
             .collect();
         let j = AllocationJson {
             run: run.label,

@@ -14,12 +14,10 @@
 //! Interventions and injection act on the action queries only, so these
 //! are the baseline call's.
 
-use std::collections::BTreeMap;
-
 use serde::Serialize;
 
 use crate::analysis::plot;
-use crate::analysis::routing::{table, Cells, Routing, Stage, COLUMNS};
+use crate::analysis::routing::{table, Cells, Routing, Stage, StageJson};
 use crate::models::ewam::call::{Outputs, Source};
 use crate::models::ewam::visibility::{visible, Mask, Query};
 use crate::models::ewam::Config;
@@ -144,14 +142,6 @@ impl QueryStreams {
     /// equal weight) and its stage tables (allocation and enrichment).
     pub fn json(&self, stages: &[Stage]) -> Result<Vec<u8>> {
         #[derive(Serialize)]
-        struct StageJson {
-            name: String,
-            first: usize,
-            last: usize,
-            allocation: BTreeMap<&'static str, f64>,
-            enrichment: BTreeMap<&'static str, Option<f64>>,
-        }
-        #[derive(Serialize)]
         struct StreamJson {
             query: &'static str,
             keys: Vec<[usize; 5]>,
@@ -173,16 +163,7 @@ impl QueryStreams {
                     query: st.query.name(),
                     keys: r.keys.clone(),
                     blocks: r.blocks(),
-                    stages: stages
-                        .iter()
-                        .map(|sg| StageJson {
-                            name: sg.name.clone(),
-                            first: sg.first,
-                            last: sg.last,
-                            allocation: COLUMNS.into_iter().zip(r.stage_allocation(sg)).collect(),
-                            enrichment: COLUMNS.into_iter().zip(r.stage_enrichment(sg)).collect(),
-                        })
-                        .collect(),
+                    stages: stages.iter().map(|sg| StageJson::of(r, sg)).collect(),
                 }
             })
             .collect();

@@ -15,6 +15,10 @@
 //! handoff curve with its crossover block. `docs/DECISIONS.md` ("Probe")
 //! states each definition.
 
+use std::collections::BTreeMap;
+
+use serde::Serialize;
+
 use crate::models::ewam::call::{hidden_sources, Intervention};
 use crate::models::ewam::io::Inputs;
 use crate::models::ewam::Config;
@@ -433,6 +437,38 @@ pub enum Cells {
     Points,
     /// Ratios (enrichment), two decimals.
     Ratio,
+}
+
+/// One stage's row of the JSON files.
+#[derive(Serialize)]
+pub struct StageJson {
+    name: String,
+    first: usize,
+    last: usize,
+    /// Fractions (not percent) of VL, video and the five sources.
+    allocation: BTreeMap<&'static str, f64>,
+    enrichment: BTreeMap<&'static str, Option<f64>>,
+}
+
+impl StageJson {
+    /// Stage `st` of the routing `r`.
+    pub fn of(r: &Routing, st: &Stage) -> StageJson {
+        StageJson {
+            name: st.name.clone(),
+            first: st.first,
+            last: st.last,
+            allocation: COLUMNS
+                .iter()
+                .copied()
+                .zip(r.stage_allocation(st))
+                .collect(),
+            enrichment: COLUMNS
+                .iter()
+                .copied()
+                .zip(r.stage_enrichment(st))
+                .collect(),
+        }
+    }
 }
 
 /// A printable table with one row per stage and the [`COLUMNS`]

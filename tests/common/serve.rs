@@ -201,29 +201,7 @@ pub fn decode_reply(bytes: &[u8]) -> Reply {
     let v = rmpv::decode::read_value(&mut &bytes[..]).expect("reply is msgpack");
     let allocation = get(&v, b"attention/allocation").map(read_f32_nd);
     let allocation_queries = get(&v, b"attention/allocation_queries").map(read_f32_nd);
-    let a = get(&v, b"actions").expect("actions");
-    let Value::Map(entries) = a else {
-        panic!("actions is not a map")
-    };
-    for (k, _) in entries {
-        assert!(
-            matches!(k, Value::Binary(_)),
-            "msgpack-numpy keys must be binary: {k:?}"
-        );
-    }
-    assert_eq!(get(a, b"__ndarray__"), Some(&Value::Boolean(true)));
-    assert_eq!(get(a, b"dtype").and_then(|d| d.as_str()), Some("<f4"));
-    let shape: Vec<usize> = get(a, b"shape")
-        .and_then(|s| s.as_array())
-        .unwrap()
-        .iter()
-        .map(|d| d.as_u64().unwrap() as usize)
-        .collect();
-    let data = get(a, b"data").and_then(|d| d.as_slice()).unwrap();
-    let actions = data
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-        .collect();
+    let (actions, shape) = read_f32_nd(get(&v, b"actions").expect("actions"));
     let t = get(&v, b"server_timing").expect("server_timing");
     Reply {
         actions,

@@ -17,8 +17,7 @@ use ewam::kernels::attention::*;
 use ewam::kernels::attention_naive::*;
 use ewam::kernels::rng::SplitMix64;
 use ewam::kernels::{Dispatch, Dtype, Tensor};
-use ewam::models::ewam::visibility::{table, vl_row_sources, Source};
-use ewam::models::ewam::ConditionAttention;
+use ewam::models::ewam::visibility::{table, vl_row_sources, Mask, Source};
 use ewam::Context;
 
 const HEADS: usize = 24;
@@ -99,7 +98,7 @@ fn prepare(ctx: &Context, s: &Setup, gpu_slots: &[Tensor], queries: &[&str]) -> 
     let segs = joint_segments(
         &s.streams,
         queries,
-        &table(ConditionAttention::Isolated),
+        &table(Mask::Isolated),
         1,
         true,
     )

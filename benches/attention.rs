@@ -95,14 +95,8 @@ struct Prepared {
 }
 
 fn prepare(ctx: &Context, s: &Setup, gpu_slots: &[Tensor], queries: &[&str]) -> Prepared {
-    let segs = joint_segments(
-        &s.streams,
-        queries,
-        &table(Mask::Isolated),
-        1,
-        true,
-    )
-    .expect("segments");
+    let segs =
+        joint_segments(&s.streams, queries, &table(Mask::Isolated), 1, true).expect("segments");
     let input_len: [usize; 5] = std::array::from_fn(|i| s.inputs[i].len());
     let tiles = TileList::build(&segs, HD, &input_len).expect("tiles");
     let qt = ctx

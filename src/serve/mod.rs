@@ -14,10 +14,14 @@
 //!   the transport hands it raw messages through its `Handle`, which checks
 //!   them into validated requests ([`observation`], [`pixels`]), queues them
 //!   and encodes the replies;
+//! - [`InProcess`] (`in_process.rs`): the backend without the transport,
+//!   for `import ewam`'s `Policy` (the same checks, batching and replies in
+//!   the caller's process);
 //! - `options.rs` ([`ServeOptions`]), `metadata.rs` (the metadata sent on
 //!   connect) and [`wire`] (the msgpack-numpy format).
 
 mod backend;
+mod in_process;
 mod metadata;
 mod options;
 mod server;
@@ -25,6 +29,7 @@ mod transport;
 pub mod wire;
 
 pub use self::backend::{batch, encode_reply, observation, pixels};
+pub use self::in_process::InProcess;
 pub use self::options::{
     timeout_seconds, ServeOptions, DEFAULT_IDLE_TIMEOUT, DEFAULT_MAX_CONNECTIONS,
     DEFAULT_MAX_TEXT_LEN, DEFAULT_READ_TIMEOUT, DEFAULT_VL_TOKENS, MAX_CONNECTIONS, MAX_TIMEOUT_S,

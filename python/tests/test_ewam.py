@@ -1,0 +1,334 @@
+"""`import ewam` against the engine's own command line and server.
+
+Run by `tools/python-tests.sh` (CI: `.ci/run`) after `cargo test --release`
+built `target/release/ewam`; `EWAM_BIN` names another binary. The fixtures
+are the repository's `tests/fixtures` (no torch anywhere).
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import os
+import re
+import struct
+import subprocess
+import sys
+import threading
+import weakref
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ewam
+
+ROOT = Path(__file__).resolve().parents[2]
+FIXTURES = ROOT / "tests" / "fixtures"
+EWAM_BIN = Path(os.environ.get("EWAM_BIN", ROOT / "target" / "release" / "ewam"))
+TINY = FIXTURES / "tiny-isolated" / "model.safetensors"
+
+_DTYPES = {"F32": np.float32, "I32": np.int32, "U8": np.uint8}
+
+
+def read_safetensors(path: Path) -> dict:
+    """The arrays of a safetensors file (F32, I32, U8), copied."""
+    raw = path.read_bytes()
+    n = struct.unpack("<Q", raw[:8])[0]
+    header = json.loads(raw[8 : 8 + n])
+    data = raw[8 + n :]
+    out = {}
+    for name, t in header.items():
+        if name == "__metadata__":
+            continue
+        a, b = t["data_offsets"]
+        out[name] = np.frombuffer(data[a:b], dtype=_DTYPES[t["dtype"]]).reshape(t["shape"]).copy()
+    return out
+
+
+def cli(*args: str) -> subprocess.CompletedProcess:
+    assert EWAM_BIN.is_file(), f"{EWAM_BIN} missing: run `cargo build --release` (or set EWAM_BIN)"
+    return subprocess.run([str(EWAM_BIN), *args], capture_output=True, text=True, timeout=600)
+
+
+def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
+
+
+def tiny_obs(n: int = 9, seed: int = 0) -> dict:
+    """A random observation of the tiny model (precomputed VL stream)."""
+    rng = np.random.default_rng(seed)
+    return {
+        "vl/hidden": rng.standard_normal((2, n, 40)).astype(np.float32),
+        "video/cond_latent": rng.standard_normal((4, 1, 4, 6)).astype(np.float32),
+        "action/state": rng.standard_normal(8).astype(np.float32),
+        "seed": seed,
+    }
+
+
+@pytest.fixture(scope="module")
+def policy() -> ewam.Policy:
+    return ewam.Policy(str(TINY), steps=3, vl_tokens=16, max_batch=4, batch_window_ms=20.0)
+
+
+def test_adapter_info_names_the_adapter():
+    info = ewam.adapter_info()
+    assert info["name"] and info["backend"] in ("vulkan", "metal", "dx12")
+    assert info["precision"] in ("f32", "f16")
+    assert isinstance(info["cooperative_matrices"], list)
+
+
+CASES = [
+    ("tiny-isolated", [], {}),
+    ("tiny-full", ["--intervene", "future@0-1"], {"intervene": ["future@0-1"]}),
+    ("tiny-cross", [], {}),
+    ("tiny-bidirectional", [], {}),
+    (
+        "tiny-rtc-guided",
+        ["--rtc", "guided", "--rtc-horizon", "5", "--rtc-beta", "5"],
+        {"rtc": "guided", "rtc_horizon": 5, "rtc_beta": 5.0},
+    ),
+]
+
+
+@pytest.mark.parametrize("case,flags,kwargs", CASES, ids=[c[0] for c in CASES])
+def test_infer_equals_the_cli_bit_for_bit(tmp_path, case, flags, kwargs):
+    model = FIXTURES / case / "model.safetensors"
+    inputs = FIXTURES / case / "inputs.safetensors"
+    out = tmp_path / "out.safetensors"
+    args = ["infer", "--weights", str(model), "--inputs", str(inputs), "--out", str(out)]
+    r = cli(*args, "--steps", "5", "--attention-allocation", *flags)
+    assert r.returncode == 0, r.stderr
+    want = read_safetensors(out)
+    got = ewam.infer(str(model), read_safetensors(inputs), steps=5, attention_allocation=True, **kwargs)
+    assert sorted(got) == sorted(want)
+    for name in want:
+        assert same_bits(got[name], want[name]), name
+        assert got[name].flags.writeable
+        got[name][...] = 0  # numpy's own memory, writable
+
+
+def test_infer_takes_any_layout_and_converts_dtypes():
+    inputs = read_safetensors(FIXTURES / "tiny-isolated" / "inputs.safetensors")
+    base = ewam.infer(str(TINY), inputs, steps=2)
+    odd = dict(inputs)
+    odd["vl.hidden"] = np.asfortranarray(inputs["vl.hidden"])  # not C-contiguous
+    odd["video.cond_latent"] = inputs["video.cond_latent"].astype(np.float64)
+    odd["vl.lengths"] = inputs["vl.lengths"].astype(np.int64)
+    wide = np.zeros(inputs["action.noise"].shape[:-1] + (32,), np.float32)
+    wide[..., ::2] = inputs["action.noise"]
+    odd["action.noise"] = wide[..., ::2]  # a strided view
+    got = ewam.infer(str(TINY), odd, steps=2)
+    for name in base:
+        assert same_bits(got[name], base[name]), name
+    with pytest.raises(ewam.EwamError, match="vl.hidden.*<c8"):
+        ewam.infer(str(TINY), {**inputs, "vl.hidden": inputs["vl.hidden"].astype(np.complex64)})
+
+
+def start_server(*args: str):
+    proc = subprocess.Popen(
+        [str(EWAM_BIN), "serve", "--host", "127.0.0.1", "--port", "0", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    for line in proc.stderr:
+        m = re.search(r"listening on ws://([\d.]+):(\d+)", line)
+        if m:
+            threading.Thread(target=lambda: proc.stderr.read(), daemon=True).start()
+            return proc, m.group(1), int(m.group(2))
+    proc.kill()
+    raise AssertionError("ewam serve did not start")
+
+
+def test_policy_replies_what_ewam_serve_replies(policy):
+    client = pytest.importorskip("openpi_client.websocket_client_policy")
+    proc, host, port = start_server(
+        "--weights", str(TINY), "--steps", "3", "--vl-tokens", "16", "--max-batch", "4", "--batch-window-ms", "20"
+    )
+    try:
+        remote = client.WebsocketClientPolicy(host=host, port=port)
+        meta = remote.get_server_metadata()
+        mine = policy.metadata
+        for key in ("model", "action_shape", "steps", "vl_tokens", "observation", "adapter", "max_batch"):
+            assert mine[key] == meta[key], key
+        for i, n in enumerate([9, 16, 3]):
+            obs = tiny_obs(n, seed=10 + i)
+            if i == 2:
+                obs["attention_allocation"] = True
+            a, b = policy.infer(obs), remote.infer(obs)
+            assert same_bits(a["actions"], b["actions"]), i
+            assert a["phase"] == b["phase"]
+            assert set(a) == set(b)
+            assert set(a["server_timing"]) == set(b["server_timing"])
+            if i == 2:
+                assert same_bits(a["attention/allocation_queries"], b["attention/allocation_queries"])
+    finally:
+        proc.terminate()
+        proc.wait(timeout=60)
+
+
+def test_openpi_action_chunk_broker_steps_through_the_chunk(policy):
+    broker_mod = pytest.importorskip("openpi_client.action_chunk_broker")
+    from openpi_client.base_policy import BasePolicy
+
+    assert isinstance(policy, BasePolicy)
+    obs = tiny_obs(7, seed=3)
+    chunk = policy.infer(obs)["actions"]
+    broker = broker_mod.ActionChunkBroker(policy, action_horizon=4)
+    for t in range(10):
+        step = broker.infer(obs)["actions"]
+        assert same_bits(step, chunk[t % 4]), t
+    broker.reset()
+    assert same_bits(broker.infer(obs)["actions"], chunk[0])
+
+
+def test_infer_batch_is_one_call_with_every_reply(policy):
+    obs = [tiny_obs(n, seed=20 + n) for n in (4, 9, 16)]
+    alone = [policy.infer(o) for o in obs]
+    before = policy.counts()
+    batch = policy.infer_batch(obs)
+    after = policy.counts()
+    assert after[0] - before[0] == 3 and after[1] - before[1] == 1, (before, after)
+    for a, b in zip(alone, batch):
+        assert same_bits(a["actions"], b["actions"])
+        assert b["server_timing"]["batch_size"] == 3
+
+
+def test_threads_get_their_own_answers(policy):
+    obs = [tiny_obs(5 + i, seed=100 + i) for i in range(8)]
+    want = [policy.infer(o)["actions"] for o in obs]
+    got = [None] * len(obs)
+    errors = []
+
+    def run(i):
+        try:
+            for _ in range(3):
+                a = policy.infer(obs[i])["actions"]
+                assert same_bits(a, want[i]), i
+            got[i] = a
+        except Exception as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(len(obs))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    assert all(g is not None for g in got)
+
+
+def test_errors_are_named_ewam_errors(policy):
+    assert issubclass(ewam.EwamError, ValueError)
+    obs = tiny_obs()
+    cases = [
+        ({**obs, "vl/hiden": obs["vl/hidden"]}, "vl/hiden"),
+        ({**obs, "vl/hidden": obs["vl/hidden"][:, :, :8]}, "vl/hidden"),
+        ({k: v for k, v in obs.items() if k != "video/cond_latent"}, "video/cond_latent"),
+        ({**obs, "seed": -1}, "seed"),
+        ({**obs, "attention_allocation": 2}, "attention_allocation"),
+        ({**obs, "prompt": object()}, "prompt"),
+    ]
+    for bad, needle in cases:
+        with pytest.raises(ewam.EwamError, match=re.escape(needle)):
+            policy.infer(bad)
+    with pytest.raises(ewam.EwamError, match="No such file"):
+        ewam.Policy("/no/such/policy.safetensors")
+    with pytest.raises(ewam.EwamError, match="weights"):
+        ewam.Policy()
+    with pytest.raises(ewam.EwamError, match="precision|f64"):
+        ewam.infer(str(TINY), {}, precision="f64")
+    with pytest.raises(ewam.EwamError, match="--steps"):
+        ewam.infer(str(TINY), read_safetensors(FIXTURES / "tiny-isolated" / "inputs.safetensors"), steps=0)
+    # The policy still answers after every refusal.
+    assert policy.infer(obs)["actions"].shape == (16, 16)
+
+
+def test_no_reference_leaks_over_1000_calls():
+    p = ewam.Policy(str(TINY), steps=1, vl_tokens=16, max_batch=1)
+    obs = tiny_obs(9, seed=5)
+    arrays = [v for v in obs.values() if isinstance(v, np.ndarray)]
+    p.infer(obs)
+    gc.collect()
+    refs = [sys.getrefcount(a) for a in arrays]
+    objects = len(gc.get_objects())
+    first = p.infer(obs)["actions"]
+    for _ in range(1000):
+        reply = p.infer(obs)
+    gc.collect()
+    assert [sys.getrefcount(a) for a in arrays] == refs
+    assert len(gc.get_objects()) - objects < 100
+    assert same_bits(reply["actions"], first)
+    # The outputs are numpy's own: freed with the reply, no view into the engine.
+    assert reply["actions"].flags.owndata and reply["actions"].base is None
+    freed = weakref.ref(reply["actions"])
+    del reply
+    gc.collect()
+    assert freed() is None
+
+
+def test_probe_tables_follow_the_call():
+    inputs = read_safetensors(FIXTURES / "tiny-bidirectional" / "inputs.safetensors")
+    model = str(FIXTURES / "tiny-bidirectional" / "model.safetensors")
+    p = ewam.probe(model, inputs, steps=5, intervene=["future@1-2"])
+    out = ewam.infer(model, inputs, steps=5, attention_allocation=True)
+    assert same_bits(p["allocation"], out["attention.allocation"])
+    assert same_bits(p["queries"]["vl"]["allocation"], out["attention.allocation_queries"][:, :, :, 3])
+    assert p["keys"].shape == (2, 5) and p["stage_allocation"].shape == (len(p["stage_names"]), 8)
+    np.testing.assert_allclose(p["blocks"], p["allocation"].astype(np.float64).mean(axis=(0, 1)), rtol=1e-12)
+    hidden = p["intervened"]["allocation"][:, :, 1:, 3]
+    assert np.all(hidden == 0.0) and np.all(np.isnan(p["intervened"]["enrichment"][:, :, 1:, 3]))
+
+
+@pytest.fixture(scope="module")
+def front_dirs(tmp_path_factory):
+    """A random tiny Qwen3-VL checkpoint and Wan2.2 VAE, and a camera image."""
+    d = tmp_path_factory.mktemp("front")
+    r = cli("init-weights", "--preset", "tiny", "--seed", "2", "--vl-out", str(d / "vl"), "--vae-out", str(d / "vae"))
+    assert r.returncode == 0, r.stderr
+    from PIL import Image
+
+    image = np.random.default_rng(4).integers(0, 256, size=(64, 96, 3), dtype=np.uint8)
+    Image.fromarray(image).save(d / "camera.png")
+    return d, image
+
+
+def test_front_end_parts_equal_their_commands(tmp_path, front_dirs):
+    d, image = front_dirs
+    out = tmp_path / "vl.safetensors"
+    r = cli("vl", "--vl", str(d / "vl"), "--image", str(d / "camera.png"), "--prompt", "stack the cups", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    want = read_safetensors(out)
+    got = ewam.vl(str(d / "vl"), [np.asfortranarray(image)], "stack the cups")
+    assert sorted(got) == sorted(want)
+    for name in want:
+        assert same_bits(got[name], want[name]), name
+
+    out = tmp_path / "latent.safetensors"
+    r = cli("vae", "encode", "--vae", str(d / "vae"), "--image", str(d / "camera.png"), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    latent = read_safetensors(out)["video.cond_latent"]
+    got = ewam.vae_encode(str(d / "vae"), image)["video.cond_latent"]
+    assert same_bits(got, latent)
+
+    frames = tmp_path / "frames.safetensors"
+    r = cli("vae", "decode", "--vae", str(d / "vae"), "--latent", str(out), "--out", str(tmp_path / "png"), "--arrays", str(frames))
+    assert r.returncode == 0, r.stderr
+    want = read_safetensors(frames)["video.frames"][0]
+    assert same_bits(ewam.vae_decode(str(d / "vae"), latent[0]), want)
+
+    with pytest.raises(ewam.EwamError, match=r"images\[0\].*uint8 \[H, W, 3\]"):
+        ewam.vl(str(d / "vl"), [image.astype(np.float32)], "x")
+    with pytest.raises(ewam.EwamError, match="z_dim"):
+        ewam.vae_decode(str(d / "vae"), np.zeros((3, 1, 2, 2), np.float32))
+
+
+def test_tune_measures_or_reads_every_shape_class(tmp_path, monkeypatch):
+    monkeypatch.setenv("EWAM_TUNE_CACHE", str(tmp_path / "tune.json"))
+    first = ewam.tune(str(TINY), batch=[1], vl_tokens=9)
+    assert first["report"] and first["cached"] >= first["measured"] > 0
+    again = ewam.tune(str(TINY), batch=[1], vl_tokens=9)
+    assert again["measured"] == 0 and again["cached"] == first["cached"]
+    with pytest.raises(ewam.EwamError, match="batch"):
+        ewam.tune(str(TINY), batch=[0])

@@ -31,6 +31,8 @@ def probe(
     seed: int = ...,
     stages: Optional[str] = ...,
     intervene: Sequence[str] = ...,
+    capture: Optional[str] = ...,
+    inject: Optional[Dict[str, Any]] = ...,
     precision: Optional[str] = ...,
     adapter: Optional[str] = ...,
 ) -> Dict[str, Any]: ...

@@ -17,6 +17,7 @@ use pyo3::types::{PyBool, PyBytes, PyDict, PyFloat, PyInt, PyList, PyString};
 use rmpv::Value;
 
 use ewam::files::arrays::{Array, ArrayData, Arrays};
+use ewam::models::ewam::call::KvData;
 
 use super::err;
 
@@ -361,6 +362,15 @@ pub fn probe_dict(py: Python<'_>, p: &ewam::analysis::probe::Probe) -> PyResult<
         )?;
         d.set_item("intervened", id)?;
     }
+    if let Some((kv, _)) = &p.captured {
+        d.set_item("captured", kv_dict(py, kv)?)?;
+    }
+    if let Some(ij) = &p.injected {
+        let jd = routing_dict(py, &ij.routing)?;
+        let shape = [p.keys.len(), p.chunk_shape[0], p.chunk_shape[1]];
+        jd.set_item("action", ndarray(py, &ij.outputs.action, &shape)?)?;
+        d.set_item("injected", jd)?;
+    }
     let action = &p.baseline.outputs.action;
     d.set_item(
         "action",
@@ -371,4 +381,54 @@ pub fn probe_dict(py: Python<'_>, p: &ewam::analysis::probe::Probe) -> PyResult<
         )?,
     )?;
     Ok(d.into_any().unbind())
+}
+
+/// Captured K/V as a dict: `kv [blocks, slices, rows, ld]` and its layout.
+fn kv_dict<'py>(py: Python<'py>, kv: &KvData) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    let slices = if kv.per_step { kv.steps } else { 1 };
+    let shape = [kv.capture.blocks(), slices, kv.rows, kv.ld];
+    d.set_item("kv", ndarray(py, &kv.data, &shape)?)?;
+    d.set_item("source", kv.capture.source.name())?;
+    d.set_item("first_block", kv.capture.first_block)?;
+    d.set_item("last_block", kv.capture.last_block)?;
+    d.set_item("per_step", kv.per_step)?;
+    d.set_item("steps", kv.steps)?;
+    d.set_item("rows", kv.rows)?;
+    d.set_item("ld", kv.ld)?;
+    d.set_item("k_offset", kv.k_offset)?;
+    Ok(d)
+}
+
+/// A dict of [`kv_dict`]'s form as K/V to inject (checked against the
+/// model by the call).
+pub fn kv_of(d: &Bound<'_, PyDict>) -> PyResult<KvData> {
+    use ewam::models::ewam::call::{KvCapture, KvSource};
+    let get = |k: &str| -> PyResult<Bound<'_, PyAny>> {
+        d.get_item(k)?.ok_or_else(|| {
+            err(format!(
+                "inject: no `{k}` (pass the `captured` dict of a probe)"
+            ))
+        })
+    };
+    let source: String = get("source")?.extract()?;
+    let source = KvSource::parse(&source)
+        .ok_or_else(|| err(format!("inject: unknown source `{source}`")))?;
+    let kv = array_of("kv", raw(&get("kv")?)?)?;
+    let ArrayData::F32(data) = kv.data else {
+        return Err(err("inject: `kv` is not a float array"));
+    };
+    Ok(KvData {
+        capture: KvCapture {
+            source,
+            first_block: get("first_block")?.extract()?,
+            last_block: get("last_block")?.extract()?,
+        },
+        per_step: get("per_step")?.extract()?,
+        steps: get("steps")?.extract()?,
+        rows: get("rows")?.extract()?,
+        ld: get("ld")?.extract()?,
+        k_offset: get("k_offset")?.extract()?,
+        data,
+    })
 }

@@ -160,9 +160,12 @@ fn infer(
 /// The probe's analysis of one call (`ewam probe` without files): the
 /// allocation and enrichment of the action queries and of every query
 /// stream, the keys each sees, the per-block means and the stage tables,
-/// as numpy arrays.
+/// as numpy arrays. `capture="SOURCE@FIRST-LAST"` adds `captured`, the
+/// baseline's post-rope K/V of that stream as a dict (`kv` array and its
+/// layout); `inject=` such a dict (of this model) adds `injected`, the call
+/// whose action queries read it.
 #[pyfunction]
-#[pyo3(signature = (weights, inputs, *, steps=5, seed=0, stages=None, intervene=Vec::new(), precision=None, adapter=None))]
+#[pyo3(signature = (weights, inputs, *, steps=5, seed=0, stages=None, intervene=Vec::new(), capture=None, inject=None, precision=None, adapter=None))]
 #[allow(clippy::too_many_arguments)]
 fn probe(
     py: Python<'_>,
@@ -172,17 +175,26 @@ fn probe(
     seed: u64,
     stages: Option<String>,
     intervene: Vec<String>,
+    capture: Option<String>,
+    inject: Option<Bound<'_, PyDict>>,
     precision: Option<String>,
     adapter: Option<String>,
 ) -> PyResult<Py<PyAny>> {
     let choice = choice(adapter, precision.as_deref())?;
     let arrays = arrays_of(inputs)?;
+    let inject = inject.as_ref().map(convert::kv_of).transpose()?;
     let p = py
         .detach(|| -> ewam::Result<_> {
             let file = WeightFile::open(&weights)?;
             let cfg = file.config().clone();
+            let capture = capture
+                .as_deref()
+                .map(|c| ewam::models::ewam::call::KvCapture::parse(c, cfg.layers, "capture"))
+                .transpose()?;
+            let inject = inject.map(|kv| ("(inject)".to_string(), Arc::new(kv)));
             let spec =
-                ewam::analysis::probe::ProbeSpec::new(&cfg, steps, stages.as_deref(), &intervene)?;
+                ewam::analysis::probe::ProbeSpec::new(&cfg, steps, stages.as_deref(), &intervene)?
+                    .with_kv(&cfg, capture, inject)?;
             let inputs = Inputs::from_arrays(&cfg, &arrays, seed, "inputs")?;
             let engine = Engine::new(Context::with_choice(&choice)?, &file, false)?;
             let provenance = ewam::analysis::probe::Provenance {

@@ -332,3 +332,40 @@ def test_tune_measures_or_reads_every_shape_class(tmp_path, monkeypatch):
     assert again["measured"] == 0 and again["cached"] == first["cached"]
     with pytest.raises(ewam.EwamError, match="batch"):
         ewam.tune(str(TINY), batch=[0])
+
+
+def test_probe_captures_and_injects_kv_as_arrays(tmp_path):
+    inputs = read_safetensors(FIXTURES / "tiny-isolated" / "inputs.safetensors")
+    p = ewam.probe(str(TINY), inputs, steps=3, capture="future@0-1")
+    kv = p["captured"]
+    assert kv["source"] == "future" and kv["kv"].shape[:2] == (2, 3)
+    # The CLI's capture file holds the same K/V.
+    r = cli("probe", "--weights", str(TINY), "--inputs", str(FIXTURES / "tiny-isolated" / "inputs.safetensors"),
+            "--steps", "3", "--capture", "future@0-1", "--out", str(tmp_path / "probe"))
+    assert r.returncode == 0, r.stderr
+    assert same_bits(kv["kv"], read_safetensors(tmp_path / "probe" / "kv-future-0-1.safetensors")["kv"])
+    # Own K/V injected: the same actions; another observation's: different ones.
+    own = ewam.probe(str(TINY), inputs, steps=3, inject=kv)
+    assert same_bits(own["injected"]["action"], p["action"])
+    other = {**inputs, "video.cond_latent": inputs["video.cond_latent"][::-1].copy()}
+    foreign = ewam.probe(str(TINY), other, steps=3, capture="future@0-1")["captured"]
+    swapped = ewam.probe(str(TINY), inputs, steps=3, inject=foreign)
+    assert not same_bits(swapped["injected"]["action"], p["action"])
+    with pytest.raises(ewam.EwamError, match="inject"):
+        ewam.probe(str(TINY), inputs, steps=3, inject={"source": "future"})
+
+
+@pytest.mark.parametrize("dtype,mask", [("bf16", "bidirectional"), ("f16", "asymmetric")])
+def test_an_unseen_random_policy_equals_the_cli(tmp_path, dtype, mask):
+    w, i, o = tmp_path / "w.safetensors", tmp_path / "i.safetensors", tmp_path / "o.safetensors"
+    r = cli("init-weights", "--preset", "tiny", "--seed", "9", "--dtype", dtype, "--attention-mask", mask, "--out", str(w))
+    assert r.returncode == 0, r.stderr
+    r = cli("init-inputs", "--weights", str(w), "--batch", "3", "--vl-tokens", "11", "--seed", "4", "--out", str(i))
+    assert r.returncode == 0, r.stderr
+    r = cli("infer", "--weights", str(w), "--inputs", str(i), "--out", str(o), "--steps", "3", "--seed", "7",
+            "--attention-allocation", "--intervene", "vl@1")
+    assert r.returncode == 0, r.stderr
+    want = read_safetensors(o)
+    got = ewam.infer(str(w), read_safetensors(i), steps=3, seed=7, attention_allocation=True, intervene=["vl@1"])
+    for name in want:
+        assert same_bits(got[name], want[name]), name

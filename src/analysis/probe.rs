@@ -361,19 +361,10 @@ pub fn csv(r: &Routing) -> String {
     for b in 0..r.batch {
         for j in 0..r.steps {
             for l in 0..r.layers {
-                let keys = r.visible(b, l);
-                let total: usize = keys.iter().sum();
-                let e = r.enrichment(b, j, l);
-                let o = ((b * r.steps + j) * r.layers + l) * 5;
-                for src in Source::ALL {
-                    let m = src.index();
-                    let ev = e[3 + m].map_or(String::new(), |v| v.to_string());
+                for c in r.cells(b, j, l) {
                     s.push_str(&format!(
-                        "{b},{j},{l},{},{},{total},{},{},{ev}\n",
-                        src.name(),
-                        keys[m],
-                        r.hidden[l][m] as u8,
-                        r.allocation[o + m]
+                        "{b},{j},{l},{},{},{},{},{},{}\n",
+                        c.source, c.keys, c.total, c.hidden as u8, c.r, c.e
                     ));
                 }
             }

@@ -114,20 +114,15 @@ impl QueryStreams {
             for j in 0..r0.steps {
                 for l in 0..r0.layers {
                     for st in &self.streams {
-                        let r = &st.routing;
-                        let keys = r.visible(b, l);
-                        let total: usize = keys.iter().sum();
-                        let e = r.enrichment(b, j, l);
-                        let o = ((b * r.steps + j) * r.layers + l) * 5;
-                        for src in Source::ALL {
-                            let m = src.index();
-                            let ev = e[3 + m].map_or(String::new(), |v| v.to_string());
+                        for c in st.routing.cells(b, j, l) {
                             s.push_str(&format!(
-                                "{b},{j},{l},{},{},{},{total},{},{ev}\n",
+                                "{b},{j},{l},{},{},{},{},{},{}\n",
                                 st.query.name(),
-                                src.name(),
-                                keys[m],
-                                r.allocation[o + m]
+                                c.source,
+                                c.keys,
+                                c.total,
+                                c.r,
+                                c.e
                             ));
                         }
                     }

@@ -245,6 +245,19 @@ pub fn crossover(diff: &[Option<f64>]) -> Option<Crossover> {
         })
 }
 
+/// One source's cell of a CSV row ([`Routing::cells`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cell {
+    pub source: &'static str,
+    pub keys: usize,
+    pub total: usize,
+    pub hidden: bool,
+    /// R exactly as the call returned it.
+    pub r: f32,
+    /// E as text, empty where undefined.
+    pub e: String,
+}
+
 /// One call's allocation with what is needed to interpret it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Routing {
@@ -305,6 +318,29 @@ impl Routing {
     /// Enrichment of sample `b`, step `j`, block `l`, in [`COLUMNS`] order.
     pub fn enrichment(&self, b: usize, j: usize, l: usize) -> [Option<f64>; 8] {
         enrichment(&self.row(b, j, l), &self.visible(b, l))
+    }
+
+    /// One CSV row per source of sample `b`, step `j`, block `l`:
+    /// `(source, |K_m|, |K|, hidden, R as returned, E or "" where undefined)`.
+    pub fn cells(&self, b: usize, j: usize, l: usize) -> Vec<Cell> {
+        let keys = self.visible(b, l);
+        let total: usize = keys.iter().sum();
+        let e = self.enrichment(b, j, l);
+        let o = ((b * self.steps + j) * self.layers + l) * 5;
+        crate::models::ewam::call::Source::ALL
+            .iter()
+            .map(|src| {
+                let m = src.index();
+                Cell {
+                    source: src.name(),
+                    keys: keys[m],
+                    total,
+                    hidden: self.hidden[l][m],
+                    r: self.allocation[o + m],
+                    e: e[3 + m].map_or(String::new(), |v| v.to_string()),
+                }
+            })
+            .collect()
     }
 
     /// Per-block allocation `[layers][5]`: each sample averaged over steps,

@@ -1,7 +1,7 @@
 //! Python objects <-> the engine's arrays and msgpack messages.
 //!
 //! In: a numpy array of any layout is made C-contiguous by numpy
-//! (`ascontiguousarray`) and read as (dtype, shape, bytes). For
+//! (`asarray(order="C")`) and read as (dtype, shape, bytes). For
 //! `ewam.infer`'s arrays files, float64 and float16 become float32, other
 //! integers int32 (in range), bool uint8; any other dtype is an error naming
 //! the array. For `Policy`'s observations the array travels as
@@ -13,7 +13,7 @@ use std::collections::BTreeMap;
 
 use numpy::{PyArrayMethods, ToPyArray};
 use pyo3::prelude::*;
-use pyo3::types::{PyBool, PyBytes, PyDict, PyFloat, PyInt, PyList, PyString};
+use pyo3::types::{IntoPyDict, PyBool, PyBytes, PyDict, PyFloat, PyInt, PyList, PyString};
 use rmpv::Value;
 
 use ewam::files::arrays::{Array, ArrayData, Arrays};
@@ -29,10 +29,12 @@ struct Raw {
     bytes: Vec<u8>,
 }
 
-/// `v` as a C-contiguous numpy array (numpy converts lists and scalars too).
+/// `v` as a C-contiguous numpy array (numpy converts lists and scalars too;
+/// `asarray(order="C")`, not `ascontiguousarray`, which makes a 0-d scalar 1-d).
 fn raw(v: &Bound<'_, PyAny>) -> PyResult<Raw> {
     let np = v.py().import("numpy")?;
-    let a = np.getattr("ascontiguousarray")?.call1((v,))?;
+    let kwargs = [("order", "C")].into_py_dict(v.py())?;
+    let a = np.getattr("asarray")?.call((v,), Some(&kwargs))?;
     let dtype: String = a.getattr("dtype")?.getattr("str")?.extract()?;
     let shape: Vec<usize> = a.getattr("shape")?.extract()?;
     let bytes = a.call_method0("tobytes")?;

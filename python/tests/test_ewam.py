@@ -369,3 +369,19 @@ def test_an_unseen_random_policy_equals_the_cli(tmp_path, dtype, mask):
     got = ewam.infer(str(w), read_safetensors(i), steps=3, seed=7, attention_allocation=True, intervene=["vl@1"])
     for name in want:
         assert same_bits(got[name], want[name]), name
+
+
+def test_policy_takes_any_layout(policy):
+    obs = tiny_obs(12, seed=31)
+    want = policy.infer(obs)["actions"]
+    odd = dict(obs)
+    odd["vl/hidden"] = np.asfortranarray(obs["vl/hidden"])
+    wide = np.zeros((4, 1, 4, 12), np.float32)
+    wide[..., ::2] = obs["video/cond_latent"]
+    odd["video/cond_latent"] = wide[..., ::2]
+    odd["action/state"] = obs["action/state"][::-1][::-1]  # a view
+    odd["seed"] = np.int64(obs["seed"])
+    assert same_bits(policy.infer(odd)["actions"], want)
+    # The server's dtype rules hold in process too: float64 is named, not cast.
+    with pytest.raises(ewam.EwamError, match="action/state.*float64"):
+        policy.infer({**obs, "action/state": obs["action/state"].astype(np.float64)})

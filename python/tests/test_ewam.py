@@ -385,3 +385,21 @@ def test_policy_takes_any_layout(policy):
     # The server's dtype rules hold in process too: float64 is named, not cast.
     with pytest.raises(ewam.EwamError, match="action/state.*float64"):
         policy.infer({**obs, "action/state": obs["action/state"].astype(np.float64)})
+
+
+def test_a_bundle_policy_takes_pixels_and_a_prompt(tmp_path):
+    bundle = tmp_path / "bundle"
+    r = cli("init-weights", "--preset", "tiny", "--seed", "3", "--bundle-out", str(bundle))
+    assert r.returncode == 0, r.stderr
+    p = ewam.Policy(bundle=str(bundle), steps=2, max_batch=2)
+    assert p.metadata["front_end"]["models"] == ["qwen3-vl", "wan2.2-vae"]
+    h, w = p.metadata["front_end"]["cond_latent"]["canvas"]
+    image = np.random.default_rng(8).integers(0, 256, size=(h, w, 3), dtype=np.uint8)
+    obs = {"observation/image": image, "prompt": "put the block in the bowl", "observation/state": np.zeros(8, np.float32)}
+    a, b = p.infer(obs), p.infer(dict(obs))
+    assert a["actions"].shape == (16, 16) and np.isfinite(a["actions"]).all()
+    assert same_bits(a["actions"], b["actions"])
+    with pytest.raises(ewam.EwamError, match="prompt"):
+        p.infer({**obs, "prompt": 3})
+    with pytest.raises(ewam.EwamError, match="bundle"):
+        ewam.Policy(str(TINY), bundle=str(bundle))

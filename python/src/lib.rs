@@ -534,10 +534,13 @@ impl PolicyCore {
             .collect()
     }
 
-    /// The metadata map a WebSocket client receives on connect.
+    /// The metadata map a WebSocket client receives on connect, with this
+    /// policy's `default_seed` (the seed of observations without one).
     fn metadata(&self, py: Python<'_>) -> PyResult<Py<PyAny>> {
         let m = self.inner.metadata().map_err(err)?;
-        value_to_py(py, &convert::decode(&m)?)
+        let m = value_to_py(py, &convert::decode(&m)?)?;
+        m.bind(py).set_item("default_seed", self.seed)?;
+        Ok(m)
     }
 
     /// (requests answered, forward passes run) so far.

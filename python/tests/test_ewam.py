@@ -246,8 +246,12 @@ def test_errors_are_named_ewam_errors(policy):
 
 
 def test_no_reference_leaks_over_1000_calls():
-    p = ewam.Policy(str(TINY), steps=1, vl_tokens=16, max_batch=1)
+    p = ewam.Policy(str(TINY), steps=1, vl_tokens=16, max_batch=1, seed=5)
+    assert p.metadata["default_seed"] == 5
     obs = tiny_obs(9, seed=5)
+    # An observation without `seed` gets the policy's.
+    unseeded = {k: v for k, v in obs.items() if k != "seed"}
+    assert same_bits(p.infer(unseeded)["actions"], p.infer(obs)["actions"])
     arrays = [v for v in obs.values() if isinstance(v, np.ndarray)]
     p.infer(obs)
     gc.collect()

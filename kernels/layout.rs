@@ -5,7 +5,7 @@
 
 use crate::shaders::{self, Shader};
 use crate::{
-    attention, attention_gqa, attention_naive, attention_wide, channel_norm, check, conv2d,
+    argmax, attention, attention_gqa, attention_naive, attention_wide, channel_norm, check, conv2d,
     elementwise, embed, flow, gather, gemm, head_rope, norm, patch, reduce, rope, shuffle,
 };
 
@@ -47,6 +47,7 @@ pub fn params_layouts() -> Vec<ParamsLayout> {
         entry(&shaders::PATCH, patch::PARAMS_SIZE),
         entry(&shaders::FLOW, flow::PARAMS_SIZE),
         entry(&shaders::REDUCE, reduce::PARAMS_SIZE),
+        entry(&shaders::ARGMAX, argmax::PARAMS_SIZE),
         entry(&shaders::CHECK, check::PARAMS_SIZE),
         entry(&shaders::GATHER, gather::PARAMS_SIZE),
         entry(&shaders::CONV2D, conv2d::PARAMS_SIZE),

@@ -7,6 +7,7 @@
 //! [`layout::params_layouts`] lists every parameter block's size for the
 //! check against its WGSL struct (`tests/params_layout.rs`).
 
+pub mod argmax;
 pub mod attention;
 pub mod attention_gqa;
 pub mod attention_naive;

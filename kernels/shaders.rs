@@ -76,6 +76,7 @@ shader!(ELEMENTWISE, "elementwise", ["decode", "rows", "grid"]);
 shader!(PATCH, "patch", ["rows", "grid"]);
 shader!(FLOW, "flow", ["grid"]);
 shader!(REDUCE, "reduce", ["rows"]);
+shader!(ARGMAX, "argmax", []);
 shader!(CHECK, "check", []);
 shader!(GATHER, "gather", ["decode", "rows", "grid"]);
 shader!(CONV2D, "conv2d", ["decode", "conv_io"]);
@@ -106,6 +107,7 @@ pub static ALL: &[&Shader] = &[
     &PATCH,
     &FLOW,
     &REDUCE,
+    &ARGMAX,
     &CHECK,
     &GATHER,
     &CONV2D,

@@ -121,13 +121,25 @@ fn read_config(path: &Path, header: &stfile::Header) -> Result<Config> {
         path: path.to_path_buf(),
         message: format!("no `{CONFIG_KEY}` in the safetensors metadata: not an ewam weights file"),
     })?;
-    Config::from_json_validated(text).map_err(|e| match e {
+    let config = Config::from_json_validated(text).map_err(|e| match e {
         Error::Config { field, message } => Error::Config {
             field,
             message: format!("{message} (in {} metadata `{CONFIG_KEY}`)", path.display()),
         },
         other => other,
-    })
+    })?;
+    if config.subtask.is_some() {
+        // Parsed and validated (every bad field is named), but not run:
+        // refusing names what is missing instead of failing on its tensors.
+        return Err(Error::Config {
+            field: "subtask".into(),
+            message: format!(
+                "{} has a subtask decoder (SPEC section 12), which this engine does not run yet",
+                path.display()
+            ),
+        });
+    }
+    Ok(config)
 }
 
 /// All tensors of a model dequantised to f32, by name (the CPU reference's

@@ -11,7 +11,9 @@
 //!   action: { dim, ffn_dim, action_dim, chunk, state_dim, registers, freq_dim,
 //!             shift, rope: "1d" | "none", phase_head_dim },
 //!   vl:     { dim, source_layers, layer_map: [layers], rope: "none" | "1d" },
-//!   attention_mask: "asymmetric" | "bidirectional" }   (optional)
+//!   attention_mask: "asymmetric" | "bidirectional",     (optional)
+//!   subtask: { layers, heads, kv_heads, head_dim, ffn_dim, eps, rope_theta,
+//!              max_tokens, start_token, end_tokens: [ids] } }   (optional, SPEC section 12)
 //! ```
 //!
 //! Every field is required (but `attention_mask`, whose absence is SPEC's
@@ -147,6 +149,91 @@ pub struct VlConfig {
     pub rope: VlRope,
 }
 
+/// The subtask decoder of post-trained checkpoints (SPEC section 12): its
+/// width is `vl.dim`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SubtaskConfig {
+    pub layers: usize,
+    pub heads: usize,
+    pub kv_heads: usize,
+    pub head_dim: usize,
+    pub ffn_dim: usize,
+    pub eps: f64,
+    pub rope_theta: f64,
+    pub max_tokens: usize,
+    pub start_token: u32,
+    pub end_tokens: Vec<u32>,
+}
+
+/// Most tokens a subtask decoder may generate per call (SPEC section 12's
+/// preset asks for 24).
+pub const MAX_SUBTASK_TOKENS: usize = 4096;
+
+impl SubtaskConfig {
+    /// SPEC section 12's sizes (the paper preset's decoder).
+    pub fn paper() -> SubtaskConfig {
+        SubtaskConfig {
+            layers: 2,
+            heads: 16,
+            kv_heads: 8,
+            head_dim: 128,
+            ffn_dim: 6144,
+            eps: 1e-6,
+            rope_theta: 1_000_000.0,
+            max_tokens: 24,
+            start_token: 151_644,
+            end_tokens: vec![151_645, 151_643],
+        }
+    }
+
+    /// Check every field; the error names it (`subtask.kv_heads`).
+    pub fn validate(&self) -> Result<()> {
+        let f = |n: &str| format!("subtask.{n}");
+        for (name, v, max) in [
+            ("layers", self.layers, 256),
+            ("heads", self.heads, 1024),
+            ("kv_heads", self.kv_heads, 1024),
+            ("head_dim", self.head_dim, 1024),
+            ("ffn_dim", self.ffn_dim, 1 << 20),
+            ("max_tokens", self.max_tokens, MAX_SUBTASK_TOKENS),
+        ] {
+            if v == 0 || v > max {
+                return Err(Error::config(f(name), format!("{v} is outside 1..={max}")));
+            }
+        }
+        if self.heads % self.kv_heads != 0 {
+            return Err(Error::config(
+                f("kv_heads"),
+                format!(
+                    "{} does not divide heads = {} (grouped-query attention)",
+                    self.kv_heads, self.heads
+                ),
+            ));
+        }
+        if self.head_dim % 2 != 0 {
+            return Err(Error::config(
+                f("head_dim"),
+                format!("must be even for rotate-half RoPE, got {}", self.head_dim),
+            ));
+        }
+        for (name, v) in [("eps", self.eps), ("rope_theta", self.rope_theta)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(Error::config(
+                    f(name),
+                    format!("must be finite and > 0, got {v}"),
+                ));
+            }
+        }
+        if self.end_tokens.contains(&self.start_token) {
+            return Err(Error::config(
+                f("end_tokens"),
+                format!("holds the start token {}", self.start_token),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// The whole model configuration.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Config {
@@ -160,6 +247,10 @@ pub struct Config {
     pub vl: VlConfig,
     #[serde(skip_serializing_if = "AttentionMask::is_asymmetric")]
     pub attention_mask: AttentionMask,
+    /// The subtask decoder (SPEC section 12); `None` without one (absent,
+    /// or `layers: 0`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub subtask: Option<SubtaskConfig>,
 }
 
 /// Preset names accepted by [`Config::preset`].
@@ -295,6 +386,10 @@ impl Config {
         };
         l.finish()?;
         let attention_mask = r.opt("attention_mask")?.unwrap_or_default();
+        let subtask = match r.opt::<Value>("subtask")? {
+            Some(v) => Self::subtask_from(&v)?,
+            None => None,
+        };
         r.finish()?;
 
         Ok(Config {
@@ -307,7 +402,27 @@ impl Config {
             action,
             vl,
             attention_mask,
+            subtask,
         })
+    }
+
+    /// The `subtask` object; `layers: 0` means no decoder.
+    fn subtask_from(v: &Value) -> Result<Option<SubtaskConfig>> {
+        let mut t = Fields::new("subtask", v)?;
+        let c = SubtaskConfig {
+            layers: t.get("layers")?,
+            heads: t.get("heads")?,
+            kv_heads: t.get("kv_heads")?,
+            head_dim: t.get("head_dim")?,
+            ffn_dim: t.get("ffn_dim")?,
+            eps: t.get("eps")?,
+            rope_theta: t.get("rope_theta")?,
+            max_tokens: t.get("max_tokens")?,
+            start_token: t.get("start_token")?,
+            end_tokens: t.get("end_tokens")?,
+        };
+        t.finish()?;
+        Ok((c.layers > 0).then_some(c))
     }
 
     /// The JSON stored under `ewam.config` (field order as in the fixtures).
@@ -372,6 +487,7 @@ impl Config {
                 rope: VlRope::None,
             },
             attention_mask: AttentionMask::Asymmetric,
+            subtask: None,
         }
     }
 
@@ -418,6 +534,7 @@ impl Config {
                 rope: VlRope::None,
             },
             attention_mask: AttentionMask::Asymmetric,
+            subtask: None,
         }
     }
 
@@ -465,6 +582,7 @@ impl Config {
                 rope: VlRope::None,
             },
             attention_mask: AttentionMask::Asymmetric,
+            subtask: None,
         }
     }
 
@@ -594,6 +712,9 @@ impl Config {
                     ),
                 ));
             }
+        }
+        if let Some(t) = &self.subtask {
+            t.validate()?;
         }
         super::bounds::check_products(self)
     }
@@ -768,6 +889,60 @@ mod tests {
             field_of(Config::from_json(&bad_mask).unwrap_err()),
             "attention_mask"
         );
+    }
+
+    /// SPEC section 12's decoder config: parsed (the shared fixture's
+    /// JSON), round-tripped, `layers: 0` meaning none, and every bad value
+    /// named by its field.
+    #[test]
+    fn subtask_config_parses_and_names_bad_fields() {
+        let sub = serde_json::json!({"layers": 2, "heads": 4, "kv_heads": 2, "head_dim": 16,
+            "ffn_dim": 64, "eps": 1e-6, "rope_theta": 1000000.0, "max_tokens": 12,
+            "start_token": 1, "end_tokens": [2, 32]});
+        let c = Config::from_json_validated(&json_with(&["subtask"], sub.clone())).unwrap();
+        let t = c.subtask.clone().unwrap();
+        assert_eq!(
+            (t.heads, t.kv_heads, t.max_tokens, t.end_tokens.clone()),
+            (4, 2, 12, vec![2, 32])
+        );
+        assert!(
+            c.to_json()
+                .ends_with(r#""start_token":1,"end_tokens":[2,32]}}"#),
+            "{}",
+            c.to_json()
+        );
+        assert_eq!(Config::from_json(&c.to_json()).unwrap(), c);
+        let mut none = sub.clone();
+        none["layers"] = 0.into();
+        assert_eq!(
+            Config::from_json_validated(&json_with(&["subtask"], none))
+                .unwrap()
+                .subtask,
+            None
+        );
+        SubtaskConfig::paper().validate().unwrap();
+        for (field, key, value) in [
+            ("subtask.kv_heads", "kv_heads", serde_json::json!(3)),
+            ("subtask.max_tokens", "max_tokens", serde_json::json!(0)),
+            (
+                "subtask.max_tokens",
+                "max_tokens",
+                serde_json::json!(MAX_SUBTASK_TOKENS + 1),
+            ),
+            ("subtask.head_dim", "head_dim", serde_json::json!(15)),
+            ("subtask.eps", "eps", serde_json::json!(0.0)),
+            ("subtask.end_tokens", "end_tokens", serde_json::json!([1])),
+            ("subtask.start_token", "start_token", serde_json::json!(-1)),
+        ] {
+            let mut bad = sub.clone();
+            bad[key] = value;
+            let e = Config::from_json_validated(&json_with(&["subtask"], bad)).unwrap_err();
+            assert_eq!(field_of(e), field, "{key}");
+        }
+        let mut extra = sub;
+        extra["kv_head"] = 2.into();
+        let e = Config::from_json(&json_with(&["subtask"], extra)).unwrap_err();
+        assert_eq!(field_of(e), "subtask.kv_head");
     }
 
     /// `attention_mask` is optional (absent: asymmetric), round-trips, and

@@ -31,8 +31,8 @@ pub mod weights;
 
 pub use checkpoint::{init_weights, TensorInfo, WeightFile, Weights};
 pub use config::{
-    ActionConfig, ActionRope, AttentionMask, ConditionAttention, Config, VideoConfig, VlConfig,
-    VlRope,
+    ActionConfig, ActionRope, AttentionMask, ConditionAttention, Config, SubtaskConfig,
+    VideoConfig, VlConfig, VlRope,
 };
 pub use device::DeviceWeights;
 pub use engine::{Engine, DEFAULT_MAX_STEPS};

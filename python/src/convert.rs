@@ -292,10 +292,13 @@ fn nan(v: Option<f64>) -> f64 {
 
 /// One run's routing as arrays: allocation and enrichment `[B, steps,
 /// layers, 5]` (NaN where undefined), keys `[B, 5]`, per-block means
-/// `[layers, 5]`.
+/// `[layers, 5]`, the stage tables `[stages, 8]` (allocation, enrichment)
+/// and, for a call's run, its actions `[B, chunk, action_dim]`.
 fn routing_dict<'py>(
     py: Python<'py>,
     r: &ewam::analysis::routing::Routing,
+    stages: &[ewam::analysis::routing::Stage],
+    action: Option<(&[f32], [usize; 2])>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     let (b, s, l) = (r.batch, r.steps, r.layers);
@@ -313,75 +316,58 @@ fn routing_dict<'py>(
     d.set_item("keys", ndarray(py, &keys, &[b, 5])?)?;
     let blocks: Vec<f64> = r.blocks().into_iter().flatten().collect();
     d.set_item("blocks", ndarray(py, &blocks, &[l, 5])?)?;
+    let a: Vec<f64> = stages
+        .iter()
+        .flat_map(|st| r.stage_allocation(st))
+        .collect();
+    let e: Vec<f64> = stages
+        .iter()
+        .flat_map(|st| r.stage_enrichment(st).map(nan))
+        .collect();
+    d.set_item("stage_allocation", ndarray(py, &a, &[stages.len(), 8])?)?;
+    d.set_item("stage_enrichment", ndarray(py, &e, &[stages.len(), 8])?)?;
+    if let Some((v, [chunk, dim])) = action {
+        d.set_item("action", ndarray(py, v, &[b, chunk, dim])?)?;
+    }
     Ok(d)
 }
 
-/// A probe as dicts of arrays: the baseline's (and the intervened call's)
-/// routing, each query stream's, and the stage tables (`[stages, 8]` over
-/// `columns`, `stage_names`).
+/// A probe as dicts of arrays: the baseline's routing and actions (the
+/// stage tables over `columns`, named by `stage_names`), each query
+/// stream's routing under `queries`, the intervened and injected calls',
+/// and the captured K/V.
 pub fn probe_dict(py: Python<'_>, p: &ewam::analysis::probe::Probe) -> PyResult<Py<PyAny>> {
     use ewam::analysis::routing::COLUMNS;
-    let d = routing_dict(py, &p.baseline.routing)?;
     let stages = &p.spec.stages;
+    let run = |r: &ewam::analysis::probe::Run| {
+        routing_dict(
+            py,
+            &r.routing,
+            stages,
+            Some((&r.outputs.action, p.chunk_shape)),
+        )
+    };
+    let d = run(&p.baseline)?;
     let names: Vec<&str> = stages.iter().map(|s| s.name.as_str()).collect();
     d.set_item("stage_names", names)?;
     d.set_item("columns", COLUMNS.to_vec())?;
-    let table = |r: &ewam::analysis::routing::Routing| -> (Vec<f64>, Vec<f64>) {
-        let a = stages
-            .iter()
-            .flat_map(|st| r.stage_allocation(st))
-            .collect();
-        let e = stages
-            .iter()
-            .flat_map(|st| r.stage_enrichment(st).map(nan))
-            .collect();
-        (a, e)
-    };
-    let (a, e) = table(&p.baseline.routing);
-    d.set_item("stage_allocation", ndarray(py, &a, &[stages.len(), 8])?)?;
-    d.set_item("stage_enrichment", ndarray(py, &e, &[stages.len(), 8])?)?;
     let streams = PyDict::new(py);
     for st in &p.queries.streams {
-        let sd = routing_dict(py, &st.routing)?;
-        let (a, e) = table(&st.routing);
-        sd.set_item("stage_allocation", ndarray(py, &a, &[stages.len(), 8])?)?;
-        sd.set_item("stage_enrichment", ndarray(py, &e, &[stages.len(), 8])?)?;
-        streams.set_item(st.query.name(), sd)?;
+        streams.set_item(
+            st.query.name(),
+            routing_dict(py, &st.routing, stages, None)?,
+        )?;
     }
     d.set_item("queries", streams)?;
     if let Some(iv) = &p.intervened {
-        let id = routing_dict(py, &iv.routing)?;
-        let (a, e) = table(&iv.routing);
-        id.set_item("stage_allocation", ndarray(py, &a, &[stages.len(), 8])?)?;
-        id.set_item("stage_enrichment", ndarray(py, &e, &[stages.len(), 8])?)?;
-        id.set_item(
-            "action",
-            ndarray(
-                py,
-                &iv.outputs.action,
-                &[p.keys.len(), p.chunk_shape[0], p.chunk_shape[1]],
-            )?,
-        )?;
-        d.set_item("intervened", id)?;
+        d.set_item("intervened", run(iv)?)?;
+    }
+    if let Some(ij) = &p.injected {
+        d.set_item("injected", run(ij)?)?;
     }
     if let Some((kv, _)) = &p.captured {
         d.set_item("captured", kv_dict(py, kv)?)?;
     }
-    if let Some(ij) = &p.injected {
-        let jd = routing_dict(py, &ij.routing)?;
-        let shape = [p.keys.len(), p.chunk_shape[0], p.chunk_shape[1]];
-        jd.set_item("action", ndarray(py, &ij.outputs.action, &shape)?)?;
-        d.set_item("injected", jd)?;
-    }
-    let action = &p.baseline.outputs.action;
-    d.set_item(
-        "action",
-        ndarray(
-            py,
-            action,
-            &[p.keys.len(), p.chunk_shape[0], p.chunk_shape[1]],
-        )?,
-    )?;
     Ok(d.into_any().unbind())
 }
 

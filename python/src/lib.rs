@@ -18,10 +18,9 @@ use pyo3::prelude::*;
 use pyo3::types::{IntoPyDict, PyDict};
 
 use ewam::commands::common::RtcArgs;
-use ewam::commands::infer::{infer_cpu, infer_gpu};
+use ewam::commands::infer::{call_options, infer_cpu, infer_gpu};
 use ewam::context::AdapterChoice;
 use ewam::kernels::{Gpu, Precision};
-use ewam::models::ewam::call::{CallOptions, Intervention};
 use ewam::models::ewam::io::Inputs;
 use ewam::models::ewam::{Engine, WeightFile};
 use ewam::serve::{InProcess, ServeOptions};
@@ -80,29 +79,6 @@ fn adapter_info(
     Ok(d.into_any().unbind())
 }
 
-/// The call options of `ewam infer`'s flags, checked against the model.
-fn call_options(
-    cfg: &ewam::models::ewam::Config,
-    steps: usize,
-    attention_allocation: bool,
-    intervene: &[String],
-    rtc: RtcArgs,
-) -> ewam::Result<CallOptions> {
-    let interventions = intervene
-        .iter()
-        .map(|s| Intervention::parse(s, cfg.layers))
-        .collect::<ewam::Result<Vec<_>>>()?;
-    let call = CallOptions {
-        steps,
-        telemetry: attention_allocation,
-        interventions,
-        rtc: rtc.options("infer")?,
-        ..Default::default()
-    };
-    call.validate(cfg)?;
-    Ok(call)
-}
-
 /// One policy call, `ewam infer` without files: `inputs` are SPEC section
 /// 6's arrays by name (numpy arrays of any layout; float64/float16 become
 /// float32 and integers int32, as `docs/DECISIONS.md` "Python" says), the
@@ -137,7 +113,7 @@ fn infer(
         .detach(|| -> ewam::Result<_> {
             let file = WeightFile::open(&weights)?;
             let cfg = file.config().clone();
-            let call = call_options(&cfg, steps, attention_allocation, &intervene, rtc)?;
+            let call = call_options(&cfg, steps, attention_allocation, &intervene, &rtc)?;
             let inputs = Inputs::from_arrays(&cfg, &arrays, seed, "inputs")?;
             if call.rtc.is_some() && inputs.rtc.is_none() {
                 return Err(ewam::Error::arg(
@@ -260,7 +236,7 @@ fn vae_encode(
     precision: Option<String>,
     adapter: Option<String>,
 ) -> PyResult<Py<PyAny>> {
-    use ewam::models::wan_vae::{config::WanVaeConfig, engine::VaeEncoder};
+    use ewam::models::wan_vae::engine::VaeEncoder;
     let choice = choice(adapter, precision.as_deref())?;
     let img = rgb_of(image, "image")?;
     let (h, w) = (height.unwrap_or(img.height), width.unwrap_or(img.width));
@@ -268,20 +244,7 @@ fn vae_encode(
         .detach(|| -> ewam::Result<_> {
             let ctx = Context::with_choice(&choice)?;
             let enc = VaeEncoder::open(&ctx, &vae)?;
-            let x = ewam::images::canvas_image(&enc.cfg, &img, h, w)?;
-            let out = enc.encode(&ctx, &x)?;
-            ewam::math::check_finite(
-                "ewam.vae_encode",
-                "video.cond_latent",
-                &out.cond_latent.data,
-            )?;
-            let (z, (lh, lw)) = (enc.cfg.z_dim, WanVaeConfig::latent_hw(&enc.cfg, h, w)?);
-            let mut a = ewam::files::arrays::Arrays::new();
-            a.insert(
-                "video.cond_latent".into(),
-                ewam::files::arrays::Array::f32(&[1, z, 1, lh, lw], out.cond_latent.data.clone()),
-            );
-            Ok(a)
+            ewam::commands::vae::encode_image(&ctx, &enc, &img, (h, w))
         })
         .map_err(err)?;
     dict_of_arrays(py, &arrays)
@@ -367,29 +330,12 @@ fn tune(
     });
     let (report, measured, cached, adapter) = py
         .detach(|| -> ewam::Result<_> {
-            if batch.is_empty() || batch.contains(&0) || vl_tokens == 0 {
-                return Err(ewam::Error::arg(
-                    "tune",
-                    "batch/vl_tokens",
-                    "every value must be >= 1",
-                ));
-            }
+            ewam::commands::tune::check_tune_counts(&batch, vl_tokens)?;
             let file = WeightFile::open(&weights)?;
-            let text_len = if file.config().video.cross_attn {
-                16
-            } else {
-                0
-            };
+            let text_len =
+                ewam::commands::tune::check_tune_sizes(file.config(), &batch, vl_tokens)?;
             let engine = Engine::new(Context::with_choice(&choice)?, &file, false)?;
-            for &b in &batch {
-                let shape = ewam::PlanShape {
-                    batch: b,
-                    vl_tokens,
-                    text_len,
-                    max_steps: ewam::DEFAULT_MAX_STEPS,
-                };
-                engine.build_plan(shape, Default::default())?;
-            }
+            ewam::commands::tune::build_plans(&engine, &batch, vl_tokens, text_len)?;
             let t = engine
                 .ctx
                 .tuner()

@@ -19,6 +19,7 @@ use serde::Serialize;
 use crate::analysis::plot;
 use crate::analysis::routing::{table, Cells, Routing, Stage, StageJson};
 use crate::models::ewam::call::{Outputs, Source};
+pub use crate::models::ewam::visibility::rows_of;
 use crate::models::ewam::visibility::{visible, Mask, Query};
 use crate::models::ewam::Config;
 use crate::{Error, Result};
@@ -57,16 +58,6 @@ pub fn stream_keys(keys: &[[usize; 5]], query: Query, mask: Mask) -> Vec<[usize;
             }
             v
         })
-        .collect()
-}
-
-/// The `[B, steps, layers, 5]` rows of stream `query` out of
-/// `allocation_queries [B, steps, layers, 4, 5]`.
-pub fn rows_of(queries: &[f32], query: Query) -> Vec<f32> {
-    let o = query.telemetry_row() * 5;
-    queries
-        .chunks_exact(4 * 5)
-        .flat_map(|c| c[o..o + 5].to_vec())
         .collect()
 }
 

@@ -133,22 +133,40 @@ pub struct InferArgs {
 impl InferArgs {
     /// The call options these arguments ask of a model with config `cfg`.
     pub fn call_options(&self, cfg: &Config) -> Result<CallOptions> {
-        let rtc = self.rtc.options("infer")?;
-        let interventions = self
-            .intervene
-            .iter()
-            .map(|s| Intervention::parse(s, cfg.layers))
-            .collect::<Result<Vec<_>>>()?;
-        let call = CallOptions {
-            steps: self.call.steps,
-            telemetry: self.attention_allocation,
-            interventions,
-            rtc,
-            ..Default::default()
-        };
-        call.validate(cfg)?;
-        Ok(call)
+        call_options(
+            cfg,
+            self.call.steps,
+            self.attention_allocation,
+            &self.intervene,
+            &self.rtc,
+        )
     }
+}
+
+/// The call options of `ewam infer`'s flags (`--steps`,
+/// `--attention-allocation`, `--intervene`, `--rtc*`), checked against a
+/// model with config `cfg` (also `import ewam`'s `infer`).
+pub fn call_options(
+    cfg: &Config,
+    steps: usize,
+    attention_allocation: bool,
+    intervene: &[String],
+    rtc: &RtcArgs,
+) -> Result<CallOptions> {
+    let rtc = rtc.options("infer")?;
+    let interventions = intervene
+        .iter()
+        .map(|s| Intervention::parse(s, cfg.layers))
+        .collect::<Result<Vec<_>>>()?;
+    let call = CallOptions {
+        steps,
+        telemetry: attention_allocation,
+        interventions,
+        rtc,
+        ..Default::default()
+    };
+    call.validate(cfg)?;
+    Ok(call)
 }
 
 /// `ewam infer`: check everything, run, and only then write `--out`.

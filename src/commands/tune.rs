@@ -6,7 +6,7 @@ use ewam_kernels::Gpu;
 
 use super::common::*;
 use crate::context::{AdapterChoice, Context};
-use crate::models::ewam::WeightFile;
+use crate::models::ewam::{Config, Engine, WeightFile};
 use crate::tune::TuneMode;
 use crate::{Error, Result};
 
@@ -36,6 +36,50 @@ pub struct TuneArgs {
     pub cache: Option<PathBuf>,
 }
 
+/// The batch sizes and VL rows `ewam tune` is asked for: each >= 1 (checked
+/// before any file is opened).
+pub fn check_tune_counts(batches: &[usize], vl_tokens: usize) -> Result<()> {
+    if batches.is_empty() || batches.contains(&0) || vl_tokens == 0 {
+        return Err(Error::arg(
+            "tune",
+            "--batch/--vl-tokens",
+            "every value must be >= 1",
+        ));
+    }
+    Ok(())
+}
+
+/// Check the sizes `ewam tune` builds plans for against the model `cfg`
+/// (named errors before the weights load); returns the text rows of those
+/// plans (16 with cross-attention, else 0).
+pub fn check_tune_sizes(cfg: &Config, batches: &[usize], vl_tokens: usize) -> Result<usize> {
+    let text_len = if cfg.video.cross_attn { 16 } else { 0 };
+    check_sizes(cfg, "tune", batches, vl_tokens, text_len, &[1])?;
+    Ok(text_len)
+}
+
+/// Build (not keep) the plans of `batches` at `vl_tokens` VL rows and
+/// `text_len` text rows ([`check_tune_sizes`]): every GEMM and attention
+/// launch consults the tuner for its shape class (also `import ewam`'s
+/// `tune`).
+pub fn build_plans(
+    engine: &Engine,
+    batches: &[usize],
+    vl_tokens: usize,
+    text_len: usize,
+) -> Result<()> {
+    for &batch in batches {
+        let shape = crate::PlanShape {
+            batch,
+            vl_tokens,
+            text_len,
+            max_steps: crate::DEFAULT_MAX_STEPS,
+        };
+        engine.build_plan(shape, Default::default())?;
+    }
+    Ok(())
+}
+
 /// `ewam tune`: build the plans of `batches` (each GEMM launch measures its
 /// shape class on first use), then print the tuner's table.
 pub fn run(choice: &AdapterChoice, a: &TuneArgs) -> Result<()> {
@@ -56,20 +100,9 @@ pub fn run(choice: &AdapterChoice, a: &TuneArgs) -> Result<()> {
         ..choice.clone()
     };
     let (weights, batches, vl_tokens) = (path.as_path(), a.batch.as_slice(), a.vl_tokens);
-    if batches.contains(&0) || vl_tokens == 0 {
-        return Err(Error::arg(
-            "tune",
-            "--batch/--vl-tokens",
-            "every value must be >= 1",
-        ));
-    }
+    check_tune_counts(batches, vl_tokens)?;
     let file = WeightFile::open(weights)?;
-    let text_len = if file.config().video.cross_attn {
-        16
-    } else {
-        0
-    };
-    check_sizes(file.config(), "tune", batches, vl_tokens, text_len, &[1])?;
+    let text_len = check_tune_sizes(file.config(), batches, vl_tokens)?;
     let ctx = Context::with_choice(choice)?;
     println!(
         "adapter: {} (precision {})",
@@ -77,19 +110,7 @@ pub fn run(choice: &AdapterChoice, a: &TuneArgs) -> Result<()> {
         ctx.precision()
     );
     let engine = crate::models::ewam::Engine::new(ctx, &file, true)?;
-    for &batch in batches {
-        let shape = crate::PlanShape {
-            batch,
-            vl_tokens,
-            text_len: if engine.config().video.cross_attn {
-                16
-            } else {
-                0
-            },
-            max_steps: crate::DEFAULT_MAX_STEPS,
-        };
-        engine.build_plan(shape, Default::default())?;
-    }
+    build_plans(&engine, batches, vl_tokens, text_len)?;
     let tuner = engine
         .ctx
         .tuner()

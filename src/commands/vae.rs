@@ -105,9 +105,31 @@ pub fn encode(choice: &AdapterChoice, a: &VaeEncodeArgs) -> Result<()> {
         (None, Some(hw)) => hw,
         (None, None) => (img.height, img.width),
     };
-    let x = crate::images::canvas_image(&enc.cfg, &img, h, w)?;
     let start = std::time::Instant::now();
-    let out = enc.encode(&ctx, &x)?;
+    let arrays = encode_image(&ctx, &enc, &img, (h, w))?;
+    let (z, (lh, lw)) = (enc.cfg.z_dim, WanVaeConfig::latent_hw(&enc.cfg, h, w)?);
+    write_arrays(&a.out, &arrays, &Default::default())?;
+    eprintln!(
+        "wrote {} (video.cond_latent [1, {z}, 1, {lh}, {lw}] of a {h} x {w} canvas, GPU in {:.2} s)",
+        a.out.display(),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// `img` resized to a `height x width` canvas (Catmull-Rom, when its size
+/// differs) through the encoder `enc` on the GPU: `video.cond_latent [1, z,
+/// 1, height/16, width/16]`, checked finite (also `import ewam`'s
+/// `vae_encode`).
+pub fn encode_image(
+    ctx: &Context,
+    enc: &crate::models::wan_vae::engine::VaeEncoder,
+    img: &Rgb8,
+    (h, w): (usize, usize),
+) -> Result<Arrays> {
+    use crate::models::wan_vae::config::WanVaeConfig;
+    let x = crate::images::canvas_image(&enc.cfg, img, h, w)?;
+    let out = enc.encode(ctx, &x)?;
     crate::math::check_finite(
         "ewam vae encode",
         "video.cond_latent",
@@ -119,13 +141,7 @@ pub fn encode(choice: &AdapterChoice, a: &VaeEncodeArgs) -> Result<()> {
         "video.cond_latent".into(),
         Array::f32(&[1, z, 1, lh, lw], out.cond_latent.data.clone()),
     );
-    write_arrays(&a.out, &arrays, &Default::default())?;
-    eprintln!(
-        "wrote {} (video.cond_latent [1, {z}, 1, {lh}, {lw}] of a {h} x {w} canvas, GPU in {:.2} s)",
-        a.out.display(),
-        start.elapsed().as_secs_f64()
-    );
-    Ok(())
+    Ok(arrays)
 }
 
 /// The latent keys `ewam vae decode` reads by default, in order of preference.

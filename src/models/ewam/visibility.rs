@@ -176,6 +176,17 @@ impl Query {
     }
 }
 
+/// The `[B, steps, layers, 5]` rows of stream `query` out of an
+/// `attention.allocation_queries [B, steps, layers, 4, 5]` (the action row
+/// is `attention.allocation`).
+pub fn rows_of(queries: &[f32], query: Query) -> Vec<f32> {
+    let o = query.telemetry_row() * 5;
+    queries
+        .chunks_exact(Query::TELEMETRY.len() * 5)
+        .flat_map(|c| c[o..o + 5].to_vec())
+        .collect()
+}
+
 /// The SPEC visibility table (sections 4 and 8): may a `query` row read a
 /// key of `source`? (Asymmetric: VL queries only ever read VL keys.
 /// Bidirectional: everything. Padded VL tokens are never keys.)

@@ -93,7 +93,7 @@ impl Plan {
         if let Some(f) = front {
             self.check_front(f)?;
         }
-        self.upload(ctx, inputs, call, front.is_none())?;
+        let tiles = self.upload(ctx, inputs, call, front.is_none())?;
         let flow = self.flow_dispatch(ctx, call.rtc.as_ref())?;
         let extras = self.extras(ctx, call)?;
         let features = ctx.features();
@@ -126,7 +126,7 @@ impl Plan {
             }
             self.host_profile(ctx, call.steps, &flow, front)?
         };
-        let mut out = self.read_outputs(ctx, inputs, call)?;
+        let mut out = self.read_outputs(ctx, &tiles, call)?;
         out.captured = self.read_capture(ctx, call, &extras)?;
         Ok((out, prof))
     }

@@ -5,6 +5,7 @@ use ewam_kernels::embed::time_pieces;
 use ewam_kernels::flow::rtc_soft_mask;
 use ewam_kernels::{Error, Gpu, Result};
 
+use super::super::layout::CallTiles;
 use super::super::plan::Plan;
 use super::hidden_mask;
 use crate::context::Context;
@@ -16,13 +17,15 @@ use crate::models::ewam::io::Inputs;
 impl Plan {
     /// Write the inputs (the VL hidden states only when `vl_hidden`: a
     /// front end writes them otherwise) and every per-call table.
+    /// Returns the call's tile lists (the telemetry readback names each
+    /// tile's sample and stream from them).
     pub(super) fn upload(
         &self,
         ctx: &Context,
         inp: &Inputs,
         call: &CallOptions,
         vl_hidden: bool,
-    ) -> Result<()> {
+    ) -> Result<CallTiles> {
         if vl_hidden {
             if inp.vl_hidden.is_empty() {
                 return Err(Error::arg(
@@ -35,9 +38,10 @@ impl Plan {
         }
         self.upload_inputs(ctx, inp, call)?;
         self.upload_timesteps(ctx, call)?;
-        self.upload_tiles(ctx, inp)?;
+        let tiles = self.upload_tiles(ctx, inp)?;
         self.upload_hide_masks(ctx, call);
-        self.reset_checks(ctx)
+        self.reset_checks(ctx)?;
+        Ok(tiles)
     }
 
     /// Inputs, RTC tables and the timestep row of every token.
@@ -162,7 +166,7 @@ impl Plan {
 
     /// The attention tile lists of this call (they depend on the VL lengths
     /// and image masks).
-    fn upload_tiles(&self, ctx: &Context, inp: &Inputs) -> Result<()> {
+    fn upload_tiles(&self, ctx: &Context, inp: &Inputs) -> Result<CallTiles> {
         let b = &self.bufs;
         let tl = self.tile_lists(inp)?;
         if tl.joint.tel_segment.len() > self.telemetry_tiles() {
@@ -189,11 +193,11 @@ impl Plan {
                 self.write_tiles(ctx, tb, t, "cross")?;
             }
         }
-        Ok(())
+        Ok(tl)
     }
 
     /// The attention tile lists a call on `inputs` uses.
-    pub fn tile_lists(&self, inputs: &Inputs) -> Result<super::super::layout::CallTiles> {
+    pub fn tile_lists(&self, inputs: &Inputs) -> Result<CallTiles> {
         let masks: Vec<Vec<bool>> = (0..self.shape.batch)
             .map(|bi| inputs.image_mask_of(bi).iter().map(|&m| m == 1).collect())
             .collect();

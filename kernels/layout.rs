@@ -6,7 +6,7 @@
 use crate::shaders::{self, Shader};
 use crate::{
     argmax, attention, attention_gqa, attention_naive, attention_wide, channel_norm, check, conv2d,
-    elementwise, embed, flow, gather, gemm, head_rope, norm, patch, reduce, rope, shuffle,
+    elementwise, embed, flow, gather, gemm, greedy, head_rope, norm, patch, reduce, rope, shuffle,
 };
 
 /// One Rust parameter block and the WGSL struct it is bound as.
@@ -48,6 +48,7 @@ pub fn params_layouts() -> Vec<ParamsLayout> {
         entry(&shaders::FLOW, flow::PARAMS_SIZE),
         entry(&shaders::REDUCE, reduce::PARAMS_SIZE),
         entry(&shaders::ARGMAX, argmax::PARAMS_SIZE),
+        entry(&shaders::GREEDY, greedy::PARAMS_SIZE),
         entry(&shaders::CHECK, check::PARAMS_SIZE),
         entry(&shaders::GATHER, gather::PARAMS_SIZE),
         entry(&shaders::CONV2D, conv2d::PARAMS_SIZE),

@@ -25,6 +25,7 @@ pub mod gemm;
 pub mod gemm_coop;
 pub mod gemm_tune;
 pub mod gpu;
+pub mod greedy;
 pub mod head_rope;
 pub mod layout;
 pub mod norm;

@@ -77,6 +77,7 @@ shader!(PATCH, "patch", ["rows", "grid"]);
 shader!(FLOW, "flow", ["grid"]);
 shader!(REDUCE, "reduce", ["rows"]);
 shader!(ARGMAX, "argmax", []);
+shader!(GREEDY, "greedy", []);
 shader!(CHECK, "check", []);
 shader!(GATHER, "gather", ["decode", "rows", "grid"]);
 shader!(CONV2D, "conv2d", ["decode", "conv_io"]);
@@ -108,6 +109,7 @@ pub static ALL: &[&Shader] = &[
     &FLOW,
     &REDUCE,
     &ARGMAX,
+    &GREEDY,
     &CHECK,
     &GATHER,
     &CONV2D,

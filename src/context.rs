@@ -108,6 +108,8 @@ pub struct Context {
     dummy_rw: wgpu::Buffer,
     /// The split-K workspace ([`Gpu::scratch`]).
     scratch: Mutex<Option<Arc<wgpu::Buffer>>>,
+    /// Command buffers submitted so far ([`Context::submissions`]).
+    submitted: std::sync::atomic::AtomicU64,
 }
 
 impl std::fmt::Debug for Context {
@@ -442,6 +444,7 @@ impl Context {
             dummy,
             dummy_rw,
             scratch: Mutex::new(None),
+            submitted: std::sync::atomic::AtomicU64::new(0),
         })
     }
 
@@ -603,8 +606,16 @@ impl Context {
             .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) })
     }
 
+    /// Command buffers submitted through this context so far (uploads
+    /// through the queue's write calls excluded): tests count a call's.
+    pub fn submissions(&self) -> u64 {
+        self.submitted.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
     /// Finish and submit without waiting, with errors captured.
     pub fn submit(&self, label: &str, enc: wgpu::CommandEncoder) -> Result<wgpu::SubmissionIndex> {
+        self.submitted
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         scoped(&self.device, label, || {
             self.queue.submit(Some(enc.finish()))
         })
@@ -612,9 +623,7 @@ impl Context {
 
     /// Finish, submit and block until the GPU is done, with errors captured.
     pub fn submit_wait(&self, label: &str, enc: wgpu::CommandEncoder) -> Result<()> {
-        let idx = scoped(&self.device, label, || {
-            self.queue.submit(Some(enc.finish()))
-        })?;
+        let idx = self.submit(label, enc)?;
         self.wait(label, Some(idx))
     }
 

@@ -42,7 +42,7 @@ fn f32_array(path: &Path, name: &str) -> Vec<f32> {
 }
 
 /// `ewam --precision P infer --steps 5 --attention-allocation` (plus each
-/// case's RTC flags) on the seven fixtures computed by an independent float64
+/// case's RTC flags) on the eight fixtures computed by an independent float64
 /// implementation, every output held to `tol` (`attention.allocation_queries`
 /// too where the fixture holds it: tiny-queries, tiny-bidirectional).
 fn infer_fixtures(precision: &str, tol: f64) {
@@ -90,6 +90,22 @@ fn infer_fixtures(precision: &str, tol: f64) {
             .contains_key("attention.allocation_queries")
         {
             names.push("attention.allocation_queries");
+        }
+        let (got_arrays, want_arrays) =
+            (read_arrays(&out).unwrap(), read_arrays(&expected).unwrap());
+        for name in ["subtask.tokens", "subtask.length"] {
+            let Some(w) = want_arrays.get(name) else {
+                continue;
+            };
+            let g = got_arrays
+                .get(name)
+                .unwrap_or_else(|| panic!("{case}: no `{name}`"));
+            assert_eq!(
+                (&g.shape, g.as_i32()),
+                (&w.shape, w.as_i32()),
+                "{precision} {case}: `{name}`"
+            );
+            eprintln!("{precision} {case:<18} {name:<22} exact");
         }
         for name in names {
             let e = rel_l2(&f32_array(&out, name), &f32_array(&expected, name));

@@ -51,14 +51,21 @@ fn compare(case: &str, got: &ewam::files::arrays::Arrays) -> Vec<(String, f64)> 
             .get(name)
             .unwrap_or_else(|| panic!("{case}: no output `{name}`"));
         assert_eq!(g.shape, w.shape, "{case}: shape of `{name}`");
+        if let Some(want_ids) = w.as_i32() {
+            // Generated ids (SPEC 12): exact.
+            assert_eq!(g.as_i32(), Some(want_ids), "{case}: `{name}` differs");
+            errs.push((name.clone(), 0.0));
+            continue;
+        }
         let e = rel_l2(g.as_f32().unwrap(), w.as_f32().unwrap());
         println!("{case:18} {name:22} rel L2 {e:.2e}");
         errs.push((name.clone(), e));
     }
     let queries = want.contains_key("attention.allocation_queries");
+    let subtask = 2 * want.contains_key("subtask.tokens") as usize;
     assert_eq!(
         want.len(),
-        4 + queries as usize,
+        4 + queries as usize + subtask,
         "{case}: the fixture holds four outputs (and the allocation of every query stream)"
     );
     errs

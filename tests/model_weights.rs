@@ -275,33 +275,3 @@ fn init_weights_failure_leaves_nothing() {
     ));
     assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 0);
 }
-
-/// A post-trained checkpoint with a subtask decoder (SPEC section 12; the
-/// shared `tiny-subtask` fixture): its config parses and validates, and the
-/// engine refuses it by name rather than failing on its `subtask.*`
-/// tensors (the decoder does not run yet); the CLI writes nothing.
-#[test]
-fn a_subtask_decoder_is_refused_by_name() {
-    let model = common::files::fixture("tiny-subtask", "model");
-    let e = ewam::models::ewam::WeightFile::open(&model)
-        .unwrap_err()
-        .to_string();
-    assert!(
-        e.contains("subtask") && e.contains("does not run yet"),
-        "{e}"
-    );
-    let dir = common::files::scratch("subtask_refused");
-    let out = dir.join("out.safetensors");
-    let st = std::process::Command::new(env!("CARGO_BIN_EXE_ewam"))
-        .args(["infer", "--weights"])
-        .arg(&model)
-        .arg("--inputs")
-        .arg(common::files::fixture("tiny-subtask", "inputs"))
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&st.stderr);
-    assert!(!st.status.success() && err.contains("`subtask`"), "{err}");
-    assert!(!out.exists());
-}

@@ -77,6 +77,13 @@ impl Array {
             _ => None,
         }
     }
+    /// The i32 values, if this is an i32 array.
+    pub fn as_i32(&self) -> Option<&[i32]> {
+        match &self.data {
+            ArrayData::I32(v) => Some(v),
+            _ => None,
+        }
+    }
 }
 
 /// Arrays by name.

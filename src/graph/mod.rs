@@ -16,6 +16,7 @@ pub mod cache;
 pub mod kernel;
 pub mod ops;
 pub mod ops_conv;
+pub mod ops_decode;
 pub mod ops_rows;
 pub mod ops_vae;
 pub mod ops_vl;
@@ -30,6 +31,7 @@ pub use ops::{
     TimeEmbed,
 };
 pub use ops_conv::{ChannelNorm, Conv2d, Resample};
+pub use ops_decode::{Argmax, GreedyStep};
 pub use ops_rows::{Gather, Scatter, Swiglu};
 pub use ops_vae::WideAttention;
 pub use recorder::{BufId, Class, Graph, OpId, ScopeName, Val, HERE};

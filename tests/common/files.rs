@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use serde_json::{Map, Value};
 
-/// The five reference cases of tests/fixtures (see its README), with the
+/// The reference cases of tests/fixtures (see its README), with the
 /// RTC flags each was computed with.
 pub const CASES: &[&str] = &[
     "tiny-isolated",
@@ -15,6 +15,7 @@ pub const CASES: &[&str] = &[
     "tiny-rtc-guided",
     "tiny-queries",
     "tiny-bidirectional",
+    "tiny-subtask",
 ];
 
 /// `tests/fixtures/CASE/FILE.safetensors` (`FILE`: `model`, `inputs`,

@@ -301,6 +301,17 @@ pub struct Outputs {
     pub allocation_queries: Option<Vec<f32>>,
     /// The captured K/V when `CallOptions::capture` asked for it.
     pub captured: Option<KvData>,
+    /// The subtask decoder's output (models with one, SPEC section 12).
+    pub subtask: Option<Subtask>,
+}
+
+/// The subtask decoder's greedy output of a call.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Subtask {
+    /// `[B, max_tokens]`: generated ids, `-1` after the end.
+    pub tokens: Vec<i32>,
+    /// `[B]`: ids generated before the end.
+    pub length: Vec<i32>,
 }
 
 #[cfg(test)]

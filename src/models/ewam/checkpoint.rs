@@ -28,6 +28,7 @@ use ewam_kernels::rng::SplitMix64;
 use ewam_kernels::Dtype;
 
 use super::config::Config;
+use super::config::SUBTASK_EMBED;
 use super::schema::{schema, Init, TensorSpec};
 use crate::files::checkpoint::{check_headers, Checkpoint, Schema, Shards};
 use crate::files::stfile::{self, Planned, StWriter};
@@ -58,7 +59,7 @@ impl WeightFile {
         let path = path.as_ref();
         let shards = Shards::file(path)?;
         let config = read_config(path, &shards.headers()[0])?;
-        let expected = expected(&config);
+        let expected = expected(&config, shards.headers())?;
         let ckpt = shards.check(&ewam_schema(&expected))?;
         Ok(WeightFile {
             path: path.to_path_buf(),
@@ -73,8 +74,8 @@ impl WeightFile {
     /// fuzz target `weights_header` drives it from bytes).
     pub fn check_header(path: &Path, header: &stfile::Header) -> Result<(Config, Vec<TensorInfo>)> {
         let config = read_config(path, header)?;
-        let expected = expected(&config);
         let headers = std::slice::from_ref(header);
+        let expected = expected(&config, headers)?;
         let tensors = check_headers(path, headers, None, &ewam_schema(&expected))?;
         Ok((config, tensors))
     }
@@ -107,12 +108,25 @@ fn ewam_schema(expected: &[(String, Vec<usize>)]) -> Schema<'_> {
     }
 }
 
-/// `(name, shape)` of every tensor of `config`, in schema order.
-fn expected(config: &Config) -> Vec<(String, Vec<usize>)> {
-    schema(config)
+/// `(name, shape)` of every tensor of `config`, in schema order, and the
+/// subtask decoder's optional embedding `[vocab, vl.dim]` when the file has
+/// one (its vocabulary is the file's; it must hold the start and end
+/// tokens, SPEC section 12).
+fn expected(config: &Config, headers: &[stfile::Header]) -> Result<Vec<(String, Vec<usize>)>> {
+    let mut out: Vec<(String, Vec<usize>)> = schema(config)
         .into_iter()
         .map(|t| (t.name, t.shape))
-        .collect()
+        .collect();
+    let Some(sub) = &config.subtask else {
+        return Ok(out);
+    };
+    let embed = headers.iter().find_map(|h| h.entries.get(SUBTASK_EMBED));
+    if let Some(e) = embed {
+        let vocab = e.shape.first().copied().unwrap_or(0);
+        sub.check_vocab(vocab, SUBTASK_EMBED)?;
+        out.push((SUBTASK_EMBED.to_string(), vec![vocab, config.vl.dim]));
+    }
+    Ok(out)
 }
 
 /// The header's `ewam.config`, validated (`path` names the file in errors).
@@ -128,17 +142,6 @@ fn read_config(path: &Path, header: &stfile::Header) -> Result<Config> {
         },
         other => other,
     })?;
-    if config.subtask.is_some() {
-        // Parsed and validated (every bad field is named), but not run:
-        // refusing names what is missing instead of failing on its tensors.
-        return Err(Error::Config {
-            field: "subtask".into(),
-            message: format!(
-                "{} has a subtask decoder (SPEC section 12), which this engine does not run yet",
-                path.display()
-            ),
-        });
-    }
     Ok(config)
 }
 

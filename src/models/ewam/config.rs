@@ -165,6 +165,10 @@ pub struct SubtaskConfig {
     pub end_tokens: Vec<u32>,
 }
 
+/// The subtask decoder's token embedding and (tied) output head in a
+/// policy file (optional: else the VL checkpoint's, SPEC section 12).
+pub const SUBTASK_EMBED: &str = "subtask.embed_tokens.weight";
+
 /// Most tokens a subtask decoder may generate per call (SPEC section 12's
 /// preset asks for 24).
 pub const MAX_SUBTASK_TOKENS: usize = 4096;
@@ -184,6 +188,24 @@ impl SubtaskConfig {
             start_token: 151_644,
             end_tokens: vec![151_645, 151_643],
         }
+    }
+
+    /// Check that an embedding of `vocab` tokens (from `source`) holds
+    /// the start and end tokens; the error names the field.
+    pub fn check_vocab(&self, vocab: usize, source: &str) -> Result<()> {
+        let bad = |field: &str, id: u32| {
+            Error::config(
+                format!("subtask.{field}"),
+                format!("{id} is outside the vocabulary of {vocab} tokens of {source}"),
+            )
+        };
+        if self.start_token as usize >= vocab {
+            return Err(bad("start_token", self.start_token));
+        }
+        if let Some(&e) = self.end_tokens.iter().find(|&&e| e as usize >= vocab) {
+            return Err(bad("end_tokens", e));
+        }
+        Ok(())
     }
 
     /// Check every field; the error names it (`subtask.kv_heads`).

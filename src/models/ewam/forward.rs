@@ -8,7 +8,8 @@
 //! condition condition frame (isolated)     -> condition K/V cache per layer
 //! step      stream inputs, every block (one joint attention each; under the
 //!           bidirectional mask the VL rows run in every block too), heads
-//! tail      phase head on the last step's action stream
+//! tail      phase head on the last step's action stream; the subtask
+//!           decoder's memory and every greedy token (post-trained models)
 //! ```
 //!
 //! Per-token timesteps are per-row *timestep rows* of the time tables: row 0
@@ -26,6 +27,7 @@ use ewam_kernels::{Dtype, Result};
 
 use super::block::{QkvOut, StreamRows};
 use super::layout::{input, Geom, JointLayout, PlanShape, TileCaps};
+use super::subtask_forward::SubtaskBufs;
 use super::weights::{EwamWeights, HeadWeights, Linear, TimeWeights, VlBlockWeights};
 use crate::graph::{
     linear, Attention, Axpby, CheckFinite, CopyRows, Gemm, Graph, MeanRows, Modulation, Norm,
@@ -122,6 +124,8 @@ pub struct Bufs {
     pub tiles_cond: Option<Tiles>,
     pub tiles_cross: Option<Tiles>,
     pub tiles_cross_cond: Option<Tiles>,
+    /// The subtask decoder's tables and state (models with one).
+    pub subtask: Option<SubtaskBufs>,
 }
 
 /// Temporaries, placed by liveness.
@@ -310,6 +314,7 @@ impl Bufs {
             tiles_cross: (ge.lt > 0).then(|| tiles(g, "cross", lay.cross_caps(ge.tv))),
             tiles_cross_cond: (ge.lt > 0 && !ge.full)
                 .then(|| tiles(g, "cross.cond", lay.cross_caps(ge.tc))),
+            subtask: cfg.subtask.as_ref().map(|c| SubtaskBufs::declare(g, c, ge)),
         })
     }
 }
@@ -441,6 +446,7 @@ impl Fwd {
         self.heads(g)?;
         g.section("tail");
         g.scope("action.phase_head", |g| self.phase_head(g))?;
+        g.scope("subtask", |g| self.subtask(g))?;
         g.scope("check", |g| self.output_checks(g))?;
         Ok(joint)
     }
@@ -541,7 +547,7 @@ impl Fwd {
 
     /// VL block (once per call): `h = RMS(x)`; Q, K, V; norms; VL attention
     /// (with its telemetry); `z = x + O(attn)`, but in the `last` block,
-    /// whose output nothing reads.
+    /// whose output only a subtask decoder reads.
     fn vl_block(
         &self,
         g: &mut Graph,
@@ -577,7 +583,7 @@ impl Fwd {
             .input(0, Some(&t.q_vl))
             .input(input::VL, Some(kv))
             .telemetry(tel, &b.cur_step));
-        if !last {
+        if !last || self.cfg.subtask.is_some() {
             g.op(Gemm::new("o", &t.o_vl, &w.o, &b.zvl).rows(m).residual());
         }
         Ok(())
@@ -623,10 +629,11 @@ impl Fwd {
     }
 
     /// The VL rows' residual in block `l` of a step (bidirectional mask):
-    /// `z = x + O(attn)`, but in the last block, whose output nothing reads.
+    /// `z = x + O(attn)`, but in the last block, whose output only a subtask
+    /// decoder reads (that of the last step).
     pub fn vl_rows_out(&self, g: &mut Graph, w: &VlBlockWeights, l: usize) -> Result<()> {
         let (ge, lay) = (self.geom(), &self.layout);
-        if l + 1 == self.cfg.layers {
+        if l + 1 == self.cfg.layers && self.cfg.subtask.is_none() {
             return Ok(());
         }
         let m = ge.b * ge.n;

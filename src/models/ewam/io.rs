@@ -873,6 +873,13 @@ impl Outputs {
                 Array::f32(&[b, self.steps, cfg.layers, 4, 5], alloc.clone()),
             );
         }
+        if let (Some(st), Some(c)) = (&self.subtask, &cfg.subtask) {
+            out.insert(
+                "subtask.tokens".into(),
+                Array::i32(&[b, c.max_tokens], st.tokens.clone()),
+            );
+            out.insert("subtask.length".into(), Array::i32(&[b], st.length.clone()));
+        }
         out
     }
 

@@ -26,6 +26,8 @@ pub mod plan;
 pub mod reference;
 pub mod report;
 pub mod schema;
+pub mod subtask;
+pub mod subtask_forward;
 pub mod visibility;
 pub mod weights;
 

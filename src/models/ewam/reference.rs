@@ -33,10 +33,11 @@
 //! ```
 
 use crate::math::{dot, layernorm, rmsnorm};
-use crate::models::ewam::call::{hidden_sources, CallOptions, Outputs, Source};
+use crate::models::ewam::call::{hidden_sources, CallOptions, Outputs, Source, Subtask};
 use crate::models::ewam::flow::{self, Rtc, RtcMode};
 use crate::models::ewam::io::Inputs;
-use crate::models::ewam::visibility::{visible, Mask, Query};
+use crate::models::ewam::subtask;
+use crate::models::ewam::visibility::{rows_of, visible, Mask, Query};
 use crate::models::ewam::{ActionRope, Config, VlRope, Weights};
 use crate::{Error, Result};
 use ewam_kernels::gemm::{gelu_cpu, silu_cpu};
@@ -373,10 +374,12 @@ struct SampleOut {
     allocation: Vec<f32>,
     /// `[steps, layers, 4, 5]` (every query stream, [`Query::TELEMETRY`] order)
     allocation_queries: Vec<f32>,
+    /// The subtask decoder's output (post-trained models).
+    subtask: Option<subtask::Decoded>,
 }
 
-/// Rows of one query stream in the allocation: `[4, 5]` per layer.
-const QUERY_ROWS: usize = 4;
+/// Query streams in the allocation: `[4, 5]` per layer.
+const QUERY_ROWS: usize = Query::TELEMETRY.len();
 
 /// The softmax mass of query rows `rows` on each key source, summed over
 /// them and the heads, normalised to sum 1 (all 0 when nothing was seen).
@@ -408,8 +411,13 @@ fn allocation_of(
 /// The VL stream as the blocks read it.
 enum VlRows<'s> {
     /// Asymmetric mask: computed once per call; per-layer K/V `[nl, hd]`
-    /// and the VL queries' allocation `[layers, 5]`.
-    Cached { kv: LayerKv, allocation: Vec<f32> },
+    /// and the VL queries' allocation `[layers, 5]`; the final state
+    /// `z_{layers-1}` `[nl, vl.dim]` (the subtask decoder's memory).
+    Cached {
+        kv: LayerKv,
+        allocation: Vec<f32>,
+        z: Vec<f32>,
+    },
     /// Bidirectional mask: recomputed in every step, its rows in the joint
     /// attention; the sample's `hidden [source_layers, n_tokens, vl.dim]`.
     Live { hidden: &'s [f32], n_tokens: usize },
@@ -560,7 +568,7 @@ impl<'a> Model<'a> {
             z = self.vl_output(l, &x, &o)?;
             kv.push((k, v));
         }
-        Ok(VlRows::Cached { kv, allocation })
+        Ok(VlRows::Cached { kv, allocation, z })
     }
 
     /// Cross-attention K, V per block of one sample's text context `[Lt, text_dim]`.
@@ -656,7 +664,8 @@ impl<'a> Model<'a> {
     ///
     /// xv `[nc+nf, vdim]`, e0v `[nc+nf, 6, vdim]`, xa `[na, adim]`, e0a `[na, 6, adim]`;
     /// `vl` the VL stream (cached K/V, or live rows) with `vl_src` the source of each
-    /// valid VL token; returns the allocation `[layers, 4, 5]` of every query stream.
+    /// valid VL token; returns the allocation `[layers, 4, 5]` of every query stream
+    /// and (live VL rows) the VL stream's final state `[nl, vl.dim]`.
     #[allow(clippy::too_many_arguments)]
     fn forward(
         &self,
@@ -668,7 +677,7 @@ impl<'a> Model<'a> {
         vl_src: &[Source],
         cross: Option<&LayerKv>,
         opts: &CallOptions,
-    ) -> Result<Vec<f32>> {
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
         let cfg = self.cfg;
         let (vdim, adim, hd) = (cfg.video.dim, cfg.action.dim, cfg.hd());
         let (nc, nf, na, nl) = (self.nc, self.nf, self.na, vl_src.len());
@@ -778,7 +787,7 @@ impl<'a> Model<'a> {
             add_gated(xa, &oa, Some(&mod_row(&ma, 6, adim, 2)));
             self.ffn(&pa, xa, &ma, adim, cfg.action.ffn_dim)?;
         }
-        Ok(alloc)
+        Ok((alloc, z_vl))
     }
 
     /// One sample's policy call.
@@ -793,9 +802,9 @@ impl<'a> Model<'a> {
         let sig_a = flow::sigmas(opts.steps, cfg.action.shift);
 
         let mut allocs = Vec::with_capacity(opts.steps * cfg.layers * QUERY_ROWS * 5);
-        let mut xa_last = Vec::new();
+        let (mut xa_last, mut zvl_last) = (Vec::new(), Vec::new());
         for j in 0..opts.steps {
-            let (alloc, xa) = self.step(
+            let (alloc, xa, zvl) = self.step(
                 &ctx,
                 opts,
                 &mut x_video,
@@ -804,22 +813,24 @@ impl<'a> Model<'a> {
                 (sig_a[j], sig_a[j + 1]),
             )?;
             allocs.extend(alloc);
-            xa_last = xa;
+            (xa_last, zvl_last) = (xa, zvl);
         }
         ctx.pin_prefix(&mut x_action, cfg.action.action_dim);
 
         let phase = self.phase(&xa_last)?;
-        let action_row = Query::Action.telemetry_row() * 5;
-        let allocation = allocs
-            .chunks(QUERY_ROWS * 5)
-            .flat_map(|layer| layer[action_row..action_row + 5].to_vec())
-            .collect();
+        let subtask = match (&cfg.subtask, &ctx.vl) {
+            (None, _) => None,
+            (Some(_), VlRows::Cached { z, .. }) => Some(subtask::decode(self.w, &xa_last, z)?),
+            (Some(_), VlRows::Live { .. }) => Some(subtask::decode(self.w, &xa_last, &zvl_last)?),
+        };
+        let allocation = rows_of(&allocs, Query::Action);
         Ok(SampleOut {
             action: x_action,
             future_latent: x_video,
             phase,
             allocation,
             allocation_queries: allocs,
+            subtask,
         })
     }
 
@@ -910,8 +921,8 @@ impl<'a> Model<'a> {
     /// One Euler step of both flows, from sigmas `sig_v.0`/`sig_a.0` to
     /// `sig_v.1`/`sig_a.1`: embed the tokens, run the blocks and the heads,
     /// apply RTC and update `x_video` and `x_action` in place. Returns the
-    /// step's allocation `[layers, 4, 5]` and the action stream `[na, adim]`
-    /// after the last block.
+    /// step's allocation `[layers, 4, 5]`, the action stream `[na, adim]`
+    /// after the last block and (live VL rows) the VL stream's final state.
     fn step(
         &self,
         ctx: &SampleContext<'_>,
@@ -920,7 +931,7 @@ impl<'a> Model<'a> {
         x_action: &mut [f32],
         sig_v: (f64, f64),
         sig_a: (f64, f64),
-    ) -> Result<(Vec<f32>, Vec<f32>)> {
+    ) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
         let cfg = self.cfg;
         let v = &cfg.video;
         let a = &cfg.action;
@@ -956,7 +967,7 @@ impl<'a> Model<'a> {
         let act_tok = self.lin("action.action_embedding", x_action, adim)?; // [chunk, adim]
         let mut xa = [ctx.state_tok.clone(), act_tok, ctx.registers.to_vec()].concat(); // [na, adim]
 
-        let alloc = self.forward(
+        let (alloc, zvl) = self.forward(
             &mut xv,
             &e0v,
             &mut xa,
@@ -975,7 +986,7 @@ impl<'a> Model<'a> {
         }
         flow::euler_step(x_video, &v_video, sv, sig_v.1);
         flow::euler_step(x_action, &v_action, sa, sig_a.1);
-        Ok((alloc, xa))
+        Ok((alloc, xa, zvl))
     }
 
     /// The heads after the last block: the video velocity `[C, F, H, W]` from
@@ -1105,6 +1116,7 @@ pub fn policy_call(w: &Weights, inputs: &Inputs, opts: &CallOptions) -> Result<O
         allocation: opts.telemetry.then(Vec::new),
         allocation_queries: opts.telemetry.then(Vec::new),
         captured: None,
+        subtask: cfg.subtask.as_ref().map(|_| Subtask::default()),
     };
     for b in 0..inputs.batch {
         let s = model.sample(inputs, b, opts)?;
@@ -1116,6 +1128,10 @@ pub fn policy_call(w: &Weights, inputs: &Inputs, opts: &CallOptions) -> Result<O
         }
         if let Some(a) = &mut out.allocation_queries {
             a.extend(s.allocation_queries);
+        }
+        if let (Some(o), Some(d)) = (&mut out.subtask, s.subtask) {
+            o.tokens.extend(d.tokens);
+            o.length.push(d.length as i32);
         }
     }
     Ok(out)

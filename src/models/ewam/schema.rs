@@ -24,6 +24,13 @@
 //! action.phase_head.0 [phase_head_dim, dim]  .2 [1, phase_head_dim]  (phase_head_dim > 0)
 //! vl.blocks.l.norm.weight [vl.dim]  vl.blocks.l.self_attn.{q,k,v}.weight [hd, vl.dim]
 //! vl.blocks.l.self_attn.o.weight [vl.dim, hd]  vl.blocks.l.self_attn.{norm_q,norm_k}.weight [hd]
+//! subtask decoder (SPEC 12; qw = heads*head_dim, kw = kv_heads*head_dim, D = vl.dim):
+//!   subtask.mem_action [D, action.dim]  subtask.mem_vl [D, D]  (weight + bias)
+//!   subtask.layers.i.{ln1,ln2,ln3}.weight [D]
+//!   subtask.layers.i.{self_attn,cross_attn}.{q [qw, D], k, v [kw, D], o [D, qw]}.weight
+//!   subtask.layers.i.{self_attn,cross_attn}.{q_norm,k_norm}.weight [head_dim]
+//!   subtask.layers.i.mlp.{gate,up} [ffn_dim, D]  .down [D, ffn_dim]  subtask.norm.weight [D]
+//!   optional: subtask.embed_tokens.weight [vocab, D] (see `checkpoint::expected`)
 //! ```
 //!
 //! Two facts come from the fixtures rather than the SPEC text: the text
@@ -186,6 +193,31 @@ pub fn schema(cfg: &Config) -> Vec<TensorSpec> {
         b.matrix(&format!("{p}.self_attn.o"), d, hd);
         b.norm(&format!("{p}.self_attn.norm_q"), hd);
         b.norm(&format!("{p}.self_attn.norm_k"), hd);
+    }
+
+    // ---- subtask decoder (no biases but the memory's) ----
+    if let Some(t) = &cfg.subtask {
+        let (qw, kw) = (t.heads * t.head_dim, t.kv_heads * t.head_dim);
+        b.linear("subtask.mem_action", d, a.dim);
+        b.linear("subtask.mem_vl", d, d);
+        for i in 0..t.layers {
+            let p = format!("subtask.layers.{i}");
+            for ln in ["ln1", "ln2", "ln3"] {
+                b.norm(&format!("{p}.{ln}"), d);
+            }
+            for at in ["self_attn", "cross_attn"] {
+                b.matrix(&format!("{p}.{at}.q"), qw, d);
+                b.matrix(&format!("{p}.{at}.k"), kw, d);
+                b.matrix(&format!("{p}.{at}.v"), kw, d);
+                b.matrix(&format!("{p}.{at}.o"), d, qw);
+                b.norm(&format!("{p}.{at}.q_norm"), t.head_dim);
+                b.norm(&format!("{p}.{at}.k_norm"), t.head_dim);
+            }
+            b.matrix(&format!("{p}.mlp.gate"), t.ffn_dim, d);
+            b.matrix(&format!("{p}.mlp.up"), t.ffn_dim, d);
+            b.matrix(&format!("{p}.mlp.down"), d, t.ffn_dim);
+        }
+        b.norm("subtask.norm", d);
     }
     b.0
 }

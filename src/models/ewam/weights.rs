@@ -172,6 +172,44 @@ pub struct EwamWeights {
     pub video: VideoWeights,
     pub action: ActionWeights,
     pub vl: Vec<VlBlockWeights>,
+    /// The subtask decoder (post-trained models, SPEC section 12).
+    pub subtask: Option<SubtaskWeights>,
+}
+
+/// One attention of a subtask decoder layer (no biases; per-head norms).
+#[derive(Debug, Clone)]
+pub struct DecoderAttention {
+    pub q: Linear,
+    pub k: Linear,
+    pub v: Linear,
+    pub o: Linear,
+    pub q_norm: Val,
+    pub k_norm: Val,
+}
+
+/// A subtask decoder layer: causal self-attention, cross-attention to the
+/// memory, SwiGLU.
+#[derive(Debug, Clone)]
+pub struct DecoderLayer {
+    pub ln1: Val,
+    pub ln2: Val,
+    pub ln3: Val,
+    pub self_attn: DecoderAttention,
+    pub cross_attn: DecoderAttention,
+    pub gate: Linear,
+    pub up: Linear,
+    pub down: Linear,
+}
+
+/// The subtask decoder (SPEC section 12).
+#[derive(Debug, Clone)]
+pub struct SubtaskWeights {
+    pub mem_action: Linear,
+    pub mem_vl: Linear,
+    pub layers: Vec<DecoderLayer>,
+    pub norm: Val,
+    /// `[vocab, vl.dim]`: the token embedding and the (tied) output head.
+    pub embed: Val,
 }
 
 impl EwamWeights {
@@ -225,8 +263,59 @@ impl EwamWeights {
         let vl = (0..cfg.layers)
             .map(|i| vl_block(&mut l, &format!("vl.blocks.{i}")))
             .collect::<Result<_>>()?;
-        Ok(EwamWeights { video, action, vl })
+        let subtask = match &cfg.subtask {
+            Some(t) => Some(subtask(&mut l, t.layers)?),
+            None => None,
+        };
+        Ok(EwamWeights {
+            video,
+            action,
+            vl,
+            subtask,
+        })
     }
+}
+
+/// `{p}.weight` alone as a projection.
+fn matrix(l: &mut Lookup<'_>, p: &str) -> Result<Linear> {
+    Ok(Linear {
+        weight: l.get(&format!("{p}.weight"))?,
+        bias: None,
+    })
+}
+
+fn decoder_attention(l: &mut Lookup<'_>, p: &str) -> Result<DecoderAttention> {
+    Ok(DecoderAttention {
+        q: matrix(l, &format!("{p}.q"))?,
+        k: matrix(l, &format!("{p}.k"))?,
+        v: matrix(l, &format!("{p}.v"))?,
+        o: matrix(l, &format!("{p}.o"))?,
+        q_norm: l.get(&format!("{p}.q_norm.weight"))?,
+        k_norm: l.get(&format!("{p}.k_norm.weight"))?,
+    })
+}
+
+fn subtask(l: &mut Lookup<'_>, layers: usize) -> Result<SubtaskWeights> {
+    let layer = |l: &mut Lookup<'_>, i: usize| -> Result<DecoderLayer> {
+        let p = format!("subtask.layers.{i}");
+        Ok(DecoderLayer {
+            ln1: l.get(&format!("{p}.ln1.weight"))?,
+            ln2: l.get(&format!("{p}.ln2.weight"))?,
+            ln3: l.get(&format!("{p}.ln3.weight"))?,
+            self_attn: decoder_attention(l, &format!("{p}.self_attn"))?,
+            cross_attn: decoder_attention(l, &format!("{p}.cross_attn"))?,
+            gate: matrix(l, &format!("{p}.mlp.gate"))?,
+            up: matrix(l, &format!("{p}.mlp.up"))?,
+            down: matrix(l, &format!("{p}.mlp.down"))?,
+        })
+    };
+    Ok(SubtaskWeights {
+        mem_action: l.linear("subtask.mem_action")?,
+        mem_vl: l.linear("subtask.mem_vl")?,
+        layers: (0..layers).map(|i| layer(l, i)).collect::<Result<_>>()?,
+        norm: l.get("subtask.norm.weight")?,
+        embed: l.get(crate::models::ewam::config::SUBTASK_EMBED)?,
+    })
 }
 
 fn time(l: &mut Lookup<'_>, s: &str) -> Result<TimeWeights> {

@@ -30,9 +30,9 @@ pub use profile::{CallProfile, Profile, TimingSource};
 
 use super::layout::CallTiles;
 use super::plan::Plan;
-use super::visibility::Query;
+use super::visibility::{rows_of, Query};
 use crate::context::Context;
-use crate::models::ewam::call::{hidden_sources, CallOptions, Outputs};
+use crate::models::ewam::call::{hidden_sources, CallOptions, Outputs, Subtask};
 use crate::models::ewam::io::Inputs;
 
 /// Host-side timings of one call.
@@ -161,13 +161,13 @@ impl Plan {
             self.check_front(f)?;
         }
         let t0 = Instant::now();
-        self.upload(ctx, inputs, call, front.is_none())?;
+        let tiles = self.upload(ctx, inputs, call, front.is_none())?;
         let flow = self.flow_dispatch(ctx, call.rtc.as_ref())?;
         let extras = self.extras(ctx, call)?;
         let t1 = Instant::now();
         let encode_ms = self.record_submit(ctx, call.steps, &flow, &extras, front, None)?;
         let t2 = Instant::now();
-        let mut out = self.read_outputs(ctx, inputs, call)?;
+        let mut out = self.read_outputs(ctx, &tiles, call)?;
         out.captured = self.read_capture(ctx, call, &extras)?;
         let checks = self.sample_checks(ctx)?;
         let t3 = Instant::now();
@@ -199,7 +199,7 @@ impl Plan {
     ) -> Vec<f32> {
         let g = self.geom();
         let (layers, heads) = (self.cfg.layers, self.cfg.heads);
-        const ROWS: usize = 4;
+        const ROWS: usize = Query::TELEMETRY.len();
         let streams = self.layout.step_queries();
         // Per (sample, step, layer, stream): summed over tiles in row order, then heads.
         let mut sums = vec![[0.0f64; 5]; g.b * steps * layers * ROWS];
@@ -237,25 +237,14 @@ impl Plan {
             .collect()
     }
 
-    /// The action queries' rows of [`Plan::allocation_queries`]:
-    /// `attention.allocation [B, steps, layers, 5]`.
-    fn action_rows(queries: &[f32]) -> Vec<f32> {
-        let o = Query::Action.telemetry_row() * 5;
-        queries
-            .chunks(4 * 5)
-            .flat_map(|c| c[o..o + 5].to_vec())
-            .collect()
-    }
-
     /// Both allocations of a call, downloaded and reduced.
     fn read_allocation(
         &self,
         ctx: &Context,
-        inputs: &Inputs,
+        tiles: &CallTiles,
         steps: usize,
     ) -> Result<(Vec<f32>, Vec<f32>)> {
         let b = &self.bufs;
-        let tiles = self.tile_lists(inputs)?;
         let joint = ctx.download(&self.t(&b.telemetry)?)?;
         let mut once = Vec::new();
         for (q, list, buffer) in [
@@ -266,14 +255,19 @@ impl Plan {
                 once.push((q, list, ctx.download(&self.t(buffer)?)?));
             }
         }
-        let queries = self.allocation_queries(&joint, &once, &tiles, steps);
-        Ok((Self::action_rows(&queries), queries))
+        let queries = self.allocation_queries(&joint, &once, tiles, steps);
+        Ok((rows_of(&queries, Query::Action), queries))
     }
 
-    fn read_outputs(&self, ctx: &Context, inputs: &Inputs, call: &CallOptions) -> Result<Outputs> {
+    fn read_outputs(
+        &self,
+        ctx: &Context,
+        tiles: &CallTiles,
+        call: &CallOptions,
+    ) -> Result<Outputs> {
         let b = &self.bufs;
         let (allocation, allocation_queries) = if call.telemetry {
-            let (a, q) = self.read_allocation(ctx, inputs, call.steps)?;
+            let (a, q) = self.read_allocation(ctx, tiles, call.steps)?;
             (Some(a), Some(q))
         } else {
             (None, None)
@@ -287,6 +281,21 @@ impl Plan {
             allocation,
             allocation_queries,
             captured: None,
+            subtask: self.read_subtask(ctx)?,
         })
+    }
+
+    /// The decoder's tokens (`-1` after the end) and lengths.
+    fn read_subtask(&self, ctx: &Context) -> Result<Option<Subtask>> {
+        let (Some(s), Some(c)) = (&self.bufs.subtask, &self.cfg.subtask) else {
+            return Ok(None);
+        };
+        let state = ctx.download_u32(&self.t(&s.state)?)?;
+        let n = self.shape.batch * c.max_tokens;
+        let as_i32 = |v: &[u32]| v.iter().map(|&x| x as i32).collect::<Vec<_>>();
+        Ok(Some(Subtask {
+            tokens: as_i32(&state[..n]),
+            length: as_i32(&state[n..n + self.shape.batch]),
+        }))
     }
 }

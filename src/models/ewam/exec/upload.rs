@@ -40,8 +40,22 @@ impl Plan {
         self.upload_timesteps(ctx, call)?;
         let tiles = self.upload_tiles(ctx, inp)?;
         self.upload_hide_masks(ctx, call);
+        self.upload_subtask(ctx, inp)?;
         self.reset_checks(ctx)?;
         Ok(tiles)
+    }
+
+    /// The subtask decoder's memory rows of each sample: its action tokens
+    /// and valid VL tokens (models with a decoder).
+    fn upload_subtask(&self, ctx: &Context, inp: &Inputs) -> Result<()> {
+        let Some(s) = &self.bufs.subtask else {
+            return Ok(());
+        };
+        let ta = self.geom().ta;
+        let ranges: Vec<u32> = (0..self.geom().b)
+            .flat_map(|b| [(b * s.m) as u32, (b * s.m + ta + inp.vl_lengths[b]) as u32])
+            .collect();
+        ctx.write_bytes(&self.t(&s.mem_ranges)?, bytemuck::cast_slice(&ranges))
     }
 
     /// Inputs, RTC tables and the timestep row of every token.

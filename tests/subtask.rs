@@ -1,0 +1,121 @@
+//! The subtask decoder (SPEC section 12) around its fixture: the outputs
+//! themselves are checked against `tiny-subtask` in `tests/model_gpu.rs`
+//! (f32 and f16) and `tests/model_reference.rs` (CPU). Here: the decoding
+//! loop adds no submission however many tokens it generates, a shorter
+//! `max_tokens` gives the prefix of the longer run, and bad decoder configs
+//! are errors naming the field (the CLI writing nothing).
+
+mod common;
+
+use ewam::files::arrays::read_arrays;
+use ewam::models::ewam::call::CallOptions;
+use ewam::models::ewam::io::Inputs;
+use ewam::models::ewam::{Engine, WeightFile};
+use serde_json::Value;
+
+use common::files;
+
+/// The tiny-subtask model with its `ewam.config`'s `subtask` edited.
+fn edited_model(
+    dir: &std::path::Path,
+    name: &str,
+    edit: impl FnOnce(&mut Value),
+) -> std::path::PathBuf {
+    files::edited("tiny-subtask", "model", dir, name, |header, _| {
+        let meta = header["__metadata__"].as_object_mut().unwrap();
+        let mut cfg: Value = serde_json::from_str(meta["ewam.config"].as_str().unwrap()).unwrap();
+        edit(&mut cfg["subtask"]);
+        meta.insert("ewam.config".into(), Value::String(cfg.to_string()));
+    })
+}
+
+/// Submissions of one call (outputs read back included) and its tokens.
+fn call(weights: &std::path::Path) -> (u64, Vec<i32>, Vec<i32>) {
+    let ctx = ewam::Context::new().unwrap();
+    let file = WeightFile::open(weights).unwrap();
+    let engine = Engine::new(ctx, &file, false).unwrap();
+    let inputs = Inputs::read(&files::fixture("tiny-subtask", "inputs"), file.config(), 0).unwrap();
+    let opts = CallOptions {
+        steps: 5,
+        ..Default::default()
+    };
+    // A first call builds the plan (its uploads and pipelines are not the call's).
+    engine.run(&inputs, &opts).unwrap();
+    let before = engine.ctx.submissions();
+    let out = engine.run(&inputs, &opts).unwrap();
+    let n = engine.ctx.submissions() - before;
+    let s = out.subtask.expect("the decoder's outputs");
+    (n, s.tokens, s.length)
+}
+
+#[test]
+fn decoding_adds_no_submission_per_token() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let dir = files::scratch("subtask_submissions");
+    let full = files::fixture("tiny-subtask", "model");
+    let short = edited_model(&dir, "short.safetensors", |s| s["max_tokens"] = 3.into());
+    let (n12, tokens12, len12) = call(&full);
+    let (n3, tokens3, len3) = call(&short);
+    eprintln!("submissions per call: {n12} with max_tokens 12 ({len12:?} generated), {n3} with 3");
+    assert_eq!(n12, n3, "the decoder's token count changed the submissions");
+    assert!(n12 < 12, "{n12} submissions for a call of 5 steps");
+    let want = read_arrays(&files::fixture("tiny-subtask", "expected")).unwrap();
+    assert_eq!(tokens12, want["subtask.tokens"].as_i32().unwrap());
+    // max_tokens 3: the first three ids of each sample, lengths capped at 3.
+    for b in 0..2 {
+        assert_eq!(
+            tokens3[b * 3..b * 3 + 3],
+            tokens12[b * 12..b * 12 + 3],
+            "sample {b}"
+        );
+        assert_eq!(len3[b], len12[b].min(3), "sample {b}");
+    }
+}
+
+/// An edit of the `subtask` config object.
+type Edit = fn(&mut Value);
+
+#[test]
+fn bad_decoder_configs_are_named_errors() {
+    let dir = files::scratch("subtask_bad");
+    let cases: [(&str, Edit, &str); 6] = [
+        ("kv_heads", |s| s["kv_heads"] = 3.into(), "subtask.kv_heads"),
+        (
+            "start",
+            |s| s["start_token"] = 64.into(),
+            "subtask.start_token",
+        ),
+        (
+            "end",
+            |s| s["end_tokens"] = serde_json::json!([2, 640]),
+            "subtask.end_tokens",
+        ),
+        ("zero", |s| s["max_tokens"] = 0.into(), "subtask.max_tokens"),
+        (
+            "huge",
+            |s| s["max_tokens"] = 5000.into(),
+            "subtask.max_tokens",
+        ),
+        ("odd", |s| s["head_dim"] = 15.into(), "subtask.head_dim"),
+    ];
+    for (name, edit, field) in cases {
+        let model = edited_model(&dir, &format!("{name}.safetensors"), edit);
+        let e = WeightFile::open(&model).unwrap_err().to_string();
+        assert!(e.contains(field), "{name}: {e}");
+        let out = dir.join(format!("{name}.out.safetensors"));
+        let st = common::command(env!("CARGO_BIN_EXE_ewam"))
+            .args(["infer", "--cpu", "--weights"])
+            .arg(&model)
+            .arg("--inputs")
+            .arg(files::fixture("tiny-subtask", "inputs"))
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&st.stderr);
+        assert!(!st.status.success() && err.contains(field), "{name}: {err}");
+        assert!(!out.exists(), "{name}: wrote {}", out.display());
+    }
+}

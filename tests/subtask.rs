@@ -14,6 +14,7 @@ use ewam::models::ewam::{Engine, WeightFile};
 use serde_json::Value;
 
 use common::files;
+use common::serve::{runtime, Client, Obs, ServerProcess};
 
 /// The tiny-subtask model with its `ewam.config`'s `subtask` edited.
 fn edited_model(
@@ -118,4 +119,47 @@ fn bad_decoder_configs_are_named_errors() {
         assert!(!st.status.success() && err.contains(field), "{name}: {err}");
         assert!(!out.exists(), "{name}: wrote {}", out.display());
     }
+}
+
+/// `ewam serve` on a post-trained model answers with `subtask_tokens`, the
+/// ids the engine generates for the same observation up to the end (no
+/// tokenizer without `--vl`/`--bundle`, so no `subtask` text).
+#[test]
+fn served_replies_carry_the_subtask_tokens() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let model = files::fixture("tiny-subtask", "model");
+    let file = WeightFile::open(&model).unwrap();
+    let cfg = file.config().clone();
+    let engine = Engine::new(ewam::Context::new().unwrap(), &file, false).unwrap();
+    let mut server = ServerProcess::start(
+        env!("CARGO_BIN_EXE_ewam"),
+        &model,
+        &["--steps", "5", "--max-batch", "1", "--vl-tokens", "8"],
+    );
+    let rt = runtime();
+    rt.block_on(async {
+        let mut c = Client::connect(server.addr).await;
+        for (i, n) in [8usize, 3, 5].into_iter().enumerate() {
+            let obs = Obs::random(&cfg, n, 300 + i as u64, i);
+            let reply = c.infer(obs.to_msg(&cfg)).await.unwrap();
+            let opts = CallOptions {
+                steps: 5,
+                ..Default::default()
+            };
+            let out = engine.run(&obs.to_inputs(&cfg), &opts).unwrap();
+            let s = out.subtask.unwrap();
+            let want = s.tokens[..s.length[0] as usize].to_vec();
+            assert_eq!(
+                reply.subtask_tokens.as_deref(),
+                Some(&want[..]),
+                "observation {i}"
+            );
+            assert_eq!(reply.subtask, None);
+            assert_eq!(reply.actions, out.action, "observation {i}: actions");
+        }
+    });
+    let (status, log) = server.terminate();
+    assert!(status.success() || status.code().is_none(), "{log}");
 }

@@ -571,11 +571,28 @@ pub fn s(x: &str) -> Value {
 
 /// A float32 array in msgpack-numpy encoding (binary keys, `<f4`, C order).
 pub fn f32_ndarray(shape: &[usize], v: &[f32]) -> Value {
-    let data: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+    ndarray(
+        shape,
+        "<f4",
+        v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+    )
+}
+
+/// An int32 array in msgpack-numpy encoding (`<i4`, C order).
+pub fn i32_ndarray(shape: &[usize], v: &[i32]) -> Value {
+    ndarray(
+        shape,
+        "<i4",
+        v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+    )
+}
+
+/// An array of numpy dtype `dtype` in msgpack-numpy encoding.
+fn ndarray(shape: &[usize], dtype: &str, data: Vec<u8>) -> Value {
     Value::Map(vec![
         (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
         (Value::Binary(b"data".to_vec()), Value::Binary(data)),
-        (Value::Binary(b"dtype".to_vec()), s("<f4")),
+        (Value::Binary(b"dtype".to_vec()), s(dtype)),
         (
             Value::Binary(b"shape".to_vec()),
             Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),

@@ -138,6 +138,9 @@ pub struct Reply {
     /// when the observation asked for them.
     pub allocation: Option<(Vec<f32>, Vec<usize>)>,
     pub allocation_queries: Option<(Vec<f32>, Vec<usize>)>,
+    /// `subtask_tokens` (int32) and `subtask` (text) of post-trained models.
+    pub subtask_tokens: Option<Vec<i32>>,
+    pub subtask: Option<String>,
 }
 
 /// What a rejected request got: the text frame and the close code.
@@ -216,6 +219,14 @@ pub fn decode_reply(bytes: &[u8]) -> Reply {
         batch_size: get(t, b"batch_size").unwrap().as_u64().unwrap() as usize,
         allocation,
         allocation_queries,
+        subtask_tokens: get(&v, b"subtask_tokens").map(|a| {
+            assert_eq!(get(a, b"dtype").and_then(|d| d.as_str()), Some("<i4"));
+            let data = get(a, b"data").and_then(|d| d.as_slice()).unwrap();
+            data.chunks_exact(4)
+                .map(|c| i32::from_le_bytes(c.try_into().unwrap()))
+                .collect()
+        }),
+        subtask: get(&v, b"subtask").map(|s| s.as_str().unwrap().to_string()),
     }
 }
 
@@ -879,5 +890,7 @@ pub fn script_reply(r: &serde_json::Value) -> Reply {
         batch_size: r["server_timing"]["batch_size"].as_f64().unwrap() as usize,
         allocation: None,
         allocation_queries: None,
+        subtask_tokens: None,
+        subtask: None,
     }
 }

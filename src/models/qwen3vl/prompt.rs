@@ -79,6 +79,14 @@ impl std::fmt::Debug for Tokenizer {
 }
 
 impl Tokenizer {
+    /// The text of generated `ids`, special tokens skipped (SPEC section 12).
+    pub fn decode(&self, ids: &[u32]) -> Result<String> {
+        self.inner.decode(ids, true).map_err(|e| Error::File {
+            path: self.source.clone(),
+            message: format!("cannot decode ids {ids:?}: {e}"),
+        })
+    }
+
     /// Load `path` (a Hugging Face `tokenizer.json`).
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();

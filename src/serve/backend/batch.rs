@@ -67,6 +67,9 @@ pub struct Reply {
     pub timing: Timing,
     /// When the observation asked for it (`attention_allocation`).
     pub allocation: Option<Allocation>,
+    /// The subtask decoder's generated ids, up to the end (post-trained
+    /// models, SPEC section 12).
+    pub subtask_tokens: Option<Vec<i32>>,
 }
 
 /// One sample's attention allocation (SPEC section 8).
@@ -252,6 +255,10 @@ fn answer(
                 let reply = Reply {
                     action: out.action[i * per..(i + 1) * per].to_vec(),
                     phase: out.phase[i],
+                    subtask_tokens: out.subtask.as_ref().map(|s| {
+                        let t = engine.config().subtask.as_ref().map_or(0, |c| c.max_tokens);
+                        s.tokens[i * t..i * t + s.length[i] as usize].to_vec()
+                    }),
                     allocation: match (j.telemetry, &out.allocation) {
                         (true, Some(_)) => Some(Allocation {
                             steps: out.steps,

@@ -43,6 +43,7 @@ use crate::models::ewam::call::CallOptions;
 use crate::models::ewam::io::Inputs;
 use crate::models::ewam::{PlanOptions, PlanShape, DEFAULT_MAX_STEPS};
 use crate::models::qwen3vl::engine::VlEngine;
+use crate::models::qwen3vl::prompt::Tokenizer;
 use crate::models::wan_vae::config::WanVaeConfig;
 use crate::models::wan_vae::engine::VaeEncoder;
 use crate::pipeline::{FrontEnd, HiddenCache, Vae};
@@ -122,7 +123,7 @@ impl Handle {
 
     /// The reply message to one observation.
     pub fn encode_reply(&self, r: &Reply) -> Vec<u8> {
-        encode_reply(&self.cfg, r)
+        encode_reply(&self.cfg, r, self.vl.as_ref().map(|v| &v.tokenizer))
     }
 }
 
@@ -267,8 +268,10 @@ fn open_vae(engine: &Engine, vl: &VlEngine, dir: &Path) -> Result<Vae> {
     Ok(vae)
 }
 
-/// The reply to one observation.
-pub fn encode_reply(cfg: &Config, r: &Reply) -> Vec<u8> {
+/// The reply to one observation; with a decoder, `subtask_tokens` (int32)
+/// and, when a tokenizer is at hand (`--vl`, `--bundle`), the `subtask`
+/// text.
+pub fn encode_reply(cfg: &Config, r: &Reply, tokenizer: Option<&Tokenizer>) -> Vec<u8> {
     let t = &r.timing;
     let mut entries = vec![
         (
@@ -286,6 +289,16 @@ pub fn encode_reply(cfg: &Config, r: &Reply) -> Vec<u8> {
             ]),
         ),
     ];
+    if let Some(ids) = &r.subtask_tokens {
+        entries.push(("subtask_tokens", wire::i32_ndarray(&[ids.len()], ids)));
+        let text = tokenizer.map(|t| {
+            let ids: Vec<u32> = ids.iter().map(|&i| i as u32).collect();
+            t.decode(&ids).unwrap_or_else(|e| format!("<{e}>"))
+        });
+        if let Some(text) = text {
+            entries.push(("subtask", wire::s(&text)));
+        }
+    }
     if let Some(a) = &r.allocation {
         let (steps, layers) = (a.steps, cfg.layers);
         entries.push((

@@ -8,7 +8,8 @@ use crate::context::{AdapterChoice, Context};
 use crate::files::arrays::{write_arrays, Array, Arrays};
 use crate::images::Rgb8;
 use crate::models::qwen3vl::config::Qwen3VlConfig;
-use crate::models::qwen3vl::engine::{VlEngine, VlOutput};
+use crate::models::qwen3vl::engine::{VlEngine, VlOutput, MAX_GENERATE};
+use crate::models::qwen3vl::prompt::Tokenizer;
 use crate::{Error, Result};
 
 /// The front end of a call: a Qwen3-VL checkpoint, images and an instruction.
@@ -41,6 +42,12 @@ pub struct VlArgs {
     /// Run the plain CPU reference instead of the GPU.
     #[arg(long)]
     pub cpu: bool,
+    /// Also continue the prompt greedily by up to N tokens (SPEC section
+    /// 12: stops before an id of the checkpoint's `eos_token_id`), in the
+    /// same submission: writes `vl.generated [1, n]` i32 (the new ids) and
+    /// prints their text.
+    #[arg(long, value_name = "N")]
+    pub generate: Option<usize>,
 }
 
 /// `--image`/`--prompt` without `--vl` would be silently ignored: an error.
@@ -147,16 +154,40 @@ pub fn run(choice: &AdapterChoice, args: &VlArgs) -> Result<()> {
     check_out("vl", "--out", &args.out, args.force, &borrowed(&front))?;
     let (dir, images, prompt) = front_parts("vl", &args.front)?;
     let start = std::time::Instant::now();
-    let (cfg, out) = if args.cpu {
-        run_cpu(dir, &images, prompt)?
+    if let Some(n) = args.generate {
+        if n == 0 || n > MAX_GENERATE {
+            return Err(Error::arg(
+                "vl",
+                "--generate",
+                format!("{n} is outside 1..={MAX_GENERATE}"),
+            ));
+        }
+    }
+    let (cfg, out, generated, tok) = if args.cpu {
+        run_cpu(dir, &images, prompt, args.generate)?
     } else {
         let ctx = Context::with_choice(choice)?;
         let engine = VlEngine::open(&ctx, dir, true)?;
         let req = engine.prepare(&images, prompt)?;
-        (engine.cfg.clone(), engine.run(&ctx, &req)?)
+        let (out, generated) = match args.generate {
+            Some(n) => {
+                let (o, g) = engine.generate(&ctx, &req, n)?;
+                (o, Some(g))
+            }
+            None => (engine.run(&ctx, &req)?, None),
+        };
+        (engine.cfg.clone(), out, generated, engine.tokenizer)
     };
     crate::math::check_finite("ewam vl", "vl.hidden", &out.hidden)?;
-    write_arrays(&args.out, &vl_arrays(&cfg, &out), &Default::default())?;
+    let mut arrays = vl_arrays(&cfg, &out);
+    if let Some(g) = &generated {
+        arrays.insert(
+            "vl.generated".into(),
+            Array::i32(&[1, g.len()], g.iter().map(|&t| t as i32).collect()),
+        );
+        println!("{}", tok.decode(g)?);
+    }
+    write_arrays(&args.out, &arrays, &Default::default())?;
     eprintln!(
         "wrote {} ({} tokens, {} image tokens, {} layers, {} in {:.2} s)",
         args.out.display(),
@@ -169,14 +200,24 @@ pub fn run(choice: &AdapterChoice, args: &VlArgs) -> Result<()> {
     Ok(())
 }
 
+/// What the CPU reference of `ewam vl` gives: the config, the outputs, the
+/// generated ids (with `--generate`) and the tokenizer.
+type CpuRun = (Qwen3VlConfig, VlOutput, Option<Vec<u32>>, Tokenizer);
+
 /// The CPU reference on a checkpoint directory: same preprocessing and
-/// prompt as the GPU path.
-pub fn run_cpu(dir: &Path, images: &[Rgb8], prompt: &str) -> Result<(Qwen3VlConfig, VlOutput)> {
+/// prompt as the GPU path, and greedy generation of up to `generate` tokens.
+pub fn run_cpu(
+    dir: &Path,
+    images: &[Rgb8],
+    prompt: &str,
+    generate: Option<usize>,
+) -> Result<CpuRun> {
     use crate::models::qwen3vl::{dir::VlDir, image, reference, weights};
     let VlDir {
         cfg,
         image: icfg,
         tokenizer: tok,
+        eos,
     } = VlDir::open(dir)?;
     let ck = weights::Checkpoint::open_with(dir, cfg.clone())?;
     let w = weights::load_host(&ck)?;
@@ -187,10 +228,14 @@ pub fn run_cpu(dir: &Path, images: &[Rgb8], prompt: &str) -> Result<(Qwen3VlConf
         .collect();
     let p = tok.prompt(prompt, &counts)?;
     let out = reference::forward(&w, &cfg, &p.ids, &pixels, &grids)?;
+    let generated = match generate {
+        Some(n) => Some(reference::generate(&w, &cfg, (&p.ids, &pixels, &grids), n, &eos)?.0),
+        None => None,
+    };
     let vl = VlOutput {
         hidden: out.hidden.concat(),
         tokens: p.ids.clone(),
         image_mask: p.image_mask.iter().map(|&m| u8::from(m)).collect(),
     };
-    Ok((cfg, vl))
+    Ok((cfg, vl, generated, tok))
 }

@@ -20,6 +20,10 @@ pub struct VlDir {
     pub cfg: Qwen3VlConfig,
     pub image: ImageProcessorConfig,
     pub tokenizer: Tokenizer,
+    /// The ids greedy generation stops before: `eos_token_id` of
+    /// `generation_config.json`, else of `config.json` (an id or a list;
+    /// none: generation runs to its token count).
+    pub eos: Vec<u32>,
 }
 
 impl VlDir {
@@ -29,12 +33,58 @@ impl VlDir {
         let image = ImageProcessorConfig::from_file(dir.join("preprocessor_config.json"))?;
         let tokenizer = Tokenizer::from_file(dir.join("tokenizer.json"))?;
         check_agree(dir, &cfg, &image, &tokenizer)?;
+        let eos = eos_ids(dir, cfg.text.vocab_size)?;
         Ok(VlDir {
             cfg,
             image,
             tokenizer,
+            eos,
         })
     }
+}
+
+/// `eos_token_id` of `dir`'s `generation_config.json` (when the file exists
+/// and has the key), else of `config.json` (top level, then `text_config`):
+/// an id or a list of ids, each inside the vocabulary.
+pub fn eos_ids(dir: &Path, vocab: usize) -> Result<Vec<u32>> {
+    for (file, paths) in [
+        ("generation_config.json", &[&[][..]][..]),
+        ("config.json", &[&[][..], &["text_config"][..]][..]),
+    ] {
+        let path = dir.join(file);
+        if !path.exists() {
+            continue;
+        }
+        let text = String::from_utf8_lossy(&crate::files::read(&path)?).into_owned();
+        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::File {
+            path: path.clone(),
+            message: format!("not JSON: {e}"),
+        })?;
+        for p in paths {
+            let obj = p.iter().try_fold(&v, |o, k| o.get(*k));
+            let Some(e) = obj.and_then(|o| o.get("eos_token_id")) else {
+                continue;
+            };
+            let ids: Vec<&serde_json::Value> = match e {
+                serde_json::Value::Array(a) => a.iter().collect(),
+                serde_json::Value::Null => continue,
+                one => vec![one],
+            };
+            return ids
+                .into_iter()
+                .map(|x| match x.as_u64() {
+                    Some(id) if (id as usize) < vocab => Ok(id as u32),
+                    _ => Err(Error::File {
+                        path: path.clone(),
+                        message: format!(
+                            "`eos_token_id` {x} is not an id of the {vocab}-token vocabulary"
+                        ),
+                    }),
+                })
+                .collect();
+        }
+    }
+    Ok(Vec::new())
 }
 
 /// The checks of [`VlDir::open`] on parsed files (`dir` names them).

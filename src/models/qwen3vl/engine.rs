@@ -28,6 +28,9 @@ use crate::graph::{resolve, Graph, Layout, Memory, PlanCache, Resolved, Val};
 use crate::images::Rgb8;
 use crate::models::ewam::device::{upload_all, Stored};
 
+/// Most tokens one greedy generation may produce.
+pub const MAX_GENERATE: usize = 4096;
+
 /// Plans kept per engine (distinct prompt lengths and image grids); beyond
 /// this the least recently used plan no caller holds is dropped
 /// ([`PlanCache`]).
@@ -66,6 +69,8 @@ pub struct VlEngine {
     pub cfg: Qwen3VlConfig,
     pub image: ImageProcessorConfig,
     pub tokenizer: Tokenizer,
+    /// The ids greedy generation stops before ([`super::dir::eos_ids`]).
+    pub eos: Vec<u32>,
     /// Device tensors by checkpoint name.
     tensors: HashMap<String, Tensor>,
     /// Device bytes of the weights.
@@ -93,6 +98,7 @@ impl VlEngine {
             cfg,
             image,
             tokenizer,
+            eos,
         } = VlDir::open(dir)?;
         let ckpt = Checkpoint::open_with(dir, cfg.clone())?;
         weights::check_schema(&cfg, &ckpt)?;
@@ -101,6 +107,7 @@ impl VlEngine {
             cfg,
             image,
             tokenizer,
+            eos,
             tensors,
             weight_bytes,
             plans: PlanCache::new("VL", MAX_PLANS),
@@ -131,6 +138,8 @@ impl VlEngine {
         let shape = VlShape {
             tokens: prompt.ids.len(),
             grids,
+            generate: 0,
+            eos: Vec::new(),
         };
         Ok(VlRequest {
             prompt,
@@ -216,6 +225,40 @@ impl VlEngine {
             bufs,
             resolved,
         })
+    }
+
+    /// Greedy generation of up to `n` tokens after the prompt (SPEC section
+    /// 12), in the same submission as the prompt's forward: the hidden
+    /// states and the new ids (without the prompt and the end token).
+    pub fn generate(
+        &self,
+        ctx: &Context,
+        req: &VlRequest,
+        n: usize,
+    ) -> Result<(VlOutput, Vec<u32>)> {
+        if n == 0 || n > MAX_GENERATE {
+            return Err(Error::arg(
+                "vl",
+                "--generate",
+                format!("{n} is outside 1..={MAX_GENERATE}"),
+            ));
+        }
+        let mut req = req.clone();
+        req.shape.generate = n;
+        req.shape.eos = self.eos.clone();
+        let out = self.run(ctx, &req)?;
+        let plan = self.plan(ctx, &req.shape)?;
+        let plan = plan
+            .lock()
+            .map_err(|_| Error::Internal("VL plan lock poisoned".into()))?;
+        let gen = plan
+            .bufs
+            .gen
+            .as_ref()
+            .ok_or_else(|| Error::Internal("a generation plan without its buffers".into()))?;
+        let state = ctx.download_u32(&plan.resolved.env.t(&gen.state)?)?;
+        let len = state[n] as usize;
+        Ok((out, state[..len].to_vec()))
     }
 
     /// Run one call on its own submission and read the hidden states back.
@@ -315,6 +358,20 @@ impl VlPlan {
             t.mrope_section,
         ));
         ctx.write_bytes(&env.t(&b.text_rope)?, &f32s(&trope))?;
+        if let Some(gen) = &b.gen {
+            // New token i sits at the prompt's largest position + 1 + i on all three axes.
+            let next = pos.iter().flat_map(|p| *p).max().unwrap_or(-1) + 1;
+            let gpos: Vec<[i64; 3]> = (0..req.shape.generate as i64)
+                .map(|i| [next + i; 3])
+                .collect();
+            let grope = positions::cos_sin(&positions::mrope_angles(
+                &gpos,
+                t.head_dim,
+                t.rope_theta,
+                t.mrope_section,
+            ));
+            ctx.write_bytes(&env.t(&gen.rope)?, &f32s(&grope))?;
+        }
         ctx.write_bytes(&env.t(&b.text_ranges)?, &u32s(&causal_ranges(ids.len())))?;
         let rows: Vec<u32> = (0..ids.len() as u32)
             .filter(|&r| req.prompt.image_mask[r as usize])

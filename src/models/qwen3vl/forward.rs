@@ -16,6 +16,7 @@ use ewam_kernels::{Dtype, Result, RowMap};
 
 use super::config::Qwen3VlConfig;
 use super::weights::{LayerNorm, Linear, Merger, Qwen3VlWeights, TextLayer, VisionBlock};
+use crate::graph::ops_decode::{Argmax, GreedyStep};
 use crate::graph::ops_rows::{Gather, Scatter, Swiglu};
 use crate::graph::ops_vl::{AttentionGqa, HeadNormRope};
 use crate::graph::{linear, CopyRows, Graph, Norm, Projection, Val, HERE};
@@ -30,6 +31,11 @@ pub struct VlShape {
     pub tokens: usize,
     /// `(t, h, w)` patch grid of every image, in prompt order.
     pub grids: Vec<[usize; 3]>,
+    /// Greedy tokens to generate after the prompt (0: none; SPEC section 12).
+    pub generate: usize,
+    /// End ids of generation (the checkpoint's `eos_token_id`; used when
+    /// `generate > 0`).
+    pub eos: Vec<u32>,
 }
 
 impl VlShape {
@@ -61,6 +67,24 @@ pub struct VlBufs {
     pub image_rows: Val,
     /// `[L, N, D]`: SPEC section 11's hidden states.
     pub hidden: Val,
+    /// Greedy generation's tables and state (`generate > 0`).
+    pub gen: Option<GenBufs>,
+}
+
+/// Greedy generation after the prompt: `G` new tokens at rows `N + i` of
+/// every layer's fused Q/K/V buffer (the prompt's rows are the K/V cache).
+#[derive(Debug, Clone)]
+pub struct GenBufs {
+    /// `[G, head_dim / 2, 2]`: mRoPE (cos, sin) of new token i, position
+    /// `max(prompt positions) + 1 + i` on all three axes (per call).
+    pub rope: Val,
+    /// u32 `[G, 2]`: new token i's causal key range `(0, N + i + 1)`.
+    pub ranges: Val,
+    /// u32 `[1]`: each new token's argmax; `[n_end]` the end ids.
+    pub ids: Val,
+    pub ends: Val,
+    /// u32 `[G + 2]`: tokens, length, done ([`ewam_kernels::greedy`]).
+    pub state: Val,
 }
 
 /// What the recording reads: the model and the shape.
@@ -69,6 +93,20 @@ struct Fwd<'a> {
     w: &'a Qwen3VlWeights<Val>,
     np: usize,
     n: usize,
+    /// Tokens to generate.
+    generate: usize,
+}
+
+/// The rows one pass of the text layers runs on: `m` rows of the residual
+/// stream, whose Q/K/V go to rows `at` of a layer's fused buffer, rotated
+/// by `rope` (`[m, head_dim / 2, 2]`), attending to keys `ranges` (`[m, 2]`)
+/// of the buffer's first `n_keys` rows.
+struct Rows {
+    m: usize,
+    at: RowMap,
+    rope: Val,
+    ranges: Val,
+    n_keys: usize,
 }
 
 /// Record the whole forward; returns the buffers of a call.
@@ -83,6 +121,7 @@ pub fn record(
         w,
         np: shape.patches(),
         n: shape.tokens,
+        generate: shape.generate,
     };
     g.scope("vl", |g| {
         let bufs = declare(g, cfg, shape);
@@ -120,6 +159,27 @@ fn declare(g: &mut Graph, cfg: &Qwen3VlConfig, shape: &VlShape) -> VlBufs {
             &[t.num_hidden_layers, n, t.hidden_size],
             Dtype::F32,
         ),
+        gen: (shape.generate > 0).then(|| {
+            let gn = shape.generate;
+            // No end id: one no vocabulary holds.
+            let ends = if shape.eos.is_empty() {
+                vec![u32::MAX]
+            } else {
+                shape.eos.clone()
+            };
+            let ranges = (0..gn).flat_map(|i| [0, (n + i + 1) as u32]).collect();
+            GenBufs {
+                rope: g.persistent("generate.rope", &[gn, t.head_dim / 2, 2], Dtype::F32),
+                ranges: g.constant_u32("generate.ranges", &[gn, 2], ranges),
+                ids: g.persistent("generate.ids", &[1], Dtype::U32),
+                ends: g.constant_u32("generate.ends", &[ends.len()], ends),
+                state: g.persistent(
+                    "generate.state",
+                    &[ewam_kernels::greedy::state_len(1, gn)],
+                    Dtype::U32,
+                ),
+            }
+        }),
     }
 }
 
@@ -145,10 +205,10 @@ fn layer_norm(g: &mut Graph, name: &str, x: &Val, n: &LayerNorm<Val>, y: &Val, m
 }
 
 impl Fwd<'_> {
-    /// The language model's RMSNorm of its `n` rows of `x` into `y`.
-    fn rms_norm(&self, g: &mut Graph, name: &str, x: &Val, weight: &Val, y: &Val) {
+    /// The language model's RMSNorm of `m` rows of `x` into `y`.
+    fn rms_norm(&self, g: &mut Graph, name: &str, x: &Val, weight: &Val, y: &Val, m: usize) {
         let eps = self.cfg.text.rms_norm_eps as f32;
-        g.op(Norm::rms(name, x, y, weight).rows(self.n).eps(eps));
+        g.op(Norm::rms(name, x, y, weight).rows(m).eps(eps));
     }
 
     /// The vision tower: `(merged image features [Ni, D], DeepStack
@@ -235,7 +295,8 @@ impl Fwd<'_> {
 
     /// The language model: embeddings with the image features scattered in,
     /// the layers (DeepStack features added after the first ones), the
-    /// hidden states written as SPEC section 11 says.
+    /// hidden states written as SPEC section 11 says; then, when the shape
+    /// asks for it, greedy generation ([`Fwd::generate`]).
     fn text(
         &self,
         g: &mut Graph,
@@ -253,14 +314,26 @@ impl Fwd<'_> {
         if let Some(image) = image.filter(|_| ni > 0) {
             g.op(Scatter::new("image_features", image, &b.image_rows, &x).rows(ni));
         }
-        g.scope("language_model", |g| {
+        let ld = self.qkv_width();
+        let cache_rows = n + self.generate;
+        let qkvs = g.scope("language_model", |g| {
             let layers = w.layers.len();
+            let mut qkvs = Vec::with_capacity(layers);
             for (i, layer) in w.layers.iter().enumerate() {
                 // transformers captures layers 0..L-2 before their DeepStack
                 // add; the last entry is the final norm after it.
                 let out = b.hidden.slice(i * n * d, &[n, d])?;
-                g.scope(("layers", i), |g| {
-                    self.text_layer(g, b, &x, layer)?;
+                let qkv = g.scope(("layers", i), |g| {
+                    // The prompt's rows, then the generated tokens' (K/V cache).
+                    let qkv = temp(g, "qkv", cache_rows, ld);
+                    let rows = Rows {
+                        m: n,
+                        at: RowMap::dense(ld),
+                        rope: b.text_rope.clone(),
+                        ranges: b.text_ranges.clone(),
+                        n_keys: n,
+                    };
+                    self.text_layer(g, &rows, &x, &qkv, layer)?;
                     if i + 1 < layers {
                         g.op(CopyRows::new("hidden", &x, &out, n, d));
                     }
@@ -269,73 +342,145 @@ impl Fwd<'_> {
                             .rows(ni)
                             .add());
                     }
-                    Ok(())
+                    Ok(qkv)
                 })?;
+                qkvs.push(qkv);
                 if i + 1 == layers {
-                    self.rms_norm(g, "norm", &x, &w.norm, &out);
+                    self.rms_norm(g, "norm", &x, &w.norm, &out, n);
                 }
             }
-            Ok(())
-        })
+            Ok(qkvs)
+        })?;
+        if let Some(gen) = &b.gen {
+            g.scope("generate", |g| self.generate(g, b, gen, &qkvs))?;
+        }
+        Ok(())
+    }
+
+    /// Columns of a layer's fused Q/K/V rows.
+    fn qkv_width(&self) -> usize {
+        let t = &self.cfg.text;
+        (t.num_attention_heads + 2 * t.num_key_value_heads) * t.head_dim
+    }
+
+    /// Greedy generation (SPEC section 12): the head on the prompt's last
+    /// final-normed row gives token 0; token i - 1 is fed at row `N + i - 1`
+    /// of every layer (its K/V appended to the prompt's), the head on its
+    /// final norm gives token i; argmax and the stop rule after each, all
+    /// in this recording.
+    fn generate(&self, g: &mut Graph, b: &VlBufs, gen: &GenBufs, qkvs: &[Val]) -> Result<()> {
+        let (t, w) = (&self.cfg.text, &self.w.text);
+        let (n, d, gn) = (self.n, t.hidden_size, self.generate);
+        let (hd, ld) = (t.head_dim, self.qkv_width());
+        let head = Linear {
+            weight: w.head().clone(),
+            bias: None,
+        };
+        let vocab = t.vocab_size;
+        let logits = temp(g, "logits", 1, vocab);
+        let h = temp(g, "norm", 1, d);
+        let last = b
+            .hidden
+            .slice(((t.num_hidden_layers - 1) * n + n - 1) * d, &[1, d])?;
+        for i in 0..gn {
+            g.scope(("tokens", i), |g| {
+                let normed = if i == 0 {
+                    last.clone()
+                } else {
+                    let x = g.temp("x", &[1, d], Dtype::F32);
+                    g.op(Gather::new("embed_tokens", &w.embed_tokens, &gen.ids, &x)
+                        .rows(1)
+                        .taps(1));
+                    let k = i - 1;
+                    let rows = Rows {
+                        m: 1,
+                        at: RowMap::grouped(ld, 1, 1, n + k),
+                        rope: gen.rope.slice(k * hd, &[1, hd / 2, 2])?,
+                        ranges: gen.ranges.slice(k * 2, &[1, 2])?,
+                        n_keys: n + gn,
+                    };
+                    for (l, (layer, qkv)) in w.layers.iter().zip(qkvs).enumerate() {
+                        g.scope(("layers", l), |g| self.text_layer(g, &rows, &x, qkv, layer))?;
+                    }
+                    self.rms_norm(g, "norm", &x, &w.norm, &h, 1);
+                    h.clone()
+                };
+                g.op(linear("lm_head", &normed, &head, &logits, 1));
+                g.op(Argmax::new("argmax", &logits, &gen.ids).rows(1, vocab));
+                g.op(GreedyStep::new("stop", &gen.ids, &gen.ends, &gen.state)
+                    .dims(1, gn)
+                    .step(i));
+                Ok(())
+            })?;
+        }
+        Ok(())
     }
 
     /// `x += o(attn(mrope(norm(q)), mrope(norm(k)), v))` over RMSNorm(x),
-    /// then `x += down(silu(gate(h)) * up(h))` over RMSNorm(x).
-    fn text_layer(&self, g: &mut Graph, b: &VlBufs, x: &Val, w: &TextLayer<Val>) -> Result<()> {
+    /// then `x += down(silu(gate(h)) * up(h))` over RMSNorm(x), on `rows.m`
+    /// rows of `x` whose Q/K/V go to the rows `rows.at` of `qkv`.
+    fn text_layer(
+        &self,
+        g: &mut Graph,
+        rows: &Rows,
+        x: &Val,
+        qkv: &Val,
+        w: &TextLayer<Val>,
+    ) -> Result<()> {
         let t = &self.cfg.text;
-        let (n, d, hd) = (self.n, t.hidden_size, t.head_dim);
+        let (m, d, hd) = (rows.m, t.hidden_size, t.head_dim);
         let (qw, kw) = (t.num_attention_heads * hd, t.num_key_value_heads * hd);
-        let ld = qw + 2 * kw;
-        let h = temp(g, "input_layernorm", n, d);
-        self.rms_norm(g, "input_layernorm", x, &w.input_layernorm, &h);
-        let qkv = temp(g, "qkv", n, ld);
+        let h = temp(g, "input_layernorm", m, d);
+        self.rms_norm(g, "input_layernorm", x, &w.input_layernorm, &h, m);
         g.scope("self_attn", |g| {
             for (name, lin, col) in [
                 ("q_proj", &w.q_proj, 0),
                 ("k_proj", &w.k_proj, qw),
                 ("v_proj", &w.v_proj, qw + kw),
             ] {
-                g.op(linear(name, &h, lin, &qkv.cols(col)?, n).y_rows(RowMap::dense(ld)));
+                g.op(linear(name, &h, lin, &qkv.cols(col)?, m).y_rows(rows.at));
             }
             for (name, norm, col, heads) in [
                 ("q_norm", &w.q_norm, 0, t.num_attention_heads),
                 ("k_norm", &w.k_norm, qw, t.num_key_value_heads),
             ] {
                 g.op(HeadNormRope::new(name, &qkv.cols(col)?)
-                    .rows(n)
-                    .x_rows(RowMap::dense(ld))
+                    .rows(m)
+                    .x_rows(rows.at)
                     .heads(heads, hd)
                     .norm(norm, t.rms_norm_eps as f32)
-                    .table(&b.text_rope));
+                    .table(&rows.rope));
             }
-            let att = temp(g, "out", n, qw);
-            g.op(AttentionGqa::new(HERE, &qkv, &att)
-                .rows(n, n)
+            let att = temp(g, "out", m, qw);
+            g.op(AttentionGqa::new(HERE, qkv, &att)
+                .rows(m, rows.n_keys)
                 .heads(t.num_attention_heads, t.num_key_value_heads)
                 .head_dim(hd)
                 .cols(0, qw, qw + kw)
-                .ld(ld)
-                .ranges(&b.text_ranges));
-            g.op(linear("o_proj", &att, &w.o_proj, x, n).residual());
+                .q_rows(rows.at)
+                .kv_rows(RowMap::dense(rows.at.ld))
+                .ranges(&rows.ranges));
+            g.op(linear("o_proj", &att, &w.o_proj, x, m).residual());
             Ok(())
         })?;
-        let h2 = temp(g, "post_attention_layernorm", n, d);
+        let h2 = temp(g, "post_attention_layernorm", m, d);
         self.rms_norm(
             g,
             "post_attention_layernorm",
             x,
             &w.post_attention_layernorm,
             &h2,
+            m,
         );
         let i = t.intermediate_size;
         g.scope("mlp", |g| {
-            let gu = temp(g, "gate_up", n, 2 * i);
+            let gu = temp(g, "gate_up", m, 2 * i);
             for (name, lin, col) in [("gate_proj", &w.gate_proj, 0), ("up_proj", &w.up_proj, i)] {
-                g.op(linear(name, &h2, lin, &gu.cols(col)?, n).y_rows(RowMap::dense(2 * i)));
+                g.op(linear(name, &h2, lin, &gu.cols(col)?, m).y_rows(RowMap::dense(2 * i)));
             }
-            let a = temp(g, "act", n, i);
-            g.op(Swiglu::new("act", &gu, &a).rows(n));
-            g.op(linear("down_proj", &a, &w.down_proj, x, n).residual());
+            let a = temp(g, "act", m, i);
+            g.op(Swiglu::new("act", &gu, &a).rows(m));
+            g.op(linear("down_proj", &a, &w.down_proj, x, m).residual());
             Ok(())
         })
     }

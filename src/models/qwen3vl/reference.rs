@@ -383,6 +383,20 @@ pub fn forward(
     pixel_values: &[f32],
     grids: &[Grid],
 ) -> Result<Out> {
+    forward_continued(w, cfg, (ids, &[]), pixel_values, grids)
+}
+
+/// [`forward`] on the prompt `ids.0` followed by generated ids `ids.1`:
+/// these are text whatever their id (no image run), at positions the
+/// prompt's largest + 1, + 2, ... on all three axes.
+pub fn forward_continued(
+    w: &HostWeights,
+    cfg: &Qwen3VlConfig,
+    (prompt, new): (&[u32], &[u32]),
+    pixel_values: &[f32],
+    grids: &[Grid],
+) -> Result<Out> {
+    let ids = &[prompt, new].concat()[..];
     let t = &cfg.text;
     if ids.is_empty() {
         return Err(Error::arg("qwen3vl forward", "ids", "no tokens"));
@@ -397,7 +411,9 @@ pub fn forward(
             ),
         ));
     }
-    let pos = positions::rope_index(ids, grids, cfg)?;
+    let mut pos = positions::rope_index(prompt, grids, cfg)?;
+    let next = pos.iter().flat_map(|p| *p).max().unwrap_or(-1) + 1;
+    pos.extend((0..new.len() as i64).map(|i| [next + i; 3]));
     let vis = if grids.is_empty() {
         if !pixel_values.is_empty() {
             return Err(pixel_err("pixel values given without image grids".into()));
@@ -406,7 +422,7 @@ pub fn forward(
     } else {
         Some(vision(w, cfg, pixel_values, grids)?)
     };
-    let at = positions::image_token_positions(ids, cfg.image_token_id);
+    let at = positions::image_token_positions(prompt, cfg.image_token_id);
     let d = t.hidden_size;
     let embeds = embed_tokens(w, d, ids, &at, vis.as_ref());
     let angles = positions::mrope_angles(&pos, t.head_dim, t.rope_theta, t.mrope_section);
@@ -429,4 +445,42 @@ pub fn forward(
         positions: pos,
         vision: vis,
     })
+}
+
+/// Greedy generation (SPEC section 12) on the CPU: up to `n` new ids after
+/// the prompt `ids`, each the argmax (lowest id of ties) of the head over
+/// the last position's final norm, stopping before an id of `eos`; every
+/// token reruns the whole forward on the longer sequence
+/// ([`forward_continued`]: the new tokens at the largest prompt position
+/// plus 1, 2, ..., as transformers' cache has them). Returns the new ids
+/// and the logits of the first generated position.
+pub fn generate(
+    w: &HostWeights,
+    cfg: &Qwen3VlConfig,
+    (ids, pixel_values, grids): (&[u32], &[f32], &[Grid]),
+    n: usize,
+    eos: &[u32],
+) -> Result<(Vec<u32>, Vec<f32>)> {
+    let (d, vocab) = (cfg.text.hidden_size, cfg.text.vocab_size);
+    let head = &w.text.head().data;
+    let (mut new, mut first) = (Vec::new(), Vec::new());
+    for i in 0..n {
+        let out = forward_continued(w, cfg, (ids, &new), pixel_values, grids)?;
+        let last = out
+            .hidden
+            .last()
+            .map_or(&[][..], |h| &h[(ids.len() + new.len() - 1) * d..]);
+        let logits: Vec<f32> = (0..vocab)
+            .map(|v| dot(last, &head[v * d..(v + 1) * d]) as f32)
+            .collect();
+        let id = ewam_kernels::argmax::argmax_cpu(&logits, vocab, 1, vocab)[0];
+        if i == 0 {
+            first = logits;
+        }
+        if eos.contains(&id) {
+            break;
+        }
+        new.push(id);
+    }
+    Ok((new, first))
 }

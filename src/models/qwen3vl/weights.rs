@@ -36,8 +36,9 @@
 //! multiplies the `pixel_values` rows (`(c, t, p, q)` order); `get` sees the
 //! 5-D shape and the GPU side views it as the 2-D matrix.
 //!
-//! `lm_head.weight` (untied checkpoints) is accepted and never read: the
-//! engine needs the hidden states, not logits. Every other tensor of the
+//! `lm_head.weight` is part of the schema of untied checkpoints (greedy
+//! generation reads it, SPEC section 12) and accepted and never read in tied
+//! ones. Every other tensor of the
 //! checkpoint must be one of the schema's: a missing, extra, misshapen or
 //! non-float (F32/F16/BF16) tensor is an error naming it (all of them in one
 //! error, like the EWAM weights file).
@@ -129,6 +130,16 @@ pub struct TextWeights<T> {
     pub layers: Vec<TextLayer<T>>,
     /// Final RMSNorm `[D]`.
     pub norm: T,
+    /// `lm_head.weight [vocab, D]` of untied checkpoints (greedy generation,
+    /// SPEC section 12); tied ones read `embed_tokens`.
+    pub lm_head: Option<T>,
+}
+
+impl<T> TextWeights<T> {
+    /// The output head: `lm_head`, or `embed_tokens` when tied.
+    pub fn head(&self) -> &T {
+        self.lm_head.as_ref().unwrap_or(&self.embed_tokens)
+    }
 }
 
 /// Every tensor the engine reads of a Qwen3-VL checkpoint.
@@ -301,12 +312,18 @@ pub fn build<T>(
         .map(|l| text_layer(get, cfg, l))
         .collect::<Result<_>>()?;
     let norm = get("model.language_model.norm.weight", &[d])?;
+    let lm_head = if cfg.tie_word_embeddings {
+        None
+    } else {
+        Some(get("lm_head.weight", &[cfg.text.vocab_size, d])?)
+    };
     Ok(Qwen3VlWeights {
         vision,
         text: TextWeights {
             embed_tokens,
             layers,
             norm,
+            lm_head,
         },
     })
 }

@@ -236,19 +236,27 @@ pub fn files() -> Vec<String> {
 /// with the same seed. Returns the tensor bytes
 /// written per part (policy, VL, VAE).
 pub fn write_random(preset: &str, seed: u64, dtype: Dtype, dir: &Path) -> Result<[u64; 3]> {
-    write_random_with(preset, AttentionMask::Asymmetric, seed, dtype, dir)
+    write_random_with(preset, (AttentionMask::Asymmetric, false), seed, dtype, dir)
 }
 
-/// [`write_random`] with the policy's attention mask set to `mask`.
+/// [`write_random`] with the policy's attention mask set to `variant.0`
+/// and, when `variant.1`, a subtask decoder
+/// ([`crate::models::ewam::SubtaskConfig::preset`]) that reads the bundle's
+/// Qwen3-VL embedding (the policy file holds none).
 pub fn write_random_with(
     preset: &str,
-    mask: AttentionMask,
+    (mask, subtask): (AttentionMask, bool),
     seed: u64,
     dtype: Dtype,
     dir: &Path,
 ) -> Result<[u64; 3]> {
     let mut cfg = Config::preset(preset)?;
     cfg.attention_mask = mask;
+    if subtask {
+        cfg.subtask = Some(crate::models::ewam::SubtaskConfig::preset(
+            preset, cfg.vl.dim,
+        ));
+    }
     let vl = Qwen3VlConfig::preset(preset)?;
     let vae = WanVaeConfig::preset(preset)?;
     check_parts(dir, &cfg, &vl, &vae)?;

@@ -3,7 +3,10 @@
 //! (f32 and f16) and `tests/model_reference.rs` (CPU). Here: the decoding
 //! loop adds no submission however many tokens it generates, a shorter
 //! `max_tokens` gives the prefix of the longer run, and bad decoder configs
-//! are errors naming the field (the CLI writing nothing).
+//! are errors naming the field (the CLI writing nothing); a post-trained
+//! bundle (`init-weights --subtask --bundle-out`, its decoder reading the
+//! Qwen3-VL checkpoint's embedding) prints the subtask with `ewam infer
+//! --bundle` and answers openpi's own client with `subtask` text.
 
 mod common;
 
@@ -14,7 +17,7 @@ use ewam::models::ewam::{Engine, WeightFile};
 use serde_json::Value;
 
 use common::files;
-use common::serve::{runtime, Client, Obs, ServerProcess};
+use common::serve::{openpi_client_check, openpi_python, runtime, Client, Obs, ServerProcess};
 
 /// The tiny-subtask model with its `ewam.config`'s `subtask` edited.
 fn edited_model(
@@ -162,4 +165,114 @@ fn served_replies_carry_the_subtask_tokens() {
     });
     let (status, log) = server.terminate();
     assert!(status.success() || status.code().is_none(), "{log}");
+}
+
+/// A PNG of `ewam::images::camera_image(h, w)`.
+fn write_camera(path: &std::path::Path, h: usize, w: usize) -> Vec<u8> {
+    let img = ewam::images::camera_image(h, w).unwrap();
+    let f = std::fs::File::create(path).unwrap();
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(f), w as u32, h as u32);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.write_header()
+        .unwrap()
+        .write_image_data(&img.data)
+        .unwrap();
+    img.data
+}
+
+#[test]
+fn a_post_trained_bundle_answers_openpi_clients_with_subtask_text() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let Some(python) = openpi_python() else {
+        return;
+    };
+    let dir = files::scratch("subtask_bundle");
+    let bundle = dir.join("bundle");
+    let exe = env!("CARGO_BIN_EXE_ewam");
+    let run = |args: &[&str]| {
+        let o = common::command(exe).args(args).output().unwrap();
+        let text = String::from_utf8_lossy(&o.stdout).into_owned();
+        assert!(
+            o.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        text
+    };
+    let b = bundle.to_str().unwrap();
+    run(&[
+        "init-weights",
+        "--preset",
+        "tiny",
+        "--seed",
+        "9",
+        "--subtask",
+        "--bundle-out",
+        b,
+    ]);
+    let cfg = WeightFile::open(bundle.join("ewam.safetensors"))
+        .unwrap()
+        .config()
+        .clone();
+    assert!(cfg.subtask.is_some());
+    let (h, w) = (16 * cfg.video.latent_height, 16 * cfg.video.latent_width);
+    let cam = dir.join("camera.png");
+    let pixels = write_camera(&cam, h, w);
+    let prompt = "stack the red block on the blue one";
+    let out = dir.join("out.safetensors");
+    let printed = run(&[
+        "infer",
+        "--bundle",
+        b,
+        "--image",
+        cam.to_str().unwrap(),
+        "--prompt",
+        prompt,
+        "--seed",
+        "7",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let arrays = read_arrays(&out).unwrap();
+    let (tokens, len) = (
+        arrays["subtask.tokens"].as_i32().unwrap().to_vec(),
+        arrays["subtask.length"].as_i32().unwrap()[0] as usize,
+    );
+    let ids: Vec<u32> = tokens[..len].iter().map(|&t| t as u32).collect();
+    let tok = ewam::models::qwen3vl::prompt::Tokenizer::from_file(bundle.join("vl/tokenizer.json"))
+        .unwrap();
+    let text = tok.decode(&ids).unwrap();
+    assert!(
+        printed.contains(&format!("subtask[0]: {text:?} ({len} ids)")),
+        "{printed}"
+    );
+
+    let mut server =
+        ServerProcess::start_bundle(exe, &bundle, &["--steps", "5", "--max-batch", "1"]);
+    let obs = serde_json::json!({
+        "observation/image": {"dtype": "|u1", "shape": [h, w, 3], "hex": hex(&pixels)},
+        "prompt": {"str": prompt},
+        "seed": {"npgeneric": "<i8", "value": 7},
+    });
+    let cases = serde_json::json!({"good": [obs], "bad": []});
+    let res = openpi_client_check(&python, &server, &cases, &dir);
+    let (status, log) = server.terminate();
+    assert!(status.success() || status.code().is_none(), "{log}");
+    let reply = &res["good"][0];
+    let served: Vec<u32> = reply["subtask_tokens"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no subtask_tokens in {reply}"))
+        .iter()
+        .map(|t| t.as_u64().unwrap() as u32)
+        .collect();
+    assert_eq!(served, ids, "served ids against `ewam infer --bundle`");
+    assert_eq!(reply["subtask"].as_str(), Some(text.as_str()), "{reply}");
+    eprintln!("served subtask: {text:?} ({} ids)", served.len());
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }

@@ -16,7 +16,8 @@ Images (`observation/image`, uint8 [H, W, 3]) are arrays like any other.
 Every array is rebuilt with NumPy and packed by the client itself
 (openpi_client.msgpack_numpy), so this checks the wire format from the
 Python side. Prints one JSON object on stdout:
-    {"metadata": {...}, "good": [{"actions_hex", "shape", "dtype", "phase", "server_timing"}],
+    {"metadata": {...}, "good": [{"actions_hex", "shape", "dtype", "phase", "server_timing"
+              [, "subtask_tokens", "subtask"]}],
      "bad": [{"error": str, "close_code": int}], "after_bad": [...same as good...],
      "concurrent": [[...same as good...], ...]}
 "concurrent" lists run at the same time, one client (and thread) per list, each
@@ -57,6 +58,9 @@ def result(reply):
         "dtype": actions.dtype.str,
         "phase": float(reply["phase"]),
         "server_timing": {k: float(v) for k, v in reply["server_timing"].items()},
+        # Post-trained models' subtask decoder (absent otherwise).
+        **({"subtask_tokens": [int(t) for t in reply["subtask_tokens"]]} if "subtask_tokens" in reply else {}),
+        **({"subtask": str(reply["subtask"])} if "subtask" in reply else {}),
     }
 
 

@@ -16,6 +16,7 @@ use crate::models::ewam::call::{CallOptions, Intervention, Outputs};
 use crate::models::ewam::io::Inputs;
 use crate::models::ewam::{Config, Engine, PlanOptions, WeightFile, Weights};
 use crate::models::qwen3vl::engine::VlEngine;
+use crate::models::qwen3vl::prompt::Tokenizer;
 use crate::pipeline::{BundleEngine, BundleOptions, FrontEnd, HiddenCache, Observation, Pipeline};
 use crate::{Error, Result};
 
@@ -258,6 +259,22 @@ pub fn infer_gpu(
     engine.run_with(inputs, call, options).map(|(o, _)| o)
 }
 
+/// Print each sample's decoded subtask (models with a decoder; special
+/// tokens skipped) as `subtask[b]: TEXT` on stdout.
+fn print_subtask(out: &Outputs, cfg: &Config, tok: &Tokenizer) -> Result<()> {
+    let (Some(s), Some(c)) = (&out.subtask, &cfg.subtask) else {
+        return Ok(());
+    };
+    for (b, &len) in s.length.iter().enumerate() {
+        let ids: Vec<u32> = s.tokens[b * c.max_tokens..][..len as usize]
+            .iter()
+            .map(|&t| t as u32)
+            .collect();
+        println!("subtask[{b}]: {:?} ({len} ids)", tok.decode(&ids)?);
+    }
+    Ok(())
+}
+
 /// `ewam infer --vl DIR --image FILE --prompt TEXT`: Qwen3-VL and the policy
 /// call in one submission; the hidden states stay on the device.
 pub fn infer_with_vl(
@@ -282,16 +299,19 @@ pub fn infer_with_vl(
     let (dir, images, prompt) = front_parts("infer", &args.front)?;
     let cfg = file.config().clone();
     let start = std::time::Instant::now();
-    let engine = Engine::new(Context::with_choice(choice)?, file, true)?;
+    let mut engine = Engine::new(Context::with_choice(choice)?, file, true)?;
     let vl = VlEngine::open(&engine.ctx, dir, true)?;
     check_vl_fits(&cfg, &vl.cfg, dir)?;
-    let front = FrontEnd::new(Arc::new(vl), None, 1, HiddenCache::disabled());
+    engine.attach_vl(&vl)?;
+    let vl = Arc::new(vl);
+    let front = FrontEnd::new(vl.clone(), None, 1, HiddenCache::disabled());
     let pipeline = Pipeline::new(engine, front);
     let arrays = read_arrays(inputs_path)?;
     let label = inputs_path.display().to_string();
     let (outputs, timing) =
         call_pipeline(&pipeline, args, call, &images, prompt, (&arrays, &label))?;
     outputs.write(&args.out, &cfg)?;
+    print_subtask(&outputs, &cfg, &vl.tokenizer)?;
     eprintln!(
         "wrote {} (Qwen3-VL {} tokens + policy, {} steps, \
          GPU, one submission, {:.2} s)",
@@ -393,6 +413,7 @@ pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Res
         (&arrays, &label),
     )?;
     outputs.write(&args.out, engine.config())?;
+    print_subtask(&outputs, engine.config(), &engine.front().vl.tokenizer)?;
     if let Some(png_dir) = &args.future_png {
         write_future_pngs(&engine, &outputs, png_dir)?;
     }

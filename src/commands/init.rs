@@ -27,6 +27,12 @@ pub struct InitWeightsArgs {
     /// sees every stream). The weights are the same tensors either way.
     #[arg(long, default_value = "asymmetric", value_parser = ["asymmetric", "bidirectional"])]
     pub attention_mask: String,
+    /// Add a random subtask decoder (SPEC section 12; the paper preset gets
+    /// its sizes). With `--out`, the tiny and small presets' file also holds
+    /// its embedding (the demo tokenizer's 512 rows); a bundle's and the
+    /// paper preset's decoder reads the Qwen3-VL checkpoint's.
+    #[arg(long)]
+    pub subtask: bool,
     /// The policy's weights file.
     #[arg(long, value_name = "FILE", required_unless_present_any = ["vl_out", "vae_out", "bundle_out"])]
     pub out: Option<PathBuf>,
@@ -121,7 +127,7 @@ fn init_dtype(dtype: &str) -> Result<Dtype> {
 /// `init-weights --bundle-out DIR`.
 fn init_bundle(
     preset: &str,
-    mask: AttentionMask,
+    variant: (AttentionMask, bool),
     seed: u64,
     dtype: &str,
     dir: &std::path::Path,
@@ -141,7 +147,7 @@ fn init_bundle(
     let names = crate::bundle::files();
     let names: Vec<&str> = names.iter().map(String::as_str).collect();
     check_dir_out("--bundle-out", dir, &names, force)?;
-    let [p, v, a] = crate::bundle::write_random_with(preset, mask, seed, dtype, dir)?;
+    let [p, v, a] = crate::bundle::write_random_with(preset, variant, seed, dtype, dir)?;
     let mib = |b: u64| b as f64 / (1 << 20) as f64;
     eprintln!(
         "wrote bundle {} (`{preset}`, seed {seed}, {dtype}: policy {:.1} MiB, Qwen3-VL {:.1} MiB, \
@@ -169,7 +175,7 @@ pub fn init_weights(a: &InitWeightsArgs) -> Result<()> {
         )
     })?;
     if let Some(dir) = &a.bundle_out {
-        return init_bundle(preset, mask, seed, dtype, dir, force);
+        return init_bundle(preset, (mask, a.subtask), seed, dtype, dir, force);
     }
     let outs = InitOuts {
         policy: a.out.as_deref(),
@@ -188,6 +194,15 @@ pub fn init_weights(a: &InitWeightsArgs) -> Result<()> {
         )
     })?;
     cfg.attention_mask = mask;
+    // The decoder's own embedding: the demo vocabulary's rows (tiny, small);
+    // the paper preset's decoder reads Qwen3-VL's 151,936-row head.
+    let embed_vocab =
+        (a.subtask && preset != "paper").then_some(crate::models::qwen3vl::config::DEMO_VOCAB);
+    if a.subtask {
+        cfg.subtask = Some(crate::models::ewam::SubtaskConfig::preset(
+            preset, cfg.vl.dim,
+        ));
+    }
     let dtype = init_dtype(dtype)?;
     if let Some(out) = out {
         check_out("init-weights", "--out", out, force, &[])?;
@@ -209,9 +224,23 @@ pub fn init_weights(a: &InitWeightsArgs) -> Result<()> {
     }
     let mib = |b: u64| b as f64 / (1 << 20) as f64;
     if let Some(out) = out {
-        let bytes = crate::models::ewam::init_weights(&cfg, seed, dtype, out, true)?;
+        let bytes = crate::models::ewam::checkpoint::init_weights_with(
+            &cfg,
+            embed_vocab,
+            seed,
+            dtype,
+            out,
+            true,
+        )?;
+        let decoder = match (&cfg.subtask, embed_vocab) {
+            (None, _) => "",
+            (Some(_), Some(_)) => ", a subtask decoder with its embedding",
+            (Some(_), None) => {
+                ", a subtask decoder reading the Qwen3-VL checkpoint's embedding (--vl, --bundle)"
+            }
+        };
         eprintln!(
-            "wrote {} ({preset}, {} mask, seed {seed}, {dtype}, {:.1} MiB of tensors)",
+            "wrote {} ({preset}, {} mask{decoder}, seed {seed}, {dtype}, {:.1} MiB of tensors)",
             out.display(),
             mask.name(),
             mib(bytes)

@@ -286,8 +286,9 @@ impl BundleEngine {
     /// Load an opened bundle's parts onto `ctx` (`progress`: print upload
     /// progress).
     pub fn new(ctx: Context, bundle: Bundle, progress: bool) -> Result<BundleEngine> {
-        let engine = Engine::new(ctx, &bundle.policy, progress)?;
+        let mut engine = Engine::new(ctx, &bundle.policy, progress)?;
         let vl = Arc::new(VlEngine::open(&engine.ctx, &bundle.vl_dir, progress)?);
+        engine.attach_vl(&vl)?;
         let vae = Arc::new(VaeEncoder::open(&engine.ctx, &bundle.vae_dir)?);
         let canvas = bundle.canvas();
         let enc = Vae {

@@ -274,7 +274,24 @@ pub fn init_weights(
     out: &Path,
     progress: bool,
 ) -> Result<u64> {
+    init_weights_with(config, None, seed, dtype, out, progress)
+}
+
+/// [`init_weights`], with a subtask decoder's own embedding
+/// `subtask.embed_tokens.weight [vocab, vl.dim]` when `embed_vocab` is set
+/// (a decoder without one reads the Qwen3-VL checkpoint's, SPEC section 12).
+pub fn init_weights_with(
+    config: &Config,
+    embed_vocab: Option<usize>,
+    seed: u64,
+    dtype: Dtype,
+    out: &Path,
+    progress: bool,
+) -> Result<u64> {
     config.validate()?;
+    if let (Some(sub), Some(v)) = (&config.subtask, embed_vocab) {
+        sub.check_vocab(v, "--subtask's embedding")?;
+    }
     if dtype.shader_code().is_none() {
         return Err(Error::arg(
             "init-weights",
@@ -282,7 +299,16 @@ pub fn init_weights(
             "expected f32, f16 or bf16",
         ));
     }
-    let specs = schema(config);
+    let mut specs = schema(config);
+    if let (Some(_), Some(vocab)) = (&config.subtask, embed_vocab) {
+        specs.push(TensorSpec {
+            name: SUBTASK_EMBED.to_string(),
+            shape: vec![vocab, config.vl.dim],
+            init: Init::Matrix {
+                fan_in: config.vl.dim,
+            },
+        });
+    }
     let mut meta = BTreeMap::new();
     meta.insert(CONFIG_KEY.to_string(), config.to_json());
     meta.insert(

@@ -169,6 +169,12 @@ pub struct SubtaskConfig {
 /// policy file (optional: else the VL checkpoint's, SPEC section 12).
 pub const SUBTASK_EMBED: &str = "subtask.embed_tokens.weight";
 
+/// The decoder's output head when it differs from [`SUBTASK_EMBED`]: a
+/// device-side name only (an untied Qwen3-VL checkpoint's `lm_head.weight`
+/// attached by [`crate::models::ewam::Engine::attach_vl`]), never read from
+/// a policy file.
+pub const SUBTASK_HEAD: &str = "subtask.lm_head.weight";
+
 /// Most tokens a subtask decoder may generate per call (SPEC section 12's
 /// preset asks for 24).
 pub const MAX_SUBTASK_TOKENS: usize = 4096;
@@ -187,6 +193,30 @@ impl SubtaskConfig {
             max_tokens: 24,
             start_token: 151_644,
             end_tokens: vec![151_645, 151_643],
+        }
+    }
+
+    /// The decoder `ewam init-weights --subtask` adds to a preset: SPEC 12's
+    /// sizes for `paper` (Qwen3-VL's vocabulary), a narrow two-layer one for
+    /// `tiny` and `small` with the ids of the demo tokenizer
+    /// (`assets/qwen3vl-tokenizer.json`: `<|im_start|>` 416, `<|im_end|>`
+    /// 417, `<|endoftext|>` 415).
+    pub fn preset(preset: &str, vl_dim: usize) -> SubtaskConfig {
+        if preset == "paper" {
+            return SubtaskConfig::paper();
+        }
+        let (heads, head_dim) = if preset == "tiny" { (4, 16) } else { (8, 32) };
+        SubtaskConfig {
+            layers: 2,
+            heads,
+            kv_heads: heads / 2,
+            head_dim,
+            ffn_dim: 3 * vl_dim,
+            eps: 1e-6,
+            rope_theta: 1_000_000.0,
+            max_tokens: 12,
+            start_token: 416,
+            end_tokens: vec![417, 415],
         }
     }
 

@@ -307,6 +307,14 @@ impl DeviceWeights {
         })
     }
 
+    /// Add a tensor that lives on this device under `name` (the subtask
+    /// decoder's embedding from a Qwen3-VL checkpoint, whose bytes that
+    /// engine holds: not counted in [`DeviceWeights::bytes`]); it replaces
+    /// one of the same name.
+    pub fn insert(&mut self, name: &str, t: Tensor) {
+        self.tensors.insert(name.to_string(), t);
+    }
+
     /// The tensor if the model has it (optional tensors: cross-attention, phase head).
     pub fn opt(&self, name: &str) -> Option<&Tensor> {
         self.tensors.get(name)

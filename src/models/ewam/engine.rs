@@ -8,9 +8,14 @@ use super::plan::{Plan, PlanOptions};
 use crate::context::Context;
 use crate::graph::PlanCache;
 use crate::models::ewam::call::{CallOptions, Outputs};
+use crate::models::ewam::config::{SUBTASK_EMBED, SUBTASK_HEAD};
 use crate::models::ewam::io::Inputs;
 use crate::models::ewam::{Config, DeviceWeights, WeightFile};
 use crate::Result;
+
+/// The Qwen3-VL checkpoint's token embedding and untied head.
+const VL_EMBED: &str = "model.language_model.embed_tokens.weight";
+const VL_HEAD: &str = "lm_head.weight";
 
 /// Default step capacity of a plan; calls with more steps get a larger plan.
 pub const DEFAULT_MAX_STEPS: usize = 16;
@@ -58,6 +63,35 @@ impl Engine {
 
     pub fn config(&self) -> &Config {
         &self.weights.config
+    }
+
+    /// A subtask decoder without its own embedding reads the Qwen3-VL
+    /// checkpoint's (SPEC section 12): its `embed_tokens` as the token
+    /// embedding, and its `lm_head` (untied) or `embed_tokens` (tied) as
+    /// the output head; the vocabulary must hold the decoder's start and
+    /// end ids. Nothing changes for models without a decoder or with their
+    /// own embedding. Drops the plans built so far.
+    pub fn attach_vl(&mut self, vl: &crate::models::qwen3vl::engine::VlEngine) -> Result<()> {
+        let Some(sub) = &self.weights.config.subtask else {
+            return Ok(());
+        };
+        if self.weights.opt(SUBTASK_EMBED).is_some() {
+            return Ok(());
+        }
+        let what = "the Qwen3-VL checkpoint's embedding";
+        sub.check_vocab(vl.cfg.text.vocab_size, what)?;
+        let embed = vl.tensor(VL_EMBED)?.clone();
+        let head = if vl.cfg.tie_word_embeddings {
+            None
+        } else {
+            Some(vl.tensor(VL_HEAD)?.clone())
+        };
+        self.weights.insert(SUBTASK_EMBED, embed);
+        if let Some(h) = head {
+            self.weights.insert(SUBTASK_HEAD, h);
+        }
+        self.plans = PlanCache::new("EWAM", MAX_PLANS);
+        Ok(())
     }
 
     /// Run the same weights under another joint-attention mask (the

@@ -254,7 +254,7 @@ impl Dec<'_> {
         }
         self.rms(g, "norm", &self.w.norm);
         let head = Linear {
-            weight: self.w.embed.clone(),
+            weight: self.w.head.clone().unwrap_or_else(|| self.w.embed.clone()),
             bias: None,
         };
         g.op(linear("lm_head", &self.h, &head, logits, b));

@@ -5,6 +5,7 @@
 use ewam_kernels::Result;
 
 use crate::graph::{Graph, Projection, Val};
+use crate::models::ewam::config::{SUBTASK_EMBED, SUBTASK_HEAD};
 use crate::models::ewam::DeviceWeights;
 
 /// `y = x W^T (+ b)`.
@@ -208,8 +209,10 @@ pub struct SubtaskWeights {
     pub mem_vl: Linear,
     pub layers: Vec<DecoderLayer>,
     pub norm: Val,
-    /// `[vocab, vl.dim]`: the token embedding and the (tied) output head.
+    /// `[vocab, vl.dim]`: the token embedding, and the output head unless
+    /// `head` is set (an untied Qwen3-VL checkpoint's `lm_head`).
     pub embed: Val,
+    pub head: Option<Val>,
 }
 
 impl EwamWeights {
@@ -314,8 +317,17 @@ fn subtask(l: &mut Lookup<'_>, layers: usize) -> Result<SubtaskWeights> {
         mem_vl: l.linear("subtask.mem_vl")?,
         layers: (0..layers).map(|i| layer(l, i)).collect::<Result<_>>()?,
         norm: l.get("subtask.norm.weight")?,
-        embed: l.get(crate::models::ewam::config::SUBTASK_EMBED)?,
+        embed: l.opt(SUBTASK_EMBED).ok_or_else(no_embedding)?,
+        head: l.opt(SUBTASK_HEAD),
     })
+}
+
+fn no_embedding() -> crate::Error {
+    crate::Error::config(
+        SUBTASK_EMBED,
+        "the policy file has no subtask embedding: the decoder then reads the Qwen3-VL \
+         checkpoint's (run with --vl DIR or --bundle DIR)",
+    )
 }
 
 fn time(l: &mut Lookup<'_>, s: &str) -> Result<TimeWeights> {

@@ -114,6 +114,15 @@ impl VlEngine {
         })
     }
 
+    /// A device tensor by checkpoint name.
+    pub fn tensor(&self, name: &str) -> Result<&Tensor> {
+        self.tensors.get(name).ok_or_else(|| Error::Tensor {
+            file: "Qwen3-VL device weights".into(),
+            name: name.into(),
+            message: "not uploaded".into(),
+        })
+    }
+
     /// Tokenise the prompt and preprocess the images.
     pub fn prepare(&self, images: &[Rgb8], instruction: &str) -> Result<VlRequest> {
         let mut pixel_values = Vec::new();

@@ -134,7 +134,7 @@ impl Handle {
 /// every handle is gone). `None` when `stopped()` turned true during the
 /// warm-up.
 pub(super) fn start(
-    engine: Engine,
+    mut engine: Engine,
     opts: &ServeOptions,
     stopped: impl Fn() -> bool,
     stats: Arc<Stats>,
@@ -145,6 +145,9 @@ pub(super) fn start(
         None => None,
         Some(dir) => Some(Arc::new(open_front(&engine, dir)?)),
     };
+    if let Some(vl) = &vl {
+        engine.attach_vl(vl)?;
+    }
     let vae = match (&opts.vae, &vl) {
         (Some(dir), Some(vl)) => Some(open_vae(&engine, vl, dir)?),
         _ => None,

@@ -121,6 +121,29 @@ fn stopping_copy(case: &str, k: usize, scratch: &Path) -> PathBuf {
     out
 }
 
+/// `ewam vl --vl D --image ... --prompt P --generate 16 --out OUT [--cpu]`
+/// on the images of `d` (named as in `src`): its `vl.generated` ids.
+fn cli_ids(d: &Path, src: &Path, cpu: bool, out: &Path) -> Vec<u32> {
+    let pr = prompt(src);
+    let imgs: Vec<PathBuf> = images(src)
+        .iter()
+        .map(|i| d.join(i.file_name().unwrap()))
+        .collect();
+    let mut a: Vec<&str> = vec!["vl", "--vl", p(d), "--prompt", &pr];
+    for i in &imgs {
+        a.extend(["--image", p(i)]);
+    }
+    a.extend(["--generate", "16", "--out", p(out)]);
+    if cpu {
+        a.push("--cpu");
+    }
+    ok(&a);
+    let got = read_arrays(out).unwrap();
+    let g = &got["vl.generated"];
+    assert_eq!(g.shape[0], 1);
+    g.as_i32().unwrap().iter().map(|&i| i as u32).collect()
+}
+
 #[test]
 fn cli_writes_the_ids_and_stops_before_an_end_id() {
     if common::ctx().is_none() {
@@ -130,65 +153,18 @@ fn cli_writes_the_ids_and_stops_before_an_end_id() {
     for case in CASES {
         let d = dir(case);
         let (want, _) = expected(&d);
-        let imgs = images(&d);
-        let pr = prompt(&d);
-        let mut args: Vec<&str> = vec!["vl", "--vl", p(&d), "--prompt", &pr];
-        for i in &imgs {
-            args.extend(["--image", p(i)]);
-        }
-        for (cpu, tag) in [(false, "gpu"), (true, "cpu")] {
-            let out = scratch.join(format!("{case}-{tag}.safetensors"));
-            let mut a = args.clone();
-            a.extend(["--generate", "16", "--out", p(&out)]);
-            if cpu {
-                a.push("--cpu");
-            }
-            ok(&a);
-            let got = read_arrays(&out).unwrap();
-            let ids: Vec<u32> = got["vl.generated"]
-                .as_i32()
-                .unwrap()
-                .iter()
-                .map(|&i| i as u32)
-                .collect();
-            assert_eq!(ids, want, "{case} {tag}: vl.generated");
-            assert_eq!(got["vl.generated"].shape, vec![1, want.len()]);
-        }
-        // An end id at the first position >= 5 whose id came up before
-        // nowhere: the ids before it, on both paths.
-        let first_new = (0..want.len())
+        // An end id at the first position >= 5 whose id came up nowhere
+        // before: the ids before it.
+        let stop = (0..want.len())
             .find(|&i| !want[..i].contains(&want[i]) && i >= 5)
             .unwrap();
-        let sd = stopping_copy(case, first_new, &scratch);
-        let mut a2: Vec<&str> = vec!["vl", "--vl", p(&sd), "--prompt", &pr];
-        let simgs: Vec<PathBuf> = imgs
-            .iter()
-            .map(|i| sd.join(i.file_name().unwrap()))
-            .collect();
-        for i in &simgs {
-            a2.extend(["--image", p(i)]);
-        }
+        let sd = stopping_copy(case, stop, &scratch);
         for (cpu, tag) in [(false, "gpu"), (true, "cpu")] {
+            let out = scratch.join(format!("{case}-{tag}.safetensors"));
+            assert_eq!(cli_ids(&d, &d, cpu, &out), want, "{case} {tag}: vl.generated");
             let out = scratch.join(format!("{case}-stop-{tag}.safetensors"));
-            let mut a = a2.clone();
-            a.extend(["--generate", "16", "--out", p(&out)]);
-            if cpu {
-                a.push("--cpu");
-            }
-            ok(&a);
-            let got = read_arrays(&out).unwrap();
-            let ids: Vec<u32> = got["vl.generated"]
-                .as_i32()
-                .unwrap()
-                .iter()
-                .map(|&i| i as u32)
-                .collect();
-            assert_eq!(
-                ids,
-                want[..first_new],
-                "{case} {tag}: stopped before id {}",
-                want[first_new]
-            );
+            let got = cli_ids(&sd, &d, cpu, &out);
+            assert_eq!(got, want[..stop], "{case} {tag}: stopped before id {}", want[stop]);
         }
     }
     let d = dir("generate-a");
@@ -196,19 +172,7 @@ fn cli_writes_the_ids_and_stops_before_an_end_id() {
     let out = scratch.join("zero.safetensors");
     for n in ["0", "5000"] {
         fails(
-            &[
-                "vl",
-                "--vl",
-                p(&d),
-                "--image",
-                p(&img),
-                "--prompt",
-                "x",
-                "--generate",
-                n,
-                "--out",
-                p(&out),
-            ],
+            &["vl", "--vl", p(&d), "--image", p(&img), "--prompt", "x", "--generate", n, "--out", p(&out)],
             &["--generate"],
         );
     }

@@ -276,3 +276,47 @@ fn a_post_trained_bundle_answers_openpi_clients_with_subtask_text() {
 fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
+
+/// `ewam bench` on a post-trained model reports the decoder apart: the
+/// tail's time per token, FLOPs per token from the config and the head's
+/// bytes, in the text and the JSON (`subtask` is null without a decoder).
+#[test]
+fn bench_reports_the_decoder_apart() {
+    if common::ctx().is_none() {
+        return;
+    }
+    let dir = files::scratch("subtask_bench");
+    let json = dir.join("bench.json");
+    let model = files::fixture("tiny-subtask", "model");
+    let o = common::command(env!("CARGO_BIN_EXE_ewam"))
+        .args(["bench", "--weights"])
+        .arg(&model)
+        .args(["--reps", "1", "--vl-tokens", "9", "--batch", "2", "--json"])
+        .arg(&json)
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{out}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        out.contains("subtask decoder, batch 2 steps 5: tail"),
+        "{out}"
+    );
+    assert!(out.contains("12 greedy tokens"), "{out}");
+    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let r = &j["results"][0];
+    let d = &r["subtask"];
+    assert_eq!(d["tokens"], 12, "{d}");
+    let cfg = WeightFile::open(&model).unwrap().config().clone();
+    let c = cfg.subtask.as_ref().unwrap();
+    let want = 2.0 * ewam::models::ewam::subtask::flops_per_token(c, cfg.vl.dim, 64);
+    assert_eq!(d["flops_per_token"].as_f64(), Some(want), "{d}");
+    assert_eq!(d["head_bytes"], 64 * 40 * 4, "{d}");
+    let tail = r["tail_ms"]["min"].as_f64().unwrap();
+    assert!(tail > 0.0, "{r}");
+    let per = d["ms_per_token"].as_f64().unwrap();
+    assert!((per * 12.0 - tail).abs() < 1e-9 * tail.max(1.0), "{d}");
+}

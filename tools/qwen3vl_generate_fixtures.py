@@ -36,20 +36,13 @@ from safetensors.torch import save_file
 from tokenizers import Tokenizer
 from transformers import Qwen2VLImageProcessor, Qwen3VLForConditionalGeneration
 
+from qwen3vl_fixtures import prompt_text  # SPEC 11's template, one copy
+
 ROOT = Path(__file__).resolve().parent.parent
 FIXTURES = ROOT / "tests" / "fixtures" / "qwen3vl"
 NEW_TOKENS = 16
 SCALE = 3.0
 SHARD = {"a": None, "b": "300KB"}
-
-
-def prompt_text(instruction: str, image_tokens: list[int]) -> str:
-    """SPEC 11's prompt template (as tools/qwen3vl_fixtures.py)."""
-    parts = ["<|im_start|>user\n"]
-    for n in image_tokens:
-        parts.append("<|vision_start|>" + "<|image_pad|>" * n + "<|vision_end|>")
-    parts.append(instruction + "<|im_end|>\n<|im_start|>assistant\n")
-    return "".join(parts)
 
 
 def build(src: Path) -> None:

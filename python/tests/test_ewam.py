@@ -83,6 +83,7 @@ CASES = [
     ("tiny-full", ["--intervene", "future@0-1"], {"intervene": ["future@0-1"]}),
     ("tiny-cross", [], {}),
     ("tiny-bidirectional", [], {}),
+    ("tiny-subtask", [], {}),
     (
         "tiny-rtc-guided",
         ["--rtc", "guided", "--rtc-horizon", "5", "--rtc-beta", "5"],
@@ -407,3 +408,34 @@ def test_a_bundle_policy_takes_pixels_and_a_prompt(tmp_path):
         p.infer({**obs, "prompt": 3})
     with pytest.raises(ewam.EwamError, match="bundle"):
         ewam.Policy(str(TINY), bundle=str(bundle))
+
+
+def test_a_post_trained_policy_replies_its_subtask(tmp_path):
+    """The subtask decoder (SPEC 12) through `Policy`: `subtask_tokens` as
+    `ewam serve` replies them; with a bundle's tokenizer, the text too."""
+    model = FIXTURES / "tiny-subtask" / "model.safetensors"
+    want = read_safetensors(FIXTURES / "tiny-subtask" / "expected.safetensors")
+    inputs = read_safetensors(FIXTURES / "tiny-subtask" / "inputs.safetensors")
+    p = ewam.Policy(str(model), steps=5, max_batch=1, vl_tokens=16)
+    n = int(inputs["vl.lengths"][0]) if "vl.lengths" in inputs else inputs["vl.hidden"].shape[2]
+    obs = {
+        "vl/hidden": inputs["vl.hidden"][0][:, :n],
+        "vl/image_mask": inputs["vl.image_mask"][0][:n],
+        "video/cond_latent": inputs["video.cond_latent"][0],
+        "action/state": inputs["action.state"][0],
+        "action/noise": inputs["action.noise"][0],
+        "video/noise": inputs["video.noise"][0],
+    }
+    r = p.infer(obs)
+    length = int(want["subtask.length"][0])
+    assert r["subtask_tokens"].dtype == np.int32
+    assert r["subtask_tokens"].tolist() == want["subtask.tokens"][0][:length].tolist()
+    assert "subtask" not in r  # no tokenizer without a bundle or vl=
+    bundle = tmp_path / "bundle"
+    c = cli("init-weights", "--preset", "tiny", "--seed", "4", "--subtask", "--bundle-out", str(bundle))
+    assert c.returncode == 0, c.stderr
+    b = ewam.Policy(bundle=str(bundle), steps=2, max_batch=1)
+    h, w = b.metadata["front_end"]["cond_latent"]["canvas"]
+    image = np.random.default_rng(9).integers(0, 256, size=(h, w, 3), dtype=np.uint8)
+    rb = b.infer({"observation/image": image, "prompt": "stack the cups"})
+    assert isinstance(rb["subtask"], str) and rb["subtask_tokens"].ndim == 1

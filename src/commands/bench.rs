@@ -89,6 +89,11 @@ pub struct ConfigResult {
     pub chunk_ms: Stat,
     pub once_ms: Stat,
     pub step_ms: Stat,
+    /// The tail after the last step: the phase head, the output checks and
+    /// (post-trained models) the subtask decoder (ms).
+    pub tail_ms: Stat,
+    /// The subtask decoder's figures (models with one).
+    pub subtask: Option<DecoderFigures>,
     /// Host time of a call spent encoding its command buffers (every
     /// dispatch is re-encoded per call: wgpu has no reusable command
     /// buffers); after the first buffer it overlaps the GPU's work.
@@ -114,6 +119,20 @@ pub struct ConfigResult {
     /// The plan report of this configuration on the adapter it ran on
     /// (`ewam plan`'s block: dispatches, GEMM classes and their tiles).
     pub plan: crate::models::ewam::PlanReport,
+}
+
+/// The subtask decoder in a benchmarked call (SPEC section 12).
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct DecoderFigures {
+    /// Tokens every call decodes (`max_tokens`: ended samples are masked,
+    /// not skipped).
+    pub tokens: usize,
+    /// The tail's time per token (min over the reps).
+    pub ms_per_token: f64,
+    /// FLOPs per token over the batch ([`crate::models::ewam::subtask::flops_per_token`]).
+    pub flops_per_token: f64,
+    /// Bytes of the head `E^T` (read once per token) as stored on the device.
+    pub head_bytes: u64,
 }
 
 /// Device memory of a plan (bytes) and the process's peak resident memory.
@@ -200,6 +219,29 @@ fn family_split(
     Ok((family_ms, source))
 }
 
+/// The decoder's figures of a call of `batch` samples whose tail took
+/// `tail_ms` (`None` without a decoder).
+fn decoder_figures(engine: &Engine, batch: usize, tail_ms: f64) -> Option<DecoderFigures> {
+    let cfg = engine.config();
+    let c = cfg.subtask.as_ref()?;
+    let head = engine
+        .weights
+        .opt(crate::models::ewam::config::SUBTASK_HEAD)
+        .or_else(|| {
+            engine
+                .weights
+                .opt(crate::models::ewam::config::SUBTASK_EMBED)
+        })?;
+    let vocab = head.dim_from_end(1);
+    Some(DecoderFigures {
+        tokens: c.max_tokens,
+        ms_per_token: tail_ms / c.max_tokens as f64,
+        flops_per_token: batch as f64
+            * crate::models::ewam::subtask::flops_per_token(c, cfg.vl.dim, vocab),
+        head_bytes: head.byte_size(),
+    })
+}
+
 /// Run the benchmark on a loaded engine.
 pub fn run(engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
     let cfg = engine.config().clone();
@@ -274,6 +316,8 @@ pub fn run(engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
                     .map(|p| p.step_ms.iter().sum::<f64>() / steps as f64)
                     .collect();
                 let chunk: Vec<f64> = profs.iter().map(|p| p.total_ms()).collect();
+                let tail: Vec<f64> = profs.iter().map(|p| p.tail_ms).collect();
+                let subtask = decoder_figures(engine, batch, Stat::of(&tail).min);
                 let encode: Vec<f64> = profs.iter().map(|p| p.encode_ms).collect();
                 let (flops_once, flops_step) = flop_model(&plan, &inputs)?;
                 let (d_once, d_step, _) = plan.dispatch_counts();
@@ -304,6 +348,8 @@ pub fn run(engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
                     host_encode_ms: Stat::of(&encode),
                     once_ms: Stat::of(&once),
                     step_ms: step_stat,
+                    tail_ms: Stat::of(&tail),
+                    subtask,
                     chunks_per_s: batch as f64 / (chunk_stat.min / 1e3),
                     family_ms,
                     family_source,
@@ -402,6 +448,26 @@ fn mask_comparison(r: &BenchReport) -> String {
     s
 }
 
+/// The subtask decoder's time apart (post-trained models).
+fn decoder_lines(r: &BenchReport, s: &mut String) {
+    for c in &r.results {
+        let Some(d) = &c.subtask else { continue };
+        s.push_str(&format!(
+            "
+subtask decoder, batch {} steps {}: tail {:.1} ms min / {:.1} ms median (phase head, checks and {} greedy tokens) = {:.2} ms per token; {:.4} GFLOP and {:.2} MiB of head per token
+",
+            c.batch,
+            c.steps,
+            c.tail_ms.min,
+            c.tail_ms.median,
+            d.tokens,
+            d.ms_per_token,
+            d.flops_per_token / 1e9,
+            mib(d.head_bytes)
+        ));
+    }
+}
+
 /// The report as printed tables.
 pub fn render(r: &BenchReport) -> String {
     let mut s = String::new();
@@ -494,6 +560,7 @@ pub fn render(r: &BenchReport) -> String {
         ));
     }
     s.push_str(&mask_comparison(r));
+    decoder_lines(r, &mut s);
     // The cache comparison.
     for c in r.results.iter().filter(|c| c.recompute) {
         if let Some(base) = r.results.iter().find(|b| {

@@ -39,6 +39,18 @@ pub struct Decoded {
     pub first_logits: Vec<f32>,
 }
 
+/// FLOPs of one generated token of one sample at decoder config `c`, width
+/// `dim` and vocabulary `vocab` (the projections, the SwiGLU and the head
+/// `E^T`; attention over the cache and the memory is left out): 0.857
+/// GFLOP at SPEC 12's sizes with Qwen3-VL's head (`docs/PERFORMANCE.md`).
+pub fn flops_per_token(c: &SubtaskConfig, dim: usize, vocab: usize) -> f64 {
+    let (qw, kw) = (c.heads * c.head_dim, c.kv_heads * c.head_dim);
+    let self_attn = 2 * dim * qw + 2 * dim * kw;
+    let cross = 2 * dim * qw;
+    let mlp = 3 * dim * c.ffn_dim;
+    2.0 * (c.layers * (self_attn + cross + mlp) + vocab * dim) as f64
+}
+
 /// The rotate-half `(cos, sin)` pairs `[head_dim / 2, 2]` of position `pos`
 /// (`w_k = theta^(-2k/d)`).
 pub fn rope_row(pos: usize, head_dim: usize, theta: f64) -> Vec<f32> {
@@ -243,6 +255,12 @@ pub fn decode(w: &Weights, h_a: &[f32], h_l: &[f32]) -> Result<Decoded> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn flops_per_token_at_the_paper_sizes() {
+        let f = flops_per_token(&SubtaskConfig::paper(), 2048, 151_936);
+        assert_eq!(f, 2.0 * 428_605_440.0);
+    }
 
     #[test]
     fn rope_row_rotates_by_position_times_frequency() {

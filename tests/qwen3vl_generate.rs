@@ -161,10 +161,19 @@ fn cli_writes_the_ids_and_stops_before_an_end_id() {
         let sd = stopping_copy(case, stop, &scratch);
         for (cpu, tag) in [(false, "gpu"), (true, "cpu")] {
             let out = scratch.join(format!("{case}-{tag}.safetensors"));
-            assert_eq!(cli_ids(&d, &d, cpu, &out), want, "{case} {tag}: vl.generated");
+            assert_eq!(
+                cli_ids(&d, &d, cpu, &out),
+                want,
+                "{case} {tag}: vl.generated"
+            );
             let out = scratch.join(format!("{case}-stop-{tag}.safetensors"));
             let got = cli_ids(&sd, &d, cpu, &out);
-            assert_eq!(got, want[..stop], "{case} {tag}: stopped before id {}", want[stop]);
+            assert_eq!(
+                got,
+                want[..stop],
+                "{case} {tag}: stopped before id {}",
+                want[stop]
+            );
         }
     }
     let d = dir("generate-a");
@@ -172,7 +181,19 @@ fn cli_writes_the_ids_and_stops_before_an_end_id() {
     let out = scratch.join("zero.safetensors");
     for n in ["0", "5000"] {
         fails(
-            &["vl", "--vl", p(&d), "--image", p(&img), "--prompt", "x", "--generate", n, "--out", p(&out)],
+            &[
+                "vl",
+                "--vl",
+                p(&d),
+                "--image",
+                p(&img),
+                "--prompt",
+                "x",
+                "--generate",
+                n,
+                "--out",
+                p(&out),
+            ],
             &["--generate"],
         );
     }

@@ -135,11 +135,15 @@ fn served_replies_carry_the_subtask_tokens() {
     let model = files::fixture("tiny-subtask", "model");
     let file = WeightFile::open(&model).unwrap();
     let cfg = file.config().clone();
-    let engine = Engine::new(ewam::Context::new().unwrap(), &file, false).unwrap();
+    // Both at f32 (the server's default is f16 on matrix units).
+    let ctx = ewam::Context::new()
+        .and_then(|c| c.with_precision(ewam::kernels::Precision::F32))
+        .unwrap();
+    let engine = Engine::new(ctx, &file, false).unwrap();
     let mut server = ServerProcess::start(
         env!("CARGO_BIN_EXE_ewam"),
         &model,
-        &["--steps", "5", "--max-batch", "1", "--vl-tokens", "8"],
+        &["--steps", "5", "--max-batch", "1", "--vl-tokens", "8", "--precision", "f32"],
     );
     let rt = runtime();
     rt.block_on(async {
@@ -289,7 +293,7 @@ fn bench_reports_the_decoder_apart() {
     let json = dir.join("bench.json");
     let model = files::fixture("tiny-subtask", "model");
     let o = common::command(env!("CARGO_BIN_EXE_ewam"))
-        .args(["bench", "--weights"])
+        .args(["--precision", "f32", "bench", "--weights"])
         .arg(&model)
         .args(["--reps", "1", "--vl-tokens", "9", "--batch", "2", "--json"])
         .arg(&json)

@@ -41,7 +41,8 @@ impl ServerProcess {
     /// Start `ewam serve FLAG PATH --port 0 ARGS` (the model's source: a
     /// weights file or a bundle) and wait until it listens.
     fn start_from(exe: &str, (flag, path): (&str, &Path), args: &[&str]) -> ServerProcess {
-        let mut child = Command::new(exe)
+        // Through the Mesa 26 runner when this test runs under it.
+        let mut child = super::command(exe)
             .arg("serve")
             .arg(flag)
             .arg(path)

@@ -143,7 +143,16 @@ fn served_replies_carry_the_subtask_tokens() {
     let mut server = ServerProcess::start(
         env!("CARGO_BIN_EXE_ewam"),
         &model,
-        &["--steps", "5", "--max-batch", "1", "--vl-tokens", "8", "--precision", "f32"],
+        &[
+            "--steps",
+            "5",
+            "--max-batch",
+            "1",
+            "--vl-tokens",
+            "8",
+            "--precision",
+            "f32",
+        ],
     );
     let rt = runtime();
     rt.block_on(async {

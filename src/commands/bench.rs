@@ -242,6 +242,19 @@ fn decoder_figures(engine: &Engine, batch: usize, tail_ms: f64) -> Option<Decode
     })
 }
 
+/// The benchmark's progress bar over `total` calls (hidden unless `show`).
+fn progress_bar(total: u64, show: bool) -> Result<ProgressBar> {
+    if !show {
+        return Ok(ProgressBar::hidden());
+    }
+    let b = ProgressBar::new(total);
+    b.set_style(
+        ProgressStyle::with_template("bench {bar:30} {pos}/{len} calls {msg} [{elapsed_precise}]")
+            .map_err(|e| Error::Internal(e.to_string()))?,
+    );
+    Ok(b)
+}
+
 /// Run the benchmark on a loaded engine.
 pub fn run(engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
     let cfg = engine.config().clone();
@@ -252,18 +265,7 @@ pub fn run(engine: &Engine, opts: &BenchOptions) -> Result<BenchReport> {
         vec![false]
     };
     let total = (opts.batches.len() * opts.steps.len() * modes.len() * (opts.reps + 2)) as u64;
-    let bar = if opts.progress {
-        let b = ProgressBar::new(total);
-        b.set_style(
-            ProgressStyle::with_template(
-                "bench {bar:30} {pos}/{len} calls {msg} [{elapsed_precise}]",
-            )
-            .map_err(|e| Error::Internal(e.to_string()))?,
-        );
-        b
-    } else {
-        ProgressBar::hidden()
-    };
+    let bar = progress_bar(total, opts.progress)?;
     let mut source = String::new();
     for &batch in &opts.batches {
         let inputs = Inputs::try_synthetic(&cfg, "bench", batch, opts.vl_tokens, 7)?;

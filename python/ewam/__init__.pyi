@@ -42,6 +42,7 @@ def vl(
     images: Sequence[npt.NDArray[np.uint8]],
     prompt: str,
     *,
+    generate: Optional[int] = ...,
     precision: Optional[str] = ...,
     adapter: Optional[str] = ...,
 ) -> Dict[str, np.ndarray]: ...

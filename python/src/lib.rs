@@ -191,15 +191,18 @@ fn rgb_of(image: &Bound<'_, PyAny>, what: &str) -> PyResult<ewam::images::Rgb8> 
 }
 
 /// Qwen3-VL on the images and the instruction (`ewam vl` without files):
-/// `vl.hidden [1, L, N, D]`, `vl.image_mask [1, N]`, `vl.tokens [1, N]`.
-/// Images are `uint8 [H, W, 3]` arrays.
+/// `vl.hidden [1, L, N, D]`, `vl.image_mask [1, N]`, `vl.tokens [1, N]`;
+/// with `generate=N`, also `vl.generated [1, n]` (greedy, up to N new ids,
+/// as `ewam vl --generate N`). Images are `uint8 [H, W, 3]` arrays.
 #[pyfunction]
-#[pyo3(signature = (checkpoint, images, prompt, *, precision=None, adapter=None))]
+#[pyo3(signature = (checkpoint, images, prompt, *, generate=None, precision=None, adapter=None))]
+#[allow(clippy::too_many_arguments)]
 fn vl(
     py: Python<'_>,
     checkpoint: PathBuf,
     images: Vec<Bound<'_, PyAny>>,
     prompt: String,
+    generate: Option<usize>,
     precision: Option<String>,
     adapter: Option<String>,
 ) -> PyResult<Py<PyAny>> {
@@ -214,9 +217,13 @@ fn vl(
             let ctx = Context::with_choice(&choice)?;
             let engine = ewam::models::qwen3vl::engine::VlEngine::open(&ctx, &checkpoint, false)?;
             let req = engine.prepare(&images, &prompt)?;
-            let out = engine.run(&ctx, &req)?;
+            let (out, generated) = ewam::commands::vl::run_gpu(&ctx, &engine, &req, generate)?;
             ewam::math::check_finite("ewam.vl", "vl.hidden", &out.hidden)?;
-            Ok(ewam::commands::vl::vl_arrays(&engine.cfg, &out))
+            Ok(ewam::commands::vl::vl_arrays_generated(
+                &engine.cfg,
+                &out,
+                generated.as_deref(),
+            ))
         })
         .map_err(err)?;
     dict_of_arrays(py, &arrays)

@@ -439,3 +439,29 @@ def test_a_post_trained_policy_replies_its_subtask(tmp_path):
     image = np.random.default_rng(9).integers(0, 256, size=(h, w, 3), dtype=np.uint8)
     rb = b.infer({"observation/image": image, "prompt": "stack the cups"})
     assert isinstance(rb["subtask"], str) and rb["subtask_tokens"].ndim == 1
+
+
+def test_vl_generates_transformers_ids(tmp_path):
+    """`ewam.vl(..., generate=16)` on the transformers generation fixture
+    (tests/fixtures/qwen3vl/generate-b: untied head, two images): the ids of
+    `generate(do_sample=False, max_new_tokens=16)`."""
+    d = FIXTURES / "qwen3vl" / "generate-b"
+    want = read_safetensors(d / "generated.safetensors")["vl.generated"]
+    prompt = (d / "prompt.txt").read_text()
+    images = sorted(d.glob("image*.png"))
+    args = ["--precision", "f32", "vl", "--vl", str(d), "--prompt", prompt, "--generate", "16"]
+    for i in images:
+        args += ["--image", str(i)]
+    out = tmp_path / "vl.safetensors"
+    r = cli(*args, "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    cli_arrays = read_safetensors(out)
+    assert same_bits(cli_arrays["vl.generated"], want)
+    from PIL import Image
+
+    pixels = [np.asarray(Image.open(i).convert("RGB")) for i in images]
+    got = ewam.vl(str(d), pixels, prompt, generate=16, precision="f32")
+    assert same_bits(got["vl.generated"], want)
+    assert same_bits(got["vl.hidden"], cli_arrays["vl.hidden"])
+    with pytest.raises(ewam.EwamError, match="generate"):
+        ewam.vl(str(d), pixels, prompt, generate=0)

@@ -169,22 +169,12 @@ pub fn run(choice: &AdapterChoice, args: &VlArgs) -> Result<()> {
         let ctx = Context::with_choice(choice)?;
         let engine = VlEngine::open(&ctx, dir, true)?;
         let req = engine.prepare(&images, prompt)?;
-        let (out, generated) = match args.generate {
-            Some(n) => {
-                let (o, g) = engine.generate(&ctx, &req, n)?;
-                (o, Some(g))
-            }
-            None => (engine.run(&ctx, &req)?, None),
-        };
+        let (out, generated) = run_gpu(&ctx, &engine, &req, args.generate)?;
         (engine.cfg.clone(), out, generated, engine.tokenizer)
     };
     crate::math::check_finite("ewam vl", "vl.hidden", &out.hidden)?;
-    let mut arrays = vl_arrays(&cfg, &out);
+    let arrays = vl_arrays_generated(&cfg, &out, generated.as_deref());
     if let Some(g) = &generated {
-        arrays.insert(
-            "vl.generated".into(),
-            Array::i32(&[1, g.len()], g.iter().map(|&t| t as i32).collect()),
-        );
         println!("{}", tok.decode(g)?);
     }
     write_arrays(&args.out, &arrays, &Default::default())?;
@@ -198,6 +188,39 @@ pub fn run(choice: &AdapterChoice, args: &VlArgs) -> Result<()> {
         start.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// One Qwen3-VL call on the GPU, with greedy generation of up to
+/// `generate` tokens in the same submission (also `import ewam`'s `vl`).
+pub fn run_gpu(
+    ctx: &Context,
+    engine: &VlEngine,
+    req: &crate::models::qwen3vl::engine::VlRequest,
+    generate: Option<usize>,
+) -> Result<(VlOutput, Option<Vec<u32>>)> {
+    Ok(match generate {
+        Some(n) => {
+            let (o, g) = engine.generate(ctx, req, n)?;
+            (o, Some(g))
+        }
+        None => (engine.run(ctx, req)?, None),
+    })
+}
+
+/// [`vl_arrays`] and, after a generation, `vl.generated [1, n]` i32.
+pub fn vl_arrays_generated(
+    cfg: &Qwen3VlConfig,
+    out: &VlOutput,
+    generated: Option<&[u32]>,
+) -> Arrays {
+    let mut arrays = vl_arrays(cfg, out);
+    if let Some(g) = generated {
+        arrays.insert(
+            "vl.generated".into(),
+            Array::i32(&[1, g.len()], g.iter().map(|&t| t as i32).collect()),
+        );
+    }
+    arrays
 }
 
 /// What the CPU reference of `ewam vl` gives: the config, the outputs, the

@@ -8,7 +8,7 @@ use crate::context::{AdapterChoice, Context};
 use crate::files::arrays::{write_arrays, Array, Arrays};
 use crate::images::Rgb8;
 use crate::models::qwen3vl::config::Qwen3VlConfig;
-use crate::models::qwen3vl::engine::{VlEngine, VlOutput, MAX_GENERATE};
+use crate::models::qwen3vl::engine::{check_generate, VlEngine, VlOutput};
 use crate::models::qwen3vl::prompt::Tokenizer;
 use crate::{Error, Result};
 
@@ -154,14 +154,9 @@ pub fn run(choice: &AdapterChoice, args: &VlArgs) -> Result<()> {
     check_out("vl", "--out", &args.out, args.force, &borrowed(&front))?;
     let (dir, images, prompt) = front_parts("vl", &args.front)?;
     let start = std::time::Instant::now();
+    // Before any model is loaded.
     if let Some(n) = args.generate {
-        if n == 0 || n > MAX_GENERATE {
-            return Err(Error::arg(
-                "vl",
-                "--generate",
-                format!("{n} is outside 1..={MAX_GENERATE}"),
-            ));
-        }
+        check_generate(n)?;
     }
     let (cfg, out, generated, tok) = if args.cpu {
         run_cpu(dir, &images, prompt, args.generate)?

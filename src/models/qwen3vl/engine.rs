@@ -31,6 +31,19 @@ use crate::models::ewam::device::{upload_all, Stored};
 /// Most tokens one greedy generation may produce.
 pub const MAX_GENERATE: usize = 4096;
 
+/// `n` as a number of tokens to generate: 1..=[`MAX_GENERATE`] (the error
+/// names `--generate`, `ewam vl`'s flag and `import ewam`'s `generate`).
+pub fn check_generate(n: usize) -> Result<()> {
+    if n == 0 || n > MAX_GENERATE {
+        return Err(Error::arg(
+            "vl",
+            "--generate",
+            format!("{n} is outside 1..={MAX_GENERATE}"),
+        ));
+    }
+    Ok(())
+}
+
 /// Plans kept per engine (distinct prompt lengths and image grids); beyond
 /// this the least recently used plan no caller holds is dropped
 /// ([`PlanCache`]).
@@ -148,7 +161,6 @@ impl VlEngine {
             tokens: prompt.ids.len(),
             grids,
             generate: 0,
-            eos: Vec::new(),
         };
         Ok(VlRequest {
             prompt,
@@ -224,7 +236,7 @@ impl VlEngine {
             }
         };
         let w = weights::build(&self.cfg, &mut get)?;
-        let bufs = record(&mut g, &self.cfg, &w, shape)?;
+        let bufs = record(&mut g, &self.cfg, &w, shape, &self.eos)?;
         let layout = Layout {
             lists: vec![("vl", vec!["main"])],
         };
@@ -245,21 +257,16 @@ impl VlEngine {
         req: &VlRequest,
         n: usize,
     ) -> Result<(VlOutput, Vec<u32>)> {
-        if n == 0 || n > MAX_GENERATE {
-            return Err(Error::arg(
-                "vl",
-                "--generate",
-                format!("{n} is outside 1..={MAX_GENERATE}"),
-            ));
-        }
+        check_generate(n)?;
         let mut req = req.clone();
         req.shape.generate = n;
-        req.shape.eos = self.eos.clone();
-        let out = self.run(ctx, &req)?;
+        // One lock over the call and the read of its ids: the plan that ran
+        // is the one read.
         let plan = self.plan(ctx, &req.shape)?;
         let plan = plan
             .lock()
             .map_err(|_| Error::Internal("VL plan lock poisoned".into()))?;
+        let out = self.run_on(&plan, ctx, &req)?;
         let gen = plan
             .bufs
             .gen
@@ -276,6 +283,11 @@ impl VlEngine {
         let plan = plan
             .lock()
             .map_err(|_| Error::Internal("VL plan lock poisoned".into()))?;
+        self.run_on(&plan, ctx, req)
+    }
+
+    /// [`Self::run`] on the locked plan of `req`'s shape.
+    fn run_on(&self, plan: &VlPlan, ctx: &Context, req: &VlRequest) -> Result<VlOutput> {
         plan.upload(ctx, &self.cfg, req)?;
         ctx.run("qwen3-vl", plan.dispatches())?;
         Ok(VlOutput {
@@ -286,8 +298,9 @@ impl VlEngine {
     }
 }
 
-/// Upload every tensor the model reads (checkpoint names; `lm_head` and
-/// other ignored tensors are skipped), as the policy's weights are
+/// Upload every tensor the model reads (checkpoint names: the schema's,
+/// untied checkpoints' `lm_head` included; a tied checkpoint's stored
+/// `lm_head` and other ignored tensors are skipped), as the policy's weights are
 /// ([`upload_all`]: stored dtype, or f16 under the f16 precision).
 fn upload(
     ctx: &Context,

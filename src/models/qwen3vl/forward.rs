@@ -33,9 +33,6 @@ pub struct VlShape {
     pub grids: Vec<[usize; 3]>,
     /// Greedy tokens to generate after the prompt (0: none; SPEC section 12).
     pub generate: usize,
-    /// End ids of generation (the checkpoint's `eos_token_id`; used when
-    /// `generate > 0`).
-    pub eos: Vec<u32>,
 }
 
 impl VlShape {
@@ -109,12 +106,15 @@ struct Rows {
     n_keys: usize,
 }
 
-/// Record the whole forward; returns the buffers of a call.
+/// Record the whole forward; returns the buffers of a call. `eos`: the ids
+/// generation stops before (the checkpoint's `eos_token_id`; read when
+/// `shape.generate > 0`).
 pub fn record(
     g: &mut Graph,
     cfg: &Qwen3VlConfig,
     w: &Qwen3VlWeights<Val>,
     shape: &VlShape,
+    eos: &[u32],
 ) -> Result<VlBufs> {
     let f = Fwd {
         cfg,
@@ -124,7 +124,7 @@ pub fn record(
         generate: shape.generate,
     };
     g.scope("vl", |g| {
-        let bufs = declare(g, cfg, shape);
+        let bufs = declare(g, cfg, shape, eos);
         // A text-only prompt runs no vision tower.
         let (image, deepstack) = if f.np > 0 {
             let (i, d) = g.scope("visual", |g| f.vision(g, &bufs))?;
@@ -138,7 +138,7 @@ pub fn record(
 }
 
 /// The call's buffers, in the `vl` scope.
-fn declare(g: &mut Graph, cfg: &Qwen3VlConfig, shape: &VlShape) -> VlBufs {
+fn declare(g: &mut Graph, cfg: &Qwen3VlConfig, shape: &VlShape, eos: &[u32]) -> VlBufs {
     // A text-only prompt's zero-patch buffers still get one row (no launch
     // reads them).
     let (np, n) = (shape.patches().max(1), shape.tokens);
@@ -162,10 +162,10 @@ fn declare(g: &mut Graph, cfg: &Qwen3VlConfig, shape: &VlShape) -> VlBufs {
         gen: (shape.generate > 0).then(|| {
             let gn = shape.generate;
             // No end id: one no vocabulary holds.
-            let ends = if shape.eos.is_empty() {
+            let ends = if eos.is_empty() {
                 vec![u32::MAX]
             } else {
-                shape.eos.clone()
+                eos.to_vec()
             };
             let ranges = (0..gn).flat_map(|i| [0, (n + i + 1) as u32]).collect();
             GenBufs {

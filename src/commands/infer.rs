@@ -261,16 +261,13 @@ pub fn infer_gpu(
 
 /// Print each sample's decoded subtask (models with a decoder; special
 /// tokens skipped) as `subtask[b]: TEXT` on stdout.
-fn print_subtask(out: &Outputs, cfg: &Config, tok: &Tokenizer) -> Result<()> {
-    let (Some(s), Some(c)) = (&out.subtask, &cfg.subtask) else {
+fn print_subtask(out: &Outputs, tok: &Tokenizer) -> Result<()> {
+    let Some(s) = &out.subtask else {
         return Ok(());
     };
-    for (b, &len) in s.length.iter().enumerate() {
-        let ids: Vec<u32> = s.tokens[b * c.max_tokens..][..len as usize]
-            .iter()
-            .map(|&t| t as u32)
-            .collect();
-        println!("subtask[{b}]: {:?} ({len} ids)", tok.decode(&ids)?);
+    for b in 0..s.length.len() {
+        let ids: Vec<u32> = s.ids(b).iter().map(|&t| t as u32).collect();
+        println!("subtask[{b}]: {:?} ({} ids)", tok.decode(&ids)?, ids.len());
     }
     Ok(())
 }
@@ -311,7 +308,7 @@ pub fn infer_with_vl(
     let (outputs, timing) =
         call_pipeline(&pipeline, args, call, &images, prompt, (&arrays, &label))?;
     outputs.write(&args.out, &cfg)?;
-    print_subtask(&outputs, &cfg, &vl.tokenizer)?;
+    print_subtask(&outputs, &vl.tokenizer)?;
     eprintln!(
         "wrote {} (Qwen3-VL {} tokens + policy, {} steps, \
          GPU, one submission, {:.2} s)",
@@ -413,7 +410,7 @@ pub fn infer_bundle(choice: &AdapterChoice, args: &InferArgs, dir: &Path) -> Res
         (&arrays, &label),
     )?;
     outputs.write(&args.out, engine.config())?;
-    print_subtask(&outputs, engine.config(), &engine.front().vl.tokenizer)?;
+    print_subtask(&outputs, &engine.front().vl.tokenizer)?;
     if let Some(png_dir) = &args.future_png {
         write_future_pngs(&engine, &outputs, png_dir)?;
     }

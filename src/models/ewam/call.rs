@@ -314,6 +314,14 @@ pub struct Subtask {
     pub length: Vec<i32>,
 }
 
+impl Subtask {
+    /// Sample `b`'s generated ids, up to its end.
+    pub fn ids(&self, b: usize) -> &[i32] {
+        let max_tokens = self.tokens.len() / self.length.len().max(1);
+        &self.tokens[b * max_tokens..][..self.length[b] as usize]
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -16,6 +16,7 @@
 
 use ewam_kernels::argmax::argmax_cpu;
 use ewam_kernels::gemm::silu_cpu;
+use ewam_kernels::head_rope::rope_half_table;
 
 use super::config::SubtaskConfig;
 use super::reference::linear;
@@ -49,18 +50,6 @@ pub fn flops_per_token(c: &SubtaskConfig, dim: usize, vocab: usize) -> f64 {
     let cross = 2 * dim * qw;
     let mlp = 3 * dim * c.ffn_dim;
     2.0 * (c.layers * (self_attn + cross + mlp) + vocab * dim) as f64
-}
-
-/// The rotate-half `(cos, sin)` pairs `[head_dim / 2, 2]` of position `pos`
-/// (`w_k = theta^(-2k/d)`).
-pub fn rope_row(pos: usize, head_dim: usize, theta: f64) -> Vec<f32> {
-    let half = head_dim / 2;
-    (0..half)
-        .flat_map(|k| {
-            let a = pos as f64 * theta.powf(-2.0 * k as f64 / head_dim as f64);
-            [a.cos() as f32, a.sin() as f32]
-        })
-        .collect()
 }
 
 /// The decoder's weights by name (the CPU reference reads the host copy).
@@ -143,7 +132,7 @@ impl Dec<'_> {
         let c = self.c;
         let (hd, qw) = (c.head_dim, c.heads * c.head_dim);
         let p = format!("subtask.layers.{i}");
-        let rope = rope_row(pos, hd, c.rope_theta);
+        let rope = rope_half_table(&[pos as u32], hd, c.rope_theta);
 
         let h = self.rms(&format!("{p}.ln1"), x)?;
         let a = format!("{p}.self_attn");
@@ -263,12 +252,13 @@ mod tests {
     }
 
     #[test]
-    fn rope_row_rotates_by_position_times_frequency() {
-        let r = rope_row(3, 8, 100.0);
+    fn rope_table_rotates_by_position_times_frequency() {
+        // The decoder's RoPE row at a position (SPEC 12: w_k = theta^(-2k/d)).
+        let r = rope_half_table(&[3], 8, 100.0);
         assert_eq!(r.len(), 8);
         assert!((r[0] - 3f32.cos()).abs() < 1e-7 && (r[1] - 3f32.sin()).abs() < 1e-7);
         let a = 3.0 * 100f64.powf(-2.0 * 3.0 / 8.0);
         assert!((r[6] as f64 - a.cos()).abs() < 1e-7);
-        assert_eq!(rope_row(0, 4, 1e6), vec![1.0, 0.0, 1.0, 0.0]);
+        assert_eq!(rope_half_table(&[0], 4, 1e6), vec![1.0, 0.0, 1.0, 0.0]);
     }
 }

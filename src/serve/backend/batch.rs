@@ -255,10 +255,7 @@ fn answer(
                 let reply = Reply {
                     action: out.action[i * per..(i + 1) * per].to_vec(),
                     phase: out.phase[i],
-                    subtask_tokens: out.subtask.as_ref().map(|s| {
-                        let t = engine.config().subtask.as_ref().map_or(0, |c| c.max_tokens);
-                        s.tokens[i * t..i * t + s.length[i] as usize].to_vec()
-                    }),
+                    subtask_tokens: out.subtask.as_ref().map(|s| s.ids(i).to_vec()),
                     allocation: match (j.telemetry, &out.allocation) {
                         (true, Some(_)) => Some(Allocation {
                             steps: out.steps,

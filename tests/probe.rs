@@ -728,22 +728,11 @@ fn probe_reports_every_query_stream_from_the_outputs_file() {
         );
         let report = String::from_utf8_lossy(&st.stdout).to_string();
         assert!(report.contains("vl queries:"), "{report}");
-        let st = common::command(exe())
-            .args([
-                "--precision",
-                "f32",
-                "infer",
-                "--steps",
-                "5",
-                "--attention-allocation",
-            ])
-            .args(["--weights", s(&w), "--inputs", s(&i), "--out", s(&outputs)])
-            .output()
-            .unwrap();
-        assert!(
-            st.status.success(),
-            "{}",
-            String::from_utf8_lossy(&st.stderr)
+        common::cli::run_ok(
+            common::command(exe())
+                .args(["--precision", "f32", "infer", "--steps", "5"])
+                .args(["--attention-allocation", "--weights", s(&w)])
+                .args(["--inputs", s(&i), "--out", s(&outputs)]),
         );
         let arrays = read_arrays(&outputs).unwrap();
         let q = arrays["attention.allocation_queries"]

@@ -206,14 +206,8 @@ fn a_post_trained_bundle_answers_openpi_clients_with_subtask_text() {
     let bundle = dir.join("bundle");
     let exe = env!("CARGO_BIN_EXE_ewam");
     let run = |args: &[&str]| {
-        let o = common::command(exe).args(args).output().unwrap();
-        let text = String::from_utf8_lossy(&o.stdout).into_owned();
-        assert!(
-            o.status.success(),
-            "{args:?}: {}",
-            String::from_utf8_lossy(&o.stderr)
-        );
-        text
+        let o = common::cli::run_ok(common::command(exe).args(args));
+        String::from_utf8_lossy(&o.stdout).into_owned()
     };
     let b = bundle.to_str().unwrap();
     run(&[
@@ -301,19 +295,14 @@ fn bench_reports_the_decoder_apart() {
     let dir = files::scratch("subtask_bench");
     let json = dir.join("bench.json");
     let model = files::fixture("tiny-subtask", "model");
-    let o = common::command(env!("CARGO_BIN_EXE_ewam"))
-        .args(["--precision", "f32", "bench", "--weights"])
-        .arg(&model)
-        .args(["--reps", "1", "--vl-tokens", "9", "--batch", "2", "--json"])
-        .arg(&json)
-        .output()
-        .unwrap();
-    let out = String::from_utf8_lossy(&o.stdout);
-    assert!(
-        o.status.success(),
-        "{out}{}",
-        String::from_utf8_lossy(&o.stderr)
+    let o = common::cli::run_ok(
+        common::command(env!("CARGO_BIN_EXE_ewam"))
+            .args(["--precision", "f32", "bench", "--weights"])
+            .arg(&model)
+            .args(["--reps", "1", "--vl-tokens", "9", "--batch", "2", "--json"])
+            .arg(&json),
     );
+    let out = String::from_utf8_lossy(&o.stdout);
     assert!(
         out.contains("subtask decoder, batch 2 steps 5: tail"),
         "{out}"
